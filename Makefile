@@ -1,0 +1,33 @@
+# Two commands on a fresh machine: `make demo` and `make test`.
+VENV ?= .venv
+PYTHON ?= python3
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.deepi2p-installed
+DEMO_DIR ?= runs/demo
+
+export WANDB_MODE ?= offline
+
+.PHONY: install demo test test-fast clean-venv
+
+install: $(STAMP)
+
+# Reinstall when the dependencies change; constraints.txt pins a torch /
+# torchvision pair that imports together.
+$(STAMP): pyproject.toml constraints.txt
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -c constraints.txt -e '.[dev]'
+	$(PY) -c "import torchvision.ops, kornia, lightning; print('torch / torchvision / kornia import together')"
+	touch $@
+
+demo: $(STAMP)
+	$(VENV)/bin/deepi2p demo --out $(DEMO_DIR)
+
+test: $(STAMP)
+	WANDB_MODE=disabled $(PY) -m pytest -q
+
+test-fast: $(STAMP)
+	WANDB_MODE=disabled $(PY) -m pytest -q -m "not slow"
+
+clean-venv:
+	rm -rf $(VENV)

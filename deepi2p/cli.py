@@ -1,0 +1,71 @@
+"""The ``deepi2p`` console script.
+
+``fit``, ``validate``, ``test`` and ``predict`` go to LightningCLI (see
+:mod:`deepi2p.lightning_cli`); the other subcommands are small programs of
+their own, imported only when asked for so ``--help`` stays fast.
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+
+from . import __version__
+
+LIGHTNING_SUBCOMMANDS = {
+    "fit": "train a model (LightningCLI; --config configs/synthetic.yaml)",
+    "validate": "run the validation split with the solvers",
+    "test": "run the test split with the solvers",
+    "predict": "predict frustum labels",
+}
+
+# name -> (module with main(argv) -> int, one-line help)
+SUBCOMMANDS = {
+    "synth": ("deepi2p.synth.cli", "generate a synthetic street world in the KITTI Odometry layout"),
+    "prepare-oxford": ("deepi2p.datasets.oxford_prepare", "build the Oxford RobotCar training layout from the raw release"),
+    "evaluate": ("deepi2p.evaluate", "run the pose solvers on a split, write metrics.json, CSV and histograms"),
+    "register": ("deepi2p.register", "register one image to one point cloud with a trained model"),
+    "report": ("deepi2p.report", "compare runs: Markdown / HTML table and overlaid curves"),
+    "demo": ("deepi2p.demo", "the end-to-end demo on the synthetic world (what `make demo` runs)"),
+}
+
+
+def _usage() -> str:
+    lines = [
+        f"deepi2p {__version__}: image-to-point-cloud registration (DeepI2P, CVPR 2021)",
+        "",
+        "usage: deepi2p SUBCOMMAND [options]   (deepi2p SUBCOMMAND --help for its options)",
+        "",
+        "subcommands:",
+    ]
+    entries = {**LIGHTNING_SUBCOMMANDS, **{k: v[1] for k, v in SUBCOMMANDS.items()}}
+    width = max(map(len, entries))
+    lines += [f"  {name:<{width}}  {text}" for name, text in entries.items()]
+    lines += ["", "options:", "  -h, --help  show this message", "  --version   print the version"]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help"):
+        print(_usage())
+        return 0
+    if argv[0] == "--version":
+        print(f"deepi2p {__version__}")
+        return 0
+    name, rest = argv[0], argv[1:]
+    if name in SUBCOMMANDS:
+        module = importlib.import_module(SUBCOMMANDS[name][0])
+        return int(module.main(rest) or 0)
+    if name in LIGHTNING_SUBCOMMANDS:
+        from .lightning_cli import run_lightning_cli
+
+        run_lightning_cli(argv)
+        return 0
+    print(_usage(), file=sys.stderr)
+    print(f"\ndeepi2p: error: unknown subcommand {name!r}", file=sys.stderr)
+    return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Datasets (files -> sample dicts) and DataModules (splits, loaders)."""

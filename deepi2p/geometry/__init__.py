@@ -1,0 +1,55 @@
+"""The geometry core: frames, projection, labels and registration errors.
+
+Pure, batched tensor functions that import nothing else of deepi2p. Conventions
+(frames, shapes, metric definitions) follow CONVENTIONS.md.
+"""
+
+from .camera import (
+    GRID_CELL,
+    Z_MIN,
+    crop_intrinsics,
+    frustum_labels,
+    grid_cell_centres,
+    grid_labels,
+    inside_image,
+    project_points_masked,
+    scale_intrinsics,
+)
+from .errors import RegistrationMetrics, registration_errors, registration_success
+from .transforms import (
+    compose,
+    invert,
+    make_pose,
+    random_se3,
+    random_yaw_pose,
+    rotation_about_y,
+    se3_exp,
+    se3_log,
+    transform_points,
+    yaw_translation_pose,
+)
+
+__all__ = [
+    "GRID_CELL",
+    "Z_MIN",
+    "RegistrationMetrics",
+    "compose",
+    "crop_intrinsics",
+    "frustum_labels",
+    "grid_cell_centres",
+    "grid_labels",
+    "inside_image",
+    "invert",
+    "make_pose",
+    "project_points_masked",
+    "random_se3",
+    "random_yaw_pose",
+    "registration_errors",
+    "registration_success",
+    "rotation_about_y",
+    "scale_intrinsics",
+    "se3_exp",
+    "se3_log",
+    "transform_points",
+    "yaw_translation_pose",
+]

@@ -1,0 +1,128 @@
+"""Rigid transforms on batched 4x4 matrices, se(3) exp/log through kornia.
+
+A pose ``G`` maps point-cloud coordinates to camera coordinates,
+``X_cam = G @ [X_pc, 1]`` (see CONVENTIONS.md). Every function broadcasts over
+leading batch dimensions and never loops over batch items or points.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from kornia.geometry.liegroup import Se3
+
+
+def make_pose(R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    """Stack a rotation ``(*, 3, 3)`` and a translation ``(*, 3)`` into ``(*, 4, 4)``.
+
+    >>> make_pose(torch.eye(3), torch.tensor([1., 2., 3.]))[:3, 3]
+    tensor([1., 2., 3.])
+    """
+    batch = torch.broadcast_shapes(R.shape[:-2], t.shape[:-1])
+    G = torch.zeros(*batch, 4, 4, dtype=R.dtype, device=R.device)
+    G[..., :3, :3] = R
+    G[..., :3, 3] = t
+    G[..., 3, 3] = 1.0
+    return G
+
+
+def compose(G1: torch.Tensor, G2: torch.Tensor) -> torch.Tensor:
+    """``G1 @ G2`` for ``(*, 4, 4)`` transforms: apply ``G2`` first."""
+    return G1 @ G2
+
+
+def invert(G: torch.Tensor) -> torch.Tensor:
+    """Closed-form inverse of rigid transforms ``(*, 4, 4)``: ``[R^T, -R^T t]``."""
+    R_t = G[..., :3, :3].transpose(-1, -2)
+    return make_pose(R_t, -(R_t @ G[..., :3, 3:4]).squeeze(-1))
+
+
+def transform_points(G: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+    """Apply ``G (*, 4, 4)`` to ``points (*, N, 3)``, returning ``(*, N, 3)``.
+
+    >>> G = make_pose(torch.eye(3), torch.tensor([0., 0., 5.]))
+    >>> transform_points(G, torch.zeros(1, 3))
+    tensor([[0., 0., 5.]])
+    """
+    R = G[..., :3, :3]
+    t = G[..., :3, 3]
+    return points @ R.transpose(-1, -2) + t.unsqueeze(-2)
+
+
+def se3_exp(xi: torch.Tensor) -> torch.Tensor:
+    """Exponential map ``xi = [t, omega] (*, 6) -> (*, 4, 4)`` (kornia's Se3 order)."""
+    batch = xi.shape[:-1]
+    return Se3.exp(xi.reshape(-1, 6)).matrix().reshape(*batch, 4, 4)
+
+
+def se3_log(G: torch.Tensor) -> torch.Tensor:
+    """Logarithm map ``(*, 4, 4) -> xi = [t, omega] (*, 6)``, inverse of :func:`se3_exp`."""
+    batch = G.shape[:-2]
+    return Se3.from_matrix(G.reshape(-1, 4, 4)).log().reshape(*batch, 6)
+
+
+def rotation_about_y(angle: torch.Tensor) -> torch.Tensor:
+    """Rotation matrices ``(*, 3, 3)`` about the camera's vertical (y) axis.
+
+    A positive angle turns the z (forward) axis towards x (right):
+    ``R @ [0, 0, 1] = [sin a, 0, cos a]``.
+    """
+    c, s = torch.cos(angle), torch.sin(angle)
+    zero, one = torch.zeros_like(angle), torch.ones_like(angle)
+    rows = (c, zero, s, zero, one, zero, -s, zero, c)
+    return torch.stack(rows, dim=-1).reshape(*angle.shape, 3, 3)
+
+
+def yaw_translation_pose(yaw: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    """The 2D / 4-DoF pose family: rotation ``yaw (*,)`` about y, translation ``t (*, 3)``."""
+    return make_pose(rotation_about_y(yaw), t)
+
+
+def _uniform(shape, low, high, generator, dtype, device) -> torch.Tensor:
+    u = torch.rand(shape, generator=generator, dtype=dtype, device=device)
+    return low + (high - low) * u
+
+
+def random_yaw_pose(
+    batch: int,
+    yaw_range: float = math.pi,
+    translation_range: tuple[float, float, float] = (10.0, 0.0, 10.0),
+    generator: torch.Generator | None = None,
+    dtype: torch.dtype = torch.float32,
+    device: torch.device | str = "cpu",
+) -> torch.Tensor:
+    """Random poses ``(batch, 4, 4)``: yaw uniform in ``[-yaw_range, yaw_range]``
+    about y, translation uniform in ``[-r, r]`` per camera axis (x, y, z).
+
+    The default is the paper's augmentation: any yaw, +-10 m along x and z.
+    """
+    yaw = _uniform((batch,), -yaw_range, yaw_range, generator, dtype, device)
+    r = torch.tensor(translation_range, dtype=dtype, device=device)
+    t = _uniform((batch, 3), -1.0, 1.0, generator, dtype, device) * r
+    return yaw_translation_pose(yaw, t)
+
+
+def random_se3(
+    batch: int,
+    rotation_range: tuple[float, float, float] = (math.pi, math.pi, math.pi),
+    translation_range: tuple[float, float, float] = (10.0, 10.0, 10.0),
+    generator: torch.Generator | None = None,
+    dtype: torch.dtype = torch.float32,
+    device: torch.device | str = "cpu",
+) -> torch.Tensor:
+    """Random full 3D poses ``(batch, 4, 4)``.
+
+    The rotation is ``R_y(yaw) @ R_x(pitch) @ R_z(roll)`` with each angle uniform in
+    ``[-range, range]`` (x: pitch, y: yaw, z: roll, camera axes), so a small
+    ``rotation_range`` for x and z gives the 'yaw plus a little tilt' family.
+    """
+    a = _uniform((batch, 3), -1.0, 1.0, generator, dtype, device)
+    a = a * torch.tensor(rotation_range, dtype=dtype, device=device)
+    zero = torch.zeros_like(a[:, 0])
+    R_y = rotation_about_y(a[:, 1])
+    R_x = Se3.exp(torch.stack([zero, zero, zero, a[:, 0], zero, zero], -1)).matrix()[:, :3, :3]
+    R_z = Se3.exp(torch.stack([zero, zero, zero, zero, zero, a[:, 2]], -1)).matrix()[:, :3, :3]
+    r = torch.tensor(translation_range, dtype=dtype, device=device)
+    t = _uniform((batch, 3), -1.0, 1.0, generator, dtype, device) * r
+    return make_pose(R_y @ R_x @ R_z, t)

@@ -1,0 +1,53 @@
+"""The pose-solver plugin interface.
+
+A solver turns points, their frustum (or grid) labels and the intrinsics into a
+pose. Validation/test hooks run every configured solver
+(``solvers: list[PoseSolver]`` in the LightningModule) and log its errors.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+
+@dataclass
+class SolverResult:
+    """What a solver returns for a batch.
+
+    ``pose (B, 4, 4)``: point-cloud frame -> camera frame. ``cost (B,)``: the
+    final cost (solver-specific units). ``success (B,)`` bool: False where the
+    solve failed or its input was degenerate; such a pose is still finite
+    (identity), and the failure is counted in every mean, never dropped.
+    """
+
+    pose: torch.Tensor
+    cost: torch.Tensor
+    success: torch.Tensor
+
+
+class PoseSolver:
+    """Base class (and registry, for LightningCLI) of pose solvers.
+
+    Call as ``solver(points (B, N, 3), labels, K (B, 3, 3), image_size (H, W))``.
+    ``labels`` is ``(B, N)`` bool or float probability of 'inside the frustum'
+    for frustum solvers, or ``(B, N)`` long grid cells (-1 outside) for grid
+    solvers; :attr:`label_kind` says which one a solver wants.
+    """
+
+    label_kind: str = "frustum"
+
+    @property
+    def name(self) -> str:
+        """Short name used in log keys: ``val/<name>/rte``."""
+        return type(self).__name__
+
+    def __call__(
+        self,
+        points: torch.Tensor,
+        labels: torch.Tensor,
+        K: torch.Tensor,
+        image_size: tuple[int, int],
+    ) -> SolverResult:
+        raise NotImplementedError
