@@ -1,0 +1,166 @@
+"""Analytic ray casting of a :class:`~deepi2p.synth.scene.Scene`, shared by the
+camera and the lidar.
+
+A sensor's rays share one origin and sit on a grid (image rows x columns, or
+beams x azimuth columns). Each primitive is tested only against the rays of
+the grid rectangle its bounds project to (the sensor computes the
+rectangles), nearest primitive first, and skipped at the cost of one ``max``
+when every ray of its rectangle already hit something nearer. The loop runs
+over primitives; each test is vectorised over the rectangle's rays, so the
+work is the scene's depth complexity times the ray count, not primitives
+times rays.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .scene import GROUND_ID, Scene
+
+# Ray components this close to zero are nudged so 1 / d stays finite and
+# 0 * (1 / d) never makes a NaN.
+_TINY = np.float32(1e-12)
+
+
+@dataclass(frozen=True)
+class Rays:
+    """Rays from one ``origin (3,)`` (world, float64) with unit ``direction (3, H, W)``
+    float32; ``inverse (3, H, W)`` is ``1 / direction`` and ``xy_inverse (H, W)``
+    is ``1 / (dx^2 + dy^2)``, both for the intersection tests."""
+
+    origin: np.ndarray
+    direction: np.ndarray
+    inverse: np.ndarray
+    xy_inverse: np.ndarray
+
+    @classmethod
+    def from_directions(cls, origin: np.ndarray, direction: np.ndarray) -> "Rays":
+        d = np.where(np.abs(direction) < _TINY, _TINY, direction).astype(np.float32)
+        return cls(np.asarray(origin, np.float64), d, 1.0 / d, 1.0 / np.maximum(d[0] ** 2 + d[1] ** 2, _TINY))
+
+
+def nearest_distance(origin: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Euclidean distance ``(n,)`` from ``origin (3,)`` to the boxes ``lo, hi (n, 3)`` (0 inside)."""
+    gap = np.maximum(np.maximum(lo - origin, origin - hi), 0.0)
+    return np.sqrt((gap**2).sum(1))
+
+
+def _box(rays: Rays, window, lo, hi):
+    """Slab test: entry distance and hit mask over the window's rays, or None when the origin is inside."""
+    t_near = t_far = None
+    for axis in range(3):
+        a, b = float(lo[axis] - rays.origin[axis]), float(hi[axis] - rays.origin[axis])
+        inverse = rays.inverse[axis][window]
+        if a > 0.0 or b < 0.0:
+            # Origin outside this slab: its near face is the one facing the origin.
+            near, far = (a * inverse, b * inverse) if a > 0.0 else (b * inverse, a * inverse)
+            t_near = near if t_near is None else np.maximum(t_near, near, out=t_near)
+        else:
+            # Origin between the faces: only the exit distance bounds the hit.
+            far = np.maximum(a * inverse, b * inverse)
+        t_far = far if t_far is None else np.minimum(t_far, far, out=t_far)
+    if t_near is None:
+        return None
+    # A ray pointing away from an outside slab gets t_far < t_near, so no t > 0 test is needed.
+    return t_near, t_near <= t_far
+
+
+def _cylinder(rays: Rays, window, cx, cy, radius, z0, z1):
+    """Vertical cylinder: side wall, plus the top cap when the origin is above it."""
+    ox, oy, oz = float(rays.origin[0] - cx), float(rays.origin[1] - cy), float(rays.origin[2])
+    dx, dy = rays.direction[0][window], rays.direction[1][window]
+    c = ox * ox + oy * oy - float(radius) ** 2
+    if c <= 0.0 and oz <= z1:
+        return None
+    half_b = ox * dx + oy * dy
+    disc = half_b * half_b - c / rays.xy_inverse[window]
+    t = (-half_b - np.sqrt(np.maximum(disc, 0.0))) * rays.xy_inverse[window]
+    z = oz + t * rays.direction[2][window]
+    hit = (disc >= 0.0) & (half_b < 0.0) & (z >= z0) & (z <= z1) & (c > 0.0)
+    if oz > z1:
+        t_cap = float(z1 - oz) * rays.inverse[2][window]
+        px, py = ox + t_cap * dx, oy + t_cap * dy
+        cap = (px * px + py * py <= float(radius) ** 2) & (t_cap > 0.0) & ~hit
+        t = np.where(cap, t_cap, t)
+        hit |= cap
+    return t, hit
+
+
+def _sphere(rays: Rays, window, cx, cy, cz, radius):
+    ox, oy, oz = (float(v) for v in rays.origin - (cx, cy, cz))
+    c = ox * ox + oy * oy + oz * oz - float(radius) ** 2
+    if c <= 0.0:
+        return None
+    half_b = ox * rays.direction[0][window] + oy * rays.direction[1][window] + oz * rays.direction[2][window]
+    disc = half_b * half_b - c
+    return -half_b - np.sqrt(np.maximum(disc, 0.0)), (disc >= 0.0) & (half_b < 0.0)
+
+
+def cast(rays: Rays, scene: Scene, object_ids: np.ndarray, rects: np.ndarray, nearest: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Nearest hit of every ray.
+
+    ``object_ids (E,)`` are primitives (ids >= 2) to test, ``rects (E, 4)`` int
+    their ray-grid windows ``row0, row1, col0, col1`` (half-open) and
+    ``nearest (E,)`` their distances from the origin; the road plane is always
+    tested. Returns ``depth (H, W)`` float32 (distance along the ray, inf
+    where nothing is hit) and ``object (H, W)`` int32 ids (0 = sky).
+    """
+    dz = rays.direction[2]
+    oz = float(rays.origin[2])
+    down = dz < 0.0
+    depth = np.where(down, -oz * rays.inverse[2], np.inf).astype(np.float32)
+    hit_id = np.where(down, GROUND_ID, 0).astype(np.int32)
+    first_cylinder, first_sphere = scene.first_cylinder_id, scene.first_sphere_id
+    for k in np.argsort(nearest, kind="stable"):
+        r0, r1, c0, c1 = rects[k]
+        window = (slice(r0, r1), slice(c0, c1))
+        depth_window = depth[window]
+        if depth_window.max() < nearest[k]:
+            continue  # everything this primitive could cover is already nearer
+        oid = int(object_ids[k])
+        if oid < first_cylinder:
+            result = _box(rays, window, scene.box_lo[oid - 2], scene.box_hi[oid - 2])
+        elif oid < first_sphere:
+            result = _cylinder(rays, window, *scene.cylinders[oid - first_cylinder])
+        else:
+            result = _sphere(rays, window, *scene.spheres[oid - first_sphere])
+        if result is None:
+            continue
+        t, hit = result
+        hit &= t < depth_window
+        np.copyto(depth_window, t, where=hit)
+        np.copyto(hit_id[window], oid, where=hit)
+    return depth, hit_id
+
+
+def surface(rays: Rays, scene: Scene, index: np.ndarray, depth: np.ndarray, object_id: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """World points and unit outward normals ``(n, 3)`` float32 of the hits of
+    the rays at flat grid positions ``index (n,)``, which hit ``object_id (n,)``
+    at distance ``depth (n,)``."""
+    direction = rays.direction.reshape(3, -1)[:, index].T
+    points = rays.origin.astype(np.float32) + depth[:, None] * direction
+    normals = np.zeros_like(points)
+    normals[:, 2] = 1.0  # the road plane; also the cylinders' top caps
+    first_cylinder, first_sphere = scene.first_cylinder_id, scene.first_sphere_id
+    box = (object_id >= 2) & (object_id < first_cylinder)
+    if box.any():
+        p, k = points[box], object_id[box] - 2
+        # The face a hit lies on is the one it is closest to.
+        gaps = np.abs(np.concatenate([p - scene.box_lo[k], p - scene.box_hi[k]], 1))
+        face = gaps.argmin(1)
+        n = np.zeros_like(p)
+        n[np.arange(len(p)), face % 3] = np.where(face < 3, -1.0, 1.0)
+        normals[box] = n
+    cylinder = (object_id >= first_cylinder) & (object_id < first_sphere)
+    if cylinder.any():
+        p, c = points[cylinder], scene.cylinders[object_id[cylinder] - first_cylinder]
+        side = p[:, 2] < c[:, 4] - 1e-3
+        radial = np.column_stack([(p[:, 0] - c[:, 0]) / c[:, 2], (p[:, 1] - c[:, 1]) / c[:, 2], np.zeros(len(p), np.float32)])
+        normals[cylinder] = np.where(side[:, None], radial, (0.0, 0.0, 1.0))
+    sphere = object_id >= first_sphere
+    if sphere.any():
+        s = scene.spheres[object_id[sphere] - first_sphere]
+        normals[sphere] = (points[sphere] - s[:, :3]) / s[:, 3:]
+    return points, normals

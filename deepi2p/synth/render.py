@@ -1,0 +1,177 @@
+"""One sequence's world (streets, scene, drive, calibration) and the rendering
+of its frames: a lidar scan and a camera-2 image cast at the same scene."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from . import shading
+from .raycast import Rays, cast, nearest_distance, surface
+from .route import drive, route_length
+from .scene import Density, Scene, build_scene, street_grid
+from .sensors import (Calibration, beam_elevations, camera_directions, camera_windows, column_azimuths,
+                      kitti_calibration, lidar_directions, lidar_windows)
+
+# The camera sees solids up to this far (fog hides the cut); the scene holds
+# the blocks within it of any point of the drive.
+CAMERA_RANGE = 160.0
+MIN_RANGE = 1.0  # the HDL-64E's closest return
+RANGE_NOISE = 0.015  # metres, 1 sigma
+REFLECTANCE_NOISE = 0.03
+
+
+@dataclass(frozen=True)
+class SynthConfig:
+    """Sensor and scene settings of a synthetic world (the CLI options of the same names)."""
+
+    width: int = 1241
+    height: int = 376
+    beams: int = 64
+    columns: int = 1024
+    max_range: float = 120.0
+    frame_spacing: float = 1.0
+    density: Density = field(default_factory=Density)
+
+    def validate(self) -> None:
+        """Raise ``ValueError`` naming the CLI option of the first nonsensical setting."""
+        checks = [
+            ("--width", self.width, 16, 8192, int), ("--height", self.height, 16, 8192, int),
+            ("--beams", self.beams, 1, 1024, int), ("--columns", self.columns, 8, 16384, int),
+            ("--max-range", self.max_range, 5.0, 1000.0, float), ("--frame-spacing", self.frame_spacing, 0.05, 20.0, float),
+            ("--building-density", self.density.buildings, 0.0, 1.0, float), ("--car-density", self.density.cars, 0.0, 1.0, float),
+            ("--tree-density", self.density.trees, 0.0, 1.0, float), ("--pole-density", self.density.poles, 0.0, 1.0, float),
+        ]
+        for option, value, low, high, kind in checks:
+            check_number(option, value, low, high, kind)
+
+
+def check_number(option: str, value, low, high, kind: type) -> None:
+    """Raise ``ValueError`` unless ``value`` is a ``kind`` (int, or int/float for float) in ``[low, high]``."""
+    allowed = (int,) if kind is int else (int, float)
+    if isinstance(value, bool) or not isinstance(value, allowed + (np.integer, np.floating)) or \
+            (kind is int and not float(value).is_integer()):
+        raise ValueError(f"{option} must be {'an integer' if kind is int else 'a number'}, got {value!r}")
+    if not low <= value <= high:
+        raise ValueError(f"{option} must be between {low} and {high}, got {value!r}")
+
+
+@dataclass(frozen=True)
+class SequenceWorld:
+    """Everything fixed for one sequence: ``scene``, the velodyne poses
+    ``T_world_velo (frames, 4, 4)``, the calibration, the sun's unit direction
+    ``sun (3,)`` (world, z up) and the camera's ray grid ``camera_rays (3, H, W)``
+    (camera frame)."""
+
+    seed: int
+    sequence: int
+    config: SynthConfig
+    scene: Scene
+    T_world_velo: np.ndarray
+    calibration: Calibration
+    sun: np.ndarray
+    camera_rays: np.ndarray
+    bounds: tuple[np.ndarray, np.ndarray]
+
+
+def build_world(seed: int, sequence: int, frames: int, config: SynthConfig = SynthConfig()) -> SequenceWorld:
+    """The world of sequence ``sequence`` of seed ``seed``, ``frames`` frames long."""
+    streets = street_grid(seed, sequence, route_length(frames, config.frame_spacing) + CAMERA_RANGE + 120.0)
+    T_world_velo = drive(streets, seed, sequence, frames, config.frame_spacing)
+    scene = build_scene(seed, sequence, streets, T_world_velo[:, :2, 3], CAMERA_RANGE, config.density)
+    rng = np.random.default_rng([seed, sequence, 41])
+    elevation, azimuth = np.radians(rng.uniform(25, 60)), rng.uniform(0, 2 * np.pi)
+    sun = np.array([np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth), np.sin(elevation)], np.float32)
+    calibration = kitti_calibration(config.width, config.height)
+    rays = camera_directions(calibration.K, config.width, config.height)
+    return SequenceWorld(seed, sequence, config, scene, T_world_velo, calibration, sun, rays, scene.bounds())
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One rendered frame.
+
+    ``image (H, W, 3)`` uint8 RGB; ``scan (N, 4)`` float32 x, y, z, reflectance
+    in the velodyne frame; ``point_ids (N,)`` int32, the object each point lies
+    on; ``pixel_ids (H, W)`` int32 and ``pixel_depth (H, W)`` float32 (metres
+    along the pixel's ray, inf for sky), the object and distance each pixel sees.
+    """
+
+    image: np.ndarray
+    scan: np.ndarray
+    point_ids: np.ndarray
+    pixel_ids: np.ndarray
+    pixel_depth: np.ndarray
+
+
+def _lambert(normals: np.ndarray, sun: np.ndarray) -> np.ndarray:
+    """Light ``(n, 1)``: sky light (brighter on up-facing surfaces) plus the sun's Lambert term."""
+    return (0.42 + 0.12 * normals[:, 2] + 0.7 * np.maximum(normals @ sun, 0.0))[:, None]
+
+
+def _scan(world: SequenceWorld, T_world_velo: np.ndarray, rng: np.random.Generator, near: np.ndarray):
+    config, scene = world.config, world.scene
+    elevation = beam_elevations(config.beams)
+    phase = float(rng.random())
+    velo_rays = lidar_directions(elevation, column_azimuths(config.columns, phase))
+    rays = Rays.from_directions(T_world_velo[:3, 3], np.einsum("ij,jbc->ibc", T_world_velo[:3, :3].astype(np.float32), velo_rays))
+    lo, hi = world.bounds
+    candidates = np.flatnonzero(near <= config.max_range)
+    rects, which = lidar_windows(lo[candidates], hi[candidates], T_world_velo, elevation, phase, config.columns)
+    chosen = candidates[which]
+    depth, hit = cast(rays, scene, chosen + 2, rects, near[chosen])
+    index = np.flatnonzero(((hit > 0) & (depth >= MIN_RANGE) & (depth <= config.max_range)).ravel())
+    t, ids = depth.ravel()[index], hit.ravel()[index]
+    points, normals = surface(rays, scene, index, t, ids)
+    kind, grain = shading.finish(scene, points, normals, ids)
+    incidence = np.abs((normals * rays.direction.reshape(3, -1)[:, index].T).sum(1))
+    reflectance = shading.REFLECTANCE[kind] * scene.reflectance[ids] * (0.3 + 0.7 * incidence) + 0.1 * (grain - 0.5)
+    reflectance += rng.normal(0.0, REFLECTANCE_NOISE, len(t)).astype(np.float32)
+    # Returns go missing on glass and foliage, at long range and at grazing incidence.
+    drop = 0.02 + shading.DROP[kind] + 0.3 * np.clip((t - 60.0) / 60.0, 0.0, 1.0) + 0.5 * (incidence < 0.08)
+    keep = rng.random(len(t)) >= drop
+    t = t[keep] + rng.normal(0.0, RANGE_NOISE, int(keep.sum())).astype(np.float32)
+    xyz = velo_rays.reshape(3, -1)[:, index[keep]].T * t[:, None]
+    scan = np.column_stack([xyz, np.clip(reflectance[keep], 0.0, 1.0)]).astype(np.float32)
+    return scan, ids[keep]
+
+
+def _image(world: SequenceWorld, T_world_velo: np.ndarray, rng: np.random.Generator, near: np.ndarray):
+    config, scene = world.config, world.scene
+    T_world_cam = T_world_velo @ np.linalg.inv(world.calibration.cam2_from_velo)
+    R = T_world_cam[:3, :3].astype(np.float32)
+    rays = Rays.from_directions(T_world_cam[:3, 3], np.einsum("ij,jhw->ihw", R, world.camera_rays))
+    lo, hi = world.bounds
+    candidates = np.flatnonzero(near <= CAMERA_RANGE)
+    # Occlusion culling compares with depths from the camera, so distances must be from it too.
+    near = nearest_distance(T_world_cam[:3, 3], lo, hi)
+    rects, which = camera_windows(lo[candidates], hi[candidates], np.linalg.inv(T_world_cam), world.calibration.K,
+                                  config.width, config.height)
+    chosen = candidates[which]
+    depth, hit = cast(rays, scene, chosen + 2, rects, near[chosen])
+    image = shading.sky(rays.direction[2]).reshape(-1, 3)
+    index = np.flatnonzero(hit.ravel() > 0)
+    t, ids = depth.ravel()[index], hit.ravel()[index]
+    points, normals = surface(rays, scene, index, t, ids)
+    kind, grain = shading.finish(scene, points, normals, ids)
+    lit = shading.colour(scene, ids, kind, grain) * _lambert(normals, world.sun)
+    # Aerial perspective: far surfaces fade into the horizon colour, which hides where the scene ends.
+    haze = np.exp(-t / 220.0)[:, None]
+    image[index] = lit * haze + shading.SKY_HORIZON * (1.0 - haze)
+    image = image.reshape(config.height, config.width, 3)
+    # A lens does not resolve single-pixel aliasing; sensor noise keeps flat areas from being exactly flat.
+    image = cv2.GaussianBlur(image, (3, 3), 0.6)
+    image += rng.standard_normal(image.shape, dtype=np.float32) * np.float32(0.012)
+    return np.clip(image * 255.0 + 0.5, 0, 255).astype(np.uint8), hit, depth
+
+
+def render_frame(world: SequenceWorld, index: int) -> Frame:
+    """Frame ``index`` of ``world``; deterministic in (seed, sequence, index)."""
+    rng = np.random.default_rng([world.seed, world.sequence, 31, index])
+    T_world_velo = world.T_world_velo[index]
+    near = nearest_distance(T_world_velo[:3, 3], *world.bounds)
+    scan, point_ids = _scan(world, T_world_velo, rng, near)
+    image, pixel_ids, pixel_depth = _image(world, T_world_velo, rng, near)
+    return Frame(image, scan, point_ids, pixel_ids, pixel_depth)

@@ -1,0 +1,132 @@
+"""The vehicle's drive through the street grid: right-hand lanes, 90 degree
+turns at intersections on circular arcs, a frame about every metre."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .scene import Streets
+
+# Mounting height of the HDL-64E on the KITTI car (the camera sits ~8 cm lower).
+LIDAR_HEIGHT = 1.73
+
+_DIRECTIONS = np.array([[1, 0], [0, 1], [-1, 0], [0, -1]])  # E, N, W, S; +1 = a left turn
+
+
+def _intersections(streets: tuple[Streets, Streets], rng: np.random.Generator, length: float) -> list[tuple[int, int]]:
+    """Grid nodes ``(i, j)`` visited in order, from the middle node heading east,
+    until the path is ``length`` metres long; turns prefer unvisited nodes."""
+    sx, sy = streets
+    node, heading = (len(sx.position) // 2, len(sy.position) // 2), 0
+    nodes, visited, travelled = [node], {node}, 0.0
+    while travelled < length:
+        options = []
+        for turn, weight in ((0, 0.5), (1, 0.25), (-1, 0.25)):
+            h = (heading + turn) % 4
+            nxt = (node[0] + _DIRECTIONS[h][0], node[1] + _DIRECTIONS[h][1])
+            if 0 <= nxt[0] < len(sx.position) and 0 <= nxt[1] < len(sy.position):
+                options.append((h, nxt, weight * (0.05 if nxt in visited else 1.0)))
+        weights = np.array([o[2] for o in options])
+        heading, nxt, _ = options[rng.choice(len(options), p=weights / weights.sum())]
+        travelled += abs(sx.position[nxt[0]] - sx.position[node[0]]) + abs(sy.position[nxt[1]] - sy.position[node[1]])
+        node = nxt
+        nodes.append(node)
+        visited.add(node)
+    return nodes
+
+
+def _lane_path(streets: tuple[Streets, Streets], nodes: list[tuple[int, int]], rng: np.random.Generator):
+    """Pieces of the lane centre line: ``("line", start (2,), direction (2,), length)``
+    and ``("arc", centre (2,), radius, start angle, sweep sign, length)``."""
+    sx, sy = streets
+    points = np.array([[sx.position[i], sy.position[j]] for i, j in nodes])
+    directions = np.sign(np.diff(points, axis=0))
+    # A move along x drives on a street of the y family and vice versa.
+    offset = np.array([sy.lane_width[j] / 2 if d[0] else sx.lane_width[i] / 2 for (i, j), d in zip(nodes, directions)])
+    right = np.stack([directions[:, 1], -directions[:, 0]], 1)
+    corners = [points[0] + offset[0] * right[0]]
+    turns = []
+    for k in range(1, len(directions)):
+        if (directions[k] == directions[k - 1]).all():
+            continue
+        corners.append(points[k] + offset[k - 1] * right[k - 1] + offset[k] * right[k])
+        left = directions[k - 1][0] * directions[k][1] - directions[k - 1][1] * directions[k][0] > 0
+        turns.append((directions[k - 1], directions[k], rng.uniform(9, 13) if left else rng.uniform(5.5, 8)))
+    corners.append(points[-1] + offset[-1] * right[-1])
+    pieces, start = [], corners[0]
+    for corner, (d_in, d_out, radius) in zip(corners[1:-1], turns):
+        entry, exit_ = corner - radius * d_in, corner + radius * d_out
+        pieces.append(("line", start, d_in, float(np.linalg.norm(entry - start))))
+        centre = entry + radius * d_out
+        sweep = 1.0 if d_in[0] * d_out[1] - d_in[1] * d_out[0] > 0 else -1.0
+        a0 = np.arctan2(*(entry - centre)[::-1])
+        pieces.append(("arc", centre, radius, a0, sweep, radius * np.pi / 2))
+        start = exit_
+    end = corners[-1]
+    direction = (end - start) / np.linalg.norm(end - start)
+    pieces.append(("line", start, direction, float(np.linalg.norm(end - start))))
+    return pieces
+
+
+def _sample(pieces, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Positions ``(n, 2)`` and headings ``(n,)`` at arc lengths ``s (n,)``."""
+    ends = np.cumsum([p[-1] for p in pieces])
+    which = np.minimum(np.searchsorted(ends, s, side="right"), len(pieces) - 1)
+    u = s - (ends[which] - np.array([p[-1] for p in pieces])[which])
+    xy, heading = np.zeros((len(s), 2)), np.zeros(len(s))
+    for k, piece in enumerate(pieces):
+        m = which == k
+        if piece[0] == "line":
+            _, start, direction, _ = piece
+            xy[m] = start + u[m, None] * direction
+            heading[m] = np.arctan2(direction[1], direction[0])
+        else:
+            _, centre, radius, a0, sweep, _ = piece
+            angle = a0 + sweep * u[m] / radius
+            xy[m] = centre + radius * np.stack([np.cos(angle), np.sin(angle)], 1)
+            heading[m] = angle + sweep * np.pi / 2
+    return xy, heading
+
+
+def _rotation(roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray) -> np.ndarray:
+    """``Rz(yaw) @ Ry(pitch) @ Rx(roll)``, ``(n, 3, 3)`` from angles ``(n,)``."""
+    cr, sr, cp, sp, cy, sy = np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch), np.cos(yaw), np.sin(yaw)
+    return np.stack([
+        np.stack([cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr], -1),
+        np.stack([sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr], -1),
+        np.stack([-sp, cp * sr, cp * cr], -1),
+    ], -2)
+
+
+def route_length(frames: int, spacing: float) -> float:
+    """Metres of street from the first to the last intersection a drive of ``frames`` visits at most."""
+    return 1.15 * (30.0 + 1.1 * spacing * frames) + 60.0
+
+
+def drive(streets: tuple[Streets, Streets], seed: int, sequence: int, frames: int, spacing: float) -> np.ndarray:
+    """Velodyne poses ``T_world_velo (frames, 4, 4)`` float64 along a random drive.
+
+    Frames are ``spacing`` metres apart (+-10%); the vehicle weaves gently in
+    its lane (+-0.2 m) and rolls and pitches by a fraction of a degree, so
+    poses are full 6-DoF like a real drive.
+    """
+    rng = np.random.default_rng([seed, sequence, 21])
+    start = rng.uniform(10.0, 30.0)
+    steps = spacing * rng.uniform(0.9, 1.1, frames)
+    s = start + np.concatenate([[0.0], np.cumsum(steps[:-1])])
+    # Corners cut by the turning arcs shorten the path by under 10% of its length.
+    pieces = _lane_path(streets, _intersections(streets, rng, route_length(frames, spacing)), rng)
+    xy, heading = _sample(pieces, s)
+    wave, phase = rng.uniform(60, 120, 4), rng.uniform(0, 2 * np.pi, 4)
+    weave = 0.2 * np.sin(2 * np.pi * s / wave[0] + phase[0])
+    # The weave's slope turns the vehicle a little, as steering would.
+    heading = heading + np.arctan(0.2 * 2 * np.pi / wave[0] * np.cos(2 * np.pi * s / wave[0] + phase[0]))
+    left = np.stack([-np.sin(heading), np.cos(heading)], 1)
+    xy = xy + weave[:, None] * left
+    roll = np.radians(0.4) * np.sin(2 * np.pi * s / wave[1] + phase[1])
+    pitch = np.radians(0.4) * np.sin(2 * np.pi * s / wave[2] + phase[2])
+    z = LIDAR_HEIGHT + 0.02 * np.sin(2 * np.pi * s / wave[3] + phase[3])
+    poses = np.tile(np.eye(4), (frames, 1, 1))
+    poses[:, :3, :3] = _rotation(roll, pitch, heading)
+    poses[:, :3, 3] = np.column_stack([xy, z])
+    return poses
