@@ -1,1 +1,46 @@
-"""LightningModules and their swappable components."""
+"""LightningModules and their swappable components.
+
+The base classes (:class:`PointEncoder`, :class:`ImageEncoder`, :class:`Fusion`,
+:class:`Decoder`) are the registry LightningCLI resolves short class names
+against (``fusion: NoFusion``); importing this package makes every
+implementation visible.
+"""
+
+from .component import Component, build_component, shared_mlp
+from .decoder import Decoder
+from .deepi2p_module import DeepI2P
+from .fusion import AttentionFusion, Fusion, NoFusion
+from .heads import FrustumHead, GridHead
+from .image_encoders import ImageEncoder, ImageFeatures, ResNetEncoder, imagenet_state_dict
+from .losses import frustum_loss, grid_loss
+from .point_encoders import PointEncoder, PointFeatures, SONetEncoder
+from .point_ops import farthest_point_sampling, gather_features, gather_points, interpolate, knn
+from .registration_module import RegistrationModule
+
+__all__ = [
+    "AttentionFusion",
+    "Component",
+    "Decoder",
+    "DeepI2P",
+    "FrustumHead",
+    "Fusion",
+    "GridHead",
+    "ImageEncoder",
+    "ImageFeatures",
+    "NoFusion",
+    "PointEncoder",
+    "PointFeatures",
+    "RegistrationModule",
+    "ResNetEncoder",
+    "SONetEncoder",
+    "build_component",
+    "farthest_point_sampling",
+    "frustum_loss",
+    "gather_features",
+    "gather_points",
+    "grid_loss",
+    "imagenet_state_dict",
+    "interpolate",
+    "knn",
+    "shared_mlp",
+]

@@ -1,0 +1,65 @@
+"""The decoder of DeepI2P: node and image features back to every point."""
+
+from __future__ import annotations
+
+import torch
+
+from .component import Component, shared_mlp
+from .image_encoders import ImageFeatures
+from .point_encoders import PointFeatures
+from .point_ops import interpolate
+
+
+class Decoder(Component):
+    """The point-wise decoder (Sec. 4.1, supp. B), coarse to fine.
+
+    1. At the ``M2`` nodes: ``[I3, I2~, P3, P2]`` -> shared MLP.
+    2. Inverse-distance interpolation (``k_interp`` nearest) to the ``M1``
+       nodes, concatenated with ``[I1~, P1]`` -> shared MLP.
+    3. Interpolation to all ``N`` points, concatenated with the per-point
+       features of the encoder -> shared MLP: ``(B, C_out, N)``.
+
+    ``forward(points (B, N, 3), point: PointFeatures, image: ImageFeatures,
+    fused: (I1~ (B, C_I1, M1), I2~ (B, C_I2, M2))) -> (B, C_out, N)``.
+
+    Args:
+        point_channels: ``(C_P1, C_P2, C_P3)`` of the point encoder.
+        image_channels: ``(C_I1, C_I2, C_I3)`` of the image encoder.
+        channels: widths of the three MLPs; the last is :attr:`out_channels`.
+        k_interp: neighbours of each interpolation (16 in the paper, 3 in its code).
+    """
+
+    def __init__(
+        self,
+        point_channels: tuple[int, int, int] = (64, 256, 512),
+        image_channels: tuple[int, int, int] = (256, 512, 512),
+        channels: tuple[int, int, int] = (512, 128, 256),
+        k_interp: int = 16,
+    ) -> None:
+        super().__init__()
+        p1, p2, p3 = point_channels
+        i1, i2, i3 = image_channels
+        d2, d1, d0 = channels
+        self.point_channels = tuple(point_channels)
+        self.image_channels = tuple(image_channels)
+        self.k_interp = k_interp
+        self.out_channels = d0
+        self.node2_net = shared_mlp([i3 + i2 + p3 + p2, d2, d2])
+        self.node1_net = shared_mlp([d2 + i1 + p1, d1, d1])
+        self.point_net = shared_mlp([d1 + p1, d0, d0])
+
+    def forward(
+        self,
+        points: torch.Tensor,
+        point: PointFeatures,
+        image: ImageFeatures,
+        fused: tuple[torch.Tensor, torch.Tensor],
+    ) -> torch.Tensor:
+        fused1, fused2 = fused
+        M2 = point.P2.shape[2]
+        x = torch.cat([image.I3.unsqueeze(2).expand(-1, -1, M2), fused2, point.P3.unsqueeze(2).expand(-1, -1, M2), point.P2], 1)
+        x = self.node2_net(x)
+        x = interpolate(x, point.nodes2, point.nodes1, self.k_interp)
+        x = self.node1_net(torch.cat([x, fused1, point.P1], 1))
+        x = interpolate(x, point.nodes1, points, self.k_interp)
+        return self.point_net(torch.cat([x, point.point_features], 1))

@@ -1,0 +1,221 @@
+"""The DeepI2P classifier (paper Sec. 4) as a LightningModule."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import torch
+from torchmetrics import MetricCollection
+from torchmetrics.classification import (
+    BinaryAccuracy,
+    BinaryJaccardIndex,
+    BinaryPrecision,
+    BinaryRecall,
+    MulticlassAccuracy,
+)
+
+from ..solvers import PoseSolver
+from .component import build_component
+from .decoder import Decoder
+from .fusion import Fusion
+from .heads import FrustumHead, GridHead
+from .image_encoders import ImageEncoder
+from .losses import frustum_loss, grid_loss
+from .point_encoders import PointEncoder
+from .registration_module import RegistrationModule
+
+COMPONENTS = ("point_encoder", "image_encoder", "fusion", "decoder")
+# The reference code multiplies its focal loss by 50 ("coarse_loss_alpha"): with
+# alpha = 0.5 and gamma = 2 a point at p = 0.5 costs 0.5 * 0.25 * log 2 = 0.087,
+# so x50 matches the grid cross-entropy at the start (log 80 = 4.4 for 160 x 512)
+# and keeps the frustum head from being drowned once easy points dominate.
+FOCAL_WEIGHT = 50.0
+
+
+class DeepI2P(RegistrationModule):
+    """Frustum and grid classification of every point (paper Sec. 4.1).
+
+    ``forward(batch) -> {"frustum_logits": (B, 2, N), "grid_logits": (B, L, N)}``
+    with ``L = (H/32)(W/32)``. The batch holds ``image (B, 3, H, W)`` in [0, 1],
+    ``points (B, N, 3)``, ``features (B, N, F)``, ``K (B, 3, 3)``, ``G_gt
+    (B, 4, 4)``, ``frustum_label (B, N)`` bool, ``grid_label (B, N)`` long (-1
+    outside) and optionally the nodes ``nodes1 (B, M1, 3)``, ``nodes2 (B, M2, 3)``.
+
+    Validation and test run every solver on the predictions (frustum-inside
+    probabilities, or grid cells of the points predicted inside for grid
+    solvers) and log their RTE / RRE (see :class:`RegistrationModule`).
+
+    Args:
+        point_encoder, image_encoder, fusion, decoder: the swappable parts; their
+            channel widths must agree (checked here).
+        image_size: ``(H, W)`` of the input images (multiples of 32).
+        solvers: pose solvers run in validation and test. They are evaluation
+            plugins, not weights: a checkpoint of a model built in Python does
+            not keep them (pass ``solvers=`` to ``load_from_checkpoint``);
+            LightningCLI keeps them in its config.
+        frustum_loss: ``"focal"`` (reference code) or ``"ce"``.
+        focal_alpha, focal_gamma: focal-loss parameters (reference: 0.5, 2).
+        frustum_weight: weight of the frustum loss against the grid loss;
+            ``None`` is 50 for focal (see ``FOCAL_WEIGHT``), 1 for ``"ce"``.
+        grid_weight: weight of the grid cross-entropy (inside points only).
+        lr, lr_step_epochs, lr_decay, lr_min: Adam, x``lr_decay`` every
+            ``lr_step_epochs`` (20 KITTI, 10 Oxford), floored at ``lr_min``.
+        solve_every_n_epochs: run the solvers in validation every n-th epoch.
+        max_solve_batches: solve at most this many validation batches per
+            epoch (``None``: all). Test always solves every batch.
+        oracle_labels: give the solvers the ground-truth labels instead of the
+            predictions (an upper bound of the solver, Table 1).
+    """
+
+    def __init__(
+        self,
+        point_encoder: PointEncoder,
+        image_encoder: ImageEncoder,
+        fusion: Fusion,
+        decoder: Decoder,
+        image_size: tuple[int, int] = (160, 512),
+        solvers: list[PoseSolver] | None = None,
+        frustum_loss: Literal["focal", "ce"] = "focal",
+        focal_alpha: float = 0.5,
+        focal_gamma: float = 2.0,
+        frustum_weight: float | None = None,
+        grid_weight: float = 1.0,
+        lr: float = 1e-3,
+        lr_step_epochs: int = 20,
+        lr_decay: float = 0.5,
+        lr_min: float = 1e-5,
+        solve_every_n_epochs: int = 1,
+        max_solve_batches: int | None = None,
+        oracle_labels: bool = False,
+    ) -> None:
+        names = [solver.name for solver in solvers or []]
+        if len(set(names)) != len(names):
+            raise ValueError(f"solver names must be unique (they name the log keys), got {names}")
+        super().__init__(names, lr, lr_step_epochs, lr_decay, lr_min)
+        self.solvers = list(solvers or [])
+        self.save_hyperparameters(ignore=[*COMPONENTS, "solvers"])
+        self.point_encoder = build_component(point_encoder, PointEncoder)
+        self.image_encoder = build_component(image_encoder, ImageEncoder)
+        self.fusion = build_component(fusion, Fusion)
+        self.decoder = build_component(decoder, Decoder)
+        self._save_components({name: getattr(self, name) for name in COMPONENTS})
+        _check_widths("decoder.point_channels", self.decoder.point_channels, self.point_encoder.out_channels)
+        _check_widths("decoder.image_channels", self.decoder.image_channels, self.image_encoder.out_channels)
+        self.fusion.check(self.point_encoder.out_channels, self.image_encoder.out_channels, tuple(image_size))
+
+        self.image_size = tuple(image_size)
+        self.frustum_head = FrustumHead(self.decoder.out_channels)
+        self.grid_head = GridHead(self.decoder.out_channels, self.image_size)
+        self.frustum_loss_kind = frustum_loss
+        self.focal_alpha = focal_alpha
+        self.focal_gamma = focal_gamma
+        if frustum_weight is None:
+            frustum_weight = FOCAL_WEIGHT if frustum_loss == "focal" else 1.0
+        self.frustum_weight = frustum_weight
+        self.grid_weight = grid_weight
+        self.solve_every_n_epochs = solve_every_n_epochs
+        self.max_solve_batches = max_solve_batches
+        self.oracle_labels = oracle_labels
+
+        def classification_metrics(stage: str) -> MetricCollection:
+            # Precision / recall / IoU of the inside class: about 80 % of a
+            # KITTI cloud is outside, so accuracy alone flatters a model.
+            frustum = {
+                "frustum_acc": BinaryAccuracy(),
+                "frustum_precision": BinaryPrecision(),
+                "frustum_recall": BinaryRecall(),
+                "frustum_iou": BinaryJaccardIndex(),
+            }
+            return MetricCollection(frustum, prefix=f"{stage}/")
+
+        # Keyed "<stage>_frustum" / "<stage>_grid": a bare "train" key would clash with Module.train.
+        self.classification = torch.nn.ModuleDict()
+        for stage in ("train", "val", "test"):
+            self.classification[f"{stage}_frustum"] = classification_metrics(stage)
+            self.classification[f"{stage}_grid"] = MulticlassAccuracy(
+                self.grid_head.num_cells, average="micro", ignore_index=-1
+            )
+
+    def forward(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        points = batch["points"]
+        point = self.point_encoder(points, batch["features"], batch.get("nodes1"), batch.get("nodes2"))
+        image = self.image_encoder(batch["image"])
+        fused = self.fusion(image, point)
+        features = self.decoder(points, point, image, fused)
+        return {"frustum_logits": self.frustum_head(features), "grid_logits": self.grid_head(features)}
+
+    def _step(self, batch: dict[str, torch.Tensor], stage: str) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+        out = self(batch)
+        frustum = frustum_loss(
+            out["frustum_logits"], batch["frustum_label"], self.frustum_loss_kind, self.focal_alpha, self.focal_gamma
+        )
+        grid = grid_loss(out["grid_logits"], batch["grid_label"])
+        loss = self.frustum_weight * frustum + self.grid_weight * grid
+        B = batch["points"].shape[0]
+        prob = out["frustum_logits"].softmax(1)[:, 1]
+        frustum_metrics = self.classification[f"{stage}_frustum"]
+        grid_metric = self.classification[f"{stage}_grid"]
+        frustum_metrics.update(prob, batch["frustum_label"].long())
+        grid_metric.update(out["grid_logits"].argmax(1), batch["grid_label"])
+        on_step = stage == "train"
+        self.log_dict(
+            {f"{stage}/loss": loss, f"{stage}/frustum_loss": frustum, f"{stage}/grid_loss": grid},
+            on_step=on_step,
+            on_epoch=True,
+            batch_size=B,
+            sync_dist=not on_step,
+        )
+        self.log_dict(frustum_metrics, on_step=False, on_epoch=True, batch_size=B)
+        self.log(f"{stage}/grid_acc", grid_metric, on_step=False, on_epoch=True, batch_size=B)
+        return out, loss
+
+    def training_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> torch.Tensor:
+        return self._step(batch, "train")[1]
+
+    def validation_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> None:
+        out, _ = self._step(batch, "val")
+        if self._should_solve("val", batch_idx):
+            self._solve(batch, out, "val")
+
+    def test_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> None:
+        out, _ = self._step(batch, "test")
+        if self.solvers:
+            self._solve(batch, out, "test")
+
+    def predict_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> dict[str, torch.Tensor]:
+        """``frustum_prob (B, N)`` of 'inside', ``grid_prob (B, N)`` of the best
+        cell and ``grid_pred (B, N)`` long, the cell of each point predicted
+        inside and -1 elsewhere (a grid label, as solvers take it)."""
+        out = self(batch)
+        return _predictions(out)
+
+    def _should_solve(self, stage: str, batch_idx: int) -> bool:
+        if not self.solvers or self.trainer.sanity_checking:
+            return False
+        if self.max_solve_batches is not None and batch_idx >= self.max_solve_batches:
+            return False
+        return (self.current_epoch + 1) % self.solve_every_n_epochs == 0
+
+    @torch.no_grad()
+    def _solve(self, batch: dict[str, torch.Tensor], out: dict[str, torch.Tensor], stage: str) -> None:
+        if self.oracle_labels:
+            labels = {"frustum": batch["frustum_label"], "grid": batch["grid_label"]}
+        else:
+            predicted = _predictions(out)
+            labels = {"frustum": predicted["frustum_prob"], "grid": predicted["grid_pred"]}
+        image_size = tuple(batch["image"].shape[-2:])
+        for solver in self.solvers:
+            result = solver(batch["points"], labels[solver.label_kind], batch["K"], image_size)
+            self.registration[stage][solver.name].update(result.pose, batch["G_gt"])
+
+
+def _predictions(out: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    frustum_prob = out["frustum_logits"].softmax(1)[:, 1]
+    grid_prob, grid_cell = out["grid_logits"].softmax(1).max(1)
+    grid_pred = torch.where(frustum_prob > 0.5, grid_cell, torch.full_like(grid_cell, -1))
+    return {"frustum_prob": frustum_prob, "grid_prob": grid_prob, "grid_pred": grid_pred}
+
+
+def _check_widths(name: str, expected: tuple[int, ...], actual: tuple[int, ...]) -> None:
+    if tuple(expected) != tuple(actual):
+        raise ValueError(f"{name} is {tuple(expected)} but the encoder gives {tuple(actual)}: set them to agree")

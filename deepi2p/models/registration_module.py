@@ -1,0 +1,74 @@
+"""What DeepI2P and DirectRegression share: the optimiser and its schedule,
+saving their components as configuration, and registration metrics per method."""
+
+from __future__ import annotations
+
+import torch
+from lightning.pytorch import LightningModule
+from torch import nn
+
+from ..geometry import RegistrationMetrics
+from .component import Component
+
+STAGES = ("val", "test")
+
+
+class RegistrationModule(LightningModule):
+    """Base of the LightningModules that output poses.
+
+    Adam with a step decay (paper: x0.5 every 20 epochs on KITTI, 10 on Oxford,
+    floored at 1e-5). One :class:`~deepi2p.geometry.RegistrationMetrics` per
+    method (solver) per stage, logged at epoch end as ``<stage>/<method>/rte``,
+    ``rre``, ``rre_geodesic`` and ``success``; the per-pair errors of the last
+    epoch stay in :attr:`registration_errors` ``[stage][method]`` (dict of
+    ``(n,)`` tensors) for histograms and figures.
+    """
+
+    def __init__(self, methods: list[str], lr: float, lr_step_epochs: int, lr_decay: float, lr_min: float) -> None:
+        super().__init__()
+        self.lr = lr
+        self.lr_step_epochs = lr_step_epochs
+        self.lr_decay = lr_decay
+        self.lr_min = lr_min
+        self.registration = nn.ModuleDict(
+            {stage: nn.ModuleDict({name: RegistrationMetrics() for name in methods}) for stage in STAGES}
+        )
+        self.registration_errors: dict[str, dict[str, dict[str, torch.Tensor]]] = {stage: {} for stage in STAGES}
+
+    def _save_components(self, components: dict[str, Component]) -> None:
+        """Store ``components`` in the hyperparameters as their configs, so the
+        checkpoint holds no pickled module and ``load_from_checkpoint`` rebuilds
+        them; call after ``save_hyperparameters(ignore=[their names, ...])``."""
+        self.hparams.update({name: component.config for name, component in components.items()})
+
+    def configure_optimizers(self):
+        optimizer = torch.optim.Adam(self.parameters(), lr=self.lr)
+        floor = self.lr_min / self.lr
+
+        def factor(epoch: int) -> float:
+            return max(self.lr_decay ** (epoch // self.lr_step_epochs), floor)
+
+        scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
+        return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "epoch"}}
+
+    def _log_registration(self, stage: str) -> None:
+        for name, metric in self.registration[stage].items():
+            if metric.update_count == 0:
+                continue
+            result = metric.compute()
+            self.registration_errors[stage][name] = metric.per_sample()
+            self.log_dict(
+                {
+                    f"{stage}/{name}/rte": result["rte_mean"].float(),
+                    f"{stage}/{name}/rre": result["rre_mean"].float(),
+                    f"{stage}/{name}/rre_geodesic": result["rre_geodesic_mean"].float(),
+                    f"{stage}/{name}/success": result["success_rate"].float(),
+                }
+            )
+            metric.reset()
+
+    def on_validation_epoch_end(self) -> None:
+        self._log_registration("val")
+
+    def on_test_epoch_end(self) -> None:
+        self._log_registration("test")
