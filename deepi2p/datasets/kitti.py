@@ -1,0 +1,287 @@
+"""KITTI Odometry image / point-cloud pairs, read from the layout as distributed
+(CONVENTIONS.md): ``sequences/XX/{velodyne,image_2,image_3,calib.txt}`` and
+``poses/XX.txt``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from .files import read_image, save_atomic
+from .kitti_io import DatasetError, camera_from_calib, read_calib, read_poses, read_velodyne
+from .sample import OnError, PairDataset, RawPair, Split
+
+Pairing = Literal["nearby", "same_frame"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class _Camera:
+    K: np.ndarray  # (3, 3) intrinsics of image_<c>
+    velo_to_cam: np.ndarray  # (4, 4) velodyne -> camera c of the same frame
+    cam0_to_cam: np.ndarray  # (4, 4) rectified camera 0 -> camera c (the P_c offset)
+    poses: np.ndarray | None  # (F, 4, 4) camera c -> world, indexed by frame position
+    candidates: np.ndarray | None  # (F, 2 * gap + 1) bool, image frame p + d - gap pairs with cloud p
+
+
+@dataclass
+class _Sequence:
+    name: str
+    folder: Path
+    frames: np.ndarray  # (F,) frame numbers, sorted
+    cam0_poses: np.ndarray | None  # (F, 4, 4) cam0 -> world, indexed by frame position
+    velo_to_cam0: np.ndarray  # (4, 4) Tr
+    cameras: dict[int, _Camera]
+
+
+class KittiOdometry(PairDataset):
+    """Image / point-cloud pairs of KITTI Odometry (paper, Sec. 4.2 and Sec. 6).
+
+    One item per (sequence, camera, cloud frame ``i``). The scan of frame ``i`` is
+    expressed in the camera-``c`` frame of frame ``i`` (through ``calib.txt``), so
+    ``G_pc_cam`` is the identity for ``same_frame`` and, for ``nearby``, the relative
+    pose from camera ``c`` at frame ``i`` to camera ``c`` at the image's frame ``j``
+    (from ``poses/XX.txt``). Samples are dicts documented in
+    :mod:`deepi2p.datasets.sample`: ``image (3, 160, 512)``, ``points (N, 3)``, ...
+
+    Args:
+        root: folder holding ``sequences/`` (and ``poses/`` for ``nearby`` or accumulation).
+        sequences: sequence names, e.g. ``["00", "01"]``.
+        split: ``train``, ``val`` or ``test`` (see :class:`~deepi2p.datasets.sample.PairDataset`).
+        pairing: ``nearby``, the paper's protocol: the image of a frame ``j`` whose
+            camera lies within ``max_translation`` of frame ``i``'s (and at most
+            ``max_frame_gap`` frames away, as the reference code); or ``same_frame``,
+            CorrI2P's: the image of frame ``i`` itself, with ``G_r`` adding a random
+            translation (+-10 m along camera x and z by default).
+        num_points: ``N`` points per sample (the paper: 20480).
+        cameras: which colour cameras to pair with, 2 (left) and / or 3 (right);
+            each camera gives one item per frame.
+        max_translation: largest camera distance of a ``nearby`` pair (m).
+        max_frame_gap: largest frame distance of a ``nearby`` pair.
+        accumulation_offsets: frame offsets of the neighbouring scans merged into
+            the cloud of frame ``i`` with the poses, e.g. ``[-18, -12, -6, 6, 12, 18]``
+            as the reference code; offsets past the sequence's ends are dropped.
+        image_size: ``(H, W)`` of the final crop.
+        crop_top: rows dropped from the top of the image (sky, where no lidar point
+            lands); KITTI's 370-376 rows minus 50, scaled by 0.5, leave 160-163.
+        image_scale: resize factor after the row crop.
+        max_range: points farther than this in the camera's ground plane are dropped (m).
+        voxel_size: voxel grid (m) for clouds of more than ``2 N`` points, 0 disables;
+            the reference uses 0.3 with accumulation.
+        rotation_range: half-ranges of ``G_r``'s angles about camera x, y, z (rad).
+        translation_range: half-ranges of ``G_r``'s translation along camera x, y, z (m);
+            ``None`` picks ``(0, 0, 0)`` for ``nearby`` (the frames' own offset is the
+            translation, as the reference) and ``(10, 0, 10)`` for ``same_frame``.
+        point_jitter: training noise std on points (m).
+        color_jitter: training brightness, contrast, saturation, hue jitter.
+        num_nodes1: ``M1`` nodes (0 disables).
+        num_nodes2: ``M2`` nodes (0 disables).
+        cache_dir: when set, decoded images and (accumulated) camera-frame clouds are
+            kept there as ``.npy`` and read back instead of the PNG / scans; delete
+            it when the data changes.
+        seed: seed of the fixed validation / test draws.
+        on_error: ``raise`` a :class:`DatasetError` naming the bad file, or ``skip``
+            (logged): frames without an image are dropped at construction, unreadable
+            samples replaced by the next one.
+    """
+
+    def __init__(
+        self,
+        root: str | Path,
+        sequences: list[str],
+        split: Split = "train",
+        pairing: Pairing = "nearby",
+        num_points: int = 20480,
+        cameras: list[int] = [2, 3],
+        max_translation: float = 10.0,
+        max_frame_gap: int = 40,
+        accumulation_offsets: list[int] = [],
+        image_size: tuple[int, int] = (160, 512),
+        crop_top: int = 50,
+        image_scale: float = 0.5,
+        max_range: float = 80.0,
+        voxel_size: float = 0.0,
+        rotation_range: tuple[float, float, float] = (0.0, math.pi, 0.0),
+        translation_range: tuple[float, float, float] | None = None,
+        point_jitter: float = 0.01,
+        color_jitter: tuple[float, float, float, float] = (0.2, 0.2, 0.2, 0.1),
+        num_nodes1: int = 128,
+        num_nodes2: int = 64,
+        cache_dir: str | Path | None = None,
+        seed: int = 0,
+        on_error: OnError = "raise",
+    ) -> None:
+        if pairing not in ("nearby", "same_frame"):
+            raise ValueError(f"pairing must be 'nearby' or 'same_frame', not {pairing!r}")
+        if translation_range is None:
+            translation_range = (0.0, 0.0, 0.0) if pairing == "nearby" else (10.0, 0.0, 10.0)
+        super().__init__(
+            split, num_points, image_size, crop_top, 0, image_scale, max_range, voxel_size,
+            rotation_range, translation_range, point_jitter, color_jitter, num_nodes1, num_nodes2, seed, on_error,
+        )  # fmt: skip
+        self.root = Path(root)
+        self.pairing = pairing
+        self.cameras = list(cameras)
+        self.max_translation = max_translation
+        self.max_frame_gap = max_frame_gap
+        self.accumulation_offsets = sorted(set(accumulation_offsets) - {0})
+        self.cache_dir = None if cache_dir is None else Path(cache_dir)
+        if not self.root.is_dir():
+            raise DatasetError(f"{self.root}: KITTI root folder not found")
+        if not sequences:
+            raise ValueError("no sequences given")
+        for camera in self.cameras:
+            if camera not in (2, 3):
+                raise ValueError(f"cameras must be 2 and / or 3 (the colour cameras), not {camera}")
+        self.sequences = [self._open_sequence(str(name)) for name in sequences]
+        self.items = [
+            (s, camera, position)
+            for s, sequence in enumerate(self.sequences)
+            for camera in self.cameras
+            for position in range(len(sequence.frames))
+        ]
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def _open_sequence(self, name: str) -> _Sequence:
+        folder = self.root / "sequences" / name
+        if not folder.is_dir():
+            raise DatasetError(f"{folder}: sequence folder not found")
+        velodyne = folder / "velodyne"
+        if not velodyne.is_dir():
+            raise DatasetError(f"{velodyne}: velodyne folder not found")
+        frames = sorted(int(p.stem) for p in velodyne.glob("*.bin") if p.stem.isdigit())
+        if not frames:
+            raise DatasetError(f"{velodyne}: no NNNNNN.bin scans")
+        scan_count = len(frames)
+        for camera in self.cameras:
+            images = folder / f"image_{camera}"
+            if not images.is_dir():
+                raise DatasetError(f"{images}: image folder not found")
+            present = {int(p.stem) for p in images.glob("*.png") if p.stem.isdigit()}
+            missing = [f for f in frames if f not in present]
+            if missing:
+                first = images / f"{missing[0]:06d}.png"
+                if self.on_error == "raise":
+                    raise DatasetError(f"{first}: image not found ({len(missing)} scans of {velodyne} have no image)")
+                log.warning("%s: image not found; skipping %d frames without an image", first, len(missing))
+                frames = [f for f in frames if f in present]
+        calib_path = folder / "calib.txt"
+        calib = read_calib(calib_path)
+        cameras = {}
+        for camera in self.cameras:
+            K, velo_to_cam = camera_from_calib(calib, camera, calib_path)
+            velo_to_cam0 = np.vstack([calib["Tr"], [0.0, 0.0, 0.0, 1.0]])
+            cameras[camera] = _Camera(K, velo_to_cam, velo_to_cam @ np.linalg.inv(velo_to_cam0), None, None)
+        frames = np.asarray(frames)
+        cam0_poses = None
+        if self.pairing == "nearby" or self.accumulation_offsets:
+            poses_path = self.root / "poses" / f"{name}.txt"
+            all_poses = read_poses(poses_path)
+            if len(all_poses) != scan_count or frames.max() >= len(all_poses):
+                raise DatasetError(
+                    f"{poses_path}: {len(all_poses)} poses for {scan_count} scans in {velodyne} (frames "
+                    f"{frames.min()}..{frames.max()}): expected one pose per frame"
+                )
+            cam0_poses = all_poses[frames]
+            for cam in cameras.values():
+                cam.poses = cam0_poses @ np.linalg.inv(cam.cam0_to_cam)
+                cam.candidates = self._nearby_candidates(cam.poses[:, :3, 3], frames)
+        return _Sequence(name, folder, frames, cam0_poses, velo_to_cam0, cameras)
+
+    def _nearby_candidates(self, centres: np.ndarray, frames: np.ndarray) -> np.ndarray:
+        """``(F, 2 gap + 1)`` mask: column ``d`` marks position ``p + d - gap`` as an
+        image for cloud ``p`` (camera centres closer than ``max_translation``)."""
+        gap = self.max_frame_gap
+        count = len(centres)
+        offsets = np.arange(-gap, gap + 1)
+        other = np.arange(count)[:, None] + offsets[None, :]
+        valid = (other >= 0) & (other < count)
+        other_c = np.clip(other, 0, count - 1)
+        near = np.linalg.norm(centres[other_c] - centres[:, None], axis=-1) < self.max_translation
+        within = np.abs(frames[other_c] - frames[:, None]) <= gap
+        return valid & near & within
+
+    def _read(self, index: int, rng: np.random.Generator) -> RawPair:
+        s, camera, position = self.items[index]
+        sequence = self.sequences[s]
+        cam = sequence.cameras[camera]
+        if self.pairing == "nearby":
+            choices = np.flatnonzero(cam.candidates[position]) - self.max_frame_gap + position
+            image_position = int(rng.choice(choices))
+            G_pc_cam = np.linalg.inv(cam.poses[image_position]) @ cam.poses[position]
+        else:
+            image_position = position
+            G_pc_cam = np.eye(4)
+        cloud_frame = int(sequence.frames[position])
+        image_frame = int(sequence.frames[image_position])
+        image_path = sequence.folder / f"image_{camera}" / f"{image_frame:06d}.png"
+        cloud_path = sequence.folder / "velodyne" / f"{cloud_frame:06d}.bin"
+        return RawPair(
+            image=self._cached(image_path, f"image_{camera}", image_frame, lambda: read_image(image_path)),
+            image_path=image_path,
+            K=cam.K,
+            cloud=self._cached(
+                cloud_path, f"cloud_{camera}_{self._cloud_key()}", cloud_frame, lambda: self._cloud(sequence, cam, position)
+            ),
+            cloud_path=cloud_path,
+            G_pc_cam=G_pc_cam,
+            sequence=sequence.name,
+            image_frame=image_frame,
+            cloud_frame=cloud_frame,
+        )
+
+    def _cloud(self, sequence: _Sequence, cam: _Camera, position: int) -> np.ndarray:
+        """The scan of ``position``, with its accumulated neighbours, in camera
+        ``c``'s frame of that frame: ``(P, 4)`` float32."""
+        parts = []
+        frame = sequence.frames[position]
+        for offset in [0, *self.accumulation_offsets]:
+            other = np.searchsorted(sequence.frames, frame + offset)
+            if other >= len(sequence.frames) or sequence.frames[other] != frame + offset:
+                continue
+            scan = read_velodyne(sequence.folder / "velodyne" / f"{frame + offset:06d}.bin")
+            if offset == 0:
+                to_cam = cam.velo_to_cam
+            else:
+                # velodyne_j -> cam0_j -> world -> cam0_i -> camera c of frame i
+                cam0_j_to_i = np.linalg.inv(sequence.cam0_poses[position]) @ sequence.cam0_poses[other]
+                to_cam = cam.cam0_to_cam @ cam0_j_to_i @ sequence.velo_to_cam0
+            parts.append(transform_cloud(to_cam, scan))
+        return parts[0] if len(parts) == 1 else np.concatenate(parts)
+
+    def _cloud_key(self) -> str:
+        return hashlib.sha1(repr(self.accumulation_offsets).encode()).hexdigest()[:8]
+
+    def _cached(self, source: Path, kind: str, frame: int, load) -> np.ndarray:
+        if self.cache_dir is None:
+            return load()
+        root_key = hashlib.sha1(str(self.root.resolve()).encode()).hexdigest()[:8]
+        path = self.cache_dir / f"kitti_{root_key}" / source.parent.parent.name / kind / f"{frame:06d}.npy"
+        if path.is_file():
+            try:
+                return np.load(path)
+            except (ValueError, OSError) as error:
+                log.warning("%s: unreadable cache entry (%s); reading %s again", path, error, source)
+        array = load()
+        save_atomic(path, array)
+        return array
+
+
+def transform_cloud(G: np.ndarray, cloud: np.ndarray) -> np.ndarray:
+    """``G (4, 4)`` applied to the xyz of ``cloud (P, C)`` (xyz, then features),
+    features kept: one contiguous product, the bulk of reading a scan."""
+    A = np.eye(cloud.shape[1], dtype=np.float32)
+    A[:3, :3] = G[:3, :3].T
+    b = np.zeros(cloud.shape[1], dtype=np.float32)
+    b[:3] = G[:3, 3]
+    return cloud @ A + b

@@ -1,0 +1,329 @@
+"""The sample dict every dataset returns, and the steps that build it.
+
+One sample pairs an image with a point cloud (paper, Sec. 4.2). Keys, for one
+sample (the default ``collate`` adds a leading batch dimension ``B``):
+
+==================  ================  =======  ==========================================
+key                 shape             dtype    meaning
+==================  ================  =======  ==========================================
+``image``           ``(3, H, W)``     float32  RGB in [0, 1], cropped and resized
+``points``          ``(N, 3)``        float32  ``P = G_r P_raw``, the augmented cloud
+``features``        ``(N, F)``        float32  per-point features: intensity (F = 1)
+``K``               ``(3, 3)``        float32  intrinsics of ``image`` (after crop/scale)
+``G_gt``            ``(4, 4)``        float32  target pose, point-cloud frame -> camera
+``G_r``             ``(4, 4)``        float32  the perturbation applied to the raw cloud
+``frustum_label``   ``(N,)``          bool     point projects inside ``image`` (z > 0.1)
+``grid_label``      ``(N,)``          int64    32-px cell index, -1 outside the frustum
+``nodes1``          ``(M1, 3)``       float32  farthest-point-sampled nodes of ``points``
+``nodes2``          ``(M2, 3)``       float32  coarser nodes: the first ``M2`` of the same
+                                               farthest point sampling
+``sequence``        str                        KITTI sequence / Oxford traversal
+``image_frame``     int                        frame (KITTI) or timestamp (Oxford) of image
+``cloud_frame``     int                        frame (KITTI) or timestamp (Oxford) of cloud
+==================  ================  =======  ==========================================
+
+``G_gt = G_pc_cam @ inv(G_r)`` where ``G_pc_cam`` maps the raw cloud, expressed
+in the camera frame of its own frame (so the '2D' yaw-about-y family is the
+right augmentation), into the camera of the image. With ``M1 = 0`` (``M2 = 0``)
+``nodes1`` (``nodes2``) is ``(0, 3)``: the model then samples its own nodes.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import cv2
+import fpsample
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from ..geometry import crop_intrinsics, grid_labels, invert, random_se3, scale_intrinsics, transform_points
+from .kitti_io import DatasetError
+
+SAMPLE_KEYS = (
+    "image",
+    "points",
+    "features",
+    "K",
+    "G_gt",
+    "G_r",
+    "frustum_label",
+    "grid_label",
+    "nodes1",
+    "nodes2",
+    "sequence",
+    "image_frame",
+    "cloud_frame",
+)
+
+Split = Literal["train", "val", "test"]
+OnError = Literal["raise", "skip"]
+
+log = logging.getLogger(__name__)
+
+# A run of this many unreadable samples in a row means the dataset, not a
+# file, is broken: stop skipping and say so.
+MAX_CONSECUTIVE_SKIPS = 100
+
+
+@dataclass
+class RawPair:
+    """What a dataset reads for one index, before the shared processing.
+
+    ``image (H0, W0, 3)`` uint8 RGB as stored, ``K (3, 3)`` its intrinsics,
+    ``cloud (P, 4)`` float32 xyz + intensity in the camera frame of the cloud's
+    own frame, ``G_pc_cam (4, 4)`` float64 from that frame to the image's camera.
+    """
+
+    image: np.ndarray
+    image_path: Path
+    K: np.ndarray
+    cloud: np.ndarray
+    cloud_path: Path
+    G_pc_cam: np.ndarray
+    sequence: str
+    image_frame: int
+    cloud_frame: int
+
+
+class PairDataset(Dataset):
+    """Base of the image / point-cloud pair datasets: crop and scale, point
+    sampling, augmentation ``G_r``, labels and nodes, shared by KITTI and Oxford.
+
+    Subclasses implement ``__len__`` and ``_read(index, rng) -> RawPair``.
+
+    Randomness: in ``split="train"`` each call draws fresh numbers (from torch's
+    generator, which the DataLoader seeds per worker and epoch); in ``val`` and
+    ``test`` every draw (pairing, point sampling, ``G_r``) comes from a generator
+    seeded with ``(seed, index)``, so every evaluation sees the same pairs.
+
+    Args:
+        split: ``train`` (random crop, jitter) or ``val`` / ``test`` (centred crop, fixed seeds).
+        num_points: ``N``, points per sample (random sampling, repeated when short).
+        image_size: ``(H, W)`` of the final crop, multiples of 32.
+        crop_top: rows dropped from the top of the stored image before scaling.
+        crop_bottom: rows dropped from the bottom before scaling.
+        image_scale: resize factor applied after the row crop.
+        max_range: keep points with ``sqrt(x^2 + z^2)`` below this (camera frame), m.
+        voxel_size: when > 0, voxel-downsample a cloud of more than ``2 N`` points first (m).
+        rotation_range: half-ranges of ``G_r``'s angles about camera x, y, z (rad);
+            ``(0, pi, 0)`` is the paper's yaw-only '2D' augmentation.
+        translation_range: half-ranges of ``G_r``'s translation along camera x, y, z (m).
+        point_jitter: std of the Gaussian noise added to points in training (m), clipped at 5 sigma.
+        color_jitter: brightness, contrast, saturation, hue jitter in training (0 disables each).
+        num_nodes1: ``M1`` farthest-point-sampled nodes (0 disables).
+        num_nodes2: ``M2`` nodes (0 disables).
+        seed: seed of the fixed validation / test draws.
+        on_error: ``raise`` a :class:`DatasetError` on a bad file, or ``skip`` it
+            (logged) and return the next readable sample.
+    """
+
+    def __init__(
+        self,
+        split: Split,
+        num_points: int,
+        image_size: tuple[int, int],
+        crop_top: int,
+        crop_bottom: int,
+        image_scale: float,
+        max_range: float,
+        voxel_size: float,
+        rotation_range: tuple[float, float, float],
+        translation_range: tuple[float, float, float],
+        point_jitter: float,
+        color_jitter: tuple[float, float, float, float],
+        num_nodes1: int,
+        num_nodes2: int,
+        seed: int,
+        on_error: OnError,
+    ) -> None:
+        if split not in ("train", "val", "test"):
+            raise ValueError(f"split must be 'train', 'val' or 'test', not {split!r}")
+        if on_error not in ("raise", "skip"):
+            raise ValueError(f"on_error must be 'raise' or 'skip', not {on_error!r}")
+        if image_size[0] % 32 or image_size[1] % 32:
+            raise ValueError(f"image_size {image_size} must be multiples of 32 (the grid cell)")
+        if num_points < 1:
+            raise ValueError(f"num_points must be positive, not {num_points}")
+        self.split = split
+        self.train = split == "train"
+        self.num_points = num_points
+        self.image_size = tuple(image_size)
+        self.crop_top = crop_top
+        self.crop_bottom = crop_bottom
+        self.image_scale = image_scale
+        self.max_range = max_range
+        self.voxel_size = voxel_size
+        self.rotation_range = tuple(rotation_range)
+        self.translation_range = tuple(translation_range)
+        self.point_jitter = point_jitter
+        self.color_jitter = tuple(color_jitter)
+        self.num_nodes1 = num_nodes1
+        self.num_nodes2 = num_nodes2
+        self.seed = seed
+        self.on_error = on_error
+
+    def _read(self, index: int, rng: np.random.Generator) -> RawPair:
+        raise NotImplementedError
+
+    def _generator(self, index: int) -> np.random.Generator:
+        if self.train:
+            return np.random.default_rng(int(torch.randint(0, 2**62, ()).item()))
+        return np.random.default_rng((self.seed, index))
+
+    def __getitem__(self, index: int) -> dict:
+        if not 0 <= index < len(self):
+            raise IndexError(f"index {index} out of range for {len(self)} samples")
+        for attempt in range(min(len(self), MAX_CONSECUTIVE_SKIPS)):
+            i = (index + attempt) % len(self)
+            rng = self._generator(i)
+            try:
+                return self._build(self._read(i, rng), rng)
+            except DatasetError as error:
+                if self.on_error == "raise":
+                    raise
+                log.warning("skipping sample %d: %s", i, error)
+        raise DatasetError(f"{MAX_CONSECUTIVE_SKIPS} consecutive samples from index {index} failed to load")
+
+    def _build(self, raw: RawPair, rng: np.random.Generator) -> dict:
+        image, K = self._prepare_image(raw.image, torch.as_tensor(raw.K, dtype=torch.float64), raw.image_path, rng)
+        cloud = self._prepare_cloud(raw.cloud, raw.cloud_path, rng)
+        points = torch.from_numpy(np.ascontiguousarray(cloud[:, :3]))
+        features = torch.from_numpy(np.ascontiguousarray(cloud[:, 3:4]))
+
+        # Sec. 4.2: P = G_r P_raw, G = G_pc_cam inv(G_r).
+        generator = torch.Generator().manual_seed(int(rng.integers(2**63)))
+        # detach: random_se3 goes through kornia's Se3, whose result requires grad.
+        G_r = random_se3(1, self.rotation_range, self.translation_range, generator=generator, dtype=torch.float64)
+        G_r = G_r[0].detach()
+        G_gt = torch.as_tensor(raw.G_pc_cam, dtype=torch.float64) @ invert(G_r)
+        points = transform_points(G_r.float(), points)
+        K = K.float()
+        G_gt = G_gt.float()
+        grid = grid_labels(points, G_gt, K, self.image_size)
+        nodes1, nodes2 = self._nodes(points.numpy(), rng)
+        return {
+            "image": image,
+            "points": points,
+            "features": features,
+            "K": K,
+            "G_gt": G_gt,
+            "G_r": G_r.float(),
+            "frustum_label": grid >= 0,
+            "grid_label": grid,
+            "nodes1": nodes1,
+            "nodes2": nodes2,
+            "sequence": raw.sequence,
+            "image_frame": raw.image_frame,
+            "cloud_frame": raw.cloud_frame,
+        }
+
+    def _prepare_image(
+        self, image: np.ndarray, K: torch.Tensor, path: Path, rng: np.random.Generator
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Row crop, scale, crop to ``image_size`` (random in train, centred
+        otherwise), colour jitter in train; K follows every step."""
+        H, W = self.image_size
+        rows = image.shape[0] - self.crop_top - self.crop_bottom
+        scaled_h = int(round(rows * self.image_scale))
+        scaled_w = int(round(image.shape[1] * self.image_scale))
+        if scaled_h < H or scaled_w < W:
+            raise DatasetError(
+                f"{path}: image {image.shape[0]}x{image.shape[1]} (rows x columns) gives {scaled_h}x{scaled_w} after "
+                f"dropping {self.crop_top} top / {self.crop_bottom} bottom rows and scaling by {self.image_scale}, "
+                f"smaller than the {H}x{W} crop"
+            )
+        image = image[self.crop_top : image.shape[0] - self.crop_bottom]
+        K = crop_intrinsics(K, self.crop_top, 0)
+        if (scaled_h, scaled_w) != image.shape[:2]:
+            # The exact ratios, not image_scale: sizes are rounded to whole pixels.
+            K = scale_intrinsics(K, scaled_w / image.shape[1], scaled_h / rows)
+            image = cv2.resize(image, (scaled_w, scaled_h), interpolation=cv2.INTER_LINEAR)
+        if self.train:
+            top, left = int(rng.integers(0, scaled_h - H + 1)), int(rng.integers(0, scaled_w - W + 1))
+        else:
+            top, left = (scaled_h - H) // 2, (scaled_w - W) // 2
+        image = image[top : top + H, left : left + W]
+        K = crop_intrinsics(K, top, left)
+        if self.train and any(self.color_jitter):
+            image = color_jitter(image, self.color_jitter, rng)
+        tensor = torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).float().div_(255.0)
+        return tensor, K
+
+    def _prepare_cloud(self, cloud: np.ndarray, path: Path, rng: np.random.Generator) -> np.ndarray:
+        """Range filter, optional voxel grid, ``N`` points, jitter in train: ``(N, 4)`` float32."""
+        keep = cloud[:, 0] ** 2 + cloud[:, 2] ** 2 < self.max_range**2
+        cloud = cloud[keep]
+        if len(cloud) == 0:
+            raise DatasetError(f"{path}: no points within {self.max_range} m")
+        if self.voxel_size > 0 and len(cloud) > 2 * self.num_points:
+            cloud = voxel_downsample(cloud, self.voxel_size)
+        cloud = cloud[sample_indices(len(cloud), self.num_points, rng)]
+        if self.train and self.point_jitter > 0:
+            noise = rng.normal(0.0, self.point_jitter, (len(cloud), 3)).astype(np.float32)
+            cloud[:, :3] += np.clip(noise, -5 * self.point_jitter, 5 * self.point_jitter)
+        return cloud
+
+    def _nodes(self, points: np.ndarray, rng: np.random.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+        # Greedy FPS from one start: its first M2 picks are themselves an FPS of
+        # M2 nodes, so one run serves both levels.
+        count = max(self.num_nodes1, self.num_nodes2)
+        if count == 0:
+            empty = torch.zeros(0, 3)
+            return empty, empty
+        if count > len(points):
+            raise ValueError(f"{count} nodes requested from {len(points)} points")
+        index = fpsample.bucket_fps_kdline_sampling(points, count, h=7, start_idx=int(rng.integers(len(points))))
+        nodes = torch.from_numpy(points[np.asarray(index, dtype=np.int64)])
+        return nodes[: self.num_nodes1].clone(), nodes[: self.num_nodes2].clone()
+
+
+def sample_indices(available: int, count: int, rng: np.random.Generator) -> np.ndarray:
+    """``count`` indices into ``available`` points: without repetition when there
+    are enough, otherwise every point as often as fits plus a random remainder."""
+    if available >= count:
+        return rng.choice(available, count, replace=False)
+    repeats = np.tile(np.arange(available), count // available)
+    return np.concatenate([repeats, rng.choice(available, count - len(repeats), replace=False)])
+
+
+def voxel_downsample(cloud: np.ndarray, voxel_size: float) -> np.ndarray:
+    """Mean of the rows of ``cloud (P, C)`` (xyz first) falling in each voxel: ``(V, C)``."""
+    cells = np.floor(cloud[:, :3] / voxel_size).astype(np.int64)
+    cells -= cells.min(0)
+    span = cells.max(0) + 1
+    keys = (cells[:, 0] * span[1] + cells[:, 1]) * span[2] + cells[:, 2]
+    _, inverse, counts = np.unique(keys, return_inverse=True, return_counts=True)
+    sums = np.zeros((len(counts), cloud.shape[1]), dtype=np.float64)
+    np.add.at(sums, inverse.reshape(-1), cloud)
+    return (sums / counts[:, None]).astype(np.float32)
+
+
+def color_jitter(
+    image: np.ndarray, strength: tuple[float, float, float, float], rng: np.random.Generator
+) -> np.ndarray:
+    """torchvision-style ColorJitter on ``(H, W, 3)`` uint8 RGB: brightness,
+    contrast, saturation factors in ``[1 - s, 1 + s]``, hue shift in ``[-h, h]``
+    (fraction of the colour wheel), as in the reference code's augmentation."""
+    brightness, contrast, saturation, hue = strength
+    out = image.astype(np.float32)
+    if brightness:
+        out *= rng.uniform(1 - brightness, 1 + brightness)
+    if contrast:
+        mean = cv2.cvtColor(np.clip(out, 0, 255).astype(np.uint8), cv2.COLOR_RGB2GRAY).mean()
+        out = mean + (out - mean) * rng.uniform(1 - contrast, 1 + contrast)
+    if saturation:
+        gray = cv2.cvtColor(np.clip(out, 0, 255).astype(np.uint8), cv2.COLOR_RGB2GRAY).astype(np.float32)
+        out = gray[..., None] + (out - gray[..., None]) * rng.uniform(1 - saturation, 1 + saturation)
+    out = np.clip(out, 0, 255).astype(np.uint8)
+    if hue:
+        hsv = cv2.cvtColor(out, cv2.COLOR_RGB2HSV_FULL)
+        shift = int(round(rng.uniform(-hue, hue) * 256))
+        hsv[..., 0] = ((hsv[..., 0].astype(np.int16) + shift) % 256).astype(np.uint8)
+        out = cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB_FULL)
+    return out
+
