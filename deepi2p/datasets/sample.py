@@ -31,6 +31,7 @@ right augmentation), into the camera of the image. With ``M1 = 0`` (``M2 = 0``)
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -277,7 +278,9 @@ class PairDataset(Dataset):
             return empty, empty
         if count > len(points):
             raise ValueError(f"{count} nodes requested from {len(points)} points")
-        index = fpsample.bucket_fps_kdline_sampling(points, count, h=7, start_idx=int(rng.integers(len(points))))
+        # Bucket height 7 suits ~20k points (fpsample's advice); it needs 2^h <= N.
+        height = max(1, min(7, int(math.log2(len(points)))))
+        index = fpsample.bucket_fps_kdline_sampling(points, count, h=height, start_idx=int(rng.integers(len(points))))
         nodes = torch.from_numpy(points[np.asarray(index, dtype=np.int64)])
         return nodes[: self.num_nodes1].clone(), nodes[: self.num_nodes2].clone()
 

@@ -1,0 +1,334 @@
+"""KITTI Odometry dataset and the data modules: the real sample in same_frame
+mode, tiny generated worlds in the KITTI layout for pairing, accumulation,
+caching and every kind of bad input."""
+
+from __future__ import annotations
+
+import logging
+import math
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+from torch.utils.data import DataLoader
+
+from deepi2p.datasets import (
+    SAMPLE_KEYS,
+    DatasetError,
+    KittiDataModule,
+    KittiOdometry,
+    SyntheticDataModule,
+    camera_from_calib,
+    read_calib,
+    read_velodyne,
+)
+
+# A small camera for the generated worlds: 140 x 280 images, halved, cropped to 64 x 128.
+SMALL = dict(image_size=(64, 128), crop_top=0, image_scale=0.5, num_points=256, num_nodes1=16, num_nodes2=8, cameras=[2])
+K_SMALL = np.array([[150.0, 0.0, 140.0], [0.0, 150.0, 70.0], [0.0, 0.0, 1.0]])
+# KITTI's velodyne -> camera 0 axes (x forward, y left, z up -> x right, y down, z forward), shifted.
+TR = np.array([[0.0, -1.0, 0.0, 0.01], [0.0, 0.0, -1.0, -0.08], [1.0, 0.0, 0.0, -0.27]])
+
+
+def write_calib(path: Path, P2: bool = True, Tr: bool = True) -> None:
+    P = np.column_stack([K_SMALL, K_SMALL @ np.array([0.06, 0.0, 0.0])])
+    lines = [f"P0: {' '.join(map(str, np.column_stack([K_SMALL, np.zeros(3)]).ravel()))}"]
+    if P2:
+        lines.append(f"P2: {' '.join(map(str, P.ravel()))}")
+    if Tr:
+        lines.append(f"Tr: {' '.join(map(str, TR.ravel()))}")
+    path.write_text("\n".join(lines) + "\n")
+
+
+def make_world(root: Path, sequences=("00",), frames: int = 6, step: float = 1.0, poses: bool = True) -> Path:
+    """A KITTI-layout world: cam0 drives ``step`` m forward (+z) per frame; each
+    scan is points in front of the car with the frame number as reflectance."""
+    rng = np.random.default_rng(0)
+    for name in sequences:
+        folder = root / "sequences" / name
+        (folder / "velodyne").mkdir(parents=True)
+        (folder / "image_2").mkdir()
+        write_calib(folder / "calib.txt")
+        for f in range(frames):
+            xyz = rng.uniform([2.0, -8.0, -1.5], [30.0, 8.0, 2.0], (400, 3))
+            scan = np.column_stack([xyz, np.full(len(xyz), f / 100.0)]).astype(np.float32)
+            scan.tofile(folder / "velodyne" / f"{f:06d}.bin")
+            image = rng.integers(0, 255, (140, 280, 3), dtype=np.uint8)
+            cv2.imwrite(str(folder / "image_2" / f"{f:06d}.png"), image)
+        if poses:
+            (root / "poses").mkdir(exist_ok=True)
+            rows = [np.column_stack([np.eye(3), [0.0, 0.0, step * f]]).ravel() for f in range(frames)]
+            np.savetxt(root / "poses" / f"{name}.txt", np.array(rows))
+    return root
+
+
+@pytest.fixture
+def world(tmp_path) -> Path:
+    return make_world(tmp_path / "kitti")
+
+
+def test_real_sample_same_frame_matches_calib_projection(kitti_sample):
+    dataset = KittiOdometry(kitti_sample, ["00"], split="test", pairing="same_frame", cameras=[2])
+    assert len(dataset) == 8
+    sample = dataset[3]
+    assert set(sample) == set(SAMPLE_KEYS)
+    assert sample["image"].shape == (3, 160, 512) and sample["image"].dtype == torch.float32
+    assert sample["points"].shape == (20480, 3) and sample["features"].shape == (20480, 1)
+    assert sample["frustum_label"].dtype == torch.bool and sample["grid_label"].dtype == torch.int64
+    assert sample["nodes1"].shape == (128, 3) and sample["nodes2"].shape == (64, 3)
+    assert (sample["sequence"], sample["image_frame"], sample["cloud_frame"]) == ("00", 3, 3)
+
+    # Same frame: G_pc_cam = I, so the target undoes the perturbation.
+    G_r = sample["G_r"].double()
+    torch.testing.assert_close(sample["G_gt"].double() @ G_r, torch.eye(4, dtype=torch.float64), atol=1e-5, rtol=0)
+
+    # K: P2's intrinsics after dropping 50 rows, scaling 375 -> 325 rows -> 162 x 621, centred 160 x 512 crop.
+    calib = read_calib(kitti_sample / "sequences/00/calib.txt")
+    K2, velo_to_cam = camera_from_calib(calib, 2)
+    sx, sy = 621 / 1242, 162 / 325
+    expected_K = np.array(
+        [[K2[0, 0] * sx, 0, (K2[0, 2] + 0.5) * sx - 0.5 - 54], [0, K2[1, 1] * sy, (K2[1, 2] - 50 + 0.5) * sy - 0.5 - 1], [0, 0, 1]]
+    )
+    np.testing.assert_allclose(sample["K"].numpy(), expected_K, atol=1e-3)
+
+    # The image is the same crop computed by hand with cv2.
+    png = cv2.cvtColor(cv2.imread(str(kitti_sample / "sequences/00/image_2/000003.png")), cv2.COLOR_BGR2RGB)
+    expected_image = cv2.resize(png[50:], (621, 162), interpolation=cv2.INTER_LINEAR)[1:161, 54:566]
+    np.testing.assert_array_equal((sample["image"] * 255).round().byte().permute(1, 2, 0).numpy(), expected_image)
+
+    # Points undo to scan points seen from camera 2; labels match a plain pinhole projection of them.
+    scan = read_velodyne(kitti_sample / "sequences/00/velodyne/000003.bin")
+    scan_cam = scan[:, :3] @ velo_to_cam[:3, :3].T + velo_to_cam[:3, 3]
+    raw = (sample["points"].double() - G_r[:3, 3]) @ G_r[:3, :3]
+    raw = raw.numpy()
+    probe = raw[:: 2048]
+    nearest = np.min(np.linalg.norm(scan_cam[None, :, :] - probe[:, None, :], axis=-1), axis=1)
+    assert nearest.max() < 1e-3
+    assert np.all(np.hypot(raw[:, 0], raw[:, 2]) < 80.0)
+    z = raw[:, 2]
+    uv = raw[:, :2] / np.maximum(z, 1e-9)[:, None] * np.diag(expected_K)[:2] + expected_K[:2, 2]
+    inside = (z > 0.1) & (uv[:, 0] >= 0) & (uv[:, 0] < 512) & (uv[:, 1] >= 0) & (uv[:, 1] < 160)
+    labels = sample["frustum_label"].numpy()
+    assert (labels != inside).mean() < 1e-3
+    assert 0.02 < labels.mean() < 0.5
+    cells = np.floor(uv[inside] / 32).astype(int)
+    agree = sample["grid_label"].numpy()[inside] == cells[:, 0] + cells[:, 1] * 16
+    assert agree.mean() > 0.999
+    assert np.all(sample["grid_label"].numpy()[~labels] == -1)
+
+
+def test_real_sample_translation_stays_in_the_ground_plane(kitti_sample):
+    dataset = KittiOdometry(kitti_sample, ["00"], split="train", pairing="same_frame", cameras=[2], num_nodes1=0, num_nodes2=0)
+    for index in range(3):
+        G_r = dataset[index]["G_r"]
+        torch.testing.assert_close(G_r[1, :3], torch.tensor([0.0, 1.0, 0.0]))
+        assert G_r[1, 3] == 0 and G_r[0, 3].abs() <= 10 and G_r[2, 3].abs() <= 10
+    assert dataset[0]["nodes1"].shape == (0, 3)
+
+
+def test_evaluation_draws_are_fixed_per_index_training_draws_are_not(world):
+    val = KittiOdometry(world, ["00"], split="val", **SMALL)
+    a, b = val[2], val[2]
+    for key in ("points", "G_r", "G_gt", "grid_label", "image", "nodes1"):
+        torch.testing.assert_close(a[key], b[key])
+    assert a["image_frame"] == b["image_frame"]
+    assert not torch.equal(val[1]["G_r"], a["G_r"])
+    train = KittiOdometry(world, ["00"], split="train", **SMALL)
+    assert not torch.equal(train[2]["G_r"], train[2]["G_r"])
+
+
+def test_nearby_pairs_follow_the_poses(world):
+    dataset = KittiOdometry(world, ["00"], split="train", pairing="nearby", max_translation=2.5, **SMALL)
+    calib = read_calib(world / "sequences/00/calib.txt")
+    _, velo_to_cam = camera_from_calib(calib, 2)
+    cam0_to_cam = velo_to_cam @ np.linalg.inv(np.vstack([TR, [0, 0, 0, 1]]))
+    pairs = set()
+    for _ in range(6):
+        for index in range(len(dataset)):
+            s = dataset[index]
+            i, j = s["cloud_frame"], s["image_frame"]
+            pairs.add(j - i)
+            # cam0 moves +z by one metre per frame: camera c of i seen from camera c of j.
+            pose = lambda f: np.column_stack([np.eye(3), [0, 0, f]])  # noqa: E731
+            cam = lambda f: np.vstack([pose(f), [0, 0, 0, 1]]) @ np.linalg.inv(cam0_to_cam)  # noqa: E731
+            expected = np.linalg.inv(cam(j)) @ cam(i)
+            got = (s["G_gt"].double() @ s["G_r"].double()).numpy()
+            np.testing.assert_allclose(got, expected, atol=1e-5)
+            torch.testing.assert_close(s["G_r"][:3, 3], torch.zeros(3))  # nearby: rotation only by default
+    assert pairs <= {-2, -1, 0, 1, 2} and len(pairs) > 1
+
+
+def test_accumulation_merges_neighbour_scans_in_the_frame_of_the_cloud(tmp_path):
+    root = make_world(tmp_path / "acc", frames=4)
+    dataset = KittiOdometry(
+        root, ["00"], split="test", pairing="same_frame", accumulation_offsets=[-1, 1, 5], **{**SMALL, "num_points": 1200}
+    )
+    s = dataset[1]
+    frames = np.unique(np.round(s["features"].numpy()[:, 0] * 100).astype(int))
+    assert frames.tolist() == [0, 1, 2]  # offset 5 is past the end
+    # A point of scan 2 seen from frame 1's camera: one metre farther along z than in frame 2's own.
+    scan2 = read_velodyne(root / "sequences/00/velodyne/000002.bin")
+    _, velo_to_cam = camera_from_calib(read_calib(root / "sequences/00/calib.txt"), 2)
+    own = scan2[:, :3] @ velo_to_cam[:3, :3].T + velo_to_cam[:3, 3]
+    G_r = s["G_r"].double()
+    raw = ((s["points"].double() - G_r[:3, 3]) @ G_r[:3, :3]).numpy()
+    from_2 = raw[np.isclose(s["features"].numpy()[:, 0], 0.02)]
+    nearest = np.min(np.linalg.norm((own + [0, 0, 1.0])[None] - from_2[:, None], axis=-1), axis=1)
+    assert len(from_2) > 0 and nearest.max() < 1e-4
+
+
+def test_short_clouds_repeat_points_and_voxels_average(tmp_path):
+    root = make_world(tmp_path / "short", frames=2)
+    dataset = KittiOdometry(root, ["00"], split="test", pairing="same_frame", **{**SMALL, "num_points": 1000})
+    s = dataset[0]
+    assert s["points"].shape == (1000, 3)
+    assert len(torch.unique(s["points"], dim=0)) == 400
+    voxels = KittiOdometry(root, ["00"], split="test", pairing="same_frame", voxel_size=50.0, **{**SMALL, "num_points": 100})
+    assert len(torch.unique(voxels[0]["points"], dim=0)) < 10
+
+
+def test_collate_and_datamodule_batches(world):
+    dataset = KittiOdometry(world, ["00"], split="val", **SMALL)
+    batch = next(iter(DataLoader(dataset, batch_size=3)))
+    assert batch["points"].shape == (3, 256, 3) and batch["image"].shape == (3, 3, 64, 128)
+    assert batch["K"].shape == (3, 3, 3) and batch["nodes2"].shape == (3, 8, 3)
+    assert batch["sequence"] == ["00", "00", "00"] and batch["cloud_frame"].tolist() == [0, 1, 2]
+
+    module = KittiDataModule(
+        str(world), pairing="same_frame", train_sequences=["00"], val_sequences=["00"], test_sequences=["00"],
+        cameras=[2], num_points=128, batch_size=4, num_workers=0,
+    )  # fmt: skip
+    module.setup("fit")
+    assert set(module.datasets) == {"train", "val"}
+    # the module keeps KITTI's image defaults, too large for this world's 140-row images
+    with pytest.raises(DatasetError, match="smaller than the 160x512 crop"):
+        next(iter(module.train_dataloader()))
+
+
+def test_synthetic_datamodule_splits_and_cli_options(tmp_path):
+    root = make_world(tmp_path / "synthetic", sequences=("00", "01", "02"), frames=3)
+    module = SyntheticDataModule(str(root), num_sequences=3, batch_size=2, num_workers=0)
+    assert module.sequences == {"train": ["00", "01"], "val": ["02"], "test": ["02"]}
+    module.prepare_data()  # the world exists: nothing generated
+    assert sorted(p.name for p in (root / "sequences").iterdir()) == ["00", "01", "02"]
+
+    from lightning.pytorch.cli import LightningArgumentParser
+
+    parser = LightningArgumentParser()
+    parser.add_lightning_class_args(KittiDataModule, "data")
+    config = parser.parse_args(["--data.root", "DIR", "--data.pairing", "same_frame"]).data
+    assert config.root == "DIR" and config.pairing == "same_frame" and config.train_sequences[0] == "00"
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--data.root", "DIR", "--data.pairing", "sideways"])
+
+
+@pytest.mark.slow
+def test_synthetic_world_is_generated_on_first_use(tmp_path):
+    synth = pytest.importorskip("deepi2p.synth")
+    if not hasattr(synth, "generate"):
+        pytest.skip("deepi2p.synth.generate not available yet")
+    module = SyntheticDataModule(str(tmp_path / "world"), num_sequences=2, frames=4, batch_size=2, num_workers=0)
+    module.prepare_data()
+    module.setup("fit")
+    batch = next(iter(module.train_dataloader()))
+    assert batch["image"].shape == (2, 3, 160, 512) and batch["points"].shape == (2, 20480, 3)
+    assert batch["frustum_label"].float().mean() > 0.01
+
+
+def test_cache_serves_decoded_samples(world, tmp_path):
+    cache = tmp_path / "cache"
+    first = KittiOdometry(world, ["00"], split="val", cache_dir=cache, **SMALL)[1]
+    assert len(list(cache.rglob("*.npy"))) == 2
+    (world / "sequences/00/image_2/000001.png").write_bytes(b"not a png any more")
+    (world / "sequences/00/velodyne/000001.bin").write_bytes(b"\0" * 17)
+    again = KittiOdometry(world, ["00"], split="val", cache_dir=cache, **SMALL)[1]
+    for key in ("image", "points", "grid_label"):
+        torch.testing.assert_close(first[key], again[key])
+
+
+# --- bad input: a DatasetError naming the file, or a logged skip -------------------------
+
+
+def test_missing_folders_fail_at_construction(tmp_path, world):
+    with pytest.raises(DatasetError, match="KITTI root folder not found"):
+        KittiOdometry(tmp_path / "nowhere", ["00"], **SMALL)
+    with pytest.raises(DatasetError, match=r"sequences/07: sequence folder not found"):
+        KittiOdometry(world, ["07"], **SMALL)
+    with pytest.raises(DatasetError, match=r"image_3: image folder not found"):
+        KittiOdometry(world, ["00"], **{**SMALL, "cameras": [3]})
+    (world / "sequences/00/image_2/000004.png").unlink()
+    with pytest.raises(DatasetError, match=r"000004.png: image not found"):
+        KittiOdometry(world, ["00"], **SMALL)
+    assert len(KittiOdometry(world, ["00"], on_error="skip", pairing="same_frame", **SMALL)) == 5
+
+
+def test_calib_and_poses_are_checked_at_construction(world):
+    write_calib(world / "sequences/00/calib.txt", P2=False)
+    with pytest.raises(DatasetError, match=r"calib.txt: no P2 line"):
+        KittiOdometry(world, ["00"], **SMALL)
+    write_calib(world / "sequences/00/calib.txt", Tr=False)
+    with pytest.raises(DatasetError, match=r"calib.txt: no Tr line"):
+        KittiOdometry(world, ["00"], **SMALL)
+    write_calib(world / "sequences/00/calib.txt")
+    poses = world / "poses/00.txt"
+    poses.write_text("\n".join(poses.read_text().splitlines()[:-1]) + "\n")
+    with pytest.raises(DatasetError, match=r"00.txt: 5 poses for 6 scans"):
+        KittiOdometry(world, ["00"], **SMALL)
+    assert len(KittiOdometry(world, ["00"], pairing="same_frame", **SMALL)) == 6  # same_frame needs no poses
+    poses.unlink()
+    with pytest.raises(DatasetError, match=r"00.txt: poses file not found"):
+        KittiOdometry(world, ["00"], pairing="nearby", **SMALL)
+
+
+@pytest.mark.parametrize(
+    "damage, message",
+    [
+        (lambda p: p.write_bytes(p.read_bytes()[:-3]), r"000002.bin: \d+ bytes is not a multiple of 16"),
+        (lambda p: p.write_bytes(b""), r"000002.bin: empty scan file"),
+        (lambda p: np.full((10, 4), np.nan, np.float32).tofile(p), r"000002.bin: 10 of 10 points are NaN"),
+        (lambda p: np.full((10, 4), 500.0, np.float32).tofile(p), r"000002.bin: no points within 80.0 m"),
+    ],
+)
+def test_bad_scans_raise_naming_the_file(world, damage, message):
+    damage(world / "sequences/00/velodyne/000002.bin")
+    dataset = KittiOdometry(world, ["00"], split="val", pairing="same_frame", **SMALL)
+    dataset[1]
+    with pytest.raises(DatasetError, match=message):
+        dataset[2]
+
+
+def test_bad_images_raise_naming_the_file(world):
+    (world / "sequences/00/image_2/000003.png").write_bytes(b"\x89PNG truncated")
+    cv2.imwrite(str(world / "sequences/00/image_2/000004.png"), np.zeros((100, 280, 3), np.uint8))
+    dataset = KittiOdometry(world, ["00"], split="val", pairing="same_frame", **SMALL)
+    with pytest.raises(DatasetError, match=r"000003.png: unreadable image"):
+        dataset[3]
+    with pytest.raises(DatasetError, match=r"000004.png: image 100x280 .* gives 50x140 .* smaller than the 64x128 crop"):
+        dataset[4]
+
+
+def test_skip_mode_logs_and_returns_the_next_sample(world, caplog):
+    (world / "sequences/00/velodyne/000002.bin").write_bytes(b"\0" * 20)
+    dataset = KittiOdometry(world, ["00"], split="val", pairing="same_frame", on_error="skip", **SMALL)
+    with caplog.at_level(logging.WARNING):
+        sample = dataset[2]
+    assert sample["cloud_frame"] == 3
+    assert "000002.bin" in caplog.text
+
+
+def test_invalid_options_are_rejected(world):
+    with pytest.raises(ValueError, match="pairing"):
+        KittiOdometry(world, ["00"], pairing="far", **SMALL)
+    with pytest.raises(ValueError, match="multiples of 32"):
+        KittiOdometry(world, ["00"], **{**SMALL, "image_size": (60, 128)})
+    with pytest.raises(ValueError, match="cameras"):
+        KittiOdometry(world, ["00"], **{**SMALL, "cameras": [0]})
+
+
+def test_full_3d_augmentation_tilts_the_cloud(world):
+    dataset = KittiOdometry(
+        world, ["00"], split="train", pairing="same_frame", rotation_range=(0.3, math.pi, 0.3), **SMALL
+    )
+    assert not torch.allclose(dataset[0]["G_r"][1, :3], torch.tensor([0.0, 1.0, 0.0]))
