@@ -47,16 +47,29 @@ def nearest_distance(origin: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.n
     return np.sqrt((gap**2).sum(1))
 
 
+# Face codes of a hit: 0..5 the faces -x, +x, -y, +y, -z, +z of a box (and
+# +z for the road and cylinder caps); CURVED: the normal is radial.
+CURVED = 6
+FACE_NORMALS = np.array([[-1, 0, 0], [1, 0, 0], [0, -1, 0], [0, 1, 0], [0, 0, -1], [0, 0, 1], [0, 0, 1]], np.float32)
+
+
 def _box(rays: Rays, window, lo, hi):
-    """Slab test: entry distance and hit mask over the window's rays, or None when the origin is inside."""
-    t_near = t_far = None
+    """Slab test over the window's rays: entry distance, hit mask and face code
+    (an int when every hit enters through the same face), or None when the
+    origin is inside the box."""
+    t_near = t_far = face = None
     for axis in range(3):
         a, b = float(lo[axis] - rays.origin[axis]), float(hi[axis] - rays.origin[axis])
         inverse = rays.inverse[axis][window]
         if a > 0.0 or b < 0.0:
             # Origin outside this slab: its near face is the one facing the origin.
             near, far = (a * inverse, b * inverse) if a > 0.0 else (b * inverse, a * inverse)
-            t_near = near if t_near is None else np.maximum(t_near, near, out=t_near)
+            code = 2 * axis + (a <= 0.0)
+            if t_near is None:
+                t_near, face = near, code
+            else:
+                face = np.where(near > t_near, code, face)
+                np.maximum(t_near, near, out=t_near)
         else:
             # Origin between the faces: only the exit distance bounds the hit.
             far = np.maximum(a * inverse, b * inverse)
@@ -64,7 +77,7 @@ def _box(rays: Rays, window, lo, hi):
     if t_near is None:
         return None
     # A ray pointing away from an outside slab gets t_far < t_near, so no t > 0 test is needed.
-    return t_near, t_near <= t_far
+    return t_near, t_near <= t_far, face
 
 
 def _cylinder(rays: Rays, window, cx, cy, radius, z0, z1):
@@ -79,13 +92,12 @@ def _cylinder(rays: Rays, window, cx, cy, radius, z0, z1):
     t = (-half_b - np.sqrt(np.maximum(disc, 0.0))) * rays.xy_inverse[window]
     z = oz + t * rays.direction[2][window]
     hit = (disc >= 0.0) & (half_b < 0.0) & (z >= z0) & (z <= z1) & (c > 0.0)
-    if oz > z1:
-        t_cap = float(z1 - oz) * rays.inverse[2][window]
-        px, py = ox + t_cap * dx, oy + t_cap * dy
-        cap = (px * px + py * py <= float(radius) ** 2) & (t_cap > 0.0) & ~hit
-        t = np.where(cap, t_cap, t)
-        hit |= cap
-    return t, hit
+    if oz <= z1:
+        return t, hit, CURVED
+    t_cap = float(z1 - oz) * rays.inverse[2][window]
+    px, py = ox + t_cap * dx, oy + t_cap * dy
+    cap = (px * px + py * py <= float(radius) ** 2) & (t_cap > 0.0) & ~hit
+    return np.where(cap, t_cap, t), hit | cap, np.where(cap, 5, CURVED)
 
 
 def _sphere(rays: Rays, window, cx, cy, cz, radius):
@@ -95,23 +107,25 @@ def _sphere(rays: Rays, window, cx, cy, cz, radius):
         return None
     half_b = ox * rays.direction[0][window] + oy * rays.direction[1][window] + oz * rays.direction[2][window]
     disc = half_b * half_b - c
-    return -half_b - np.sqrt(np.maximum(disc, 0.0)), (disc >= 0.0) & (half_b < 0.0)
+    return -half_b - np.sqrt(np.maximum(disc, 0.0)), (disc >= 0.0) & (half_b < 0.0), CURVED
 
 
-def cast(rays: Rays, scene: Scene, object_ids: np.ndarray, rects: np.ndarray, nearest: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def cast(rays: Rays, scene: Scene, object_ids: np.ndarray, rects: np.ndarray, nearest: np.ndarray
+         ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Nearest hit of every ray.
 
     ``object_ids (E,)`` are primitives (ids >= 2) to test, ``rects (E, 4)`` int
     their ray-grid windows ``row0, row1, col0, col1`` (half-open) and
     ``nearest (E,)`` their distances from the origin; the road plane is always
     tested. Returns ``depth (H, W)`` float32 (distance along the ray, inf
-    where nothing is hit) and ``object (H, W)`` int32 ids (0 = sky).
+    where nothing is hit), ``object (H, W)`` int32 ids (0 = sky) and
+    ``face (H, W)`` int8 face codes.
     """
-    dz = rays.direction[2]
     oz = float(rays.origin[2])
-    down = dz < 0.0
+    down = rays.direction[2] < 0.0
     depth = np.where(down, -oz * rays.inverse[2], np.inf).astype(np.float32)
     hit_id = np.where(down, GROUND_ID, 0).astype(np.int32)
+    hit_face = np.full(depth.shape, 5, np.int8)
     first_cylinder, first_sphere = scene.first_cylinder_id, scene.first_sphere_id
     for k in np.argsort(nearest, kind="stable"):
         r0, r1, c0, c1 = rects[k]
@@ -128,39 +142,32 @@ def cast(rays: Rays, scene: Scene, object_ids: np.ndarray, rects: np.ndarray, ne
             result = _sphere(rays, window, *scene.spheres[oid - first_sphere])
         if result is None:
             continue
-        t, hit = result
+        t, hit, face = result
         hit &= t < depth_window
         np.copyto(depth_window, t, where=hit)
         np.copyto(hit_id[window], oid, where=hit)
-    return depth, hit_id
+        np.copyto(hit_face[window], face, where=hit, casting="unsafe")
+    return depth, hit_id, hit_face
 
 
-def surface(rays: Rays, scene: Scene, index: np.ndarray, depth: np.ndarray, object_id: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """World points and unit outward normals ``(n, 3)`` float32 of the hits of
-    the rays at flat grid positions ``index (n,)``, which hit ``object_id (n,)``
-    at distance ``depth (n,)``."""
-    direction = rays.direction.reshape(3, -1)[:, index].T
-    points = rays.origin.astype(np.float32) + depth[:, None] * direction
-    normals = np.zeros_like(points)
-    normals[:, 2] = 1.0  # the road plane; also the cylinders' top caps
-    first_cylinder, first_sphere = scene.first_cylinder_id, scene.first_sphere_id
-    box = (object_id >= 2) & (object_id < first_cylinder)
-    if box.any():
-        p, k = points[box], object_id[box] - 2
-        # The face a hit lies on is the one it is closest to.
-        gaps = np.abs(np.concatenate([p - scene.box_lo[k], p - scene.box_hi[k]], 1))
-        face = gaps.argmin(1)
-        n = np.zeros_like(p)
-        n[np.arange(len(p)), face % 3] = np.where(face < 3, -1.0, 1.0)
-        normals[box] = n
-    cylinder = (object_id >= first_cylinder) & (object_id < first_sphere)
-    if cylinder.any():
-        p, c = points[cylinder], scene.cylinders[object_id[cylinder] - first_cylinder]
-        side = p[:, 2] < c[:, 4] - 1e-3
-        radial = np.column_stack([(p[:, 0] - c[:, 0]) / c[:, 2], (p[:, 1] - c[:, 1]) / c[:, 2], np.zeros(len(p), np.float32)])
-        normals[cylinder] = np.where(side[:, None], radial, (0.0, 0.0, 1.0))
-    sphere = object_id >= first_sphere
-    if sphere.any():
-        s = scene.spheres[object_id[sphere] - first_sphere]
-        normals[sphere] = (points[sphere] - s[:, :3]) / s[:, 3:]
+def surface(rays: Rays, scene: Scene, depth: np.ndarray, object_id: np.ndarray, face: np.ndarray
+            ) -> tuple[np.ndarray, np.ndarray]:
+    """World points and unit outward normals ``(3, n)`` float32 of the hits of
+    all ``n = H * W`` rays, from :func:`cast`'s outputs; rays that hit nothing
+    get the origin and an up normal."""
+    d = rays.direction.reshape(3, -1)
+    t = np.where(object_id.ravel() > 0, depth.ravel(), np.float32(0.0))
+    points = rays.origin.astype(np.float32)[:, None] + t * d
+    face = face.ravel()
+    normals = FACE_NORMALS.T[:, face]
+    curved = np.flatnonzero(face == CURVED)
+    if len(curved):
+        ids, p = object_id.ravel()[curved], points[:, curved]
+        # Spheres point away from their centre, cylinder walls away from their axis.
+        centre = p.copy()
+        sphere = ids >= scene.first_sphere_id
+        centre[:, sphere] = scene.spheres[ids[sphere] - scene.first_sphere_id, :3].T
+        centre[:2, ~sphere] = scene.cylinders[ids[~sphere] - scene.first_cylinder_id, :2].T
+        radial = p - centre
+        normals[:, curved] = radial / np.linalg.norm(radial, axis=0)
     return points, normals

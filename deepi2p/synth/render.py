@@ -74,6 +74,7 @@ class SequenceWorld:
     sun: np.ndarray
     camera_rays: np.ndarray
     bounds: tuple[np.ndarray, np.ndarray]
+    palette: np.ndarray
 
 
 def build_world(seed: int, sequence: int, frames: int, config: SynthConfig = SynthConfig()) -> SequenceWorld:
@@ -86,7 +87,8 @@ def build_world(seed: int, sequence: int, frames: int, config: SynthConfig = Syn
     sun = np.array([np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth), np.sin(elevation)], np.float32)
     calibration = kitti_calibration(config.width, config.height)
     rays = camera_directions(calibration.K, config.width, config.height)
-    return SequenceWorld(seed, sequence, config, scene, T_world_velo, calibration, sun, rays, scene.bounds())
+    return SequenceWorld(seed, sequence, config, scene, T_world_velo, calibration, sun, rays, scene.bounds(),
+                         shading.palette(scene))
 
 
 @dataclass(frozen=True)
@@ -106,39 +108,36 @@ class Frame:
     pixel_depth: np.ndarray
 
 
-def _lambert(normals: np.ndarray, sun: np.ndarray) -> np.ndarray:
-    """Light ``(n, 1)``: sky light (brighter on up-facing surfaces) plus the sun's Lambert term."""
-    return (0.42 + 0.12 * normals[:, 2] + 0.7 * np.maximum(normals @ sun, 0.0))[:, None]
-
-
 def _scan(world: SequenceWorld, T_world_velo: np.ndarray, rng: np.random.Generator, near: np.ndarray):
+    """Scan ``(N, 4)`` float32 in the velodyne frame and the object ids ``(N,)`` it hit."""
     config, scene = world.config, world.scene
     elevation = beam_elevations(config.beams)
     phase = float(rng.random())
     velo_rays = lidar_directions(elevation, column_azimuths(config.columns, phase))
-    rays = Rays.from_directions(T_world_velo[:3, 3], np.einsum("ij,jbc->ibc", T_world_velo[:3, :3].astype(np.float32), velo_rays))
+    R = T_world_velo[:3, :3].astype(np.float32)
+    rays = Rays.from_directions(T_world_velo[:3, 3], np.einsum("ij,jbc->ibc", R, velo_rays))
     lo, hi = world.bounds
     candidates = np.flatnonzero(near <= config.max_range)
     rects, which = lidar_windows(lo[candidates], hi[candidates], T_world_velo, elevation, phase, config.columns)
     chosen = candidates[which]
-    depth, hit = cast(rays, scene, chosen + 2, rects, near[chosen])
-    index = np.flatnonzero(((hit > 0) & (depth >= MIN_RANGE) & (depth <= config.max_range)).ravel())
-    t, ids = depth.ravel()[index], hit.ravel()[index]
-    points, normals = surface(rays, scene, index, t, ids)
+    depth, hit, face = cast(rays, scene, chosen + 2, rects, near[chosen])
+    points, normals = surface(rays, scene, depth, hit, face)
+    ids, t = hit.ravel(), depth.ravel()
     kind, grain = shading.finish(scene, points, normals, ids)
-    incidence = np.abs((normals * rays.direction.reshape(3, -1)[:, index].T).sum(1))
+    incidence = np.abs((normals * rays.direction.reshape(3, -1)).sum(0))
     reflectance = shading.REFLECTANCE[kind] * scene.reflectance[ids] * (0.3 + 0.7 * incidence) + 0.1 * (grain - 0.5)
     reflectance += rng.normal(0.0, REFLECTANCE_NOISE, len(t)).astype(np.float32)
     # Returns go missing on glass and foliage, at long range and at grazing incidence.
     drop = 0.02 + shading.DROP[kind] + 0.3 * np.clip((t - 60.0) / 60.0, 0.0, 1.0) + 0.5 * (incidence < 0.08)
-    keep = rng.random(len(t)) >= drop
+    keep = (ids > 0) & (t >= MIN_RANGE) & (t <= config.max_range) & (rng.random(len(t)) >= drop)
     t = t[keep] + rng.normal(0.0, RANGE_NOISE, int(keep.sum())).astype(np.float32)
-    xyz = velo_rays.reshape(3, -1)[:, index[keep]].T * t[:, None]
-    scan = np.column_stack([xyz, np.clip(reflectance[keep], 0.0, 1.0)]).astype(np.float32)
+    xyz = velo_rays.reshape(3, -1)[:, keep] * t
+    scan = np.vstack([xyz, np.clip(reflectance[keep], 0.0, 1.0)]).T.astype(np.float32)
     return scan, ids[keep]
 
 
 def _image(world: SequenceWorld, T_world_velo: np.ndarray, rng: np.random.Generator, near: np.ndarray):
+    """Image ``(H, W, 3)`` uint8 RGB of camera 2, and the object id and depth ``(H, W)`` of each pixel."""
     config, scene = world.config, world.scene
     T_world_cam = T_world_velo @ np.linalg.inv(world.calibration.cam2_from_velo)
     R = T_world_cam[:3, :3].astype(np.float32)
@@ -150,20 +149,22 @@ def _image(world: SequenceWorld, T_world_velo: np.ndarray, rng: np.random.Genera
     rects, which = camera_windows(lo[candidates], hi[candidates], np.linalg.inv(T_world_cam), world.calibration.K,
                                   config.width, config.height)
     chosen = candidates[which]
-    depth, hit = cast(rays, scene, chosen + 2, rects, near[chosen])
-    image = shading.sky(rays.direction[2]).reshape(-1, 3)
-    index = np.flatnonzero(hit.ravel() > 0)
-    t, ids = depth.ravel()[index], hit.ravel()[index]
-    points, normals = surface(rays, scene, index, t, ids)
+    depth, hit, face = cast(rays, scene, chosen + 2, rects, near[chosen])
+    points, normals = surface(rays, scene, depth, hit, face)
+    ids, t = hit.ravel(), depth.ravel()
     kind, grain = shading.finish(scene, points, normals, ids)
-    lit = shading.colour(scene, ids, kind, grain) * _lambert(normals, world.sun)
+    # Sky light (brighter on up-facing surfaces) plus the sun's Lambert term.
+    light = 0.42 + 0.12 * normals[2] + 0.7 * np.maximum(np.einsum("i,in->n", world.sun, normals), 0.0)
     # Aerial perspective: far surfaces fade into the horizon colour, which hides where the scene ends.
-    haze = np.exp(-t / 220.0)[:, None]
-    image[index] = lit * haze + shading.SKY_HORIZON * (1.0 - haze)
+    haze = np.exp(t * np.float32(-1 / 220.0))
+    image = shading.albedo(world.palette, ids, kind, grain) * (light * haze)[:, None]
+    image += shading.SKY_HORIZON * (1.0 - haze)[:, None]
+    sky = np.flatnonzero(ids == 0)
+    image[sky] = shading.sky(rays.direction[2].ravel()[sky])
     image = image.reshape(config.height, config.width, 3)
     # A lens does not resolve single-pixel aliasing; sensor noise keeps flat areas from being exactly flat.
     image = cv2.GaussianBlur(image, (3, 3), 0.6)
-    image += rng.standard_normal(image.shape, dtype=np.float32) * np.float32(0.012)
+    image += (rng.random((config.height, config.width, 1), dtype=np.float32) - np.float32(0.5)) * np.float32(0.04)
     return np.clip(image * 255.0 + 0.5, 0, 255).astype(np.uint8), hit, depth
 
 

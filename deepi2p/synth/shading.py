@@ -36,20 +36,20 @@ class Finish(IntEnum):
 # lidar reflectance and extra drop probability (glass and foliage swallow beams).
 _NAN = (np.nan, np.nan, np.nan)
 _TABLE = {
-    Finish.ASPHALT: ((0.25, 0.25, 0.26), 0.35, 0.12, 0.0),
-    Finish.PAINT: ((0.88, 0.88, 0.84), 0.1, 0.55, 0.0),
-    Finish.PAVING: (_NAN, 0.3, 0.3, 0.0),
-    Finish.GRASS: ((0.24, 0.4, 0.14), 0.6, 0.4, 0.0),
-    Finish.KERB: ((0.72, 0.72, 0.7), 0.2, 0.3, 0.0),
-    Finish.WALL: (_NAN, 0.15, 0.3, 0.0),
-    Finish.BAND: (_NAN, 0.1, 0.25, 0.0),
+    Finish.ASPHALT: ((0.25, 0.25, 0.26), 0.35, 0.2, 0.0),
+    Finish.PAINT: ((0.88, 0.88, 0.84), 0.1, 0.7, 0.0),
+    Finish.PAVING: (_NAN, 0.3, 0.4, 0.0),
+    Finish.GRASS: ((0.24, 0.4, 0.14), 0.6, 0.45, 0.0),
+    Finish.KERB: ((0.72, 0.72, 0.7), 0.2, 0.45, 0.0),
+    Finish.WALL: (_NAN, 0.15, 0.4, 0.0),
+    Finish.BAND: (_NAN, 0.1, 0.35, 0.0),
     Finish.GLASS: ((0.17, 0.21, 0.27), 0.9, 0.05, 0.5),
-    Finish.ROOF: ((0.32, 0.31, 0.3), 0.3, 0.2, 0.0),
-    Finish.PAINTWORK: (_NAN, 0.05, 0.25, 0.0),
+    Finish.ROOF: ((0.32, 0.31, 0.3), 0.3, 0.3, 0.0),
+    Finish.PAINTWORK: (_NAN, 0.05, 0.35, 0.0),
     Finish.CAR_GLASS: ((0.07, 0.08, 0.1), 0.2, 0.05, 0.4),
-    Finish.METAL: (_NAN, 0.1, 0.4, 0.0),
-    Finish.BARK: (_NAN, 0.4, 0.3, 0.0),
-    Finish.LEAVES: (_NAN, 0.7, 0.35, 0.15),
+    Finish.METAL: (_NAN, 0.1, 0.5, 0.0),
+    Finish.BARK: (_NAN, 0.4, 0.35, 0.0),
+    Finish.LEAVES: (_NAN, 0.7, 0.4, 0.15),
 }
 _COLOUR = np.array([_TABLE[f][0] for f in Finish], np.float32)
 _TINT = np.where(np.arange(len(Finish)) == Finish.BAND, 0.7, 1.0).astype(np.float32)
@@ -62,65 +62,69 @@ SKY_ZENITH = np.array([0.33, 0.52, 0.85], np.float32)
 
 
 def hash01(*cells: np.ndarray) -> np.ndarray:
-    """A float32 in [0, 1) per element, a deterministic hash of the integer cells."""
-    h = np.full(np.shape(cells[0]), 0x9E3779B9, np.uint32)
-    for cell in cells:
-        h ^= np.asarray(cell).astype(np.int64).astype(np.uint32)
-        h = (h ^ (h >> np.uint32(16))) * np.uint32(0x7FEB352D)
-        h = (h ^ (h >> np.uint32(15))) * np.uint32(0x846CA68B)
-        h ^= h >> np.uint32(16)
-    return (h >> np.uint32(8)).astype(np.float32) / np.float32(1 << 24)
+    """A float32 in [0, 1) per element, a deterministic hash of up to three integer-valued cell arrays."""
+    key = np.zeros(np.shape(cells[0]), np.int64)
+    for cell, prime in zip(cells, (73856093, 19349663, 83492791)):
+        key ^= np.asarray(cell).astype(np.int64) * prime
+    # murmur3's 32-bit finaliser spreads the key's bits over the whole word.
+    h = key.astype(np.uint32)
+    h ^= h >> np.uint32(16)
+    h *= np.uint32(0x85EBCA6B)
+    h ^= h >> np.uint32(13)
+    h *= np.uint32(0xC2B2AE35)
+    h ^= h >> np.uint32(16)
+    return (h >> np.uint32(8)).astype(np.float32) * np.float32(1.0 / (1 << 24))
 
 
-def _markings(streets: Streets, across: np.ndarray, along: np.ndarray, cross: Streets, cross_offset: np.ndarray) -> np.ndarray:
+def _markings(offset: np.ndarray, index: np.ndarray, along: np.ndarray, streets: Streets,
+              cross_offset: np.ndarray, cross_index: np.ndarray, cross: Streets) -> np.ndarray:
     """Paint on the streets of one family: a dashed centre line, the line between
     driving and parking lanes, and zebra crossings before intersections.
 
-    ``across``: offset from the nearest centre line of ``streets``; ``along``:
-    the coordinate along them; ``cross_offset``: offset from the nearest
-    centre line of the ``cross`` family.
+    ``offset, index``: offset from the nearest centre line of ``streets`` and
+    that street (:meth:`Streets.nearest`), ``along``: the coordinate along it;
+    ``cross_offset, cross_index``: the same for the ``cross`` family.
     """
-    offset, index = streets.nearest(across)
-    cross_off, cross_index = cross.nearest(cross_offset)
     inside = np.abs(offset) < streets.half_width[index]
-    beyond = np.abs(cross_off) - cross.half_width[cross_index]
-    between = inside & (beyond > 0)
+    beyond = np.abs(cross_offset) - cross.half_width[cross_index]
     centre = (np.abs(offset) < 0.08) & (np.mod(along, 6.0) < 3.0) & (beyond > 4.5)
-    parking = streets.parking[index] & (np.abs(np.abs(offset) - streets.lane_width[index]) < 0.08)
+    parking = streets.parking[index] & (np.abs(np.abs(offset) - streets.lane_width[index]) < 0.08) & (beyond > 0.0)
     zebra = (beyond > 1.0) & (beyond < 4.0) & (np.mod(offset, 1.0) < 0.5)
-    return between & (centre | parking | zebra)
+    return inside & (centre | parking | zebra)
 
 
 def finish(scene: Scene, points: np.ndarray, normals: np.ndarray, object_id: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The finish ``(n,)`` int8 and a grain value ``(n,)`` float32 in [0, 1] of
-    hits at world ``points (n, 3)`` with ``normals (n, 3)`` on ``object_id (n,)``."""
+    hits at world ``points (3, n)`` with ``normals (3, n)`` on ``object_id (n,)``."""
     material = scene.material[object_id]
-    x, y, z = points[:, 0], points[:, 1], points[:, 2]
-    top = normals[:, 2] > 0.5
+    x, y, z = points
+    top = normals[2] > 0.5
     grain = hash01(np.floor(x * 20), np.floor(y * 20), np.floor(z * 20))
-    out = np.full(len(points), Finish.ASPHALT, np.int8)
+    out = np.full(len(object_id), Finish.ASPHALT, np.int8)
 
-    road = material == Material.ROAD
-    painted = _markings(scene.streets_x, x[road], y[road], scene.streets_y, y[road])
-    painted |= _markings(scene.streets_y, y[road], x[road], scene.streets_x, x[road])
-    out[road] = np.where(painted, Finish.PAINT, Finish.ASPHALT)
+    road = np.flatnonzero(material == Material.ROAD)
+    rx, ry = x[road], y[road]
+    (ox, ix), (oy, iy) = scene.streets_x.nearest(rx), scene.streets_y.nearest(ry)
+    painted = _markings(ox, ix, ry, scene.streets_x, oy, iy, scene.streets_y)
+    painted |= _markings(oy, iy, rx, scene.streets_y, ox, ix, scene.streets_x)
+    out[road[painted]] = Finish.PAINT
     # Patches of older and newer asphalt, a few metres across.
-    grain[road] = 0.6 * grain[road] + 0.4 * hash01(np.floor(x[road] / 3), np.floor(y[road] / 3))
+    grain[road] = 0.6 * grain[road] + 0.4 * hash01(np.floor(rx / 3), np.floor(ry / 3))
 
-    walk = material == Material.SIDEWALK
-    k = object_id[walk] - 2
+    walk = np.flatnonzero(material == Material.SIDEWALK)
+    wx, wy, k = x[walk], y[walk], object_id[walk] - 2
     lo, hi = scene.box_lo[k], scene.box_hi[k]
-    edge = np.minimum.reduce([x[walk] - lo[:, 0], hi[:, 0] - x[walk], y[walk] - lo[:, 1], hi[:, 1] - y[walk]])
-    out[walk] = np.where(~top[walk], Finish.KERB, np.where(edge < scene.style[object_id[walk], 0], Finish.PAVING, Finish.GRASS))
-    tile_x, tile_y = x[walk] / 0.6, y[walk] / 0.6
-    seam = (tile_x - np.floor(tile_x) < 0.05) | (tile_y - np.floor(tile_y) < 0.05)
-    paving = out[walk] == Finish.PAVING
-    grain[walk] = np.where(paving & seam, 0.0, np.where(paving, hash01(np.floor(tile_x), np.floor(tile_y)), grain[walk]))
+    edge = np.minimum(np.minimum(wx - lo[:, 0], hi[:, 0] - wx), np.minimum(wy - lo[:, 1], hi[:, 1] - wy))
+    paving = top[walk] & (edge < scene.style[object_id[walk], 0])
+    out[walk] = np.where(~top[walk], Finish.KERB, np.where(paving, Finish.PAVING, Finish.GRASS))
+    tile_x, tile_y = np.floor(wx / 0.6), np.floor(wy / 0.6)
+    seam = (wx / 0.6 - tile_x < 0.05) | (wy / 0.6 - tile_y < 0.05)
+    grain[walk] = np.where(paving, np.where(seam, 0.0, hash01(tile_x, tile_y)), grain[walk])
 
-    building = material == Material.BUILDING
-    p = scene.style[object_id[building]]
-    floor_height, pitch, window_w, window_h, style, phase = p.T
-    along = np.where(np.abs(normals[building, 0]) > 0.5, y[building], x[building])
+    building = np.flatnonzero(material == Material.BUILDING)
+    bid = object_id[building]
+    floor_height, pitch, window_w, window_h, style, phase = scene.style[bid].T
+    along = np.where(np.abs(normals[0, building]) > 0.5, y[building], x[building])
     level = z[building] / floor_height
     floor_index = np.floor(level)
     fv = level - floor_index
@@ -128,37 +132,45 @@ def finish(scene: Scene, points: np.ndarray, normals: np.ndarray, object_id: np.
     column_index = np.floor(column)
     fc = column - column_index
     upper = floor_index >= 1
-    punched = (np.abs(fc - 0.5) < window_w / 2) & (np.abs(fv - 0.55) < window_h / 2)
-    ribbon = np.abs(fv - 0.55) < window_h / 2
-    curtain = (fc > 0.06) & (fv > 0.08)
-    shop = ~upper & (np.abs(fc - 0.5) < 0.42) & (fv > 0.1) & (fv < 0.85)
-    window = np.select([style == 0, style == 1], [punched & upper, ribbon & upper], curtain) | (shop & (style != 2))
+    sill = np.abs(fv - 0.55) < window_h / 2
+    # Facade styles: 0 punched windows, 1 ribbon windows, 2 curtain wall; shop fronts on the ground floor.
+    window = np.where(style == 2, (fc > 0.06) & (fv > 0.08),
+                      np.where(upper, sill & ((style == 1) | (np.abs(fc - 0.5) < window_w / 2)),
+                               (np.abs(fc - 0.5) < 0.42) & (fv > 0.1) & (fv < 0.85)))
     band = upper & (fv < 0.07) & ~window
-    out[building] = np.where(top[building], Finish.ROOF, np.where(window, Finish.GLASS, np.where(band, Finish.BAND, Finish.WALL)))
+    btop = top[building]
+    out[building] = np.where(btop, Finish.ROOF, np.where(window, Finish.GLASS, np.where(band, Finish.BAND, Finish.WALL)))
     # Each pane its own brightness: some reflect the sky, some show a lit room.
-    pane = hash01(column_index, floor_index, object_id[building])
-    grain[building] = np.where(window & ~top[building], pane, grain[building])
+    grain[building] = np.where(window & ~btop, hash01(column_index, floor_index, bid), grain[building])
 
     cabin = material == Material.CAR_CABIN
     out[cabin] = np.where(top[cabin], Finish.PAINTWORK, Finish.CAR_GLASS)
     out[material == Material.CAR_BODY] = Finish.PAINTWORK
     out[material == Material.POLE] = Finish.METAL
     out[material == Material.TRUNK] = Finish.BARK
-    crown = material == Material.CROWN
+    crown = np.flatnonzero(material == Material.CROWN)
     out[crown] = Finish.LEAVES
     # Leaves: clumps of ~30 cm over the fine grain.
-    grain[crown] = 0.5 * grain[crown] + 0.5 * hash01(np.floor(x[crown] * 3), np.floor(y[crown] * 3), np.floor(z[crown] * 3))
+    cx, cy, cz = x[crown], y[crown], z[crown]
+    grain[crown] = 0.5 * grain[crown] + 0.5 * hash01(np.floor(cx * 3), np.floor(cy * 3), np.floor(cz * 3))
     return out, grain
 
 
-def colour(scene: Scene, object_id: np.ndarray, surface: np.ndarray, grain: np.ndarray) -> np.ndarray:
-    """Albedo ``(n, 3)`` float32 of hits with finish ``surface (n,)`` and ``grain (n,)``."""
-    own = scene.colour[object_id] * _TINT[surface, None]
-    base = np.where(np.isnan(_COLOUR[surface]), own, _COLOUR[surface])
-    return base * (1.0 + _GRAIN[surface, None] * (grain[:, None] - 0.5))
+def palette(scene: Scene) -> np.ndarray:
+    """Albedo ``(n_ids * len(Finish), 3)`` float32 of each object in each finish,
+    indexed by ``object_id * len(Finish) + finish``."""
+    own = scene.colour[:, None, :] * _TINT[None, :, None]
+    return np.where(np.isnan(_COLOUR)[None], own, _COLOUR[None]).reshape(-1, 3).astype(np.float32)
+
+
+def albedo(table: np.ndarray, object_id: np.ndarray, surface: np.ndarray, grain: np.ndarray) -> np.ndarray:
+    """Colour ``(n, 3)`` float32 of hits with finish ``surface (n,)`` and ``grain (n,)``,
+    from a :func:`palette` ``table``."""
+    base = table[object_id * len(Finish) + surface]
+    return base * (1.0 + _GRAIN[surface] * (grain - 0.5))[:, None]
 
 
 def sky(direction_z: np.ndarray) -> np.ndarray:
-    """Sky colour ``(*, 3)`` for the z components ``(*)`` of unit view rays (world, z up)."""
-    up = np.clip(direction_z, 0.0, 1.0)[..., None] ** 0.6
+    """Sky colour ``(n, 3)`` for the z components ``(n,)`` of unit view rays (world, z up)."""
+    up = np.sqrt(np.clip(direction_z, 0.0, 1.0))[:, None]
     return SKY_HORIZON * (1 - up) + SKY_ZENITH * up

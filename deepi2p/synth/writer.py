@@ -1,0 +1,212 @@
+"""Writing a synthetic world in the KITTI Odometry layout (CONVENTIONS.md).
+
+Every file is written to a hidden temporary name in its own folder and moved
+into place with ``os.replace``, so an interrupted run leaves only complete
+files (and hidden ``.*.tmp`` leftovers that readers ignore and ``resume``
+deletes). A frame is complete when its scan and image (and preview, when
+asked for) exist; ``resume`` renders only the others.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import os
+import shutil
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from multiprocessing import get_context
+from pathlib import Path
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from .render import Frame, SequenceWorld, SynthConfig, build_world, check_number, render_frame
+from .scene import Density
+
+MANIFEST = "synth.json"
+# What generate writes directly under the output folder; --overwrite removes exactly these.
+OWN_ENTRIES = ("sequences", "poses", "preview", MANIFEST)
+_CHUNK = 8  # frames per task handed to a worker process
+PREVIEW_DEPTH = 50.0  # metres that span the preview's colour map
+
+
+def write_atomic(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` through a temporary file in the same folder, so
+    ``path`` is either absent, its old content, or all of ``data``."""
+    temp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with open(temp, "wb") as file:
+        file.write(data)
+        file.flush()
+        os.fsync(file.fileno())
+    os.replace(temp, path)
+
+
+def _matrix_line(name: str, matrix: np.ndarray) -> str:
+    return f"{name}: " + " ".join(f"{v:.12e}" for v in np.asarray(matrix).ravel()) + "\n"
+
+
+def calib_text(world: SequenceWorld) -> str:
+    """``calib.txt``: P0..P3 and Tr (velodyne -> rectified camera 0), 12 numbers each."""
+    lines = [_matrix_line(f"P{k}", P) for k, P in enumerate(world.calibration.P)]
+    return "".join(lines) + _matrix_line("Tr", world.calibration.Tr)
+
+
+def poses_text(world: SequenceWorld) -> str:
+    """``poses/XX.txt``: per frame the 3x4 pose of camera 0 -> world, where the
+    world is camera 0 of the first frame (as in KITTI)."""
+    Tr = np.vstack([world.calibration.Tr, [0.0, 0.0, 0.0, 1.0]])
+    T_world_cam0 = world.T_world_velo @ np.linalg.inv(Tr)
+    poses = np.linalg.inv(T_world_cam0[0]) @ T_world_cam0
+    return "".join(" ".join(f"{v:.12e}" for v in pose[:3].ravel()) + "\n" for pose in poses)
+
+
+def preview_overlay(frame: Frame, world: SequenceWorld) -> np.ndarray:
+    """The frame's image ``(H, W, 3)`` uint8 RGB, dimmed, with its scan points
+    projected by ``P2 @ Tr`` drawn as 2x2 dots coloured by depth (red near, blue
+    at :data:`PREVIEW_DEPTH` and beyond), nearer points on top."""
+    P2 = world.calibration.P[2] @ np.vstack([world.calibration.Tr, [0.0, 0.0, 0.0, 1.0]])
+    uvw = np.column_stack([frame.scan[:, :3], np.ones(len(frame.scan))]) @ P2.T
+    z = uvw[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u, v = np.round(uvw[:, 0] / z), np.round(uvw[:, 1] / z)
+    height, width = frame.image.shape[:2]
+    inside = (z > 0.1) & (u >= 0) & (u < width - 1) & (v >= 0) & (v < height - 1)
+    order = np.argsort(-z[inside])
+    u, v, z = u[inside][order].astype(int), v[inside][order].astype(int), z[inside][order]
+    level = np.clip(255 * (1 - z / PREVIEW_DEPTH), 0, 255).astype(np.uint8)
+    colours = cv2.applyColorMap(level[:, None], cv2.COLORMAP_JET)[:, 0, ::-1]
+    overlay = (frame.image * 0.6).astype(np.uint8)
+    for du, dv in ((0, 0), (1, 0), (0, 1), (1, 1)):
+        overlay[v + dv, u + du] = colours
+    return overlay
+
+
+@functools.lru_cache(maxsize=4)
+def _world(seed: int, sequence: int, frames: int, config: SynthConfig) -> SequenceWorld:
+    return build_world(seed, sequence, frames, config)
+
+
+def _frame_paths(out: Path, sequence: int, index: int) -> tuple[Path, Path, Path]:
+    folder = out / "sequences" / f"{sequence:02d}"
+    return (folder / "velodyne" / f"{index:06d}.bin", folder / "image_2" / f"{index:06d}.png",
+            out / "preview" / f"{sequence:02d}_{index:06d}.png")
+
+
+def _png(image_rgb: np.ndarray) -> bytes:
+    ok, data = cv2.imencode(".png", np.ascontiguousarray(image_rgb[..., ::-1]))
+    if not ok:
+        raise RuntimeError("PNG encoding failed")
+    return data.tobytes()
+
+
+def _write_frames(out: Path, seed: int, sequence: int, frames: int, config: SynthConfig,
+                  indices: list[int], previews: frozenset[int]) -> int:
+    """Render and write frames ``indices`` of one sequence; returns how many (a worker's task)."""
+    world = _world(seed, sequence, frames, config)
+    for index in indices:
+        frame = render_frame(world, index)
+        scan_path, image_path, preview_path = _frame_paths(out, sequence, index)
+        write_atomic(scan_path, frame.scan.tobytes())
+        write_atomic(image_path, _png(frame.image))
+        if index in previews:
+            write_atomic(preview_path, _png(preview_overlay(frame, world)))
+    return len(indices)
+
+
+def _manifest(seed: int, sequences: int, frames: int, config: SynthConfig) -> dict:
+    return {"generator": "deepi2p.synth", "format": 1, "seed": seed, "sequences": sequences, "frames": frames,
+            "config": dataclasses.asdict(config)}
+
+
+def _prepare(out: Path, manifest: dict, overwrite: bool, resume: bool) -> None:
+    """Check the output folder against overwrite / resume and make it ready; touches nothing outside ``out``."""
+    if out.exists() and not out.is_dir():
+        raise FileExistsError(f"--out {out} exists and is not a folder")
+    if not (out.is_dir() and any(out.iterdir())):
+        out.mkdir(parents=True, exist_ok=True)
+        write_atomic(out / MANIFEST, json.dumps(manifest, indent=2).encode())
+        return
+    if resume:
+        try:
+            previous = json.loads((out / MANIFEST).read_text())
+        except (OSError, ValueError):
+            raise FileExistsError(f"--resume: {out} has no readable {MANIFEST}, so it is not a run of deepi2p synth") from None
+        changed = sorted(k for k in manifest if previous.get(k) != manifest[k])
+        if changed:
+            raise ValueError(f"--resume: {out} was generated with different settings ({', '.join(changed)}); "
+                             "rerun with the same options, or pass --overwrite instead")
+        for stale in out.glob("**/.*.tmp"):
+            if stale.is_file() and not stale.is_symlink():
+                stale.unlink()
+        return
+    if not overwrite:
+        raise FileExistsError(f"--out {out} is not empty: pass --overwrite to replace a previous world "
+                              "or --resume to continue an interrupted run")
+    for name in OWN_ENTRIES:
+        entry = out / name
+        if entry.is_symlink() or entry.is_file():
+            entry.unlink()  # a link is removed, never followed
+        elif entry.is_dir():
+            shutil.rmtree(entry)
+    write_atomic(out / MANIFEST, json.dumps(manifest, indent=2).encode())
+
+
+def generate(out: str | Path, sequences: int = 2, frames: int = 200, seed: int = 0, config: SynthConfig = SynthConfig(),
+             *, overwrite: bool = False, resume: bool = False, preview: int = 0, workers: int = 1,
+             progress: bool = True) -> Path:
+    """Write ``sequences`` sequences of ``frames`` frames of the world of ``seed``
+    to ``out`` in the KITTI Odometry layout; returns ``out``.
+
+    ``out`` must be absent or empty unless ``overwrite`` (which first removes
+    the entries a previous run wrote: ``sequences/``, ``poses/``, ``preview/``,
+    ``synth.json``, and nothing else) or ``resume`` (which continues a run of
+    the same settings, keeping its complete frames). ``preview`` frames per
+    sequence, evenly spaced, also get a scan-on-image overlay in
+    ``out/preview/XX_NNNNNN.png``. ``workers`` processes render in parallel;
+    the bytes written do not depend on it. Bad arguments raise ``ValueError``
+    naming the CLI option; a refused output folder raises ``FileExistsError``.
+    """
+    check_number("--sequences", sequences, 1, 100, int)
+    check_number("--frames", frames, 1, 999_999, int)
+    check_number("--seed", seed, 0, 2**32 - 1, int)
+    check_number("--preview", preview, 0, frames, int)
+    check_number("--workers", workers, 1, 256, int)
+    if not isinstance(config, SynthConfig) or not isinstance(config.density, Density):
+        raise ValueError(f"config must be a SynthConfig with a Density, got {config!r}")
+    config.validate()
+    if overwrite and resume:
+        raise ValueError("--overwrite and --resume exclude each other")
+    out = Path(out)
+    _prepare(out, _manifest(seed, sequences, frames, config), overwrite, resume)
+
+    previews = frozenset(np.unique(np.linspace(0, frames - 1, preview).round().astype(int)).tolist())
+    tasks, done = [], 0
+    for sequence in range(sequences):
+        folder = out / "sequences" / f"{sequence:02d}"
+        for sub in ("velodyne", "image_2"):
+            (folder / sub).mkdir(parents=True, exist_ok=True)
+        (out / "poses").mkdir(exist_ok=True)
+        if previews:
+            (out / "preview").mkdir(exist_ok=True)
+        world = _world(seed, sequence, frames, config)
+        write_atomic(folder / "calib.txt", calib_text(world).encode())
+        write_atomic(out / "poses" / f"{sequence:02d}.txt", poses_text(world).encode())
+        todo = [i for i in range(frames)
+                if not all(p.is_file() for p in _frame_paths(out, sequence, i)[: 3 if i in previews else 2])]
+        done += frames - len(todo)
+        tasks += [(sequence, todo[k:k + _CHUNK]) for k in range(0, len(todo), _CHUNK)]
+
+    with tqdm(total=sequences * frames, initial=done, desc="deepi2p synth", unit="frame", disable=not progress) as bar:
+        if workers == 1 or len(tasks) <= 1:
+            for sequence, indices in tasks:
+                bar.update(_write_frames(out, seed, sequence, frames, config, indices, previews))
+        else:
+            # spawn, not fork: the parent may hold threads (torch, tqdm) that a fork would copy mid-lock.
+            with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:
+                jobs = [pool.submit(_write_frames, out, seed, sequence, frames, config, indices, previews)
+                        for sequence, indices in tasks]
+                for job in as_completed(jobs):
+                    bar.update(job.result())
+    return out

@@ -1,0 +1,218 @@
+"""The synthetic world: KITTI layout, camera/lidar agreement, determinism, bad input, resume."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from deepi2p.datasets.kitti_io import camera_from_calib, read_calib, read_poses, read_velodyne
+from deepi2p.synth import Density, SynthConfig, build_world, generate, render_frame, writer
+from deepi2p.synth.cli import main
+from deepi2p.synth.route import drive
+from deepi2p.synth.scene import street_grid
+from deepi2p.synth.sensors import KITTI_TR
+
+TINY = SynthConfig(width=160, height=48, beams=16, columns=128)
+
+
+def _files(root: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture(scope="module")
+def kitti_world(tmp_path_factory) -> Path:
+    """Two sequences of three frames at the default (KITTI) sensor sizes."""
+    return generate(tmp_path_factory.mktemp("synth") / "world", sequences=2, frames=3, seed=7, progress=False)
+
+
+def test_writes_exactly_the_kitti_layout(kitti_world):
+    assert sorted(p.name for p in kitti_world.iterdir()) == ["poses", "sequences", "synth.json"]
+    for seq in ("00", "01"):
+        folder = kitti_world / "sequences" / seq
+        assert sorted(p.name for p in folder.iterdir()) == ["calib.txt", "image_2", "velodyne"]
+        assert sorted(p.name for p in (folder / "velodyne").iterdir()) == ["000000.bin", "000001.bin", "000002.bin"]
+        assert sorted(p.name for p in (folder / "image_2").iterdir()) == ["000000.png", "000001.png", "000002.png"]
+        calib = read_calib(folder / "calib.txt")
+        assert list(calib) == ["P0", "P1", "P2", "P3", "Tr"]
+        np.testing.assert_allclose(calib["Tr"], KITTI_TR, atol=1e-12)
+        # Camera 2 sits ~6 cm left of camera 0: a small positive offset in P2's 4th column.
+        assert 40 < calib["P2"][0, 3] < 50 and calib["P0"][0, 3] == 0
+        poses = read_poses(kitti_world / "poses" / f"{seq}.txt")
+        assert poses.shape == (3, 4, 4)
+        np.testing.assert_allclose(poses[0], np.eye(4), atol=1e-12)
+        # cam0 looks along +z: driving forward moves it mostly along the first pose's z axis.
+        step = poses[1, :3, 3] - poses[0, :3, 3]
+        assert 0.85 < np.linalg.norm(step) < 1.15 and step[2] > 0.8
+        image = cv2.imread(str(folder / "image_2" / "000000.png"), cv2.IMREAD_UNCHANGED)
+        assert image.shape == (376, 1241, 3) and image.dtype == np.uint8
+        scan = read_velodyne(folder / "velodyne" / "000000.bin")
+        assert 35_000 < len(scan) < 64 * 1024
+        assert 0.0 <= scan[:, 3].min() and scan[:, 3].max() <= 1.0 and 0.1 < scan[:, 3].mean() < 0.35
+        assert np.linalg.norm(scan[:, :3], axis=1).max() <= 120.5
+        # The road plane is 1.73 m below the lidar.
+        assert abs(np.median(scan[scan[:, 2] < -1.0, 2]) + 1.73) < 0.1
+
+
+def test_scan_points_project_onto_the_object_they_hit(kitti_world):
+    for sequence in range(2):
+        world = build_world(7, sequence, 3)
+        folder = kitti_world / "sequences" / f"{sequence:02d}"
+        K, T_cam_velo = camera_from_calib(read_calib(folder / "calib.txt"))
+        for index in range(3):
+            frame = render_frame(world, index)
+            scan = read_velodyne(folder / "velodyne" / f"{index:06d}.bin")
+            assert scan.tobytes() == frame.scan.tobytes()  # the written scan is this frame's
+            png = cv2.imread(str(folder / "image_2" / f"{index:06d}.png"))[..., ::-1]
+            assert np.array_equal(png, frame.image)
+            cam = scan[:, :3] @ T_cam_velo[:3, :3].T + T_cam_velo[:3, 3]
+            z = cam[:, 2]
+            u = np.round(K[0, 0] * cam[:, 0] / z + K[0, 2]).astype(int)
+            v = np.round(K[1, 1] * cam[:, 1] / z + K[1, 2]).astype(int)
+            inside = (z > 0.1) & (u >= 0) & (u < 1241) & (v >= 0) & (v < 376)
+            assert 0.10 <= inside.mean() <= 0.30
+            agree = frame.pixel_ids[v[inside], u[inside]] == frame.point_ids[inside]
+            assert agree.mean() >= 0.95
+            # Not a trivial agreement: the frame shows many objects.
+            assert len(np.unique(frame.point_ids[inside])) > 20
+
+
+def test_camera_and_lidar_heights_are_kittis():
+    world = build_world(0, 0, 5)
+    T_world_cam2 = world.T_world_velo[0] @ np.linalg.inv(world.calibration.cam2_from_velo)
+    assert abs(world.T_world_velo[0, 2, 3] - 1.73) < 0.05
+    assert abs(T_world_cam2[2, 3] - 1.65) < 0.05
+    # Camera 2 looks forward: its optical axis (z) is the vehicle's x axis.
+    forward = world.T_world_velo[0, :3, 0]
+    assert T_world_cam2[:3, 2] @ forward > 0.999
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_the_drive_turns_and_frames_are_about_a_metre_apart(seed):
+    poses = drive(street_grid(seed, 0, 900.0), seed, 0, 600, 1.0)
+    steps = np.linalg.norm(np.diff(poses[:, :2, 3], axis=0), axis=1)
+    assert 0.85 < steps.min() and steps.max() < 1.15
+    heading = np.unwrap(np.arctan2(poses[:, 1, 0], poses[:, 0, 0]))
+    assert np.ptp(heading) > np.radians(80)
+    # Pairs within 10 m: a frame has about ten neighbours on each side.
+    gaps = np.linalg.norm(poses[:, None, :2, 3] - poses[None, :, :2, 3], axis=-1)
+    assert 15 <= np.median((gaps < 10).sum(1) - 1) <= 22
+
+
+def test_same_seed_same_bytes_other_seed_other_world(tmp_path):
+    first = generate(tmp_path / "a", sequences=1, frames=3, seed=3, config=TINY, progress=False)
+    second = generate(tmp_path / "b", sequences=1, frames=3, seed=3, config=TINY, progress=False, workers=2)
+    other = generate(tmp_path / "c", sequences=1, frames=3, seed=4, config=TINY, progress=False)
+    assert _files(first) == _files(second)
+    scans = [(root / "sequences/00/velodyne/000001.bin").read_bytes() for root in (first, other)]
+    assert scans[0] != scans[1]
+
+
+def test_sequences_of_one_seed_differ():
+    a, b = (render_frame(build_world(0, s, 1, TINY), 0) for s in (0, 1))
+    assert not np.array_equal(a.image, b.image)
+
+
+@pytest.mark.parametrize(("kwargs", "option"), [
+    ({"frames": 0}, "--frames"), ({"frames": -3}, "--frames"), ({"sequences": 0}, "--sequences"),
+    ({"seed": -1}, "--seed"), ({"frames": 2.5}, "--frames"), ({"preview": 9}, "--preview"),
+    ({"config": SynthConfig(width=0)}, "--width"), ({"config": SynthConfig(height=0)}, "--height"),
+    ({"config": SynthConfig(beams=0)}, "--beams"), ({"config": SynthConfig(columns=-1)}, "--columns"),
+    ({"config": SynthConfig(max_range=0.0)}, "--max-range"),
+    ({"config": SynthConfig(density=Density(cars=1.5))}, "--car-density"),
+])
+def test_bad_arguments_name_the_option_and_write_nothing(tmp_path, kwargs, option):
+    arguments = {"sequences": 1, "frames": 2, "seed": 0, **kwargs}
+    with pytest.raises(ValueError, match=option):
+        generate(tmp_path / "out", progress=False, **arguments)
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize(("argv", "option"), [
+    (["--frames", "0"], "--frames"), (["--frames", "-1"], "--frames"), (["--width", "0"], "--width"),
+    (["--sequences", "0"], "--sequences"), (["--frames", "two"], "--frames"), (["--tree-density", "-0.1"], "--tree-density"),
+])
+def test_cli_usage_errors_exit_2_with_a_message(tmp_path, capsys, argv, option):
+    with pytest.raises(SystemExit) as exit_info:
+        main(["--out", str(tmp_path / "out"), "--no-progress", *argv])
+    assert exit_info.value.code == 2
+    error = capsys.readouterr().err
+    assert option in error and "Traceback" not in error
+    assert not (tmp_path / "out").exists()
+
+
+def test_cli_help_and_preview(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main(["--help"])
+    assert exit_info.value.code == 0
+    assert "--columns" in capsys.readouterr().out
+    out = tmp_path / "out"
+    assert main(["--out", str(out), "--sequences", "1", "--frames", "2", "--width", "160", "--height", "48",
+                 "--beams", "16", "--columns", "128", "--preview", "2", "--workers", "1", "--no-progress"]) == 0
+    previews = sorted(p.name for p in (out / "preview").iterdir())
+    assert previews == ["00_000000.png", "00_000001.png"]
+    overlay = cv2.imread(str(out / "preview" / previews[0]))
+    image = cv2.imread(str(out / "sequences/00/image_2/000000.png"))
+    assert overlay.shape == image.shape and not np.array_equal(overlay, image)
+
+
+def test_refuses_a_non_empty_folder_and_overwrite_touches_only_its_own(tmp_path, capsys):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "notes.txt").write_text("mine")
+    with pytest.raises(FileExistsError, match="--overwrite"):
+        generate(out, sequences=1, frames=1, config=TINY, progress=False)
+    with pytest.raises(SystemExit) as exit_info:
+        main(["--out", str(out), "--frames", "1", "--no-progress"])
+    assert exit_info.value.code == 2 and "not empty" in capsys.readouterr().err
+    generate(out, sequences=1, frames=3, config=TINY, overwrite=True, progress=False)
+    generate(out, sequences=1, frames=2, config=TINY, overwrite=True, progress=False)
+    assert (out / "notes.txt").read_text() == "mine"
+    assert sorted(p.name for p in (out / "sequences/00/velodyne").iterdir()) == ["000000.bin", "000001.bin"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
+
+
+def test_an_interrupted_run_resumes_keeping_complete_frames(tmp_path, monkeypatch):
+    reference = _files(generate(tmp_path / "clean", sequences=1, frames=5, config=TINY, progress=False))
+    out = tmp_path / "crashed"
+    rendered = []
+
+    def crash_on_fourth(world, index):
+        if len(rendered) == 3:
+            raise RuntimeError("simulated crash")
+        rendered.append(index)
+        return render_frame(world, index)
+
+    monkeypatch.setattr(writer, "render_frame", crash_on_fourth)
+    with pytest.raises(RuntimeError, match="simulated crash"):
+        generate(out, sequences=1, frames=5, config=TINY, progress=False)
+    monkeypatch.undo()
+    # A crash inside a write leaves only a hidden temporary file, never a truncated frame.
+    (out / "sequences/00/velodyne/.000004.bin.123.tmp").write_bytes(b"half")
+    written = {p: p.stat().st_mtime_ns for p in (out / "sequences/00/velodyne").glob("*.bin")}
+    assert len(written) == 3
+    for path in written:
+        assert path.read_bytes() == reference[str(path.relative_to(out))]
+    with pytest.raises(FileExistsError):
+        generate(out, sequences=1, frames=5, config=TINY, progress=False)
+    with pytest.raises(ValueError, match="frames"):
+        generate(out, sequences=1, frames=6, config=TINY, resume=True, progress=False)
+    generate(out, sequences=1, frames=5, config=TINY, resume=True, progress=False)
+    assert _files(out) == reference
+    assert {p: p.stat().st_mtime_ns for p in written} == written
+
+
+def test_write_atomic_leaves_no_partial_file(tmp_path, monkeypatch):
+    target = tmp_path / "000000.bin"
+
+    def fail(*_):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(os, "replace", fail)
+    with pytest.raises(OSError):
+        writer.write_atomic(target, b"\0" * 16)
+    assert not target.exists()
+    assert all(p.name.startswith(".") and p.name.endswith(".tmp") for p in tmp_path.iterdir())
