@@ -12,7 +12,6 @@ from __future__ import annotations
 import logging
 import math
 import os
-import shutil
 from pathlib import Path
 
 from lightning.pytorch import LightningDataModule
@@ -218,10 +217,10 @@ class SyntheticDataModule(KittiDataModule):
         from ..synth import generate
 
         log.info("generating the synthetic world (%d sequences of %d frames) in %s", self.num_sequences, self.frames, root)
-        # Generate beside the target and rename, so an interrupted run leaves no half world.
-        partial = root.with_name(f".{root.name}.{os.getpid()}.partial")
-        shutil.rmtree(partial, ignore_errors=True)
-        generate(partial, sequences=self.num_sequences, frames=self.frames, seed=self.world_seed)
+        # Generate beside the target and rename, so no reader sees half a world;
+        # an interrupted generation resumes from its complete frames.
+        partial = root.with_name(f".{root.name}.partial")
+        generate(partial, sequences=self.num_sequences, frames=self.frames, seed=self.world_seed, resume=partial.exists())
         root.parent.mkdir(parents=True, exist_ok=True)
         os.replace(partial, root)
 
