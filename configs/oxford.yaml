@@ -1,0 +1,84 @@
+# DeepI2P on Oxford RobotCar, the paper's settings: 384 x 640 crops of the
+# 0.5-scaled centre camera (bottom 160 rows dropped), clouds of 100 m of
+# accumulated 2D scans within 50 m, 20480 points, pairs within 10 m, random yaw.
+# Prepare the data first: deepi2p prepare-oxford --raw RAW --out data/oxford
+#   deepi2p fit --config configs/oxford.yaml --data.root data/oxford
+seed_everything: 0
+trainer:
+  max_epochs: 50
+  accelerator: auto
+  devices: auto
+  precision: 32
+  default_root_dir: runs/oxford
+  logger:
+    - class_path: deepi2p.loggers.WandbLogger
+      init_args:
+        project: deepi2p
+        group: oxford
+        tags: [oxford, deepi2p]
+        job_type: train
+        save_dir: runs/oxford
+    - class_path: lightning.pytorch.loggers.CSVLogger
+      init_args:
+        save_dir: runs/oxford
+        name: csv
+  callbacks:
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
+      init_args:
+        monitor: val/success
+        mode: max
+        save_last: true
+        filename: best-{epoch}-{step}
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
+      init_args:
+        every_n_train_steps: 1000
+        save_top_k: -1
+        filename: step-{step}
+    - class_path: lightning.pytorch.callbacks.LearningRateMonitor
+    - class_path: deepi2p.callbacks.FigureCallback
+model:
+  class_path: deepi2p.models.DeepI2P
+  init_args:
+    image_size: [384, 640]
+    point_encoder:
+      class_path: deepi2p.models.SONetEncoder
+      init_args:
+        in_features: 1
+        num_nodes: [128, 64]
+        k: 16
+    image_encoder:
+      class_path: deepi2p.models.ResNetEncoder
+      init_args:
+        arch: resnet34
+        pretrained: true
+    fusion:
+      class_path: deepi2p.models.AttentionFusion
+      init_args:
+        image_size: [384, 640]
+    decoder:
+      class_path: deepi2p.models.Decoder
+      init_args:
+        k_interp: 16
+    solvers:
+      - class_path: deepi2p.solvers.InverseProjectionSolver
+        init_args:
+          dof: 2d
+      - class_path: deepi2p.solvers.GridPnPSolver
+    frustum_loss: focal
+    lr: 0.001
+    lr_step_epochs: 10
+    lr_decay: 0.5
+    lr_min: 1.0e-05
+    solve_every_n_epochs: 1
+    max_solve_batches: 20
+data:
+  class_path: deepi2p.datasets.OxfordDataModule
+  init_args:
+    root: data/oxford
+    num_points: 20480
+    max_translation: 10.0
+    max_range: 50.0
+    num_nodes1: 128
+    num_nodes2: 64
+    batch_size: 8
+    num_workers: 8

@@ -1,0 +1,243 @@
+"""``deepi2p evaluate``: run a split through a model and its pose solvers.
+
+Takes the same config files as ``deepi2p fit`` (model, data, solvers) and a
+checkpoint, or ``--oracle true`` to give the solvers the ground-truth labels
+(optionally corrupted: ``--label_noise 0.05``). Writes into ``--output``:
+
+- ``metrics.json``: per solver ``n``, ``rte_mean``, ``rte_std``, ``rte_median``,
+  ``rre_mean``, ``rre_std``, ``rre_median``, ``rre_geodesic_mean``,
+  ``success_rate``, ``time_per_frame``; and ``frustum_accuracy``, the accuracy
+  of the frustum labels the solvers were given (the model's predictions at
+  0.5, or the oracle labels after corruption);
+- ``per_sample.csv``: one row per pair and solver, with its identifiers;
+- ``histograms.png`` (Fig. 4) and ``classification.png`` (Fig. 5, first pair).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+import torch
+from jsonargparse import ActionConfigFile, ArgumentParser
+from lightning.pytorch import LightningDataModule, LightningModule
+from tqdm import tqdm
+
+from .geometry import RegistrationMetrics, registration_errors, registration_success
+
+SUMMARY_KEYS = (
+    "n",
+    "rte_mean",
+    "rte_std",
+    "rte_median",
+    "rre_mean",
+    "rre_std",
+    "rre_median",
+    "rre_geodesic_mean",
+    "rre_geodesic_median",
+    "success_rate",
+)
+
+
+class UserError(Exception):
+    """Bad input from the user: printed as one line, exit status 2."""
+
+
+def build_parser() -> ArgumentParser:
+    from . import datasets, models, solvers  # noqa: F401  (short class names in configs)
+
+    parser = ArgumentParser(
+        prog="deepi2p evaluate",
+        description="Run the pose solvers on a split and write metrics.json, per_sample.csv and figures.",
+        exit_on_error=True,
+    )
+    parser.add_argument("--config", action=ActionConfigFile, help="config file(s) of `deepi2p fit`")
+    parser.add_subclass_arguments(LightningModule, "model", required=True, help="the model (and its solvers)")
+    parser.add_subclass_arguments(LightningDataModule, "data", required=True, help="the data module")
+    parser.add_argument("--trainer", type=dict, default={}, help="accepted from fit configs; unused here")
+    parser.add_argument("--seed_everything", type=int | bool | None, default=None, help="accepted from fit configs")
+    parser.add_argument("--ckpt_path", type=str | None, default=None, help="checkpoint of `deepi2p fit`")
+    parser.add_argument("--oracle", type=bool, default=False, help="give the solvers the ground-truth labels")
+    parser.add_argument("--label_noise", type=float, default=0.0, help="with --oracle: flip each label with this probability")
+    parser.add_argument("--boundary_noise", type=float, default=0.0, help="with --oracle: flip (p=0.5) labels within this many m of the frustum boundary")
+    parser.add_argument("--split", type=str, default="test", help="val or test")
+    parser.add_argument("--max_batches", type=int | None, default=None, help="evaluate only this many batches")
+    parser.add_argument("--device", type=str, default="cpu", help="cpu, cuda, cuda:1, ...")
+    parser.add_argument("--output", type=str, default="runs/evaluate", help="folder for metrics.json, CSV and figures")
+    parser.add_argument("--overwrite", type=bool, default=False, help="replace an earlier evaluation in --output")
+    return parser
+
+
+def load_checkpoint(model: LightningModule, path: str) -> None:
+    """Load the weights of a ``deepi2p fit`` checkpoint into ``model`` (built from the config)."""
+    if not Path(path).is_file():
+        raise UserError(f"{path}: checkpoint not found")
+    try:
+        checkpoint = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as error:  # a corrupt file raises anything from pickle / zip
+        raise UserError(f"{path}: not a readable checkpoint ({type(error).__name__}: {error})") from None
+    if not isinstance(checkpoint, dict) or "state_dict" not in checkpoint:
+        raise UserError(f"{path}: not a Lightning checkpoint (no state_dict)")
+    try:
+        model.load_state_dict(checkpoint["state_dict"], strict=True)
+    except RuntimeError as error:
+        first = str(error).splitlines()[:3]
+        raise UserError(f"{path}: checkpoint does not fit the configured {type(model).__name__}: {' '.join(first)}") from None
+
+
+def evaluate(
+    model: LightningModule,
+    datamodule: LightningDataModule,
+    split: str = "test",
+    max_batches: int | None = None,
+    device: str = "cpu",
+) -> tuple[dict, list[dict], dict]:
+    """Evaluate ``model`` (its ``solve`` hook) on a split of ``datamodule``.
+
+    Returns ``(summary, rows, first)``: the metrics.json content, per-pair rows and
+    the first batch with its labels (for the classification figure)."""
+    if split not in ("val", "test"):
+        raise UserError(f"--split must be val or test, got {split!r}")
+    datamodule.setup("validate" if split == "val" else "test")
+    loader = datamodule.val_dataloader() if split == "val" else datamodule.test_dataloader()
+    model = model.to(device).eval()
+    metrics: dict[str, RegistrationMetrics] = {}
+    seconds: dict[str, float] = {}
+    rows: list[dict] = []
+    correct = total = 0
+    first: dict = {}
+    total_batches = len(loader) if max_batches is None else min(max_batches, len(loader))
+    with torch.no_grad():
+        for batch_idx, batch in enumerate(tqdm(loader, total=total_batches, desc=f"evaluate {split}", unit="batch")):
+            if batch_idx == total_batches:
+                break
+            batch = {k: v.to(device) if torch.is_tensor(v) else v for k, v in batch.items()}
+            out = model(batch)
+            labels, results, times = model.solve(batch, out, batch_idx)
+            if "frustum" in labels:
+                given = labels["frustum"] > 0.5 if labels["frustum"].is_floating_point() else labels["frustum"]
+                correct += int((given == batch["frustum_label"].bool()).sum())
+                total += given.numel()
+                if not first:
+                    first = {"batch": batch, "frustum": given}
+            for name, result in results.items():
+                metrics.setdefault(name, RegistrationMetrics()).update(result.pose.cpu(), batch["G_gt"].cpu())
+                seconds[name] = seconds.get(name, 0.0) + times[name]
+                errors = registration_errors(result.pose, batch["G_gt"])
+                success = registration_success(errors["rte"], errors["rre"])
+                for i in range(len(result.pose)):
+                    rows.append(
+                        {
+                            "solver": name,
+                            "sequence": batch["sequence"][i] if "sequence" in batch else "",
+                            "image_frame": int(batch["image_frame"][i]) if "image_frame" in batch else -1,
+                            "cloud_frame": int(batch["cloud_frame"][i]) if "cloud_frame" in batch else -1,
+                            "rte": float(errors["rte"][i]),
+                            "rre": float(errors["rre"][i]),
+                            "rre_geodesic": float(errors["rre_geodesic"][i]),
+                            "success": bool(success[i]),
+                            "solver_success": bool(result.success[i]),
+                            "cost": float(result.cost[i]),
+                        }
+                    )
+    summary = {"split": split, "frustum_accuracy": correct / total if total else None, "solvers": {}}
+    for name, metric in metrics.items():
+        computed = {key: float(value) for key, value in metric.compute().items()}
+        entry = {key: computed[key] for key in SUMMARY_KEYS}
+        entry["n"] = int(entry["n"])
+        entry["time_per_frame"] = seconds[name] / max(entry["n"], 1)
+        summary["solvers"][name] = entry
+    return summary, rows, first
+
+
+def format_table(summary: dict) -> str:
+    """The metrics as a fixed-width table for the terminal."""
+    header = f"{'solver':<28} {'n':>5} {'RTE mean':>9} {'RTE med':>8} {'RRE mean':>9} {'RRE med':>8} {'success':>8} {'s/frame':>8}"
+    lines = [header, "-" * len(header)]
+    for name, m in summary["solvers"].items():
+        lines.append(
+            f"{name:<28} {m['n']:>5d} {m['rte_mean']:>9.3f} {m['rte_median']:>8.3f} {m['rre_mean']:>9.3f} "
+            f"{m['rre_median']:>8.3f} {m['success_rate']:>8.1%} {m['time_per_frame']:>8.3f}"
+        )
+    if summary.get("frustum_accuracy") is not None:
+        lines.append(f"frustum accuracy of the labels given to the solvers: {summary['frustum_accuracy']:.2%}")
+    return "\n".join(lines)
+
+
+def write_outputs(output: Path, summary: dict, rows: list[dict], first: dict) -> None:
+    """metrics.json (atomically), per_sample.csv and the figures into ``output``."""
+    from .figures import classification_figure, error_histograms
+
+    output.mkdir(parents=True, exist_ok=True)
+    csv_tmp = output / ".per_sample.csv.tmp"
+    with csv_tmp.open("w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=list(rows[0]) if rows else ["solver"])
+        writer.writeheader()
+        writer.writerows(rows)
+    os.replace(csv_tmp, output / "per_sample.csv")
+    errors: dict[str, dict[str, list[float]]] = {}
+    for row in rows:
+        entry = errors.setdefault(row["solver"], {"rte": [], "rre": []})
+        entry["rte"].append(row["rte"])
+        entry["rre"].append(row["rre"])
+    if errors:
+        error_histograms(errors, output / "histograms.png")
+    if first:
+        batch = first["batch"]
+        classification_figure(
+            batch["image"][0], batch["points"][0], batch["G_gt"][0], batch["K"][0],
+            batch["frustum_label"][0], first["frustum"][0], output / "classification.png",
+        )
+    json_tmp = output / ".metrics.json.tmp"
+    json_tmp.write_text(json.dumps(_finite(summary), indent=2) + "\n")
+    # metrics.json last: its presence says the evaluation finished.
+    os.replace(json_tmp, output / "metrics.json")
+
+
+def _finite(value):
+    # JSON has no Infinity: failed solves give infinite means, written as null.
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    cfg = parser.parse_args(argv)
+    output = Path(cfg.output)
+    try:
+        if (output / "metrics.json").exists() and not cfg.overwrite:
+            raise UserError(f"{output / 'metrics.json'} exists: choose another --output or pass --overwrite true")
+        if cfg.ckpt_path is None and not cfg.oracle:
+            raise UserError("give --ckpt_path CHECKPOINT, or --oracle true to evaluate the solvers on ground-truth labels")
+        objects = parser.instantiate_classes(cfg)
+        model, datamodule = objects.model, objects.data
+        if not hasattr(model, "solve"):
+            raise UserError(f"{type(model).__name__} has no solve hook: it cannot be evaluated")
+        if cfg.ckpt_path is not None:
+            load_checkpoint(model, cfg.ckpt_path)
+        if cfg.oracle:
+            model.configure_oracle(True, cfg.label_noise, cfg.boundary_noise)
+        summary, rows, first = evaluate(model, datamodule, cfg.split, cfg.max_batches, cfg.device)
+        summary.update(checkpoint=cfg.ckpt_path, oracle=cfg.oracle, label_noise=cfg.label_noise, boundary_noise=cfg.boundary_noise)
+        write_outputs(output, summary, rows, first)
+    except UserError as error:
+        print(f"deepi2p evaluate: error: {error}", file=sys.stderr)
+        return 2
+    except (FileNotFoundError, ValueError) as error:
+        print(f"deepi2p evaluate: error: {error}", file=sys.stderr)
+        return 2
+    print(format_table(summary))
+    print(f"wrote {output / 'metrics.json'}, per_sample.csv, histograms.png")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
