@@ -99,7 +99,9 @@ def _rotation(roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray) -> np.ndarra
 
 
 def route_length(frames: int, spacing: float) -> float:
-    """Metres of street from the first to the last intersection a drive of ``frames`` visits at most."""
+    """Metres of intersection-to-intersection street planned for a drive of
+    ``frames`` frames: enough for its start offset, its +10% spacing jitter and
+    the corners its turning arcs cut (under 10% of the length)."""
     return 1.15 * (30.0 + 1.1 * spacing * frames) + 60.0
 
 
@@ -114,7 +116,6 @@ def drive(streets: tuple[Streets, Streets], seed: int, sequence: int, frames: in
     start = rng.uniform(10.0, 30.0)
     steps = spacing * rng.uniform(0.9, 1.1, frames)
     s = start + np.concatenate([[0.0], np.cumsum(steps[:-1])])
-    # Corners cut by the turning arcs shorten the path by under 10% of its length.
     pieces = _lane_path(streets, _intersections(streets, rng, route_length(frames, spacing)), rng)
     xy, heading = _sample(pieces, s)
     wave, phase = rng.uniform(60, 120, 4), rng.uniform(0, 2 * np.pi, 4)

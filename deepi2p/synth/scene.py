@@ -203,12 +203,12 @@ def _building(b: _Builder, rng: np.random.Generator, lo_xy, hi_xy, density: Dens
           rng.uniform(0.7, 1.3), params)
 
 
-def _block(b: _Builder, rng: np.random.Generator, x0, x1, y0, y1, kerbs, density: Density) -> None:
+def _block(b: _Builder, rng: np.random.Generator, x0, x1, y0, y1, parking, density: Density) -> None:
     """One block between kerbs ``[x0, x1] x [y0, y1]``: a raised sidewalk slab, buildings
     around its edge, trees and poles on the walk, cars parked in the adjacent lanes.
 
-    ``kerbs``: for the sides -x, +x, -y, +y, the adjacent street's
-    ``(lane_width, parking)``.
+    ``parking``: for the sides -x, +x, -y, +y, whether the adjacent street
+    has parking lanes.
     """
     walk = rng.uniform(2.5, 4.5)
     b.box((x0, y0, 0.0), (x1, y1, 0.15), Material.SIDEWALK, (0.62, 0.61, 0.58), 1.0, (walk, 0, 0, 0, 0, 0))
@@ -219,10 +219,10 @@ def _block(b: _Builder, rng: np.random.Generator, x0, x1, y0, y1, kerbs, density
         for cy, sy in ((zy0, 1), (zy1, -1)):
             setback = rng.uniform(0, 2)
             w, d = rng.uniform(8, deep), rng.uniform(8, deep)
-            xs = sorted((cx + sx * setback, cx + sx * min(w, deep)))
-            ys = sorted((cy + sy * setback, cy + sy * min(d, deep)))
+            xs = sorted((cx + sx * setback, cx + sx * w))
+            ys = sorted((cy + sy * setback, cy + sy * d))
             _building(b, rng, (xs[0], ys[0]), (xs[1], ys[1]), density)
-    # Four sides; `along` = 0 for sides whose frontage runs along x.
+    # The four frontages: (front line, start, end), axis of the front's normal, inward sign.
     sides = [((zx0, zy0, zy1), 0, 1), ((zx1, zy0, zy1), 0, -1), ((zy0, zx0, zx1), 1, 1), ((zy1, zx0, zx1), 1, -1)]
     for (front, start, end), normal_axis, inward in sides:
         s = start + deep + rng.uniform(0.5, 4)
@@ -234,10 +234,10 @@ def _block(b: _Builder, rng: np.random.Generator, x0, x1, y0, y1, kerbs, density
             lo, hi = ((near, s), (far, s + width)) if normal_axis == 0 else ((s, near), (s + width, far))
             _building(b, rng, lo, hi, density)
             s += width + rng.uniform(0.5, 6)
-    # Street furniture along each kerb: (kerb coordinate, span, axis of the kerb line, outward sign, street).
-    kerb_lines = [(x0, (y0, y1), 0, -1, kerbs[0]), (x1, (y0, y1), 0, 1, kerbs[1]),
-                  (y0, (x0, x1), 1, -1, kerbs[2]), (y1, (x0, x1), 1, 1, kerbs[3])]
-    for kerb, (a, c), axis, outward, (lane, parking) in kerb_lines:
+    # Street furniture along each kerb: (kerb coordinate, span, axis of the kerb's normal, outward sign, parking).
+    kerb_lines = [(x0, (y0, y1), 0, -1, parking[0]), (x1, (y0, y1), 0, 1, parking[1]),
+                  (y0, (x0, x1), 1, -1, parking[2]), (y1, (x0, x1), 1, 1, parking[3])]
+    for kerb, (a, c), axis, outward, cars in kerb_lines:
         def point(across, along):
             return (kerb + outward * across, along) if axis == 0 else (along, kerb + outward * across)
 
@@ -253,7 +253,7 @@ def _block(b: _Builder, rng: np.random.Generator, x0, x1, y0, y1, kerbs, density
                 green = _hsv(rng.uniform(0.2, 0.33), rng.uniform(0.45, 0.75), rng.uniform(0.25, 0.5))
                 b.cylinder(px, py, rng.uniform(0.12, 0.25), 0.0, trunk + 0.3 * radius, Material.TRUNK, (0.33, 0.24, 0.16))
                 b.sphere((px, py, trunk + 0.7 * radius), radius, Material.CROWN, green, rng.uniform(0.8, 1.2))
-        if not parking:
+        if not cars:
             continue
         for along in np.arange(a + 8, c - 12, 6.0):
             if rng.random() >= density.cars:
@@ -290,7 +290,6 @@ def build_scene(seed: int, sequence: int, streets: tuple[Streets, Streets], near
             gap = np.hypot(near[:, 0] - np.clip(near[:, 0], x0, x1), near[:, 1] - np.clip(near[:, 1], y0, y1))
             if gap.min() > radius:
                 continue
-            kerbs = [(sx.lane_width[i], sx.parking[i]), (sx.lane_width[i + 1], sx.parking[i + 1]),
-                     (sy.lane_width[j], sy.parking[j]), (sy.lane_width[j + 1], sy.parking[j + 1])]
-            _block(b, np.random.default_rng([seed, sequence, 13, i, j]), x0, x1, y0, y1, kerbs, density)
+            parking = (sx.parking[i], sx.parking[i + 1], sy.parking[j], sy.parking[j + 1])
+            _block(b, np.random.default_rng([seed, sequence, 13, i, j]), x0, x1, y0, y1, parking, density)
     return b.freeze(sx, sy)
