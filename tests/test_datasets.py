@@ -123,7 +123,7 @@ def test_real_sample_translation_stays_in_the_ground_plane(kitti_sample):
     dataset = KittiOdometry(kitti_sample, ["00"], split="train", pairing="same_frame", cameras=[2], num_nodes1=0, num_nodes2=0)
     for index in range(3):
         G_r = dataset[index]["G_r"]
-        torch.testing.assert_close(G_r[1, :3], torch.tensor([0.0, 1.0, 0.0]))
+        torch.testing.assert_close(G_r[1, :3], torch.tensor([0.0, 1.0, 0.0], dtype=torch.float32))
         assert G_r[1, 3] == 0 and G_r[0, 3].abs() <= 10 and G_r[2, 3].abs() <= 10
     assert dataset[0]["nodes1"].shape == (0, 3)
 
@@ -156,7 +156,7 @@ def test_nearby_pairs_follow_the_poses(world):
             expected = np.linalg.inv(cam(j)) @ cam(i)
             got = (s["G_gt"].double() @ s["G_r"].double()).numpy()
             np.testing.assert_allclose(got, expected, atol=1e-5)
-            torch.testing.assert_close(s["G_r"][:3, 3], torch.zeros(3))  # nearby: rotation only by default
+            torch.testing.assert_close(s["G_r"][:3, 3], torch.zeros(3, dtype=torch.float32))  # nearby: rotation only by default
     assert pairs <= {-2, -1, 0, 1, 2} and len(pairs) > 1
 
 
@@ -331,4 +331,4 @@ def test_full_3d_augmentation_tilts_the_cloud(world):
     dataset = KittiOdometry(
         world, ["00"], split="train", pairing="same_frame", rotation_range=(0.3, math.pi, 0.3), **SMALL
     )
-    assert not torch.allclose(dataset[0]["G_r"][1, :3], torch.tensor([0.0, 1.0, 0.0]))
+    assert not torch.allclose(dataset[0]["G_r"][1, :3], torch.tensor([0.0, 1.0, 0.0], dtype=torch.float32))

@@ -183,7 +183,7 @@ def test_oxford_pairs_are_within_range_and_match_the_poses(prepared):
         expected = C @ np.linalg.inv(cam_poses[list(cam_ts).index(s["image_frame"])]) @ pc_poses[index] @ C.T
         np.testing.assert_allclose((s["G_gt"].double() @ s["G_r"].double()).numpy(), expected, atol=1e-4)
         assert np.linalg.norm(expected[:3, 3]) < 10.0
-        torch.testing.assert_close(s["G_r"][1, :3], torch.tensor([0.0, 1.0, 0.0]))
+        torch.testing.assert_close(s["G_r"][1, :3], torch.tensor([0.0, 1.0, 0.0], dtype=torch.float32))
     val = Oxford(out, split="val", **SMALL)
     assert {val[i]["sequence"] for i in range(len(val))} == {"2014-06-26-09-24-58"}
     torch.testing.assert_close(val[4]["points"], val[4]["points"])

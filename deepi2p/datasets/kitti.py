@@ -230,9 +230,8 @@ class KittiOdometry(PairDataset):
             image=self._cached(image_path, f"image_{camera}", image_frame, lambda: read_image(image_path)),
             image_path=image_path,
             K=cam.K,
-            cloud=self._cached(
-                cloud_path, f"cloud_{camera}_{self._cloud_key()}", cloud_frame, lambda: self._cloud(sequence, cam, position)
-            ),
+            cloud=self._cached(cloud_path, f"cloud_{self._cloud_key()}", cloud_frame, lambda: self._cloud(sequence, position)),
+            cloud_to_camera=cam.velo_to_cam,
             cloud_path=cloud_path,
             G_pc_cam=G_pc_cam,
             sequence=sequence.name,
@@ -240,23 +239,20 @@ class KittiOdometry(PairDataset):
             cloud_frame=cloud_frame,
         )
 
-    def _cloud(self, sequence: _Sequence, cam: _Camera, position: int) -> np.ndarray:
-        """The scan of ``position``, with its accumulated neighbours, in camera
-        ``c``'s frame of that frame: ``(P, 4)`` float32."""
-        parts = []
+    def _cloud(self, sequence: _Sequence, position: int) -> np.ndarray:
+        """The scan of ``position`` with its accumulated neighbours, in the velodyne
+        frame of that frame: ``(P, 4)`` float32."""
         frame = sequence.frames[position]
-        for offset in [0, *self.accumulation_offsets]:
+        parts = [read_velodyne(sequence.folder / "velodyne" / f"{frame:06d}.bin")]
+        for offset in self.accumulation_offsets:
             other = np.searchsorted(sequence.frames, frame + offset)
             if other >= len(sequence.frames) or sequence.frames[other] != frame + offset:
                 continue
+            # velodyne_j -> cam0_j -> world -> cam0_i -> velodyne_i
+            cam0_j_to_i = np.linalg.inv(sequence.cam0_poses[position]) @ sequence.cam0_poses[other]
+            velo_j_to_i = np.linalg.inv(sequence.velo_to_cam0) @ cam0_j_to_i @ sequence.velo_to_cam0
             scan = read_velodyne(sequence.folder / "velodyne" / f"{frame + offset:06d}.bin")
-            if offset == 0:
-                to_cam = cam.velo_to_cam
-            else:
-                # velodyne_j -> cam0_j -> world -> cam0_i -> camera c of frame i
-                cam0_j_to_i = np.linalg.inv(sequence.cam0_poses[position]) @ sequence.cam0_poses[other]
-                to_cam = cam.cam0_to_cam @ cam0_j_to_i @ sequence.velo_to_cam0
-            parts.append(transform_cloud(to_cam, scan))
+            parts.append(transform_cloud(velo_j_to_i, scan))
         return parts[0] if len(parts) == 1 else np.concatenate(parts)
 
     def _cloud_key(self) -> str:
@@ -279,7 +275,7 @@ class KittiOdometry(PairDataset):
 
 def transform_cloud(G: np.ndarray, cloud: np.ndarray) -> np.ndarray:
     """``G (4, 4)`` applied to the xyz of ``cloud (P, C)`` (xyz, then features),
-    features kept: one contiguous product, the bulk of reading a scan."""
+    features kept."""
     A = np.eye(cloud.shape[1], dtype=np.float32)
     A[:3, :3] = G[:3, :3].T
     b = np.zeros(cloud.shape[1], dtype=np.float32)

@@ -28,15 +28,16 @@ def read_velodyne(path: str | Path) -> np.ndarray:
             f"{path}: {size} bytes is not a multiple of 16 (4 float32 per point): truncated or not a KITTI .bin"
         )
     scan = np.fromfile(path, dtype=np.float32).reshape(-1, 4)
-    if not np.isfinite(scan).all():
+    # One float64 sum is finite exactly when every value is (the values are far
+    # below float64's range): the cheap test, the count only on failure.
+    if not np.isfinite(scan.sum(dtype=np.float64)):
         bad = int((~np.isfinite(scan).all(1)).sum())
         raise DatasetError(f"{path}: {bad} of {len(scan)} points are NaN or infinite")
     # float64 data read as float32 gives huge or denormal values; real lidar
     # coordinates stay within a few hundred metres.
-    if np.abs(scan[:, :3]).max() > 1e4:
-        raise DatasetError(
-            f"{path}: coordinates up to {np.abs(scan[:, :3]).max():.3g} m: not float32 x, y, z, reflectance"
-        )
+    extent = max(-scan[:, :3].min(), scan[:, :3].max())
+    if extent > 1e4:
+        raise DatasetError(f"{path}: coordinates up to {extent:.3g} m: not float32 x, y, z, reflectance")
     return scan
 
 

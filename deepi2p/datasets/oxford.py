@@ -123,6 +123,7 @@ class Oxford(PairDataset):
             image_path=image_path,
             K=OXFORD_K,
             cloud=read_cloud(cloud_path),
+            cloud_to_camera=np.eye(4),
             cloud_path=cloud_path,
             G_pc_cam=G_pc_cam,
             sequence=traversal.folder.name,

@@ -76,14 +76,17 @@ class RawPair:
     """What a dataset reads for one index, before the shared processing.
 
     ``image (H0, W0, 3)`` uint8 RGB as stored, ``K (3, 3)`` its intrinsics,
-    ``cloud (P, 4)`` float32 xyz + intensity in the camera frame of the cloud's
-    own frame, ``G_pc_cam (4, 4)`` float64 from that frame to the image's camera.
+    ``cloud (P, 4)`` float32 xyz + intensity in the sensor frame,
+    ``cloud_to_camera (4, 4)`` from the sensor to the camera frame of the cloud's
+    own frame (applied after sampling, to N points rather than P), ``G_pc_cam
+    (4, 4)`` float64 from that camera frame to the image's camera.
     """
 
     image: np.ndarray
     image_path: Path
     K: np.ndarray
     cloud: np.ndarray
+    cloud_to_camera: np.ndarray
     cloud_path: Path
     G_pc_cam: np.ndarray
     sequence: str
@@ -192,8 +195,7 @@ class PairDataset(Dataset):
 
     def _build(self, raw: RawPair, rng: np.random.Generator) -> dict:
         image, K = self._prepare_image(raw.image, torch.as_tensor(raw.K, dtype=torch.float64), raw.image_path, rng)
-        cloud = self._prepare_cloud(raw.cloud, raw.cloud_path, rng)
-        points = torch.from_numpy(np.ascontiguousarray(cloud[:, :3]))
+        cloud = self._prepare_cloud(raw.cloud, raw.cloud_to_camera, raw.cloud_path, rng)
         features = torch.from_numpy(np.ascontiguousarray(cloud[:, 3:4]))
 
         # Sec. 4.2: P = G_r P_raw, G = G_pc_cam inv(G_r).
@@ -202,7 +204,8 @@ class PairDataset(Dataset):
         G_r = random_se3(1, self.rotation_range, self.translation_range, generator=generator, dtype=torch.float64)
         G_r = G_r[0].detach()
         G_gt = torch.as_tensor(raw.G_pc_cam, dtype=torch.float64) @ invert(G_r)
-        points = transform_points(G_r.float(), points)
+        to_points = G_r @ torch.as_tensor(raw.cloud_to_camera, dtype=torch.float64)
+        points = transform_points(to_points.float(), torch.from_numpy(np.ascontiguousarray(cloud[:, :3])))
         K = K.float()
         G_gt = G_gt.float()
         grid = grid_labels(points, G_gt, K, self.image_size)
@@ -255,15 +258,23 @@ class PairDataset(Dataset):
         tensor = torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).float().div_(255.0)
         return tensor, K
 
-    def _prepare_cloud(self, cloud: np.ndarray, path: Path, rng: np.random.Generator) -> np.ndarray:
-        """Range filter, optional voxel grid, ``N`` points, jitter in train: ``(N, 4)`` float32."""
-        keep = cloud[:, 0] ** 2 + cloud[:, 2] ** 2 < self.max_range**2
-        cloud = cloud[keep]
-        if len(cloud) == 0:
+    def _prepare_cloud(
+        self, cloud: np.ndarray, to_camera: np.ndarray, path: Path, rng: np.random.Generator
+    ) -> np.ndarray:
+        """Range filter (in the camera frame), optional voxel grid, ``N`` points,
+        jitter in train: ``(N, 4)`` float32, still in the sensor frame."""
+        R = to_camera[:3, :3].astype(np.float32)
+        t = to_camera[:3, 3].astype(np.float32)
+        # Only camera x and z are needed for the range: no full transform of P points.
+        x = cloud[:, 0] * R[0, 0] + cloud[:, 1] * R[0, 1] + cloud[:, 2] * R[0, 2] + t[0]
+        z = cloud[:, 0] * R[2, 0] + cloud[:, 1] * R[2, 1] + cloud[:, 2] * R[2, 2] + t[2]
+        candidates = np.flatnonzero(x * x + z * z < self.max_range**2)
+        if len(candidates) == 0:
             raise DatasetError(f"{path}: no points within {self.max_range} m")
-        if self.voxel_size > 0 and len(cloud) > 2 * self.num_points:
-            cloud = voxel_downsample(cloud, self.voxel_size)
-        cloud = cloud[sample_indices(len(cloud), self.num_points, rng)]
+        if self.voxel_size > 0 and len(candidates) > 2 * self.num_points:
+            cloud = voxel_downsample(cloud[candidates], self.voxel_size)
+            candidates = np.arange(len(cloud))
+        cloud = cloud[candidates[sample_indices(len(candidates), self.num_points, rng)]]
         if self.train and self.point_jitter > 0:
             noise = rng.normal(0.0, self.point_jitter, (len(cloud), 3)).astype(np.float32)
             cloud[:, :3] += np.clip(noise, -5 * self.point_jitter, 5 * self.point_jitter)
@@ -274,7 +285,7 @@ class PairDataset(Dataset):
         # M2 nodes, so one run serves both levels.
         count = max(self.num_nodes1, self.num_nodes2)
         if count == 0:
-            empty = torch.zeros(0, 3)
+            empty = torch.zeros(0, 3, dtype=torch.float32)
             return empty, empty
         if count > len(points):
             raise ValueError(f"{count} nodes requested from {len(points)} points")
@@ -301,32 +312,30 @@ def voxel_downsample(cloud: np.ndarray, voxel_size: float) -> np.ndarray:
     span = cells.max(0) + 1
     keys = (cells[:, 0] * span[1] + cells[:, 1]) * span[2] + cells[:, 2]
     _, inverse, counts = np.unique(keys, return_inverse=True, return_counts=True)
-    sums = np.zeros((len(counts), cloud.shape[1]), dtype=np.float64)
-    np.add.at(sums, inverse.reshape(-1), cloud)
+    sums = np.stack([np.bincount(inverse.reshape(-1), weights=column, minlength=len(counts)) for column in cloud.T], 1)
     return (sums / counts[:, None]).astype(np.float32)
 
 
 def color_jitter(
     image: np.ndarray, strength: tuple[float, float, float, float], rng: np.random.Generator
 ) -> np.ndarray:
-    """torchvision-style ColorJitter on ``(H, W, 3)`` uint8 RGB: brightness,
-    contrast, saturation factors in ``[1 - s, 1 + s]``, hue shift in ``[-h, h]``
-    (fraction of the colour wheel), as in the reference code's augmentation."""
+    """torchvision-style ColorJitter on ``(H, W, 3)`` uint8 RGB, as the reference
+    code's augmentation: brightness, contrast, saturation factors in ``[1 - s, 1 + s]``,
+    hue shift in ``[-h, h]`` of the colour wheel. Look-up tables keep it cheap."""
     brightness, contrast, saturation, hue = strength
-    out = image.astype(np.float32)
-    if brightness:
-        out *= rng.uniform(1 - brightness, 1 + brightness)
-    if contrast:
-        mean = cv2.cvtColor(np.clip(out, 0, 255).astype(np.uint8), cv2.COLOR_RGB2GRAY).mean()
-        out = mean + (out - mean) * rng.uniform(1 - contrast, 1 + contrast)
+    b = rng.uniform(1 - brightness, 1 + brightness)
+    c = rng.uniform(1 - contrast, 1 + contrast)
+    # Contrast blends with the mean grey of the brightened image.
+    mean = b * cv2.cvtColor(image, cv2.COLOR_RGB2GRAY).mean()
+    levels = np.clip(np.arange(256) * b, 0, 255)
+    image = cv2.LUT(image, np.clip(mean + (levels - mean) * c, 0, 255).astype(np.uint8))
     if saturation:
-        gray = cv2.cvtColor(np.clip(out, 0, 255).astype(np.uint8), cv2.COLOR_RGB2GRAY).astype(np.float32)
-        out = gray[..., None] + (out - gray[..., None]) * rng.uniform(1 - saturation, 1 + saturation)
-    out = np.clip(out, 0, 255).astype(np.uint8)
+        s = rng.uniform(1 - saturation, 1 + saturation)
+        gray = cv2.cvtColor(cv2.cvtColor(image, cv2.COLOR_RGB2GRAY), cv2.COLOR_GRAY2RGB)
+        image = cv2.addWeighted(image, s, gray, 1 - s, 0)
     if hue:
-        hsv = cv2.cvtColor(out, cv2.COLOR_RGB2HSV_FULL)
+        hsv = cv2.cvtColor(image, cv2.COLOR_RGB2HSV_FULL)
         shift = int(round(rng.uniform(-hue, hue) * 256))
-        hsv[..., 0] = ((hsv[..., 0].astype(np.int16) + shift) % 256).astype(np.uint8)
-        out = cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB_FULL)
-    return out
-
+        hsv[..., 0] = cv2.LUT(hsv[..., 0], ((np.arange(256) + shift) % 256).astype(np.uint8))
+        image = cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB_FULL)
+    return image
