@@ -216,3 +216,24 @@ def test_write_atomic_leaves_no_partial_file(tmp_path, monkeypatch):
         writer.write_atomic(target, b"\0" * 16)
     assert not target.exists()
     assert all(p.name.startswith(".") and p.name.endswith(".tmp") for p in tmp_path.iterdir())
+
+
+def test_ray_windows_lose_no_hit(monkeypatch):
+    """Casting every primitive against every ray gives the same frame as casting
+    it against its window only: the windows are conservative."""
+    from deepi2p.synth import render
+
+    config = SynthConfig(width=96, height=32, beams=16, columns=96)
+    world = build_world(5, 0, 40, config)
+    windowed = [render_frame(world, i) for i in (0, 39)]
+
+    def everywhere(lo, *_, rows_and_columns):
+        rows, columns = rows_and_columns
+        return np.tile([0, rows, 0, columns], (len(lo), 1)), np.arange(len(lo))
+
+    monkeypatch.setattr(render, "lidar_windows", lambda lo, *a: everywhere(lo, rows_and_columns=(config.beams, config.columns)))
+    monkeypatch.setattr(render, "camera_windows", lambda lo, *a: everywhere(lo, rows_and_columns=(config.height, config.width)))
+    for frame, index in zip(windowed, (0, 39)):
+        brute = render_frame(world, index)
+        assert np.array_equal(frame.pixel_ids, brute.pixel_ids) and np.array_equal(frame.point_ids, brute.point_ids)
+        assert frame.scan.tobytes() == brute.scan.tobytes() and np.array_equal(frame.image, brute.image)

@@ -137,7 +137,10 @@ def _prepare(out: Path, manifest: dict, overwrite: bool, resume: bool) -> None:
         if changed:
             raise ValueError(f"--resume: {out} was generated with different settings ({', '.join(changed)}); "
                              "rerun with the same options, or pass --overwrite instead")
-        for stale in out.glob("**/.*.tmp"):
+        # Leftovers of interrupted writes, only in the folders this module writes to.
+        folders = [out, out / "poses", out / "preview", *out.glob("sequences/*/"), *out.glob("sequences/*/velodyne"),
+                   *out.glob("sequences/*/image_2")]
+        for stale in (path for folder in folders for path in folder.glob(".*.tmp")):
             if stale.is_file() and not stale.is_symlink():
                 stale.unlink()
         return
