@@ -42,7 +42,15 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from ..geometry import crop_intrinsics, grid_labels, invert, random_se3, scale_intrinsics, transform_points
+from ..geometry import (
+    crop_intrinsics,
+    grid_labels,
+    invert,
+    random_se3,
+    random_yaw_pose,
+    scale_intrinsics,
+    transform_points,
+)
 from .kitti_io import DatasetError
 
 SAMPLE_KEYS = (
@@ -200,9 +208,12 @@ class PairDataset(Dataset):
 
         # Sec. 4.2: P = G_r P_raw, G = G_pc_cam inv(G_r).
         generator = torch.Generator().manual_seed(int(rng.integers(2**63)))
-        # detach: random_se3 goes through kornia's Se3, whose result requires grad.
-        G_r = random_se3(1, self.rotation_range, self.translation_range, generator=generator, dtype=torch.float64)
-        G_r = G_r[0].detach()
+        if self.rotation_range[0] == self.rotation_range[2] == 0:
+            # The '2D' family: random_yaw_pose skips random_se3's kornia calls.
+            G_r = random_yaw_pose(1, self.rotation_range[1], self.translation_range, generator, torch.float64)[0]
+        else:
+            # detach: random_se3 goes through kornia's Se3, whose result requires grad.
+            G_r = random_se3(1, self.rotation_range, self.translation_range, generator, torch.float64)[0].detach()
         G_gt = torch.as_tensor(raw.G_pc_cam, dtype=torch.float64) @ invert(G_r)
         to_points = G_r @ torch.as_tensor(raw.cloud_to_camera, dtype=torch.float64)
         points = transform_points(to_points.float(), torch.from_numpy(np.ascontiguousarray(cloud[:, :3])))
