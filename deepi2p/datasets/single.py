@@ -1,0 +1,145 @@
+"""One user-supplied image / point-cloud pair, for ``deepi2p register``.
+
+The cloud is read from ``.bin`` (KITTI float32 x, y, z, reflectance), ``.npy``
+(``(P, 3)`` or ``(P, 4)``) or ASCII / binary little-endian ``.ply`` (x, y, z and
+an optional intensity property), rotated into camera axes (the 2D solvers
+search yaw about the camera's vertical axis, so 'up' must be -y) and processed
+like a test sample of the training data: same crop, scale, point count, nodes.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from .files import read_image
+from .kitti_io import DatasetError, read_velodyne
+from .sample import PairDataset, RawPair
+
+# Lidar axes (x forward, y left, z up) -> camera axes (x right, y down, z forward).
+LIDAR_TO_CAMERA_AXES = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])
+
+
+def read_points(path: str | Path) -> np.ndarray:
+    """A point cloud file as ``(P, 4)`` float32: x, y, z, intensity (0 when absent)."""
+    path = Path(path)
+    if not path.is_file():
+        raise DatasetError(f"{path}: point cloud file not found")
+    suffix = path.suffix.lower()
+    if suffix == ".bin":
+        return read_velodyne(path)
+    if suffix == ".npy":
+        try:
+            cloud = np.load(path, allow_pickle=False)
+        except (ValueError, OSError) as error:
+            raise DatasetError(f"{path}: not a readable .npy array ({error})") from None
+    elif suffix == ".ply":
+        cloud = _read_ply(path)
+    else:
+        raise DatasetError(f"{path}: unknown point cloud format {suffix!r} (use .bin, .npy or .ply)")
+    if cloud.ndim != 2 or cloud.shape[1] not in (3, 4):
+        raise DatasetError(f"{path}: array of shape {cloud.shape}, expected (P, 3) or (P, 4)")
+    cloud = cloud.astype(np.float32)
+    if cloud.shape[1] == 3:
+        cloud = np.hstack([cloud, np.zeros((len(cloud), 1), np.float32)])
+    if len(cloud) == 0:
+        raise DatasetError(f"{path}: no points")
+    if not np.isfinite(cloud).all():
+        raise DatasetError(f"{path}: NaN or infinite coordinates")
+    return cloud
+
+
+_PLY_TYPES = {"float": "f4", "float32": "f4", "double": "f8", "float64": "f8", "uchar": "u1", "uint8": "u1",
+              "char": "i1", "int8": "i1", "short": "i2", "int16": "i2", "ushort": "u2", "uint16": "u2",
+              "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4"}
+
+
+def _read_ply(path: Path) -> np.ndarray:
+    data = path.read_bytes()
+    end = data.find(b"end_header")
+    if not data.startswith(b"ply") or end < 0:
+        raise DatasetError(f"{path}: not a PLY file (no 'ply' magic or 'end_header')")
+    header = data[:end].decode("ascii", "replace").splitlines()
+    body = data[data.index(b"\n", end) + 1 :]
+    fmt, count, names, types, in_vertex = None, 0, [], [], False
+    for line in header:
+        words = line.split()
+        if words[:1] == ["format"]:
+            fmt = words[1]
+        elif words[:2] == ["element", "vertex"]:
+            count, in_vertex = int(words[2]), True
+        elif words[:1] == ["element"]:
+            in_vertex = False
+        elif words[:1] == ["property"] and in_vertex:
+            if words[1] == "list" or words[1] not in _PLY_TYPES:
+                raise DatasetError(f"{path}: unsupported vertex property {' '.join(words[1:])!r}")
+            types.append(_PLY_TYPES[words[1]])
+            names.append(words[2])
+    if not {"x", "y", "z"} <= set(names):
+        raise DatasetError(f"{path}: vertices have no x, y, z properties (found {names})")
+    if fmt == "ascii":
+        rows = np.loadtxt(body.decode("ascii").splitlines()[:count], ndmin=2)
+        table = {name: rows[:, i] for i, name in enumerate(names)}
+    elif fmt == "binary_little_endian":
+        dtype = np.dtype([(name, "<" + t) for name, t in zip(names, types)])
+        if len(body) < dtype.itemsize * count:
+            raise DatasetError(f"{path}: truncated ({len(body)} bytes of vertex data, expected {dtype.itemsize * count})")
+        table = np.frombuffer(body, dtype=dtype, count=count)
+    else:
+        raise DatasetError(f"{path}: PLY format {fmt!r} not supported (ascii or binary_little_endian)")
+    intensity_name = next((n for n in ("intensity", "reflectance", "scalar_intensity") if n in names), None)
+    columns = [table["x"], table["y"], table["z"], table[intensity_name] if intensity_name else np.zeros(count)]
+    return np.stack([np.asarray(c, dtype=np.float32) for c in columns], 1)
+
+
+class SinglePair(PairDataset):
+    """One image and one cloud, processed like a test sample.
+
+    ``cloud_axes`` says how the cloud is oriented: ``lidar`` (x forward, y left,
+    z up: KITTI's velodyne and most lidars) or ``camera`` (x right, y down,
+    z forward). :attr:`axes` ``(4, 4)`` is the rotation applied to reach camera
+    axes, so a pose solved for the sample, ``G``, is ``G @ axes`` for the file's
+    cloud. ``G_gt`` of the sample is meaningless (the pose is what is sought).
+    """
+
+    def __init__(
+        self,
+        image_path: str | Path,
+        points_path: str | Path,
+        K: np.ndarray,
+        cloud_axes: str = "lidar",
+        num_points: int = 20480,
+        image_size: tuple[int, int] = (160, 512),
+        crop_top: int = 50,
+        crop_bottom: int = 0,
+        image_scale: float = 0.5,
+        max_range: float = 80.0,
+        num_nodes1: int = 128,
+        num_nodes2: int = 64,
+    ) -> None:
+        super().__init__(
+            "test", num_points, image_size, crop_top, crop_bottom, image_scale, max_range, 0.0,
+            (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), 0.0, (0.0, 0.0, 0.0, 0.0), num_nodes1, num_nodes2, 0, "raise",
+        )  # fmt: skip
+        if cloud_axes not in ("lidar", "camera"):
+            raise ValueError(f"cloud_axes must be 'lidar' or 'camera', not {cloud_axes!r}")
+        self.image_path = Path(image_path)
+        self.points_path = Path(points_path)
+        self.K = np.asarray(K, dtype=np.float64)
+        self.axes = np.eye(4)
+        if cloud_axes == "lidar":
+            self.axes[:3, :3] = LIDAR_TO_CAMERA_AXES
+        self.cloud = read_points(self.points_path)
+        self.image = read_image(self.image_path)
+
+    def __len__(self) -> int:
+        return 1
+
+    def _read(self, index: int, rng: np.random.Generator) -> RawPair:
+        cloud = self.cloud.copy()
+        cloud[:, :3] = cloud[:, :3] @ self.axes[:3, :3].T
+        return RawPair(
+            image=self.image, image_path=self.image_path, K=self.K, cloud=cloud, cloud_path=self.points_path,
+            G_pc_cam=np.eye(4), sequence=self.image_path.stem, image_frame=0, cloud_frame=0,
+        )

@@ -1,0 +1,118 @@
+"""``deepi2p register``: the pose of one camera image in one point cloud.
+
+Runs a trained DeepI2P checkpoint on the pair, solves the pose with the chosen
+solver, prints the 4 x 4 pose (point-cloud frame -> camera frame) and its cost,
+and writes ``registration.json`` and ``registration.png`` (the cloud projected
+into the image with the solved pose) into ``--output``.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+from jsonargparse import ArgumentParser
+
+from .datasets.files import write_atomic
+from .datasets.kitti_io import DatasetError, read_calib
+from .evaluate import UserError
+from .solvers import PoseSolver
+
+
+def read_intrinsics(path: str | Path, camera: int = 2) -> np.ndarray:
+    """``K (3, 3)`` from a KITTI ``calib.txt`` (its ``P<camera>``) or a text file of
+    9 numbers (K) or 12 numbers (a 3 x 4 projection matrix), row-major."""
+    path = Path(path)
+    if not path.is_file():
+        raise DatasetError(f"{path}: calibration file not found")
+    text = path.read_text()
+    if ":" in text:
+        calib = read_calib(path)
+        if f"P{camera}" not in calib:
+            raise DatasetError(f"{path}: no P{camera} line (found {', '.join(sorted(calib))})")
+        return calib[f"P{camera}"][:, :3].copy()
+    try:
+        numbers = np.array(text.split(), dtype=np.float64)
+    except ValueError:
+        raise DatasetError(f"{path}: expected 9 or 12 numbers or a KITTI calib.txt") from None
+    if numbers.size not in (9, 12):
+        raise DatasetError(f"{path}: {numbers.size} numbers, expected 9 (K) or 12 (P, 3 x 4)")
+    return numbers.reshape(3, -1)[:, :3].copy()
+
+
+def build_parser() -> ArgumentParser:
+    from . import solvers  # noqa: F401  (short solver names)
+
+    parser = ArgumentParser(prog="deepi2p register", description=__doc__.splitlines()[0])
+    parser.add_argument("--image", type=str, required=True, help="camera image (png / jpg)")
+    parser.add_argument("--points", type=str, required=True, help="point cloud: .bin (KITTI), .npy (P x 3|4) or .ply")
+    parser.add_argument("--calib", type=str, required=True, help="KITTI calib.txt, or 9 numbers (K) / 12 numbers (P)")
+    parser.add_argument("--camera", type=int, default=2, help="which P<camera> of a KITTI calib.txt")
+    parser.add_argument("--ckpt", type=str, required=True, help="DeepI2P checkpoint of `deepi2p fit`")
+    parser.add_subclass_arguments(PoseSolver, "solver", default={"class_path": "deepi2p.solvers.InverseProjectionSolver"}, help="the pose solver")
+    parser.add_argument("--cloud_axes", type=str, default="lidar", help="lidar (x fwd, y left, z up) or camera (x right, y down, z fwd)")
+    parser.add_argument("--crop_top", type=int, default=50, help="image rows dropped from the top, as in training")
+    parser.add_argument("--crop_bottom", type=int, default=0, help="image rows dropped from the bottom, as in training")
+    parser.add_argument("--image_scale", type=float, default=0.5, help="image scale, as in training")
+    parser.add_argument("--num_points", type=int, default=20480, help="points sampled from the cloud, as in training")
+    parser.add_argument("--max_range", type=float, default=80.0, help="points farther than this are dropped (m)")
+    parser.add_argument("--output", type=str, default="runs/register", help="folder for registration.json / .png")
+    parser.add_argument("--device", type=str, default="cpu")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    from .datasets.single import SinglePair
+    from .figures import projection_figure
+    from .models import DeepI2P
+
+    parser = build_parser()
+    cfg = parser.parse_args(argv)
+    try:
+        solver = parser.instantiate_classes(cfg).solver
+        if not Path(cfg.ckpt).is_file():
+            raise UserError(f"{cfg.ckpt}: checkpoint not found")
+        try:
+            model = DeepI2P.load_from_checkpoint(cfg.ckpt, map_location="cpu", solvers=[solver])
+        except (KeyError, TypeError, RuntimeError) as error:
+            raise UserError(f"{cfg.ckpt}: not a DeepI2P checkpoint ({type(error).__name__}: {error})") from None
+        K = read_intrinsics(cfg.calib, cfg.camera)
+        pair = SinglePair(
+            cfg.image, cfg.points, K, cfg.cloud_axes, num_points=cfg.num_points,
+            image_size=model.image_size, crop_top=cfg.crop_top, crop_bottom=cfg.crop_bottom,
+            image_scale=cfg.image_scale, max_range=cfg.max_range,
+        )
+        sample = pair[0]
+    except (UserError, DatasetError, ValueError) as error:
+        print(f"deepi2p register: error: {error}", file=sys.stderr)
+        return 2
+    batch = {k: v[None].to(cfg.device) if torch.is_tensor(v) else [v] for k, v in sample.items()}
+    model = model.to(cfg.device).eval()
+    with torch.no_grad():
+        out = model(batch)
+        _, results, times = model.solve(batch, out, 0)
+    result = results[solver.name]
+    G = result.pose[0].double().cpu().numpy() @ pair.axes
+    np.set_printoptions(precision=6, suppress=True)
+    print(f"pose (point-cloud frame -> camera frame), {solver.name}, cost {float(result.cost[0]):.4g}, "
+          f"{'solved' if bool(result.success[0]) else 'FLAGGED AS FAILED'}, {times[solver.name]:.2f} s:")
+    print(G)
+    output = Path(cfg.output)
+    report = {
+        "image": str(cfg.image), "points": str(cfg.points), "calib": str(cfg.calib), "checkpoint": str(cfg.ckpt),
+        "solver": solver.name, "pose": G.tolist(), "camera_in_cloud": np.linalg.inv(G).tolist(),
+        "cost": float(result.cost[0]), "success": bool(result.success[0]), "seconds": times[solver.name],
+    }
+    write_atomic(output / "registration.json", (json.dumps(report, indent=2) + "\n").encode())
+    image = torch.from_numpy(pair.image).permute(2, 0, 1).float() / 255.0
+    projection_figure(image, torch.from_numpy(pair.cloud[:, :3]), torch.from_numpy(G), torch.from_numpy(K),
+                      output / "registration.png", title=f"{solver.name}: cost {float(result.cost[0]):.3g}")
+    print(f"wrote {output / 'registration.json'} and {output / 'registration.png'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
