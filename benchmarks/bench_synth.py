@@ -28,15 +28,18 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=2, help="processes for the generate measurement (default 2)")
     args = parser.parse_args()
     config = SynthConfig()
+    load = os.getloadavg()[0]
 
     start = time.perf_counter()
     world = build_world(0, 0, args.frames, config)
     world_s = time.perf_counter() - start
     render_frame(world, 0)  # first-touch costs (page faults, caches) out of the measurement
 
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     points = sum(len(render_frame(world, i).scan) for i in range(args.frames))
     render_fps = args.frames / (time.perf_counter() - start)
+    # CPU seconds do not count time other processes took from this one: the rate on an idle core.
+    render_cpu_fps = args.frames / (time.process_time() - cpu)
 
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "single"
@@ -51,13 +54,14 @@ def main() -> None:
         generate_fps = args.frames / (time.perf_counter() - start)
 
     print(f"machine: {platform.processor() or platform.machine()}, {len(os.sched_getaffinity(0))} CPU cores, "
-          f"load average {os.getloadavg()[0]:.1f} at the end")
+          f"load average {load:.1f} before, {os.getloadavg()[0]:.1f} after")
     print(f"sensors: {config.beams} x {config.columns} scan, {config.width} x {config.height} image; "
           f"{points / args.frames:.0f} points per scan")
     print(f"| measurement ({args.frames} frames) | frames/s |")
     print("|---|---|")
     print(f"| build_world (scene + drive), once per sequence | {world_s:.2f} s |")
     print(f"| render_frame, 1 process | {render_fps:.1f} |")
+    print(f"| render_frame, 1 process, per CPU second | {render_cpu_fps:.1f} |")
     print(f"| render + write PNG/.bin, 1 process | {write_fps:.1f} |")
     print(f"| generate, {args.workers} workers, end to end | {generate_fps:.1f} |")
 

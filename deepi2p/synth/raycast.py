@@ -51,6 +51,7 @@ def nearest_distance(origin: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.n
 # +z for the road and cylinder caps); CURVED: the normal is radial.
 CURVED = 6
 FACE_NORMALS = np.array([[-1, 0, 0], [1, 0, 0], [0, -1, 0], [0, 1, 0], [0, 0, -1], [0, 0, 1], [0, 0, 1]], np.float32)
+_FACE_NORMALS_T = np.ascontiguousarray(FACE_NORMALS.T)
 
 
 def _box(rays: Rays, window, lo, hi):
@@ -159,7 +160,7 @@ def surface(rays: Rays, scene: Scene, depth: np.ndarray, object_id: np.ndarray, 
     t = np.where(object_id.ravel() > 0, depth.ravel(), np.float32(0.0))
     points = rays.origin.astype(np.float32)[:, None] + t * d
     face = face.ravel()
-    normals = FACE_NORMALS.T[:, face]
+    normals = np.take(_FACE_NORMALS_T, face, axis=1)
     curved = np.flatnonzero(face == CURVED)
     if len(curved):
         ids, p = object_id.ravel()[curved], points[:, curved]

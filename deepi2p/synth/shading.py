@@ -62,12 +62,12 @@ SKY_ZENITH = np.array([0.33, 0.52, 0.85], np.float32)
 
 
 def hash01(*cells: np.ndarray) -> np.ndarray:
-    """A float32 in [0, 1) per element, a deterministic hash of up to three integer-valued cell arrays."""
-    key = np.zeros(np.shape(cells[0]), np.int64)
+    """A float32 in [0, 1) per element, a deterministic hash of up to three
+    integer-valued cell arrays (each within the int32 range)."""
+    h = np.zeros(np.shape(cells[0]), np.uint32)
     for cell, prime in zip(cells, (73856093, 19349663, 83492791)):
-        key ^= np.asarray(cell).astype(np.int64) * prime
+        h ^= np.asarray(cell).astype(np.int32).view(np.uint32) * np.uint32(prime)
     # murmur3's 32-bit finaliser spreads the key's bits over the whole word.
-    h = key.astype(np.uint32)
     h ^= h >> np.uint32(16)
     h *= np.uint32(0x85EBCA6B)
     h ^= h >> np.uint32(13)
@@ -87,9 +87,11 @@ def _markings(offset: np.ndarray, index: np.ndarray, along: np.ndarray, streets:
     """
     inside = np.abs(offset) < streets.half_width[index]
     beyond = np.abs(cross_offset) - cross.half_width[cross_index]
-    centre = (np.abs(offset) < 0.08) & (np.mod(along, 6.0) < 3.0) & (beyond > 4.5)
-    parking = streets.parking[index] & (np.abs(np.abs(offset) - streets.lane_width[index]) < 0.08) & (beyond > 0.0)
-    zebra = (beyond > 1.0) & (beyond < 4.0) & (np.mod(offset, 1.0) < 0.5)
+    distance = np.abs(offset)
+    dash = along * np.float32(1 / 6.0)  # 3 m dashes every 6 m; frac() by floor, as np.mod is ~20x slower
+    centre = (distance < 0.08) & (dash - np.floor(dash) < 0.5) & (beyond > 4.5)
+    parking = streets.parking[index] & (np.abs(distance - streets.lane_width[index]) < 0.08) & (beyond > 0.0)
+    zebra = (beyond > 1.0) & (beyond < 4.0) & (offset - np.floor(offset) < 0.5)
     return inside & (centre | parking | zebra)
 
 
@@ -113,7 +115,7 @@ def finish(scene: Scene, points: np.ndarray, normals: np.ndarray, object_id: np.
 
     walk = np.flatnonzero(material == Material.SIDEWALK)
     wx, wy, k = x[walk], y[walk], object_id[walk] - 2
-    lo, hi = scene.box_lo[k], scene.box_hi[k]
+    lo, hi = np.take(scene.box_lo, k, axis=0), np.take(scene.box_hi, k, axis=0)
     edge = np.minimum(np.minimum(wx - lo[:, 0], hi[:, 0] - wx), np.minimum(wy - lo[:, 1], hi[:, 1] - wy))
     paving = top[walk] & (edge < scene.style[object_id[walk], 0])
     out[walk] = np.where(~top[walk], Finish.KERB, np.where(paving, Finish.PAVING, Finish.GRASS))
@@ -123,7 +125,7 @@ def finish(scene: Scene, points: np.ndarray, normals: np.ndarray, object_id: np.
 
     building = np.flatnonzero(material == Material.BUILDING)
     bid = object_id[building]
-    floor_height, pitch, window_w, window_h, style, phase = scene.style[bid].T
+    floor_height, pitch, window_w, window_h, style, phase = np.take(scene.style, bid, axis=0).T
     along = np.where(np.abs(normals[0, building]) > 0.5, y[building], x[building])
     level = z[building] / floor_height
     floor_index = np.floor(level)
@@ -166,7 +168,8 @@ def palette(scene: Scene) -> np.ndarray:
 def albedo(table: np.ndarray, object_id: np.ndarray, surface: np.ndarray, grain: np.ndarray) -> np.ndarray:
     """Colour ``(n, 3)`` float32 of hits with finish ``surface (n,)`` and ``grain (n,)``,
     from a :func:`palette` ``table``."""
-    base = table[object_id * len(Finish) + surface]
+    # np.take: row gathers several times faster than fancy indexing.
+    base = np.take(table, object_id * len(Finish) + surface, axis=0)
     return base * (1.0 + _GRAIN[surface] * (grain - 0.5))[:, None]
 
 
