@@ -332,3 +332,15 @@ def test_full_3d_augmentation_tilts_the_cloud(world):
         world, ["00"], split="train", pairing="same_frame", rotation_range=(0.3, math.pi, 0.3), **SMALL
     )
     assert not torch.allclose(dataset[0]["G_r"][1, :3], torch.tensor([0.0, 1.0, 0.0], dtype=torch.float32))
+
+
+def test_loader_workers_draw_different_augmentations(world):
+    dataset = KittiOdometry(world, ["00"], split="train", pairing="same_frame", **SMALL)
+    loader = DataLoader(dataset, batch_size=1, sampler=[0, 0, 0, 0], num_workers=2)
+    rotations = [batch["G_r"][0] for batch in loader]
+    assert len({tuple(G.flatten().tolist()) for G in rotations}) == 4
+
+
+def test_more_nodes_than_points_is_rejected(world):
+    with pytest.raises(ValueError, match="128 nodes requested from 100 points"):
+        KittiOdometry(world, ["00"], **{**SMALL, "num_points": 100, "num_nodes1": 128})

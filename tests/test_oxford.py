@@ -243,4 +243,11 @@ def test_oxford_bad_layouts_raise_naming_the_file(tmp_path):
         Oxford(tmp_path)
     with pytest.raises(DatasetError, match=r"image .* smaller than the 384x640 crop"):
         write_layout(tmp_path / "small", image_size=(500, 1280))
-        Oxford(tmp_path / "small", split="val", num_points=64)[0]
+        Oxford(tmp_path / "small", split="val", num_points=256)[0]
+
+
+def test_the_deepi2p_command_reaches_prepare_oxford(capsys):
+    from deepi2p.cli import main as deepi2p
+
+    assert deepi2p(["prepare-oxford", "--help"]) == 0
+    assert "usage: deepi2p prepare-oxford" in capsys.readouterr().out

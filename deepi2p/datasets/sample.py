@@ -161,6 +161,8 @@ class PairDataset(Dataset):
             raise ValueError(f"image_size {image_size} must be multiples of 32 (the grid cell)")
         if num_points < 1:
             raise ValueError(f"num_points must be positive, not {num_points}")
+        if max(num_nodes1, num_nodes2) > num_points:
+            raise ValueError(f"{max(num_nodes1, num_nodes2)} nodes requested from {num_points} points")
         self.split = split
         self.train = split == "train"
         self.num_points = num_points
@@ -298,8 +300,6 @@ class PairDataset(Dataset):
         if count == 0:
             empty = torch.zeros(0, 3, dtype=torch.float32)
             return empty, empty
-        if count > len(points):
-            raise ValueError(f"{count} nodes requested from {len(points)} points")
         # Bucket height 7 suits ~20k points (fpsample's advice); it needs 2^h <= N.
         height = max(1, min(7, int(math.log2(len(points)))))
         index = fpsample.bucket_fps_kdline_sampling(points, count, h=height, start_idx=int(rng.integers(len(points))))
