@@ -9,6 +9,7 @@ implementation visible.
 from .component import Component, build_component, shared_mlp
 from .decoder import Decoder
 from .deepi2p_module import DeepI2P
+from .regression import DirectRegression
 from .fusion import AttentionFusion, Fusion, NoFusion
 from .heads import FrustumHead, GridHead
 from .image_encoders import ImageEncoder, ImageFeatures, ResNetEncoder, imagenet_state_dict
@@ -22,6 +23,7 @@ __all__ = [
     "Component",
     "Decoder",
     "DeepI2P",
+    "DirectRegression",
     "FrustumHead",
     "Fusion",
     "GridHead",

@@ -15,6 +15,7 @@ from torchmetrics.classification import (
 )
 
 from ..solvers import PoseSolver
+from ..solvers.noise import flip_random
 from .component import build_component
 from .decoder import Decoder
 from .fusion import Fusion
@@ -65,6 +66,10 @@ class DeepI2P(RegistrationModule):
             epoch (``None``: all). Test always solves every batch.
         oracle_labels: give the solvers the ground-truth labels instead of the
             predictions (an upper bound of the solver, Table 1).
+        label_noise: with ``oracle_labels``, flip each ground-truth frustum label
+            with this probability (:func:`deepi2p.solvers.noise.flip_random`,
+            seeded by the batch index, so reproducible); grid solvers then see
+            the grid labels of the points still labelled inside.
     """
 
     def __init__(
@@ -87,6 +92,7 @@ class DeepI2P(RegistrationModule):
         solve_every_n_epochs: int = 1,
         max_solve_batches: int | None = None,
         oracle_labels: bool = False,
+        label_noise: float = 0.0,
     ) -> None:
         names = [solver.name for solver in solvers or []]
         if len(set(names)) != len(names):
@@ -116,6 +122,7 @@ class DeepI2P(RegistrationModule):
         self.solve_every_n_epochs = solve_every_n_epochs
         self.max_solve_batches = max_solve_batches
         self.oracle_labels = oracle_labels
+        self.label_noise = label_noise
 
         def classification_metrics(stage: str) -> MetricCollection:
             # Precision / recall / IoU of the inside class: about 80 % of a
@@ -174,13 +181,13 @@ class DeepI2P(RegistrationModule):
 
     def validation_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> None:
         out, _ = self._step(batch, "val")
-        if self._should_solve("val", batch_idx):
-            self._solve(batch, out, "val")
+        if self._should_solve(batch_idx):
+            self._solve(batch, out, "val", batch_idx)
 
     def test_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> None:
         out, _ = self._step(batch, "test")
         if self.solvers:
-            self._solve(batch, out, "test")
+            self._solve(batch, out, "test", batch_idx)
 
     def predict_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> dict[str, torch.Tensor]:
         """``frustum_prob (B, N)`` of 'inside', ``grid_prob (B, N)`` of the best
@@ -189,7 +196,7 @@ class DeepI2P(RegistrationModule):
         out = self(batch)
         return _predictions(out)
 
-    def _should_solve(self, stage: str, batch_idx: int) -> bool:
+    def _should_solve(self, batch_idx: int) -> bool:
         if not self.solvers or self.trainer.sanity_checking:
             return False
         if self.max_solve_batches is not None and batch_idx >= self.max_solve_batches:
@@ -197,9 +204,14 @@ class DeepI2P(RegistrationModule):
         return (self.current_epoch + 1) % self.solve_every_n_epochs == 0
 
     @torch.no_grad()
-    def _solve(self, batch: dict[str, torch.Tensor], out: dict[str, torch.Tensor], stage: str) -> None:
+    def _solve(self, batch: dict[str, torch.Tensor], out: dict[str, torch.Tensor], stage: str, batch_idx: int) -> None:
         if self.oracle_labels:
-            labels = {"frustum": batch["frustum_label"], "grid": batch["grid_label"]}
+            frustum = batch["frustum_label"].bool()
+            if self.label_noise > 0:
+                generator = torch.Generator(frustum.device).manual_seed(batch_idx)
+                frustum = flip_random(frustum, self.label_noise, generator)
+            grid = torch.where(frustum, batch["grid_label"], torch.full_like(batch["grid_label"], -1))
+            labels = {"frustum": frustum, "grid": grid}
         else:
             predicted = _predictions(out)
             labels = {"frustum": predicted["frustum_prob"], "grid": predicted["grid_pred"]}

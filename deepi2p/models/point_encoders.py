@@ -57,6 +57,11 @@ class SONetEncoder(PointEncoder):
         num_nodes: ``(M1, M2)``; the paper uses (128, 64), its code (128, 128).
         k: neighbours of each ``M2`` node among the ``M1`` nodes (16).
         channels: ``(C1, C2, C3)``.
+        absolute_xyz: also feed each point's own coordinates to the first
+            PointNet. Which points are inside is a function of position in the
+            cloud frame, and this lets the decoder express it directly; the
+            reference code feeds positions only to the global PointNet
+            (``False``), leaving node features translation invariant.
     """
 
     def __init__(
@@ -65,6 +70,7 @@ class SONetEncoder(PointEncoder):
         num_nodes: tuple[int, int] = (128, 64),
         k: int = 16,
         channels: tuple[int, int, int] = (64, 256, 512),
+        absolute_xyz: bool = True,
     ) -> None:
         super().__init__()
         c1, c2, c3 = channels
@@ -73,7 +79,8 @@ class SONetEncoder(PointEncoder):
         self.num_nodes = tuple(num_nodes)
         self.k = k
         self.out_channels = (c1, c2, c3)
-        self.point_net = shared_mlp([3 + in_features, c1 // 2, c1, c1])
+        self.absolute_xyz = absolute_xyz
+        self.point_net = shared_mlp([3 * (1 + absolute_xyz) + in_features, c1 // 2, c1, c1])
         self.node_net = shared_mlp([3 + c1, c2 // 2, c2, c2])
         self.global_net = shared_mlp([3 + c2, c3, c3])
 
@@ -94,7 +101,8 @@ class SONetEncoder(PointEncoder):
         _, nearest = knn(points, nodes1, 1)
         nearest = nearest.squeeze(-1)
         local = points - gather_points(nodes1, nearest)
-        point_features = self.point_net(torch.cat([local, features], -1).transpose(1, 2))
+        inputs = [local, points, features] if self.absolute_xyz else [local, features]
+        point_features = self.point_net(torch.cat(inputs, -1).transpose(1, 2))
         C1 = point_features.shape[1]
         # Features are post-ReLU (>= 0), so a zero start is neutral for the max,
         # and a node no point chose (possible with loader nodes) stays zero.

@@ -1,0 +1,99 @@
+"""The Direct Regression baseline (paper supp. C.2): the pose from global features."""
+
+from __future__ import annotations
+
+import torch
+from kornia.geometry.conversions import axis_angle_to_rotation_matrix
+from torch import nn
+
+from ..geometry import make_pose
+from .component import build_component
+from .image_encoders import ImageEncoder
+from .point_encoders import PointEncoder
+from .registration_module import RegistrationModule
+
+COMPONENTS = ("point_encoder", "image_encoder")
+
+
+class DirectRegression(RegistrationModule):
+    """Regress the pose from the global point and image features (supp. C.2).
+
+    ``[P3, I3]`` -> MLP -> translation ``t^ (B, 3)`` and axis-angle ``e^ (B, 3)``;
+    ``forward(batch) -> G (B, 4, 4)``, point-cloud frame -> camera frame. Loss
+    ``||t^ - t|| + rotation_weight ||f(e^) - R||_F`` against ``G_gt``, with
+    ``f`` kornia's axis-angle to rotation. Its errors are logged like a
+    solver's, as ``<stage>/regression/rte`` etc.
+
+    Args:
+        point_encoder, image_encoder: as in :class:`DeepI2P`.
+        hidden: widths of the MLP's hidden layers.
+        rotation_weight: weight of the rotation term.
+        lr, lr_step_epochs, lr_decay, lr_min: as in :class:`DeepI2P`.
+    """
+
+    method = "regression"
+
+    def __init__(
+        self,
+        point_encoder: PointEncoder,
+        image_encoder: ImageEncoder,
+        hidden: tuple[int, ...] = (512, 256),
+        rotation_weight: float = 1.0,
+        lr: float = 1e-3,
+        lr_step_epochs: int = 20,
+        lr_decay: float = 0.5,
+        lr_min: float = 1e-5,
+    ) -> None:
+        super().__init__([self.method], lr, lr_step_epochs, lr_decay, lr_min)
+        self.save_hyperparameters(ignore=list(COMPONENTS))
+        self.point_encoder = build_component(point_encoder, PointEncoder)
+        self.image_encoder = build_component(image_encoder, ImageEncoder)
+        self._save_components({name: getattr(self, name) for name in COMPONENTS})
+        self.rotation_weight = rotation_weight
+        widths = [self.point_encoder.out_channels[2] + self.image_encoder.out_channels[2], *hidden]
+        layers: list[nn.Module] = []
+        for c_in, c_out in zip(widths[:-1], widths[1:]):
+            layers += [nn.Linear(c_in, c_out), nn.BatchNorm1d(c_out), nn.ReLU(inplace=True)]
+        self.regressor = nn.Sequential(*layers, nn.Linear(widths[-1], 6))
+
+    def forward(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        point = self.point_encoder(batch["points"], batch["features"], batch.get("nodes1"), batch.get("nodes2"))
+        image = self.image_encoder(batch["image"])
+        out = self.regressor(torch.cat([point.P3, image.I3], 1))
+        return make_pose(axis_angle_to_rotation_matrix(out[:, 3:]), out[:, :3])
+
+    def loss(self, G: torch.Tensor, G_gt: torch.Tensor) -> dict[str, torch.Tensor]:
+        """``loss``, ``translation`` and ``rotation`` terms (batch means) of
+        predicted poses ``G (B, 4, 4)`` against ``G_gt (B, 4, 4)``."""
+        G_gt = G_gt.to(G.dtype)
+        translation = torch.linalg.norm(G[:, :3, 3] - G_gt[:, :3, 3], dim=-1).mean()
+        rotation = torch.linalg.matrix_norm(G[:, :3, :3] - G_gt[:, :3, :3]).mean()
+        return {"loss": translation + self.rotation_weight * rotation, "translation": translation, "rotation": rotation}
+
+    def _step(self, batch: dict[str, torch.Tensor], stage: str) -> tuple[torch.Tensor, torch.Tensor]:
+        G = self(batch)
+        terms = self.loss(G, batch["G_gt"])
+        on_step = stage == "train"
+        self.log_dict(
+            {f"{stage}/{name}_loss" if name != "loss" else f"{stage}/loss": value for name, value in terms.items()},
+            on_step=on_step,
+            on_epoch=True,
+            batch_size=G.shape[0],
+            sync_dist=not on_step,
+        )
+        return G, terms["loss"]
+
+    def training_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> torch.Tensor:
+        return self._step(batch, "train")[1]
+
+    def validation_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> None:
+        G, _ = self._step(batch, "val")
+        self.registration["val"][self.method].update(G.detach(), batch["G_gt"])
+
+    def test_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> None:
+        G, _ = self._step(batch, "test")
+        self.registration["test"][self.method].update(G.detach(), batch["G_gt"])
+
+    def predict_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> dict[str, torch.Tensor]:
+        """``{"pose": (B, 4, 4)}``, point-cloud frame -> camera frame."""
+        return {"pose": self(batch)}

@@ -1,0 +1,307 @@
+"""The DeepI2P network, its swappable parts, and the Direct Regression baseline."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from jsonargparse import ArgumentParser
+from lightning.pytorch import Trainer, seed_everything
+from torch.utils.data import DataLoader
+
+from deepi2p.geometry import frustum_labels, grid_labels, invert, random_yaw_pose, transform_points
+from deepi2p.models import (
+    AttentionFusion,
+    Decoder,
+    DeepI2P,
+    DirectRegression,
+    NoFusion,
+    ResNetEncoder,
+    SONetEncoder,
+    farthest_point_sampling,
+    frustum_loss,
+    grid_loss,
+    imagenet_state_dict,
+    interpolate,
+)
+from deepi2p.solvers import PoseSolver, SolverResult
+
+torch.set_num_threads(2)
+
+IMAGE_SIZE = (32, 64)
+
+
+def make_batch(B: int = 2, N: int = 1024, seed: int = 0, image_size=IMAGE_SIZE) -> dict[str, torch.Tensor]:
+    """Random points around a camera at a known pose, labelled by geometry."""
+    g = torch.Generator().manual_seed(seed)
+    H, W = image_size
+    K = torch.tensor([[W / 2, 0.0, W / 2], [0.0, W / 2, H / 2], [0.0, 0.0, 1.0]]).expand(B, 3, 3).clone()
+    G = random_yaw_pose(B, translation_range=(5.0, 0.0, 5.0), generator=g)
+    cam = torch.stack([torch.rand(B, N, generator=g) * 40 - 20, torch.rand(B, N, generator=g) * 4 - 2,
+                       torch.rand(B, N, generator=g) * 40 - 20], -1)
+    points = transform_points(invert(G), cam)
+    return {
+        "image": torch.rand(B, 3, H, W, generator=g),
+        "points": points,
+        "features": torch.rand(B, N, 1, generator=g),
+        "K": K,
+        "G_gt": G,
+        "frustum_label": frustum_labels(points, G, K, image_size),
+        "grid_label": grid_labels(points, G, K, image_size),
+    }
+
+
+def tiny_parts(fusion: str = "attention") -> dict:
+    return {
+        "point_encoder": SONetEncoder(num_nodes=(32, 16), k=8, channels=(16, 32, 64)),
+        "image_encoder": ResNetEncoder("resnet18", channels=(32, 64, 64)),
+        "fusion": AttentionFusion(IMAGE_SIZE, (16, 32), 64, hidden=32) if fusion == "attention" else NoFusion(),
+        "decoder": Decoder((16, 32, 64), (32, 64, 64), channels=(64, 32, 32), k_interp=3),
+    }
+
+
+def tiny_model(**kwargs) -> DeepI2P:
+    return DeepI2P(**tiny_parts(kwargs.pop("fusion", "attention")), image_size=IMAGE_SIZE, **kwargs)
+
+
+def test_farthest_point_sampling_spreads_and_interpolation_is_exact_at_nodes():
+    points = torch.tensor([[[0.0, 0, 0], [0.1, 0, 0], [5, 0, 0], [5.1, 0, 0], [10, 0, 0]]])
+    assert farthest_point_sampling(points, 3).tolist() == [[0, 4, 2]]
+    features = torch.tensor([[[1.0, 2.0, 3.0]]])
+    nodes = points[:, [0, 2, 4]]
+    assert torch.allclose(interpolate(features, nodes, nodes, k=2), features, atol=1e-5)
+
+
+def test_point_encoder_shapes_and_loader_nodes():
+    batch = make_batch(N=512)
+    encoder = SONetEncoder(num_nodes=(32, 16), k=8, channels=(16, 32, 64))
+    out = encoder(batch["points"], batch["features"])
+    assert out.point_features.shape == (2, 16, 512)
+    assert out.P1.shape == (2, 16, 32) and out.P2.shape == (2, 32, 16) and out.P3.shape == (2, 64)
+    assert out.nodes1.shape == (2, 32, 3) and out.nodes2.shape == (2, 16, 3)
+    # Loader nodes are used as given; a node no point chooses gets a zero feature.
+    nodes1 = torch.cat([batch["points"][:, :31], torch.full((2, 1, 3), 1e4)], 1)
+    out = encoder(batch["points"], batch["features"], nodes1, nodes1[:, :16])
+    assert torch.equal(out.nodes1, nodes1)
+    assert (out.P1[:, :, -1] == 0).all() and (out.P1[:, :, :-1].amax(1) > 0).all()
+
+
+def test_image_encoder_strides_channels_and_normalisation():
+    encoder = ResNetEncoder("resnet18", channels=(32, 64, 48)).eval()
+    out = encoder(torch.rand(2, 3, 64, 128))
+    assert out.I1.shape == (2, 32, 4, 8) and out.I2.shape == (2, 64, 2, 4) and out.I3.shape == (2, 48)
+    assert ResNetEncoder("resnet18").out_channels == (256, 512, 512)
+    # ImageNet normalisation is inside: a mid-grey image is near zero input.
+    assert torch.allclose(((torch.full((1, 3, 1, 1), 0.45) - encoder.mean) / encoder.std).abs().max(), torch.tensor(0.2), atol=0.1)
+
+
+def test_pretrained_fails_fast_offline(tmp_path, monkeypatch):
+    # An empty hub cache on this offline machine: the download must fail, quickly.
+    monkeypatch.setattr(torch.hub, "get_dir", lambda: str(tmp_path))
+    with pytest.raises(RuntimeError, match="ImageNet weights of resnet18"):
+        imagenet_state_dict("resnet18", timeout=2.0)
+
+
+def test_pretrained_reads_the_hub_cache_and_local_files(tmp_path, monkeypatch):
+    reference = ResNetEncoder("resnet18")
+    import torchvision
+
+    state = torchvision.models.resnet18().state_dict()
+    (tmp_path / "checkpoints").mkdir()
+    torch.save(state, tmp_path / "checkpoints" / "resnet18-f37072fd.pth")
+    monkeypatch.setattr(torch.hub, "get_dir", lambda: str(tmp_path))
+    cached = ResNetEncoder("resnet18", pretrained=True)
+    local = ResNetEncoder("resnet18", weights_path=str(tmp_path / "checkpoints" / "resnet18-f37072fd.pth"))
+    for encoder in (cached, local):
+        assert torch.equal(encoder.stem[0].weight, state["conv1.weight"])
+    assert not torch.equal(reference.stem[0].weight, state["conv1.weight"])
+    assert cached.config["init_args"]["pretrained"] is False
+
+
+def test_fusions_give_one_image_feature_per_node():
+    batch = make_batch(N=256)
+    parts = tiny_parts()
+    point = parts["point_encoder"](batch["points"], batch["features"])
+    image = parts["image_encoder"](batch["image"])
+    for fusion in (parts["fusion"], NoFusion()):
+        fused1, fused2 = fusion(image, point)
+        assert fused1.shape == (2, 32, 32) and fused2.shape == (2, 64, 16)
+    # No attention: every node sees the same feature, the map's average.
+    fused1, _ = NoFusion()(image, point)
+    assert torch.allclose(fused1, image.I1.mean((2, 3), keepdim=True).squeeze(-1).expand_as(fused1))
+    # Attention: convex weights, so each node's feature lies within the map's range.
+    fused1, _ = parts["fusion"](image, point)
+    flat = image.I1.flatten(2)
+    assert (fused1 <= flat.amax(2, keepdim=True) + 1e-5).all() and (fused1 >= flat.amin(2, keepdim=True) - 1e-5).all()
+    with pytest.raises(ValueError, match="image_size"):
+        parts["fusion"](parts["image_encoder"](torch.rand(1, 3, 64, 64)), point)
+
+
+def test_model_outputs_and_width_checks():
+    model = tiny_model().eval()
+    out = model(make_batch(N=300))
+    assert out["frustum_logits"].shape == (2, 2, 300)
+    assert out["grid_logits"].shape == (2, (32 // 32) * (64 // 32), 300)
+    parts = tiny_parts()
+    parts["decoder"] = Decoder((16, 32, 128), (32, 64, 64))
+    with pytest.raises(ValueError, match="decoder.point_channels"):
+        DeepI2P(**parts, image_size=IMAGE_SIZE)
+    with pytest.raises(ValueError, match="AttentionFusion"):
+        DeepI2P(**tiny_parts(), image_size=(64, 64))
+
+
+def test_losses():
+    logits = torch.tensor([[[4.0, -4.0], [-4.0, 4.0]]])  # (1, 2, 2): point 0 outside, point 1 inside
+    right = torch.tensor([[False, True]])
+    assert frustum_loss(logits, right) < 1e-4 < frustum_loss(logits, ~right)
+    assert frustum_loss(logits, ~right, "ce").item() == pytest.approx(8.0, abs=1e-2)
+    grid_logits = torch.zeros(1, 4, 3, requires_grad=True)
+    assert grid_loss(grid_logits, torch.tensor([[1, -1, 2]])).item() == pytest.approx(math.log(4))
+    empty = grid_loss(grid_logits, torch.full((1, 3), -1))
+    empty.backward()
+    assert empty == 0 and grid_logits.grad is not None
+
+
+def test_swapping_components_from_yaml():
+    parser = ArgumentParser(exit_on_error=False)
+    parser.add_class_arguments(DeepI2P, "model")
+    config = parser.parse_string(
+        """
+model:
+  image_size: [64, 128]
+  point_encoder:
+    class_path: SONetEncoder
+    init_args: {num_nodes: [32, 16], k: 8, channels: [16, 32, 64]}
+  image_encoder:
+    class_path: ResNetEncoder
+    init_args: {arch: resnet18, channels: [32, 64, 64]}
+  fusion: NoFusion
+  decoder:
+    class_path: Decoder
+    init_args: {point_channels: [16, 32, 64], image_channels: [32, 64, 64], channels: [64, 32, 32]}
+"""
+    )
+    model = parser.instantiate(config).model
+    assert isinstance(model.fusion, NoFusion)
+    assert model.image_encoder.out_channels == (32, 64, 64)
+    with pytest.raises(Exception, match="NoSuchFusion"):
+        parser.parse_string("model:\n  fusion: NoSuchFusion\n")
+
+
+def test_tiny_model_overfits_one_batch():
+    seed_everything(0)
+    batch = make_batch(B=2, N=1024)
+    inside = batch["frustum_label"].float().mean()
+    assert 0.1 < inside < 0.5
+    model = tiny_model()
+    optimizer = torch.optim.Adam(model.parameters(), lr=1e-2)
+    for _ in range(30):
+        out = model(batch)
+        loss = model.frustum_weight * frustum_loss(out["frustum_logits"], batch["frustum_label"]) + grid_loss(
+            out["grid_logits"], batch["grid_label"]
+        )
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    with torch.no_grad():
+        prediction = model(batch)["frustum_logits"].argmax(1).bool()
+    accuracy = (prediction == batch["frustum_label"]).float().mean()
+    assert accuracy > 0.95, f"accuracy {accuracy:.3f}, base rate {1 - inside:.3f}"
+
+
+class OracleSolver(PoseSolver):
+    """Returns the true pose when given exactly the ground-truth labels."""
+
+    def __init__(self, batch):
+        self.batch = batch
+
+    def __call__(self, points, labels, K, image_size):
+        exact = (labels.bool() == self.batch["frustum_label"]).all(1)
+        eye = torch.eye(4).expand_as(self.batch["G_gt"])
+        pose = torch.where(exact[:, None, None], self.batch["G_gt"], eye)
+        return SolverResult(pose, torch.zeros(len(pose)), exact)
+
+
+def _loader(batch, repeat=1):
+    # batch_size=None: the loader yields the ready-made batch dicts as they are.
+    return DataLoader([batch] * repeat, batch_size=None)
+
+
+def test_validation_logs_classification_and_solver_metrics():
+    batch = make_batch(B=2, N=256)
+    solver = OracleSolver(batch)
+    model = tiny_model(solvers=[solver], oracle_labels=True)
+    trainer = Trainer(max_epochs=1, logger=False, enable_checkpointing=False, enable_progress_bar=False,
+                      enable_model_summary=False, num_sanity_val_steps=0, accelerator="cpu")
+    metrics = trainer.validate(model, _loader(batch, 2), verbose=False)[0]
+    for key in ("val/loss", "val/frustum_acc", "val/frustum_precision", "val/frustum_recall", "val/frustum_iou",
+                "val/grid_acc"):
+        assert key in metrics
+    assert metrics["val/OracleSolver/rte"] == pytest.approx(0.0, abs=1e-4)
+    assert metrics["val/OracleSolver/success"] == 1.0
+    assert model.registration_errors["val"]["OracleSolver"]["rte"].shape == (4,)
+    # Flipped oracle labels reach the solver: it no longer sees the exact labels.
+    model = tiny_model(solvers=[solver], oracle_labels=True, label_noise=0.2, max_solve_batches=1)
+    metrics = trainer.validate(model, _loader(batch, 2), verbose=False)[0]
+    assert metrics["val/OracleSolver/success"] == 0.0
+    assert model.registration_errors["val"]["OracleSolver"]["rte"].shape == (2,)
+
+
+def test_predict_step():
+    batch = make_batch(N=200)
+    out = tiny_model().eval().predict_step(batch, 0)
+    assert out["frustum_prob"].shape == (2, 200) and ((out["frustum_prob"] >= 0) & (out["frustum_prob"] <= 1)).all()
+    assert ((out["grid_pred"] == -1) == (out["frustum_prob"] <= 0.5)).all()
+    assert out["grid_pred"].max() < 2
+
+
+def test_checkpoint_round_trip(tmp_path):
+    batch = make_batch(N=256)
+    model = tiny_model(fusion="none", frustum_loss="ce", lr=5e-4)
+    trainer = Trainer(max_steps=2, logger=False, enable_checkpointing=False, enable_progress_bar=False,
+                      enable_model_summary=False, accelerator="cpu")
+    trainer.fit(model, _loader(batch))
+    path = tmp_path / "model.ckpt"
+    trainer.save_checkpoint(path)
+    loaded = DeepI2P.load_from_checkpoint(path, weights_only=True)
+    assert isinstance(loaded.fusion, NoFusion) and loaded.lr == 5e-4 and loaded.frustum_loss_kind == "ce"
+    model.eval(), loaded.eval()
+    with torch.no_grad():
+        a, b = model(batch), loaded(batch)
+    assert torch.equal(a["frustum_logits"], b["frustum_logits"]) and torch.equal(a["grid_logits"], b["grid_logits"])
+
+
+def test_learning_rate_schedule():
+    model = tiny_model(lr=1e-3, lr_step_epochs=2, lr_min=2e-4)
+    config = model.configure_optimizers()
+    scheduler = config["lr_scheduler"]["scheduler"]
+    rates = []
+    for _ in range(8):
+        rates.append(scheduler.get_last_lr()[0])
+        scheduler.optimizer.step()
+        scheduler.step()
+    assert rates == pytest.approx([1e-3, 1e-3, 5e-4, 5e-4, 2.5e-4, 2.5e-4, 2e-4, 2e-4])
+
+
+def test_direct_regression_learns_a_fixed_batch(tmp_path):
+    seed_everything(0)
+    batch = make_batch(B=4, N=256)
+    model = DirectRegression(
+        SONetEncoder(num_nodes=(16, 8), k=4, channels=(16, 32, 64)), ResNetEncoder("resnet18", channels=(32, 64, 64)),
+        hidden=(64,),
+    )
+    optimizer = torch.optim.Adam(model.parameters(), lr=3e-3)
+    losses = []
+    for _ in range(20):
+        loss = model.loss(model(batch), batch["G_gt"])["loss"]
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        losses.append(loss.item())
+    assert losses[-1] < 0.5 * losses[0]
+    trainer = Trainer(max_epochs=1, logger=False, enable_checkpointing=False, enable_progress_bar=False,
+                      enable_model_summary=False, accelerator="cpu")
+    metrics = trainer.validate(model, _loader(batch), verbose=False)[0]
+    assert {"val/regression/rte", "val/regression/rre", "val/regression/rre_geodesic", "val/regression/success"} <= set(metrics)
+    assert model.registration_errors["val"]["regression"]["rte"].shape == (4,)
