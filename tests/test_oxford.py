@@ -251,3 +251,31 @@ def test_the_deepi2p_command_reaches_prepare_oxford(capsys):
 
     assert deepi2p(["prepare-oxford", "--help"]) == 0
     assert "usage: deepi2p prepare-oxford" in capsys.readouterr().out
+
+
+def test_ins_poses_give_the_clouds_of_vo(prepared, tmp_path):
+    raw, out, _ = prepared
+    name = "2014-05-19-13-20-57"
+    ins_raw = tmp_path / "raw"
+    (ins_raw / name).mkdir(parents=True)
+    for entry in ("lms_front", "stereo", "lms_front.timestamps", "stereo.timestamps"):
+        (ins_raw / name / entry).symlink_to(raw / name / entry)
+    (ins_raw / "extrinsics").mkdir()
+    for entry in ("lms_front.txt", "stereo.txt"):
+        (ins_raw / "extrinsics" / entry).write_text((raw / "extrinsics" / entry).read_text())
+    ins_offset = (-0.1, 0.2, -0.3, 0.0, 0.0, 0.0)  # the INS's pose in the vehicle frame
+    (ins_raw / "extrinsics" / "ins.txt").write_text(" ".join(map(str, ins_offset)) + "\n")
+    (ins_raw / name / "gps").mkdir()
+    header = "timestamp,ins_status,latitude,longitude,altitude,northing,easting,down,utm_zone,"
+    header += "velocity_north,velocity_east,velocity_down,roll,pitch,yaw"
+    rows = [header]
+    for ts in T0 + np.arange(14 * 50 + 1) * 20_000:
+        north, east, down = (vehicle(ts) @ se3(*ins_offset))[:3, 3] + [5_735_000.0, 620_000.0, -110.0]
+        rows.append(f"{ts},INS_SOLUTION_GOOD,51.7,-1.2,110,{north},{east},{down},30U,5,0,0,0,0,0")
+    (ins_raw / name / "gps" / "ins.csv").write_text("\n".join(rows) + "\n")
+    assert main(["--raw", str(ins_raw), "--out", str(tmp_path / "out"), *ARGS]) == 0
+    vo_clouds = sorted((out / name / "lms_front").iterdir())
+    ins_clouds = sorted((tmp_path / "out" / name / "lms_front").iterdir())
+    assert [p.name for p in ins_clouds] == [p.name for p in vo_clouds]
+    np.testing.assert_allclose(np.load(ins_clouds[5]), np.load(vo_clouds[5]), atol=1e-3)
+    np.testing.assert_allclose(np.load(tmp_path / "out" / name / "pc_poses.npy"), np.load(out / name / "pc_poses.npy"), atol=1e-6)
