@@ -67,7 +67,7 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--preview", type=int, default=0, metavar="N",
                      help="also write N evenly spaced frames per sequence as scan-on-image overlays, "
                           "points coloured by depth, to OUT/preview/ (default 0)")
-    run.add_argument("--workers", type=int, default=min(2, len(os.sched_getaffinity(0))),
+    run.add_argument("--workers", type=int, default=min(8, os.cpu_count() or 1),
                      help="rendering processes (default %(default)s)")
     mode = run.add_mutually_exclusive_group()
     mode.add_argument("--overwrite", action="store_true", help="replace a previous world in OUT")

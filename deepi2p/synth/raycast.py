@@ -50,8 +50,9 @@ def nearest_distance(origin: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.n
 # Face codes of a hit: 0..5 the faces -x, +x, -y, +y, -z, +z of a box (and
 # +z for the road and cylinder caps); CURVED: the normal is radial.
 CURVED = 6
-FACE_NORMALS = np.array([[-1, 0, 0], [1, 0, 0], [0, -1, 0], [0, 1, 0], [0, 0, -1], [0, 0, 1], [0, 0, 1]], np.float32)
-_FACE_NORMALS_T = np.ascontiguousarray(FACE_NORMALS.T)
+# (3, 7): the normal of each face code, one column per code (CURVED's is a placeholder).
+_FACE_NORMALS = np.ascontiguousarray(np.array(
+    [[-1, 0, 0], [1, 0, 0], [0, -1, 0], [0, 1, 0], [0, 0, -1], [0, 0, 1], [0, 0, 1]], np.float32).T)
 
 
 def _box(rays: Rays, window, lo, hi):
@@ -160,7 +161,7 @@ def surface(rays: Rays, scene: Scene, depth: np.ndarray, object_id: np.ndarray, 
     t = np.where(object_id.ravel() > 0, depth.ravel(), np.float32(0.0))
     points = rays.origin.astype(np.float32)[:, None] + t * d
     face = face.ravel()
-    normals = np.take(_FACE_NORMALS_T, face, axis=1)
+    normals = np.take(_FACE_NORMALS, face, axis=1)
     curved = np.flatnonzero(face == CURVED)
     if len(curved):
         ids, p = object_id.ravel()[curved], points[:, curved]

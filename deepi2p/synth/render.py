@@ -62,8 +62,9 @@ def check_number(option: str, value, low, high, kind: type) -> None:
 class SequenceWorld:
     """Everything fixed for one sequence: ``scene``, the velodyne poses
     ``T_world_velo (frames, 4, 4)``, the calibration, the sun's unit direction
-    ``sun (3,)`` (world, z up) and the camera's ray grid ``camera_rays (3, H, W)``
-    (camera frame)."""
+    ``sun (3,)`` (world, z up), the camera's ray grid ``camera_rays (3, H, W)``
+    (camera frame), the primitives' ``bounds`` (:meth:`Scene.bounds`) and the
+    albedo ``palette`` (:func:`shading.palette`)."""
 
     seed: int
     sequence: int
@@ -79,7 +80,8 @@ class SequenceWorld:
 
 def build_world(seed: int, sequence: int, frames: int, config: SynthConfig = SynthConfig()) -> SequenceWorld:
     """The world of sequence ``sequence`` of seed ``seed``, ``frames`` frames long."""
-    streets = street_grid(seed, sequence, route_length(frames, config.frame_spacing) + CAMERA_RANGE + 120.0)
+    # The drive stays within its planned length (plus the one block it may overshoot) of the origin.
+    streets = street_grid(seed, sequence, route_length(frames, config.frame_spacing) + 120.0 + CAMERA_RANGE)
     T_world_velo = drive(streets, seed, sequence, frames, config.frame_spacing)
     scene = build_scene(seed, sequence, streets, T_world_velo[:, :2, 3], CAMERA_RANGE, config.density)
     rng = np.random.default_rng([seed, sequence, 41])

@@ -22,7 +22,7 @@ KITTI_TR = np.array([
 ])
 # HDL-64E: an upper block of lasers from +2 to -8.33 deg and a lower, sparser one down to -24.8 deg.
 UPPER_BLOCK, LOWER_BLOCK = (2.0, -8.33), (-8.83, -24.8)
-# Pixel rays stop at this depth in front of the camera when its window is computed.
+# Near plane (metres) that boxes are clipped to before their pixel window is computed.
 _NEAR = 0.05
 
 
