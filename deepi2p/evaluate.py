@@ -6,9 +6,9 @@ checkpoint, or ``--oracle true`` to give the solvers the ground-truth labels
 
 - ``metrics.json``: per solver ``n``, ``rte_mean``, ``rte_std``, ``rte_median``,
   ``rre_mean``, ``rre_std``, ``rre_median``, ``rre_geodesic_mean``,
-  ``success_rate``, ``time_per_frame``; and ``frustum_accuracy``, the accuracy
-  of the frustum labels the solvers were given (the model's predictions at
-  0.5, or the oracle labels after corruption);
+  ``success_rate``, ``time_per_frame``; and ``frustum_accuracy`` and
+  ``frustum_iou`` (inside class) of the frustum labels the solvers were given
+  (the model's predictions at 0.5, or the oracle labels after corruption);
 - ``per_sample.csv``: one row per pair and solver, with its identifiers;
 - ``histograms.png`` (Fig. 4) and ``classification.png`` (Fig. 5, first pair).
 """
@@ -109,7 +109,7 @@ def evaluate(
     metrics: dict[str, RegistrationMetrics] = {}
     seconds: dict[str, float] = {}
     rows: list[dict] = []
-    correct = total = 0
+    correct = total = intersection = union = 0
     first: dict = {}
     total_batches = len(loader) if max_batches is None else min(max_batches, len(loader))
     with torch.no_grad():
@@ -121,8 +121,11 @@ def evaluate(
             labels, results, times = model.solve(batch, out, batch_idx)
             if "frustum" in labels:
                 given = labels["frustum"] > 0.5 if labels["frustum"].is_floating_point() else labels["frustum"]
-                correct += int((given == batch["frustum_label"].bool()).sum())
+                truth = batch["frustum_label"].bool()
+                correct += int((given == truth).sum())
                 total += given.numel()
+                intersection += int((given & truth).sum())
+                union += int((given | truth).sum())
                 if not first:
                     first = {"batch": batch, "frustum": given}
             for name, result in results.items():
@@ -145,7 +148,12 @@ def evaluate(
                             "cost": float(result.cost[i]),
                         }
                     )
-    summary = {"split": split, "frustum_accuracy": correct / total if total else None, "solvers": {}}
+    summary = {
+        "split": split,
+        "frustum_accuracy": correct / total if total else None,
+        "frustum_iou": intersection / union if union else None,
+        "solvers": {},
+    }
     for name, metric in metrics.items():
         computed = {key: float(value) for key, value in metric.compute().items()}
         entry = {key: computed[key] for key in SUMMARY_KEYS}
@@ -165,7 +173,10 @@ def format_table(summary: dict) -> str:
             f"{m['rre_median']:>8.3f} {m['success_rate']:>8.1%} {m['time_per_frame']:>8.3f}"
         )
     if summary.get("frustum_accuracy") is not None:
-        lines.append(f"frustum accuracy of the labels given to the solvers: {summary['frustum_accuracy']:.2%}")
+        lines.append(
+            f"labels given to the solvers: frustum accuracy {summary['frustum_accuracy']:.2%}, "
+            f"inside-class IoU {summary['frustum_iou'] or 0.0:.2%}"
+        )
     return "\n".join(lines)
 
 

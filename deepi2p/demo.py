@@ -1,0 +1,88 @@
+"""``deepi2p demo`` (what ``make demo`` runs): the whole pipeline on the
+synthetic world, on a CPU, with nothing downloaded.
+
+1. generates the synthetic world when absent (``SyntheticDataModule``),
+2. trains ``configs/synthetic.yaml`` (``deepi2p fit``),
+3. evaluates the best checkpoint with every solver on the test split and
+   writes ``metrics.json`` (the ``deepi2p evaluate`` format), ``per_sample.csv``
+   and the figures into the run folder,
+4. prints the RTE / RRE table next to two trivial answers: the all-outside
+   classifier and a random-yaw guess.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+from .evaluate import evaluate, format_table, write_outputs
+from .geometry import invert, random_yaw_pose, registration_errors, registration_success
+
+DEFAULT_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "synthetic.yaml"
+
+
+def trivial_baselines(datamodule, split: str = "test", seed: int = 0) -> dict:
+    """What a model that learned nothing scores on ``split``: the accuracy of
+    labelling every point outside, and the success rate of a pose guessed as
+    a random yaw about the cloud's origin (the true pose's translation kept
+    from neither)."""
+    loader = datamodule.test_dataloader() if split == "test" else datamodule.val_dataloader()
+    generator = torch.Generator().manual_seed(seed)
+    outside = total = successes = pairs = 0
+    for batch in loader:
+        labels = batch["frustum_label"].bool()
+        outside += int((~labels).sum())
+        total += labels.numel()
+        guess = random_yaw_pose(len(labels), translation_range=(0.0, 0.0, 0.0), generator=generator)
+        errors = registration_errors(guess, batch["G_gt"])
+        successes += int(registration_success(errors["rte"], errors["rre"]).sum())
+        pairs += len(labels)
+    return {
+        "all_outside_accuracy": outside / max(total, 1),
+        "inside_fraction": 1 - outside / max(total, 1),
+        "random_yaw_success_rate": successes / max(pairs, 1),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="deepi2p demo", description=__doc__.splitlines()[0])
+    parser.add_argument("--config", type=Path, default=DEFAULT_CONFIG, help="training config (default: configs/synthetic.yaml)")
+    parser.add_argument("overrides", nargs="*", help="extra `deepi2p fit` arguments, e.g. --trainer.max_epochs=2")
+    args = parser.parse_args(argv)
+    if not args.config.is_file():
+        parser.error(f"{args.config}: config file not found")
+
+    from .lightning_cli import run_lightning_cli
+
+    start = time.time()
+    cli = run_lightning_cli(["fit", "--config", str(args.config), *args.overrides])
+    trainer, model, datamodule = cli.trainer, cli.model, cli.datamodule
+    run_dir = Path(trainer.log_dir)
+    best = trainer.checkpoint_callback.best_model_path if trainer.checkpoint_callback else ""
+    if best:
+        state = torch.load(best, map_location="cpu", weights_only=False)["state_dict"]
+        model.load_state_dict(state)
+    trained = time.time() - start
+
+    summary, rows, first = evaluate(model, datamodule, "test")
+    summary["checkpoint"] = best or None
+    summary["baselines"] = trivial_baselines(datamodule)
+    write_outputs(run_dir, summary, rows, first)
+    print()
+    print(format_table(summary))
+    base = summary["baselines"]
+    print(f"trivial answers: all-outside accuracy {base['all_outside_accuracy']:.2%} "
+          f"(inside fraction {base['inside_fraction']:.2%}); random-yaw guess success {base['random_yaw_success_rate']:.1%}")
+    print(f"trained in {trained / 60:.1f} min, whole demo {(time.time() - start) / 60:.1f} min")
+    print(f"run folder: {run_dir}  (metrics.json, per_sample.csv, histograms.png, classification.png, figures/, checkpoints/)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
