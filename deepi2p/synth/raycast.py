@@ -56,12 +56,13 @@ _FACE_NORMALS = np.ascontiguousarray(np.array(
 
 
 def _box(rays: Rays, window, lo, hi):
-    """Slab test over the window's rays: entry distance, hit mask and face code
-    (an int when every hit enters through the same face), or None when the
-    origin is inside the box."""
+    """Slab test over the window's rays of the box ``lo, hi`` (3 floats each,
+    relative to the origin): entry distance, hit mask and face code (an int
+    when every hit enters through the same face), or None when the origin is
+    inside the box."""
     t_near = t_far = face = None
     for axis in range(3):
-        a, b = float(lo[axis] - rays.origin[axis]), float(hi[axis] - rays.origin[axis])
+        a, b = lo[axis], hi[axis]
         inverse = rays.inverse[axis][window]
         if a > 0.0 or b < 0.0:
             # Origin outside this slab: its near face is the one facing the origin.
@@ -83,10 +84,10 @@ def _box(rays: Rays, window, lo, hi):
 
 
 def _cylinder(rays: Rays, window, cx, cy, radius, z0, z1):
-    """Vertical cylinder: side wall, plus the top cap when the origin is above it."""
-    ox, oy, oz = float(rays.origin[0] - cx), float(rays.origin[1] - cy), float(rays.origin[2])
+    """Vertical cylinder (centre relative to the origin): side wall, plus the top cap when the origin is above it."""
+    ox, oy, oz = -cx, -cy, float(rays.origin[2])
     dx, dy = rays.direction[0][window], rays.direction[1][window]
-    c = ox * ox + oy * oy - float(radius) ** 2
+    c = ox * ox + oy * oy - radius * radius
     if c <= 0.0 and oz <= z1:
         return None
     half_b = ox * dx + oy * dy
@@ -96,15 +97,16 @@ def _cylinder(rays: Rays, window, cx, cy, radius, z0, z1):
     hit = (disc >= 0.0) & (half_b < 0.0) & (z >= z0) & (z <= z1) & (c > 0.0)
     if oz <= z1:
         return t, hit, CURVED
-    t_cap = float(z1 - oz) * rays.inverse[2][window]
+    t_cap = (z1 - oz) * rays.inverse[2][window]
     px, py = ox + t_cap * dx, oy + t_cap * dy
-    cap = (px * px + py * py <= float(radius) ** 2) & (t_cap > 0.0) & ~hit
+    cap = (px * px + py * py <= radius * radius) & (t_cap > 0.0) & ~hit
     return np.where(cap, t_cap, t), hit | cap, np.where(cap, 5, CURVED)
 
 
 def _sphere(rays: Rays, window, cx, cy, cz, radius):
-    ox, oy, oz = (float(v) for v in rays.origin - (cx, cy, cz))
-    c = ox * ox + oy * oy + oz * oz - float(radius) ** 2
+    """Sphere (centre relative to the origin)."""
+    ox, oy, oz = -cx, -cy, -cz
+    c = ox * ox + oy * oy + oz * oz - radius * radius
     if c <= 0.0:
         return None
     half_b = ox * rays.direction[0][window] + oy * rays.direction[1][window] + oz * rays.direction[2][window]
@@ -128,20 +130,25 @@ def cast(rays: Rays, scene: Scene, object_ids: np.ndarray, rects: np.ndarray, ne
     depth = np.where(down, -oz * rays.inverse[2], np.inf).astype(np.float32)
     hit_id = np.where(down, GROUND_ID, 0).astype(np.int32)
     hit_face = np.full(depth.shape, 5, np.int8)
+    # Python floats relative to the origin: numpy scalars would cost more than many small windows' tests.
+    order = np.argsort(nearest, kind="stable")
+    ids = object_ids[order]
+    lo, hi = (bound[ids - 2] - rays.origin for bound in scene.bounds())
+    entries = zip(ids.tolist(), rects[order].tolist(), nearest[order].tolist(), lo.tolist(), hi.tolist(),
+                  ((lo + hi) / 2).tolist())
     first_cylinder, first_sphere = scene.first_cylinder_id, scene.first_sphere_id
-    for k in np.argsort(nearest, kind="stable"):
-        r0, r1, c0, c1 = rects[k]
+    for oid, (r0, r1, c0, c1), distance, low, high, centre in entries:
         window = (slice(r0, r1), slice(c0, c1))
         depth_window = depth[window]
-        if depth_window.max() < nearest[k]:
+        if depth_window.max() < distance:
             continue  # everything this primitive could cover is already nearer
-        oid = int(object_ids[k])
         if oid < first_cylinder:
-            result = _box(rays, window, scene.box_lo[oid - 2], scene.box_hi[oid - 2])
+            result = _box(rays, window, low, high)
         elif oid < first_sphere:
-            result = _cylinder(rays, window, *scene.cylinders[oid - first_cylinder])
+            radius, z0, z1 = scene.cylinders[oid - first_cylinder, 2:].tolist()
+            result = _cylinder(rays, window, centre[0], centre[1], radius, z0, z1)
         else:
-            result = _sphere(rays, window, *scene.spheres[oid - first_sphere])
+            result = _sphere(rays, window, *centre, (high[0] - low[0]) / 2)
         if result is None:
             continue
         t, hit, face = result

@@ -34,6 +34,7 @@ class Material(IntEnum):
     POLE = 6
     TRUNK = 7
     CROWN = 8
+    WHEELS = 9
 
 
 @dataclass(frozen=True)
@@ -266,12 +267,16 @@ def _block(b: _Builder, rng: np.random.Generator, x0, x1, y0, y1, parking, densi
             cab = (start + length * rng.uniform(0.2, 0.3), start + length * rng.uniform(0.7, 0.8))
             colour = _CAR_COLOURS[rng.integers(len(_CAR_COLOURS))]
             shine = rng.uniform(0.6, 1.6)
-            if axis == 0:
-                b.box((lat[0], start, 0.25), (lat[1], start + length, body_top), Material.CAR_BODY, colour, shine)
-                b.box((lat[0] + 0.08, cab[0], body_top), (lat[1] - 0.08, cab[1], roof), Material.CAR_CABIN, colour, shine)
-            else:
-                b.box((start, lat[0], 0.25), (start + length, lat[1], body_top), Material.CAR_BODY, colour, shine)
-                b.box((cab[0], lat[0] + 0.08, body_top), (cab[1], lat[1] - 0.08, roof), Material.CAR_CABIN, colour, shine)
+            # (across lo, along lo, z lo), (across hi, along hi, z hi) of body, cabin and the two axles;
+            # an axle is one box whose ends stick out of the body's sides as its wheels.
+            parts = [((lat[0], start, 0.3), (lat[1], start + length, body_top), Material.CAR_BODY),
+                     ((lat[0] + 0.08, cab[0], body_top), (lat[1] - 0.08, cab[1], roof), Material.CAR_CABIN)]
+            for centre in (start + 0.75, start + length - 0.8):
+                parts.append(((lat[0] - 0.02, centre - 0.32, 0.0), (lat[1] + 0.02, centre + 0.32, 0.64), Material.WHEELS))
+            for lo, hi, material in parts:
+                if axis == 1:  # the kerb runs along x: swap the across and along coordinates
+                    lo, hi = (lo[1], lo[0], lo[2]), (hi[1], hi[0], hi[2])
+                b.box(lo, hi, material, colour, shine)
 
 
 def build_scene(seed: int, sequence: int, streets: tuple[Streets, Streets], near: np.ndarray, radius: float,

@@ -30,6 +30,7 @@ class Finish(IntEnum):
     METAL = 11
     BARK = 12
     LEAVES = 13
+    RUBBER = 14
 
 
 # Per finish: RGB (NaN: the object's own colour, times _TINT), grain amplitude,
@@ -50,6 +51,7 @@ _TABLE = {
     Finish.METAL: (_NAN, 0.1, 0.5, 0.0),
     Finish.BARK: (_NAN, 0.4, 0.35, 0.0),
     Finish.LEAVES: (_NAN, 0.7, 0.4, 0.15),
+    Finish.RUBBER: ((0.06, 0.06, 0.065), 0.2, 0.1, 0.0),
 }
 _COLOUR = np.array([_TABLE[f][0] for f in Finish], np.float32)
 _TINT = np.where(np.arange(len(Finish)) == Finish.BAND, 0.7, 1.0).astype(np.float32)
@@ -148,6 +150,7 @@ def finish(scene: Scene, points: np.ndarray, normals: np.ndarray, object_id: np.
     cabin = material == Material.CAR_CABIN
     out[cabin] = np.where(top[cabin], Finish.PAINTWORK, Finish.CAR_GLASS)
     out[material == Material.CAR_BODY] = Finish.PAINTWORK
+    out[material == Material.WHEELS] = Finish.RUBBER
     out[material == Material.POLE] = Finish.METAL
     out[material == Material.TRUNK] = Finish.BARK
     crown = np.flatnonzero(material == Material.CROWN)

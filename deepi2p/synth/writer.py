@@ -210,6 +210,11 @@ def generate(out: str | Path, sequences: int = 2, frames: int = 200, seed: int =
             with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:
                 jobs = [pool.submit(_write_frames, out, seed, sequence, frames, config, indices, previews)
                         for sequence, indices in tasks]
-                for job in as_completed(jobs):
-                    bar.update(job.result())
+                try:
+                    for job in as_completed(jobs):
+                        bar.update(job.result())
+                except BaseException:
+                    for job in jobs:  # a failed or interrupted run stops at the chunks already started
+                        job.cancel()
+                    raise
     return out
