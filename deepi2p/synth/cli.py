@@ -68,7 +68,7 @@ def _parser() -> argparse.ArgumentParser:
                      help="also write N evenly spaced frames per sequence as scan-on-image overlays, "
                           "points coloured by depth, to OUT/preview/ (default 0)")
     run.add_argument("--workers", type=int, default=min(8, os.cpu_count() or 1),
-                     help="rendering processes (default %(default)s)")
+                     help="rendering processes (default: CPU count, at most 8; here %(default)s)")
     mode = run.add_mutually_exclusive_group()
     mode.add_argument("--overwrite", action="store_true", help="replace a previous world in OUT")
     mode.add_argument("--resume", action="store_true", help="continue an interrupted run in OUT")

@@ -134,7 +134,7 @@ def _scan(world: SequenceWorld, T_world_velo: np.ndarray, rng: np.random.Generat
     keep = (ids > 0) & (t >= MIN_RANGE) & (t <= config.max_range) & (rng.random(len(t)) >= drop)
     t = t[keep] + rng.normal(0.0, RANGE_NOISE, int(keep.sum())).astype(np.float32)
     xyz = velo_rays.reshape(3, -1)[:, keep] * t
-    scan = np.vstack([xyz, np.clip(reflectance[keep], 0.0, 1.0)]).T.astype(np.float32)
+    scan = np.ascontiguousarray(np.vstack([xyz, np.clip(reflectance[keep], 0.0, 1.0)]).T, dtype=np.float32)
     return scan, ids[keep]
 
 
