@@ -21,6 +21,7 @@ from deepi2p.models import (
     SONetEncoder,
     farthest_point_sampling,
     frustum_loss,
+    gather_points,
     grid_loss,
     imagenet_state_dict,
     interpolate,
@@ -80,6 +81,7 @@ def test_point_encoder_shapes_and_loader_nodes():
     assert out.point_features.shape == (2, 16, 512)
     assert out.P1.shape == (2, 16, 32) and out.P2.shape == (2, 32, 16) and out.P3.shape == (2, 64)
     assert out.nodes1.shape == (2, 32, 3) and out.nodes2.shape == (2, 16, 3)
+    assert torch.equal(out.nodes2, gather_points(out.nodes1, farthest_point_sampling(out.nodes1, 16)))
     # Loader nodes are used as given; a node no point chooses gets a zero feature.
     nodes1 = torch.cat([batch["points"][:, :31], torch.full((2, 1, 3), 1e4)], 1)
     out = encoder(batch["points"], batch["features"], nodes1, nodes1[:, :16])

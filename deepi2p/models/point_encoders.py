@@ -43,7 +43,7 @@ class SONetEncoder(PointEncoder):
     1. ``M1`` nodes by farthest point sampling; each point joins its nearest
        node, and a PointNet on its decentred coordinates and features, max-pooled
        per node, gives ``P1`` (C1 = 64 in the paper).
-    2. ``M2`` nodes (sampled from the ``M1``); a PointNet on the ``k`` nearest
+    2. ``M2`` nodes (a farthest point sampling of the ``M1``); a PointNet on the ``k`` nearest
        ``M1`` nodes of each (decentred coordinates + ``P1``), max-pooled over the
        ``k``, gives ``P2`` (C2 = 256).
     3. A PointNet on the ``M2`` nodes (coordinates + ``P2``) and a max gives the
@@ -94,6 +94,9 @@ class SONetEncoder(PointEncoder):
         B, N, _ = points.shape
         if nodes1 is None:
             nodes1 = gather_points(points, farthest_point_sampling(points, self.num_nodes[0]))
+            if nodes2 is None:
+                # The first M2 samples of a farthest point sampling are one of M2.
+                nodes2 = nodes1[:, : self.num_nodes[1]]
         if nodes2 is None:
             nodes2 = gather_points(nodes1, farthest_point_sampling(nodes1, self.num_nodes[1]))
 
