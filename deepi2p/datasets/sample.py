@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
@@ -86,7 +86,8 @@ class RawPair:
     ``image (H0, W0, 3)`` uint8 RGB as stored, ``K (3, 3)`` its intrinsics,
     ``cloud (P, 4)`` float32 xyz + intensity in the sensor frame,
     ``cloud_to_camera (4, 4)`` from the sensor to the camera frame of the cloud's
-    own frame (applied after sampling, to N points rather than P), ``G_pc_cam
+    own frame (applied after sampling, to N points rather than P; identity when
+    the cloud is stored in camera axes), ``G_pc_cam
     (4, 4)`` float64 from that camera frame to the image's camera.
     """
 
@@ -94,12 +95,12 @@ class RawPair:
     image_path: Path
     K: np.ndarray
     cloud: np.ndarray
-    cloud_to_camera: np.ndarray
     cloud_path: Path
     G_pc_cam: np.ndarray
     sequence: str
     image_frame: int
     cloud_frame: int
+    cloud_to_camera: np.ndarray = field(default_factory=lambda: np.eye(4))
 
 
 class PairDataset(Dataset):
