@@ -51,7 +51,8 @@ def _parser() -> argparse.ArgumentParser:
     sensors.add_argument("--columns", type=int, default=defaults.columns,
                          help="lidar shots per beam and turn, i.e. azimuth columns (default %(default)s; "
                               "the real HDL-64E fires ~2000 at 10 Hz, 1024 keeps a scan at ~55k points)")
-    sensors.add_argument("--max-range", type=float, default=defaults.max_range, help="lidar range in metres (default %(default)s)")
+    sensors.add_argument("--max-range", type=float, default=defaults.max_range,
+                         help="lidar range in metres (default %(default)s)")
     world = parser.add_argument_group("scene")
     world.add_argument("--frame-spacing", type=float, default=defaults.frame_spacing,
                        help="metres driven between frames, +-10%% (default %(default)s)")

@@ -38,11 +38,16 @@ class SynthConfig:
     def validate(self) -> None:
         """Raise ``ValueError`` naming the CLI option of the first nonsensical setting."""
         checks = [
-            ("--width", self.width, 16, 8192, int), ("--height", self.height, 16, 8192, int),
-            ("--beams", self.beams, 1, 1024, int), ("--columns", self.columns, 8, 16384, int),
-            ("--max-range", self.max_range, 5.0, 1000.0, float), ("--frame-spacing", self.frame_spacing, 0.05, 20.0, float),
-            ("--building-density", self.density.buildings, 0.0, 1.0, float), ("--car-density", self.density.cars, 0.0, 1.0, float),
-            ("--tree-density", self.density.trees, 0.0, 1.0, float), ("--pole-density", self.density.poles, 0.0, 1.0, float),
+            ("--width", self.width, 16, 8192, int),
+            ("--height", self.height, 16, 8192, int),
+            ("--beams", self.beams, 1, 1024, int),
+            ("--columns", self.columns, 8, 16384, int),
+            ("--max-range", self.max_range, 5.0, 1000.0, float),
+            ("--frame-spacing", self.frame_spacing, 0.05, 20.0, float),
+            ("--building-density", self.density.buildings, 0.0, 1.0, float),
+            ("--car-density", self.density.cars, 0.0, 1.0, float),
+            ("--tree-density", self.density.trees, 0.0, 1.0, float),
+            ("--pole-density", self.density.poles, 0.0, 1.0, float),
         ]
         for option, value, low, high, kind in checks:
             check_number(option, value, low, high, kind)
