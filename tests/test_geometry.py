@@ -26,9 +26,16 @@ from deepi2p.geometry import (
     transform_points,
 )
 
-torch.set_default_dtype(torch.float64)
+K = torch.tensor([[100.0, 0.0, 64.0], [0.0, 100.0, 32.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
 
-K = torch.tensor([[100.0, 0.0, 64.0], [0.0, 100.0, 32.0], [0.0, 0.0, 1.0]])
+
+@pytest.fixture(autouse=True)
+def float64_by_default():
+    # exact known values; restored so later test modules keep float32
+    previous = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float64)
+    yield
+    torch.set_default_dtype(previous)
 
 
 def test_projection_known_values():

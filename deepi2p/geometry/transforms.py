@@ -74,6 +74,18 @@ def rotation_about_y(angle: torch.Tensor) -> torch.Tensor:
     return torch.stack(rows, dim=-1).reshape(*angle.shape, 3, 3)
 
 
+def _rotation_about_axis(angle: torch.Tensor, axis: int) -> torch.Tensor:
+    # Closed form, so random sampling carries no autograd graph (kornia's Se3 does).
+    if axis == 1:
+        return rotation_about_y(angle)
+    c, s = torch.cos(angle), torch.sin(angle)
+    R = torch.zeros(*angle.shape, 3, 3, dtype=angle.dtype, device=angle.device)
+    i, j = (1, 2) if axis == 0 else (0, 1)
+    R[..., axis, axis] = 1.0
+    R[..., i, i], R[..., i, j], R[..., j, i], R[..., j, j] = c, -s, s, c
+    return R
+
+
 def yaw_translation_pose(yaw: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
     """The 2D / 4-DoF pose family: rotation ``yaw (*,)`` about y, translation ``t (*, 3)``."""
     return make_pose(rotation_about_y(yaw), t)
@@ -119,10 +131,7 @@ def random_se3(
     """
     a = _uniform((batch, 3), -1.0, 1.0, generator, dtype, device)
     a = a * torch.tensor(rotation_range, dtype=dtype, device=device)
-    zero = torch.zeros_like(a[:, 0])
-    R_y = rotation_about_y(a[:, 1])
-    R_x = Se3.exp(torch.stack([zero, zero, zero, a[:, 0], zero, zero], -1)).matrix()[:, :3, :3]
-    R_z = Se3.exp(torch.stack([zero, zero, zero, zero, zero, a[:, 2]], -1)).matrix()[:, :3, :3]
+    R = _rotation_about_axis(a[:, 1], 1) @ _rotation_about_axis(a[:, 0], 0) @ _rotation_about_axis(a[:, 2], 2)
     r = torch.tensor(translation_range, dtype=dtype, device=device)
     t = _uniform((batch, 3), -1.0, 1.0, generator, dtype, device) * r
-    return make_pose(R_y @ R_x @ R_z, t)
+    return make_pose(R, t)

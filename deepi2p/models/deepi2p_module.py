@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from typing import Literal
 
 import torch
@@ -15,7 +16,8 @@ from torchmetrics.classification import (
 )
 
 from ..solvers import PoseSolver
-from ..solvers.noise import flip_random
+from ..solvers.base import SolverResult
+from ..solvers.noise import corrupt_labels
 from .component import build_component
 from .decoder import Decoder
 from .fusion import Fusion
@@ -67,9 +69,9 @@ class DeepI2P(RegistrationModule):
         oracle_labels: give the solvers the ground-truth labels instead of the
             predictions (an upper bound of the solver, Table 1).
         label_noise: with ``oracle_labels``, flip each ground-truth frustum label
-            with this probability (:func:`deepi2p.solvers.noise.flip_random`,
-            seeded by the batch index, so reproducible); grid solvers then see
-            the grid labels of the points still labelled inside.
+            with this probability (seeded by the batch index, so reproducible);
+            grid solvers then see the grid labels of the points still labelled
+            inside. :meth:`configure_oracle` also sets boundary noise.
     """
 
     def __init__(
@@ -121,8 +123,7 @@ class DeepI2P(RegistrationModule):
         self.grid_weight = grid_weight
         self.solve_every_n_epochs = solve_every_n_epochs
         self.max_solve_batches = max_solve_batches
-        self.oracle_labels = oracle_labels
-        self.label_noise = label_noise
+        self.configure_oracle(oracle_labels, label_noise)
 
         def classification_metrics(stage: str) -> MetricCollection:
             # Precision / recall / IoU of the inside class: about 80 % of a
@@ -203,22 +204,51 @@ class DeepI2P(RegistrationModule):
             return False
         return (self.current_epoch + 1) % self.solve_every_n_epochs == 0
 
-    @torch.no_grad()
-    def _solve(self, batch: dict[str, torch.Tensor], out: dict[str, torch.Tensor], stage: str, batch_idx: int) -> None:
-        if self.oracle_labels:
-            frustum = batch["frustum_label"].bool()
-            if self.label_noise > 0:
-                generator = torch.Generator(frustum.device).manual_seed(batch_idx)
-                frustum = flip_random(frustum, self.label_noise, generator)
-            grid = torch.where(frustum, batch["grid_label"], torch.full_like(batch["grid_label"], -1))
-            labels = {"frustum": frustum, "grid": grid}
-        else:
+    def configure_oracle(self, oracle: bool, label_noise: float = 0.0, boundary_noise: float = 0.0) -> None:
+        """Give the solvers ground-truth labels (``oracle``), with each flipped at
+        random with probability ``label_noise`` and, with probability 0.5, those
+        within ``boundary_noise`` m of the frustum boundary."""
+        self.oracle_labels = oracle
+        self.label_noise = label_noise
+        self.boundary_noise = boundary_noise
+
+    def solver_labels(self, batch: dict[str, torch.Tensor], out: dict[str, torch.Tensor], batch_idx: int) -> dict[str, torch.Tensor]:
+        """The labels the solvers see, by kind: ``frustum`` (B, N) (probabilities
+        of 'inside', or oracle bools) and ``grid`` (B, N) long, -1 outside."""
+        if not self.oracle_labels:
             predicted = _predictions(out)
-            labels = {"frustum": predicted["frustum_prob"], "grid": predicted["grid_pred"]}
+            return {"frustum": predicted["frustum_prob"], "grid": predicted["grid_pred"]}
+        frustum = batch["frustum_label"].bool()
+        if self.label_noise > 0 or self.boundary_noise > 0:
+            # seeded by the batch index: every evaluation of a split flips the same labels
+            generator = torch.Generator(frustum.device).manual_seed(batch_idx)
+            frustum = corrupt_labels(
+                frustum, batch["points"], batch["G_gt"], batch["K"], tuple(batch["image"].shape[-2:]),
+                flip_rate=self.label_noise, boundary_distance=self.boundary_noise, generator=generator,
+            )
+        grid = torch.where(frustum, batch["grid_label"], torch.full_like(batch["grid_label"], -1))
+        return {"frustum": frustum, "grid": grid}
+
+    @torch.no_grad()
+    def solve(
+        self, batch: dict[str, torch.Tensor], out: dict[str, torch.Tensor], batch_idx: int
+    ) -> tuple[dict[str, torch.Tensor], dict[str, SolverResult], dict[str, float]]:
+        """Run every solver on this batch: ``(labels, results, seconds)``, keyed by
+        label kind and by solver name. Used by the validation / test hooks and by
+        ``deepi2p evaluate`` / ``register``."""
+        labels = self.solver_labels(batch, out, batch_idx)
         image_size = tuple(batch["image"].shape[-2:])
+        results, seconds = {}, {}
         for solver in self.solvers:
-            result = solver(batch["points"], labels[solver.label_kind], batch["K"], image_size)
-            self.registration[stage][solver.name].update(result.pose, batch["G_gt"])
+            start = time.perf_counter()
+            results[solver.name] = solver(batch["points"], labels[solver.label_kind], batch["K"], image_size)
+            seconds[solver.name] = time.perf_counter() - start
+        return labels, results, seconds
+
+    def _solve(self, batch: dict[str, torch.Tensor], out: dict[str, torch.Tensor], stage: str, batch_idx: int) -> None:
+        _, results, _ = self.solve(batch, out, batch_idx)
+        for name, result in results.items():
+            self.registration[stage][name].update(result.pose, batch["G_gt"])
 
 
 def _predictions(out: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:

@@ -19,7 +19,8 @@ class RegistrationModule(LightningModule):
     Adam with a step decay (paper: x0.5 every 20 epochs on KITTI, 10 on Oxford,
     floored at 1e-5). One :class:`~deepi2p.geometry.RegistrationMetrics` per
     method (solver) per stage, logged at epoch end as ``<stage>/<method>/rte``,
-    ``rre``, ``rre_geodesic`` and ``success``; the per-pair errors of the last
+    ``rre``, ``rre_geodesic`` and ``success``, and ``<stage>/success``, the best
+    method's success rate (what checkpoints monitor); the per-pair errors of the last
     epoch stay in :attr:`registration_errors` ``[stage][method]`` (dict of
     ``(n,)`` tensors) for histograms and figures.
     """
@@ -52,6 +53,7 @@ class RegistrationModule(LightningModule):
         return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "epoch"}}
 
     def _log_registration(self, stage: str) -> None:
+        best = None
         for name, metric in self.registration[stage].items():
             if metric.update_count == 0:
                 continue
@@ -66,6 +68,10 @@ class RegistrationModule(LightningModule):
                 }
             )
             metric.reset()
+            best = result["success_rate"] if best is None else torch.maximum(best, result["success_rate"])
+        if best is not None:
+            # one key whatever the solvers are called: checkpoints monitor it
+            self.log(f"{stage}/success", best.float())
 
     def on_validation_epoch_end(self) -> None:
         self._log_registration("val")

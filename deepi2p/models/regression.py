@@ -7,6 +7,7 @@ from kornia.geometry.conversions import axis_angle_to_rotation_matrix
 from torch import nn
 
 from ..geometry import make_pose
+from ..solvers.base import SolverResult
 from .component import build_component
 from .image_encoders import ImageEncoder
 from .point_encoders import PointEncoder
@@ -93,6 +94,18 @@ class DirectRegression(RegistrationModule):
     def test_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> None:
         G, _ = self._step(batch, "test")
         self.registration["test"][self.method].update(G.detach(), batch["G_gt"])
+
+    def configure_oracle(self, oracle: bool, label_noise: float = 0.0, boundary_noise: float = 0.0) -> None:
+        if oracle:
+            raise ValueError("DirectRegression regresses the pose from features: it has no labels for --oracle")
+
+    @torch.no_grad()
+    def solve(self, batch: dict[str, torch.Tensor], out: torch.Tensor, batch_idx: int):
+        """The regressed pose as a solver result, ``({}, {"regression": result}, {"regression": 0.0})``,
+        the interface of :meth:`DeepI2P.solve` for ``deepi2p evaluate``."""
+        B = out.shape[0]
+        result = SolverResult(out, torch.zeros(B, device=out.device), torch.ones(B, dtype=torch.bool, device=out.device))
+        return {}, {self.method: result}, {self.method: 0.0}
 
     def predict_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> dict[str, torch.Tensor]:
         """``{"pose": (B, 4, 4)}``, point-cloud frame -> camera frame."""
