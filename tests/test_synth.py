@@ -237,3 +237,29 @@ def test_ray_windows_lose_no_hit(monkeypatch):
         brute = render_frame(world, index)
         assert np.array_equal(frame.pixel_ids, brute.pixel_ids) and np.array_equal(frame.point_ids, brute.point_ids)
         assert frame.scan.tobytes() == brute.scan.tobytes() and np.array_equal(frame.image, brute.image)
+
+
+def test_poses_carry_one_frames_scan_onto_the_surfaces_another_frame_sees(kitti_world):
+    """A static world: frame 2's scan, moved by the written poses and calib into
+    frame 0's camera, lands at the depth frame 0's pixels see."""
+    for sequence in range(2):
+        folder = kitti_world / "sequences" / f"{sequence:02d}"
+        calib = read_calib(folder / "calib.txt")
+        K, T_cam2_velo = camera_from_calib(calib)
+        Tr = np.vstack([calib["Tr"], [0.0, 0.0, 0.0, 1.0]])
+        poses = read_poses(kitti_world / "poses" / f"{sequence:02d}.txt")
+        seen = render_frame(build_world(7, sequence, 3), 0)
+        scan = read_velodyne(folder / "velodyne" / "000002.bin")
+
+        def consistent(pose):
+            velo_to_cam = T_cam2_velo @ np.linalg.inv(Tr) @ np.linalg.inv(poses[0]) @ pose @ Tr
+            cam = scan[:, :3] @ velo_to_cam[:3, :3].T + velo_to_cam[:3, 3]
+            ahead = cam[cam[:, 2] > 0.1]
+            u = np.round(K[0, 0] * ahead[:, 0] / ahead[:, 2] + K[0, 2]).astype(int)
+            v = np.round(K[1, 1] * ahead[:, 1] / ahead[:, 2] + K[1, 2]).astype(int)
+            inside = (u >= 0) & (u < 1241) & (v >= 0) & (v < 376)
+            distance = np.linalg.norm(ahead[inside], axis=1)
+            return np.mean(np.abs(seen.pixel_depth[v[inside], u[inside]] - distance) < 0.02 * distance + 0.1)
+
+        assert consistent(poses[2]) > 0.85
+        assert consistent(poses[0]) < 0.75  # ignoring the 2 m drive puts the points elsewhere
