@@ -50,15 +50,16 @@ def _lane_path(streets: tuple[Streets, Streets], nodes: list[tuple[int, int]], r
         if (directions[k] == directions[k - 1]).all():
             continue
         corners.append(points[k] + offset[k - 1] * right[k - 1] + offset[k] * right[k])
-        left = directions[k - 1][0] * directions[k][1] - directions[k - 1][1] * directions[k][0] > 0
-        turns.append((directions[k - 1], directions[k], rng.uniform(9, 13) if left else rng.uniform(5.5, 8)))
+        # +1: a left (counter-clockwise) turn, on a wider arc as it crosses the oncoming lane.
+        (ax, ay), (bx, by) = directions[k - 1], directions[k]
+        sweep = float(ax * by - ay * bx)
+        turns.append((directions[k - 1], directions[k], rng.uniform(9, 13) if sweep > 0 else rng.uniform(5.5, 8), sweep))
     corners.append(points[-1] + offset[-1] * right[-1])
     pieces, start = [], corners[0]
-    for corner, (d_in, d_out, radius) in zip(corners[1:-1], turns):
+    for corner, (d_in, d_out, radius, sweep) in zip(corners[1:-1], turns):
         entry, exit_ = corner - radius * d_in, corner + radius * d_out
         pieces.append(("line", start, d_in, float(np.linalg.norm(entry - start))))
         centre = entry + radius * d_out
-        sweep = 1.0 if d_in[0] * d_out[1] - d_in[1] * d_out[0] > 0 else -1.0
         a0 = np.arctan2(*(entry - centre)[::-1])
         pieces.append(("arc", centre, radius, a0, sweep, radius * np.pi / 2))
         start = exit_
