@@ -1,5 +1,22 @@
-"""Pose solvers: frustum labels (or grid labels) + K -> camera pose."""
+"""Pose solvers: frustum labels (or grid labels) + K -> camera pose.
+
+Every solver is a :class:`PoseSolver`; LightningCLI resolves them by class name
+(``class_path: InverseProjectionSolver, init_args: {dof: 2d}``).
+"""
 
 from .base import PoseSolver, SolverResult
+from .grid_pnp import GridPnPSolver
+from .inverse_projection import InverseProjectionSolver
+from .noise import corrupt_labels, flip_far_edges, flip_near_boundary, flip_random, frustum_boundary_distance
 
-__all__ = ["PoseSolver", "SolverResult"]
+__all__ = [
+    "GridPnPSolver",
+    "InverseProjectionSolver",
+    "PoseSolver",
+    "SolverResult",
+    "corrupt_labels",
+    "flip_far_edges",
+    "flip_near_boundary",
+    "flip_random",
+    "frustum_boundary_distance",
+]

@@ -1,0 +1,102 @@
+"""Pose from grid labels by RANSAC EPnP (paper Sec. 5, "grid classification").
+
+Each point labelled inside the frustum is matched to the centre of its
+predicted 32 x 32 px grid cell, and OpenCV's ``solvePnPRansac`` with EPnP finds
+the pose, in units of cells: ``K`` scaled by 1/32, reprojection threshold 0.6
+cells, 500 iterations (the reference code's settings).
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import torch
+
+from ..geometry import GRID_CELL, grid_cell_centres, make_pose
+from .base import PoseSolver, SolverResult
+
+
+class GridPnPSolver(PoseSolver):
+    """RANSAC EPnP on points and the centres of their predicted grid cells.
+
+    Args:
+        reprojection_threshold: RANSAC inlier threshold, in grid cells.
+        iterations: RANSAC iterations.
+        confidence: RANSAC confidence.
+        min_points: fewer points labelled inside than this is a failed solve
+            (EPnP needs at least 4).
+        cell: grid cell size (px).
+        seed: seed of OpenCV's random generator, set before each solve.
+
+    Call with ``points (B, N, 3)``, ``labels (B, N)`` long grid cells (-1: outside),
+    ``K (B, 3, 3)``, ``image_size (H, W)``. ``cost`` is the fraction of labelled
+    points that are not RANSAC inliers. A failed solve gives the identity, an
+    infinite cost and ``success`` False.
+    """
+
+    label_kind = "grid"
+
+    def __init__(
+        self,
+        reprojection_threshold: float = 0.6,
+        iterations: int = 500,
+        confidence: float = 0.99,
+        min_points: int = 6,
+        cell: int = GRID_CELL,
+        seed: int = 0,
+    ) -> None:
+        self.reprojection_threshold = reprojection_threshold
+        self.iterations = iterations
+        self.confidence = confidence
+        self.min_points = max(min_points, 4)
+        self.cell = cell
+        self.seed = seed
+
+    def __call__(
+        self,
+        points: torch.Tensor,
+        labels: torch.Tensor,
+        K: torch.Tensor,
+        image_size: tuple[int, int],
+    ) -> SolverResult:
+        B = points.shape[0]
+        # Pixels -> cells: u_cell = u / cell, so the centre of cell (c, r) is (c + 0.5, r + 0.5).
+        K_cell = K.detach().double().cpu().clone()
+        K_cell[:, :2] /= self.cell
+        centres = grid_cell_centres(labels.clamp_min(0), image_size, self.cell).double().cpu() / self.cell
+        points_np = points.detach().double().cpu().numpy()
+        poses, costs = np.tile(np.eye(4), (B, 1, 1)), np.full(B, np.inf)
+        for b in range(B):
+            pose, cost = self._solve(points_np[b], centres[b].numpy(), (labels[b] >= 0).cpu().numpy(), K_cell[b].numpy())
+            if pose is not None:
+                poses[b], costs[b] = pose, cost
+        pose = torch.from_numpy(poses).to(points.dtype if points.dtype.is_floating_point else torch.float32)
+        cost = torch.from_numpy(costs)
+        return SolverResult(pose=pose.to(points.device), cost=cost.to(points.device), success=torch.isfinite(cost).to(points.device))
+
+    def _solve(self, points: np.ndarray, centres: np.ndarray, inside: np.ndarray, K: np.ndarray):
+        """One item: ``(pose (4, 4), outlier fraction)``, or ``(None, None)`` if it fails."""
+        object_points, image_points = points[inside], centres[inside]
+        finite = np.isfinite(object_points).all(1) & np.isfinite(image_points).all(1)
+        if len(object_points) < self.min_points or not finite.all() or not np.isfinite(K).all():
+            return None, None
+        cv2.setRNGSeed(self.seed)
+        try:
+            ok, rvec, tvec, inliers = cv2.solvePnPRansac(
+                object_points,
+                image_points,
+                K,
+                None,
+                iterationsCount=self.iterations,
+                reprojectionError=self.reprojection_threshold,
+                confidence=self.confidence,
+                flags=cv2.SOLVEPNP_EPNP,
+            )
+        except cv2.error:
+            # Degenerate configurations (e.g. collinear points) make EPnP throw.
+            return None, None
+        if not ok or inliers is None or not (np.isfinite(rvec).all() and np.isfinite(tvec).all()):
+            return None, None
+        R, _ = cv2.Rodrigues(rvec)
+        pose = make_pose(torch.from_numpy(R), torch.from_numpy(tvec[:, 0])).numpy()
+        return pose, 1.0 - len(inliers) / len(object_points)

@@ -1,0 +1,411 @@
+"""Inverse camera projection (paper Sec. 5, Eq. 10-14): find the pose under which
+the points labelled inside the frustum project into the image and the others
+do not, by Levenberg-Marquardt on every initialisation of every batch item at once.
+
+The pipeline follows the prototype's measured lessons
+(``shared/notes/solver-prototype.md``):
+
+1. a coarse global search: candidate camera centres on a grid (plus the paper's
+   random ones), each with the yaw that looks along the mean direction of the
+   points labelled inside, scored on a point subsample;
+2. LM in yaw + x, z (the paper's 2D, Table 1) from the best ``num_inits``
+   candidates on the subsample;
+3. LM of the best ``refine_top`` on all points, in 2D, then, for ``dof`` other
+   than ``"2d"``, in that parametrisation (3D starts from the 2D solution: 6-DoF
+   from random starts is chaotic).
+
+Residual, Jacobian and normal equations are fused: the Jacobian of each point's
+residual is written analytically from the projection, and ``J^T W J``, ``J^T W r``
+are batched matrix products, never autograd. The ``p x p`` systems are solved
+in float64 with Marquardt damping (float32 normal equations go singular when
+every residual is zero). The camera centre is kept within the configured range
+(plus a margin): residuals are pixels, and a camera far away makes them all small.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Literal
+
+import torch
+
+from ..geometry import Z_MIN, se3_exp, transform_points, yaw_translation_pose
+from .base import PoseSolver, SolverResult
+
+Dof = Literal["2d", "4dof", "3d"]
+Loss = Literal["cauchy", "l2"]
+
+# Columns of the left increment xi = [t, omega] (kornia's Se3 order) that each
+# parametrisation frees: 2D is yaw about the camera's y axis plus x, z.
+_FREE = {"2d": (0, 2, 4), "4dof": (0, 1, 2, 4), "3d": (0, 1, 2, 3, 4, 5)}
+
+
+def _rho(s: torch.Tensor, loss: Loss, scale: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Robust loss ``rho(s)`` of squared residuals ``s`` and its derivative, the
+    IRLS weight (Ceres' loss functions: Cauchy ``c^2 log(1 + s / c^2)``)."""
+    if loss == "l2":
+        return s, torch.ones_like(s)
+    c2 = scale * scale
+    return c2 * torch.log1p(s / c2), 1.0 / (1.0 + s / c2)
+
+
+class _Problem:
+    """The points, labels and camera of one batch, broadcast against inits.
+
+    ``points (B, N, 3)``, ``inside (B, N)`` probability of the label 'inside',
+    ``weight (B, N)`` per-point weight, ``K (B, 3, 3)``. Poses are ``(B, I, 4, 4)``.
+    """
+
+    def __init__(self, points, inside, weight, K, image_size, alpha, z_min, loss, loss_scale, soft):
+        self.points = points[:, None]  # (B, 1, N, 3) against (B, I, ...)
+        self.inside = inside[:, None]
+        self.weight = weight[:, None]
+        self.soft = soft
+        H, W = image_size
+        self.H, self.W = float(H), float(W)
+        k = K[:, None, None]  # (B, 1, 1, 3, 3)
+        self.fx, self.s, self.cx = k[..., 0, 0], k[..., 0, 1], k[..., 0, 2]
+        self.fy, self.cy = k[..., 1, 1], k[..., 1, 2]
+        self.alpha, self.z_min = alpha, z_min
+        self.loss, self.loss_scale = loss, loss_scale
+
+    def _terms(self, X: torch.Tensor, grad: bool):
+        """Residuals of both labels at camera-frame points ``X (B, I, N, 3)``.
+
+        Returns ``(r1, c1), (r0, c0)`` with ``r (B, I, N)`` and, when ``grad``,
+        ``c (B, I, N, 3)`` the residual's gradient with respect to ``X``.
+        """
+        x, y, z = X.unbind(-1)
+        front = z > self.z_min
+        iz = 1.0 / torch.where(front, z, torch.full_like(z, self.z_min))
+        u = (self.fx * x + self.s * y) * iz + self.cx
+        v = self.fy * y * iz + self.cy
+        W, H = self.W, self.H
+        # Eq. 11-12, label inside: distance of the projection outside the borders,
+        # plus alpha * depth behind the camera. Behind the camera the pixel terms
+        # are dropped (they blow up as z -> 0-, lesson 6), so only the depth term
+        # pulls the point forward.
+        out_u = torch.relu(-u) + torch.relu(u - W)
+        out_v = torch.relu(-v) + torch.relu(v - H)
+        r1 = torch.where(front, out_u + out_v, self.alpha * (self.z_min - z))
+        # Eq. 13-14, label outside: distance to the nearest border pair, on the
+        # points that project inside the image and in front of the camera.
+        seen = front & (u >= 0) & (u < W) & (v >= 0) & (v < H)
+        du, dv = u - W / 2, v - H / 2
+        r0 = torch.where(seen, (W / 2 - du.abs()) + (H / 2 - dv.abs()), torch.zeros_like(u))
+        if not grad:
+            return (r1, None), (r0, None)
+        # Gradient of u, v with respect to X (pinhole with skew).
+        zero = torch.zeros_like(u)
+        u_X = torch.stack([self.fx * iz, self.s * iz, -(u - self.cx) * iz], -1)
+        v_X = torch.stack([zero, self.fy * iz, -(v - self.cy) * iz], -1)
+        a1 = ((u > W).to(u.dtype) - (u < 0).to(u.dtype)) * front
+        b1 = ((v > H).to(u.dtype) - (v < 0).to(u.dtype)) * front
+        c1 = a1[..., None] * u_X + b1[..., None] * v_X
+        c1[..., 2] = torch.where(front, c1[..., 2], torch.full_like(z, -self.alpha))
+        a0 = -torch.sign(du) * seen
+        b0 = -torch.sign(dv) * seen
+        c0 = a0[..., None] * u_X + b0[..., None] * v_X
+        return (r1, c1), (r0, c0)
+
+    def _residuals(self, X: torch.Tensor, grad: bool) -> list[tuple]:
+        """Weighted residual terms ``[(r, c, w), ...]`` at ``X (B, I, N, 3)``: one
+        term with hard labels (each point's own label), two with soft labels
+        (inside and outside, weighted by the probability of each)."""
+        (r1, c1), (r0, c0) = self._terms(X, grad)
+        if self.soft:
+            return [(r1, c1, self.weight * self.inside), (r0, c0, self.weight * (1.0 - self.inside))]
+        hard = self.inside > 0.5
+        r = torch.where(hard, r1, r0)
+        c = torch.where(hard[..., None], c1, c0) if grad else None
+        return [(r, c, self.weight)]
+
+    def cost(self, G: torch.Tensor) -> torch.Tensor:
+        """Cost ``(B, I)`` of poses ``G (B, I, 4, 4)``: ``0.5 sum w rho(r^2)`` (Ceres' units)."""
+        X = transform_points(G.to(self.points.dtype), self.points)
+        cost = 0.0
+        for r, _, w in self._residuals(X, grad=False):
+            cost = cost + 0.5 * (w * _rho(r * r, self.loss, self.loss_scale)[0]).sum(-1)
+        return cost.to(torch.float64)
+
+    def normal_equations(self, G: torch.Tensor, free: tuple[int, ...]):
+        """Cost ``(B, I)``, ``J^T W J (B, I, p, p)`` and ``J^T W r (B, I, p)`` in
+        float64 for the left increment ``xi[free]`` of ``G (B, I, 4, 4)``."""
+        X = transform_points(G.to(self.points.dtype), self.points)
+        x, y, z = X.unbind(-1)
+        cost, JtJ, JtR = 0.0, 0.0, 0.0
+        for r, c, w in self._residuals(X, grad=True):
+            rho, irls = _rho(r * r, self.loss, self.loss_scale)
+            cost = cost + 0.5 * (w * rho).sum(-1)
+            # d r / d xi for X' = exp(xi) X: translation t_k -> c_k, rotation
+            # omega -> X x c; only the free columns are formed.
+            cx, cy, cz = c.unbind(-1)
+            columns = {0: cx, 1: cy, 2: cz, 3: y * cz - z * cy, 4: z * cx - x * cz, 5: x * cy - y * cx}
+            J = torch.stack([columns[k] for k in free], -1)
+            wJ = (w * irls)[..., None] * J
+            JtJ = JtJ + wJ.transpose(-1, -2) @ J
+            JtR = JtR + (wJ.transpose(-1, -2) @ r[..., None])[..., 0]
+        return cost.to(torch.float64), JtJ.to(torch.float64), JtR.to(torch.float64)
+
+
+def _bound_centre(G: torch.Tensor, bound: torch.Tensor) -> torch.Tensor:
+    """Clamp the camera centre ``-R^T t`` of ``G (*, 4, 4)`` into ``[-bound, bound]`` (3,)."""
+    R, t = G[..., :3, :3], G[..., :3, 3:]
+    centre = -(R.transpose(-1, -2) @ t)[..., 0]
+    centre = torch.maximum(torch.minimum(centre, bound), -bound)
+    G = G.clone()
+    G[..., :3, 3] = -(R @ centre[..., None])[..., 0]
+    return G
+
+
+def levenberg_marquardt(
+    problem: _Problem,
+    G: torch.Tensor,
+    dof: Dof,
+    iterations: int,
+    bound: torch.Tensor,
+    cost_tolerance: float,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Minimise ``problem``'s cost from poses ``G (B, I, 4, 4)`` float64, every
+    init at once; returns the final poses and their costs ``(B, I)``.
+
+    Each iteration evaluates the cost and normal equations once, at the trial
+    pose, and keeps them if the step lowered the cost. An init stops when a step
+    gains less than 1e-6 relative or when its damping explodes; every init of an
+    item stops once one of them has a cost under ``cost_tolerance`` (with exact
+    labels the cost is exactly zero on a region around the truth, where a
+    relative test never fires).
+    """
+    free = _FREE[dof]
+    p = len(free)
+    cost, A, b = problem.normal_equations(G, free)
+    lam = torch.full_like(cost, 1e-3)
+    active = ~(cost <= cost_tolerance).any(-1, keepdim=True).expand_as(cost)
+    eye = torch.eye(p, dtype=torch.float64, device=G.device)
+    for _ in range(iterations):
+        if not bool(active.any()):
+            break
+        diag = A.diagonal(dim1=-2, dim2=-1)
+        # Marquardt scaling plus a floor so an all-zero plateau stays solvable.
+        damping = lam[..., None] * (diag + 1e-9 * diag.mean(-1, keepdim=True) + 1e-12)
+        step = -torch.linalg.solve(A + damping[..., None] * eye, b)
+        xi = torch.zeros(*step.shape[:-1], 6, dtype=torch.float64, device=G.device)
+        xi[..., list(free)] = step
+        G_try = _bound_centre(se3_exp(xi) @ G, bound)
+        cost_try, A_try, b_try = problem.normal_equations(G_try, free)
+        accept = active & (cost_try < cost)
+        gain = (cost - cost_try) / cost.clamp_min(1e-30)
+        G = torch.where(accept[..., None, None], G_try, G)
+        A = torch.where(accept[..., None, None], A_try, A)
+        b = torch.where(accept[..., None], b_try, b)
+        cost = torch.where(accept, cost_try, cost)
+        lam = torch.where(accept, lam / 3, lam * 4).clamp(1e-9, 1e9)
+        active = active & ~(accept & (gain < 1e-6)) & (lam < 1e8)
+        # Once one init of an item explains every label, the item is solved
+        # (prototype: no loss of success, 2.7x faster).
+        active = active & ~(cost <= cost_tolerance).any(-1, keepdim=True)
+    return G, cost
+
+
+def _yaw_towards(inside_xz: torch.Tensor, weight: torch.Tensor, centres: torch.Tensor) -> torch.Tensor:
+    """Yaw ``(B, M)`` of cameras at ``centres (B, M, 2)`` (point-cloud x, z) that look
+    along the mean direction of the points ``inside_xz (B, S, 2)`` weighted by
+    ``weight (B, S)`` (their probability of being inside)."""
+    d = inside_xz[:, None] - centres[:, :, None]  # (B, M, S, 2)
+    d = d / d.norm(dim=-1, keepdim=True).clamp_min(1e-6)
+    mean = (d * weight[:, None, :, None]).sum(-2)
+    # The optical axis of yaw a in the point-cloud frame is R_y(a)^T e_z = (-sin a, cos a).
+    return torch.atan2(-mean[..., 0], mean[..., 1])
+
+
+def _pose_from_centre(yaw: torch.Tensor, centres: torch.Tensor) -> torch.Tensor:
+    """2D poses ``(*, 4, 4)`` with ``yaw (*)`` and camera centre ``centres (*, 2)`` (x, z)."""
+    c = torch.stack([centres[..., 0], torch.zeros_like(yaw), centres[..., 1]], -1)
+    pose = yaw_translation_pose(yaw, torch.zeros_like(c))
+    pose[..., :3, 3] = -(pose[..., :3, :3] @ c[..., None])[..., 0]
+    return pose
+
+
+class InverseProjectionSolver(PoseSolver):
+    """Pose from frustum labels by inverse camera projection (paper Sec. 5).
+
+    Args:
+        dof: ``"2d"`` yaw about the camera's y axis + x, z translation (the paper's
+            3-DoF, Table 1 "Inv.Proj. 2D"); ``"4dof"`` also frees y (the reference
+            code's "2D"); ``"3d"`` full se(3) (Table 1 "Inv.Proj. 3D"), refined
+            from the 2D solution.
+        num_inits: LM starts per batch item (the paper's 60).
+        grid_size: camera centres per axis of the coarse global grid (0: the
+            paper's random starts only). Grid and random candidates are scored on
+            the subsample and the best ``num_inits`` start LM.
+        translation_range: half range (m) of the camera centre in the point-cloud
+            frame, per axis (x, y, z); random starts are drawn uniform in it.
+        translation_margin: the centre is bounded to the range plus this margin (m).
+        yaw_noise: std (rad) of the noise added to the initial yaw of random starts.
+        alpha: weight (px per m) of the depth of a point labelled inside but
+            behind the camera (Eq. 12).
+        loss: robust loss on each point's residual (``"cauchy"``, as the reference's
+            Ceres ``CauchyLoss``, or ``"l2"``).
+        loss_scale: scale (px) of the robust loss.
+        soft_labels: use ``labels`` as probabilities of 'inside' (each point costs
+            ``p rho(r_inside^2) + (1 - p) rho(r_outside^2)``) instead of thresholding
+            them at 0.5.
+        subsample: points per batch item for the global search and the first LM.
+        coarse_iterations: LM iterations on the subsample.
+        refine_top: best inits refined on all points.
+        iterations: LM iterations on all points (per parametrisation).
+        cost_tolerance: an init stops once its cost is below this (Ceres units).
+        min_points: fewer points than this is a degenerate input.
+        z_min: depth (m) in front of the camera below which a point is behind it.
+        seed: seed of the random starts and the subsample (one ``torch.Generator``
+            per call, so a call is deterministic).
+
+    Call with ``points (B, N, 3)``, ``labels (B, N)`` bool or probability,
+    ``K (B, 3, 3)``, ``image_size (H, W)`` and optionally ``init_pose (B, 4, 4)``
+    (e.g. a PnP result), added as one more candidate start. Degenerate items
+    (non-finite input, fewer than ``min_points`` points, no point or every point
+    labelled inside) get the identity, an infinite cost and ``success`` False.
+    """
+
+    def __init__(
+        self,
+        dof: Dof = "2d",
+        num_inits: int = 60,
+        grid_size: int = 21,
+        translation_range: tuple[float, float, float] = (10.0, 0.0, 10.0),
+        translation_margin: float = 2.0,
+        yaw_noise: float = 0.3,
+        alpha: float = 10.0,
+        loss: Loss = "cauchy",
+        loss_scale: float = 1.0,
+        soft_labels: bool = False,
+        subsample: int = 2048,
+        coarse_iterations: int = 30,
+        refine_top: int = 5,
+        iterations: int = 20,
+        cost_tolerance: float = 1e-3,
+        min_points: int = 10,
+        z_min: float = Z_MIN,
+        seed: int = 0,
+    ) -> None:
+        if dof not in _FREE:
+            raise ValueError(f"dof must be one of {sorted(_FREE)}, got {dof!r}")
+        if num_inits < 1:
+            raise ValueError(f"num_inits must be >= 1, got {num_inits}")
+        self.dof = dof
+        self.num_inits = num_inits
+        self.grid_size = grid_size
+        self.translation_range = tuple(float(r) for r in translation_range)
+        self.translation_margin = translation_margin
+        self.yaw_noise = yaw_noise
+        self.alpha = alpha
+        self.loss = loss
+        self.loss_scale = loss_scale
+        self.soft_labels = soft_labels
+        self.subsample = subsample
+        self.coarse_iterations = coarse_iterations
+        self.refine_top = refine_top
+        self.iterations = iterations
+        self.cost_tolerance = cost_tolerance
+        self.min_points = min_points
+        self.z_min = z_min
+        self.seed = seed
+
+    @property
+    def name(self) -> str:
+        return f"InverseProjection{self.dof.upper()}"
+
+    def _problem(self, points, inside, weight, K, image_size) -> _Problem:
+        return _Problem(
+            points, inside, weight, K, image_size, self.alpha, self.z_min, self.loss, self.loss_scale, self.soft_labels
+        )
+
+    def _candidates(self, xz, inside, generator, init_pose):
+        """Candidate start poses ``(B, M, 4, 4)`` float64: grid and random camera
+        centres, each looking along the mean direction of the points labelled
+        inside (seen from that centre), plus ``init_pose`` if given."""
+        B = xz.shape[0]
+        opts = dict(dtype=xz.dtype, device=xz.device)
+        rx, rz = self.translation_range[0], self.translation_range[2]
+        centres = [(torch.rand(B, self.num_inits, 2, generator=generator, **opts) * 2 - 1) * xz.new_tensor([rx, rz])]
+        if self.grid_size > 0:
+            gx = torch.linspace(-rx, rx, self.grid_size, **opts)
+            gz = torch.linspace(-rz, rz, self.grid_size, **opts)
+            grid = torch.stack(torch.meshgrid(gx, gz, indexing="ij"), -1).reshape(1, -1, 2).expand(B, -1, -1)
+            centres.append(grid)
+        centres = torch.cat(centres, 1)
+        yaw = _yaw_towards(xz, inside if self.soft_labels else (inside > 0.5).to(xz.dtype), centres)
+        noise = torch.randn(B, self.num_inits, generator=generator, **opts) * self.yaw_noise
+        yaw = yaw + torch.cat([noise, torch.zeros_like(yaw[:, self.num_inits :])], 1)
+        if init_pose is not None:
+            # Project the given pose onto the 2D family: its yaw and its centre's x, z.
+            G = init_pose.to(xz.dtype)
+            R = G[:, :3, :3]
+            centre = -(R.transpose(-1, -2) @ G[:, :3, 3:])[:, [0, 2], 0]
+            yaw = torch.cat([yaw, torch.atan2(R[:, 0, 2], R[:, 2, 2])[:, None]], 1)
+            centres = torch.cat([centres, centre[:, None]], 1)
+        return _pose_from_centre(yaw.double(), centres.double())
+
+    def __call__(
+        self,
+        points: torch.Tensor,
+        labels: torch.Tensor,
+        K: torch.Tensor,
+        image_size: tuple[int, int],
+        init_pose: torch.Tensor | None = None,
+    ) -> SolverResult:
+        B, N, _ = points.shape
+        device = points.device
+        dtype = points.dtype if points.dtype.is_floating_point else torch.float32
+        points = points.to(dtype)
+        inside = labels.to(dtype)
+        valid = self._valid(points, inside, K)
+        # Degenerate items are solved on harmless stand-ins and overwritten below,
+        # so nothing non-finite enters the batched arithmetic.
+        points = torch.where(valid[:, None, None], points, torch.zeros_like(points))
+        inside = torch.where(valid[:, None], inside, torch.zeros_like(inside))
+        K = torch.where(valid[:, None, None], K.to(dtype), torch.eye(3, dtype=dtype, device=device))
+        weight = torch.ones_like(inside)
+
+        generator = torch.Generator(device).manual_seed(self.seed)
+        # 2D keeps the camera centre at height 0 of the point-cloud frame.
+        rx, ry, rz = (r + self.translation_margin for r in self.translation_range)
+        bound = torch.tensor([rx, ry if self.dof != "2d" else 0.0, rz], dtype=torch.float64, device=device)
+
+        # Stages 1-2: global search and 2D LM on a subsample.
+        S = min(self.subsample, N)
+        index = torch.rand(B, N, generator=generator, dtype=dtype, device=device).argsort(1)[:, :S]
+        sub_points = points.gather(1, index[..., None].expand(-1, -1, 3))
+        sub_inside = inside.gather(1, index)
+        sub = self._problem(sub_points, sub_inside, weight.gather(1, index), K, image_size)
+        poses = self._candidates(sub_points[..., [0, 2]], sub_inside, generator, init_pose)
+        if poses.shape[1] > self.num_inits:
+            best = sub.cost(poses).topk(self.num_inits, dim=1, largest=False).indices
+            poses = poses.gather(1, best[..., None, None].expand(-1, -1, 4, 4))
+        poses, cost = levenberg_marquardt(sub, poses, "2d", self.coarse_iterations, bound, self.cost_tolerance)
+
+        # Stage 3: refine the best inits on all points, in 2D, then in `dof`.
+        top = min(self.refine_top, poses.shape[1])
+        best = cost.topk(top, dim=1, largest=False).indices
+        poses = poses.gather(1, best[..., None, None].expand(-1, -1, 4, 4))
+        full = self._problem(points, inside, weight, K, image_size)
+        poses, cost = levenberg_marquardt(full, poses, "2d", self.iterations, bound, self.cost_tolerance)
+        if self.dof != "2d":
+            poses, cost = levenberg_marquardt(full, poses, self.dof, self.iterations, bound, self.cost_tolerance)
+
+        winner = cost.argmin(1)
+        pose = poses[torch.arange(B, device=device), winner]
+        cost = cost.gather(1, winner[:, None])[:, 0]
+        success = valid & torch.isfinite(pose).flatten(1).all(1) & torch.isfinite(cost)
+        eye = torch.eye(4, dtype=torch.float64, device=device)
+        pose = torch.where(success[:, None, None], pose, eye)
+        cost = torch.where(success, cost, torch.full_like(cost, math.inf))
+        return SolverResult(pose=pose.to(dtype), cost=cost, success=success)
+
+    def _valid(self, points: torch.Tensor, inside: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
+        """``(B,)`` mask of items the solver can work on (see the class docstring)."""
+        finite = torch.isfinite(points).flatten(1).all(1) & torch.isfinite(inside).all(1)
+        finite = finite & torch.isfinite(K).flatten(1).all(1)
+        n_inside = (inside > 0.5).sum(1)
+        enough = points.shape[1] >= self.min_points
+        return finite & enough & (n_inside > 0) & (n_inside < points.shape[1])

@@ -1,0 +1,201 @@
+import math
+
+import pytest
+import torch
+
+from deepi2p.datasets.kitti import KittiOdometry
+from deepi2p.geometry import (
+    frustum_labels,
+    grid_labels,
+    invert,
+    random_yaw_pose,
+    registration_errors,
+    registration_success,
+    yaw_translation_pose,
+)
+from deepi2p.solvers import (
+    GridPnPSolver,
+    InverseProjectionSolver,
+    PoseSolver,
+    corrupt_labels,
+    flip_far_edges,
+    flip_near_boundary,
+    flip_random,
+    frustum_boundary_distance,
+)
+
+# The 2 cores are shared: one thread avoids OpenMP spin-waits under load.
+torch.set_num_threads(1)
+
+SIZE = (160, 512)
+K_SYNTH = torch.tensor([[360.0, 0.0, 256.0], [0.0, 360.0, 80.0], [0.0, 0.0, 1.0]])
+
+
+def synthetic_scene(batch: int, n: int = 4096, seed: int = 0):
+    """A street-like cloud (ground plus two facades) in the camera frame, moved by
+    random yaw + x, z perturbations: ``points (B, N, 3)``, ``G_gt (B, 4, 4)``,
+    ``K (B, 3, 3)``, ``labels (B, N)``."""
+    g = torch.Generator().manual_seed(seed)
+    r = 2 + 40 * torch.rand(batch, n, generator=g)
+    angle = 2 * math.pi * torch.rand(batch, n, generator=g)
+    x, z = r * torch.sin(angle), r * torch.cos(angle)
+    y = torch.where(torch.rand(batch, n, generator=g) < 0.5, torch.full_like(x, 1.7), -4 * torch.rand(batch, n, generator=g))
+    cloud = torch.stack([x, y, z], -1)
+    G_r = random_yaw_pose(batch, generator=g)
+    points = cloud @ G_r[:, :3, :3].transpose(1, 2) + G_r[:, None, :3, 3]
+    G_gt = invert(G_r)
+    K = K_SYNTH.expand(batch, 3, 3)
+    return points, G_gt, K, frustum_labels(points, G_gt, K, SIZE)
+
+
+def kitti_batch(root, count: int, seed: int = 0) -> dict:
+    """``count`` test-split ``same_frame`` samples of the shared real sample, stacked."""
+    dataset = KittiOdometry(
+        root, ["00"], split="test", pairing="same_frame", cameras=[2], num_nodes1=0, num_nodes2=0, seed=seed
+    )
+    samples = [dataset[i] for i in range(count)]
+    keys = ("points", "K", "G_gt", "frustum_label", "grid_label")
+    return {key: torch.stack([s[key] for s in samples]) for key in keys}
+
+
+def success(result, G_gt) -> torch.Tensor:
+    errors = registration_errors(result.pose, G_gt)
+    return registration_success(errors["rte"], errors["rre"])
+
+
+@pytest.mark.parametrize("dof", ["2d", "4dof", "3d"])
+def test_inverse_projection_recovers_synthetic_pose(dof):
+    points, G_gt, K, labels = synthetic_scene(2)
+    result = InverseProjectionSolver(dof=dof)(points, labels, K, SIZE)
+    errors = registration_errors(result.pose, G_gt)
+    assert result.success.all()
+    assert result.pose.shape == (2, 4, 4) and result.cost.shape == (2,)
+    assert (errors["rte"] < 0.5).all() and (errors["rre"] < 2.0).all(), errors
+
+
+def test_inverse_projection_2d_keeps_the_2d_family():
+    points, G_gt, K, labels = synthetic_scene(2)
+    pose = InverseProjectionSolver(dof="2d")(points, labels, K, SIZE).pose
+    assert torch.allclose(pose[:, 1, 3], torch.zeros(2), atol=1e-5)
+    assert torch.allclose(pose[:, 1, :3], torch.tensor([0.0, 1.0, 0.0]).expand(2, 3), atol=1e-5)
+
+
+def test_inverse_projection_on_real_kitti(kitti_sample):
+    batch = kitti_batch(kitti_sample, 2)
+    args = (batch["points"], batch["frustum_label"], batch["K"], SIZE)
+    for dof in ("2d", "3d"):
+        result = InverseProjectionSolver(dof=dof)(*args)
+        assert success(result, batch["G_gt"]).all(), dof
+        assert registration_errors(result.pose, batch["G_gt"])["rte"].median() < 0.3
+
+
+def test_soft_labels_recover_the_pose():
+    points, G_gt, K, labels = synthetic_scene(2, seed=1)
+    probability = torch.where(labels, 0.8, 0.2)
+    result = InverseProjectionSolver(soft_labels=True)(points, probability, K, SIZE)
+    assert success(result, G_gt).all()
+
+
+def test_init_pose_is_used_as_a_start():
+    points, G_gt, K, labels = synthetic_scene(2, seed=2)
+    # One random start and no grid rarely finds the basin; the given pose does.
+    solver = InverseProjectionSolver(num_inits=1, grid_size=0, refine_top=1)
+    near_truth = yaw_translation_pose(torch.full((2,), 0.05), torch.zeros(2, 3)) @ G_gt
+    assert success(solver(points, labels, K, SIZE, init_pose=near_truth), G_gt).all()
+
+
+def test_solver_is_deterministic_given_its_seed():
+    points, _, K, labels = synthetic_scene(1, n=2048, seed=3)
+    noisy = flip_random(labels, 0.05, torch.Generator().manual_seed(0))
+    solver = dict(seed=7, num_inits=10, coarse_iterations=10, iterations=10)
+    first = InverseProjectionSolver(**solver)(points, noisy, K, SIZE)
+    second = InverseProjectionSolver(**solver)(points, noisy, K, SIZE)
+    assert torch.equal(first.pose, second.pose) and torch.equal(first.cost, second.cost)
+
+
+def test_degenerate_inputs_are_flagged_failures():
+    points, G_gt, K, labels = synthetic_scene(5, n=2048, seed=4)
+    labels = labels.clone()
+    labels[0] = False  # no point inside
+    labels[1] = True  # every point inside
+    points = points.clone()
+    points[2, 7] = float("nan")
+    result = InverseProjectionSolver()(points, labels, K, SIZE)
+    assert result.success.tolist() == [False, False, False, True, True]
+    assert torch.isfinite(result.pose).all()
+    assert torch.equal(result.pose[:3], torch.eye(4).expand(3, 4, 4))
+    assert torch.isinf(result.cost[:3]).all() and torch.isfinite(result.cost[3:]).all()
+    assert success(result, G_gt)[3:].all()
+
+    few = InverseProjectionSolver()(points[3:, :9], labels[3:, :9], K[3:], SIZE)
+    assert not few.success.any() and torch.isfinite(few.pose).all()
+
+
+def test_grid_pnp_recovers_the_pose_from_exact_grid_labels(kitti_sample):
+    batch = kitti_batch(kitti_sample, 2, seed=1)
+    solver = GridPnPSolver()
+    assert isinstance(solver, PoseSolver) and solver.label_kind == "grid"
+    result = solver(batch["points"], batch["grid_label"], batch["K"], SIZE)
+    errors = registration_errors(result.pose, batch["G_gt"])
+    assert result.success.all()
+    assert (errors["rte"] < 1.0).all() and (errors["rre"] < 3.0).all(), errors
+    again = solver(batch["points"], batch["grid_label"], batch["K"], SIZE)
+    assert torch.equal(result.pose, again.pose)
+
+
+def test_grid_pnp_flags_too_few_points():
+    points, G_gt, K, _ = synthetic_scene(2, n=512, seed=5)
+    cells = grid_labels(points, G_gt, K, SIZE)
+    cells[0] = -1
+    cells[1, :] = torch.where(torch.arange(512) < 3, cells[1], torch.full_like(cells[1], -1))
+    result = GridPnPSolver()(points, cells, K, SIZE)
+    assert not result.success.any()
+    assert torch.equal(result.pose, torch.eye(4).expand(2, 4, 4)) and torch.isinf(result.cost).all()
+
+
+def test_random_flips_hit_the_requested_rate():
+    labels = torch.zeros(4, 50000, dtype=torch.bool)
+    flipped = flip_random(labels, 0.05, torch.Generator().manual_seed(0))
+    assert abs(flipped.float().mean().item() - 0.05) < 0.005
+    assert torch.equal(flip_random(labels, 0.0), labels)
+
+
+def test_boundary_distance_and_flips():
+    # One point on the optical axis, one on the left side plane, one far outside.
+    points = torch.tensor([[[0.0, 0.0, 10.0], [-256 / 360 * 10, 0.0, 10.0], [50.0, 0.0, 1.0]]])
+    G = torch.eye(4)[None]
+    distance = frustum_boundary_distance(points, G, K_SYNTH[None], SIZE)
+    # Axis point: the nearest sides are the top / bottom planes (80 px of 360 px focal).
+    assert distance[0, 0] == pytest.approx(-10 * 80 / math.hypot(360, 80), rel=1e-5)
+    assert distance[0, 1] == pytest.approx(0.0, abs=1e-5)
+    assert distance[0, 2] > 10
+    labels = frustum_labels(points, G, K_SYNTH[None], SIZE)
+    always = flip_near_boundary(labels, points, G, K_SYNTH[None], SIZE, distance=1.0, probability=1.0)
+    assert always.tolist() == [[True, not labels[0, 1].item(), False]]
+
+
+def test_far_edge_pattern_only_adds_far_inside_labels():
+    points, G_gt, K, labels = synthetic_scene(2, seed=6)
+    noisy = flip_far_edges(labels, points, G_gt, K, SIZE, probability=1.0, min_depth=20.0)
+    added = noisy & ~labels
+    assert (noisy | ~labels).all()  # nothing labelled inside was removed
+    assert added.any()
+    depth = (points @ G_gt[:, :3, :3].transpose(1, 2) + G_gt[:, None, :3, 3])[..., 2]
+    assert (depth[added] > 20).all()
+
+
+def test_corrupt_labels_needs_geometry_for_geometric_noise():
+    labels = torch.zeros(1, 10, dtype=torch.bool)
+    with pytest.raises(ValueError):
+        corrupt_labels(labels, boundary_distance=1.0)
+    assert corrupt_labels(labels, flip_rate=1.0).all()
+
+
+@pytest.mark.slow
+def test_oracle_success_on_the_whole_real_sample(kitti_sample):
+    # 8 frames x 2 perturbations; the issue's targets: 2d >= 98%, 3d >= 95%.
+    batches = [kitti_batch(kitti_sample, 8, seed=seed) for seed in (10, 11)]
+    for dof, target in (("2d", 0.98), ("3d", 0.95)):
+        solver = InverseProjectionSolver(dof=dof)
+        ok = torch.cat([success(solver(b["points"], b["frustum_label"], b["K"], SIZE), b["G_gt"]) for b in batches])
+        assert ok.double().mean() >= target, (dof, ok)
