@@ -9,6 +9,8 @@ rejected by the parser with the valid choices.
 
 from __future__ import annotations
 
+import warnings
+
 from lightning.pytorch import LightningDataModule, LightningModule
 from lightning.pytorch.cli import LightningCLI
 
@@ -21,6 +23,9 @@ class DeepI2PCLI(LightningCLI):
 
 
 def run_lightning_cli(argv: list[str]) -> DeepI2PCLI:
+    """Run LightningCLI on ``argv`` (``["fit", "--config", ...]``) and return it."""
+    # The console script hands its own argv over explicitly; that is intended.
+    warnings.filterwarnings("ignore", message="LightningCLI's args parameter is intended")
     return DeepI2PCLI(
         model_class=LightningModule,
         datamodule_class=LightningDataModule,

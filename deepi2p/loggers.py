@@ -51,7 +51,11 @@ class WandbLogger(_LightningWandbLogger):
         name: str | None = None,
         log_model: bool = False,
     ) -> None:
-        if offline is None:
+        if os.environ.get("WANDB_MODE"):
+            # Lightning's offline=True would overwrite WANDB_MODE (with "dryrun");
+            # the environment decides instead ("disabled", "offline", "online").
+            offline = False
+        elif offline is None:
             offline = not wandb_api_key_configured()
         # the service process must not wait on a network that is not there
         os.environ.setdefault("WANDB_INIT_TIMEOUT", "30")

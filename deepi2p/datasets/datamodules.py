@@ -99,6 +99,10 @@ class KittiDataModule(_PairDataModule):
         on_error: ``raise`` on a bad file, or ``skip`` it with a warning.
         batch_size: samples per batch.
         num_workers: loader processes (0: in the main process).
+        image_size: ``(H, W)`` of the final crop (multiples of 32).
+        crop_top: image rows dropped from the top before scaling.
+        image_scale: resize factor after the row crop (0.5 in the paper).
+        point_jitter: training noise std on points (m).
     """
 
     def __init__(
@@ -123,6 +127,10 @@ class KittiDataModule(_PairDataModule):
         on_error: OnError = "raise",
         batch_size: int = 8,
         num_workers: int = 4,
+        image_size: tuple[int, int] = (160, 512),
+        crop_top: int = 50,
+        image_scale: float = 0.5,
+        point_jitter: float = 0.01,
     ) -> None:
         super().__init__(batch_size, num_workers)
         self.save_hyperparameters()
@@ -143,6 +151,10 @@ class KittiDataModule(_PairDataModule):
             cache_dir=cache_dir,
             seed=seed,
             on_error=on_error,
+            image_size=tuple(image_size),
+            crop_top=crop_top,
+            image_scale=image_scale,
+            point_jitter=point_jitter,
         )
 
     def _make(self, split: str) -> KittiOdometry:
@@ -192,6 +204,10 @@ class SyntheticDataModule(KittiDataModule):
         on_error: OnError = "raise",
         batch_size: int = 8,
         num_workers: int = 2,
+        image_size: tuple[int, int] = (160, 512),
+        crop_top: int = 50,
+        image_scale: float = 0.5,
+        point_jitter: float = 0.01,
     ) -> None:
         if num_sequences < 1:
             raise ValueError(f"num_sequences must be at least 1, not {num_sequences}")
@@ -204,6 +220,7 @@ class SyntheticDataModule(KittiDataModule):
             test_sequences if test_sequences is not None else held_out,
             cameras, num_points, max_translation, accumulation_offsets, voxel_size, max_range, rotation_range,
             translation_range, num_nodes1, num_nodes2, cache_dir, seed, on_error, batch_size, num_workers,
+            image_size, crop_top, image_scale, point_jitter,
         )  # fmt: skip
         self.save_hyperparameters()
         self.num_sequences = num_sequences
@@ -220,7 +237,10 @@ class SyntheticDataModule(KittiDataModule):
         # Generate beside the target and rename, so no reader sees half a world;
         # an interrupted generation resumes from its complete frames.
         partial = root.with_name(f".{root.name}.partial")
-        generate(partial, sequences=self.num_sequences, frames=self.frames, seed=self.world_seed, resume=partial.exists())
+        generate(
+            partial, sequences=self.num_sequences, frames=self.frames, seed=self.world_seed,
+            resume=partial.exists(), workers=min(4, os.cpu_count() or 1),
+        )  # fmt: skip
         root.parent.mkdir(parents=True, exist_ok=True)
         os.replace(partial, root)
 

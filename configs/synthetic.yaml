@@ -1,0 +1,91 @@
+# The embedded default: the synthetic street world (generated on first use into
+# data/synthetic), a small DeepI2P that trains usefully on a 2-core CPU in about
+# ten minutes, and the solvers in validation. `make demo` runs it end to end.
+#   deepi2p fit --config configs/synthetic.yaml
+# Protocol: CorrI2P's same-frame pairing (image and scan of one frame) with a
+# random yaw in [-pi, pi] and +-10 m along camera x and z, 4096 points, a
+# 64 x 256 crop of the 0.25-scaled image.
+seed_everything: 0
+trainer:
+  max_epochs: 12
+  accelerator: cpu
+  devices: 1
+  log_every_n_steps: 10
+  default_root_dir: runs/synthetic
+  num_sanity_val_steps: 0
+  logger:
+    - class_path: lightning.pytorch.loggers.CSVLogger
+      init_args:
+        save_dir: runs/synthetic
+        name: csv
+    - class_path: deepi2p.loggers.WandbLogger
+      init_args:
+        project: deepi2p
+        group: synthetic
+        tags: [synthetic, demo]
+        job_type: train
+        save_dir: runs/synthetic
+  callbacks:
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
+      init_args:
+        monitor: val/success
+        mode: max
+        save_last: true
+        filename: best-{epoch}-{step}
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
+      init_args:
+        every_n_train_steps: 50
+        save_top_k: -1
+        filename: step-{step}
+    - class_path: deepi2p.callbacks.FigureCallback
+model:
+  class_path: deepi2p.models.DeepI2P
+  init_args:
+    image_size: [64, 256]
+    point_encoder:
+      class_path: deepi2p.models.SONetEncoder
+      init_args:
+        num_nodes: [64, 32]
+        channels: [32, 64, 128]
+    image_encoder:
+      class_path: deepi2p.models.ResNetEncoder
+      init_args:
+        arch: resnet18
+        pretrained: false
+        channels: [64, 128, 128]
+    fusion:
+      class_path: deepi2p.models.AttentionFusion
+      init_args:
+        image_size: [64, 256]
+        node_channels: [32, 64]
+        global_channels: 128
+        hidden: 64
+    decoder:
+      class_path: deepi2p.models.Decoder
+      init_args:
+        point_channels: [32, 64, 128]
+        image_channels: [64, 128, 128]
+        channels: [128, 64, 64]
+    solvers:
+      - class_path: deepi2p.solvers.InverseProjectionSolver
+        init_args:
+          dof: 2d
+      - class_path: deepi2p.solvers.GridPnPSolver
+    lr: 0.001
+    lr_step_epochs: 8
+    solve_every_n_epochs: 2
+data:
+  class_path: deepi2p.datasets.SyntheticDataModule
+  init_args:
+    root: data/synthetic
+    num_sequences: 3
+    frames: 150
+    pairing: same_frame
+    num_points: 4096
+    num_nodes1: 64
+    num_nodes2: 32
+    image_size: [64, 256]
+    crop_top: 50
+    image_scale: 0.25
+    batch_size: 8
+    num_workers: 1

@@ -1,0 +1,124 @@
+import json
+import os
+from pathlib import Path
+
+import pytest
+import yaml
+
+from deepi2p.cli import main
+from tests.conftest import tiny_fit_args
+
+REPO = Path(__file__).resolve().parents[1]
+CONFIGS = REPO / "configs"
+BASE_CONFIGS = ["kitti.yaml", "oxford.yaml", "synthetic.yaml"]
+OVERLAYS = ["no_attention.yaml", "grid_pnp.yaml", "solver_3d.yaml", "regression.yaml"]
+
+
+def print_config(capsys, *configs: str, extra: tuple[str, ...] = ()) -> dict:
+    args = ["fit"]
+    for config in configs:
+        args += ["--config", str(CONFIGS / config)]
+    with pytest.raises(SystemExit) as exit_info:
+        main([*args, *extra, "--print_config"])
+    assert exit_info.value.code in (0, None)
+    return yaml.safe_load(capsys.readouterr().out)
+
+
+def test_every_config_file_is_covered():
+    assert sorted(p.name for p in CONFIGS.glob("*.yaml")) == sorted(BASE_CONFIGS + OVERLAYS)
+
+
+@pytest.mark.parametrize("config", BASE_CONFIGS)
+def test_base_configs_parse(capsys, config):
+    resolved = print_config(capsys, config)
+    assert resolved["model"]["class_path"] == "deepi2p.models.DeepI2P"
+    assert resolved["data"]["class_path"].startswith("deepi2p.datasets.")
+
+
+@pytest.mark.parametrize("overlay", OVERLAYS)
+def test_overlays_compose_on_kitti(capsys, overlay):
+    resolved = print_config(capsys, "kitti.yaml", overlay)
+    model = resolved["model"]
+    if overlay == "no_attention.yaml":
+        assert model["init_args"]["fusion"]["class_path"] == "deepi2p.models.NoFusion"
+    elif overlay == "grid_pnp.yaml":
+        assert [s["class_path"] for s in model["init_args"]["solvers"]] == ["deepi2p.solvers.GridPnPSolver"]
+    elif overlay == "solver_3d.yaml":
+        assert [s["init_args"]["dof"] for s in model["init_args"]["solvers"]] == ["2d", "3d"]
+    else:
+        assert model["class_path"] == "deepi2p.models.DirectRegression"
+        assert model["init_args"]["image_encoder"]["init_args"]["arch"] == "resnet34"
+
+
+def test_component_swapped_from_the_command_line_by_short_name(capsys):
+    resolved = print_config(capsys, "synthetic.yaml", extra=("--model.init_args.fusion", "NoFusion"))
+    assert resolved["model"]["init_args"]["fusion"]["class_path"] == "deepi2p.models.NoFusion"
+
+
+def test_unknown_component_is_a_usage_error(capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main(["fit", "--config", str(CONFIGS / "synthetic.yaml"), "--model.init_args.fusion", "NoFusoin"])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert "NoFusoin" in err and "Traceback" not in err
+
+
+def test_top_level_help_and_unknown_subcommand(capsys):
+    assert main(["--help"]) == 0
+    out = capsys.readouterr().out
+    for name in ("fit", "evaluate", "register", "synth", "prepare-oxford", "report"):
+        assert name in out
+    assert main(["frobnicate"]) == 2
+    assert "unknown subcommand 'frobnicate'" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_fit_writes_logs_config_checkpoints_figures_then_evaluate(tiny_world, tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    main(["fit", "--config", str(CONFIGS / "synthetic.yaml"), *tiny_fit_args(tiny_world, tmp_path / "runs")])
+    run = tmp_path / "runs" / "synthetic" / "csv" / "version_0"
+    log = (run / "metrics.csv").read_text()
+    assert "train/loss" in log and "val/InverseProjection2D/success" in log and "val/success" in log
+    saved = yaml.safe_load((run / "config.yaml").read_text())
+    assert saved["data"]["init_args"]["root"] == str(tiny_world)
+    checkpoints = sorted(p.name for p in (run / "checkpoints").glob("*.ckpt"))
+    assert "last.ckpt" in checkpoints and any(name.startswith("best-") for name in checkpoints)
+    figures = sorted(p.name for p in (run / "figures").glob("*.png"))
+    assert figures == ["epoch_000_classification.png", "epoch_000_histograms.png"]
+
+    out = tmp_path / "eval"
+    code = main(["evaluate", "--config", str(run / "config.yaml"), "--ckpt_path", str(run / "checkpoints" / "last.ckpt"),
+                 "--output", str(out), "--split", "test"])
+    assert code == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert set(metrics["solvers"]) == {"InverseProjection2D", "GridPnPSolver"}
+    for entry in metrics["solvers"].values():
+        assert entry["n"] == 6
+        assert {"rte_mean", "rte_std", "rte_median", "rre_mean", "rre_std", "rre_median", "rre_geodesic_mean", "success_rate"} <= set(entry)
+    assert 0.0 <= metrics["frustum_accuracy"] <= 1.0
+    assert (out / "per_sample.csv").read_text().count("\n") == 1 + 2 * 6
+    assert (out / "histograms.png").exists() and (out / "classification.png").exists()
+    assert "InverseProjection2D" in capsys.readouterr().out
+
+    # the same output folder again is refused, not overwritten
+    assert main(["evaluate", "--config", str(run / "config.yaml"), "--ckpt_path", str(run / "checkpoints" / "last.ckpt"),
+                 "--output", str(out)]) == 2
+    assert "exists" in capsys.readouterr().err
+
+
+def test_evaluate_oracle_labels_register_the_pose(tiny_world, tmp_path, capsys):
+    out = tmp_path / "oracle"
+    args = ["evaluate", "--config", str(CONFIGS / "synthetic.yaml"), "--oracle", "true", "--output", str(out),
+            "--data.init_args.root", str(tiny_world), "--data.init_args.num_sequences", "2",
+            "--data.init_args.num_workers", "0", "--data.init_args.num_points", "4096"]
+    assert main(args) == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["frustum_accuracy"] == 1.0 and metrics["oracle"] is True
+    # exact labels: the 2D inverse projection finds the pose of (nearly) every pair
+    assert metrics["solvers"]["InverseProjection2D"]["success_rate"] >= 5 / 6
+
+
+def test_evaluate_without_checkpoint_or_oracle_is_a_usage_error(tmp_path, capsys):
+    code = main(["evaluate", "--config", str(CONFIGS / "synthetic.yaml"), "--output", str(tmp_path / "x")])
+    assert code == 2
+    assert "--ckpt_path" in capsys.readouterr().err
