@@ -59,8 +59,11 @@ def build_parser() -> ArgumentParser:
     parser.add_argument("--config", action=ActionConfigFile, help="config file(s) of `deepi2p fit`")
     parser.add_subclass_arguments(LightningModule, "model", required=True, help="the model (and its solvers)")
     parser.add_subclass_arguments(LightningDataModule, "data", required=True, help="the data module")
-    parser.add_argument("--trainer", type=dict, default={}, help="accepted from fit configs; unused here")
+    # keys of a `deepi2p fit` config (and of the config.yaml a run saves) that evaluation does not use
+    for key in ("trainer", "optimizer", "lr_scheduler"):
+        parser.add_argument(f"--{key}", type=dict | None, default=None, help="accepted from fit configs; unused here")
     parser.add_argument("--seed_everything", type=int | bool | None, default=None, help="accepted from fit configs")
+    parser.add_argument("--weights_only", type=bool | None, default=None, help="accepted from fit configs")
     parser.add_argument("--ckpt_path", type=str | None, default=None, help="checkpoint of `deepi2p fit`")
     parser.add_argument("--oracle", type=bool, default=False, help="give the solvers the ground-truth labels")
     parser.add_argument("--label_noise", type=float, default=0.0, help="with --oracle: flip each label with this probability")
