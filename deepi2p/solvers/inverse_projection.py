@@ -33,7 +33,8 @@ from ..geometry import Z_MIN, se3_exp, transform_points, yaw_translation_pose
 from .base import PoseSolver, SolverResult
 
 Dof = Literal["2d", "4dof", "3d"]
-Loss = Literal["cauchy", "l2"]
+Loss = Literal["cauchy", "huber", "truncated", "l2"]
+Selection = Literal["cost", "consensus"]
 
 # Columns of the left increment xi = [t, omega] (kornia's Se3 order) that each
 # parametrisation frees: 2D is yaw about the camera's y axis plus x, z.
@@ -41,12 +42,22 @@ _FREE = {"2d": (0, 2, 4), "4dof": (0, 1, 2, 4), "3d": (0, 1, 2, 3, 4, 5)}
 
 
 def _rho(s: torch.Tensor, loss: Loss, scale: float) -> tuple[torch.Tensor, torch.Tensor]:
-    """Robust loss ``rho(s)`` of squared residuals ``s`` and its derivative, the
-    IRLS weight (Ceres' loss functions: Cauchy ``c^2 log(1 + s / c^2)``)."""
+    """Robust loss ``rho(s)`` of squared residuals ``s`` (px^2) with ``scale`` (px)
+    and its derivative, the IRLS weight (as Ceres' loss functions: Cauchy
+    ``c^2 log(1 + s / c^2)``; Huber; truncated quadratic ``min(s, c^2)``, whose
+    outliers get no weight)."""
+    c2 = scale * scale
     if loss == "l2":
         return s, torch.ones_like(s)
-    c2 = scale * scale
-    return c2 * torch.log1p(s / c2), 1.0 / (1.0 + s / c2)
+    if loss == "cauchy":
+        return c2 * torch.log1p(s / c2), 1.0 / (1.0 + s / c2)
+    inlier = s <= c2
+    if loss == "huber":
+        root = s.clamp_min(c2).sqrt()
+        return torch.where(inlier, s, 2 * scale * root - c2), torch.where(inlier, 1.0, scale / root)
+    if loss == "truncated":
+        return torch.where(inlier, s, torch.full_like(s, c2)), inlier.to(s.dtype)
+    raise ValueError(f"unknown loss {loss!r}")
 
 
 class _Problem:
@@ -56,7 +67,7 @@ class _Problem:
     ``weight (B, N)`` per-point weight, ``K (B, 3, 3)``. Poses are ``(B, I, 4, 4)``.
     """
 
-    def __init__(self, points, inside, weight, K, image_size, alpha, z_min, loss, loss_scale, soft):
+    def __init__(self, points, inside, weight, K, image_size, alpha, z_min, loss, loss_scale, soft, max_behind=math.inf):
         self.points = points[:, None]  # (B, 1, N, 3) against (B, I, ...)
         self.inside = inside[:, None]
         self.weight = weight[:, None]
@@ -66,7 +77,7 @@ class _Problem:
         k = K[:, None, None]  # (B, 1, 1, 3, 3)
         self.fx, self.s, self.cx = k[..., 0, 0], k[..., 0, 1], k[..., 0, 2]
         self.fy, self.cy = k[..., 1, 1], k[..., 1, 2]
-        self.alpha, self.z_min = alpha, z_min
+        self.alpha, self.z_min, self.max_behind = alpha, z_min, max_behind
         self.loss, self.loss_scale = loss, loss_scale
 
     def _terms(self, X: torch.Tensor, grad: bool):
@@ -83,11 +94,13 @@ class _Problem:
         W, H = self.W, self.H
         # Eq. 11-12, label inside: distance of the projection outside the borders,
         # plus alpha * depth behind the camera. Behind the camera the pixel terms
-        # are dropped (they blow up as z -> 0-, lesson 6), so only the depth term
-        # pulls the point forward.
+        # are dropped (they blow up as z -> 0-, lesson 6), so only the depth term,
+        # capped at max_behind px, pulls the point forward.
         out_u = torch.relu(-u) + torch.relu(u - W)
         out_v = torch.relu(-v) + torch.relu(v - H)
-        r1 = torch.where(front, out_u + out_v, self.alpha * (self.z_min - z))
+        behind = self.alpha * (self.z_min - z)
+        capped = behind > self.max_behind
+        r1 = torch.where(front, out_u + out_v, behind.clamp_max(self.max_behind))
         # Eq. 13-14, label outside: distance to the nearest border pair, on the
         # points that project inside the image and in front of the camera.
         seen = front & (u >= 0) & (u < W) & (v >= 0) & (v < H)
@@ -102,7 +115,7 @@ class _Problem:
         a1 = ((u > W).to(u.dtype) - (u < 0).to(u.dtype)) * front
         b1 = ((v > H).to(u.dtype) - (v < 0).to(u.dtype)) * front
         c1 = a1[..., None] * u_X + b1[..., None] * v_X
-        c1[..., 2] = torch.where(front, c1[..., 2], torch.full_like(z, -self.alpha))
+        c1[..., 2] = torch.where(front, c1[..., 2], torch.where(capped, 0.0, -self.alpha))
         a0 = -torch.sign(du) * seen
         b0 = -torch.sign(dv) * seen
         c0 = a0[..., None] * u_X + b0[..., None] * v_X
@@ -127,6 +140,17 @@ class _Problem:
         for r, _, w in self._residuals(X, grad=False):
             cost = cost + 0.5 * (w * _rho(r * r, self.loss, self.loss_scale)[0]).sum(-1)
         return cost.to(torch.float64)
+
+    def agreement(self, G: torch.Tensor) -> torch.Tensor:
+        """Weighted count ``(B, I)`` of points whose label the poses ``G (B, I, 4, 4)``
+        reproduce: the paper's Eq. 8 objective, the number of correct frustum labels."""
+        X = transform_points(G.to(self.points.dtype), self.points)
+        (r1, _), (r0, _) = self._terms(X, grad=False)
+        # A point labelled inside is explained when its residual is zero
+        # (it projects inside, in front); one labelled outside likewise.
+        predicted = r1 == 0
+        labelled = self.inside > 0.5
+        return (self.weight * (predicted == labelled)).sum(-1).to(torch.float64)
 
     def normal_equations(self, G: torch.Tensor, free: tuple[int, ...]):
         """Cost ``(B, I)``, ``J^T W J (B, I, p, p)`` and ``J^T W r (B, I, p)`` in
@@ -247,9 +271,17 @@ class InverseProjectionSolver(PoseSolver):
         loss: robust loss on each point's residual (``"cauchy"``, as the reference's
             Ceres ``CauchyLoss``, or ``"l2"``).
         loss_scale: scale (px) of the robust loss.
+        max_behind: cap (px) of that behind-the-camera term, so a few points
+            labelled inside by mistake far behind the camera cannot dominate.
         soft_labels: use ``labels`` as probabilities of 'inside' (each point costs
             ``p rho(r_inside^2) + (1 - p) rho(r_outside^2)``) instead of thresholding
             them at 0.5.
+        confidence_weights: weight each point by its label's confidence ``|2 p - 1|``,
+            so uncertain labels count less.
+        selection: how the winning init is picked, at the subsample-to-full
+            hand-over and at the end: ``"cost"`` (the paper: lowest relaxed cost)
+            or ``"consensus"`` (most labels reproduced, the count of Eq. 8; ties
+            go to the lower cost).
         subsample: points per batch item for the global search and the first LM.
         coarse_iterations: LM iterations on the subsample.
         refine_top: best inits refined on all points.
@@ -278,7 +310,10 @@ class InverseProjectionSolver(PoseSolver):
         alpha: float = 10.0,
         loss: Loss = "cauchy",
         loss_scale: float = 1.0,
+        max_behind: float = math.inf,
         soft_labels: bool = False,
+        confidence_weights: bool = False,
+        selection: Selection = "cost",
         subsample: int = 2048,
         coarse_iterations: int = 30,
         refine_top: int = 5,
@@ -301,7 +336,12 @@ class InverseProjectionSolver(PoseSolver):
         self.alpha = alpha
         self.loss = loss
         self.loss_scale = loss_scale
+        self.max_behind = max_behind
         self.soft_labels = soft_labels
+        self.confidence_weights = confidence_weights
+        if selection not in ("cost", "consensus"):
+            raise ValueError(f"selection must be 'cost' or 'consensus', got {selection!r}")
+        self.selection = selection
         self.subsample = subsample
         self.coarse_iterations = coarse_iterations
         self.refine_top = refine_top
@@ -317,8 +357,9 @@ class InverseProjectionSolver(PoseSolver):
 
     def _problem(self, points, inside, weight, K, image_size) -> _Problem:
         return _Problem(
-            points, inside, weight, K, image_size, self.alpha, self.z_min, self.loss, self.loss_scale, self.soft_labels
-        )
+            points, inside, weight, K, image_size, self.alpha, self.z_min, self.loss, self.loss_scale,
+            self.soft_labels, self.max_behind,
+        )  # fmt: skip
 
     def _candidates(self, xz, inside, generator, init_pose):
         """Candidate start poses ``(B, M, 4, 4)`` float64: grid and random camera
@@ -346,6 +387,22 @@ class InverseProjectionSolver(PoseSolver):
             centres = torch.cat([centres, centre[:, None]], 1)
         return _pose_from_centre(yaw.double(), centres.double())
 
+    def starts(self, points, inside, K, image_size, generator, init_pose=None) -> tuple[_Problem, torch.Tensor]:
+        """The global search: the subsample's problem and the ``num_inits`` best
+        candidate starts ``(B, num_inits, 4, 4)`` float64 on it (``points (B, N, 3)``,
+        ``inside (B, N)``, ``K (B, 3, 3)``, drawing from ``generator``)."""
+        B, N, _ = points.shape
+        S = min(self.subsample, N)
+        index = torch.rand(B, N, generator=generator, dtype=points.dtype, device=points.device).argsort(1)[:, :S]
+        sub_points = points.gather(1, index[..., None].expand(-1, -1, 3))
+        sub_inside = inside.gather(1, index)
+        sub = self._problem(sub_points, sub_inside, self._weight(sub_inside), K, image_size)
+        poses = self._candidates(sub_points[..., [0, 2]], sub_inside, generator, init_pose)
+        if poses.shape[1] > self.num_inits:
+            best = sub.cost(poses).topk(self.num_inits, dim=1, largest=False).indices
+            poses = poses.gather(1, best[..., None, None].expand(-1, -1, 4, 4))
+        return sub, poses
+
     def __call__(
         self,
         points: torch.Tensor,
@@ -365,7 +422,7 @@ class InverseProjectionSolver(PoseSolver):
         points = torch.where(valid[:, None, None], points, torch.zeros_like(points))
         inside = torch.where(valid[:, None], inside, torch.zeros_like(inside))
         K = torch.where(valid[:, None, None], K.to(dtype), torch.eye(3, dtype=dtype, device=device))
-        weight = torch.ones_like(inside)
+        weight = self._weight(inside)
 
         generator = torch.Generator(device).manual_seed(self.seed)
         # 2D keeps the camera centre at height 0 of the point-cloud frame.
@@ -373,27 +430,19 @@ class InverseProjectionSolver(PoseSolver):
         bound = torch.tensor([rx, ry if self.dof != "2d" else 0.0, rz], dtype=torch.float64, device=device)
 
         # Stages 1-2: global search and 2D LM on a subsample.
-        S = min(self.subsample, N)
-        index = torch.rand(B, N, generator=generator, dtype=dtype, device=device).argsort(1)[:, :S]
-        sub_points = points.gather(1, index[..., None].expand(-1, -1, 3))
-        sub_inside = inside.gather(1, index)
-        sub = self._problem(sub_points, sub_inside, weight.gather(1, index), K, image_size)
-        poses = self._candidates(sub_points[..., [0, 2]], sub_inside, generator, init_pose)
-        if poses.shape[1] > self.num_inits:
-            best = sub.cost(poses).topk(self.num_inits, dim=1, largest=False).indices
-            poses = poses.gather(1, best[..., None, None].expand(-1, -1, 4, 4))
+        sub, poses = self.starts(points, inside, K, image_size, generator, init_pose)
         poses, cost = levenberg_marquardt(sub, poses, "2d", self.coarse_iterations, bound, self.cost_tolerance)
 
         # Stage 3: refine the best inits on all points, in 2D, then in `dof`.
         top = min(self.refine_top, poses.shape[1])
-        best = cost.topk(top, dim=1, largest=False).indices
+        best = self._score(sub, poses, cost).topk(top, dim=1, largest=False).indices
         poses = poses.gather(1, best[..., None, None].expand(-1, -1, 4, 4))
         full = self._problem(points, inside, weight, K, image_size)
         poses, cost = levenberg_marquardt(full, poses, "2d", self.iterations, bound, self.cost_tolerance)
         if self.dof != "2d":
             poses, cost = levenberg_marquardt(full, poses, self.dof, self.iterations, bound, self.cost_tolerance)
 
-        winner = cost.argmin(1)
+        winner = self._score(full, poses, cost).argmin(1)
         pose = poses[torch.arange(B, device=device), winner]
         cost = cost.gather(1, winner[:, None])[:, 0]
         success = valid & torch.isfinite(pose).flatten(1).all(1) & torch.isfinite(cost)
@@ -401,6 +450,16 @@ class InverseProjectionSolver(PoseSolver):
         pose = torch.where(success[:, None, None], pose, eye)
         cost = torch.where(success, cost, torch.full_like(cost, math.inf))
         return SolverResult(pose=pose.to(dtype), cost=cost, success=success)
+
+    def _weight(self, inside: torch.Tensor) -> torch.Tensor:
+        return (2 * inside - 1).abs() if self.confidence_weights else torch.ones_like(inside)
+
+    def _score(self, problem: _Problem, poses: torch.Tensor, cost: torch.Tensor) -> torch.Tensor:
+        """Lower is better ``(B, I)``: the cost, or minus the Eq. 8 count (cost breaks ties)."""
+        if self.selection == "cost":
+            return cost
+        # cost / (1 + cost) < 1 orders ties without outweighing one label.
+        return -problem.agreement(poses) + cost / (1 + cost)
 
     def _valid(self, points: torch.Tensor, inside: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
         """``(B,)`` mask of items the solver can work on (see the class docstring)."""

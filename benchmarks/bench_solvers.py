@@ -1,0 +1,198 @@
+"""Benchmark of the pose solvers (issue 6) on the shared real KITTI sample.
+
+Oracle frustum labels of ``same_frame`` pairs (yaw in [-pi, pi], +-10 m along x
+and z, 160 x 512 crop, 20480 points), in one run on the same inputs:
+
+1. the batched inverse-projection solver against the same cost minimised init
+   by init with ``scipy.optimize.least_squares`` (the stand-in for the reference's
+   Ceres loop), from the same starts: time per frame and final cost;
+2. success, median RTE / RRE and time per frame of every solver (2d, 4dof, 3d,
+   RANSAC EPnP on grid labels), and of 2d with 2%, 5%, 10% of labels flipped;
+3. accuracy and time against the number of inits (Table 2) and of points.
+
+    python benchmarks/bench_solvers.py [--device cuda] [--perturbations 2]
+
+Prints markdown tables for benchmarks/RESULTS.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import platform
+import statistics
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from scipy.optimize import least_squares
+
+from deepi2p.datasets.kitti import KittiOdometry
+from deepi2p.geometry import registration_errors, registration_success, rotation_about_y
+from deepi2p.solvers import GridPnPSolver, InverseProjectionSolver, flip_random
+from deepi2p.solvers.inverse_projection import _pose_from_centre, _Problem
+
+ROOT = Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti_real_sample"
+SIZE = (160, 512)
+
+
+def kitti_problems(root: Path, perturbations: int, num_points: int = 20480) -> list[dict]:
+    """``same_frame`` test samples of every frame of ``root``, ``perturbations``
+    random ``G_r`` each (one dataset seed per perturbation)."""
+    problems = []
+    for seed in range(perturbations):
+        dataset = KittiOdometry(
+            root, ["00"], split="test", pairing="same_frame", cameras=[2], num_points=num_points,
+            num_nodes1=0, num_nodes2=0, seed=seed,
+        )  # fmt: skip
+        problems += [dataset[i] for i in range(len(dataset))]
+    return problems
+
+
+def sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+
+
+def run_solver(solver, problems: list[dict], device: torch.device, labels_key: str = "frustum_label", noise=None):
+    """Solve each problem alone (batch of 1); returns per-problem errors, success
+    and seconds, and the final costs."""
+    rte, rre, ok, seconds, costs = [], [], [], [], []
+    for p in problems:
+        labels = p[labels_key][None] if noise is None else noise(p)[None]
+        args = (p["points"][None].to(device), labels.to(device), p["K"][None].to(device), SIZE)
+        sync(device)
+        start = time.perf_counter()
+        result = solver(*args)
+        sync(device)
+        seconds.append(time.perf_counter() - start)
+        errors = registration_errors(result.pose.cpu(), p["G_gt"][None])
+        rte.append(errors["rte"].item())
+        rre.append(errors["rre"].item())
+        ok.append(bool(registration_success(errors["rte"], errors["rre"]).item()))
+        costs.append(result.cost.item())
+    return {"rte": rte, "rre": rre, "ok": ok, "seconds": seconds, "cost": costs}
+
+
+def summary(name: str, r: dict) -> str:
+    return (
+        f"| {name} | {len(r['ok'])} | {100 * np.mean(r['ok']):.1f}% | {np.median(r['rte']):.3f} | "
+        f"{np.median(r['rre']):.2f} | {statistics.median(r['seconds']):.3f} |"
+    )
+
+
+def scipy_solve(solver: InverseProjectionSolver, p: dict, starts: torch.Tensor) -> tuple[float, float]:
+    """Minimise the solver's cost (all points, Cauchy) from each start ``(I, 4, 4)``
+    with ``scipy.optimize.least_squares`` (trf, analytic Jacobian), one after
+    another; returns (best final cost, seconds)."""
+    points = p["points"][None].double()
+    inside = p["frustum_label"][None].double()
+    problem = _Problem(
+        points, inside, torch.ones_like(inside), p["K"][None].double(), SIZE,
+        solver.alpha, solver.z_min, solver.loss, solver.loss_scale, False,
+    )  # fmt: skip
+
+    def residual_and_jacobian(theta: np.ndarray):
+        # theta = (yaw, centre x, centre z): X = R(yaw) (P - c), so dr/dyaw is
+        # the left yaw derivative z c_x - x c_z and dr/dc = -R^T c.
+        yaw = torch.tensor([theta[0]], dtype=torch.float64)
+        G = _pose_from_centre(yaw, torch.from_numpy(theta[None, 1:].copy()))[None]
+        X = points[:, None] @ G[..., :3, :3].transpose(-1, -2) + G[..., None, :3, 3]
+        [(r, c, _)] = problem._residuals(X, grad=True)
+        r, c, X = r[0, 0], c[0, 0], X[0, 0]
+        R = rotation_about_y(yaw[0])
+        dc = -(c @ R)[:, [0, 2]]
+        J = torch.cat([(X[:, 2] * c[:, 0] - X[:, 0] * c[:, 2])[:, None], dc], 1)
+        return r.numpy(), J.numpy()
+
+    cache: dict = {}
+
+    def evaluate(theta: np.ndarray):
+        # least_squares asks for f and J at the same point: compute both once.
+        key = theta.tobytes()
+        if key not in cache:
+            cache.clear()
+            cache[key] = residual_and_jacobian(theta)
+        return cache[key]
+
+    r = solver.translation_range
+    bound = np.array([math.inf, r[0] + solver.translation_margin, r[2] + solver.translation_margin])
+    start = time.perf_counter()
+    best = math.inf
+    for G in starts.double():
+        centre = -(G[:3, :3].T @ G[:3, 3])
+        theta0 = np.array([math.atan2(G[0, 2].item(), G[2, 2].item()), centre[0].item(), centre[2].item()])
+        theta0[1:] = np.clip(theta0[1:], -bound[1:] + 1e-6, bound[1:] - 1e-6)
+        fit = least_squares(lambda x: evaluate(x)[0], theta0, jac=lambda x: evaluate(x)[1], bounds=(-bound, bound), loss="cauchy", f_scale=solver.loss_scale)
+        best = min(best, float(fit.cost))
+    return best, time.perf_counter() - start
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--root", type=Path, default=ROOT)
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--perturbations", type=int, default=2, help="random G_r per frame")
+    parser.add_argument("--scipy_frames", type=int, default=3)
+    parser.add_argument("--sweep_frames", type=int, default=8, help="problems of the init / point sweeps")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    device = torch.device(args.device)
+    problems = kitti_problems(args.root, args.perturbations)
+    print(f"machine: {platform.processor() or platform.machine()}, {torch.get_num_threads()} threads, "
+          f"device {device}, torch {torch.__version__}; {len(problems)} problems")  # fmt: skip
+
+    # Warm-up (allocator, kernels) so the first timing is not an outlier.
+    run_solver(InverseProjectionSolver(), problems[:1], device)
+
+    print("\n### Batched LM vs scipy least_squares, same starts (2d, 60 inits, 20480 points)\n")
+    print("| frame | batched s | scipy s | speed-up | batched cost | scipy best cost |")
+    print("|---|---|---|---|---|---|")
+    solver = InverseProjectionSolver()
+    ratios = []
+    for i, p in enumerate(problems[: args.scipy_frames]):
+        batched = run_solver(solver, [p], device)
+        starts = solver.starts(p["points"][None], p["frustum_label"][None].float(), p["K"][None], SIZE,
+                               torch.Generator().manual_seed(solver.seed))[1][0]  # fmt: skip
+        scipy_cost, scipy_s = scipy_solve(solver, p, starts)
+        ratios.append(scipy_s / batched["seconds"][0])
+        print(f"| {i} | {batched['seconds'][0]:.3f} | {scipy_s:.2f} | {ratios[-1]:.0f}x | "
+              f"{batched['cost'][0]:.3f} | {scipy_cost:.3f} |")  # fmt: skip
+    print(f"\nmedian speed-up {statistics.median(ratios):.0f}x")
+
+    print("\n### Solvers, oracle labels\n")
+    print("| solver | pairs | success | median RTE (m) | median RRE (deg) | s / frame |")
+    print("|---|---|---|---|---|---|")
+    for dof in ("2d", "4dof", "3d"):
+        print(summary(f"InverseProjection dof={dof}", run_solver(InverseProjectionSolver(dof=dof), problems, device)))
+    print(summary("GridPnP (RANSAC EPnP)", run_solver(GridPnPSolver(), problems, "cpu", labels_key="grid_label")))
+    for rate in (0.02, 0.05, 0.10):
+        generator = torch.Generator().manual_seed(0)
+
+        def noise(p, rate=rate, generator=generator):
+            return flip_random(p["frustum_label"][None], rate, generator)[0]
+
+        name = f"InverseProjection dof=2d, {100 * rate:.0f}% random flips"
+        print(summary(name, run_solver(InverseProjectionSolver(), problems, device, noise=noise)))
+
+    sweep = problems[: args.sweep_frames]
+    print(f"\n### Number of inits (Table 2), dof=2d, {len(sweep)} pairs\n")
+    print("| inits | grid | pairs | success | median RTE (m) | median RRE (deg) | s / frame |")
+    print("|---|---|---|---|---|---|---|")
+    for grid in (21, 0):
+        for inits in (1, 10, 30, 60):
+            r = run_solver(InverseProjectionSolver(num_inits=inits, grid_size=grid), sweep, device)
+            print(summary(f"{inits} | {'21x21' if grid else 'none (paper)'}", r))
+
+    print(f"\n### Number of points, dof=2d, 60 inits, {len(sweep)} pairs\n")
+    print("| points | pairs | success | median RTE (m) | median RRE (deg) | s / frame |")
+    print("|---|---|---|---|---|---|")
+    for n in (5120, 10240, 20480):
+        subset = [dict(p, points=p["points"][:n], frustum_label=p["frustum_label"][:n]) for p in sweep]
+        print(summary(str(n), run_solver(InverseProjectionSolver(), subset, device)))
+
+
+if __name__ == "__main__":
+    main()
