@@ -23,16 +23,20 @@ trainer:
         save_dir: runs/oxford
         name: csv
   callbacks:
+    # best by the best solver's validation success rate; every_n_epochs
+    # matches model.solve_every_n_epochs (the epochs that log val/success)
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
       init_args:
         monitor: val/success
         mode: max
-        save_last: true
+        every_n_epochs: 1
         filename: best-{epoch}-{step}
+    # step checkpoints plus last.ckpt: a killed run resumes with
+    # --ckpt_path last and loses at most every_n_train_steps steps
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
       init_args:
         every_n_train_steps: 1000
-        save_top_k: -1
+        save_last: true
         filename: step-{step}
     - class_path: lightning.pytorch.callbacks.LearningRateMonitor
     - class_path: deepi2p.callbacks.FigureCallback

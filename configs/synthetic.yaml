@@ -7,7 +7,7 @@
 # 64 x 256 crop of the 0.25-scaled image.
 seed_everything: 0
 trainer:
-  max_epochs: 12
+  max_epochs: 25
   accelerator: cpu
   devices: 1
   log_every_n_steps: 10
@@ -26,16 +26,20 @@ trainer:
         job_type: train
         save_dir: runs/synthetic
   callbacks:
+    # best by the best solver's validation success rate; every_n_epochs
+    # matches model.solve_every_n_epochs (the epochs that log val/success)
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
       init_args:
         monitor: val/success
         mode: max
-        save_last: true
+        every_n_epochs: 1
         filename: best-{epoch}-{step}
+    # step checkpoints plus last.ckpt: a killed run resumes with
+    # --ckpt_path last and loses at most every_n_train_steps steps
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
       init_args:
         every_n_train_steps: 50
-        save_top_k: -1
+        save_last: true
         filename: step-{step}
     - class_path: deepi2p.callbacks.FigureCallback
 model:
@@ -72,8 +76,9 @@ model:
           dof: 2d
       - class_path: deepi2p.solvers.GridPnPSolver
     lr: 0.001
-    lr_step_epochs: 8
-    solve_every_n_epochs: 2
+    lr_step_epochs: 10
+    solve_every_n_epochs: 1
+    max_solve_batches: 2
 data:
   class_path: deepi2p.datasets.SyntheticDataModule
   init_args:

@@ -58,9 +58,15 @@ def main(argv: list[str] | None = None) -> int:
         module = importlib.import_module(SUBCOMMANDS[name][0])
         return int(module.main(rest) or 0)
     if name in LIGHTNING_SUBCOMMANDS:
+        from .datasets import DatasetError
         from .lightning_cli import run_lightning_cli
 
-        run_lightning_cli(argv)
+        try:
+            run_lightning_cli(argv)
+        except (DatasetError, FileNotFoundError) as error:
+            # a user's data problem, named with its file: no traceback
+            print(f"deepi2p {name}: error: {error}", file=sys.stderr)
+            return 2
         return 0
     print(_usage(), file=sys.stderr)
     print(f"\ndeepi2p: error: unknown subcommand {name!r}", file=sys.stderr)

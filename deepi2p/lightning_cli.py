@@ -9,7 +9,10 @@ rejected by the parser with the valid choices.
 
 from __future__ import annotations
 
+import logging
 import warnings
+from pathlib import Path
+from typing import Any
 
 from lightning.pytorch import LightningDataModule, LightningModule
 from lightning.pytorch.cli import LightningCLI
@@ -17,9 +20,33 @@ from lightning.pytorch.cli import LightningCLI
 # imported so their classes resolve by short name from YAML
 from . import datasets, loggers, models, solvers  # noqa: F401
 
+log = logging.getLogger(__name__)
+
+
+def find_last_checkpoint(roots: list[Path]) -> Path | None:
+    """The newest ``last*.ckpt`` below any of ``roots`` (each run version keeps its own)."""
+    found = [p for root in roots if root.is_dir() for p in root.rglob("last*.ckpt")]
+    return max(found, key=lambda p: p.stat().st_mtime) if found else None
+
 
 class DeepI2PCLI(LightningCLI):
-    """LightningCLI that saves the resolved config with each run."""
+    """LightningCLI that saves the resolved config with each run and resolves
+    ``--ckpt_path last`` to the newest ``last.ckpt`` of any earlier version of the
+    run (Lightning alone looks only in the new version's folder, which is empty)."""
+
+    def _prepare_subcommand_kwargs(self, subcommand: str) -> dict[str, Any]:
+        kwargs = super()._prepare_subcommand_kwargs(subcommand)
+        if kwargs.get("ckpt_path") == "last":
+            roots = {Path(self.trainer.default_root_dir)}
+            roots |= {Path(logger.save_dir) for logger in self.trainer.loggers if getattr(logger, "save_dir", None)}
+            last = find_last_checkpoint(sorted(roots))
+            if last is None:
+                log.warning("--ckpt_path last: no last.ckpt below %s; starting from scratch", ", ".join(map(str, sorted(roots))))
+                kwargs["ckpt_path"] = None
+            else:
+                log.warning("resuming from %s", last)
+                kwargs["ckpt_path"] = str(last)
+        return kwargs
 
 
 def run_lightning_cli(argv: list[str]) -> DeepI2PCLI:

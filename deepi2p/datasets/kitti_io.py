@@ -28,9 +28,16 @@ def read_velodyne(path: str | Path) -> np.ndarray:
             f"{path}: {size} bytes is not a multiple of 16 (4 float32 per point): truncated or not a KITTI .bin"
         )
     scan = np.fromfile(path, dtype=np.float32).reshape(-1, 4)
+    # the low words of float64 values read as float32 are mostly denormal-sized
+    # noise; real float32 lidar values are 0 or far above 1e-20
+    tiny = np.count_nonzero((np.abs(scan) < 1e-20) & (scan != 0))
+    if tiny > 0.01 * scan.size:
+        raise DatasetError(f"{path}: {tiny} values below 1e-20: looks like float64 data, not float32 x, y, z, reflectance")
     # One float64 sum is finite exactly when every value is (the values are far
     # below float64's range): the cheap test, the count only on failure.
-    if not np.isfinite(scan.sum(dtype=np.float64)):
+    with np.errstate(invalid="ignore", over="ignore"):
+        finite = np.isfinite(scan.sum(dtype=np.float64))
+    if not finite:
         bad = int((~np.isfinite(scan).all(1)).sum())
         raise DatasetError(f"{path}: {bad} of {len(scan)} points are NaN or infinite")
     # float64 data read as float32 gives huge or denormal values; real lidar
