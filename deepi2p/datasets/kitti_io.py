@@ -54,7 +54,11 @@ def read_calib(path: str | Path) -> dict[str, np.ndarray]:
     if not path.is_file():
         raise DatasetError(f"{path}: calibration file not found")
     calib: dict[str, np.ndarray] = {}
-    for number, line in enumerate(path.read_text().splitlines(), 1):
+    try:
+        text = path.read_text()
+    except UnicodeDecodeError:
+        raise DatasetError(f"{path}: not a text file (expected lines 'P0: 12 numbers', ..., 'Tr: 12 numbers')") from None
+    for number, line in enumerate(text.splitlines(), 1):
         if not line.strip():
             continue
         key, _, values = line.partition(":")
@@ -90,8 +94,8 @@ def read_poses(path: str | Path) -> np.ndarray:
         raise DatasetError(f"{path}: poses file not found")
     try:
         rows = np.loadtxt(path, dtype=np.float64, ndmin=2)
-    except ValueError as error:
-        raise DatasetError(f"{path}: {error}") from None
+    except (ValueError, UnicodeDecodeError) as error:
+        raise DatasetError(f"{path}: not 12 numbers per line ({error})") from None
     if rows.shape[1] != 12:
         raise DatasetError(f"{path}: {rows.shape[1]} numbers per line, expected 12 (3x4 row-major)")
     poses = np.tile(np.eye(4), (len(rows), 1, 1))

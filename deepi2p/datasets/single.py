@@ -32,10 +32,14 @@ def read_points(path: str | Path) -> np.ndarray:
     if suffix == ".npy":
         try:
             cloud = np.load(path, allow_pickle=False)
-        except (ValueError, OSError) as error:
+        except (ValueError, OSError, EOFError) as error:
             raise DatasetError(f"{path}: not a readable .npy array ({error})") from None
     elif suffix == ".ply":
-        cloud = _read_ply(path)
+        try:
+            cloud = _read_ply(path)
+        except (ValueError, IndexError, UnicodeDecodeError) as error:
+            # malformed header numbers, a header cut short, non-ASCII bytes
+            raise DatasetError(f"{path}: malformed PLY ({type(error).__name__}: {error})") from None
     else:
         raise DatasetError(f"{path}: unknown point cloud format {suffix!r} (use .bin, .npy or .ply)")
     if cloud.ndim != 2 or cloud.shape[1] not in (3, 4):

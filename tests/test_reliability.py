@@ -1,0 +1,400 @@
+"""Issue 8: bad input at every entry point, fuzzed parsers and solvers,
+interrupted runs that resume, one process vs two, reproducibility."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+import yaml
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from deepi2p.cli import main
+from deepi2p.datasets import DatasetError, KittiOdometry, read_calib, read_poses, read_velodyne
+from deepi2p.datasets.files import read_image
+from deepi2p.datasets.single import read_points
+from deepi2p.solvers import GridPnPSolver, InverseProjectionSolver
+
+REPO = Path(__file__).resolve().parents[1]
+SYNTHETIC = yaml.safe_load((REPO / "configs" / "synthetic.yaml").read_text())
+
+
+def kitti_config(tmp_path: Path, root: Path, **data) -> Path:
+    """configs/synthetic.yaml read through KittiDataModule (no generation on first
+    use), small and quick, written to ``tmp_path``."""
+    config = yaml.safe_load(yaml.safe_dump(SYNTHETIC))
+    config["trainer"].update(max_steps=2, limit_val_batches=1, enable_progress_bar=False, logger=False,
+                             callbacks=[], enable_checkpointing=False, default_root_dir=str(tmp_path / "runs"))
+    init = {k: v for k, v in config["data"]["init_args"].items() if k not in ("num_sequences", "frames")}
+    init.update({"root": str(root), "train_sequences": ["00"], "val_sequences": ["01"], "test_sequences": ["01"],
+                 "cameras": [2], "num_points": 1024, "batch_size": 2, "num_workers": 0, **data})
+    config["data"] = {"class_path": "deepi2p.datasets.KittiDataModule", "init_args": init}
+    path = tmp_path / "config.yaml"
+    path.write_text(yaml.safe_dump(config))
+    return path
+
+
+@pytest.fixture
+def world(tiny_world, tmp_path) -> Path:
+    """A private copy of the tiny synthetic world, free to damage."""
+    root = tmp_path / "world"
+    shutil.copytree(tiny_world, root)
+    return root
+
+
+# --- bad input, each entry point ---------------------------------------------
+
+def damage_truncate(world):
+    path = world / "sequences/00/velodyne/000000.bin"
+    path.write_bytes(path.read_bytes()[:-6])
+    return path
+
+
+def damage_empty(world):
+    path = world / "sequences/00/velodyne/000001.bin"
+    path.write_bytes(b"")
+    return path
+
+
+def damage_float64(world):
+    path = world / "sequences/00/velodyne/000000.bin"
+    read_velodyne(path).astype(np.float64).tofile(path)
+    return path
+
+
+def damage_nan(world):
+    path = world / "sequences/00/velodyne/000000.bin"
+    scan = read_velodyne(path)
+    scan[::7, 1] = np.nan
+    scan.tofile(path)
+    return path
+
+
+def damage_png(world):
+    path = world / "sequences/00/image_2/000000.png"
+    path.write_bytes(path.read_bytes()[:200])
+    return path
+
+
+def damage_small_image(world):
+    path = world / "sequences/00/image_2/000000.png"
+    cv2.imwrite(str(path), np.zeros((100, 200, 3), np.uint8))
+    return path
+
+
+def damage_calib(world):
+    path = world / "sequences/00/calib.txt"
+    path.write_text("\n".join(line for line in path.read_text().splitlines() if not line.startswith("P2")))
+    return path
+
+
+def damage_poses(world):
+    path = world / "poses/00.txt"
+    path.write_text("\n".join(path.read_text().splitlines()[:-2]) + "\n")
+    return path
+
+
+DAMAGES = {
+    "truncated bin": (damage_truncate, "not a multiple of 16"),
+    "zero-length bin": (damage_empty, "empty scan"),
+    "float64 bin": (damage_float64, "not float32"),
+    "NaN points": (damage_nan, "NaN"),
+    "corrupt png": (damage_png, "unreadable image"),
+    "image smaller than crop": (damage_small_image, "smaller than the"),
+    "calib without P2": (damage_calib, "P2"),
+    "poses count": (damage_poses, "poses"),
+}
+
+
+@pytest.mark.parametrize("case", list(DAMAGES))
+def test_dataset_names_the_bad_file(world, case):
+    damage, message = DAMAGES[case]
+    path = damage(world)
+    with pytest.raises(DatasetError, match=message) as error:
+        pairing = "nearby" if case == "poses count" else "same_frame"
+        dataset = KittiOdometry(world, ["00"], split="test", pairing=pairing, num_points=512, image_size=(64, 256),
+                                image_scale=0.25, cameras=[2], num_nodes1=16, num_nodes2=8)
+        for i in range(len(dataset)):
+            dataset[i]
+    assert str(path) in str(error.value) or path.name in str(error.value)
+
+
+@pytest.mark.parametrize("case", ["truncated bin", "corrupt png", "calib without P2"])
+def test_fit_reports_bad_data_without_traceback(world, tmp_path, capsys, case):
+    damage, message = DAMAGES[case]
+    path = damage(world)
+    assert main(["fit", "--config", str(kitti_config(tmp_path, world))]) == 2
+    err = capsys.readouterr().err
+    assert message in err and path.name in err and "Traceback" not in err
+
+
+@pytest.mark.parametrize(
+    "make_root, message",
+    [
+        (lambda tmp: tmp / "absent", "not found"),
+        (lambda tmp: (tmp / "empty").mkdir() or tmp / "empty", "00"),
+    ],
+    ids=["missing root", "empty root"],
+)
+def test_fit_reports_missing_data(tmp_path, capsys, make_root, message):
+    root = make_root(tmp_path)
+    assert main(["fit", "--config", str(kitti_config(tmp_path, root))]) == 2
+    err = capsys.readouterr().err
+    assert str(root) in err and message in err and "Traceback" not in err
+
+
+def test_fit_reports_a_missing_sequence(world, tmp_path, capsys):
+    config = kitti_config(tmp_path, world, val_sequences=["07"])
+    assert main(["fit", "--config", str(config)]) == 2
+    assert "07" in capsys.readouterr().err
+
+
+def test_evaluate_rejects_a_checkpoint_of_another_model(tmp_path, tiny_world, capsys):
+    from deepi2p.models import DirectRegression, ResNetEncoder, SONetEncoder
+
+    other = DirectRegression(SONetEncoder(num_nodes=(16, 8), channels=(8, 16, 32)), ResNetEncoder("resnet18", channels=(8, 16, 32)))
+    ckpt = tmp_path / "other.ckpt"
+    torch.save({"state_dict": other.state_dict()}, ckpt)
+    args = ["evaluate", "--config", str(REPO / "configs" / "synthetic.yaml"), "--ckpt_path", str(ckpt),
+            "--data.init_args.root", str(tiny_world), "--output", str(tmp_path / "out")]
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert "does not fit the configured DeepI2P" in err and "Traceback" not in err
+    (tmp_path / "corrupt.ckpt").write_bytes(b"not a checkpoint")
+    args[4] = str(tmp_path / "corrupt.ckpt")
+    assert main(args) == 2
+    assert "not a readable checkpoint" in capsys.readouterr().err
+
+
+@pytest.fixture(scope="module")
+def tiny_checkpoint(tmp_path_factory) -> Path:
+    from deepi2p.models import Decoder, DeepI2P, NoFusion, ResNetEncoder, SONetEncoder
+    from lightning.pytorch import Trainer
+
+    model = DeepI2P(
+        SONetEncoder(num_nodes=(16, 8), channels=(8, 16, 32)), ResNetEncoder("resnet18", channels=(8, 16, 32)),
+        NoFusion(), Decoder((8, 16, 32), (8, 16, 32), (32, 16, 16), k_interp=3), image_size=(64, 256),
+    )
+    trainer = Trainer(logger=False, enable_checkpointing=False, enable_progress_bar=False, max_steps=0)
+    trainer.strategy.connect(model)
+    path = tmp_path_factory.mktemp("ckpt") / "tiny.ckpt"
+    trainer.save_checkpoint(path)
+    return path
+
+
+def register_args(sample: Path, ckpt: Path, tmp_path: Path, **override) -> list[str]:
+    sequence = sample / "sequences" / "00"
+    args = {"--image": sequence / "image_2" / "000000.png", "--points": sequence / "velodyne" / "000000.bin",
+            "--calib": sequence / "calib.txt", "--ckpt": ckpt, "--output": tmp_path / "reg",
+            "--crop_top": 50, "--image_scale": 0.25, "--num_points": 2048,
+            "--solver.init_args.num_inits": 4}
+    args.update(override)
+    return ["register", *[str(x) for kv in args.items() for x in kv]]
+
+
+def test_register_writes_pose_json_and_png(kitti_sample, tiny_checkpoint, tmp_path, capsys):
+    assert main(register_args(kitti_sample, tiny_checkpoint, tmp_path)) == 0
+    report = json.loads((tmp_path / "reg" / "registration.json").read_text())
+    pose = np.array(report["pose"])
+    assert pose.shape == (4, 4) and np.allclose(pose[3], [0, 0, 0, 1]) and np.isfinite(pose).all()
+    assert np.allclose(pose[:3, :3] @ pose[:3, :3].T, np.eye(3), atol=1e-4)
+    assert (tmp_path / "reg" / "registration.png").stat().st_size > 1000
+    assert "pose (point-cloud frame -> camera frame)" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("case", ["missing image", "corrupt image", "calib without P2", "bad points", "missing ckpt", "other ckpt"])
+def test_register_bad_input(kitti_sample, tiny_checkpoint, tmp_path, capsys, case):
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    override = {}
+    if case == "missing image":
+        override["--image"] = bad / "nope.png"
+    elif case == "corrupt image":
+        (bad / "x.png").write_bytes(b"\x89PNG garbage")
+        override["--image"] = bad / "x.png"
+    elif case == "calib without P2":
+        (bad / "calib.txt").write_text("P0: " + " ".join(["1"] * 12) + "\n")
+        override["--calib"] = bad / "calib.txt"
+    elif case == "bad points":
+        (bad / "scan.bin").write_bytes(b"\x00" * 17)
+        override["--points"] = bad / "scan.bin"
+    elif case == "missing ckpt":
+        override["--ckpt"] = bad / "none.ckpt"
+    else:
+        torch.save({"state_dict": {}, "hyper_parameters": {}}, bad / "other.ckpt")
+        override["--ckpt"] = bad / "other.ckpt"
+    assert main(register_args(kitti_sample, tiny_checkpoint, tmp_path, **override)) == 2
+    err = capsys.readouterr().err
+    named = next(iter(override.values()))
+    assert named.name in err and "Traceback" not in err
+
+
+def test_synth_and_prepare_oxford_usage_errors(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main(["synth", "--out", str(tmp_path / "w"), "--frames", "0"])
+    assert exit_info.value.code == 2 and "--frames" in capsys.readouterr().err
+    (tmp_path / "full").mkdir()
+    (tmp_path / "full" / "keep.txt").write_text("mine")
+    with pytest.raises(SystemExit) as exit_info:
+        main(["synth", "--out", str(tmp_path / "full"), "--frames", "2"])
+    assert exit_info.value.code == 2 and (tmp_path / "full" / "keep.txt").read_text() == "mine"
+    code = main(["prepare-oxford", "--raw", str(tmp_path / "absent"), "--out", str(tmp_path / "o")])
+    assert code == 2 and "absent" in capsys.readouterr().err
+
+
+# --- fuzzing -------------------------------------------------------------------
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(data=st.binary(max_size=400), kind=st.sampled_from(["velodyne", "calib", "poses", "image", "ply", "npy"]))
+def test_parsers_raise_only_dataset_errors_on_random_bytes(tmp_path, data, kind):
+    suffix = {"velodyne": ".bin", "calib": ".txt", "poses": ".txt", "image": ".png", "ply": ".ply", "npy": ".npy"}[kind]
+    path = tmp_path / f"fuzz{suffix}"
+    path.write_bytes((b"ply\n" + data) if kind == "ply" else data)
+    reader = {"velodyne": read_velodyne, "calib": read_calib, "poses": read_poses,
+              "image": lambda p: read_image(Path(p)), "ply": read_points, "npy": read_points}[kind]
+    try:
+        reader(path)
+    except DatasetError as error:
+        assert path.name in str(error)
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    n=st.integers(0, 300),
+    inside_rate=st.floats(0.0, 1.0),
+    nan=st.booleans(),
+    dof=st.sampled_from(["2d", "3d"]),
+)
+def test_solvers_never_crash_or_return_nan(seed, n, inside_rate, nan, dof):
+    g = torch.Generator().manual_seed(seed)
+    points = (torch.rand(2, n, 3, generator=g) - 0.5) * 60
+    if nan and n:
+        points[0, 0, 1] = float("nan")
+    labels = torch.rand(2, n, generator=g) < inside_rate
+    K = torch.tensor([[100.0, 0, 128], [0, 100, 32], [0, 0, 1]]).expand(2, 3, 3)
+    grid = torch.where(labels, torch.randint(0, 16, (2, n), generator=g), torch.full((2, n), -1))
+    for solver, given_labels in (
+        (InverseProjectionSolver(dof=dof, num_inits=4, coarse_iterations=3, iterations=3), labels),
+        (GridPnPSolver(iterations=20), grid),
+    ):
+        result = solver(points, given_labels, K, (64, 256))
+        assert torch.isfinite(result.pose).all()
+        assert result.success.dtype == torch.bool and result.cost.shape == (2,)
+        # a NaN point the solver uses flags the solve (GridPnP uses inside points only)
+        if nan and n and (isinstance(solver, InverseProjectionSolver) or given_labels[0, 0] >= 0):
+            assert not result.success[0]
+
+
+# --- interrupted runs, processes, reproducibility -------------------------------
+
+def fit_config(tmp_path: Path, world: Path, every_n_steps: int, max_steps: int, batch_size: int = 2) -> Path:
+    config = yaml.safe_load(yaml.safe_dump(SYNTHETIC))
+    config["trainer"].update(max_steps=max_steps, max_epochs=-1, limit_val_batches=1, val_check_interval=1000,
+                             check_val_every_n_epoch=None, enable_progress_bar=False, log_every_n_steps=1)
+    config["trainer"]["logger"] = [{"class_path": "lightning.pytorch.loggers.CSVLogger",
+                                    "init_args": {"save_dir": str(tmp_path / "runs"), "name": "csv"}}]
+    config["trainer"]["callbacks"] = [{"class_path": "lightning.pytorch.callbacks.ModelCheckpoint",
+                                       "init_args": {"every_n_train_steps": every_n_steps, "save_last": True,
+                                                     "filename": "step-{step}"}}]
+    config["data"]["init_args"].update(root=str(world), num_sequences=2, num_points=1024, batch_size=batch_size, num_workers=0)
+    path = tmp_path / "fit.yaml"
+    path.write_text(yaml.safe_dump(config))
+    return path
+
+
+def run_cli(args: list[str], cwd: Path, **kwargs) -> subprocess.Popen:
+    env = {**os.environ, "WANDB_MODE": "disabled", "PYTHONUNBUFFERED": "1"}
+    return subprocess.Popen([sys.executable, "-m", "deepi2p.cli", *args], cwd=cwd, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, **kwargs)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM], ids=["SIGKILL", "SIGTERM"])
+def test_killed_run_resumes_from_last_losing_at_most_one_interval(tiny_world, tmp_path, sig):
+    interval = 2
+    config = fit_config(tmp_path, tiny_world, every_n_steps=interval, max_steps=1000)
+    process = run_cli(["fit", "--config", str(config)], tmp_path)
+    checkpoints = tmp_path / "runs" / "csv" / "version_0" / "checkpoints"
+    deadline = time.time() + 240
+    while time.time() < deadline and not list(checkpoints.glob("step-step=4*.ckpt")):
+        assert process.poll() is None, process.stdout.read()
+        time.sleep(0.05)
+    process.send_signal(sig)
+    process.wait(timeout=60)
+    saved = torch.load(checkpoints / "last.ckpt", map_location="cpu", weights_only=False)["global_step"]
+    assert saved >= 4
+    resumed = run_cli(["fit", "--config", str(config), "--ckpt_path", "last", "--trainer.max_steps", str(saved + 2)], tmp_path)
+    output, _ = resumed.communicate(timeout=240)
+    assert resumed.returncode == 0, output
+    assert "resuming from" in output
+    final = torch.load(tmp_path / "runs" / "csv" / "version_1" / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=False)
+    assert final["global_step"] == saved + 2
+    log = (tmp_path / "runs" / "csv" / "version_1" / "metrics.csv").read_text().splitlines()
+    first_step = int(log[1].split(",")[1])
+    # the resumed run starts where the checkpoint was taken, not at 0
+    assert saved <= first_step <= saved + interval
+
+
+def val_metrics(run_dir: Path) -> dict[str, float]:
+    import csv
+
+    (log,) = run_dir.rglob("metrics.csv")
+    rows = list(csv.DictReader(log.open()))
+    return {k: float(v) for row in rows for k, v in row.items() if k.startswith("val/") and v}
+
+
+@pytest.mark.slow
+def test_two_process_ddp_validation_equals_one_process(tiny_world, tmp_path):
+    results = {}
+    for devices in (1, 2):
+        folder = tmp_path / f"devices{devices}"
+        folder.mkdir()
+        config = fit_config(folder, tiny_world, every_n_steps=1000, max_steps=0, batch_size=1)
+        args = ["validate", "--config", str(config), "--trainer.accelerator", "cpu", "--trainer.devices", str(devices),
+                "--trainer.strategy", "ddp" if devices > 1 else "auto", "--model.init_args.oracle_labels", "true",
+                "--trainer.limit_val_batches", "1.0"]
+        process = run_cli(args, folder)
+        output, _ = process.communicate(timeout=300)
+        assert process.returncode == 0, output
+        results[devices] = val_metrics(folder / "runs")
+    keys = [k for k in results[1] if "InverseProjection2D" in k or "GridPnP" in k]
+    assert keys and set(results[1]) == set(results[2])
+    for key in keys:
+        assert results[2][key] == pytest.approx(results[1][key], rel=1e-6, abs=1e-9), key
+
+
+@pytest.mark.slow
+def test_same_seed_same_metrics_and_evaluate_is_deterministic(tiny_world, tmp_path):
+    runs = []
+    for name in ("a", "b"):
+        folder = tmp_path / name
+        folder.mkdir()
+        config = fit_config(folder, tiny_world, every_n_steps=1000, max_steps=3)
+        process = run_cli(["fit", "--config", str(config), "--trainer.val_check_interval", "3"], folder)
+        output, _ = process.communicate(timeout=300)
+        assert process.returncode == 0, output
+        runs.append(val_metrics(folder / "runs"))
+    assert runs[0] and runs[0] == runs[1]
+    outputs = []
+    for name in ("e1", "e2"):
+        out = tmp_path / name
+        assert main(["evaluate", "--config", str(REPO / "configs" / "synthetic.yaml"), "--oracle", "true",
+                     "--label_noise", "0.05", "--data.init_args.root", str(tiny_world), "--data.init_args.num_workers", "0",
+                     "--data.init_args.num_points", "2048", "--output", str(out)]) == 0
+        metrics = json.loads((out / "metrics.json").read_text())
+        outputs.append({k: v for k, v in metrics["solvers"].items()})
+        for entry in outputs[-1].values():
+            entry.pop("time_per_frame")
+    assert outputs[0] == outputs[1]
