@@ -33,7 +33,7 @@ SIZE = (160, 512)
 VARIANTS = {
     "paper (cauchy 1 px, min cost)": {},
     "consensus": {"selection": "consensus"},
-    "huber 5 px + consensus": {"loss": "huber", "loss_scale": 5.0, "selection": "consensus"},
+    "min outside + consensus": {"outside_residual": "min", "selection": "consensus"},
     "cauchy 5 px + consensus": {"loss_scale": 5.0, "selection": "consensus"},
     "truncated 30 px + consensus": {"loss": "truncated", "loss_scale": 30.0, "selection": "consensus"},
 }
@@ -81,8 +81,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--root", type=Path, default=ROOT)
     parser.add_argument("--device", default="cpu")
-    parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--perturbations", type=int, default=2, help="random G_r per real frame")
+    parser.add_argument("--threads", type=int, default=1, help="1: under a shared, loaded CPU, 2 threads ran 3x slower (OpenMP spin-waits)")
+    parser.add_argument("--perturbations", type=int, default=1, help="random G_r per real frame")
     parser.add_argument("--synthetic_frames", type=int, default=8, help="0 skips the synthetic world")
     parser.add_argument("--variants", nargs="*", default=list(VARIANTS), choices=list(VARIANTS))
     args = parser.parse_args()

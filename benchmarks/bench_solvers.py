@@ -133,9 +133,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--root", type=Path, default=ROOT)
     parser.add_argument("--device", default="cpu")
-    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--threads", type=int, default=1, help="1: under a shared, loaded CPU, 2 threads ran 3x slower (OpenMP spin-waits)")
     parser.add_argument("--perturbations", type=int, default=2, help="random G_r per frame")
-    parser.add_argument("--scipy_frames", type=int, default=3)
+    parser.add_argument("--scipy_frames", type=int, default=1, help="frames of the scipy comparison (~3 min each)")
     parser.add_argument("--sweep_frames", type=int, default=8, help="problems of the init / point sweeps")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
@@ -153,12 +153,14 @@ def main() -> None:
     solver = InverseProjectionSolver()
     ratios = []
     for i, p in enumerate(problems[: args.scipy_frames]):
-        batched = run_solver(solver, [p], device)
+        # The batched time is the median of 3 runs: the CPU is shared and noisy.
+        batched = run_solver(solver, [p] * 3, device)
         starts = solver.starts(p["points"][None], p["frustum_label"][None].float(), p["K"][None], SIZE,
                                torch.Generator().manual_seed(solver.seed))[1][0]  # fmt: skip
         scipy_cost, scipy_s = scipy_solve(solver, p, starts)
-        ratios.append(scipy_s / batched["seconds"][0])
-        print(f"| {i} | {batched['seconds'][0]:.3f} | {scipy_s:.2f} | {ratios[-1]:.0f}x | "
+        batched_s = statistics.median(batched["seconds"])
+        ratios.append(scipy_s / batched_s)
+        print(f"| {i} | {batched_s:.3f} | {scipy_s:.2f} | {ratios[-1]:.0f}x | "
               f"{batched['cost'][0]:.3f} | {scipy_cost:.3f} |")  # fmt: skip
     print(f"\nmedian speed-up {statistics.median(ratios):.0f}x")
 

@@ -24,6 +24,7 @@ every residual is zero). The camera centre is kept within the configured range
 
 from __future__ import annotations
 
+import copy
 import math
 from typing import Literal
 
@@ -35,6 +36,7 @@ from .base import PoseSolver, SolverResult
 Dof = Literal["2d", "4dof", "3d"]
 Loss = Literal["cauchy", "huber", "truncated", "l2"]
 Selection = Literal["cost", "consensus"]
+Outside = Literal["sum", "min"]
 
 # Columns of the left increment xi = [t, omega] (kornia's Se3 order) that each
 # parametrisation frees: 2D is yaw about the camera's y axis plus x, z.
@@ -67,7 +69,7 @@ class _Problem:
     ``weight (B, N)`` per-point weight, ``K (B, 3, 3)``. Poses are ``(B, I, 4, 4)``.
     """
 
-    def __init__(self, points, inside, weight, K, image_size, alpha, z_min, loss, loss_scale, soft, max_behind=math.inf):
+    def __init__(self, points, inside, weight, K, image_size, alpha, z_min, loss, loss_scale, soft, max_behind=math.inf, outside="sum"):
         self.points = points[:, None]  # (B, 1, N, 3) against (B, I, ...)
         self.inside = inside[:, None]
         self.weight = weight[:, None]
@@ -77,8 +79,15 @@ class _Problem:
         k = K[:, None, None]  # (B, 1, 1, 3, 3)
         self.fx, self.s, self.cx = k[..., 0, 0], k[..., 0, 1], k[..., 0, 2]
         self.fy, self.cy = k[..., 1, 1], k[..., 1, 2]
-        self.alpha, self.z_min, self.max_behind = alpha, z_min, max_behind
+        self.alpha, self.z_min, self.max_behind, self.outside = alpha, z_min, max_behind, outside
         self.loss, self.loss_scale = loss, loss_scale
+
+    def select(self, rows: torch.Tensor) -> "_Problem":
+        """The problem of batch items ``rows (A,)`` (repeats allowed): one per active init."""
+        view = copy.copy(self)
+        for name in ("points", "inside", "weight", "fx", "s", "cx", "fy", "cy"):
+            setattr(view, name, getattr(self, name)[rows])
+        return view
 
     def _terms(self, X: torch.Tensor, grad: bool):
         """Residuals of both labels at camera-frame points ``X (B, I, N, 3)``.
@@ -101,11 +110,18 @@ class _Problem:
         behind = self.alpha * (self.z_min - z)
         capped = behind > self.max_behind
         r1 = torch.where(front, out_u + out_v, behind.clamp_max(self.max_behind))
-        # Eq. 13-14, label outside: distance to the nearest border pair, on the
-        # points that project inside the image and in front of the camera.
+        # Eq. 13-14, label outside, on the points that project inside the image
+        # and in front of the camera: the distances to the nearest border of each
+        # axis, summed (the paper), or the nearest of the two ("min": continuous
+        # where a point leaves the image and as large as the inside residual of
+        # a point just past the border, so flipped labels near the boundary
+        # pull both ways alike; lesson 5).
         seen = front & (u >= 0) & (u < W) & (v >= 0) & (v < H)
         du, dv = u - W / 2, v - H / 2
-        r0 = torch.where(seen, (W / 2 - du.abs()) + (H / 2 - dv.abs()), torch.zeros_like(u))
+        to_u, to_v = W / 2 - du.abs(), H / 2 - dv.abs()
+        nearer_u = to_u <= to_v
+        r0 = to_u + to_v if self.outside == "sum" else torch.where(nearer_u, to_u, to_v)
+        r0 = torch.where(seen, r0, torch.zeros_like(u))
         if not grad:
             return (r1, None), (r0, None)
         # Gradient of u, v with respect to X (pinhole with skew).
@@ -118,6 +134,8 @@ class _Problem:
         c1[..., 2] = torch.where(front, c1[..., 2], torch.where(capped, 0.0, -self.alpha))
         a0 = -torch.sign(du) * seen
         b0 = -torch.sign(dv) * seen
+        if self.outside == "min":
+            a0, b0 = a0 * nearer_u, b0 * ~nearer_u
         c0 = a0[..., None] * u_X + b0[..., None] * v_X
         return (r1, c1), (r0, c0)
 
@@ -182,6 +200,7 @@ def _bound_centre(G: torch.Tensor, bound: torch.Tensor) -> torch.Tensor:
     return G
 
 
+@torch.no_grad()
 def levenberg_marquardt(
     problem: _Problem,
     G: torch.Tensor,
@@ -195,7 +214,7 @@ def levenberg_marquardt(
 
     Each iteration evaluates the cost and normal equations once, at the trial
     pose, and keeps them if the step lowered the cost. An init stops when a step
-    gains less than 1e-6 relative or when its damping explodes; every init of an
+    gains less than 1e-4 relative or when its damping explodes; every init of an
     item stops once one of them has a cost under ``cost_tolerance`` (with exact
     labels the cost is exactly zero on a region around the truth, where a
     relative test never fires).
@@ -204,27 +223,31 @@ def levenberg_marquardt(
     p = len(free)
     cost, A, b = problem.normal_equations(G, free)
     lam = torch.full_like(cost, 1e-3)
-    active = ~(cost <= cost_tolerance).any(-1, keepdim=True).expand_as(cost)
+    G = G.clone()
+    active = ~(cost <= cost_tolerance).any(-1, keepdim=True).expand_as(cost).clone()
     eye = torch.eye(p, dtype=torch.float64, device=G.device)
     for _ in range(iterations):
-        if not bool(active.any()):
+        # Only the active inits are evaluated, each as its own batch item.
+        rows, cols = active.nonzero(as_tuple=True)
+        if rows.numel() == 0:
             break
-        diag = A.diagonal(dim1=-2, dim2=-1)
+        A_a, b_a, lam_a, cost_a = A[rows, cols], b[rows, cols], lam[rows, cols], cost[rows, cols]
+        diag = A_a.diagonal(dim1=-2, dim2=-1)
         # Marquardt scaling plus a floor so an all-zero plateau stays solvable.
-        damping = lam[..., None] * (diag + 1e-9 * diag.mean(-1, keepdim=True) + 1e-12)
-        step = -torch.linalg.solve(A + damping[..., None] * eye, b)
-        xi = torch.zeros(*step.shape[:-1], 6, dtype=torch.float64, device=G.device)
-        xi[..., list(free)] = step
-        G_try = _bound_centre(se3_exp(xi) @ G, bound)
-        cost_try, A_try, b_try = problem.normal_equations(G_try, free)
-        accept = active & (cost_try < cost)
-        gain = (cost - cost_try) / cost.clamp_min(1e-30)
-        G = torch.where(accept[..., None, None], G_try, G)
-        A = torch.where(accept[..., None, None], A_try, A)
-        b = torch.where(accept[..., None], b_try, b)
-        cost = torch.where(accept, cost_try, cost)
-        lam = torch.where(accept, lam / 3, lam * 4).clamp(1e-9, 1e9)
-        active = active & ~(accept & (gain < 1e-6)) & (lam < 1e8)
+        damping = lam_a[:, None] * (diag + 1e-9 * diag.mean(-1, keepdim=True) + 1e-12)
+        step = -torch.linalg.solve(A_a + damping[..., None] * eye, b_a)
+        xi = torch.zeros(len(rows), 6, dtype=torch.float64, device=G.device)
+        xi[:, list(free)] = step
+        G_try = _bound_centre(se3_exp(xi) @ G[rows, cols], bound)
+        cost_try, A_try, b_try = (t[:, 0] for t in problem.select(rows).normal_equations(G_try[:, None], free))
+        accept = cost_try < cost_a
+        gain = (cost_a - cost_try) / cost_a.clamp_min(1e-30)
+        G[rows, cols] = torch.where(accept[:, None, None], G_try, G[rows, cols])
+        A[rows, cols] = torch.where(accept[:, None, None], A_try, A_a)
+        b[rows, cols] = torch.where(accept[:, None], b_try, b_a)
+        cost[rows, cols] = torch.where(accept, cost_try, cost_a)
+        lam[rows, cols] = torch.where(accept, lam_a / 3, lam_a * 4).clamp(1e-9, 1e9)
+        active[rows, cols] = ~(accept & (gain < 1e-4)) & (lam[rows, cols] < 1e8)
         # Once one init of an item explains every label, the item is solved
         # (prototype: no loss of success, 2.7x faster).
         active = active & ~(cost <= cost_tolerance).any(-1, keepdim=True)
@@ -271,6 +294,10 @@ class InverseProjectionSolver(PoseSolver):
         loss: robust loss on each point's residual (``"cauchy"``, as the reference's
             Ceres ``CauchyLoss``, or ``"l2"``).
         loss_scale: scale (px) of the robust loss.
+        outside_residual: residual of a point labelled outside that projects
+            inside: ``"sum"`` of its distances to the nearest u and v borders (the
+            paper, Eq. 13-14) or the ``"min"`` of the two (continuous, and
+            unbiased by label flips at the boundary).
         max_behind: cap (px) of that behind-the-camera term, so a few points
             labelled inside by mistake far behind the camera cannot dominate.
         soft_labels: use ``labels`` as probabilities of 'inside' (each point costs
@@ -310,6 +337,7 @@ class InverseProjectionSolver(PoseSolver):
         alpha: float = 10.0,
         loss: Loss = "cauchy",
         loss_scale: float = 1.0,
+        outside_residual: Outside = "sum",
         max_behind: float = math.inf,
         soft_labels: bool = False,
         confidence_weights: bool = False,
@@ -336,6 +364,9 @@ class InverseProjectionSolver(PoseSolver):
         self.alpha = alpha
         self.loss = loss
         self.loss_scale = loss_scale
+        if outside_residual not in ("sum", "min"):
+            raise ValueError(f"outside_residual must be 'sum' or 'min', got {outside_residual!r}")
+        self.outside_residual = outside_residual
         self.max_behind = max_behind
         self.soft_labels = soft_labels
         self.confidence_weights = confidence_weights
@@ -358,7 +389,7 @@ class InverseProjectionSolver(PoseSolver):
     def _problem(self, points, inside, weight, K, image_size) -> _Problem:
         return _Problem(
             points, inside, weight, K, image_size, self.alpha, self.z_min, self.loss, self.loss_scale,
-            self.soft_labels, self.max_behind,
+            self.soft_labels, self.max_behind, self.outside_residual,
         )  # fmt: skip
 
     def _candidates(self, xz, inside, generator, init_pose):
@@ -403,6 +434,9 @@ class InverseProjectionSolver(PoseSolver):
             poses = poses.gather(1, best[..., None, None].expand(-1, -1, 4, 4))
         return sub, poses
 
+    # The solve is not differentiable; kornia's Se3 (behind se3_exp) would
+    # otherwise record a graph of every iteration.
+    @torch.no_grad()
     def __call__(
         self,
         points: torch.Tensor,

@@ -1,0 +1,101 @@
+import math
+
+import pytest
+import torch
+from test_solvers import SIZE, success, synthetic_scene
+
+from deepi2p.geometry import yaw_translation_pose
+from deepi2p.solvers import InverseProjectionSolver, flip_far_edges, flip_near_boundary, flip_random
+from deepi2p.solvers.inverse_projection import _Problem, _rho
+
+torch.set_num_threads(1)
+
+
+def test_robust_kernels_known_values():
+    s = torch.tensor([0.0, 4.0, 25.0, 100.0])
+    rho, w = _rho(s, "cauchy", 2.0)
+    assert torch.allclose(rho, 4 * torch.log1p(s / 4)) and torch.allclose(w, 1 / (1 + s / 4))
+    rho, w = _rho(s, "huber", 2.0)
+    # Quadratic up to the scale, then linear in |r| = sqrt(s) and continuous.
+    assert torch.allclose(rho, torch.tensor([0.0, 4.0, 2 * 2 * 5 - 4, 2 * 2 * 10 - 4]))
+    assert torch.allclose(w, torch.tensor([1.0, 1.0, 2 / 5, 2 / 10]))
+    rho, w = _rho(s, "truncated", 2.0)
+    assert rho.tolist() == [0.0, 4.0, 4.0, 4.0] and w.tolist() == [1.0, 1.0, 0.0, 0.0]
+
+
+def test_behind_camera_term_is_capped():
+    points = torch.tensor([[[0.0, 0.0, -5.0], [0.0, 0.0, -500.0]]])
+    K = torch.tensor([[[360.0, 0.0, 256.0], [0.0, 360.0, 80.0], [0.0, 0.0, 1.0]]])
+    inside = torch.ones(1, 2)
+    problem = _Problem(points, inside, torch.ones(1, 2), K, SIZE, 10.0, 0.1, "l2", 1.0, False, max_behind=100.0)
+    (r1, c1), _ = problem._terms(points[:, None], grad=True)
+    assert r1[0, 0].tolist() == pytest.approx([51.0, 100.0])
+    assert c1[0, 0, :, 2].tolist() == [-10.0, 0.0]  # no pull beyond the cap
+
+
+def test_agreement_counts_the_labels_a_pose_reproduces():
+    points, G_gt, K, labels = synthetic_scene(1, n=2048, seed=8)
+    problem = _Problem(points, labels.float(), torch.ones(1, 2048), K, SIZE, 10.0, 0.1, "cauchy", 1.0, False)
+    away = yaw_translation_pose(torch.tensor(math.pi / 2), torch.zeros(3)) @ G_gt[0]
+    count = problem.agreement(torch.stack([G_gt[0], away])[None].double())
+    assert count[0, 0] == 2048 and count[0, 1] < 2048
+
+
+NOISE = {
+    "random 5%": lambda labels, *geometry, g: flip_random(labels, 0.05, g),
+    "network-like": lambda labels, *geometry, g: flip_far_edges(labels, *geometry, SIZE, 0.5, generator=g),
+}
+
+VARIANTS = {
+    "paper": {},
+    "consensus": {"selection": "consensus"},
+    "cauchy 5 px": {"loss_scale": 5.0, "selection": "consensus"},
+    "truncated": {"loss": "truncated", "loss_scale": 30.0, "selection": "consensus"},
+    "capped behind": {"max_behind": 100.0},
+    "min outside + consensus": {"outside_residual": "min", "selection": "consensus"},
+}
+
+
+@pytest.mark.parametrize("noise", list(NOISE))
+@pytest.mark.parametrize("variant", list(VARIANTS))
+def test_variant_recovers_the_pose_under_fixed_noise(variant, noise):
+    points, G_gt, K, labels = synthetic_scene(2, seed=9)
+    noisy = NOISE[noise](labels, points, G_gt, K, g=torch.Generator().manual_seed(0))
+    result = InverseProjectionSolver(**VARIANTS[variant])(points, noisy, K, SIZE)
+    assert success(result, G_gt).all()
+
+
+def test_consensus_beats_the_truth_under_boundary_flips():
+    # Flips within 2 m of the side planes are biased where the bottom plane
+    # grazes the ground (a 2 m band there is ~17 m long): a wrong pose then
+    # explains more labels than the truth. Consensus must find at least the
+    # truth's count, which is all a label-driven solver can promise.
+    points, G_gt, K, labels = synthetic_scene(2, seed=9)
+    noisy = flip_near_boundary(labels, points, G_gt, K, SIZE, 2.0, generator=torch.Generator().manual_seed(0))
+    solver = InverseProjectionSolver(outside_residual="min", selection="consensus")
+    result = solver(points, noisy, K, SIZE)
+    problem = solver._problem(points, noisy.float(), torch.ones(2, points.shape[1]), K, SIZE)
+    count = problem.agreement(torch.stack([G_gt.double(), result.pose.double()], 1))
+    assert (count[:, 1] >= count[:, 0]).all()
+
+
+def test_min_outside_residual_is_the_nearest_border_distance():
+    K = torch.tensor([[[360.0, 0.0, 256.0], [0.0, 360.0, 80.0], [0.0, 0.0, 1.0]]])
+    # Projects to (u, v) = (10, 40): 10 px from the left border, 40 px from the top.
+    X = torch.tensor([[[[(10 - 256) / 360 * 2, (40 - 80) / 360 * 2, 2.0]]]])
+    for outside, expected in (("sum", 50.0), ("min", 10.0)):
+        problem = _Problem(X[0], torch.zeros(1, 1), torch.ones(1, 1), K, SIZE, 10.0, 0.1, "l2", 1.0, False, outside=outside)
+        _, (r0, c0) = problem._terms(X, grad=True)
+        assert r0.item() == pytest.approx(expected, abs=1e-3)
+    # "min": only the u border pulls (the gradient has no v part through y).
+    assert c0[..., 1].item() == 0.0
+
+
+def test_soft_labels_with_confidence_weights_under_noise():
+    points, G_gt, K, labels = synthetic_scene(2, seed=10)
+    noisy = flip_random(labels, 0.05, torch.Generator().manual_seed(1))
+    # A classifier unsure of its flipped labels: 0.6 on the wrong side, 0.95 elsewhere.
+    confident = torch.where(noisy, 0.95, 0.05)
+    probability = torch.where(noisy != labels, torch.where(noisy, 0.6, 0.4), confident)
+    solver = InverseProjectionSolver(soft_labels=True, confidence_weights=True, selection="consensus")
+    assert success(solver(points, probability, K, SIZE), G_gt).all()
