@@ -81,7 +81,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--root", type=Path, default=ROOT)
     parser.add_argument("--device", default="cpu")
-    parser.add_argument("--threads", type=int, default=1, help="1: under a shared, loaded CPU, 2 threads ran 3x slower (OpenMP spin-waits)")
+    # Under a shared, loaded CPU 2 threads ran 3x slower than 1 (OpenMP spin-waits).
+    parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--perturbations", type=int, default=1, help="random G_r per real frame")
     parser.add_argument("--synthetic_frames", type=int, default=8, help="0 skips the synthetic world")
     parser.add_argument("--variants", nargs="*", default=list(VARIANTS), choices=list(VARIANTS))

@@ -124,7 +124,10 @@ def scipy_solve(solver: InverseProjectionSolver, p: dict, starts: torch.Tensor) 
         centre = -(G[:3, :3].T @ G[:3, 3])
         theta0 = np.array([math.atan2(G[0, 2].item(), G[2, 2].item()), centre[0].item(), centre[2].item()])
         theta0[1:] = np.clip(theta0[1:], -bound[1:] + 1e-6, bound[1:] - 1e-6)
-        fit = least_squares(lambda x: evaluate(x)[0], theta0, jac=lambda x: evaluate(x)[1], bounds=(-bound, bound), loss="cauchy", f_scale=solver.loss_scale)
+        fit = least_squares(
+            lambda x: evaluate(x)[0], theta0, jac=lambda x: evaluate(x)[1], bounds=(-bound, bound),
+            loss="cauchy", f_scale=solver.loss_scale,
+        )  # fmt: skip
         best = min(best, float(fit.cost))
     return best, time.perf_counter() - start
 
@@ -133,7 +136,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--root", type=Path, default=ROOT)
     parser.add_argument("--device", default="cpu")
-    parser.add_argument("--threads", type=int, default=1, help="1: under a shared, loaded CPU, 2 threads ran 3x slower (OpenMP spin-waits)")
+    # Under a shared, loaded CPU 2 threads ran 3x slower than 1 (OpenMP spin-waits).
+    parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--perturbations", type=int, default=2, help="random G_r per frame")
     parser.add_argument("--scipy_frames", type=int, default=1, help="frames of the scipy comparison (~3 min each)")
     parser.add_argument("--sweep_frames", type=int, default=8, help="problems of the init / point sweeps")
@@ -169,7 +173,8 @@ def main() -> None:
     print("|---|---|---|---|---|---|")
     for dof in ("2d", "4dof", "3d"):
         print(summary(f"InverseProjection dof={dof}", run_solver(InverseProjectionSolver(dof=dof), problems, device)))
-    print(summary("GridPnP (RANSAC EPnP)", run_solver(GridPnPSolver(), problems, "cpu", labels_key="grid_label")))
+    pnp = run_solver(GridPnPSolver(), problems, torch.device("cpu"), labels_key="grid_label")
+    print(summary("GridPnP (RANSAC EPnP, grid labels)", pnp))
     for rate in (0.02, 0.05, 0.10):
         generator = torch.Generator().manual_seed(0)
 

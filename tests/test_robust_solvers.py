@@ -84,7 +84,8 @@ def test_min_outside_residual_is_the_nearest_border_distance():
     # Projects to (u, v) = (10, 40): 10 px from the left border, 40 px from the top.
     X = torch.tensor([[[[(10 - 256) / 360 * 2, (40 - 80) / 360 * 2, 2.0]]]])
     for outside, expected in (("sum", 50.0), ("min", 10.0)):
-        problem = _Problem(X[0], torch.zeros(1, 1), torch.ones(1, 1), K, SIZE, 10.0, 0.1, "l2", 1.0, False, outside=outside)
+        inside, weight = torch.zeros(1, 1), torch.ones(1, 1)
+        problem = _Problem(X[0], inside, weight, K, SIZE, 10.0, 0.1, "l2", 1.0, False, outside=outside)
         _, (r0, c0) = problem._terms(X, grad=True)
         assert r0.item() == pytest.approx(expected, abs=1e-3)
     # "min": only the u border pulls (the gradient has no v part through y).

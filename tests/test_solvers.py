@@ -39,7 +39,8 @@ def synthetic_scene(batch: int, n: int = 4096, seed: int = 0):
     r = 2 + 40 * torch.rand(batch, n, generator=g)
     angle = 2 * math.pi * torch.rand(batch, n, generator=g)
     x, z = r * torch.sin(angle), r * torch.cos(angle)
-    y = torch.where(torch.rand(batch, n, generator=g) < 0.5, torch.full_like(x, 1.7), -4 * torch.rand(batch, n, generator=g))
+    wall = -4 * torch.rand(batch, n, generator=g)
+    y = torch.where(torch.rand(batch, n, generator=g) < 0.5, torch.full_like(x, 1.7), wall)
     cloud = torch.stack([x, y, z], -1)
     G_r = random_yaw_pose(batch, generator=g)
     points = cloud @ G_r[:, :3, :3].transpose(1, 2) + G_r[:, None, :3, 3]

@@ -66,13 +66,15 @@ class GridPnPSolver(PoseSolver):
         centres = grid_cell_centres(labels.clamp_min(0), image_size, self.cell).double().cpu() / self.cell
         points_np = points.detach().double().cpu().numpy()
         poses, costs = np.tile(np.eye(4), (B, 1, 1)), np.full(B, np.inf)
+        inside = (labels >= 0).cpu().numpy()
         for b in range(B):
-            pose, cost = self._solve(points_np[b], centres[b].numpy(), (labels[b] >= 0).cpu().numpy(), K_cell[b].numpy())
+            pose, cost = self._solve(points_np[b], centres[b].numpy(), inside[b], K_cell[b].numpy())
             if pose is not None:
                 poses[b], costs[b] = pose, cost
         pose = torch.from_numpy(poses).to(points.dtype if points.dtype.is_floating_point else torch.float32)
         cost = torch.from_numpy(costs)
-        return SolverResult(pose=pose.to(points.device), cost=cost.to(points.device), success=torch.isfinite(cost).to(points.device))
+        device = points.device
+        return SolverResult(pose=pose.to(device), cost=cost.to(device), success=torch.isfinite(cost).to(device))
 
     def _solve(self, points: np.ndarray, centres: np.ndarray, inside: np.ndarray, K: np.ndarray):
         """One item: ``(pose (4, 4), outlier fraction)``, or ``(None, None)`` if it fails."""

@@ -69,7 +69,10 @@ class _Problem:
     ``weight (B, N)`` per-point weight, ``K (B, 3, 3)``. Poses are ``(B, I, 4, 4)``.
     """
 
-    def __init__(self, points, inside, weight, K, image_size, alpha, z_min, loss, loss_scale, soft, max_behind=math.inf, outside="sum"):
+    def __init__(
+        self, points, inside, weight, K, image_size, alpha, z_min, loss, loss_scale, soft,
+        max_behind=math.inf, outside="sum",
+    ):  # fmt: skip
         self.points = points[:, None]  # (B, 1, N, 3) against (B, I, ...)
         self.inside = inside[:, None]
         self.weight = weight[:, None]
