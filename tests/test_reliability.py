@@ -328,7 +328,8 @@ def test_killed_run_resumes_from_last_losing_at_most_one_interval(tiny_world, tm
     process = run_cli(["fit", "--config", str(config)], tmp_path)
     checkpoints = tmp_path / "runs" / "csv" / "version_0" / "checkpoints"
     deadline = time.time() + 240
-    while time.time() < deadline and not list(checkpoints.glob("step-step=4*.ckpt")):
+    # last.ckpt is written right after each step file: once step 6's file exists, last holds step >= 4
+    while time.time() < deadline and not list(checkpoints.glob("step-step=6*.ckpt")):
         assert process.poll() is None, process.stdout.read()
         time.sleep(0.05)
     process.send_signal(sig)
@@ -364,7 +365,7 @@ def test_two_process_ddp_validation_equals_one_process(tiny_world, tmp_path):
         config = fit_config(folder, tiny_world, every_n_steps=1000, max_steps=0, batch_size=1)
         args = ["validate", "--config", str(config), "--trainer.accelerator", "cpu", "--trainer.devices", str(devices),
                 "--trainer.strategy", "ddp" if devices > 1 else "auto", "--model.init_args.oracle_labels", "true",
-                "--trainer.limit_val_batches", "1.0"]
+                "--trainer.limit_val_batches", "1.0", "--model.init_args.max_solve_batches", "null"]
         process = run_cli(args, folder)
         output, _ = process.communicate(timeout=300)
         assert process.returncode == 0, output
@@ -391,7 +392,8 @@ def test_same_seed_same_metrics_and_evaluate_is_deterministic(tiny_world, tmp_pa
     for name in ("e1", "e2"):
         out = tmp_path / name
         assert main(["evaluate", "--config", str(REPO / "configs" / "synthetic.yaml"), "--oracle", "true",
-                     "--label_noise", "0.05", "--data.init_args.root", str(tiny_world), "--data.init_args.num_workers", "0",
+                     "--label_noise", "0.05", "--data.init_args.root", str(tiny_world), "--data.init_args.num_sequences", "2",
+                     "--data.init_args.num_workers", "0",
                      "--data.init_args.num_points", "2048", "--output", str(out)]) == 0
         metrics = json.loads((out / "metrics.json").read_text())
         outputs.append({k: v for k, v in metrics["solvers"].items()})
