@@ -3,8 +3,9 @@
 # ten minutes, and the solvers in validation. `make demo` runs it end to end.
 #   deepi2p fit --config configs/synthetic.yaml
 # Protocol: CorrI2P's same-frame pairing (image and scan of one frame) with a
-# random yaw in [-pi, pi] and +-10 m along camera x and z, 4096 points, a
-# 64 x 256 crop of the 0.25-scaled image.
+# random yaw in [-0.5, 0.5] rad and +-3 m along camera x and z (the paper's
+# +-pi / +-10 m need hours of GPU training), 4096 points, a 64 x 256 crop of
+# the 0.25-scaled image.
 seed_everything: 0
 trainer:
   max_epochs: 25
@@ -75,7 +76,7 @@ model:
         init_args:
           dof: 2d
       - class_path: deepi2p.solvers.GridPnPSolver
-    lr: 0.001
+    lr: 0.002
     lr_step_epochs: 10
     solve_every_n_epochs: 1
     max_solve_batches: 2
@@ -92,5 +93,9 @@ data:
     image_size: [64, 256]
     crop_top: 50
     image_scale: 0.25
+    # a smaller perturbation than the paper's (yaw +-pi, +-10 m) so that a
+    # model trained for minutes on a CPU registers most pairs
+    rotation_range: [0.0, 0.5, 0.0]
+    translation_range: [3.0, 0.0, 3.0]
     batch_size: 8
     num_workers: 1

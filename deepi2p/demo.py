@@ -22,31 +22,39 @@ from pathlib import Path
 import torch
 
 from .evaluate import evaluate, format_table, write_outputs
-from .geometry import invert, random_yaw_pose, registration_errors, registration_success
+from .geometry import random_yaw_pose, registration_errors, registration_success
 
 DEFAULT_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "synthetic.yaml"
 
 
 def trivial_baselines(datamodule, split: str = "test", seed: int = 0) -> dict:
     """What a model that learned nothing scores on ``split``: the accuracy of
-    labelling every point outside, and the success rate of a pose guessed as
-    a random yaw about the cloud's origin (the true pose's translation kept
-    from neither)."""
+    labelling every point outside, and the success rates of two guessed poses:
+    the unperturbed one (identity: what the augmentation is centred on) and a
+    random yaw drawn from the augmentation's own yaw range."""
     loader = datamodule.test_dataloader() if split == "test" else datamodule.val_dataloader()
+    yaw_range = float(getattr(datamodule, "options", {}).get("rotation_range", (0.0, math.pi, 0.0))[1])
     generator = torch.Generator().manual_seed(seed)
-    outside = total = successes = pairs = 0
+    outside = total = pairs = 0
+    successes = {"identity": 0, "random_yaw": 0}
     for batch in loader:
         labels = batch["frustum_label"].bool()
         outside += int((~labels).sum())
         total += labels.numel()
-        guess = random_yaw_pose(len(labels), translation_range=(0.0, 0.0, 0.0), generator=generator)
-        errors = registration_errors(guess, batch["G_gt"])
-        successes += int(registration_success(errors["rte"], errors["rre"]).sum())
+        guesses = {
+            "identity": torch.eye(4).expand(len(labels), 4, 4),
+            "random_yaw": random_yaw_pose(len(labels), yaw_range, (0.0, 0.0, 0.0), generator=generator),
+        }
+        for name, guess in guesses.items():
+            errors = registration_errors(guess, batch["G_gt"])
+            successes[name] += int(registration_success(errors["rte"], errors["rre"]).sum())
         pairs += len(labels)
     return {
         "all_outside_accuracy": outside / max(total, 1),
         "inside_fraction": 1 - outside / max(total, 1),
-        "random_yaw_success_rate": successes / max(pairs, 1),
+        "identity_success_rate": successes["identity"] / max(pairs, 1),
+        "random_yaw_success_rate": successes["random_yaw"] / max(pairs, 1),
+        "random_yaw_range": yaw_range,
     }
 
 
@@ -78,7 +86,9 @@ def main(argv: list[str] | None = None) -> int:
     print(format_table(summary))
     base = summary["baselines"]
     print(f"trivial answers: all-outside accuracy {base['all_outside_accuracy']:.2%} "
-          f"(inside fraction {base['inside_fraction']:.2%}); random-yaw guess success {base['random_yaw_success_rate']:.1%}")
+          f"(inside fraction {base['inside_fraction']:.2%}); success of the unperturbed pose "
+          f"{base['identity_success_rate']:.1%}, of a random yaw in +-{base['random_yaw_range']:.2f} rad "
+          f"{base['random_yaw_success_rate']:.1%}")
     print(f"trained in {trained / 60:.1f} min, whole demo {(time.time() - start) / 60:.1f} min")
     print(f"run folder: {run_dir}  (metrics.json, per_sample.csv, histograms.png, classification.png, figures/, checkpoints/)")
     return 0
