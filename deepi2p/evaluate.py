@@ -16,9 +16,9 @@ checkpoint, or ``--oracle true`` to give the solvers the ground-truth labels
 from __future__ import annotations
 
 import csv
+import io
 import json
 import math
-import os
 import sys
 import time
 from pathlib import Path
@@ -28,6 +28,7 @@ from jsonargparse import ActionConfigFile, ArgumentParser
 from lightning.pytorch import LightningDataModule, LightningModule
 from tqdm import tqdm
 
+from .datasets.files import write_atomic
 from .geometry import RegistrationMetrics, registration_errors, registration_success
 
 SUMMARY_KEYS = (
@@ -187,13 +188,11 @@ def write_outputs(output: Path, summary: dict, rows: list[dict], first: dict) ->
     """metrics.json (atomically), per_sample.csv and the figures into ``output``."""
     from .figures import classification_figure, error_histograms
 
-    output.mkdir(parents=True, exist_ok=True)
-    csv_tmp = output / ".per_sample.csv.tmp"
-    with csv_tmp.open("w", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=list(rows[0]) if rows else ["solver"])
-        writer.writeheader()
-        writer.writerows(rows)
-    os.replace(csv_tmp, output / "per_sample.csv")
+    table = io.StringIO(newline="")
+    writer = csv.DictWriter(table, fieldnames=list(rows[0]) if rows else ["solver"])
+    writer.writeheader()
+    writer.writerows(rows)
+    write_atomic(output / "per_sample.csv", table.getvalue().encode())
     errors: dict[str, dict[str, list[float]]] = {}
     for row in rows:
         entry = errors.setdefault(row["solver"], {"rte": [], "rre": []})
@@ -207,10 +206,8 @@ def write_outputs(output: Path, summary: dict, rows: list[dict], first: dict) ->
             batch["image"][0], batch["points"][0], batch["G_gt"][0], batch["K"][0],
             batch["frustum_label"][0], first["frustum"][0], output / "classification.png",
         )
-    json_tmp = output / ".metrics.json.tmp"
-    json_tmp.write_text(json.dumps(_finite(summary), indent=2) + "\n")
     # metrics.json last: its presence says the evaluation finished.
-    os.replace(json_tmp, output / "metrics.json")
+    write_atomic(output / "metrics.json", (json.dumps(_finite(summary), indent=2) + "\n").encode())
 
 
 def _finite(value):
