@@ -64,9 +64,13 @@ model:
       init_args:
         k_interp: 16
     solvers:
+      # the label-noise-robust variant (benchmarks/RESULTS.md, issue 9):
+      # continuous outside residual, inits chosen by the Eq. 8 label count
       - class_path: deepi2p.solvers.InverseProjectionSolver
         init_args:
           dof: 2d
+          outside_residual: min
+          selection: consensus
       - class_path: deepi2p.solvers.GridPnPSolver
     frustum_loss: focal
     lr: 0.001

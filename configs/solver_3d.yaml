@@ -6,6 +6,10 @@ model:
       - class_path: deepi2p.solvers.InverseProjectionSolver
         init_args:
           dof: 2d
+          outside_residual: min
+          selection: consensus
       - class_path: deepi2p.solvers.InverseProjectionSolver
         init_args:
           dof: 3d
+          outside_residual: min
+          selection: consensus

@@ -72,9 +72,13 @@ model:
         image_channels: [64, 128, 128]
         channels: [128, 64, 64]
     solvers:
+      # the label-noise-robust variant (benchmarks/RESULTS.md, issue 9):
+      # continuous outside residual, inits chosen by the Eq. 8 label count
       - class_path: deepi2p.solvers.InverseProjectionSolver
         init_args:
           dof: 2d
+          outside_residual: min
+          selection: consensus
       - class_path: deepi2p.solvers.GridPnPSolver
     lr: 0.002
     lr_step_epochs: 10

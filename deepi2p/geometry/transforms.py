@@ -53,13 +53,17 @@ def transform_points(G: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
 def se3_exp(xi: torch.Tensor) -> torch.Tensor:
     """Exponential map ``xi = [t, omega] (*, 6) -> (*, 4, 4)`` (kornia's Se3 order)."""
     batch = xi.shape[:-1]
-    return Se3.exp(xi.reshape(-1, 6)).matrix().reshape(*batch, 4, 4)
+    # kornia's Se3 keeps its data as a Parameter: without this every call would
+    # record a graph, gradients or not
+    with torch.set_grad_enabled(xi.requires_grad and torch.is_grad_enabled()):
+        return Se3.exp(xi.reshape(-1, 6)).matrix().reshape(*batch, 4, 4)
 
 
 def se3_log(G: torch.Tensor) -> torch.Tensor:
     """Logarithm map ``(*, 4, 4) -> xi = [t, omega] (*, 6)``, inverse of :func:`se3_exp`."""
     batch = G.shape[:-2]
-    return Se3.from_matrix(G.reshape(-1, 4, 4)).log().reshape(*batch, 6)
+    with torch.set_grad_enabled(G.requires_grad and torch.is_grad_enabled()):
+        return Se3.from_matrix(G.reshape(-1, 4, 4)).log().reshape(*batch, 6)
 
 
 def rotation_about_y(angle: torch.Tensor) -> torch.Tensor:
