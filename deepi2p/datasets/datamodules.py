@@ -175,8 +175,10 @@ class SyntheticDataModule(KittiDataModule):
         train_sequences: defaults to every generated sequence but the last.
         val_sequences: defaults to the last generated sequence.
         test_sequences: defaults to the last generated sequence.
-        pairing, cameras, num_points, batch_size, num_workers, ...: as :class:`KittiDataModule`
-            (camera 2 only by default: the world renders the left colour camera).
+        cameras: camera 2 only by default: the world renders the left colour camera.
+        num_workers: loader processes.
+        kwargs: every other argument of :class:`KittiDataModule` (``pairing``,
+            ``num_points``, ``image_size``, ...), by name.
     """
 
     def __init__(
@@ -188,40 +190,23 @@ class SyntheticDataModule(KittiDataModule):
         train_sequences: list[str] | None = None,
         val_sequences: list[str] | None = None,
         test_sequences: list[str] | None = None,
-        pairing: Pairing = "nearby",
         cameras: list[int] = [2],
-        num_points: int = 20480,
-        max_translation: float = 10.0,
-        accumulation_offsets: list[int] = [],
-        voxel_size: float = 0.0,
-        max_range: float = 80.0,
-        rotation_range: tuple[float, float, float] = (0.0, math.pi, 0.0),
-        translation_range: tuple[float, float, float] | None = None,
-        num_nodes1: int = 128,
-        num_nodes2: int = 64,
-        cache_dir: str | None = None,
-        seed: int = 0,
-        on_error: OnError = "raise",
-        batch_size: int = 8,
         num_workers: int = 2,
-        image_size: tuple[int, int] = (160, 512),
-        crop_top: int = 50,
-        image_scale: float = 0.5,
-        point_jitter: float = 0.01,
+        **kwargs,
     ) -> None:
         if num_sequences < 1:
             raise ValueError(f"num_sequences must be at least 1, not {num_sequences}")
         names = [f"{i:02d}" for i in range(num_sequences)]
         held_out = names[-1:]
         super().__init__(
-            root, pairing,
-            train_sequences if train_sequences is not None else (names[:-1] or names),
-            val_sequences if val_sequences is not None else held_out,
-            test_sequences if test_sequences is not None else held_out,
-            cameras, num_points, max_translation, accumulation_offsets, voxel_size, max_range, rotation_range,
-            translation_range, num_nodes1, num_nodes2, cache_dir, seed, on_error, batch_size, num_workers,
-            image_size, crop_top, image_scale, point_jitter,
-        )  # fmt: skip
+            root,
+            train_sequences=train_sequences if train_sequences is not None else (names[:-1] or names),
+            val_sequences=val_sequences if val_sequences is not None else held_out,
+            test_sequences=test_sequences if test_sequences is not None else held_out,
+            cameras=cameras,
+            num_workers=num_workers,
+            **kwargs,
+        )
         self.save_hyperparameters()
         self.num_sequences = num_sequences
         self.frames = frames
