@@ -3,7 +3,6 @@ VENV ?= .venv
 PYTHON ?= python3
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.deepi2p-installed
-DEMO_DIR ?= runs/demo
 
 export WANDB_MODE ?= offline
 
@@ -21,7 +20,7 @@ $(STAMP): pyproject.toml constraints.txt
 	touch $@
 
 demo: $(STAMP)
-	$(VENV)/bin/deepi2p demo --out $(DEMO_DIR)
+	$(VENV)/bin/deepi2p demo
 
 test: $(STAMP)
 	WANDB_MODE=disabled $(PY) -m pytest -q

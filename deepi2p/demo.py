@@ -61,15 +61,15 @@ def trivial_baselines(datamodule, split: str = "test", seed: int = 0) -> dict:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="deepi2p demo", description=__doc__.splitlines()[0])
     parser.add_argument("--config", type=Path, default=DEFAULT_CONFIG, help="training config (default: configs/synthetic.yaml)")
-    parser.add_argument("overrides", nargs="*", help="extra `deepi2p fit` arguments, e.g. --trainer.max_epochs=2")
-    args = parser.parse_args(argv)
+    parser.epilog = "Any other argument goes to `deepi2p fit`, e.g. --trainer.max_epochs 2."
+    args, overrides = parser.parse_known_args(argv)
     if not args.config.is_file():
         parser.error(f"{args.config}: config file not found")
 
     from .lightning_cli import run_lightning_cli
 
     start = time.time()
-    cli = run_lightning_cli(["fit", "--config", str(args.config), *args.overrides])
+    cli = run_lightning_cli(["fit", "--config", str(args.config), *overrides])
     trainer, model, datamodule = cli.trainer, cli.model, cli.datamodule
     run_dir = Path(trainer.log_dir)
     best = trainer.checkpoint_callback.best_model_path if trainer.checkpoint_callback else ""
