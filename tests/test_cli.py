@@ -122,3 +122,18 @@ def test_evaluate_without_checkpoint_or_oracle_is_a_usage_error(tmp_path, capsys
     code = main(["evaluate", "--config", str(CONFIGS / "synthetic.yaml"), "--output", str(tmp_path / "x")])
     assert code == 2
     assert "--ckpt_path" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_demo_trains_evaluates_and_writes_metrics_into_the_run_folder(tiny_world, tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    assert main(["demo", *tiny_fit_args(tiny_world, tmp_path / "runs")]) == 0
+    run = tmp_path / "runs" / "synthetic" / "csv" / "version_0"
+    metrics = json.loads((run / "metrics.json").read_text())
+    assert {"InverseProjection2D", "GridPnPSolver"} == set(metrics["solvers"])
+    baselines = metrics["baselines"]
+    assert 0.5 < baselines["all_outside_accuracy"] < 1.0
+    assert abs(baselines["all_outside_accuracy"] + baselines["inside_fraction"] - 1) < 1e-9
+    assert 0.0 <= baselines["identity_success_rate"] <= 1.0
+    out = capsys.readouterr().out
+    assert "trivial answers" in out and str(run) in out
