@@ -13,6 +13,8 @@ trainer:
   devices: 1
   log_every_n_steps: 10
   limit_val_batches: 4
+  # validation (with the solvers) every 4th epoch keeps the demo within 15 minutes
+  check_val_every_n_epoch: 4
   default_root_dir: runs/synthetic
   num_sanity_val_steps: 0
   logger:
