@@ -136,4 +136,4 @@ def test_demo_trains_evaluates_and_writes_metrics_into_the_run_folder(tiny_world
     assert abs(baselines["all_outside_accuracy"] + baselines["inside_fraction"] - 1) < 1e-9
     assert 0.0 <= baselines["identity_success_rate"] <= 1.0
     out = capsys.readouterr().out
-    assert "trivial answers" in out and str(run) in out
+    assert "trivial answers" in out and "synthetic/csv/version_0" in out
