@@ -3,7 +3,7 @@ synthetic world, on a CPU, with nothing downloaded.
 
 1. generates the synthetic world when absent (``SyntheticDataModule``),
 2. trains ``configs/synthetic.yaml`` (``deepi2p fit``),
-3. evaluates the best checkpoint with every solver on the test split and
+3. evaluates the final weights with every solver on the test split and
    writes ``metrics.json`` (the ``deepi2p evaluate`` format), ``per_sample.csv``
    and the figures into the run folder,
 4. prints the RTE / RRE table next to two trivial answers: the all-outside
@@ -72,14 +72,13 @@ def main(argv: list[str] | None = None) -> int:
     cli = run_lightning_cli(["fit", "--config", str(args.config), *overrides])
     trainer, model, datamodule = cli.trainer, cli.model, cli.datamodule
     run_dir = Path(trainer.log_dir)
-    best = trainer.checkpoint_callback.best_model_path if trainer.checkpoint_callback else ""
-    if best:
-        state = torch.load(best, map_location="cpu", weights_only=False)["state_dict"]
-        model.load_state_dict(state)
     trained = time.time() - start
 
+    # The final weights, not the best validation checkpoint: the synthetic
+    # world's validation and test splits are the same held-out sequence, so
+    # choosing by validation would peek at the test split.
     summary, rows, first = evaluate(model, datamodule, "test")
-    summary["checkpoint"] = best or None
+    summary["checkpoint"] = str(run_dir / "checkpoints" / "last.ckpt")
     summary["baselines"] = trivial_baselines(datamodule)
     write_outputs(run_dir, summary, rows, first)
     print()
