@@ -7,8 +7,7 @@
   (camera x-z plane) of every point.
 - :func:`error_histograms`: RTE / RRE histograms per solver (Fig. 4).
 - :func:`projection_figure`: a scan projected into its image with a pose,
-  coloured by depth (``deepi2p register``, previews).
-- :func:`iterations_figure`: cost against solver iteration (Fig. 3).
+  coloured by depth (``deepi2p register``).
 """
 
 from __future__ import annotations
@@ -110,21 +109,6 @@ def projection_figure(image: torch.Tensor, points: torch.Tensor, G: torch.Tensor
     fig.colorbar(scatter, ax=ax, fraction=0.02, label="depth (m)")
     ax.set_axis_off()
     ax.set_title(title or f"{int(keep.sum())} points in the image")
-    return _save(fig, path)
-
-
-def iterations_figure(costs: dict[str, np.ndarray], path: str | Path) -> Path:
-    """Fig. 3: cost against iteration, ``costs[name] = (iterations,)`` or ``(iterations, inits)``."""
-    plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(6, 3.5))
-    for name, values in costs.items():
-        values = np.asarray(values, dtype=np.float64)
-        ax.plot(values if values.ndim == 1 else values, alpha=1.0 if values.ndim == 1 else 0.3, label=name if values.ndim == 1 else None)
-    ax.set_yscale("symlog")
-    ax.set_xlabel("Gauss-Newton iteration")
-    ax.set_ylabel("cost")
-    if any(np.asarray(v).ndim == 1 for v in costs.values()):
-        ax.legend(fontsize=7)
     return _save(fig, path)
 
 

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from deepi2p import report
-from deepi2p.figures import classification_figure, error_histograms, iterations_figure, projection_figure
+from deepi2p.figures import classification_figure, error_histograms, projection_figure
 from deepi2p.geometry import frustum_labels
 
 
@@ -56,7 +56,6 @@ def test_figures_are_written(tmp_path):
         classification_figure(image, points, G, K, label, pred, tmp_path / "cls.png"),
         projection_figure(image, points, G, K, tmp_path / "proj.png"),
         error_histograms({"a": {"rte": np.array([0.1, 1.0, math.inf]), "rre": np.array([1.0, 2.0, 90.0])}}, tmp_path / "hist.png"),
-        iterations_figure({"best": np.array([10.0, 3.0, 1.0, 0.0])}, tmp_path / "iters.png"),
     ):
         assert path.stat().st_size > 1000
     assert not list(tmp_path.glob(".*tmp*"))
