@@ -8,7 +8,7 @@
 # the 0.25-scaled image.
 seed_everything: 0
 trainer:
-  max_epochs: 36
+  max_epochs: 28
   accelerator: cpu
   devices: 1
   log_every_n_steps: 10
@@ -84,7 +84,7 @@ model:
           selection: consensus
       - class_path: deepi2p.solvers.GridPnPSolver
     lr: 0.002
-    lr_step_epochs: 10
+    lr_step_epochs: 8
     solve_every_n_epochs: 1
     max_solve_batches: 2
 data:
