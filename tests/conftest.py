@@ -38,6 +38,7 @@ def tiny_fit_args(world: Path, run_dir: Path) -> list[str]:
         "--trainer.max_epochs", "1",
         "--trainer.max_steps", "3",
         "--trainer.limit_val_batches", "1",
+        "--trainer.check_val_every_n_epoch", "1",
         "--trainer.log_every_n_steps", "1",
         "--trainer.enable_progress_bar", "false",
         "--trainer.default_root_dir", str(run_dir),
