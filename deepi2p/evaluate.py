@@ -29,7 +29,7 @@ from lightning.pytorch import LightningDataModule, LightningModule
 from tqdm import tqdm
 
 from .datasets.files import write_atomic
-from .geometry import RegistrationMetrics, registration_errors, registration_success
+from .geometry import RegistrationMetrics, registration_success
 
 SUMMARY_KEYS = (
     "n",
@@ -112,6 +112,7 @@ def evaluate(
     model = model.to(device).eval()
     metrics: dict[str, RegistrationMetrics] = {}
     seconds: dict[str, float] = {}
+    pairs: dict[str, list[dict]] = {}
     rows: list[dict] = []
     correct = total = intersection = union = 0
     first: dict = {}
@@ -135,23 +136,29 @@ def evaluate(
             for name, result in results.items():
                 metrics.setdefault(name, RegistrationMetrics()).update(result.pose.cpu(), batch["G_gt"].cpu())
                 seconds[name] = seconds.get(name, 0.0) + times[name]
-                errors = registration_errors(result.pose, batch["G_gt"])
-                success = registration_success(errors["rte"], errors["rre"])
                 for i in range(len(result.pose)):
-                    rows.append(
+                    pairs.setdefault(name, []).append(
                         {
                             "solver": name,
                             "sequence": batch["sequence"][i] if "sequence" in batch else "",
                             "image_frame": int(batch["image_frame"][i]) if "image_frame" in batch else -1,
                             "cloud_frame": int(batch["cloud_frame"][i]) if "cloud_frame" in batch else -1,
-                            "rte": float(errors["rte"][i]),
-                            "rre": float(errors["rre"][i]),
-                            "rre_geodesic": float(errors["rre_geodesic"][i]),
-                            "success": bool(success[i]),
                             "solver_success": bool(result.success[i]),
                             "cost": float(result.cost[i]),
                         }
                     )
+    # the per-pair errors the metrics already computed, in the order of the pairs
+    for name, metric in metrics.items():
+        errors = metric.per_sample()
+        success = registration_success(errors["rte"], errors["rre"])
+        for i, pair in enumerate(pairs[name]):
+            rows.append({
+                **pair,
+                "rte": float(errors["rte"][i]),
+                "rre": float(errors["rre"][i]),
+                "rre_geodesic": float(errors["rre_geodesic"][i]),
+                "success": bool(success[i]),
+            })
     summary = {
         "split": split,
         "frustum_accuracy": correct / total if total else None,
