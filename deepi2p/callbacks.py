@@ -8,14 +8,16 @@ import torch
 from lightning.pytorch import Callback, LightningModule, Trainer
 from lightning.pytorch.loggers import WandbLogger
 
-from .figures import classification_figure, error_histograms
+from .figures import classification_figure, error_histograms, solver_iterations_figure
 
 
 class FigureCallback(Callback):
-    """After each validation epoch, writes ``figures/epoch_XXX_classification.png``
-    (Fig. 5, first validation pair) and, when solvers ran,
-    ``figures/epoch_XXX_histograms.png`` (Fig. 4) into the run folder, and logs
-    them to wandb when a WandbLogger is attached.
+    """After each validation epoch, writes into the run folder's ``figures/``
+    ``epoch_XXX_classification.png`` (Fig. 5, first validation pair),
+    ``epoch_XXX_iterations.png`` (Fig. 3: the inverse-projection solver's LM
+    iterations on that pair with the model's labels) and, when solvers ran,
+    ``epoch_XXX_histograms.png`` (Fig. 4), and logs them to wandb when a
+    WandbLogger is attached.
 
     Args:
         every_n_epochs: write figures every n-th validation epoch.
@@ -51,6 +53,12 @@ class FigureCallback(Callback):
                     batch["frustum_label"][0], pred, folder / f"{epoch}_classification.png",
                     title=f"epoch {trainer.current_epoch}: frustum classification",
                 )
+                solvers = getattr(pl_module, "solvers", [])
+                if solvers and hasattr(pl_module, "solver_labels"):
+                    labels = pl_module.solver_labels(batch, out, 0)["frustum"]
+                    path = solver_iterations_figure(solvers, batch, labels, folder / f"{epoch}_iterations.png")
+                    if path is not None:
+                        written["iterations"] = path
         errors = getattr(pl_module, "registration_errors", {}).get("val", {})
         if errors:
             per_solver = {name: {k: v.cpu().numpy() for k, v in e.items()} for name, e in errors.items()}

@@ -89,7 +89,7 @@ def main(argv: list[str] | None = None) -> int:
           f"{base['identity_success_rate']:.1%}, of a random yaw in +-{base['random_yaw_range']:.2f} rad "
           f"{base['random_yaw_success_rate']:.1%}")
     print(f"trained in {trained / 60:.1f} min, whole demo {(time.time() - start) / 60:.1f} min")
-    print(f"run folder: {run_dir}  (metrics.json, per_sample.csv, histograms.png, classification.png, figures/, checkpoints/)")
+    print(f"run folder: {run_dir}  (metrics.json, per_sample.csv, histograms.png, classification.png, iterations.png, figures/, checkpoints/)")
     return 0
 
 

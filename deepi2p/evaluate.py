@@ -10,7 +10,8 @@ checkpoint, or ``--oracle true`` to give the solvers the ground-truth labels
   ``frustum_iou`` (inside class) of the frustum labels the solvers were given
   (the model's predictions at 0.5, or the oracle labels after corruption);
 - ``per_sample.csv``: one row per pair and solver, with its identifiers;
-- ``histograms.png`` (Fig. 4) and ``classification.png`` (Fig. 5, first pair).
+- ``histograms.png`` (Fig. 4), ``classification.png`` (Fig. 5, first pair) and
+  ``iterations.png`` (Fig. 3, the first inverse-projection solver on that pair).
 """
 
 from __future__ import annotations
@@ -132,7 +133,7 @@ def evaluate(
                 intersection += int((given & truth).sum())
                 union += int((given | truth).sum())
                 if not first:
-                    first = {"batch": batch, "frustum": given}
+                    first = {"batch": batch, "frustum": given, "labels": labels["frustum"], "solvers": getattr(model, "solvers", [])}
             for name, result in results.items():
                 metrics.setdefault(name, RegistrationMetrics()).update(result.pose.cpu(), batch["G_gt"].cpu())
                 seconds[name] = seconds.get(name, 0.0) + times[name]
@@ -193,7 +194,7 @@ def format_table(summary: dict) -> str:
 
 def write_outputs(output: Path, summary: dict, rows: list[dict], first: dict) -> None:
     """metrics.json (atomically), per_sample.csv and the figures into ``output``."""
-    from .figures import classification_figure, error_histograms
+    from .figures import classification_figure, error_histograms, solver_iterations_figure
 
     table = io.StringIO(newline="")
     writer = csv.DictWriter(table, fieldnames=list(rows[0]) if rows else ["solver"])
@@ -213,6 +214,7 @@ def write_outputs(output: Path, summary: dict, rows: list[dict], first: dict) ->
             batch["image"][0], batch["points"][0], batch["G_gt"][0], batch["K"][0],
             batch["frustum_label"][0], first["frustum"][0], output / "classification.png",
         )
+        solver_iterations_figure(first.get("solvers", []), batch, first["labels"], output / "iterations.png")
     # metrics.json last: its presence says the evaluation finished.
     write_atomic(output / "metrics.json", (json.dumps(_finite(summary), indent=2) + "\n").encode())
 
@@ -253,7 +255,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"deepi2p evaluate: error: {error}", file=sys.stderr)
         return 2
     print(format_table(summary))
-    print(f"wrote {output / 'metrics.json'}, per_sample.csv, histograms.png")
+    print(f"wrote {output / 'metrics.json'}, per_sample.csv, histograms.png, classification.png, iterations.png")
     return 0
 
 

@@ -6,6 +6,9 @@
   image with the points that truly project into it, right a bird's-eye view
   (camera x-z plane) of every point.
 - :func:`error_histograms`: RTE / RRE histograms per solver (Fig. 4).
+- :func:`iterations_figure`: the inverse-projection solver's iterations (Fig. 3):
+  the cost of every init per LM iteration, the chosen init's errors, and its
+  camera centre moving over the bird's-eye view of the labelled points.
 - :func:`projection_figure`: a scan projected into its image with a pose,
   coloured by depth (``deepi2p register``).
 """
@@ -17,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .geometry import project_points_masked, transform_points
+from .geometry import project_points_masked, registration_errors, transform_points
 
 FIG5_COLOURS = {
     "true_inside": (0.0, 0.75, 0.0),
@@ -94,6 +97,94 @@ def error_histograms(errors: dict[str, dict[str, np.ndarray]], path: str | Path,
         ax.set_ylabel("pairs")
         ax.legend(fontsize=7)
     return _save(fig, path)
+
+
+def iterations_figure(trace, points: torch.Tensor, labels: torch.Tensor, G_gt: torch.Tensor | None, path: str | Path, title: str = "") -> Path:
+    """Fig. 3 for one pair: ``trace`` from :meth:`InverseProjectionSolver.trace`,
+    ``points (N, 3)`` in the cloud frame, the ``labels (N,)`` the solver was given
+    (bool or probability of inside) and, if known, ``G_gt (4, 4)``.
+
+    Left: cost of every init per iteration, stage after stage (the chosen init
+    bold). Middle: RTE / RRE of the chosen init per iteration (with ``G_gt``).
+    Right: bird's-eye view (cloud x-z) of the points labelled inside (green) and
+    outside (grey), the start of every init, the chosen init's camera centre
+    per iteration, and the ground-truth camera."""
+    plt = _pyplot()
+    inside = (labels > 0.5 if labels.is_floating_point() else labels.bool()).cpu().numpy()
+    xyz = points.detach().double().cpu().numpy()
+    panels = 3 if G_gt is not None else 2
+    fig, axes = plt.subplots(1, panels, figsize=(5.2 * panels, 4.2))
+    ax_cost, ax_bev = axes[0], axes[-1]
+    offset, path_poses = 0, []
+    for k, stage in enumerate(trace.stages):
+        cost = stage.cost.cpu().numpy().clip(1e-3, None)
+        steps = np.arange(offset, offset + len(cost))
+        ax_cost.plot(steps, cost, color="0.7", linewidth=0.6)
+        ax_cost.plot(steps, cost[:, stage.chosen], color=f"C{k}", linewidth=2, label=stage.name)
+        if k:
+            ax_cost.axvline(offset - 0.5, color="0.3", linestyle=":", linewidth=0.8)
+        path_poses.append(stage.poses[:, stage.chosen].cpu())
+        offset += len(cost)
+    ax_cost.set_yscale("log")
+    ax_cost.set_xlabel("LM iteration (stage after stage)")
+    ax_cost.set_ylabel("cost (Ceres units, floor 1e-3)")
+    ax_cost.set_title(title or f"{trace.stages[0].cost.shape[1]} inits")
+    ax_cost.legend(fontsize=7)
+    chosen = torch.cat(path_poses).double()
+    if G_gt is not None:
+        errors = registration_errors(chosen, G_gt.double().cpu().expand_as(chosen))
+        ax_err = axes[1]
+        ax_err.plot(errors["rte"].numpy(), color="C0", label="RTE (m)")
+        ax_err.plot(errors["rre"].numpy(), color="C3", label="RRE (deg)")
+        ax_err.axhline(2.0, color="C0", linestyle="--", linewidth=0.8)
+        ax_err.axhline(5.0, color="C3", linestyle="--", linewidth=0.8)
+        ax_err.set_ylim(0, max(6.0, 1.1 * float(torch.cat([errors["rte"], errors["rre"]]).clamp_max(60).max())))
+        ax_err.set_xlabel("LM iteration of the chosen init")
+        ax_err.set_title("errors (dashed: success thresholds)")
+        ax_err.legend(fontsize=7)
+
+    def centre_and_axis(G: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
+        R, t = G[..., :3, :3], G[..., :3, 3:]
+        centre = -(R.transpose(-1, -2) @ t)[..., 0]
+        return centre.numpy(), R[..., 2, :].numpy()  # optical axis in the cloud frame
+
+    ax_bev.scatter(xyz[~inside, 0], xyz[~inside, 2], s=0.3, c="0.75")
+    ax_bev.scatter(xyz[inside, 0], xyz[inside, 2], s=0.6, c=[FIG5_COLOURS["true_inside"]], label="labelled inside")
+    starts, _ = centre_and_axis(trace.stages[0].poses[0].double().cpu())
+    ax_bev.scatter(starts[:, 0], starts[:, 2], marker="x", s=12, c="0.4", linewidths=0.8, label="init starts")
+    centres, axis = centre_and_axis(chosen)
+    ax_bev.plot(centres[:, 0], centres[:, 2], "-o", color="C1", markersize=2.5, linewidth=1.2, label="chosen init")
+    ax_bev.quiver(centres[-1, 0], centres[-1, 2], axis[-1, 0], axis[-1, 2], color="C1", scale=12)
+    if G_gt is not None:
+        gt_centre, gt_axis = centre_and_axis(G_gt.double().cpu())
+        ax_bev.scatter([gt_centre[0]], [gt_centre[2]], marker="*", s=90, c="k", zorder=5, label="ground truth")
+        ax_bev.quiver(gt_centre[0], gt_centre[2], gt_axis[0], gt_axis[2], color="k", scale=12)
+    # the cameras' neighbourhood: every start, the path and the truth, plus a margin
+    seen = [starts[:, [0, 2]], centres[:, [0, 2]]] + ([gt_centre[None, [0, 2]]] if G_gt is not None else [])
+    seen = np.concatenate(seen)
+    low, high = seen.min(0), seen.max(0)
+    pad = 0.25 * (high - low).max() + 5.0
+    ax_bev.set_xlim(low[0] - pad, high[0] + pad)
+    ax_bev.set_ylim(low[1] - pad, high[1] + pad)
+    ax_bev.set_aspect("equal")
+    ax_bev.set_xlabel("cloud x (m)")
+    ax_bev.set_ylabel("cloud z (m)")
+    ax_bev.legend(fontsize=7, loc="upper right")
+    return _save(fig, path)
+
+
+def solver_iterations_figure(solvers, batch: dict, labels: torch.Tensor, path: str | Path, title: str = "") -> Path | None:
+    """:func:`iterations_figure` of the first item of ``batch`` with the first of
+    ``solvers`` that can trace its iterations (``None`` if none can); ``labels
+    (B, N)`` are the frustum labels the solvers were given."""
+    solver = next((s for s in solvers if callable(getattr(s, "trace", None))), None)
+    if solver is None:
+        return None
+    image_size = tuple(batch["image"].shape[-2:])
+    points, K = batch["points"][0].cpu(), batch["K"][0].cpu()
+    trace = solver.trace(points, labels[0].cpu(), K, image_size)
+    G_gt = batch["G_gt"][0].cpu() if "G_gt" in batch else None
+    return iterations_figure(trace, points, labels[0].cpu(), G_gt, path, title=title or f"{solver.name}: LM iterations")
 
 
 def projection_figure(image: torch.Tensor, points: torch.Tensor, G: torch.Tensor, K: torch.Tensor, path: str | Path, title: str = "") -> Path:

@@ -84,7 +84,7 @@ def test_fit_writes_logs_config_checkpoints_figures_then_evaluate(tiny_world, tm
     checkpoints = sorted(p.name for p in (run / "checkpoints").glob("*.ckpt"))
     assert "last.ckpt" in checkpoints and any(name.startswith("best-") for name in checkpoints)
     figures = sorted(p.name for p in (run / "figures").glob("*.png"))
-    assert figures == ["epoch_000_classification.png", "epoch_000_histograms.png"]
+    assert figures == ["epoch_000_classification.png", "epoch_000_histograms.png", "epoch_000_iterations.png"]
 
     out = tmp_path / "eval"
     code = main(["evaluate", "--config", str(run / "config.yaml"), "--ckpt_path", str(run / "checkpoints" / "last.ckpt"),
@@ -97,7 +97,7 @@ def test_fit_writes_logs_config_checkpoints_figures_then_evaluate(tiny_world, tm
         assert {"rte_mean", "rte_std", "rte_median", "rre_mean", "rre_std", "rre_median", "rre_geodesic_mean", "success_rate"} <= set(entry)
     assert 0.0 <= metrics["frustum_accuracy"] <= 1.0
     assert (out / "per_sample.csv").read_text().count("\n") == 1 + 2 * 6
-    assert (out / "histograms.png").exists() and (out / "classification.png").exists()
+    assert all((out / name).stat().st_size > 1000 for name in ("histograms.png", "classification.png", "iterations.png"))
     assert "InverseProjection2D" in capsys.readouterr().out
 
     # the same output folder again is refused, not overwritten

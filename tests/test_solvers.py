@@ -105,6 +105,34 @@ def test_init_pose_is_used_as_a_start():
     assert success(solver(points, labels, K, SIZE, init_pose=near_truth), G_gt).all()
 
 
+def test_trace_keeps_every_iteration_and_matches_the_batch_solve():
+    points, G_gt, K, labels = synthetic_scene(1, n=2048, seed=5)
+    noisy = flip_random(labels, 0.03, torch.Generator().manual_seed(0))
+    solver = InverseProjectionSolver(dof="3d", num_inits=12, coarse_iterations=8, iterations=6)
+    batch = solver(points, noisy, K, SIZE)
+    trace = solver.trace(points[0], noisy[0], K[0], SIZE)
+    # the same solve: the traced result is the batch-of-one result
+    assert torch.equal(trace.result.pose, batch.pose[0]) and torch.equal(trace.result.cost, batch.cost[0])
+    assert [stage.cost.shape[1] for stage in trace.stages] == [12, 5, 5]
+    for stage, iterations in zip(trace.stages, (8, 6, 6)):
+        assert stage.poses.shape == (*stage.cost.shape, 4, 4)
+        assert 2 <= stage.cost.shape[0] <= 1 + iterations
+        # LM only keeps steps that lower the cost
+        assert (stage.cost[1:] <= stage.cost[:-1]).all()
+    last = trace.stages[-1]
+    assert torch.allclose(last.poses[-1, last.chosen].to(batch.pose.dtype), batch.pose[0])
+    assert math.isclose(float(last.cost[-1, last.chosen]), float(batch.cost[0]), rel_tol=1e-6)
+    # each stage starts where the previous one's chosen init ended (the refined
+    # inits are the best of the subsample stage, in 2D, and the 2D result seeds 3D)
+    first, second = trace.stages[0], trace.stages[1]
+    assert torch.allclose(second.poses[0, second.chosen], first.poses[-1, first.chosen])
+    assert torch.allclose(last.poses[0, last.chosen], second.poses[-1, second.chosen])
+    # and the solve moved the chosen init towards the truth
+    start = registration_errors(first.poses[0, first.chosen][None].float(), G_gt)["rte"]
+    end = registration_errors(trace.result.pose[None], G_gt)["rte"]
+    assert end < start and end < 1.0
+
+
 def test_solver_is_deterministic_given_its_seed():
     points, _, K, labels = synthetic_scene(1, n=2048, seed=3)
     noisy = flip_random(labels, 0.05, torch.Generator().manual_seed(0))

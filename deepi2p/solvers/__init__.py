@@ -6,7 +6,7 @@ Every solver is a :class:`PoseSolver`; LightningCLI resolves them by class name
 
 from .base import PoseSolver, SolverResult
 from .grid_pnp import GridPnPSolver
-from .inverse_projection import InverseProjectionSolver
+from .inverse_projection import InverseProjectionSolver, SolverTrace, TraceStage
 from .noise import corrupt_labels, flip_far_edges, flip_near_boundary, flip_random, frustum_boundary_distance
 
 __all__ = [
@@ -14,6 +14,8 @@ __all__ = [
     "InverseProjectionSolver",
     "PoseSolver",
     "SolverResult",
+    "SolverTrace",
+    "TraceStage",
     "corrupt_labels",
     "flip_far_edges",
     "flip_near_boundary",

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import copy
 import math
+from dataclasses import dataclass
 from typing import Literal
 
 import torch
@@ -193,6 +194,27 @@ class _Problem:
         return cost.to(torch.float64), JtJ.to(torch.float64), JtR.to(torch.float64)
 
 
+@dataclass
+class TraceStage:
+    """One LM stage of a traced solve: ``cost (T, I)`` float64 and ``poses
+    (T, I, 4, 4)`` of every init before the first and after each iteration,
+    and ``chosen``, the init the final pose came from."""
+
+    name: str
+    cost: torch.Tensor
+    poses: torch.Tensor
+    chosen: int = 0
+
+
+@dataclass
+class SolverTrace:
+    """:meth:`InverseProjectionSolver.trace`: the stages in order and the result
+    (``pose (4, 4)``, ``cost ()``, ``success ()``)."""
+
+    stages: list[TraceStage]
+    result: SolverResult
+
+
 def _bound_centre(G: torch.Tensor, bound: torch.Tensor) -> torch.Tensor:
     """Clamp the camera centre ``-R^T t`` of ``G (*, 4, 4)`` into ``[-bound, bound]`` (3,)."""
     R, t = G[..., :3, :3], G[..., :3, 3:]
@@ -211,9 +233,13 @@ def levenberg_marquardt(
     iterations: int,
     bound: torch.Tensor,
     cost_tolerance: float,
+    history: list | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Minimise ``problem``'s cost from poses ``G (B, I, 4, 4)`` float64, every
     init at once; returns the final poses and their costs ``(B, I)``.
+
+    With ``history`` (a list), appends ``(cost (B, I), poses (B, I, 4, 4))`` before
+    the first iteration and after each one (inits that stopped keep their values).
 
     Each iteration evaluates the cost and normal equations once, at the trial
     pose, and keeps them if the step lowered the cost. An init stops when a step
@@ -229,6 +255,8 @@ def levenberg_marquardt(
     G = G.clone()
     active = ~(cost <= cost_tolerance).any(-1, keepdim=True).expand_as(cost).clone()
     eye = torch.eye(p, dtype=torch.float64, device=G.device)
+    if history is not None:
+        history.append((cost.clone(), G.clone()))
     for _ in range(iterations):
         # Only the active inits are evaluated, each as its own batch item.
         rows, cols = active.nonzero(as_tuple=True)
@@ -254,6 +282,8 @@ def levenberg_marquardt(
         # Once one init of an item explains every label, the item is solved
         # (prototype: no loss of success, 2.7x faster).
         active = active & ~(cost <= cost_tolerance).any(-1, keepdim=True)
+        if history is not None:
+            history.append((cost.clone(), G.clone()))
     return G, cost
 
 
@@ -448,6 +478,24 @@ class InverseProjectionSolver(PoseSolver):
         image_size: tuple[int, int],
         init_pose: torch.Tensor | None = None,
     ) -> SolverResult:
+        return self._solve(points, labels, K, image_size, init_pose)
+
+    @torch.no_grad()
+    def trace(
+        self,
+        points: torch.Tensor,
+        labels: torch.Tensor,
+        K: torch.Tensor,
+        image_size: tuple[int, int],
+    ) -> SolverTrace:
+        """Solve one pair (``points (N, 3)``, ``labels (N,)``, ``K (3, 3)``) and keep
+        every LM iteration of every init (the paper's Fig. 3): the same result as
+        calling the solver on a batch of that one pair."""
+        stages: list[TraceStage] = []
+        result = self._solve(points[None], labels[None], K[None], image_size, None, stages)
+        return SolverTrace(stages=stages, result=SolverResult(result.pose[0], result.cost[0], result.success[0]))
+
+    def _solve(self, points, labels, K, image_size, init_pose, stages: list | None = None) -> SolverResult:
         B, N, _ = points.shape
         device = points.device
         dtype = points.dtype if points.dtype.is_floating_point else torch.float32
@@ -466,20 +514,33 @@ class InverseProjectionSolver(PoseSolver):
         rx, ry, rz = (r + self.translation_margin for r in self.translation_range)
         bound = torch.tensor([rx, ry if self.dof != "2d" else 0.0, rz], dtype=torch.float64, device=device)
 
+        def lm(problem, poses, dof, iterations, name):
+            history = [] if stages is not None else None
+            poses, cost = levenberg_marquardt(problem, poses, dof, iterations, bound, self.cost_tolerance, history)
+            if stages is not None:
+                stages.append(TraceStage(name, torch.stack([c[0] for c, _ in history]), torch.stack([g[0] for _, g in history])))
+            return poses, cost
+
         # Stages 1-2: global search and 2D LM on a subsample.
         sub, poses = self.starts(points, inside, K, image_size, generator, init_pose)
-        poses, cost = levenberg_marquardt(sub, poses, "2d", self.coarse_iterations, bound, self.cost_tolerance)
+        poses, cost = lm(sub, poses, "2d", self.coarse_iterations, f"2D, {sub.points.shape[2]} points")
 
         # Stage 3: refine the best inits on all points, in 2D, then in `dof`.
         top = min(self.refine_top, poses.shape[1])
         best = self._score(sub, poses, cost).topk(top, dim=1, largest=False).indices
         poses = poses.gather(1, best[..., None, None].expand(-1, -1, 4, 4))
         full = self._problem(points, inside, weight, K, image_size)
-        poses, cost = levenberg_marquardt(full, poses, "2d", self.iterations, bound, self.cost_tolerance)
+        poses, cost = lm(full, poses, "2d", self.iterations, f"2D, all {N} points")
         if self.dof != "2d":
-            poses, cost = levenberg_marquardt(full, poses, self.dof, self.iterations, bound, self.cost_tolerance)
+            poses, cost = lm(full, poses, self.dof, self.iterations, f"{self.dof.upper()}, all {N} points")
 
         winner = self._score(full, poses, cost).argmin(1)
+        if stages is not None:
+            # the chosen init in each stage: `winner` among the refined ones,
+            # which came from the subsample's inits `best`
+            stages[0].chosen = int(best[0, winner[0]])
+            for stage in stages[1:]:
+                stage.chosen = int(winner[0])
         pose = poses[torch.arange(B, device=device), winner]
         cost = cost.gather(1, winner[:, None])[:, 0]
         success = valid & torch.isfinite(pose).flatten(1).all(1) & torch.isfinite(cost)
