@@ -36,6 +36,8 @@ VARIANTS = {
     "min outside + consensus": {"outside_residual": "min", "selection": "consensus"},
     "cauchy 5 px + consensus": {"loss_scale": 5.0, "selection": "consensus"},
     "truncated 30 px + consensus": {"loss": "truncated", "loss_scale": 30.0, "selection": "consensus"},
+    "metres, min outside": {"residual_units": "metres", "outside_residual": "min"},
+    "metres, min outside, 2 m margin": {"residual_units": "metres", "outside_residual": "min", "margin": 2.0},
 }
 
 NOISES = {

@@ -100,3 +100,64 @@ def test_soft_labels_with_confidence_weights_under_noise():
     probability = torch.where(noisy != labels, torch.where(noisy, 0.6, 0.4), confident)
     solver = InverseProjectionSolver(soft_labels=True, confidence_weights=True, selection="consensus")
     assert success(solver(points, probability, K, SIZE), G_gt).all()
+
+
+def test_metric_residuals_are_distances_to_the_side_planes():
+    K = torch.tensor([[[360.0, 0.0, 256.0], [0.0, 360.0, 80.0], [0.0, 0.0, 1.0]]])
+    # 1 m past the right side plane (u = W) at depth 10, and one inside the
+    # image, 0.5 m from the top side plane (v = 0) and far from the others.
+    right = torch.tensor([512.0 - 256.0, 360.0]) / math.hypot(256.0, 360.0)  # unit normal (x, z) of u = W
+    x_on_plane = 10 * 256.0 / 360.0
+    top = torch.tensor([360.0, 80.0]) / math.hypot(360.0, 80.0)  # unit normal (y, z) of v = 0, pointing inside
+    X = torch.tensor([[[[x_on_plane + right[1].item(), 0.0, 10.0 - right[0].item()],
+                        [0.0, -10 * 80 / 360 + 0.5 / top[0].item(), 10.0]]]])  # fmt: skip
+    labels = torch.tensor([[1.0, 0.0]])
+    problem = _Problem(X[0], labels, torch.ones(1, 2), K, SIZE, 1.0, 0.1, "l2", 1.0, False, outside="min", metres=True)
+    (r1, _), (r0, _) = problem._terms(X, grad=False)
+    assert r1[0, 0, 0].item() == pytest.approx(1.0, rel=1e-4)
+    assert r0[0, 0, 1].item() == pytest.approx(0.5, rel=1e-3)
+    # In pixels the same points are tens of pixels away.
+    pixels = _Problem(X[0], labels, torch.ones(1, 2), K, SIZE, 10.0, 0.1, "l2", 1.0, False, outside="min")
+    (p1, _), (p0, _) = pixels._terms(X, grad=False)
+    assert p1[0, 0, 0].item() > 20 and p0[0, 0, 1].item() > 10
+
+
+def test_metric_residual_gradient_matches_finite_differences():
+    K = torch.tensor([[[360.0, 0.0, 256.0], [0.0, 360.0, 80.0], [0.0, 0.0, 1.0]]], dtype=torch.float64)
+    g = torch.Generator().manual_seed(0)
+    X = (torch.rand(1, 1, 300, 3, generator=g, dtype=torch.float64) - 0.5) * 20 + torch.tensor([0.0, 0.0, 8.0], dtype=torch.float64)
+    for outside in ("sum", "min"):
+        problem = _Problem(X[0], torch.zeros(1, 300, dtype=torch.float64), torch.ones(1, 300, dtype=torch.float64), K, SIZE,
+                           1.0, 0.1, "l2", 1.0, False, outside=outside, metres=True)  # fmt: skip
+        (_, c1), (_, c0) = problem._terms(X, grad=True)
+        for k in range(3):
+            step = torch.zeros(3, dtype=torch.float64)
+            step[k] = 1e-6
+            (r1p, _), (r0p, _) = problem._terms(X + step, grad=False)
+            (r1m, _), (r0m, _) = problem._terms(X - step, grad=False)
+            assert torch.allclose((r1p - r1m) / 2e-6, c1[..., k], atol=1e-5)
+            assert torch.allclose((r0p - r0m) / 2e-6, c0[..., k], atol=1e-5)
+
+
+def test_margin_is_a_dead_zone_that_counts_as_explained():
+    points, G_gt, K, labels = synthetic_scene(1, n=2048, seed=8)
+    nudged = yaw_translation_pose(torch.tensor(0.0), torch.tensor([0.3, 0.0, 0.0])) @ G_gt[0]
+    poses = torch.stack([G_gt[0], nudged])[None].double()
+    for margin, zero in ((0.0, False), (1.0, True)):
+        problem = _Problem(points, labels.float(), torch.ones(1, 2048), K, SIZE, 1.0, 0.1, "cauchy", 1.0, False,
+                           outside="min", metres=True, margin=margin)  # fmt: skip
+        cost, count = problem.cost(poses), problem.agreement(poses)
+        assert cost[0, 0] == 0 and count[0, 0] == 2048
+        # 0.3 m sideways contradicts some labels by less than 1 m
+        assert (cost[0, 1] == 0) == zero and (count[0, 1] == 2048) == zero
+
+
+def test_margin_in_metres_recovers_the_pose_under_boundary_flips():
+    # Flips within 2 m of the side faces defeat the pixel cost (the camera
+    # backs off to take in the flipped points near it); a 2 m dead zone in
+    # metres ignores exactly those disagreements.
+    points, G_gt, K, labels = synthetic_scene(2, seed=9)
+    noisy = flip_near_boundary(labels, points, G_gt, K, SIZE, 2.0, generator=torch.Generator().manual_seed(0))
+    solver = InverseProjectionSolver(residual_units="metres", outside_residual="min", margin=2.0)
+    assert success(solver(points, noisy, K, SIZE), G_gt).all()
+    assert not success(InverseProjectionSolver()(points, noisy, K, SIZE), G_gt).any()

@@ -203,6 +203,28 @@ def test_boundary_distance_and_flips():
     assert always.tolist() == [[True, not labels[0, 1].item(), False]]
 
 
+def test_boundary_distance_is_the_distance_to_the_side_faces():
+    g = torch.Generator().manual_seed(0)
+    points = (torch.rand(1, 400, 3, generator=g) - 0.5) * torch.tensor([30.0, 10.0, 30.0])
+    distance = frustum_boundary_distance(points, torch.eye(4)[None], K_SYNTH[None], SIZE)[0]
+    # Brute force: the faces sampled densely, out to 60 m along the corner rays.
+    H, W = SIZE
+    corners = torch.tensor([[0.0, 0.0, 1.0], [W, 0.0, 1.0], [W, H, 1.0], [0.0, H, 1.0]]) @ torch.linalg.inv(K_SYNTH).T
+    t = torch.linspace(0, 1, 300)
+    faces = []
+    for j in range(4):
+        a, b = corners[j], corners[(j + 1) % 4]
+        edge = a[None] * (1 - t[:, None]) + b[None] * t[:, None]  # image-border rays at depth 1
+        faces.append((edge[:, None] * torch.linspace(0, 60, 600)[None, :, None]).reshape(-1, 3))
+    faces = torch.cat(faces)
+    brute = torch.cdist(points[0], faces).amin(1)
+    assert torch.allclose(distance.abs(), brute, atol=0.06)
+    assert ((distance < 0) == frustum_labels(points, torch.eye(4)[None], K_SYNTH[None], SIZE)[0]).all()
+    # behind the camera the nearest point of the frustum is the camera centre
+    behind = frustum_boundary_distance(torch.tensor([[[0.3, -0.4, -1.2]]]), torch.eye(4)[None], K_SYNTH[None], SIZE)
+    assert behind.item() == pytest.approx(1.3, rel=1e-5)
+
+
 def test_far_edge_pattern_only_adds_far_inside_labels():
     points, G_gt, K, labels = synthetic_scene(2, seed=6)
     noisy = flip_far_edges(labels, points, G_gt, K, SIZE, probability=1.0, min_depth=20.0)

@@ -20,7 +20,14 @@ from .component import Component
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 
+def _resnet10(weights=None) -> torchvision.models.ResNet:
+    """torchvision's ResNet with one basic block per stage (no ImageNet weights):
+    the layout of ResNet-18 at ~55% of its cost, for CPU-sized models."""
+    return torchvision.models.ResNet(torchvision.models.resnet.BasicBlock, [1, 1, 1, 1])
+
+
 _ARCHS = {
+    "resnet10": (_resnet10, None),
     "resnet18": (torchvision.models.resnet18, torchvision.models.ResNet18_Weights.IMAGENET1K_V1),
     "resnet34": (torchvision.models.resnet34, torchvision.models.ResNet34_Weights.IMAGENET1K_V1),
 }
@@ -51,6 +58,8 @@ def imagenet_state_dict(arch: str, timeout: float = 10.0) -> dict[str, torch.Ten
     downloaded with a ``timeout`` (s) per socket operation, so that an offline
     machine fails at once with a message instead of hanging."""
     weights = _ARCHS[arch][1]
+    if weights is None:
+        raise ValueError(f"torchvision has no ImageNet weights for {arch}: use pretrained=False")
     cached = Path(torch.hub.get_dir()) / "checkpoints" / Path(urlparse(weights.url).path).name
     if cached.is_file():
         return torch.load(cached, map_location="cpu", weights_only=True)
@@ -68,13 +77,14 @@ def imagenet_state_dict(arch: str, timeout: float = 10.0) -> dict[str, torch.Ten
 
 
 class ResNetEncoder(ImageEncoder):
-    """torchvision ResNet-34 (the paper's) or ResNet-18 as the image encoder.
+    """torchvision ResNet-34 (the paper's), ResNet-18 or a ResNet-10 as the image encoder.
 
     ``I1`` is the output of ``layer3`` (stride 16, 256 channels), ``I2`` of
     ``layer4`` (stride 32, 512 channels), ``I3`` its global average (512).
 
     Args:
-        arch: ``"resnet34"`` or ``"resnet18"`` (small, fast configurations).
+        arch: ``"resnet34"``, ``"resnet18"`` or ``"resnet10"`` (one block per
+            stage, no ImageNet weights; the CPU demo's).
         pretrained: start from torchvision's ImageNet weights (hub cache or a
             download that fails fast offline, see :func:`imagenet_state_dict`).
         weights_path: a local torchvision state-dict file of ``arch``, used
@@ -87,7 +97,7 @@ class ResNetEncoder(ImageEncoder):
 
     def __init__(
         self,
-        arch: Literal["resnet18", "resnet34"] = "resnet34",
+        arch: Literal["resnet10", "resnet18", "resnet34"] = "resnet34",
         pretrained: bool = False,
         weights_path: str | None = None,
         channels: tuple[int, int, int] | None = None,

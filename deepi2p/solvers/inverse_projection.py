@@ -38,6 +38,7 @@ Dof = Literal["2d", "4dof", "3d"]
 Loss = Literal["cauchy", "huber", "truncated", "l2"]
 Selection = Literal["cost", "consensus"]
 Outside = Literal["sum", "min"]
+Units = Literal["pixels", "metres"]
 
 # Columns of the left increment xi = [t, omega] (kornia's Se3 order) that each
 # parametrisation frees: 2D is yaw about the camera's y axis plus x, z.
@@ -72,7 +73,7 @@ class _Problem:
 
     def __init__(
         self, points, inside, weight, K, image_size, alpha, z_min, loss, loss_scale, soft,
-        max_behind=math.inf, outside="sum",
+        max_behind=math.inf, outside="sum", metres=False, margin=0.0,
     ):  # fmt: skip
         self.points = points[:, None]  # (B, 1, N, 3) against (B, I, ...)
         self.inside = inside[:, None]
@@ -84,6 +85,7 @@ class _Problem:
         self.fx, self.s, self.cx = k[..., 0, 0], k[..., 0, 1], k[..., 0, 2]
         self.fy, self.cy = k[..., 1, 1], k[..., 1, 2]
         self.alpha, self.z_min, self.max_behind, self.outside = alpha, z_min, max_behind, outside
+        self.metres, self.margin = metres, margin
         self.loss, self.loss_scale = loss, loss_scale
 
     def select(self, rows: torch.Tensor) -> "_Problem":
@@ -101,16 +103,26 @@ class _Problem:
         """
         x, y, z = X.unbind(-1)
         front = z > self.z_min
-        iz = 1.0 / torch.where(front, z, torch.full_like(z, self.z_min))
+        zc = torch.where(front, z, torch.full_like(z, self.z_min))
+        iz = 1.0 / zc
         u = (self.fx * x + self.s * y) * iz + self.cx
         v = self.fy * y * iz + self.cy
         W, H = self.W, self.H
+        if self.metres:
+            # A pixel distance to a border times depth / |K row| is the distance
+            # (m) to that border's side plane: u = 0 is K[0] . X = z u = 0,
+            # u = W is (K[0] - W K[2]) . X = z (u - W) = 0, the same for v.
+            mu = zc / torch.where(u < W / 2, (self.fx**2 + self.s**2 + self.cx**2).sqrt(),
+                                  (self.fx**2 + self.s**2 + (self.cx - W) ** 2).sqrt())  # fmt: skip
+            mv = zc / torch.where(v < H / 2, (self.fy**2 + self.cy**2).sqrt(), (self.fy**2 + (self.cy - H) ** 2).sqrt())
+        else:
+            mu = mv = torch.ones_like(z)
         # Eq. 11-12, label inside: distance of the projection outside the borders,
         # plus alpha * depth behind the camera. Behind the camera the pixel terms
         # are dropped (they blow up as z -> 0-, lesson 6), so only the depth term,
         # capped at max_behind px, pulls the point forward.
-        out_u = torch.relu(-u) + torch.relu(u - W)
-        out_v = torch.relu(-v) + torch.relu(v - H)
+        out_u = (torch.relu(-u) + torch.relu(u - W)) * mu
+        out_v = (torch.relu(-v) + torch.relu(v - H)) * mv
         behind = self.alpha * (self.z_min - z)
         capped = behind > self.max_behind
         r1 = torch.where(front, out_u + out_v, behind.clamp_max(self.max_behind))
@@ -122,25 +134,34 @@ class _Problem:
         # pull both ways alike; lesson 5).
         seen = front & (u >= 0) & (u < W) & (v >= 0) & (v < H)
         du, dv = u - W / 2, v - H / 2
-        to_u, to_v = W / 2 - du.abs(), H / 2 - dv.abs()
+        to_u, to_v = (W / 2 - du.abs()) * mu, (H / 2 - dv.abs()) * mv
         nearer_u = to_u <= to_v
         r0 = to_u + to_v if self.outside == "sum" else torch.where(nearer_u, to_u, to_v)
         r0 = torch.where(seen, r0, torch.zeros_like(u))
+        if self.margin > 0:
+            # dead zone: disagreements within `margin` of the boundary cost nothing
+            r1, r0 = (r1 - self.margin).clamp_min(0), (r0 - self.margin).clamp_min(0)
         if not grad:
             return (r1, None), (r0, None)
         # Gradient of u, v with respect to X (pinhole with skew).
         zero = torch.zeros_like(u)
         u_X = torch.stack([self.fx * iz, self.s * iz, -(u - self.cx) * iz], -1)
         v_X = torch.stack([zero, self.fy * iz, -(v - self.cy) * iz], -1)
-        a1 = ((u > W).to(u.dtype) - (u < 0).to(u.dtype)) * front
-        b1 = ((v > H).to(u.dtype) - (v < 0).to(u.dtype)) * front
+        a1 = ((u > W).to(u.dtype) - (u < 0).to(u.dtype)) * front * mu
+        b1 = ((v > H).to(u.dtype) - (v < 0).to(u.dtype)) * front * mv
         c1 = a1[..., None] * u_X + b1[..., None] * v_X
-        c1[..., 2] = torch.where(front, c1[..., 2], torch.where(capped, 0.0, -self.alpha))
-        a0 = -torch.sign(du) * seen
-        b0 = -torch.sign(dv) * seen
+        a0 = -torch.sign(du) * seen * mu
+        b0 = -torch.sign(dv) * seen * mv
         if self.outside == "min":
             a0, b0 = a0 * nearer_u, b0 * ~nearer_u
         c0 = a0[..., None] * u_X + b0[..., None] * v_X
+        if self.metres:
+            # the depth factor of mu, mv: d(r_px z / n) / dz adds r / z
+            c1[..., 2] = c1[..., 2] + torch.where(front, r1 * iz, zero)
+            c0[..., 2] = c0[..., 2] + r0 * iz
+        c1[..., 2] = torch.where(front, c1[..., 2], torch.where(capped, 0.0, -self.alpha))
+        if self.margin > 0:
+            c1, c0 = c1 * (r1 > 0)[..., None], c0 * (r0 > 0)[..., None]
         return (r1, c1), (r0, c0)
 
     def _residuals(self, X: torch.Tensor, grad: bool) -> list[tuple]:
@@ -168,11 +189,11 @@ class _Problem:
         reproduce: the paper's Eq. 8 objective, the number of correct frustum labels."""
         X = transform_points(G.to(self.points.dtype), self.points)
         (r1, _), (r0, _) = self._terms(X, grad=False)
-        # A point labelled inside is explained when its residual is zero
-        # (it projects inside, in front); one labelled outside likewise.
-        predicted = r1 == 0
-        labelled = self.inside > 0.5
-        return (self.weight * (predicted == labelled)).sum(-1).to(torch.float64)
+        # A point is explained when the residual of its own label is zero: one
+        # labelled inside projects inside, in front (within the margin), one
+        # labelled outside does not.
+        explained = torch.where(self.inside > 0.5, r1 == 0, r0 == 0)
+        return (self.weight * explained).sum(-1).to(torch.float64)
 
     def normal_equations(self, G: torch.Tensor, free: tuple[int, ...]):
         """Cost ``(B, I)``, ``J^T W J (B, I, p, p)`` and ``J^T W r (B, I, p)`` in
@@ -322,15 +343,27 @@ class InverseProjectionSolver(PoseSolver):
             frame, per axis (x, y, z); random starts are drawn uniform in it.
         translation_margin: the centre is bounded to the range plus this margin (m).
         yaw_noise: std (rad) of the noise added to the initial yaw of random starts.
-        alpha: weight (px per m) of the depth of a point labelled inside but
-            behind the camera (Eq. 12).
+        alpha: weight of the depth of a point labelled inside but behind the
+            camera (Eq. 12): px per m (default 10), or m per m with
+            ``residual_units="metres"`` (default 1).
         loss: robust loss on each point's residual (``"cauchy"``, as the reference's
             Ceres ``CauchyLoss``, or ``"l2"``).
-        loss_scale: scale (px) of the robust loss.
+        loss_scale: scale (px, or m with ``residual_units="metres"``) of the robust loss.
         outside_residual: residual of a point labelled outside that projects
             inside: ``"sum"`` of its distances to the nearest u and v borders (the
             paper, Eq. 13-14) or the ``"min"`` of the two (continuous, and
             unbiased by label flips at the boundary).
+        residual_units: ``"pixels"`` (the paper: distances in the image plane) or
+            ``"metres"``: each pixel distance to a border times depth / |K row|,
+            which is the point's distance to that border's side plane of the
+            frustum. A point near the camera just outside the view is then
+            near the boundary, as it is in space, instead of hundreds of pixels
+            away; ``loss_scale`` is then in metres.
+        margin: dead zone (in ``residual_units``) of every residual: a label
+            the pose contradicts by less than this costs nothing and counts as
+            explained, for classifiers that cannot resolve the boundary any
+            better (``residual_units="metres", margin=2`` ignores disagreements
+            within 2 m of the frustum's side planes).
         max_behind: cap (px) of that behind-the-camera term, so a few points
             labelled inside by mistake far behind the camera cannot dominate.
         soft_labels: use ``labels`` as probabilities of 'inside' (each point costs
@@ -367,10 +400,12 @@ class InverseProjectionSolver(PoseSolver):
         translation_range: tuple[float, float, float] = (10.0, 0.0, 10.0),
         translation_margin: float = 2.0,
         yaw_noise: float = 0.3,
-        alpha: float = 10.0,
+        alpha: float | None = None,
         loss: Loss = "cauchy",
         loss_scale: float = 1.0,
         outside_residual: Outside = "sum",
+        residual_units: Units = "pixels",
+        margin: float = 0.0,
         max_behind: float = math.inf,
         soft_labels: bool = False,
         confidence_weights: bool = False,
@@ -394,7 +429,13 @@ class InverseProjectionSolver(PoseSolver):
         self.translation_range = tuple(float(r) for r in translation_range)
         self.translation_margin = translation_margin
         self.yaw_noise = yaw_noise
-        self.alpha = alpha
+        if residual_units not in ("pixels", "metres"):
+            raise ValueError(f"residual_units must be 'pixels' or 'metres', got {residual_units!r}")
+        self.residual_units = residual_units
+        if margin < 0:
+            raise ValueError(f"margin must be >= 0, got {margin}")
+        self.margin = margin
+        self.alpha = alpha if alpha is not None else (10.0 if residual_units == "pixels" else 1.0)
         self.loss = loss
         self.loss_scale = loss_scale
         if outside_residual not in ("sum", "min"):
@@ -422,7 +463,7 @@ class InverseProjectionSolver(PoseSolver):
     def _problem(self, points, inside, weight, K, image_size) -> _Problem:
         return _Problem(
             points, inside, weight, K, image_size, self.alpha, self.z_min, self.loss, self.loss_scale,
-            self.soft_labels, self.max_behind, self.outside_residual,
+            self.soft_labels, self.max_behind, self.outside_residual, self.residual_units == "metres", self.margin,
         )  # fmt: skip
 
     def _candidates(self, xz, inside, generator, init_pose):

@@ -6,7 +6,7 @@ time (``shared/notes/solver-prototype.md``, "Noise model"):
 
 - :func:`flip_random`: each label flipped independently with probability ``p``;
 - :func:`flip_near_boundary`: with probability 0.5, each label of a point within
-  ``d`` m (camera frame) of the frustum's side planes;
+  ``d`` m (camera frame) of the frustum's side faces;
 - :func:`flip_far_edges`: a network-like pattern, far points just outside the
   image edges falsely labelled inside (the classifier's hardest case).
 
@@ -35,20 +35,45 @@ def frustum_boundary_distance(
     points: torch.Tensor, G: torch.Tensor, K: torch.Tensor, image_size: tuple[int, int]
 ) -> torch.Tensor:
     """Signed camera-frame distance ``(B, N)`` (m) of ``points (B, N, 3)`` seen
-    through ``G (B, 4, 4)``, ``K (B, 3, 3)`` to the side planes of the image's
-    frustum: negative inside (the distance to the nearest side), positive outside
-    (the largest distance past a side, a lower bound of the distance to the cone).
+    through ``G (B, 4, 4)``, ``K (B, 3, 3)`` to the side faces of the image's
+    frustum: negative inside, positive outside.
 
-    The four sides are the planes through the camera centre and an image border:
-    ``u = 0`` is ``K[0] . X = 0``, ``u = W`` is ``(K[0] - W K[2]) . X = 0``, the same
-    for ``v`` with ``K[1]`` and ``H``; their half-spaces meet in the forward cone.
+    The frustum is the pyramid from the camera centre through the image's four
+    corners; each side face is the wedge between two corner rays, so the
+    distance of a point to a face is its distance to that face's plane when it
+    lies over the wedge, and otherwise to the nearer corner ray (a ray's apex is
+    the camera centre: a point behind the camera is ``|X|`` from it). Distances
+    to the infinite side planes would put points behind the camera, which no
+    classifier calls inside, within reach of the boundary.
     """
     H, W = image_size
     X = transform_points(G, points)
-    k0, k1, k2 = K[:, 0], K[:, 1], K[:, 2]
-    outward = torch.stack([-k0, k0 - W * k2, -k1, k1 - H * k2], 1)  # (B, 4, 3)
-    outward = outward / outward.norm(dim=-1, keepdim=True)
-    return (X @ outward.transpose(-1, -2).to(X.dtype)).amax(-1)
+    dtype = X.dtype
+    corners = torch.tensor([[0.0, 0.0, 1.0], [W, 0.0, 1.0], [W, H, 1.0], [0.0, H, 1.0]], dtype=dtype, device=X.device)
+    rays = corners @ torch.linalg.inv(K.to(dtype)).transpose(-1, -2)  # (B, 4, 3)
+    rays = rays / rays.norm(dim=-1, keepdim=True)
+    d1, d2 = rays, rays.roll(-1, dims=1)  # face j spans rays j and j + 1
+    normal = torch.linalg.cross(d1, d2)
+    normal = normal / normal.norm(dim=-1, keepdim=True)
+    # outward: away from the optical axis direction (the mean of the corner rays)
+    axis = rays.mean(1, keepdim=True)
+    normal = torch.where((normal * axis).sum(-1, keepdim=True) > 0, -normal, normal)
+    side = X @ normal.transpose(-1, -2)  # (B, N, 4) signed distance to each face's plane
+    # Where the point's foot on the plane falls, in the basis of the two rays.
+    p1, p2 = X @ d1.transpose(-1, -2), X @ d2.transpose(-1, -2)  # (B, N, 4)
+    c = (d1 * d2).sum(-1)[:, None]  # (B, 1, 4) cosine between the rays
+    a = (p1 - c * p2) / (1 - c * c)
+    b = (p2 - c * p1) / (1 - c * c)
+    norm2 = (X * X).sum(-1, keepdim=True)
+
+    def to_ray(projection: torch.Tensor) -> torch.Tensor:
+        along = projection.clamp_min(0)
+        return (norm2 - along * along).clamp_min(0).sqrt()
+
+    to_face = torch.where((a >= 0) & (b >= 0), side.abs(), torch.minimum(to_ray(p1), to_ray(p2)))
+    distance = to_face.amin(-1)
+    inside = (side < 0).all(-1)
+    return torch.where(inside, -distance, distance)
 
 
 def flip_near_boundary(
@@ -62,7 +87,7 @@ def flip_near_boundary(
     generator: torch.Generator | None = None,
 ) -> torch.Tensor:
     """Flip, with ``probability``, each label of ``labels (B, N)`` whose point is
-    within ``distance`` m of the frustum's side planes (see
+    within ``distance`` m of the frustum's side faces (see
     :func:`frustum_boundary_distance`)."""
     near = frustum_boundary_distance(points, G, K, image_size).abs() < distance
     return labels ^ (near & _draw(labels, probability, generator))
