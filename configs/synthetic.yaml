@@ -8,13 +8,16 @@
 # the 0.25-scaled image.
 seed_everything: 0
 trainer:
-  max_epochs: 28
+  max_epochs: 48
   accelerator: cpu
   devices: 1
+  # bf16 autocast: 1.3x faster steps on a CPU with native bf16 (AVX512-BF16 /
+  # AMX); `deepi2p demo` falls back to 32-true on a CPU without it
+  precision: bf16-mixed
   log_every_n_steps: 10
   limit_val_batches: 4
-  # validation (with the solvers) every 4th epoch keeps the demo within 15 minutes
-  check_val_every_n_epoch: 4
+  # validation (with the solvers) every 8th epoch keeps the demo within 15 minutes
+  check_val_every_n_epoch: 8
   default_root_dir: runs/synthetic
   num_sanity_val_steps: 0
   logger:
@@ -58,7 +61,9 @@ model:
     image_encoder:
       class_path: deepi2p.models.ResNetEncoder
       init_args:
-        arch: resnet18
+        # one block per stage: ~55% of ResNet-18's cost, so more steps fit
+        # in the demo's minutes (the model is under-trained, not too small)
+        arch: resnet10
         pretrained: false
         channels: [64, 128, 128]
     fusion:
@@ -84,7 +89,7 @@ model:
           selection: consensus
       - class_path: deepi2p.solvers.GridPnPSolver
     lr: 0.002
-    lr_step_epochs: 8
+    lr_step_epochs: 14
     solve_every_n_epochs: 1
     max_solve_batches: 2
 data:

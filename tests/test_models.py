@@ -98,6 +98,16 @@ def test_image_encoder_strides_channels_and_normalisation():
     assert torch.allclose(((torch.full((1, 3, 1, 1), 0.45) - encoder.mean) / encoder.std).abs().max(), torch.tensor(0.2), atol=0.1)
 
 
+def test_resnet10_has_one_block_per_stage():
+    small, reference = ResNetEncoder("resnet10", channels=(32, 64, 48)), ResNetEncoder("resnet18", channels=(32, 64, 48))
+    out = small(torch.rand(2, 3, 64, 128))
+    assert out.I1.shape == (2, 32, 4, 8) and out.I2.shape == (2, 64, 2, 4) and out.I3.shape == (2, 48)
+    assert len(small.layer3) == len(small.layer4) == 1 and len(reference.layer3) == 2
+    assert sum(p.numel() for p in small.parameters()) < 0.5 * sum(p.numel() for p in reference.parameters())
+    with pytest.raises(ValueError, match="no ImageNet weights for resnet10"):
+        ResNetEncoder("resnet10", pretrained=True)
+
+
 def test_pretrained_fails_fast_offline(tmp_path, monkeypatch):
     # An empty hub cache on this offline machine: the download must fail, quickly.
     monkeypatch.setattr(torch.hub, "get_dir", lambda: str(tmp_path))
