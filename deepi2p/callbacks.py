@@ -64,5 +64,7 @@ class FigureCallback(Callback):
             per_solver = {name: {k: v.cpu().numpy() for k, v in e.items()} for name, e in errors.items()}
             written["histograms"] = error_histograms(per_solver, folder / f"{epoch}_histograms.png")
         for logger in trainer.loggers:
-            if isinstance(logger, WandbLogger) and written:
-                logger.log_image(key="figures", images=[str(p) for p in written.values()], caption=list(written))
+            if isinstance(logger, WandbLogger):
+                # one key per figure: wandb expects the images of a key to share a size
+                for name, path in written.items():
+                    logger.log_image(key=f"figures/{name}", images=[str(path)], step=trainer.global_step)

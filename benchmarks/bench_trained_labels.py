@@ -1,0 +1,80 @@
+"""Solver variants on a trained model's labels (issue 9, "the trained-model path").
+
+Runs the model of a ``deepi2p fit`` checkpoint once over the test split, keeps
+its frustum probabilities, then solves every pair with each variant of
+``bench_label_noise.VARIANTS`` on exactly those labels (batches of 8, as
+``deepi2p evaluate``), so the variants differ only in the solver.
+
+    python benchmarks/bench_trained_labels.py --config configs/synthetic.yaml \\
+        --ckpt_path runs/synthetic/csv/version_0/checkpoints/last.ckpt
+
+Prints a markdown table for benchmarks/RESULTS.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import time
+
+import numpy as np
+import torch
+from bench_label_noise import VARIANTS
+
+from deepi2p.evaluate import build_parser, load_checkpoint
+from deepi2p.geometry import registration_errors, registration_success
+from deepi2p.solvers import InverseProjectionSolver
+
+
+def model_labels(config: str, ckpt_path: str) -> dict:
+    """The test split's points, K, G_gt, true labels and the model's probabilities."""
+    parser = build_parser()
+    cfg = parser.parse_args(["--config", config, "--ckpt_path", ckpt_path])
+    objects = parser.instantiate_classes(cfg)
+    model, datamodule = objects.model, objects.data
+    load_checkpoint(model, ckpt_path)
+    datamodule.setup("test")
+    model.eval()
+    keep: dict[str, list] = {"points": [], "prob": [], "truth": [], "K": [], "G_gt": []}
+    with torch.no_grad():
+        for batch_idx, batch in enumerate(datamodule.test_dataloader()):
+            labels = model.solver_labels(batch, model(batch), batch_idx)
+            for key, value in (("points", batch["points"]), ("prob", labels["frustum"].float()),
+                               ("truth", batch["frustum_label"].bool()), ("K", batch["K"]), ("G_gt", batch["G_gt"])):  # fmt: skip
+                keep[key].append(value)
+            image_size = tuple(batch["image"].shape[-2:])
+    data = {key: torch.cat(values) for key, values in keep.items()}
+    data["image_size"] = image_size
+    return data
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--config", default="configs/synthetic.yaml")
+    parser.add_argument("--ckpt_path", required=True)
+    parser.add_argument("--batch_size", type=int, default=8)
+    parser.add_argument("--variants", nargs="*", default=list(VARIANTS), choices=list(VARIANTS))
+    args = parser.parse_args()
+    data = model_labels(args.config, args.ckpt_path)
+    predicted, truth = data["prob"] > 0.5, data["truth"]
+    n = len(truth)
+    print(f"machine: {platform.processor() or platform.machine()}, {torch.get_num_threads()} threads, torch {torch.__version__}")
+    print(f"{n} test pairs; model labels: frustum accuracy {(predicted == truth).float().mean():.2%}, "
+          f"inside IoU {(predicted & truth).sum() / (predicted | truth).sum():.2%}\n")  # fmt: skip
+    print("| InverseProjectionSolver (dof 2d) | success | RTE mean / median (m) | RRE mean / median (deg) | s / frame |")
+    print("|---|---|---|---|---|")
+    for name in args.variants:
+        solver = InverseProjectionSolver(**VARIANTS[name])
+        poses, start = [], time.perf_counter()
+        for i in range(0, n, args.batch_size):
+            items = slice(i, i + args.batch_size)
+            poses.append(solver(data["points"][items], data["prob"][items], data["K"][items], data["image_size"]).pose)
+        seconds = (time.perf_counter() - start) / n
+        errors = registration_errors(torch.cat(poses), data["G_gt"])
+        rte, rre = errors["rte"].numpy(), errors["rre"].numpy()
+        success = registration_success(errors["rte"], errors["rre"]).float().mean().item()
+        print(f"| {name} | {success:.1%} | {rte.mean():.2f} / {np.median(rte):.2f} | {rre.mean():.2f} / {np.median(rre):.2f} | {seconds:.2f} |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
