@@ -3,8 +3,8 @@ synthetic world, on a CPU, with nothing downloaded.
 
 1. generates the synthetic world when absent (``SyntheticDataModule``),
 2. trains ``configs/synthetic.yaml`` (``deepi2p fit``),
-3. evaluates the final weights with every solver on the test split and
-   writes ``metrics.json`` (the ``deepi2p evaluate`` format), ``per_sample.csv``
+3. saves the final weights (``checkpoints/final.ckpt``), evaluates them with
+   every solver on the test split and writes ``metrics.json`` (the ``deepi2p evaluate`` format), ``per_sample.csv``
    and the figures into the run folder,
 4. prints the RTE / RRE table next to two trivial answers: the all-outside
    classifier and a random-yaw guess.
@@ -90,8 +90,12 @@ def main(argv: list[str] | None = None) -> int:
     # The final weights, not the best validation checkpoint: the synthetic
     # world's validation and test splits are the same held-out sequence, so
     # choosing by validation would peek at the test split.
+    # last.ckpt is written every 50 steps, so it can lag the final step:
+    # the weights evaluated here are saved as final.ckpt.
+    final = run_dir / "checkpoints" / "final.ckpt"
+    trainer.save_checkpoint(final)
     summary, rows, first = evaluate(model, datamodule, "test")
-    summary["checkpoint"] = str(run_dir / "checkpoints" / "last.ckpt")
+    summary["checkpoint"] = str(final)
     summary["baselines"] = trivial_baselines(datamodule)
     write_outputs(run_dir, summary, rows, first)
     print()

@@ -137,3 +137,12 @@ def test_demo_trains_evaluates_and_writes_metrics_into_the_run_folder(tiny_world
     assert 0.0 <= baselines["identity_success_rate"] <= 1.0
     out = capsys.readouterr().out
     assert "trivial answers" in out and "synthetic/csv/version_0" in out
+    # the checkpoint named in metrics.json holds the weights the demo evaluated
+    final = Path(metrics["checkpoint"])
+    assert final.name == "final.ckpt" and final.is_file()
+    assert main(["evaluate", "--config", str(run / "config.yaml"), "--ckpt_path", str(final), "--output", str(tmp_path / "again")]) == 0
+    again = json.loads((tmp_path / "again" / "metrics.json").read_text())
+    for name, entry in metrics["solvers"].items():
+        assert {k: v for k, v in again["solvers"][name].items() if k != "time_per_frame"} == {
+            k: v for k, v in entry.items() if k != "time_per_frame"
+        }
