@@ -126,9 +126,9 @@ def test_metric_residual_gradient_matches_finite_differences():
     K = torch.tensor([[[360.0, 0.0, 256.0], [0.0, 360.0, 80.0], [0.0, 0.0, 1.0]]], dtype=torch.float64)
     g = torch.Generator().manual_seed(0)
     X = (torch.rand(1, 1, 300, 3, generator=g, dtype=torch.float64) - 0.5) * 20 + torch.tensor([0.0, 0.0, 8.0], dtype=torch.float64)
-    for outside in ("sum", "min"):
+    for outside, margin in (("sum", 0.0), ("min", 0.0), ("min", 0.5)):
         problem = _Problem(X[0], torch.zeros(1, 300, dtype=torch.float64), torch.ones(1, 300, dtype=torch.float64), K, SIZE,
-                           1.0, 0.1, "l2", 1.0, False, outside=outside, metres=True)  # fmt: skip
+                           1.0, 0.1, "l2", 1.0, False, outside=outside, metres=True, margin=margin)  # fmt: skip
         (_, c1), (_, c0) = problem._terms(X, grad=True)
         for k in range(3):
             step = torch.zeros(3, dtype=torch.float64)

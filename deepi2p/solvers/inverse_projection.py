@@ -138,6 +138,7 @@ class _Problem:
         nearer_u = to_u <= to_v
         r0 = to_u + to_v if self.outside == "sum" else torch.where(nearer_u, to_u, to_v)
         r0 = torch.where(seen, r0, torch.zeros_like(u))
+        raw1, raw0 = r1, r0
         if self.margin > 0:
             # dead zone: disagreements within `margin` of the boundary cost nothing
             r1, r0 = (r1 - self.margin).clamp_min(0), (r0 - self.margin).clamp_min(0)
@@ -157,8 +158,8 @@ class _Problem:
         c0 = a0[..., None] * u_X + b0[..., None] * v_X
         if self.metres:
             # the depth factor of mu, mv: d(r_px z / n) / dz adds r / z
-            c1[..., 2] = c1[..., 2] + torch.where(front, r1 * iz, zero)
-            c0[..., 2] = c0[..., 2] + r0 * iz
+            c1[..., 2] = c1[..., 2] + torch.where(front, raw1 * iz, zero)
+            c0[..., 2] = c0[..., 2] + raw0 * iz
         c1[..., 2] = torch.where(front, c1[..., 2], torch.where(capped, 0.0, -self.alpha))
         if self.margin > 0:
             c1, c0 = c1 * (r1 > 0)[..., None], c0 * (r0 > 0)[..., None]
