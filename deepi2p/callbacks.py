@@ -55,7 +55,7 @@ class FigureCallback(Callback):
                 )
                 solvers = getattr(pl_module, "solvers", [])
                 if solvers and hasattr(pl_module, "solver_labels"):
-                    labels = pl_module.solver_labels(batch, out, 0)["frustum"]
+                    labels = pl_module.solver_labels(batch, out, 0)
                     path = solver_iterations_figure(solvers, batch, labels, folder / f"{epoch}_iterations.png")
                     if path is not None:
                         written["iterations"] = path

@@ -133,7 +133,7 @@ def evaluate(
                 intersection += int((given & truth).sum())
                 union += int((given | truth).sum())
                 if not first:
-                    first = {"batch": batch, "frustum": given, "labels": labels["frustum"], "solvers": getattr(model, "solvers", [])}
+                    first = {"batch": batch, "frustum": given, "labels": labels, "solvers": getattr(model, "solvers", [])}
             for name, result in results.items():
                 metrics.setdefault(name, RegistrationMetrics()).update(result.pose.cpu(), batch["G_gt"].cpu())
                 seconds[name] = seconds.get(name, 0.0) + times[name]

@@ -102,7 +102,8 @@ def error_histograms(errors: dict[str, dict[str, np.ndarray]], path: str | Path,
 def iterations_figure(trace, points: torch.Tensor, labels: torch.Tensor, G_gt: torch.Tensor | None, path: str | Path, title: str = "") -> Path:
     """Fig. 3 for one pair: ``trace`` from :meth:`InverseProjectionSolver.trace`,
     ``points (N, 3)`` in the cloud frame, the ``labels (N,)`` the solver was given
-    (bool or probability of inside) and, if known, ``G_gt (4, 4)``.
+    (bool, probability of inside, or grid cells with -1 outside) and, if known,
+    ``G_gt (4, 4)``.
 
     Left: cost of every init per iteration, stage after stage (the chosen init
     bold). Middle: RTE / RRE of the chosen init per iteration (with ``G_gt``).
@@ -110,7 +111,11 @@ def iterations_figure(trace, points: torch.Tensor, labels: torch.Tensor, G_gt: t
     outside (grey), the start of every init, the chosen init's camera centre
     per iteration, and the ground-truth camera."""
     plt = _pyplot()
-    inside = (labels > 0.5 if labels.is_floating_point() else labels.bool()).cpu().numpy()
+    if labels.is_floating_point():
+        inside = labels > 0.5
+    else:  # bool frustum labels, or long grid cells (-1 outside)
+        inside = labels.bool() if labels.dtype == torch.bool else labels >= 0
+    inside = inside.cpu().numpy()
     xyz = points.detach().double().cpu().numpy()
     panels = 3 if G_gt is not None else 2
     fig, axes = plt.subplots(1, panels, figsize=(5.2 * panels, 4.2))
@@ -173,18 +178,19 @@ def iterations_figure(trace, points: torch.Tensor, labels: torch.Tensor, G_gt: t
     return _save(fig, path)
 
 
-def solver_iterations_figure(solvers, batch: dict, labels: torch.Tensor, path: str | Path, title: str = "") -> Path | None:
+def solver_iterations_figure(solvers, batch: dict, labels: dict[str, torch.Tensor], path: str | Path, title: str = "") -> Path | None:
     """:func:`iterations_figure` of the first item of ``batch`` with the first of
-    ``solvers`` that can trace its iterations (``None`` if none can); ``labels
-    (B, N)`` are the frustum labels the solvers were given."""
-    solver = next((s for s in solvers if callable(getattr(s, "trace", None))), None)
+    ``solvers`` that can trace its iterations (``None`` if none can); ``labels``
+    are the ``(B, N)`` labels the solvers were given, by label kind."""
+    solver = next((s for s in solvers if callable(getattr(s, "trace", None)) and s.label_kind in labels), None)
     if solver is None:
         return None
     image_size = tuple(batch["image"].shape[-2:])
     points, K = batch["points"][0].cpu(), batch["K"][0].cpu()
-    trace = solver.trace(points, labels[0].cpu(), K, image_size)
+    given = labels[solver.label_kind][0].cpu()
+    trace = solver.trace(points, given, K, image_size)
     G_gt = batch["G_gt"][0].cpu() if "G_gt" in batch else None
-    return iterations_figure(trace, points, labels[0].cpu(), G_gt, path, title=title or f"{solver.name}: LM iterations")
+    return iterations_figure(trace, points, given, G_gt, path, title=title or f"{solver.name}: LM iterations")
 
 
 def projection_figure(image: torch.Tensor, points: torch.Tensor, G: torch.Tensor, K: torch.Tensor, path: str | Path, title: str = "") -> Path:

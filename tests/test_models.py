@@ -317,3 +317,16 @@ def test_direct_regression_learns_a_fixed_batch(tmp_path):
     metrics = trainer.validate(model, _loader(batch), verbose=False)[0]
     assert {"val/regression/rte", "val/regression/rre", "val/regression/rre_geodesic", "val/regression/success"} <= set(metrics)
     assert model.registration_errors["val"]["regression"]["rte"].shape == (4,)
+
+
+def test_oracle_grid_labels_follow_the_corrupted_frustum_labels():
+    batch = make_batch(B=2, N=1024, seed=3)
+    model = tiny_model()
+    model.configure_oracle(True, 0.1, 0.0)
+    labels = model.solver_labels(batch, {}, 0)
+    flipped_in = labels["frustum"] & ~batch["frustum_label"].bool()
+    assert flipped_in.any()
+    # inside exactly where the frustum label says so; true cells kept
+    assert torch.equal(labels["grid"] >= 0, labels["frustum"])
+    kept = labels["frustum"] & batch["frustum_label"].bool()
+    assert torch.equal(labels["grid"][kept], batch["grid_label"][kept])

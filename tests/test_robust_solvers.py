@@ -4,7 +4,7 @@ import pytest
 import torch
 from test_solvers import SIZE, success, synthetic_scene
 
-from deepi2p.geometry import yaw_translation_pose
+from deepi2p.geometry import grid_labels, yaw_translation_pose
 from deepi2p.solvers import InverseProjectionSolver, flip_far_edges, flip_near_boundary, flip_random
 from deepi2p.solvers.inverse_projection import _Problem, _rho
 
@@ -161,3 +161,46 @@ def test_margin_in_metres_recovers_the_pose_under_boundary_flips():
     solver = InverseProjectionSolver(residual_units="metres", outside_residual="min", margin=2.0)
     assert success(solver(points, noisy, K, SIZE), G_gt).all()
     assert not success(InverseProjectionSolver()(points, noisy, K, SIZE), G_gt).any()
+
+
+def test_cell_bounds_are_the_dilated_cells_clipped_to_the_image():
+    solver = InverseProjectionSolver(grid_cells=True, cell=32, cell_dilation=4.0)
+    # a 160 x 512 image has 16 columns of 32 px: cell 17 is row 1, column 1
+    u0, u1, v0, v1 = solver._cell_bounds(torch.tensor([[17, 0, -1]]), SIZE)
+    assert [u0[0, 0].item(), u1[0, 0].item(), v0[0, 0].item(), v1[0, 0].item()] == [28.0, 68.0, 28.0, 68.0]
+    assert [u0[0, 1].item(), v0[0, 1].item()] == [0.0, 0.0]  # clipped at the image border
+    assert [u0[0, 2].item(), u1[0, 2].item(), v0[0, 2].item(), v1[0, 2].item()] == [0.0, 512.0, 0.0, 160.0]
+
+
+def test_grid_cells_constrain_the_pose_more_than_the_frustum():
+    points, G_gt, K, labels = synthetic_scene(1, n=4096, seed=12)
+    cells = grid_labels(points, G_gt, K, SIZE)
+    # 3 deg of yaw keeps most points in the image but moves many across cells
+    turned = yaw_translation_pose(torch.tensor(0.05), torch.zeros(3)) @ G_gt[0]
+    poses = torch.stack([G_gt[0], turned])[None].double()
+    plain = InverseProjectionSolver()
+    gridded = InverseProjectionSolver(grid_cells=True)
+    inside = labels.float()
+    frustum_cost = plain._problem(points, inside, torch.ones_like(inside), K, SIZE).cost(poses)
+    cell_cost = gridded._problem(points, inside, torch.ones_like(inside), K, SIZE, cells).cost(poses)
+    assert frustum_cost[0, 0] == 0 and cell_cost[0, 0] == 0
+    assert cell_cost[0, 1] > 3 * frustum_cost[0, 1] > 0
+    assert gridded.name == "InverseProjectionCells2D" and gridded.label_kind == "grid"
+
+
+def test_grid_cells_recover_the_pose_under_noisy_cells():
+    points, G_gt, K, labels = synthetic_scene(2, seed=13)
+    cells = grid_labels(points, G_gt, K, SIZE)
+    g = torch.Generator().manual_seed(0)
+    # a classifier that gets the frustum right but a third of the cells wrong (a neighbour)
+    wrong = (torch.rand(cells.shape, generator=g) < 0.33) & (cells >= 0)
+    noisy = torch.where(wrong, (cells + torch.where(torch.rand(cells.shape, generator=g) < 0.5, 1, -1)).clamp(0, 79), cells)
+    result = InverseProjectionSolver(grid_cells=True, outside_residual="min", selection="consensus")(points, noisy, K, SIZE)
+    assert success(result, G_gt).all()
+
+
+def test_grid_cells_need_pixel_residuals_and_hard_labels():
+    with pytest.raises(ValueError, match="grid_cells"):
+        InverseProjectionSolver(grid_cells=True, residual_units="metres")
+    with pytest.raises(ValueError, match="grid_cells"):
+        InverseProjectionSolver(grid_cells=True, soft_labels=True)

@@ -8,6 +8,7 @@ from deepi2p.geometry import (
     frustum_labels,
     grid_labels,
     invert,
+    nearest_grid_cells,
     random_yaw_pose,
     registration_errors,
     registration_success,
@@ -170,6 +171,14 @@ def test_grid_pnp_recovers_the_pose_from_exact_grid_labels(kitti_sample):
     assert (errors["rte"] < 1.0).all() and (errors["rre"] < 3.0).all(), errors
     again = solver(batch["points"], batch["grid_label"], batch["K"], SIZE)
     assert torch.equal(result.pose, again.pose)
+
+
+def test_nearest_grid_cells_match_grid_labels_inside_and_clamp_outside():
+    points, G_gt, K, labels = synthetic_scene(1, n=2048, seed=14)
+    cells = grid_labels(points, G_gt, K, SIZE)
+    nearest = nearest_grid_cells(points, G_gt, K, SIZE)
+    assert torch.equal(nearest[labels], cells[labels])
+    assert ((nearest >= 0) & (nearest < (SIZE[0] // 32) * (SIZE[1] // 32))).all()
 
 
 def test_grid_pnp_flags_too_few_points():

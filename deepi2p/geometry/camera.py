@@ -81,6 +81,19 @@ def grid_labels(
     return torch.where(inside, index, torch.full_like(index, -1))
 
 
+def nearest_grid_cells(
+    points: torch.Tensor, G: torch.Tensor, K: torch.Tensor, image_size: tuple[int, int], cell: int = GRID_CELL
+) -> torch.Tensor:
+    """The grid cell ``(*, N)`` long of each point's projection clamped into the
+    image (the cell itself for points that project inside; for points behind
+    the camera the cell is arbitrary but valid)."""
+    H, W = image_size
+    uv, _ = project_points_masked(transform_points(G, points), K)
+    u = uv[..., 0].nan_to_num(0.0).clamp(0, W - 1)
+    v = uv[..., 1].nan_to_num(0.0).clamp(0, H - 1)
+    return torch.div(u, cell, rounding_mode="floor").long() + torch.div(v, cell, rounding_mode="floor").long() * (W // cell)
+
+
 def grid_cell_centres(labels: torch.Tensor, image_size: tuple[int, int], cell: int = GRID_CELL) -> torch.Tensor:
     """Pixel centres ``(*, 2)`` (u, v) of grid cells ``labels (*)``, the inverse of :func:`grid_labels`."""
     cols = image_size[1] // cell

@@ -15,6 +15,7 @@ from torchmetrics.classification import (
     MulticlassAccuracy,
 )
 
+from ..geometry import nearest_grid_cells
 from ..solvers import PoseSolver
 from ..solvers.base import SolverResult
 from ..solvers.noise import corrupt_labels
@@ -227,6 +228,10 @@ class DeepI2P(RegistrationModule):
                 flip_rate=self.label_noise, boundary_distance=self.boundary_noise, generator=generator,
             )
         grid = torch.where(frustum, batch["grid_label"], torch.full_like(batch["grid_label"], -1))
+        flipped_in = frustum & (grid < 0)
+        if flipped_in.any():
+            # a point flipped to inside has no true cell: the cell nearest its projection
+            grid = torch.where(flipped_in, nearest_grid_cells(batch["points"], batch["G_gt"], batch["K"], tuple(batch["image"].shape[-2:])), grid)
         return {"frustum": frustum, "grid": grid}
 
     @torch.no_grad()

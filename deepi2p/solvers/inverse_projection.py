@@ -31,7 +31,7 @@ from typing import Literal
 
 import torch
 
-from ..geometry import Z_MIN, se3_exp, transform_points, yaw_translation_pose
+from ..geometry import GRID_CELL, Z_MIN, se3_exp, transform_points, yaw_translation_pose
 from .base import PoseSolver, SolverResult
 
 Dof = Literal["2d", "4dof", "3d"]
@@ -73,7 +73,7 @@ class _Problem:
 
     def __init__(
         self, points, inside, weight, K, image_size, alpha, z_min, loss, loss_scale, soft,
-        max_behind=math.inf, outside="sum", metres=False, margin=0.0,
+        max_behind=math.inf, outside="sum", metres=False, margin=0.0, bounds=None,
     ):  # fmt: skip
         self.points = points[:, None]  # (B, 1, N, 3) against (B, I, ...)
         self.inside = inside[:, None]
@@ -86,6 +86,9 @@ class _Problem:
         self.fy, self.cy = k[..., 1, 1], k[..., 1, 2]
         self.alpha, self.z_min, self.max_behind, self.outside = alpha, z_min, max_behind, outside
         self.metres, self.margin = metres, margin
+        # per-point image box (u0, u1, v0, v1) a point labelled inside must
+        # project into (its grid cell), (B, 1, N) each; None: the whole image
+        self.bounds = None if bounds is None else tuple(b[:, None] for b in bounds)
         self.loss, self.loss_scale = loss, loss_scale
 
     def select(self, rows: torch.Tensor) -> "_Problem":
@@ -93,6 +96,8 @@ class _Problem:
         view = copy.copy(self)
         for name in ("points", "inside", "weight", "fx", "s", "cx", "fy", "cy"):
             setattr(view, name, getattr(self, name)[rows])
+        if self.bounds is not None:
+            view.bounds = tuple(b[rows] for b in self.bounds)
         return view
 
     def _terms(self, X: torch.Tensor, grad: bool):
@@ -121,8 +126,9 @@ class _Problem:
         # plus alpha * depth behind the camera. Behind the camera the pixel terms
         # are dropped (they blow up as z -> 0-, lesson 6), so only the depth term,
         # capped at max_behind px, pulls the point forward.
-        out_u = (torch.relu(-u) + torch.relu(u - W)) * mu
-        out_v = (torch.relu(-v) + torch.relu(v - H)) * mv
+        u0, u1, v0, v1 = self.bounds if self.bounds is not None else (0.0, W, 0.0, H)
+        out_u = (torch.relu(u0 - u) + torch.relu(u - u1)) * mu
+        out_v = (torch.relu(v0 - v) + torch.relu(v - v1)) * mv
         behind = self.alpha * (self.z_min - z)
         capped = behind > self.max_behind
         r1 = torch.where(front, out_u + out_v, behind.clamp_max(self.max_behind))
@@ -148,8 +154,8 @@ class _Problem:
         zero = torch.zeros_like(u)
         u_X = torch.stack([self.fx * iz, self.s * iz, -(u - self.cx) * iz], -1)
         v_X = torch.stack([zero, self.fy * iz, -(v - self.cy) * iz], -1)
-        a1 = ((u > W).to(u.dtype) - (u < 0).to(u.dtype)) * front * mu
-        b1 = ((v > H).to(u.dtype) - (v < 0).to(u.dtype)) * front * mv
+        a1 = ((u > u1).to(u.dtype) - (u < u0).to(u.dtype)) * front * mu
+        b1 = ((v > v1).to(u.dtype) - (v < v0).to(u.dtype)) * front * mv
         c1 = a1[..., None] * u_X + b1[..., None] * v_X
         a0 = -torch.sign(du) * seen * mu
         b0 = -torch.sign(dv) * seen * mv
@@ -365,6 +371,13 @@ class InverseProjectionSolver(PoseSolver):
             explained, for classifiers that cannot resolve the boundary any
             better (``residual_units="metres", margin=2`` ignores disagreements
             within 2 m of the frustum's side planes).
+        grid_cells: take grid labels (``(B, N)`` long, the cell of a point labelled
+            inside, -1 outside: the classifier's second head) instead of frustum
+            labels, and require each point labelled inside to project into its
+            own cell rather than anywhere in the image (a frustum per cell; the
+            solver's name becomes ``InverseProjectionCells2D`` etc.).
+        cell: grid cell size (px) of those labels.
+        cell_dilation: each cell's box grows by this many px on every side.
         max_behind: cap (px) of that behind-the-camera term, so a few points
             labelled inside by mistake far behind the camera cannot dominate.
         soft_labels: use ``labels`` as probabilities of 'inside' (each point costs
@@ -386,8 +399,8 @@ class InverseProjectionSolver(PoseSolver):
         seed: seed of the random starts and the subsample (one ``torch.Generator``
             per call, so a call is deterministic).
 
-    Call with ``points (B, N, 3)``, ``labels (B, N)`` bool or probability,
-    ``K (B, 3, 3)``, ``image_size (H, W)`` and optionally ``init_pose (B, 4, 4)``
+    Call with ``points (B, N, 3)``, ``labels (B, N)`` bool or probability (grid
+    cells, long, with ``grid_cells``), ``K (B, 3, 3)``, ``image_size (H, W)`` and optionally ``init_pose (B, 4, 4)``
     (e.g. a PnP result), added as one more candidate start. Degenerate items
     (non-finite input, fewer than ``min_points`` points, no point or every point
     labelled inside) get the identity, an infinite cost and ``success`` False.
@@ -407,6 +420,9 @@ class InverseProjectionSolver(PoseSolver):
         outside_residual: Outside = "sum",
         residual_units: Units = "pixels",
         margin: float = 0.0,
+        grid_cells: bool = False,
+        cell: int = GRID_CELL,
+        cell_dilation: float = 0.0,
         max_behind: float = math.inf,
         soft_labels: bool = False,
         confidence_weights: bool = False,
@@ -436,6 +452,12 @@ class InverseProjectionSolver(PoseSolver):
         if margin < 0:
             raise ValueError(f"margin must be >= 0, got {margin}")
         self.margin = margin
+        if grid_cells and (residual_units != "pixels" or soft_labels):
+            raise ValueError("grid_cells works with residual_units='pixels' and hard labels")
+        self.grid_cells = grid_cells
+        self.label_kind = "grid" if grid_cells else "frustum"
+        self.cell = cell
+        self.cell_dilation = cell_dilation
         self.alpha = alpha if alpha is not None else (10.0 if residual_units == "pixels" else 1.0)
         self.loss = loss
         self.loss_scale = loss_scale
@@ -459,13 +481,30 @@ class InverseProjectionSolver(PoseSolver):
 
     @property
     def name(self) -> str:
-        return f"InverseProjection{self.dof.upper()}"
+        return f"InverseProjection{'Cells' if self.grid_cells else ''}{self.dof.upper()}"
 
-    def _problem(self, points, inside, weight, K, image_size) -> _Problem:
+    def _problem(self, points, inside, weight, K, image_size, cells=None) -> _Problem:
         return _Problem(
             points, inside, weight, K, image_size, self.alpha, self.z_min, self.loss, self.loss_scale,
             self.soft_labels, self.max_behind, self.outside_residual, self.residual_units == "metres", self.margin,
+            None if cells is None else self._cell_bounds(cells, image_size),
         )  # fmt: skip
+
+    def _cell_bounds(self, cells: torch.Tensor, image_size: tuple[int, int]) -> tuple[torch.Tensor, ...]:
+        """Image boxes ``(u0, u1, v0, v1)``, each ``(B, N)``, of grid ``cells (B, N)``
+        grown by ``cell_dilation`` px and clipped to the image; the whole image
+        where a point has no cell."""
+        H, W = image_size
+        c = self.cell
+        has = cells >= 0
+        col = (cells % (W // c)).to(torch.float32)
+        row = torch.div(cells, W // c, rounding_mode="floor").to(torch.float32)
+        d = self.cell_dilation
+        u0 = torch.where(has, col * c - d, 0.0).clamp_min(0.0)
+        u1 = torch.where(has, col * c + c + d, float(W)).clamp_max(float(W))
+        v0 = torch.where(has, row * c - d, 0.0).clamp_min(0.0)
+        v1 = torch.where(has, row * c + c + d, float(H)).clamp_max(float(H))
+        return u0, u1, v0, v1
 
     def _candidates(self, xz, inside, generator, init_pose):
         """Candidate start poses ``(B, M, 4, 4)`` float64: grid and random camera
@@ -493,16 +532,18 @@ class InverseProjectionSolver(PoseSolver):
             centres = torch.cat([centres, centre[:, None]], 1)
         return _pose_from_centre(yaw.double(), centres.double())
 
-    def starts(self, points, inside, K, image_size, generator, init_pose=None) -> tuple[_Problem, torch.Tensor]:
+    def starts(self, points, inside, K, image_size, generator, init_pose=None, cells=None) -> tuple[_Problem, torch.Tensor]:
         """The global search: the subsample's problem and the ``num_inits`` best
         candidate starts ``(B, num_inits, 4, 4)`` float64 on it (``points (B, N, 3)``,
-        ``inside (B, N)``, ``K (B, 3, 3)``, drawing from ``generator``)."""
+        ``inside (B, N)``, ``K (B, 3, 3)``, grid ``cells (B, N)`` or None, drawing
+        from ``generator``)."""
         B, N, _ = points.shape
         S = min(self.subsample, N)
         index = torch.rand(B, N, generator=generator, dtype=points.dtype, device=points.device).argsort(1)[:, :S]
         sub_points = points.gather(1, index[..., None].expand(-1, -1, 3))
         sub_inside = inside.gather(1, index)
-        sub = self._problem(sub_points, sub_inside, self._weight(sub_inside), K, image_size)
+        sub_cells = None if cells is None else cells.gather(1, index)
+        sub = self._problem(sub_points, sub_inside, self._weight(sub_inside), K, image_size, sub_cells)
         poses = self._candidates(sub_points[..., [0, 2]], sub_inside, generator, init_pose)
         if poses.shape[1] > self.num_inits:
             best = sub.cost(poses).topk(self.num_inits, dim=1, largest=False).indices
@@ -542,7 +583,9 @@ class InverseProjectionSolver(PoseSolver):
         device = points.device
         dtype = points.dtype if points.dtype.is_floating_point else torch.float32
         points = points.to(dtype)
-        inside = labels.to(dtype)
+        # grid labels: inside where a point has a cell (>= 0), and that cell
+        cells = labels.long() if self.grid_cells else None
+        inside = (labels >= 0).to(dtype) if self.grid_cells else labels.to(dtype)
         valid = self._valid(points, inside, K)
         # Degenerate items are solved on harmless stand-ins and overwritten below,
         # so nothing non-finite enters the batched arithmetic.
@@ -564,14 +607,14 @@ class InverseProjectionSolver(PoseSolver):
             return poses, cost
 
         # Stages 1-2: global search and 2D LM on a subsample.
-        sub, poses = self.starts(points, inside, K, image_size, generator, init_pose)
+        sub, poses = self.starts(points, inside, K, image_size, generator, init_pose, cells)
         poses, cost = lm(sub, poses, "2d", self.coarse_iterations, f"2D, {sub.points.shape[2]} points")
 
         # Stage 3: refine the best inits on all points, in 2D, then in `dof`.
         top = min(self.refine_top, poses.shape[1])
         best = self._score(sub, poses, cost).topk(top, dim=1, largest=False).indices
         poses = poses.gather(1, best[..., None, None].expand(-1, -1, 4, 4))
-        full = self._problem(points, inside, weight, K, image_size)
+        full = self._problem(points, inside, weight, K, image_size, cells)
         poses, cost = lm(full, poses, "2d", self.iterations, f"2D, all {N} points")
         if self.dof != "2d":
             poses, cost = lm(full, poses, self.dof, self.iterations, f"{self.dof.upper()}, all {N} points")
