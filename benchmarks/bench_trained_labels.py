@@ -1,9 +1,10 @@
 """Solver variants on a trained model's labels (issue 9, "the trained-model path").
 
 Runs the model of a ``deepi2p fit`` checkpoint once over the test split, keeps
-its frustum probabilities, then solves every pair with each variant of
-``bench_label_noise.VARIANTS`` on exactly those labels (batches of 8, as
-``deepi2p evaluate``), so the variants differ only in the solver.
+its frustum probabilities and grid cells, then solves every pair with each
+variant of ``bench_label_noise.VARIANTS`` (frustum labels) and of
+``GRID_VARIANTS`` (grid labels, ``grid_cells=True``) on exactly those labels
+(batches of 8, as ``deepi2p evaluate``), so the variants differ only in the solver.
 
     python benchmarks/bench_trained_labels.py --config configs/synthetic.yaml \\
         --ckpt_path runs/synthetic/csv/version_0/checkpoints/last.ckpt
@@ -25,6 +26,12 @@ from deepi2p.evaluate import build_parser, load_checkpoint
 from deepi2p.geometry import registration_errors, registration_success
 from deepi2p.solvers import InverseProjectionSolver
 
+GRID_VARIANTS = {
+    "grid cells + min outside + consensus": {"grid_cells": True, "outside_residual": "min", "selection": "consensus"},
+    "grid cells + min outside": {"grid_cells": True, "outside_residual": "min"},
+    "grid cells, paper cost": {"grid_cells": True},
+}
+
 
 def model_labels(config: str, ckpt_path: str) -> dict:
     """The test split's points, K, G_gt, true labels and the model's probabilities."""
@@ -35,11 +42,11 @@ def model_labels(config: str, ckpt_path: str) -> dict:
     load_checkpoint(model, ckpt_path)
     datamodule.setup("test")
     model.eval()
-    keep: dict[str, list] = {"points": [], "prob": [], "truth": [], "K": [], "G_gt": []}
+    keep: dict[str, list] = {"points": [], "prob": [], "grid": [], "truth": [], "K": [], "G_gt": []}
     with torch.no_grad():
         for batch_idx, batch in enumerate(datamodule.test_dataloader()):
             labels = model.solver_labels(batch, model(batch), batch_idx)
-            for key, value in (("points", batch["points"]), ("prob", labels["frustum"].float()),
+            for key, value in (("points", batch["points"]), ("prob", labels["frustum"].float()), ("grid", labels["grid"]),
                                ("truth", batch["frustum_label"].bool()), ("K", batch["K"]), ("G_gt", batch["G_gt"])):  # fmt: skip
                 keep[key].append(value)
             image_size = tuple(batch["image"].shape[-2:])
@@ -53,7 +60,8 @@ def main() -> None:
     parser.add_argument("--config", default="configs/synthetic.yaml")
     parser.add_argument("--ckpt_path", required=True)
     parser.add_argument("--batch_size", type=int, default=8)
-    parser.add_argument("--variants", nargs="*", default=list(VARIANTS), choices=list(VARIANTS))
+    every = {**VARIANTS, **GRID_VARIANTS}
+    parser.add_argument("--variants", nargs="*", default=list(every), choices=list(every))
     args = parser.parse_args()
     data = model_labels(args.config, args.ckpt_path)
     predicted, truth = data["prob"] > 0.5, data["truth"]
@@ -64,11 +72,12 @@ def main() -> None:
     print("| InverseProjectionSolver (dof 2d) | success | RTE mean / median (m) | RRE mean / median (deg) | s / frame |")
     print("|---|---|---|---|---|")
     for name in args.variants:
-        solver = InverseProjectionSolver(**VARIANTS[name])
+        solver = InverseProjectionSolver(**every[name])
+        labels = data["grid"] if solver.grid_cells else data["prob"]
         poses, start = [], time.perf_counter()
         for i in range(0, n, args.batch_size):
             items = slice(i, i + args.batch_size)
-            poses.append(solver(data["points"][items], data["prob"][items], data["K"][items], data["image_size"]).pose)
+            poses.append(solver(data["points"][items], labels[items], data["K"][items], data["image_size"]).pose)
         seconds = (time.perf_counter() - start) / n
         errors = registration_errors(torch.cat(poses), data["G_gt"])
         rte, rre = errors["rte"].numpy(), errors["rre"].numpy()

@@ -81,12 +81,16 @@ model:
         channels: [128, 64, 64]
     solvers:
       # the label-noise-robust variant (benchmarks/RESULTS.md, issue 9):
-      # continuous outside residual, inits chosen by the Eq. 8 label count
+      # continuous outside residual, inits chosen by the Eq. 8 label count,
+      # and each point labelled inside held to its predicted grid cell (the
+      # classifier's second head): 68.7% vs 54.0% with frustum labels alone on
+      # this model's labels (benchmarks/RESULTS.md, "Trained-model labels")
       - class_path: deepi2p.solvers.InverseProjectionSolver
         init_args:
           dof: 2d
           outside_residual: min
           selection: consensus
+          grid_cells: true
       - class_path: deepi2p.solvers.GridPnPSolver
     lr: 0.002
     lr_step_epochs: 14

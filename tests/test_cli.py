@@ -78,7 +78,7 @@ def test_fit_writes_logs_config_checkpoints_figures_then_evaluate(tiny_world, tm
     main(["fit", "--config", str(CONFIGS / "synthetic.yaml"), *tiny_fit_args(tiny_world, tmp_path / "runs")])
     run = tmp_path / "runs" / "synthetic" / "csv" / "version_0"
     log = (run / "metrics.csv").read_text()
-    assert "train/loss" in log and "val/InverseProjection2D/success" in log and "val/success" in log
+    assert "train/loss" in log and "val/InverseProjectionCells2D/success" in log and "val/success" in log
     saved = yaml.safe_load((run / "config.yaml").read_text())
     assert saved["data"]["init_args"]["root"] == str(tiny_world)
     checkpoints = sorted(p.name for p in (run / "checkpoints").glob("*.ckpt"))
@@ -91,14 +91,14 @@ def test_fit_writes_logs_config_checkpoints_figures_then_evaluate(tiny_world, tm
                  "--output", str(out), "--split", "test"])
     assert code == 0
     metrics = json.loads((out / "metrics.json").read_text())
-    assert set(metrics["solvers"]) == {"InverseProjection2D", "GridPnPSolver"}
+    assert set(metrics["solvers"]) == {"InverseProjectionCells2D", "GridPnPSolver"}
     for entry in metrics["solvers"].values():
         assert entry["n"] == 6
         assert {"rte_mean", "rte_std", "rte_median", "rre_mean", "rre_std", "rre_median", "rre_geodesic_mean", "success_rate"} <= set(entry)
     assert 0.0 <= metrics["frustum_accuracy"] <= 1.0
     assert (out / "per_sample.csv").read_text().count("\n") == 1 + 2 * 6
     assert all((out / name).stat().st_size > 1000 for name in ("histograms.png", "classification.png", "iterations.png"))
-    assert "InverseProjection2D" in capsys.readouterr().out
+    assert "InverseProjectionCells2D" in capsys.readouterr().out
 
     # the same output folder again is refused, not overwritten
     assert main(["evaluate", "--config", str(run / "config.yaml"), "--ckpt_path", str(run / "checkpoints" / "last.ckpt"),
@@ -115,7 +115,7 @@ def test_evaluate_oracle_labels_register_the_pose(tiny_world, tmp_path, capsys):
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["frustum_accuracy"] == 1.0 and metrics["oracle"] is True
     # exact labels: the 2D inverse projection finds the pose of (nearly) every pair
-    assert metrics["solvers"]["InverseProjection2D"]["success_rate"] >= 5 / 6
+    assert metrics["solvers"]["InverseProjectionCells2D"]["success_rate"] >= 5 / 6
 
 
 def test_evaluate_without_checkpoint_or_oracle_is_a_usage_error(tmp_path, capsys):
@@ -130,7 +130,7 @@ def test_demo_trains_evaluates_and_writes_metrics_into_the_run_folder(tiny_world
     assert main(["demo", *tiny_fit_args(tiny_world, tmp_path / "runs")]) == 0
     run = tmp_path / "runs" / "synthetic" / "csv" / "version_0"
     metrics = json.loads((run / "metrics.json").read_text())
-    assert {"InverseProjection2D", "GridPnPSolver"} == set(metrics["solvers"])
+    assert {"InverseProjectionCells2D", "GridPnPSolver"} == set(metrics["solvers"])
     baselines = metrics["baselines"]
     assert 0.5 < baselines["all_outside_accuracy"] < 1.0
     assert abs(baselines["all_outside_accuracy"] + baselines["inside_fraction"] - 1) < 1e-9

@@ -370,7 +370,7 @@ def test_two_process_ddp_validation_equals_one_process(tiny_world, tmp_path):
         output, _ = process.communicate(timeout=300)
         assert process.returncode == 0, output
         results[devices] = val_metrics(folder / "runs")
-    keys = [k for k in results[1] if "InverseProjection2D" in k or "GridPnP" in k]
+    keys = [k for k in results[1] if "InverseProjection" in k or "GridPnP" in k]
     assert keys and set(results[1]) == set(results[2])
     for key in keys:
         assert results[2][key] == pytest.approx(results[1][key], rel=1e-6, abs=1e-9), key
