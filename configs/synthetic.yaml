@@ -8,7 +8,7 @@
 # the 0.25-scaled image.
 seed_everything: 0
 trainer:
-  max_epochs: 48
+  max_epochs: 44
   accelerator: cpu
   devices: 1
   # bf16 autocast: 1.3x faster steps on a CPU with native bf16 (AVX512-BF16 /
@@ -16,8 +16,8 @@ trainer:
   precision: bf16-mixed
   log_every_n_steps: 10
   limit_val_batches: 4
-  # validation (with the solvers) every 8th epoch keeps the demo within 15 minutes
-  check_val_every_n_epoch: 8
+  # validation (with the solvers) every 11th epoch keeps the demo within 15 minutes
+  check_val_every_n_epoch: 11
   default_root_dir: runs/synthetic
   num_sanity_val_steps: 0
   logger:
@@ -93,7 +93,7 @@ model:
           grid_cells: true
       - class_path: deepi2p.solvers.GridPnPSolver
     lr: 0.002
-    lr_step_epochs: 14
+    lr_step_epochs: 13
     solve_every_n_epochs: 1
     max_solve_batches: 2
 data:
