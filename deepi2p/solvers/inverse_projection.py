@@ -31,7 +31,7 @@ from typing import Literal
 
 import torch
 
-from ..geometry import GRID_CELL, Z_MIN, se3_exp, transform_points, yaw_translation_pose
+from ..geometry import GRID_CELL, Z_MIN, grid_cell_centres, se3_exp, transform_points, yaw_translation_pose
 from .base import PoseSolver, SolverResult
 
 Dof = Literal["2d", "4dof", "3d"]
@@ -495,15 +495,13 @@ class InverseProjectionSolver(PoseSolver):
         grown by ``cell_dilation`` px and clipped to the image; the whole image
         where a point has no cell."""
         H, W = image_size
-        c = self.cell
         has = cells >= 0
-        col = (cells % (W // c)).to(torch.float32)
-        row = torch.div(cells, W // c, rounding_mode="floor").to(torch.float32)
-        d = self.cell_dilation
-        u0 = torch.where(has, col * c - d, 0.0).clamp_min(0.0)
-        u1 = torch.where(has, col * c + c + d, float(W)).clamp_max(float(W))
-        v0 = torch.where(has, row * c - d, 0.0).clamp_min(0.0)
-        v1 = torch.where(has, row * c + c + d, float(H)).clamp_max(float(H))
+        centre = grid_cell_centres(cells.clamp_min(0), image_size, self.cell)
+        half = self.cell / 2 + self.cell_dilation
+        u0 = torch.where(has, centre[..., 0] - half, 0.0).clamp_min(0.0)
+        u1 = torch.where(has, centre[..., 0] + half, float(W)).clamp_max(float(W))
+        v0 = torch.where(has, centre[..., 1] - half, 0.0).clamp_min(0.0)
+        v1 = torch.where(has, centre[..., 1] + half, float(H)).clamp_max(float(H))
         return u0, u1, v0, v1
 
     def _candidates(self, xz, inside, generator, init_pose):
