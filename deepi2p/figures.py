@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .geometry import project_points_masked, registration_errors, transform_points
+from .geometry import invert, project_points_masked, registration_errors, transform_points
 
 FIG5_COLOURS = {
     "true_inside": (0.0, 0.75, 0.0),
@@ -149,9 +149,8 @@ def iterations_figure(trace, points: torch.Tensor, labels: torch.Tensor, G_gt: t
         ax_err.legend(fontsize=7)
 
     def centre_and_axis(G: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
-        R, t = G[..., :3, :3], G[..., :3, 3:]
-        centre = -(R.transpose(-1, -2) @ t)[..., 0]
-        return centre.numpy(), R[..., 2, :].numpy()  # optical axis in the cloud frame
+        # the camera centre in the cloud frame, and the optical axis there
+        return invert(G)[..., :3, 3].numpy(), G[..., 2, :3].numpy()
 
     ax_bev.scatter(xyz[~inside, 0], xyz[~inside, 2], s=0.3, c="0.75")
     ax_bev.scatter(xyz[inside, 0], xyz[inside, 2], s=0.6, c=[FIG5_COLOURS["true_inside"]], label="labelled inside")

@@ -76,9 +76,14 @@ def grid_labels(
         raise ValueError(f"image size {H}x{W} is not a multiple of the grid cell {cell}")
     uv, in_front = project_points_masked(transform_points(G, points), K, z_min)
     inside = in_front & inside_image(uv, image_size)
-    cells = torch.floor(uv / cell).long()
-    index = cells[..., 0] + cells[..., 1] * (W // cell)
+    index = _cell_index(uv, W, cell)
     return torch.where(inside, index, torch.full_like(index, -1))
+
+
+def _cell_index(uv: torch.Tensor, W: int, cell: int) -> torch.Tensor:
+    """Grid cell ``(*, N)`` long of pixels ``uv (*, N, 2)``: ``floor(u / cell) + floor(v / cell) * (W / cell)``."""
+    cells = torch.floor(uv / cell).long()
+    return cells[..., 0] + cells[..., 1] * (W // cell)
 
 
 def nearest_grid_cells(
@@ -89,9 +94,8 @@ def nearest_grid_cells(
     the camera the cell is arbitrary but valid)."""
     H, W = image_size
     uv, _ = project_points_masked(transform_points(G, points), K)
-    u = uv[..., 0].nan_to_num(0.0).clamp(0, W - 1)
-    v = uv[..., 1].nan_to_num(0.0).clamp(0, H - 1)
-    return torch.div(u, cell, rounding_mode="floor").long() + torch.div(v, cell, rounding_mode="floor").long() * (W // cell)
+    clamped = torch.stack([uv[..., 0].nan_to_num(0.0).clamp(0, W - 1), uv[..., 1].nan_to_num(0.0).clamp(0, H - 1)], -1)
+    return _cell_index(clamped, W, cell)
 
 
 def grid_cell_centres(labels: torch.Tensor, image_size: tuple[int, int], cell: int = GRID_CELL) -> torch.Tensor:
