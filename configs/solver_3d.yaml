@@ -8,6 +8,7 @@ model:
           dof: 2d
           outside_residual: min
           selection: consensus
+          boundary_margin: 2.0
       - class_path: deepi2p.solvers.InverseProjectionSolver
         init_args:
           dof: 3d

@@ -4,7 +4,7 @@ import pytest
 import torch
 from test_solvers import SIZE, success, synthetic_scene
 
-from deepi2p.geometry import grid_labels, yaw_translation_pose
+from deepi2p.geometry import grid_labels, registration_errors, yaw_translation_pose
 from deepi2p.solvers import InverseProjectionSolver, flip_far_edges, flip_near_boundary, flip_random
 from deepi2p.solvers.inverse_projection import _Problem, _rho
 
@@ -53,6 +53,7 @@ VARIANTS = {
     "truncated": {"loss": "truncated", "loss_scale": 30.0, "selection": "consensus"},
     "capped behind": {"max_behind": 100.0},
     "min outside + consensus": {"outside_residual": "min", "selection": "consensus"},
+    "boundary 2 m": {"outside_residual": "min", "selection": "consensus", "boundary_margin": 2.0},
 }
 
 
@@ -161,6 +162,41 @@ def test_margin_in_metres_recovers_the_pose_under_boundary_flips():
     solver = InverseProjectionSolver(residual_units="metres", outside_residual="min", margin=2.0)
     assert success(solver(points, noisy, K, SIZE), G_gt).all()
     assert not success(InverseProjectionSolver()(points, noisy, K, SIZE), G_gt).any()
+
+
+def test_boundary_margin_recovers_the_pose_under_boundary_flips_and_keeps_clean_labels_exact():
+    # The configs' default: the exact pixel solution and a 2 m dead-zone one,
+    # chosen by the graded consensus. Boundary flips: the exact solution backs
+    # off (the default without the margin fails), the dead-zone one wins.
+    points, G_gt, K, labels = synthetic_scene(2, seed=9)
+    noisy = flip_near_boundary(labels, points, G_gt, K, SIZE, 2.0, generator=torch.Generator().manual_seed(0))
+    exact = InverseProjectionSolver(outside_residual="min", selection="consensus")
+    robust = InverseProjectionSolver(outside_residual="min", selection="consensus", boundary_margin=2.0)
+    assert not success(exact(points, noisy, K, SIZE), G_gt).any()
+    assert success(robust(points, noisy, K, SIZE), G_gt).all()
+    # Clean labels: the exact solution reproduces every label at both
+    # tolerances and is kept (the dead-zone one stops anywhere within 2 m).
+    clean = robust(points, labels, K, SIZE)
+    assert registration_errors(clean.pose, G_gt)["rte"].max() < 0.1
+    assert torch.allclose(clean.pose, exact(points, labels, K, SIZE).pose)
+
+
+def test_boundary_margin_trace_has_the_dead_zone_stage():
+    points, G_gt, K, labels = synthetic_scene(1, seed=9)
+    noisy = flip_near_boundary(labels, points, G_gt, K, SIZE, 2.0, generator=torch.Generator().manual_seed(0))
+    solver = InverseProjectionSolver(outside_residual="min", selection="consensus", boundary_margin=2.0)
+    trace = solver.trace(points[0], noisy[0], K[0], SIZE)
+    assert [stage.name for stage in trace.stages][-1] == "2D, 2 m dead zone"
+    assert torch.allclose(trace.result.pose, solver(points, noisy, K, SIZE).pose[0])
+    # the dead-zone stage starts from the refined poses
+    assert torch.allclose(trace.stages[-1].poses[0], trace.stages[-2].poses[-1])
+
+
+def test_boundary_margin_is_validated():
+    with pytest.raises(ValueError, match="consensus"):
+        InverseProjectionSolver(boundary_margin=2.0)
+    with pytest.raises(ValueError, match="boundary_margin"):
+        InverseProjectionSolver(boundary_margin=-1.0, selection="consensus")
 
 
 def test_cell_bounds_are_the_dilated_cells_clipped_to_the_image():

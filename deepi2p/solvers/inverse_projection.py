@@ -371,6 +371,21 @@ class InverseProjectionSolver(PoseSolver):
             explained, for classifiers that cannot resolve the boundary any
             better (``residual_units="metres", margin=2`` ignores disagreements
             within 2 m of the frustum's side planes).
+        boundary_margin: a second hypothesis for classifiers whose errors gather
+            near the frustum boundary (0: off). The refined inits are refined once
+            more under residuals in metres with this dead zone (m), so labels
+            within ``boundary_margin`` of the side faces cannot pull the pose, and
+            the final pose is chosen from both sets by a graded consensus: each
+            label the pose reproduces exactly counts 1, each it reproduces within
+            ``boundary_margin`` m counts ``boundary_weight`` more. Clean labels
+            keep the exact solution (it reproduces every label at both
+            tolerances); a band of flipped labels at the boundary, which pulls
+            the exact solution off by metres, loses to the dead-zone solution.
+            Needs ``selection="consensus"``.
+        boundary_weight: weight of a label reproduced within ``boundary_margin``
+            (1.5: 1 let random flips pick the dead-zone pose less often but lost
+            boundary-band frames, 2-5 lost random-10% frames; benchmarks/RESULTS.md).
+        boundary_iterations: LM iterations of the dead-zone refinement.
         grid_cells: take grid labels (``(B, N)`` long, the cell of a point labelled
             inside, -1 outside: the classifier's second head) instead of frustum
             labels, and require each point labelled inside to project into its
@@ -420,6 +435,9 @@ class InverseProjectionSolver(PoseSolver):
         outside_residual: Outside = "sum",
         residual_units: Units = "pixels",
         margin: float = 0.0,
+        boundary_margin: float = 0.0,
+        boundary_weight: float = 1.5,
+        boundary_iterations: int = 10,
         grid_cells: bool = False,
         cell: int = GRID_CELL,
         cell_dilation: float = 0.0,
@@ -452,6 +470,11 @@ class InverseProjectionSolver(PoseSolver):
         if margin < 0:
             raise ValueError(f"margin must be >= 0, got {margin}")
         self.margin = margin
+        if boundary_margin < 0 or boundary_weight < 0:
+            raise ValueError(f"boundary_margin and boundary_weight must be >= 0, got {boundary_margin}, {boundary_weight}")
+        self.boundary_margin = boundary_margin
+        self.boundary_weight = boundary_weight
+        self.boundary_iterations = boundary_iterations
         if grid_cells and (residual_units != "pixels" or soft_labels):
             raise ValueError("grid_cells works with residual_units='pixels' and hard labels")
         self.grid_cells = grid_cells
@@ -469,6 +492,8 @@ class InverseProjectionSolver(PoseSolver):
         self.confidence_weights = confidence_weights
         if selection not in ("cost", "consensus"):
             raise ValueError(f"selection must be 'cost' or 'consensus', got {selection!r}")
+        if boundary_margin > 0 and selection != "consensus":
+            raise ValueError("boundary_margin picks its pose by consensus: set selection='consensus'")
         self.selection = selection
         self.subsample = subsample
         self.coarse_iterations = coarse_iterations
@@ -488,6 +513,16 @@ class InverseProjectionSolver(PoseSolver):
             points, inside, weight, K, image_size, self.alpha, self.z_min, self.loss, self.loss_scale,
             self.soft_labels, self.max_behind, self.outside_residual, self.residual_units == "metres", self.margin,
             None if cells is None else self._cell_bounds(cells, image_size),
+        )  # fmt: skip
+
+    def _loose_problem(self, points, inside, weight, K, image_size) -> _Problem:
+        """The problem of the ``boundary_margin`` hypothesis: residuals in metres
+        (Cauchy 1 m) with a dead zone of ``boundary_margin`` m, on frustum labels
+        (with ``grid_cells``, inside = has a cell: a cell is a few pixels, far
+        finer than the dead zone)."""
+        return _Problem(
+            points, inside, weight, K, image_size, 1.0, self.z_min, self.loss, 1.0, False,
+            self.max_behind, self.outside_residual, True, self.boundary_margin,
         )  # fmt: skip
 
     def _cell_bounds(self, cells: torch.Tensor, image_size: tuple[int, int]) -> tuple[torch.Tensor, ...]:
@@ -617,13 +652,25 @@ class InverseProjectionSolver(PoseSolver):
         if self.dof != "2d":
             poses, cost = lm(full, poses, self.dof, self.iterations, f"{self.dof.upper()}, all {N} points")
 
-        winner = self._score(full, poses, cost).argmin(1)
+        if self.boundary_margin > 0:
+            # The dead-zone hypothesis, from the refined poses; its poses are
+            # costed on the main problem and chosen by the graded consensus.
+            loose = self._loose_problem(points, inside, weight, K, image_size)
+            loose_poses, _ = lm(loose, poses, self.dof, self.boundary_iterations, f"{self.dof.upper()}, {self.boundary_margin:g} m dead zone")
+            poses = torch.cat([poses, loose_poses], 1)
+            cost = torch.cat([cost, full.cost(loose_poses)], 1)
+            score = self._score(full, poses, cost) - self.boundary_weight * loose.agreement(poses)
+        else:
+            score = self._score(full, poses, cost)
+        winner = score.argmin(1)
         if stages is not None:
-            # the chosen init in each stage: `winner` among the refined ones,
-            # which came from the subsample's inits `best`
-            stages[0].chosen = int(best[0, winner[0]])
+            # the chosen init in each stage: `winner` among the refined ones
+            # (the dead-zone poses follow them, one each), which came from the
+            # subsample's inits `best`
+            chosen = int(winner[0]) % best.shape[1]
+            stages[0].chosen = int(best[0, chosen])
             for stage in stages[1:]:
-                stage.chosen = int(winner[0])
+                stage.chosen = chosen
         pose = poses[torch.arange(B, device=device), winner]
         cost = cost.gather(1, winner[:, None])[:, 0]
         success = valid & torch.isfinite(pose).flatten(1).all(1) & torch.isfinite(cost)
