@@ -38,6 +38,9 @@ VARIANTS = {
     "truncated 30 px + consensus": {"loss": "truncated", "loss_scale": 30.0, "selection": "consensus"},
     "metres, min outside": {"residual_units": "metres", "outside_residual": "min"},
     "metres, min outside, 2 m margin": {"residual_units": "metres", "outside_residual": "min", "margin": 2.0},
+    "min outside + consensus + 2 m boundary hypothesis": {
+        "outside_residual": "min", "selection": "consensus", "boundary_margin": 2.0,
+    },  # fmt: skip
 }
 
 NOISES = {

@@ -30,6 +30,9 @@ GRID_VARIANTS = {
     "grid cells + min outside + consensus": {"grid_cells": True, "outside_residual": "min", "selection": "consensus"},
     "grid cells + min outside": {"grid_cells": True, "outside_residual": "min"},
     "grid cells, paper cost": {"grid_cells": True},
+    "grid cells + min outside + consensus + 2 m boundary hypothesis": {
+        "grid_cells": True, "outside_residual": "min", "selection": "consensus", "boundary_margin": 2.0,
+    },  # fmt: skip
 }
 
 

@@ -12,7 +12,11 @@ The pipeline follows the prototype's measured lessons
    candidates on the subsample;
 3. LM of the best ``refine_top`` on all points, in 2D, then, for ``dof`` other
    than ``"2d"``, in that parametrisation (3D starts from the 2D solution: 6-DoF
-   from random starts is chaotic).
+   from random starts is chaotic);
+4. with ``boundary_margin``, the refined poses once more under residuals in
+   metres with a dead zone at the frustum boundary; the final pose is chosen
+   from both sets by a graded label count (issue 9: flips within 2 m of the
+   boundary pull the exact solution off by metres).
 
 Residual, Jacobian and normal equations are fused: the Jacobian of each point's
 residual is written analytically from the projection, and ``J^T W J``, ``J^T W r``
