@@ -125,10 +125,11 @@ def iterations_figure(trace, points: torch.Tensor, labels: torch.Tensor, G_gt: t
         cost = stage.cost.cpu().numpy().clip(1e-3, None)
         steps = np.arange(offset, offset + len(cost))
         ax_cost.plot(steps, cost, color="0.7", linewidth=0.6)
-        ax_cost.plot(steps, cost[:, stage.chosen], color=f"C{k}", linewidth=2, label=stage.name)
+        if stage.chosen is not None:  # None: the final pose is not from this stage
+            ax_cost.plot(steps, cost[:, stage.chosen], color=f"C{k}", linewidth=2, label=stage.name)
+            path_poses.append(stage.poses[:, stage.chosen].cpu())
         if k:
             ax_cost.axvline(offset - 0.5, color="0.3", linestyle=":", linewidth=0.8)
-        path_poses.append(stage.poses[:, stage.chosen].cpu())
         offset += len(cost)
     ax_cost.set_yscale("log")
     ax_cost.set_xlabel("LM iteration (stage after stage)")

@@ -72,3 +72,8 @@ def test_iterations_figure_is_written(tmp_path):
     with_truth = iterations_figure(trace, points, label, G, tmp_path / "it.png")
     without = iterations_figure(trace, points, label, None, tmp_path / "it_nogt.png")
     assert with_truth.stat().st_size > 1000 and without.stat().st_size > 1000
+    # a dead-zone stage off the chosen path (clean labels: the exact pose wins)
+    robust = InverseProjectionSolver(num_inits=8, coarse_iterations=5, iterations=5, selection="consensus", boundary_margin=2.0)
+    trace = robust.trace(points, label, K, (64, 256))
+    assert trace.stages[-1].chosen is None
+    assert iterations_figure(trace, points, label, G, tmp_path / "it_robust.png").stat().st_size > 1000

@@ -186,10 +186,17 @@ def test_boundary_margin_trace_has_the_dead_zone_stage():
     noisy = flip_near_boundary(labels, points, G_gt, K, SIZE, 2.0, generator=torch.Generator().manual_seed(0))
     solver = InverseProjectionSolver(outside_residual="min", selection="consensus", boundary_margin=2.0)
     trace = solver.trace(points[0], noisy[0], K[0], SIZE)
-    assert [stage.name for stage in trace.stages][-1] == "2D, 2 m dead zone"
+    refined, dead_zone = trace.stages[-2:]
+    assert dead_zone.name == "2D, 2 m dead zone"
     assert torch.allclose(trace.result.pose, solver(points, noisy, K, SIZE).pose[0])
-    # the dead-zone stage starts from the refined poses
-    assert torch.allclose(trace.stages[-1].poses[0], trace.stages[-2].poses[-1])
+    # under boundary flips the dead-zone pose wins; it started from a refined pose
+    assert dead_zone.chosen is not None
+    assert torch.allclose(dead_zone.poses[-1, dead_zone.chosen].to(trace.result.pose.dtype), trace.result.pose)
+    assert torch.allclose(dead_zone.poses[0, dead_zone.chosen], refined.poses[-1, refined.chosen])
+    # clean labels: the exact pose wins and the dead-zone stage is off the path
+    clean = solver.trace(points[0], labels[0], K[0], SIZE)
+    assert clean.stages[-1].chosen is None
+    assert torch.allclose(clean.stages[-2].poses[-1, clean.stages[-2].chosen].to(clean.result.pose.dtype), clean.result.pose)
 
 
 def test_boundary_margin_is_validated():

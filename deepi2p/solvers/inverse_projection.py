@@ -230,12 +230,13 @@ class _Problem:
 class TraceStage:
     """One LM stage of a traced solve: ``cost (T, I)`` float64 and ``poses
     (T, I, 4, 4)`` of every init before the first and after each iteration,
-    and ``chosen``, the init the final pose came from."""
+    and ``chosen``, the init the final pose came from (None: the final pose
+    is not from this stage, e.g. a dead-zone stage whose poses lost)."""
 
     name: str
     cost: torch.Tensor
     poses: torch.Tensor
-    chosen: int = 0
+    chosen: int | None = 0
 
 
 @dataclass
@@ -390,6 +391,7 @@ class InverseProjectionSolver(PoseSolver):
             (1.5: 1 let random flips pick the dead-zone pose less often but lost
             boundary-band frames, 2-5 lost random-10% frames; benchmarks/RESULTS.md).
         boundary_iterations: LM iterations of the dead-zone refinement.
+        boundary_top: how many of the refined poses (best first) it starts from.
         grid_cells: take grid labels (``(B, N)`` long, the cell of a point labelled
             inside, -1 outside: the classifier's second head) instead of frustum
             labels, and require each point labelled inside to project into its
@@ -442,6 +444,7 @@ class InverseProjectionSolver(PoseSolver):
         boundary_margin: float = 0.0,
         boundary_weight: float = 1.5,
         boundary_iterations: int = 10,
+        boundary_top: int = 2,
         grid_cells: bool = False,
         cell: int = GRID_CELL,
         cell_dilation: float = 0.0,
@@ -479,6 +482,7 @@ class InverseProjectionSolver(PoseSolver):
         self.boundary_margin = boundary_margin
         self.boundary_weight = boundary_weight
         self.boundary_iterations = boundary_iterations
+        self.boundary_top = boundary_top
         if grid_cells and (residual_units != "pixels" or soft_labels):
             raise ValueError("grid_cells works with residual_units='pixels' and hard labels")
         self.grid_cells = grid_cells
@@ -660,7 +664,10 @@ class InverseProjectionSolver(PoseSolver):
             # The dead-zone hypothesis, from the refined poses; its poses are
             # costed on the main problem and chosen by the graded consensus.
             loose = self._loose_problem(points, inside, weight, K, image_size)
-            loose_poses, _ = lm(loose, poses, self.dof, self.boundary_iterations, f"{self.dof.upper()}, {self.boundary_margin:g} m dead zone")
+            # from the best `boundary_top` refined poses (by the exact count)
+            order = self._score(full, poses, cost).argsort(1)[:, : self.boundary_top]
+            starts = poses.gather(1, order[..., None, None].expand(-1, -1, 4, 4))
+            loose_poses, _ = lm(loose, starts, self.dof, self.boundary_iterations, f"{self.dof.upper()}, {self.boundary_margin:g} m dead zone")
             poses = torch.cat([poses, loose_poses], 1)
             cost = torch.cat([cost, full.cost(loose_poses)], 1)
             score = self._score(full, poses, cost) - self.boundary_weight * loose.agreement(poses)
@@ -668,12 +675,17 @@ class InverseProjectionSolver(PoseSolver):
             score = self._score(full, poses, cost)
         winner = score.argmin(1)
         if stages is not None:
-            # the chosen init in each stage: `winner` among the refined ones
-            # (the dead-zone poses follow them, one each), which came from the
-            # subsample's inits `best`
-            chosen = int(winner[0]) % best.shape[1]
-            stages[0].chosen = int(best[0, chosen])
-            for stage in stages[1:]:
+            # the chosen init in each stage: `winner` among the refined ones,
+            # which came from the subsample's inits `best`, or among the
+            # dead-zone poses, which started from the refined ones `order`
+            chosen, refined, main = int(winner[0]), best.shape[1], stages
+            if self.boundary_margin > 0:
+                main, stages[-1].chosen = stages[:-1], None
+                if chosen >= refined:
+                    stages[-1].chosen = chosen - refined
+                    chosen = int(order[0, chosen - refined])
+            main[0].chosen = int(best[0, chosen])
+            for stage in main[1:]:
                 stage.chosen = chosen
         pose = poses[torch.arange(B, device=device), winner]
         cost = cost.gather(1, winner[:, None])[:, 0]
