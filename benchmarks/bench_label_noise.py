@@ -41,6 +41,10 @@ VARIANTS = {
     "min outside + consensus + 2 m boundary hypothesis": {
         "outside_residual": "min", "selection": "consensus", "boundary_margin": 2.0,
     },  # fmt: skip
+    # the configs' default: the same with the paper's sum residual in the coarse search
+    "robust default (coarse sum, min outside, consensus, 2 m boundary)": {
+        "outside_residual": "min", "coarse_outside_residual": "sum", "selection": "consensus", "boundary_margin": 2.0,
+    },  # fmt: skip
 }
 
 NOISES = {
@@ -66,20 +70,28 @@ def corrupted(problems: list[dict], noise: dict, seed: int = 0) -> list[torch.Te
 
 def table(name: str, problems: list[dict], device: torch.device, variants: dict) -> None:
     print(f"\n### {name}: {len(problems)} pairs, dof=2d; success / median RTE (m) / median RRE (deg) / s per frame\n")
-    print("| noise | flipped | " + " | ".join(variants) + " |")
-    print("|---|---|" + "---|" * len(variants))
+    print("| noise | flipped | " + " | ".join(variants) + " | time vs the first |")
+    print("|---|---|" + "---|" * (len(variants) + 1))
+    solvers = [InverseProjectionSolver(**args) for args in variants.values()]
     for noise_name, noise in NOISES.items():
         labels = corrupted(problems, noise)
         flipped = np.mean([(lab != p["frustum_label"]).float().mean().item() for lab, p in zip(labels, problems)])
-        cells = []
-        for args in variants.values():
-            by_id = {id(p): lab for p, lab in zip(problems, labels)}
-            r = run_solver(InverseProjectionSolver(**args), problems, device, noise=lambda p: by_id[id(p)])
-            cells.append(
-                f"{100 * np.mean(r['ok']):.0f}% / {np.median(r['rte']):.2f} / {np.median(r['rre']):.2f} / "
-                f"{statistics.median(r['seconds']):.2f}"
-            )
-        print(f"| {noise_name} | {100 * flipped:.1f}% | " + " | ".join(cells) + " |", flush=True)
+        # Variants take turns on each problem, so a machine that speeds up or
+        # slows down during the run (this VM does, by +-20%) shifts them alike.
+        runs: list[dict] = [{"ok": [], "rte": [], "rre": [], "seconds": []} for _ in solvers]
+        for p, lab in zip(problems, labels):
+            for solver, r in zip(solvers, runs):
+                one = run_solver(solver, [p], device, noise=lambda _: lab)
+                for key in r:
+                    r[key] += one[key]
+        cells = [
+            f"{100 * np.mean(r['ok']):.0f}% / {np.median(r['rte']):.2f} / {np.median(r['rre']):.2f} / "
+            f"{statistics.median(r['seconds']):.2f}"
+            for r in runs
+        ]
+        base = statistics.median(runs[0]["seconds"])
+        ratios = " / ".join(f"{statistics.median(r['seconds']) / base:.2f}x" for r in runs[1:])
+        print(f"| {noise_name} | {100 * flipped:.1f}% | " + " | ".join(cells) + f" | {ratios} |", flush=True)
 
 
 def main() -> None:

@@ -65,7 +65,8 @@ model:
         k_interp: 16
     solvers:
       # the label-noise-robust variant (benchmarks/RESULTS.md, issue 9):
-      # continuous outside residual, inits chosen by the Eq. 8 label count,
+      # continuous outside residual (the paper's in the coarse search, which
+      # converges faster), inits chosen by the Eq. 8 label count,
       # and a second hypothesis that ignores disagreements within 2 m of the
       # frustum's side faces, chosen by a graded label count (real KITTI,
       # oracle labels: clean 100%, 5% random flips 94%, flips within 2 m of
@@ -74,6 +75,7 @@ model:
         init_args:
           dof: 2d
           outside_residual: min
+          coarse_outside_residual: sum
           selection: consensus
           boundary_margin: 2.0
       - class_path: deepi2p.solvers.GridPnPSolver

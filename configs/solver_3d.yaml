@@ -7,6 +7,7 @@ model:
         init_args:
           dof: 2d
           outside_residual: min
+          coarse_outside_residual: sum
           selection: consensus
           boundary_margin: 2.0
       - class_path: deepi2p.solvers.InverseProjectionSolver

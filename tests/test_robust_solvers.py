@@ -54,6 +54,7 @@ VARIANTS = {
     "capped behind": {"max_behind": 100.0},
     "min outside + consensus": {"outside_residual": "min", "selection": "consensus"},
     "boundary 2 m": {"outside_residual": "min", "selection": "consensus", "boundary_margin": 2.0},
+    "robust default": {"outside_residual": "min", "coarse_outside_residual": "sum", "selection": "consensus", "boundary_margin": 2.0},
 }
 
 
@@ -197,6 +198,17 @@ def test_boundary_margin_trace_has_the_dead_zone_stage():
     clean = solver.trace(points[0], labels[0], K[0], SIZE)
     assert clean.stages[-1].chosen is None
     assert torch.allclose(clean.stages[-2].poses[-1, clean.stages[-2].chosen].to(clean.result.pose.dtype), clean.result.pose)
+
+
+def test_coarse_outside_residual_is_the_subsample_problems():
+    points, G_gt, K, labels = synthetic_scene(1, seed=9)
+    solver = InverseProjectionSolver(outside_residual="min", coarse_outside_residual="sum")
+    sub, _ = solver.starts(points, labels.float(), K, SIZE, torch.Generator().manual_seed(0))
+    full = solver._problem(points, labels.float(), torch.ones(1, points.shape[1]), K, SIZE)
+    assert sub.outside == "sum" and full.outside == "min"
+    assert InverseProjectionSolver(outside_residual="min").starts(points, labels.float(), K, SIZE, torch.Generator())[0].outside == "min"
+    with pytest.raises(ValueError, match="coarse_outside_residual"):
+        InverseProjectionSolver(coarse_outside_residual="max")
 
 
 def test_boundary_margin_is_validated():

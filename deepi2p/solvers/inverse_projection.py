@@ -365,6 +365,11 @@ class InverseProjectionSolver(PoseSolver):
             inside: ``"sum"`` of its distances to the nearest u and v borders (the
             paper, Eq. 13-14) or the ``"min"`` of the two (continuous, and
             unbiased by label flips at the boundary).
+        coarse_outside_residual: ``outside_residual`` of the global search and the
+            LM on the subsample (None: the same). ``"sum"`` with ``"min"``
+            after it: the sum pulls along both axes and converges in fewer
+            iterations, the min then refines (real KITTI, 5% flips: same
+            success, 1.33x instead of 1.52x the paper solver's time).
         residual_units: ``"pixels"`` (the paper: distances in the image plane) or
             ``"metres"``: each pixel distance to a border times depth / |K row|,
             which is the point's distance to that border's side plane of the
@@ -439,6 +444,7 @@ class InverseProjectionSolver(PoseSolver):
         loss: Loss = "cauchy",
         loss_scale: float = 1.0,
         outside_residual: Outside = "sum",
+        coarse_outside_residual: Outside | None = None,
         residual_units: Units = "pixels",
         margin: float = 0.0,
         boundary_margin: float = 0.0,
@@ -495,6 +501,9 @@ class InverseProjectionSolver(PoseSolver):
         if outside_residual not in ("sum", "min"):
             raise ValueError(f"outside_residual must be 'sum' or 'min', got {outside_residual!r}")
         self.outside_residual = outside_residual
+        if coarse_outside_residual not in (None, "sum", "min"):
+            raise ValueError(f"coarse_outside_residual must be None, 'sum' or 'min', got {coarse_outside_residual!r}")
+        self.coarse_outside_residual = coarse_outside_residual
         self.max_behind = max_behind
         self.soft_labels = soft_labels
         self.confidence_weights = confidence_weights
@@ -516,10 +525,10 @@ class InverseProjectionSolver(PoseSolver):
     def name(self) -> str:
         return f"InverseProjection{'Cells' if self.grid_cells else ''}{self.dof.upper()}"
 
-    def _problem(self, points, inside, weight, K, image_size, cells=None) -> _Problem:
+    def _problem(self, points, inside, weight, K, image_size, cells=None, outside=None) -> _Problem:
         return _Problem(
             points, inside, weight, K, image_size, self.alpha, self.z_min, self.loss, self.loss_scale,
-            self.soft_labels, self.max_behind, self.outside_residual, self.residual_units == "metres", self.margin,
+            self.soft_labels, self.max_behind, outside or self.outside_residual, self.residual_units == "metres", self.margin,
             None if cells is None else self._cell_bounds(cells, image_size),
         )  # fmt: skip
 
@@ -584,7 +593,7 @@ class InverseProjectionSolver(PoseSolver):
         sub_points = points.gather(1, index[..., None].expand(-1, -1, 3))
         sub_inside = inside.gather(1, index)
         sub_cells = None if cells is None else cells.gather(1, index)
-        sub = self._problem(sub_points, sub_inside, self._weight(sub_inside), K, image_size, sub_cells)
+        sub = self._problem(sub_points, sub_inside, self._weight(sub_inside), K, image_size, sub_cells, self.coarse_outside_residual)
         poses = self._candidates(sub_points[..., [0, 2]], sub_inside, generator, init_pose)
         if poses.shape[1] > self.num_inits:
             best = sub.cost(poses).topk(self.num_inits, dim=1, largest=False).indices
