@@ -41,6 +41,12 @@ VARIANTS = {
     "min outside + consensus + 2 m boundary hypothesis": {
         "outside_residual": "min", "selection": "consensus", "boundary_margin": 2.0,
     },  # fmt: skip
+    "huber 5 px + consensus": {"loss": "huber", "loss_scale": 5.0, "selection": "consensus"},
+    "capped behind 100 px + consensus": {"max_behind": 100.0, "selection": "consensus"},
+    "robust default + inlier refinement 20 px": {
+        "outside_residual": "min", "coarse_outside_residual": "sum", "selection": "consensus", "boundary_margin": 2.0,
+        "inlier_threshold": 20.0,
+    },  # fmt: skip
     # the configs' default: the same with the paper's sum residual in the coarse search
     "robust default (coarse sum, min outside, consensus, 2 m boundary)": {
         "outside_residual": "min", "coarse_outside_residual": "sum", "selection": "consensus", "boundary_margin": 2.0,

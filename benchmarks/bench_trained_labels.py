@@ -2,7 +2,7 @@
 
 Runs the model of a ``deepi2p fit`` checkpoint once over the test split, keeps
 its frustum probabilities and grid cells, then solves every pair with each
-variant of ``bench_label_noise.VARIANTS`` (frustum labels) and of
+variant of ``bench_label_noise.VARIANTS`` and ``PROBABILITY_VARIANTS`` (frustum labels) and of
 ``GRID_VARIANTS`` (grid labels, ``grid_cells=True``) on exactly those labels
 (batches of 8, as ``deepi2p evaluate``), so the variants differ only in the solver.
 
@@ -26,12 +26,23 @@ from deepi2p.evaluate import build_parser, load_checkpoint
 from deepi2p.geometry import registration_errors, registration_success
 from deepi2p.solvers import InverseProjectionSolver
 
+# Variants that need the classifier's probabilities (with oracle 0/1 labels
+# they are the hard-label solver).
+PROBABILITY_VARIANTS = {
+    "soft labels + min outside + consensus": {"soft_labels": True, "outside_residual": "min", "selection": "consensus"},
+    "confidence weights + min outside + consensus": {"confidence_weights": True, "outside_residual": "min", "selection": "consensus"},
+    "soft labels + confidence weights + min outside + consensus": {
+        "soft_labels": True, "confidence_weights": True, "outside_residual": "min", "selection": "consensus",
+    },  # fmt: skip
+}
+
 GRID_VARIANTS = {
     "grid cells + min outside + consensus": {"grid_cells": True, "outside_residual": "min", "selection": "consensus"},
     "grid cells + min outside": {"grid_cells": True, "outside_residual": "min"},
     "grid cells, paper cost": {"grid_cells": True},
-    "grid cells + min outside + consensus + 2 m boundary hypothesis": {
-        "grid_cells": True, "outside_residual": "min", "selection": "consensus", "boundary_margin": 2.0,
+    "grid cells + robust default (coarse sum, min outside, consensus, 2 m boundary)": {
+        "grid_cells": True, "outside_residual": "min", "coarse_outside_residual": "sum", "selection": "consensus",
+        "boundary_margin": 2.0,
     },  # fmt: skip
 }
 
@@ -63,7 +74,7 @@ def main() -> None:
     parser.add_argument("--config", default="configs/synthetic.yaml")
     parser.add_argument("--ckpt_path", required=True)
     parser.add_argument("--batch_size", type=int, default=8)
-    every = {**VARIANTS, **GRID_VARIANTS}
+    every = {**VARIANTS, **PROBABILITY_VARIANTS, **GRID_VARIANTS}
     parser.add_argument("--variants", nargs="*", default=list(every), choices=list(every))
     args = parser.parse_args()
     data = model_labels(args.config, args.ckpt_path)

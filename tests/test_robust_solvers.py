@@ -55,6 +55,8 @@ VARIANTS = {
     "min outside + consensus": {"outside_residual": "min", "selection": "consensus"},
     "boundary 2 m": {"outside_residual": "min", "selection": "consensus", "boundary_margin": 2.0},
     "robust default": {"outside_residual": "min", "coarse_outside_residual": "sum", "selection": "consensus", "boundary_margin": 2.0},
+    "inlier refinement": {"outside_residual": "min", "selection": "consensus", "inlier_threshold": 20.0},
+    "huber 5 px": {"loss": "huber", "loss_scale": 5.0, "selection": "consensus"},
 }
 
 
@@ -209,6 +211,23 @@ def test_coarse_outside_residual_is_the_subsample_problems():
     assert InverseProjectionSolver(outside_residual="min").starts(points, labels.float(), K, SIZE, torch.Generator())[0].outside == "min"
     with pytest.raises(ValueError, match="coarse_outside_residual"):
         InverseProjectionSolver(coarse_outside_residual="max")
+
+
+def test_inlier_refinement_drops_the_labels_the_pose_contradicts():
+    points, G_gt, K, labels = synthetic_scene(1, seed=11)
+    noisy = flip_random(labels, 0.05, torch.Generator().manual_seed(2))
+    solver = InverseProjectionSolver(outside_residual="min", selection="consensus", inlier_threshold=20.0)
+    trace = solver.trace(points[0], noisy[0], K[0], SIZE)
+    before, last = trace.stages[-2], trace.stages[-1]
+    assert last.name == "2D, inliers (<= 20)" and last.chosen == 0
+    # it starts from the chosen pose and its result is kept only if no worse
+    assert torch.allclose(last.poses[0, 0], before.poses[-1, before.chosen])
+    refined = last.poses[-1, 0].to(trace.result.pose.dtype)
+    assert torch.allclose(trace.result.pose, refined) or torch.allclose(trace.result.pose, before.poses[-1, before.chosen].to(refined.dtype))
+    errors = registration_errors(trace.result.pose[None], G_gt)
+    assert errors["rte"].item() < 0.5 and errors["rre"].item() < 2.0
+    with pytest.raises(ValueError, match="inlier_threshold"):
+        InverseProjectionSolver(inlier_threshold=-1.0)
 
 
 def test_boundary_margin_is_validated():

@@ -16,7 +16,9 @@ The pipeline follows the prototype's measured lessons
 4. with ``boundary_margin``, the refined poses once more under residuals in
    metres with a dead zone at the frustum boundary; the final pose is chosen
    from both sets by a graded label count (issue 9: flips within 2 m of the
-   boundary pull the exact solution off by metres).
+   boundary pull the exact solution off by metres);
+5. with ``inlier_threshold``, LM from the chosen pose on the points it agrees
+   with (the others dropped), kept where the selection's score is no worse.
 
 Residual, Jacobian and normal equations are fused: the Jacobian of each point's
 residual is written analytically from the projection, and ``J^T W J``, ``J^T W r``
@@ -397,6 +399,11 @@ class InverseProjectionSolver(PoseSolver):
             boundary-band frames, 2-5 lost random-10% frames; benchmarks/RESULTS.md).
         boundary_iterations: LM iterations of the dead-zone refinement.
         boundary_top: how many of the refined poses (best first) it starts from.
+        inlier_threshold: a final refinement (0: off): LM from the chosen pose
+            on only the points it agrees with, those whose own-label residual
+            there is at most this (in ``residual_units``), so labels it
+            contradicts by more stop pulling; kept where the selection's
+            score does not get worse.
         grid_cells: take grid labels (``(B, N)`` long, the cell of a point labelled
             inside, -1 outside: the classifier's second head) instead of frustum
             labels, and require each point labelled inside to project into its
@@ -451,6 +458,7 @@ class InverseProjectionSolver(PoseSolver):
         boundary_weight: float = 1.5,
         boundary_iterations: int = 10,
         boundary_top: int = 2,
+        inlier_threshold: float = 0.0,
         grid_cells: bool = False,
         cell: int = GRID_CELL,
         cell_dilation: float = 0.0,
@@ -489,6 +497,9 @@ class InverseProjectionSolver(PoseSolver):
         self.boundary_weight = boundary_weight
         self.boundary_iterations = boundary_iterations
         self.boundary_top = boundary_top
+        if inlier_threshold < 0:
+            raise ValueError(f"inlier_threshold must be >= 0, got {inlier_threshold}")
+        self.inlier_threshold = inlier_threshold
         if grid_cells and (residual_units != "pixels" or soft_labels):
             raise ValueError("grid_cells works with residual_units='pixels' and hard labels")
         self.grid_cells = grid_cells
@@ -698,11 +709,36 @@ class InverseProjectionSolver(PoseSolver):
                 stage.chosen = chosen
         pose = poses[torch.arange(B, device=device), winner]
         cost = cost.gather(1, winner[:, None])[:, 0]
+        if self.inlier_threshold > 0:
+            pose, cost = self._refine_on_inliers(full, loose if self.boundary_margin > 0 else None, pose, cost, lm)
+            if stages is not None:
+                stages[-1].chosen = 0
         success = valid & torch.isfinite(pose).flatten(1).all(1) & torch.isfinite(cost)
         eye = torch.eye(4, dtype=torch.float64, device=device)
         pose = torch.where(success[:, None, None], pose, eye)
         cost = torch.where(success, cost, torch.full_like(cost, math.inf))
         return SolverResult(pose=pose.to(dtype), cost=cost, success=success)
+
+    def _refine_on_inliers(self, full: _Problem, loose: _Problem | None, pose: torch.Tensor, cost: torch.Tensor, lm):
+        """LM from the chosen ``pose (B, 4, 4)`` on the points whose own-label
+        residual there is at most ``inlier_threshold``, the others dropped; the
+        refined pose is kept where its score (the selection's) is no worse."""
+        G = pose[:, None]
+        X = transform_points(G.to(full.points.dtype), full.points)
+        (r1, _), (r0, _) = full._terms(X, grad=False)
+        inlier = torch.where(full.inside > 0.5, r1, r0) <= self.inlier_threshold
+        kept = copy.copy(full)
+        kept.weight = full.weight * inlier
+        refined, _ = lm(kept, G, self.dof, self.iterations, f"{self.dof.upper()}, inliers (<= {self.inlier_threshold:g})")
+
+        def score(poses):
+            value = self._score(full, poses, full.cost(poses))
+            return value if loose is None else value - self.boundary_weight * loose.agreement(poses)
+
+        better = (score(refined) <= score(G))[:, 0]
+        pose = torch.where(better[:, None, None], refined[:, 0], pose)
+        cost = torch.where(better, full.cost(pose[:, None])[:, 0], cost)
+        return pose, cost
 
     def _weight(self, inside: torch.Tensor) -> torch.Tensor:
         return (2 * inside - 1).abs() if self.confidence_weights else torch.ones_like(inside)
