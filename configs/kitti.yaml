@@ -69,8 +69,8 @@ model:
       # converges faster), inits chosen by the Eq. 8 label count,
       # and a second hypothesis that ignores disagreements within 2 m of the
       # frustum's side faces, chosen by a graded label count (real KITTI,
-      # oracle labels: clean 100%, 5% random flips 94%, flips within 2 m of
-      # the boundary 94%)
+      # oracle labels, 32 pairs: clean 100%, 5% random flips 97%, flips within
+      # 2 m of the boundary 94%; paper cost 100% / 88% / 12%)
       - class_path: deepi2p.solvers.InverseProjectionSolver
         init_args:
           dof: 2d
