@@ -680,6 +680,7 @@ class InverseProjectionSolver(PoseSolver):
         if self.dof != "2d":
             poses, cost = lm(full, poses, self.dof, self.iterations, f"{self.dof.upper()}, all {N} points")
 
+        loose = None
         if self.boundary_margin > 0:
             # The dead-zone hypothesis, from the refined poses; its poses are
             # costed on the main problem and chosen by the graded consensus.
@@ -690,10 +691,7 @@ class InverseProjectionSolver(PoseSolver):
             loose_poses, _ = lm(loose, starts, self.dof, self.boundary_iterations, f"{self.dof.upper()}, {self.boundary_margin:g} m dead zone")
             poses = torch.cat([poses, loose_poses], 1)
             cost = torch.cat([cost, full.cost(loose_poses)], 1)
-            score = self._score(full, poses, cost) - self.boundary_weight * loose.agreement(poses)
-        else:
-            score = self._score(full, poses, cost)
-        winner = score.argmin(1)
+        winner = self._final_score(full, loose, poses, cost).argmin(1)
         if stages is not None:
             # the chosen init in each stage: `winner` among the refined ones,
             # which came from the subsample's inits `best`, or among the
@@ -710,7 +708,7 @@ class InverseProjectionSolver(PoseSolver):
         pose = poses[torch.arange(B, device=device), winner]
         cost = cost.gather(1, winner[:, None])[:, 0]
         if self.inlier_threshold > 0:
-            pose, cost = self._refine_on_inliers(full, loose if self.boundary_margin > 0 else None, pose, cost, lm)
+            pose, cost = self._refine_on_inliers(full, loose, pose, cost, lm)
             if stages is not None:
                 stages[-1].chosen = 0
         success = valid & torch.isfinite(pose).flatten(1).all(1) & torch.isfinite(cost)
@@ -730,15 +728,18 @@ class InverseProjectionSolver(PoseSolver):
         kept = copy.copy(full)
         kept.weight = full.weight * inlier
         refined, _ = lm(kept, G, self.dof, self.iterations, f"{self.dof.upper()}, inliers (<= {self.inlier_threshold:g})")
-
-        def score(poses):
-            value = self._score(full, poses, full.cost(poses))
-            return value if loose is None else value - self.boundary_weight * loose.agreement(poses)
-
-        better = (score(refined) <= score(G))[:, 0]
+        refined_cost = full.cost(refined)
+        better = (self._final_score(full, loose, refined, refined_cost) <= self._final_score(full, loose, G, cost[:, None]))[:, 0]
         pose = torch.where(better[:, None, None], refined[:, 0], pose)
-        cost = torch.where(better, full.cost(pose[:, None])[:, 0], cost)
+        cost = torch.where(better, refined_cost[:, 0], cost)
         return pose, cost
+
+    def _final_score(self, full: _Problem, loose: _Problem | None, poses: torch.Tensor, cost: torch.Tensor) -> torch.Tensor:
+        """Lower is better ``(B, I)``: :meth:`_score`, and with the ``boundary_margin``
+        hypothesis's problem ``loose``, minus ``boundary_weight`` x the labels
+        reproduced within its dead zone (the graded consensus)."""
+        score = self._score(full, poses, cost)
+        return score if loose is None else score - self.boundary_weight * loose.agreement(poses)
 
     def _weight(self, inside: torch.Tensor) -> torch.Tensor:
         return (2 * inside - 1).abs() if self.confidence_weights else torch.ones_like(inside)
