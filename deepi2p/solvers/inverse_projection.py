@@ -197,15 +197,20 @@ class _Problem:
             cost = cost + 0.5 * (w * _rho(r * r, self.loss, self.loss_scale)[0]).sum(-1)
         return cost.to(torch.float64)
 
+    def own_residual(self, G: torch.Tensor) -> torch.Tensor:
+        """Residual ``(B, I, N)`` of each point's own (thresholded) label at the
+        poses ``G (B, I, 4, 4)``, before weights and loss."""
+        X = transform_points(G.to(self.points.dtype), self.points)
+        (r1, _), (r0, _) = self._terms(X, grad=False)
+        return torch.where(self.inside > 0.5, r1, r0)
+
     def agreement(self, G: torch.Tensor) -> torch.Tensor:
         """Weighted count ``(B, I)`` of points whose label the poses ``G (B, I, 4, 4)``
         reproduce: the paper's Eq. 8 objective, the number of correct frustum labels."""
-        X = transform_points(G.to(self.points.dtype), self.points)
-        (r1, _), (r0, _) = self._terms(X, grad=False)
         # A point is explained when the residual of its own label is zero: one
         # labelled inside projects inside, in front (within the margin), one
         # labelled outside does not.
-        explained = torch.where(self.inside > 0.5, r1 == 0, r0 == 0)
+        explained = self.own_residual(G) == 0
         return (self.weight * explained).sum(-1).to(torch.float64)
 
     def normal_equations(self, G: torch.Tensor, free: tuple[int, ...]):
@@ -722,9 +727,7 @@ class InverseProjectionSolver(PoseSolver):
         residual there is at most ``inlier_threshold``, the others dropped; the
         refined pose is kept where its score (the selection's) is no worse."""
         G = pose[:, None]
-        X = transform_points(G.to(full.points.dtype), full.points)
-        (r1, _), (r0, _) = full._terms(X, grad=False)
-        inlier = torch.where(full.inside > 0.5, r1, r0) <= self.inlier_threshold
+        inlier = full.own_residual(G) <= self.inlier_threshold
         kept = copy.copy(full)
         kept.weight = full.weight * inlier
         refined, _ = lm(kept, G, self.dof, self.iterations, f"{self.dof.upper()}, inliers (<= {self.inlier_threshold:g})")
