@@ -235,6 +235,9 @@ def test_boundary_margin_is_validated():
         InverseProjectionSolver(boundary_margin=2.0)
     with pytest.raises(ValueError, match="boundary_margin"):
         InverseProjectionSolver(boundary_margin=-1.0, selection="consensus")
+    for option in ("boundary_top", "boundary_iterations"):
+        with pytest.raises(ValueError, match=option):
+            InverseProjectionSolver(boundary_margin=2.0, selection="consensus", **{option: 0})
 
 
 def test_cell_bounds_are_the_dilated_cells_clipped_to_the_image():

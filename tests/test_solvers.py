@@ -143,6 +143,24 @@ def test_solver_is_deterministic_given_its_seed():
     assert torch.equal(first.pose, second.pose) and torch.equal(first.cost, second.cost)
 
 
+@pytest.mark.parametrize("options", [{}, dict(outside_residual="min", coarse_outside_residual="sum", selection="consensus", boundary_margin=2.0)])
+def test_an_items_pose_does_not_depend_on_its_batch(options):
+    # every item is solved as it would be alone, whatever else shares its batch
+    points, _, K, labels = synthetic_scene(3, n=2048, seed=4)
+    noisy = flip_random(labels, 0.05, torch.Generator().manual_seed(1))
+    # few random starts and no grid: the result depends on the draws
+    solver = InverseProjectionSolver(num_inits=4, grid_size=0, refine_top=2, coarse_iterations=10, iterations=10, **options)
+    batch = solver(points, noisy, K, SIZE)
+    reordered = solver(points.flip(0), noisy.flip(0), K, SIZE)
+    for b in range(3):
+        alone = solver(points[b : b + 1], noisy[b : b + 1], K[:1], SIZE)
+        assert torch.allclose(batch.pose[b], alone.pose[0], atol=1e-5)
+        assert torch.allclose(reordered.pose[2 - b], alone.pose[0], atol=1e-5)
+        assert math.isclose(float(batch.cost[b]), float(alone.cost[0]), rel_tol=1e-5, abs_tol=1e-6)
+    # and the three items do not all land on one pose (the draws are shared, not the results)
+    assert not torch.allclose(batch.pose[0], batch.pose[1], atol=1e-3)
+
+
 def test_degenerate_inputs_are_flagged_failures():
     points, G_gt, K, labels = synthetic_scene(5, n=2048, seed=4)
     labels = labels.clone()

@@ -435,7 +435,8 @@ class InverseProjectionSolver(PoseSolver):
         min_points: fewer points than this is a degenerate input.
         z_min: depth (m) in front of the camera below which a point is behind it.
         seed: seed of the random starts and the subsample (one ``torch.Generator``
-            per call, so a call is deterministic).
+            per call, so a call is deterministic; every item of a batch gets the
+            same draws, so an item's pose does not depend on its batch).
 
     Call with ``points (B, N, 3)``, ``labels (B, N)`` bool or probability (grid
     cells, long, with ``grid_cells``), ``K (B, 3, 3)``, ``image_size (H, W)`` and optionally ``init_pose (B, 4, 4)``
@@ -500,6 +501,8 @@ class InverseProjectionSolver(PoseSolver):
             raise ValueError(f"boundary_margin and boundary_weight must be >= 0, got {boundary_margin}, {boundary_weight}")
         self.boundary_margin = boundary_margin
         self.boundary_weight = boundary_weight
+        if boundary_iterations < 1 or boundary_top < 1:
+            raise ValueError(f"boundary_iterations and boundary_top must be >= 1, got {boundary_iterations}, {boundary_top}")
         self.boundary_iterations = boundary_iterations
         self.boundary_top = boundary_top
         if inlier_threshold < 0:
@@ -579,7 +582,9 @@ class InverseProjectionSolver(PoseSolver):
         B = xz.shape[0]
         opts = dict(dtype=xz.dtype, device=xz.device)
         rx, rz = self.translation_range[0], self.translation_range[2]
-        centres = [(torch.rand(B, self.num_inits, 2, generator=generator, **opts) * 2 - 1) * xz.new_tensor([rx, rz])]
+        # Every draw has a leading 1, shared by the batch: an item's starts do
+        # not depend on which items it is solved with (see `starts`).
+        centres = [((torch.rand(1, self.num_inits, 2, generator=generator, **opts) * 2 - 1) * xz.new_tensor([rx, rz])).expand(B, -1, -1)]
         if self.grid_size > 0:
             gx = torch.linspace(-rx, rx, self.grid_size, **opts)
             gz = torch.linspace(-rz, rz, self.grid_size, **opts)
@@ -587,7 +592,7 @@ class InverseProjectionSolver(PoseSolver):
             centres.append(grid)
         centres = torch.cat(centres, 1)
         yaw = _yaw_towards(xz, inside if self.soft_labels else (inside > 0.5).to(xz.dtype), centres)
-        noise = torch.randn(B, self.num_inits, generator=generator, **opts) * self.yaw_noise
+        noise = torch.randn(1, self.num_inits, generator=generator, **opts).expand(B, -1) * self.yaw_noise
         yaw = yaw + torch.cat([noise, torch.zeros_like(yaw[:, self.num_inits :])], 1)
         if init_pose is not None:
             # Project the given pose onto the 2D family: its yaw and its centre's x, z.
@@ -605,7 +610,10 @@ class InverseProjectionSolver(PoseSolver):
         from ``generator``)."""
         B, N, _ = points.shape
         S = min(self.subsample, N)
-        index = torch.rand(B, N, generator=generator, dtype=points.dtype, device=points.device).argsort(1)[:, :S]
+        # One draw for the whole batch, so each item is solved exactly as it
+        # would be alone (a batch of one): results do not depend on the batch
+        # size, the batch's other items or how a DDP sampler splits the data.
+        index = torch.rand(1, N, generator=generator, dtype=points.dtype, device=points.device).argsort(1)[:, :S].expand(B, -1)
         sub_points = points.gather(1, index[..., None].expand(-1, -1, 3))
         sub_inside = inside.gather(1, index)
         sub_cells = None if cells is None else cells.gather(1, index)
