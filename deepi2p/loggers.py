@@ -70,3 +70,6 @@ class WandbLogger(_LightningWandbLogger):
             name=name,
             log_model=log_model,
         )
+        # Lightning passes anonymous=None, which recent wandb (0.31) reads as set and
+        # answers with a deprecation warning on every run; it has no effect.
+        self._wandb_init.pop("anonymous", None)
