@@ -8,9 +8,11 @@ into the image with the solved pose) into ``--output``.
 
 from __future__ import annotations
 
+import inspect
 import json
 import sys
 from pathlib import Path
+from typing import Optional
 
 import numpy as np
 import torch
@@ -43,6 +45,35 @@ def read_intrinsics(path: str | Path, camera: int = 2) -> np.ndarray:
     return numbers.reshape(3, -1)[:, :3].copy()
 
 
+# The solver of configs/kitti.yaml and configs/oxford.yaml (benchmarks/RESULTS.md, issue 9).
+DEFAULT_SOLVER = {
+    "class_path": "deepi2p.solvers.InverseProjectionSolver",
+    "init_args": {"outside_residual": "min", "coarse_outside_residual": "sum", "selection": "consensus", "boundary_margin": 2.0},
+}
+
+PREPROCESSING = ("crop_top", "crop_bottom", "image_scale", "num_points", "max_range", "num_nodes1", "num_nodes2")
+
+
+def training_preprocessing(checkpoint: dict) -> tuple[dict, str]:
+    """The data settings a model was trained with, from a ``deepi2p fit``
+    checkpoint's saved DataModule arguments, and where they came from. Settings
+    the DataModule does not expose are its dataset class's defaults (Oxford's
+    fixed crops); a checkpoint without DataModule arguments gets KITTI's."""
+    from .datasets.kitti import KittiOdometry
+    from .datasets.oxford import Oxford
+
+    saved = checkpoint.get("datamodule_hyper_parameters") or {}
+    path = str(saved.get("_class_path", ""))
+    dataset = Oxford if path.endswith("OxfordDataModule") else KittiOdometry
+    defaults = {name: p.default for name, p in inspect.signature(dataset.__init__).parameters.items()}
+    # Oxford's images are not cropped at the top (its dataset passes 0)
+    defaults.setdefault("crop_top", 0)
+    defaults.setdefault("crop_bottom", 0)
+    settings = {name: saved.get(name, defaults[name]) for name in PREPROCESSING}
+    source = f"the checkpoint's {path.rsplit('.', 1)[-1]} settings" if saved else "KITTI's defaults (the checkpoint saved no data settings)"
+    return settings, source
+
+
 def build_parser() -> ArgumentParser:
     from . import solvers  # noqa: F401  (short solver names)
 
@@ -52,13 +83,14 @@ def build_parser() -> ArgumentParser:
     parser.add_argument("--calib", type=str, required=True, help="KITTI calib.txt, or 9 numbers (K) / 12 numbers (P)")
     parser.add_argument("--camera", type=int, default=2, help="which P<camera> of a KITTI calib.txt")
     parser.add_argument("--ckpt", type=str, required=True, help="DeepI2P checkpoint of `deepi2p fit`")
-    parser.add_subclass_arguments(PoseSolver, "solver", default={"class_path": "deepi2p.solvers.InverseProjectionSolver"}, help="the pose solver")
+    parser.add_subclass_arguments(PoseSolver, "solver", default=DEFAULT_SOLVER, help="the pose solver (default: the KITTI / Oxford configs' label-noise-robust InverseProjectionSolver)")
     parser.add_argument("--cloud_axes", type=str, default="lidar", help="lidar (x fwd, y left, z up) or camera (x right, y down, z fwd)")
-    parser.add_argument("--crop_top", type=int, default=50, help="image rows dropped from the top, as in training")
-    parser.add_argument("--crop_bottom", type=int, default=0, help="image rows dropped from the bottom, as in training")
-    parser.add_argument("--image_scale", type=float, default=0.5, help="image scale, as in training")
-    parser.add_argument("--num_points", type=int, default=20480, help="points sampled from the cloud, as in training")
-    parser.add_argument("--max_range", type=float, default=80.0, help="points farther than this are dropped (m)")
+    # None: the checkpoint's training data settings (what `deepi2p fit` saved)
+    parser.add_argument("--crop_top", type=Optional[int], default=None, help="image rows dropped from the top (default: as in training)")
+    parser.add_argument("--crop_bottom", type=Optional[int], default=None, help="image rows dropped from the bottom (default: as in training)")
+    parser.add_argument("--image_scale", type=Optional[float], default=None, help="image scale (default: as in training)")
+    parser.add_argument("--num_points", type=Optional[int], default=None, help="points sampled from the cloud (default: as in training)")
+    parser.add_argument("--max_range", type=Optional[float], default=None, help="points farther than this are dropped, m (default: as in training)")
     parser.add_argument("--output", type=str, default="runs/register", help="folder for registration.json / .png")
     parser.add_argument("--device", type=str, default="cpu")
     return parser
@@ -76,15 +108,22 @@ def main(argv: list[str] | None = None) -> int:
         if not Path(cfg.ckpt).is_file():
             raise UserError(f"{cfg.ckpt}: checkpoint not found")
         try:
+            checkpoint = torch.load(cfg.ckpt, map_location="cpu", weights_only=False)
+        except Exception as error:  # a corrupt file raises anything from pickle / zip
+            raise UserError(f"{cfg.ckpt}: not a readable checkpoint ({type(error).__name__}: {error})") from None
+        if not isinstance(checkpoint, dict):
+            raise UserError(f"{cfg.ckpt}: not a Lightning checkpoint")
+        try:
             model = DeepI2P.load_from_checkpoint(cfg.ckpt, map_location="cpu", solvers=[solver])
         except (KeyError, TypeError, RuntimeError) as error:
             raise UserError(f"{cfg.ckpt}: not a DeepI2P checkpoint ({type(error).__name__}: {error})") from None
         K = read_intrinsics(cfg.calib, cfg.camera)
-        pair = SinglePair(
-            cfg.image, cfg.points, K, cfg.cloud_axes, num_points=cfg.num_points,
-            image_size=model.image_size, crop_top=cfg.crop_top, crop_bottom=cfg.crop_bottom,
-            image_scale=cfg.image_scale, max_range=cfg.max_range,
-        )
+        settings, source = training_preprocessing(checkpoint)
+        given = {name: cfg[name] for name in PREPROCESSING if cfg.get(name) is not None}
+        settings.update(given)
+        print(f"preprocessing: {', '.join(f'{k} {v:g}' for k, v in settings.items())} "
+              f"({source}{'; given: ' + ', '.join(given) if given else ''})")
+        pair = SinglePair(cfg.image, cfg.points, K, cfg.cloud_axes, image_size=model.image_size, **settings)
         sample = pair[0]
     except (UserError, DatasetError, ValueError) as error:
         print(f"deepi2p register: error: {error}", file=sys.stderr)
@@ -105,6 +144,7 @@ def main(argv: list[str] | None = None) -> int:
         "image": str(cfg.image), "points": str(cfg.points), "calib": str(cfg.calib), "checkpoint": str(cfg.ckpt),
         "solver": solver.name, "pose": G.tolist(), "camera_in_cloud": np.linalg.inv(G).tolist(),
         "cost": float(result.cost[0]), "success": bool(result.success[0]), "seconds": times[solver.name],
+        "preprocessing": settings,
     }
     write_atomic(output / "registration.json", (json.dumps(report, indent=2) + "\n").encode())
     image = torch.from_numpy(pair.image).permute(2, 0, 1).float() / 255.0

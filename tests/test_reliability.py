@@ -213,6 +213,38 @@ def test_register_writes_pose_json_and_png(kitti_sample, tiny_checkpoint, tmp_pa
     assert "pose (point-cloud frame -> camera frame)" in capsys.readouterr().out
 
 
+def test_register_preprocesses_as_in_training(kitti_sample, tiny_checkpoint, tmp_path, capsys):
+    # the checkpoint's saved DataModule settings are the defaults; a flag overrides one
+    checkpoint = torch.load(tiny_checkpoint, map_location="cpu", weights_only=False)
+    checkpoint["datamodule_hyper_parameters"] = {
+        "_class_path": "deepi2p.datasets.SyntheticDataModule", "num_points": 1536, "crop_top": 40, "image_scale": 0.25,
+        "max_range": 60.0, "num_nodes1": 32, "num_nodes2": 16,
+    }  # fmt: skip
+    ckpt = tmp_path / "trained.ckpt"
+    torch.save(checkpoint, ckpt)
+    args = register_args(kitti_sample, ckpt, tmp_path)
+    for flag in ("--crop_top", "--image_scale", "--num_points"):
+        del args[args.index(flag) : args.index(flag) + 2]
+    assert main(args + ["--max_range", "70"]) == 0
+    out = capsys.readouterr().out
+    assert "the checkpoint's SyntheticDataModule settings; given: max_range" in out
+    used = json.loads((tmp_path / "reg" / "registration.json").read_text())["preprocessing"]
+    assert used == {"crop_top": 40, "crop_bottom": 0, "image_scale": 0.25, "num_points": 1536, "max_range": 70.0,
+                    "num_nodes1": 32, "num_nodes2": 16}  # fmt: skip
+
+
+def test_training_preprocessing_falls_back_to_the_datasets_defaults():
+    from deepi2p.register import training_preprocessing
+
+    kitti, source = training_preprocessing({"state_dict": {}})
+    assert "KITTI's defaults" in source
+    assert kitti == {"crop_top": 50, "crop_bottom": 0, "image_scale": 0.5, "num_points": 20480, "max_range": 80.0,
+                     "num_nodes1": 128, "num_nodes2": 64}  # fmt: skip
+    # Oxford's DataModule does not expose its crops: the dataset's own (no top crop, 160 rows of ego car)
+    oxford, _ = training_preprocessing({"datamodule_hyper_parameters": {"_class_path": "deepi2p.datasets.OxfordDataModule", "num_points": 4096}})
+    assert (oxford["crop_top"], oxford["crop_bottom"], oxford["image_scale"], oxford["num_points"], oxford["max_range"]) == (0, 160, 0.5, 4096, 50.0)
+
+
 @pytest.mark.parametrize("case", ["missing image", "corrupt image", "calib without P2", "bad points", "missing ckpt", "other ckpt"])
 def test_register_bad_input(kitti_sample, tiny_checkpoint, tmp_path, capsys, case):
     bad = tmp_path / "bad"
