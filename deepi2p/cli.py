@@ -59,13 +59,14 @@ def main(argv: list[str] | None = None) -> int:
         return int(module.main(rest) or 0)
     if name in LIGHTNING_SUBCOMMANDS:
         from .datasets import DatasetError
+        from .datasets.kitti_io import error_message
         from .lightning_cli import run_lightning_cli
 
         try:
             run_lightning_cli(argv)
         except (DatasetError, FileNotFoundError) as error:
             # a user's data problem, named with its file: no traceback
-            print(f"deepi2p {name}: error: {error}", file=sys.stderr)
+            print(f"deepi2p {name}: error: {error_message(error)}", file=sys.stderr)
             return 2
         return 0
     print(_usage(), file=sys.stderr)

@@ -30,6 +30,7 @@ from lightning.pytorch import LightningDataModule, LightningModule
 from tqdm import tqdm
 
 from .datasets.files import write_atomic
+from .datasets.kitti_io import error_message
 from .geometry import RegistrationMetrics, registration_success
 
 SUMMARY_KEYS = (
@@ -252,7 +253,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"deepi2p evaluate: error: {error}", file=sys.stderr)
         return 2
     except (FileNotFoundError, ValueError) as error:
-        print(f"deepi2p evaluate: error: {error}", file=sys.stderr)
+        print(f"deepi2p evaluate: error: {error_message(error)}", file=sys.stderr)
         return 2
     print(format_table(summary))
     print(f"wrote {output / 'metrics.json'}, per_sample.csv, histograms.png, classification.png, iterations.png")

@@ -130,13 +130,26 @@ def test_dataset_names_the_bad_file(world, case):
     assert str(path) in str(error.value) or path.name in str(error.value)
 
 
-@pytest.mark.parametrize("case", ["truncated bin", "corrupt png", "calib without P2"])
+@pytest.mark.parametrize("case", ["truncated bin", "corrupt png", "calib without P2", "truncated bin, in a loader worker"])
 def test_fit_reports_bad_data_without_traceback(world, tmp_path, capsys, case):
-    damage, message = DAMAGES[case]
+    damage, message = DAMAGES[case.split(",")[0]]
     path = damage(world)
-    assert main(["fit", "--config", str(kitti_config(tmp_path, world))]) == 2
+    # a worker's error reaches the main process wrapped in the worker's traceback
+    workers = 1 if "worker" in case else 0
+    assert main(["fit", "--config", str(kitti_config(tmp_path, world, num_workers=workers))]) == 2
     err = capsys.readouterr().err
-    assert message in err and path.name in err and "Traceback" not in err
+    assert message in err and path.name in err and "Traceback" not in err and "worker process" not in err
+    assert err.count("\n") == 1  # one line
+
+
+def test_error_message_unwraps_a_loader_workers_error():
+    from deepi2p.datasets.kitti_io import error_message
+
+    wrapped = DatasetError("Caught DatasetError in DataLoader worker process 0.\nOriginal Traceback (most recent call last):\n"
+                           '  File "x.py", line 1, in f\n    raise DatasetError(...)\n'
+                           "deepi2p.datasets.kitti_io.DatasetError: /data/00/velodyne/000000.bin: truncated\n")  # fmt: skip
+    assert error_message(wrapped) == "/data/00/velodyne/000000.bin: truncated"
+    assert error_message(DatasetError("/a.png: unreadable image")) == "/a.png: unreadable image"
 
 
 @pytest.mark.parametrize(

@@ -15,6 +15,22 @@ class DatasetError(ValueError):
     """A dataset file is missing, truncated or malformed; the message names the file."""
 
 
+def error_message(error: BaseException) -> str:
+    """``error``'s own message. An error raised in a DataLoader worker reaches the
+    main process with torch's "Caught ... in DataLoader worker process N" and the
+    worker's traceback in its text; this keeps only the original message (the
+    line that names the file)."""
+    text = str(error)
+    if "Original Traceback" not in text:
+        return text
+    name = type(error).__name__
+    for marker in (f"{type(error).__module__}.{name}: ", f"{name}: "):
+        at = text.rfind(marker)
+        if at >= 0:
+            return text[at + len(marker) :].strip()
+    return text.strip().splitlines()[-1]
+
+
 def read_velodyne(path: str | Path) -> np.ndarray:
     """A scan ``(N, 4)`` float32 (x, y, z, reflectance, velodyne frame) from a ``.bin``."""
     path = Path(path)
