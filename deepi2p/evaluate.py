@@ -79,8 +79,8 @@ def build_parser() -> ArgumentParser:
     return parser
 
 
-def load_checkpoint(model: LightningModule, path: str) -> None:
-    """Load the weights of a ``deepi2p fit`` checkpoint into ``model`` (built from the config)."""
+def read_checkpoint(path: str) -> dict:
+    """The contents of a Lightning checkpoint file, or a :class:`UserError` naming it."""
     if not Path(path).is_file():
         raise UserError(f"{path}: checkpoint not found")
     try:
@@ -89,6 +89,12 @@ def load_checkpoint(model: LightningModule, path: str) -> None:
         raise UserError(f"{path}: not a readable checkpoint ({type(error).__name__}: {error})") from None
     if not isinstance(checkpoint, dict) or "state_dict" not in checkpoint:
         raise UserError(f"{path}: not a Lightning checkpoint (no state_dict)")
+    return checkpoint
+
+
+def load_checkpoint(model: LightningModule, path: str) -> None:
+    """Load the weights of a ``deepi2p fit`` checkpoint into ``model`` (built from the config)."""
+    checkpoint = read_checkpoint(path)
     try:
         model.load_state_dict(checkpoint["state_dict"], strict=True)
     except RuntimeError as error:

@@ -20,7 +20,7 @@ from jsonargparse import ArgumentParser
 
 from .datasets.files import write_atomic
 from .datasets.kitti_io import DatasetError, read_calib
-from .evaluate import UserError
+from .evaluate import UserError, read_checkpoint
 from .solvers import PoseSolver
 
 
@@ -105,14 +105,7 @@ def main(argv: list[str] | None = None) -> int:
     cfg = parser.parse_args(argv)
     try:
         solver = parser.instantiate_classes(cfg).solver
-        if not Path(cfg.ckpt).is_file():
-            raise UserError(f"{cfg.ckpt}: checkpoint not found")
-        try:
-            checkpoint = torch.load(cfg.ckpt, map_location="cpu", weights_only=False)
-        except Exception as error:  # a corrupt file raises anything from pickle / zip
-            raise UserError(f"{cfg.ckpt}: not a readable checkpoint ({type(error).__name__}: {error})") from None
-        if not isinstance(checkpoint, dict):
-            raise UserError(f"{cfg.ckpt}: not a Lightning checkpoint")
+        checkpoint = read_checkpoint(cfg.ckpt)
         try:
             model = DeepI2P.load_from_checkpoint(cfg.ckpt, map_location="cpu", solvers=[solver])
         except (KeyError, TypeError, RuntimeError) as error:

@@ -258,7 +258,7 @@ def test_training_preprocessing_falls_back_to_the_datasets_defaults():
     assert (oxford["crop_top"], oxford["crop_bottom"], oxford["image_scale"], oxford["num_points"], oxford["max_range"]) == (0, 160, 0.5, 4096, 50.0)
 
 
-@pytest.mark.parametrize("case", ["missing image", "corrupt image", "calib without P2", "bad points", "missing ckpt", "other ckpt"])
+@pytest.mark.parametrize("case", ["missing image", "corrupt image", "calib without P2", "bad points", "missing ckpt", "corrupt ckpt", "other ckpt"])
 def test_register_bad_input(kitti_sample, tiny_checkpoint, tmp_path, capsys, case):
     bad = tmp_path / "bad"
     bad.mkdir()
@@ -276,6 +276,9 @@ def test_register_bad_input(kitti_sample, tiny_checkpoint, tmp_path, capsys, cas
         override["--points"] = bad / "scan.bin"
     elif case == "missing ckpt":
         override["--ckpt"] = bad / "none.ckpt"
+    elif case == "corrupt ckpt":
+        (bad / "half.ckpt").write_bytes(tiny_checkpoint.read_bytes()[:1000])
+        override["--ckpt"] = bad / "half.ckpt"
     else:
         torch.save({"state_dict": {}, "hyper_parameters": {}}, bad / "other.ckpt")
         override["--ckpt"] = bad / "other.ckpt"
