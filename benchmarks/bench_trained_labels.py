@@ -51,7 +51,7 @@ def model_labels(config: str, ckpt_path: str) -> dict:
     """The test split's points, K, G_gt, true labels and the model's probabilities."""
     parser = build_parser()
     cfg = parser.parse_args(["--config", config, "--ckpt_path", ckpt_path])
-    objects = parser.instantiate_classes(cfg)
+    objects = parser.instantiate(cfg)
     model, datamodule = objects.model, objects.data
     load_checkpoint(model, ckpt_path)
     datamodule.setup("test")

@@ -244,7 +244,7 @@ def main(argv: list[str] | None = None) -> int:
             raise UserError(f"{output / 'metrics.json'} exists: choose another --output or pass --overwrite true")
         if cfg.ckpt_path is None and not cfg.oracle:
             raise UserError("give --ckpt_path CHECKPOINT, or --oracle true to evaluate the solvers on ground-truth labels")
-        objects = parser.instantiate_classes(cfg)
+        objects = parser.instantiate(cfg)
         model, datamodule = objects.model, objects.data
         if not hasattr(model, "solve"):
             raise UserError(f"{type(model).__name__} has no solve hook: it cannot be evaluated")

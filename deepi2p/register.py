@@ -104,7 +104,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     cfg = parser.parse_args(argv)
     try:
-        solver = parser.instantiate_classes(cfg).solver
+        solver = parser.instantiate(cfg).solver
         checkpoint = read_checkpoint(cfg.ckpt)
         try:
             model = DeepI2P.load_from_checkpoint(cfg.ckpt, map_location="cpu", solvers=[solver])

@@ -1,5 +1,7 @@
 from pathlib import Path
 
+import pytest
+
 from deepi2p.loggers import WandbLogger, wandb_api_key_configured
 
 
@@ -16,7 +18,21 @@ def test_api_key_is_found_in_the_environment_or_netrc(tmp_path, monkeypatch):
     assert wandb_api_key_configured()
 
 
-def test_offline_run_is_written_locally_with_its_dashboard_fields(tmp_path, monkeypatch, capfd):
+@pytest.fixture
+def clean_wandb():
+    """Other tests of this process leave a disabled run open (Lightning's logger
+    adopts an open run) and wandb's settings singleton: start from a clean wandb
+    and leave one."""
+    import wandb
+
+    wandb.finish()
+    wandb.teardown()
+    yield
+    wandb.finish()
+    wandb.teardown()
+
+
+def test_offline_run_is_written_locally_with_its_dashboard_fields(tmp_path, monkeypatch, capfd, clean_wandb):
     # WANDB_MODE from the environment wins; offline writes a run to sync later
     monkeypatch.setenv("WANDB_MODE", "offline")
     monkeypatch.chdir(tmp_path)
