@@ -51,6 +51,19 @@ VARIANTS = {
     "robust default (coarse sum, min outside, consensus, 2 m boundary)": {
         "outside_residual": "min", "coarse_outside_residual": "sum", "selection": "consensus", "boundary_margin": 2.0,
     },  # fmt: skip
+    # the dead zone's width against the band of boundary errors
+    "robust default, 1 m boundary": {
+        "outside_residual": "min", "coarse_outside_residual": "sum", "selection": "consensus", "boundary_margin": 1.0,
+    },  # fmt: skip
+    "robust default, 3 m boundary": {
+        "outside_residual": "min", "coarse_outside_residual": "sum", "selection": "consensus", "boundary_margin": 3.0,
+    },  # fmt: skip
+    "robust default, 1 + 2 m boundaries": {
+        "outside_residual": "min", "coarse_outside_residual": "sum", "selection": "consensus", "boundary_margin": [1.0, 2.0],
+    },  # fmt: skip
+    "robust default, 1 + 2 + 3 m boundaries": {
+        "outside_residual": "min", "coarse_outside_residual": "sum", "selection": "consensus", "boundary_margin": [1.0, 2.0, 3.0],
+    },  # fmt: skip
 }
 
 NOISES = {
@@ -60,6 +73,7 @@ NOISES = {
     "random 10%": {"flip_rate": 0.10},
     "boundary 1 m": {"boundary_distance": 1.0},
     "boundary 2 m": {"boundary_distance": 2.0},
+    "boundary 3 m": {"boundary_distance": 3.0},
     "network-like": {"far_edge_probability": 0.5},
 }
 
