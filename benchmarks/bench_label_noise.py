@@ -58,12 +58,6 @@ VARIANTS = {
     "robust default, 3 m boundary": {
         "outside_residual": "min", "coarse_outside_residual": "sum", "selection": "consensus", "boundary_margin": 3.0,
     },  # fmt: skip
-    "robust default, 1 + 2 m boundaries": {
-        "outside_residual": "min", "coarse_outside_residual": "sum", "selection": "consensus", "boundary_margin": [1.0, 2.0],
-    },  # fmt: skip
-    "robust default, 1 + 2 + 3 m boundaries": {
-        "outside_residual": "min", "coarse_outside_residual": "sum", "selection": "consensus", "boundary_margin": [1.0, 2.0, 3.0],
-    },  # fmt: skip
 }
 
 NOISES = {

@@ -202,27 +202,6 @@ def test_boundary_margin_trace_has_the_dead_zone_stage():
     assert torch.allclose(clean.stages[-2].poses[-1, clean.stages[-2].chosen].to(clean.result.pose.dtype), clean.result.pose)
 
 
-def test_several_boundary_margins_each_get_a_dead_zone_stage_and_clean_labels_stay_exact():
-    points, G_gt, K, labels = synthetic_scene(1, seed=9)
-    noisy = flip_near_boundary(labels, points, G_gt, K, SIZE, 1.0, generator=torch.Generator().manual_seed(0))
-    solver = InverseProjectionSolver(outside_residual="min", selection="consensus", boundary_margin=[1.0, 2.0])
-    trace = solver.trace(points[0], noisy[0], K[0], SIZE)
-    refined, one, two = trace.stages[-3:]
-    assert (one.name, two.name) == ("2D, 1 m dead zone", "2D, 2 m dead zone")
-    assert torch.allclose(trace.result.pose, solver(points, noisy, K, SIZE).pose[0])
-    assert registration_errors(trace.result.pose[None], G_gt)["rte"].item() < 2.0
-    # flips within 1 m: the 1 m dead zone's pose wins, and only its stage is on the path
-    assert one.chosen is not None and two.chosen is None
-    assert torch.allclose(one.poses[-1, one.chosen].to(trace.result.pose.dtype), trace.result.pose)
-    assert torch.allclose(one.poses[0, one.chosen], refined.poses[-1, refined.chosen])
-    # clean labels: the exact pose reproduces every label at every tolerance and is kept
-    exact = InverseProjectionSolver(outside_residual="min", selection="consensus")
-    assert torch.allclose(solver(points, labels, K, SIZE).pose, exact(points, labels, K, SIZE).pose)
-    for margins in ([], [0.0, 2.0], [-1.0]):
-        with pytest.raises(ValueError, match="boundary_margin"):
-            InverseProjectionSolver(selection="consensus", boundary_margin=margins)
-
-
 def test_coarse_outside_residual_is_the_subsample_problems():
     points, G_gt, K, labels = synthetic_scene(1, seed=9)
     solver = InverseProjectionSolver(outside_residual="min", coarse_outside_residual="sum")

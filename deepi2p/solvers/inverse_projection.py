@@ -398,10 +398,6 @@ class InverseProjectionSolver(PoseSolver):
             keep the exact solution (it reproduces every label at both
             tolerances); a band of flipped labels at the boundary, which pulls
             the exact solution off by metres, loses to the dead-zone solution.
-            A list of widths (e.g. ``[1.0, 2.0]``) runs one dead-zone refinement
-            per width and averages the within-margin counts, for a band of
-            errors whose width is not known (a dead zone much wider or narrower
-            than the band loses frames; benchmarks/RESULTS.md).
             Needs ``selection="consensus"``.
         boundary_weight: weight of a label reproduced within ``boundary_margin``
             (1.5: 1 let random flips pick the dead-zone pose less often but lost
@@ -464,7 +460,7 @@ class InverseProjectionSolver(PoseSolver):
         coarse_outside_residual: Outside | None = None,
         residual_units: Units = "pixels",
         margin: float = 0.0,
-        boundary_margin: float | list[float] = 0.0,
+        boundary_margin: float = 0.0,
         boundary_weight: float = 1.5,
         boundary_iterations: int = 10,
         boundary_top: int = 2,
@@ -501,12 +497,9 @@ class InverseProjectionSolver(PoseSolver):
         if margin < 0:
             raise ValueError(f"margin must be >= 0, got {margin}")
         self.margin = margin
-        margins = [float(m) for m in (boundary_margin if isinstance(boundary_margin, (list, tuple)) else [boundary_margin])]
-        if not margins or min(margins) < 0 or boundary_weight < 0 or (len(margins) > 1 and min(margins) == 0):
-            raise ValueError(f"boundary_margin (one or more widths, > 0 in a list) and boundary_weight must be >= 0, got {boundary_margin}, {boundary_weight}")
+        if boundary_margin < 0 or boundary_weight < 0:
+            raise ValueError(f"boundary_margin and boundary_weight must be >= 0, got {boundary_margin}, {boundary_weight}")
         self.boundary_margin = boundary_margin
-        # the dead zones of the hypothesis, m ([] when off)
-        self.boundary_margins = [m for m in margins if m > 0]
         self.boundary_weight = boundary_weight
         if boundary_iterations < 1 or boundary_top < 1:
             raise ValueError(f"boundary_iterations and boundary_top must be >= 1, got {boundary_iterations}, {boundary_top}")
@@ -535,7 +528,7 @@ class InverseProjectionSolver(PoseSolver):
         self.confidence_weights = confidence_weights
         if selection not in ("cost", "consensus"):
             raise ValueError(f"selection must be 'cost' or 'consensus', got {selection!r}")
-        if self.boundary_margins and selection != "consensus":
+        if boundary_margin > 0 and selection != "consensus":
             raise ValueError("boundary_margin picks its pose by consensus: set selection='consensus'")
         self.selection = selection
         self.subsample = subsample
@@ -558,14 +551,14 @@ class InverseProjectionSolver(PoseSolver):
             None if cells is None else self._cell_bounds(cells, image_size),
         )  # fmt: skip
 
-    def _loose_problem(self, points, inside, weight, K, image_size, margin: float) -> _Problem:
-        """A problem of the ``boundary_margin`` hypothesis: residuals in metres
-        (Cauchy 1 m) with a dead zone of ``margin`` m, on frustum labels
+    def _loose_problem(self, points, inside, weight, K, image_size) -> _Problem:
+        """The problem of the ``boundary_margin`` hypothesis: residuals in metres
+        (Cauchy 1 m) with a dead zone of ``boundary_margin`` m, on frustum labels
         (with ``grid_cells``, inside = has a cell: a cell is a few pixels, far
         finer than the dead zone)."""
         return _Problem(
             points, inside, weight, K, image_size, 1.0, self.z_min, self.loss, 1.0, False,
-            self.max_behind, self.outside_residual, True, margin,
+            self.max_behind, self.outside_residual, True, self.boundary_margin,
         )  # fmt: skip
 
     def _cell_bounds(self, cells: torch.Tensor, image_size: tuple[int, int]) -> tuple[torch.Tensor, ...]:
@@ -700,31 +693,28 @@ class InverseProjectionSolver(PoseSolver):
         if self.dof != "2d":
             poses, cost = lm(full, poses, self.dof, self.iterations, f"{self.dof.upper()}, all {N} points")
 
-        loose = [self._loose_problem(points, inside, weight, K, image_size, m) for m in self.boundary_margins]
-        if loose:
-            # The dead-zone hypothesis, one per margin, from the best
-            # `boundary_top` refined poses (by the exact count); its poses are
+        loose = None
+        if self.boundary_margin > 0:
+            # The dead-zone hypothesis, from the refined poses; its poses are
             # costed on the main problem and chosen by the graded consensus.
+            loose = self._loose_problem(points, inside, weight, K, image_size)
+            # from the best `boundary_top` refined poses (by the exact count)
             order = self._score(full, poses, cost).argsort(1)[:, : self.boundary_top]
             starts = poses.gather(1, order[..., None, None].expand(-1, -1, 4, 4))
-            for problem, margin in zip(loose, self.boundary_margins):
-                loose_poses, _ = lm(problem, starts, self.dof, self.boundary_iterations, f"{self.dof.upper()}, {margin:g} m dead zone")
-                poses = torch.cat([poses, loose_poses], 1)
-                cost = torch.cat([cost, full.cost(loose_poses)], 1)
+            loose_poses, _ = lm(loose, starts, self.dof, self.boundary_iterations, f"{self.dof.upper()}, {self.boundary_margin:g} m dead zone")
+            poses = torch.cat([poses, loose_poses], 1)
+            cost = torch.cat([cost, full.cost(loose_poses)], 1)
         winner = self._final_score(full, loose, poses, cost).argmin(1)
         if stages is not None:
             # the chosen init in each stage: `winner` among the refined ones,
-            # which came from the subsample's inits `best`, or among a margin's
+            # which came from the subsample's inits `best`, or among the
             # dead-zone poses, which started from the refined ones `order`
             chosen, refined, main = int(winner[0]), best.shape[1], stages
-            if loose:
-                main, zones = stages[: -len(loose)], stages[-len(loose) :]
-                for zone in zones:
-                    zone.chosen = None
+            if self.boundary_margin > 0:
+                main, stages[-1].chosen = stages[:-1], None
                 if chosen >= refined:
-                    zone, index = divmod(chosen - refined, order.shape[1])
-                    zones[zone].chosen = index
-                    chosen = int(order[0, index])
+                    stages[-1].chosen = chosen - refined
+                    chosen = int(order[0, chosen - refined])
             main[0].chosen = int(best[0, chosen])
             for stage in main[1:]:
                 stage.chosen = chosen
@@ -740,7 +730,7 @@ class InverseProjectionSolver(PoseSolver):
         cost = torch.where(success, cost, torch.full_like(cost, math.inf))
         return SolverResult(pose=pose.to(dtype), cost=cost, success=success)
 
-    def _refine_on_inliers(self, full: _Problem, loose: list[_Problem], pose: torch.Tensor, cost: torch.Tensor, lm):
+    def _refine_on_inliers(self, full: _Problem, loose: _Problem | None, pose: torch.Tensor, cost: torch.Tensor, lm):
         """LM from the chosen ``pose (B, 4, 4)`` on the points whose own-label
         residual there is at most ``inlier_threshold``, the others dropped; the
         refined pose is kept where its score (the selection's) is no worse."""
@@ -755,16 +745,12 @@ class InverseProjectionSolver(PoseSolver):
         cost = torch.where(better, refined_cost[:, 0], cost)
         return pose, cost
 
-    def _final_score(self, full: _Problem, loose: list[_Problem], poses: torch.Tensor, cost: torch.Tensor) -> torch.Tensor:
+    def _final_score(self, full: _Problem, loose: _Problem | None, poses: torch.Tensor, cost: torch.Tensor) -> torch.Tensor:
         """Lower is better ``(B, I)``: :meth:`_score`, and with the ``boundary_margin``
-        hypothesis's problems ``loose``, minus ``boundary_weight`` x the labels
-        reproduced within each dead zone, averaged over the margins (the graded
-        consensus: with several margins, a pose that explains the labels within
-        a narrower band outranks one that needs a wider one)."""
+        hypothesis's problem ``loose``, minus ``boundary_weight`` x the labels
+        reproduced within its dead zone (the graded consensus)."""
         score = self._score(full, poses, cost)
-        for problem in loose:
-            score = score - self.boundary_weight / len(loose) * problem.agreement(poses)
-        return score
+        return score if loose is None else score - self.boundary_weight * loose.agreement(poses)
 
     def _weight(self, inside: torch.Tensor) -> torch.Tensor:
         return (2 * inside - 1).abs() if self.confidence_weights else torch.ones_like(inside)
