@@ -59,7 +59,7 @@ def build_parser() -> ArgumentParser:
         description="Run the pose solvers on a split and write metrics.json, per_sample.csv and figures.",
         exit_on_error=True,
     )
-    parser.add_argument("--config", action=ActionConfigFile, help="config file(s) of `deepi2p fit`")
+    parser.add_argument("--config", action=ActionConfigFile, help="config file(s) of `deepi2p fit` (default: the config.yaml that fit saved in the checkpoint's run folder)")
     parser.add_subclass_arguments(LightningModule, "model", required=True, help="the model (and its solvers)")
     parser.add_subclass_arguments(LightningDataModule, "data", required=True, help="the data module")
     # keys of a `deepi2p fit` config (and of the config.yaml a run saves) that evaluation does not use
@@ -235,8 +235,39 @@ def _finite(value):
     return value
 
 
+def run_config(argv: list[str]) -> Path | None:
+    """The ``config.yaml`` that ``deepi2p fit`` saved beside the run of the
+    ``--ckpt_path`` in ``argv`` (``<run>/checkpoints/x.ckpt`` -> ``<run>/config.yaml``),
+    when ``argv`` names no ``--config``; None otherwise or when there is none."""
+    if any(a == "--config" or a.startswith("--config=") for a in argv):
+        return None
+    ckpt = None
+    for i, a in enumerate(argv):
+        if a == "--ckpt_path" and i + 1 < len(argv):
+            ckpt = argv[i + 1]
+        elif a.startswith("--ckpt_path="):
+            ckpt = a.split("=", 1)[1]
+    if ckpt is None:
+        return None
+    for folder in (Path(ckpt).parent.parent, Path(ckpt).parent):
+        if (folder / "config.yaml").is_file():
+            return folder / "config.yaml"
+    return None
+
+
 def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser()
+    saved = run_config(argv)
+    if saved is not None:
+        # the run's own config first, so the command line still overrides it
+        print(f"deepi2p evaluate: using the run's config {saved}")
+        argv = ["--config", str(saved), *argv]
+    elif not any(a.split("=")[0] in ("--config", "--model", "--data", "-h", "--help", "--print_config") for a in argv):
+        where = next((argv[i + 1] for i, a in enumerate(argv[:-1]) if a == "--ckpt_path"), None)
+        beside = f"; no config.yaml in the run folder of {where}" if where else ""
+        print(f"deepi2p evaluate: error: give --config CONFIG (the config of `deepi2p fit`){beside}", file=sys.stderr)
+        return 2
     cfg = parser.parse_args(argv)
     output = Path(cfg.output)
     try:

@@ -105,6 +105,16 @@ def test_fit_writes_logs_config_checkpoints_figures_then_evaluate(tiny_world, tm
                  "--output", str(out)]) == 2
     assert "exists" in capsys.readouterr().err
 
+    # without --config: the run's own config.yaml, beside the checkpoint's folder
+    again = tmp_path / "eval_again"
+    assert main(["evaluate", "--ckpt_path", str(run / "checkpoints" / "last.ckpt"), "--output", str(again), "--split", "test"]) == 0
+    assert f"using the run's config {run / 'config.yaml'}" in capsys.readouterr().out
+    repeated = json.loads((again / "metrics.json").read_text())
+    # the same model, data and solvers as with the explicit config (only the timing differs)
+    for name, entry in metrics["solvers"].items():
+        assert repeated["solvers"][name]["n"] == entry["n"] and repeated["solvers"][name]["success_rate"] == entry["success_rate"]
+        assert repeated["solvers"][name]["rte_mean"] == pytest.approx(entry["rte_mean"])
+
 
 def test_evaluate_oracle_labels_register_the_pose(tiny_world, tmp_path, capsys):
     out = tmp_path / "oracle"
@@ -122,6 +132,11 @@ def test_evaluate_without_checkpoint_or_oracle_is_a_usage_error(tmp_path, capsys
     code = main(["evaluate", "--config", str(CONFIGS / "synthetic.yaml"), "--output", str(tmp_path / "x")])
     assert code == 2
     assert "--ckpt_path" in capsys.readouterr().err
+    # a checkpoint outside a run folder and no --config: say which is missing
+    (tmp_path / "loose.ckpt").write_bytes(b"")
+    assert main(["evaluate", "--ckpt_path", str(tmp_path / "loose.ckpt"), "--output", str(tmp_path / "x")]) == 2
+    err = capsys.readouterr().err
+    assert "give --config" in err and "loose.ckpt" in err
 
 
 @pytest.mark.slow
