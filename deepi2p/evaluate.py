@@ -235,21 +235,21 @@ def _finite(value):
     return value
 
 
-def run_config(argv: list[str]) -> Path | None:
-    """The ``config.yaml`` that ``deepi2p fit`` saved beside the run of the
-    ``--ckpt_path`` in ``argv`` (``<run>/checkpoints/x.ckpt`` -> ``<run>/config.yaml``),
-    when ``argv`` names no ``--config``; None otherwise or when there is none."""
-    if any(a == "--config" or a.startswith("--config=") for a in argv):
-        return None
-    ckpt = None
-    for i, a in enumerate(argv):
-        if a == "--ckpt_path" and i + 1 < len(argv):
-            ckpt = argv[i + 1]
-        elif a.startswith("--ckpt_path="):
-            ckpt = a.split("=", 1)[1]
-    if ckpt is None:
-        return None
-    for folder in (Path(ckpt).parent.parent, Path(ckpt).parent):
+def _flag(argv: list[str], name: str) -> str | None:
+    """The value of ``name`` in ``argv`` (``--name V`` or ``--name=V``; the last wins)."""
+    value = None
+    for i, arg in enumerate(argv):
+        if arg == name and i + 1 < len(argv):
+            value = argv[i + 1]
+        elif arg.startswith(name + "="):
+            value = arg.split("=", 1)[1]
+    return value
+
+
+def run_config(ckpt_path: str) -> Path | None:
+    """The ``config.yaml`` that ``deepi2p fit`` saved in the run folder of
+    ``ckpt_path`` (``<run>/checkpoints/x.ckpt`` -> ``<run>/config.yaml``), or None."""
+    for folder in (Path(ckpt_path).parent.parent, Path(ckpt_path).parent):
         if (folder / "config.yaml").is_file():
             return folder / "config.yaml"
     return None
@@ -258,16 +258,16 @@ def run_config(argv: list[str]) -> Path | None:
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser()
-    saved = run_config(argv)
-    if saved is not None:
+    if not any(a.split("=")[0] in ("--config", "--model", "--data", "-h", "--help", "--print_config") for a in argv):
+        ckpt_path = _flag(argv, "--ckpt_path")
+        saved = run_config(ckpt_path) if ckpt_path else None
+        if saved is None:
+            beside = f"; no config.yaml in the run folder of {ckpt_path}" if ckpt_path else ""
+            print(f"deepi2p evaluate: error: give --config CONFIG (the config of `deepi2p fit`){beside}", file=sys.stderr)
+            return 2
         # the run's own config first, so the command line still overrides it
         print(f"deepi2p evaluate: using the run's config {saved}")
         argv = ["--config", str(saved), *argv]
-    elif not any(a.split("=")[0] in ("--config", "--model", "--data", "-h", "--help", "--print_config") for a in argv):
-        where = next((argv[i + 1] for i, a in enumerate(argv[:-1]) if a == "--ckpt_path"), None)
-        beside = f"; no config.yaml in the run folder of {where}" if where else ""
-        print(f"deepi2p evaluate: error: give --config CONFIG (the config of `deepi2p fit`){beside}", file=sys.stderr)
-        return 2
     cfg = parser.parse_args(argv)
     output = Path(cfg.output)
     try:
