@@ -346,6 +346,11 @@ def _pose_from_centre(yaw: torch.Tensor, centres: torch.Tensor) -> torch.Tensor:
     return pose
 
 
+# The label-noise-robust options of configs/kitti.yaml and configs/oxford.yaml
+# (benchmarks/RESULTS.md, issue 9; tests/test_cli.py checks the configs agree).
+ROBUST_OPTIONS = {"outside_residual": "min", "coarse_outside_residual": "sum", "selection": "consensus", "boundary_margin": 2.0}
+
+
 class InverseProjectionSolver(PoseSolver):
     """Pose from frustum labels by inverse camera projection (paper Sec. 5).
 
@@ -694,17 +699,20 @@ class InverseProjectionSolver(PoseSolver):
             poses, cost = lm(full, poses, self.dof, self.iterations, f"{self.dof.upper()}, all {N} points")
 
         loose = None
+        score = self._score(full, poses, cost)
         if self.boundary_margin > 0:
-            # The dead-zone hypothesis, from the refined poses; its poses are
-            # costed on the main problem and chosen by the graded consensus.
+            # The dead-zone hypothesis, from the best `boundary_top` refined
+            # poses (by the exact count); its poses are costed on the main
+            # problem and chosen by the graded consensus.
             loose = self._loose_problem(points, inside, weight, K, image_size)
-            # from the best `boundary_top` refined poses (by the exact count)
-            order = self._score(full, poses, cost).argsort(1)[:, : self.boundary_top]
+            order = score.argsort(1)[:, : self.boundary_top]
             starts = poses.gather(1, order[..., None, None].expand(-1, -1, 4, 4))
             loose_poses, _ = lm(loose, starts, self.dof, self.boundary_iterations, f"{self.dof.upper()}, {self.boundary_margin:g} m dead zone")
+            loose_cost = full.cost(loose_poses)
+            score = torch.cat([score, self._score(full, loose_poses, loose_cost)], 1)
             poses = torch.cat([poses, loose_poses], 1)
-            cost = torch.cat([cost, full.cost(loose_poses)], 1)
-        winner = self._final_score(full, loose, poses, cost).argmin(1)
+            cost = torch.cat([cost, loose_cost], 1)
+        winner = self._final_score(full, loose, poses, cost, score).argmin(1)
         if stages is not None:
             # the chosen init in each stage: `winner` among the refined ones,
             # which came from the subsample's inits `best`, or among the
@@ -745,11 +753,14 @@ class InverseProjectionSolver(PoseSolver):
         cost = torch.where(better, refined_cost[:, 0], cost)
         return pose, cost
 
-    def _final_score(self, full: _Problem, loose: _Problem | None, poses: torch.Tensor, cost: torch.Tensor) -> torch.Tensor:
-        """Lower is better ``(B, I)``: :meth:`_score`, and with the ``boundary_margin``
-        hypothesis's problem ``loose``, minus ``boundary_weight`` x the labels
-        reproduced within its dead zone (the graded consensus)."""
-        score = self._score(full, poses, cost)
+    def _final_score(
+        self, full: _Problem, loose: _Problem | None, poses: torch.Tensor, cost: torch.Tensor, score: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """Lower is better ``(B, I)``: :meth:`_score` (``score`` where already
+        computed), and with the ``boundary_margin`` hypothesis's problem ``loose``,
+        minus ``boundary_weight`` x the labels reproduced within its dead zone
+        (the graded consensus)."""
+        score = self._score(full, poses, cost) if score is None else score
         return score if loose is None else score - self.boundary_weight * loose.agreement(poses)
 
     def _weight(self, inside: torch.Tensor) -> torch.Tensor:
