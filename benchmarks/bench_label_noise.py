@@ -25,7 +25,7 @@ import numpy as np
 import torch
 from bench_solvers import ROOT, kitti_problems, run_solver
 
-from deepi2p.solvers import InverseProjectionSolver, corrupt_labels
+from deepi2p.solvers import ROBUST_OPTIONS, InverseProjectionSolver, corrupt_labels
 from deepi2p.synth.writer import generate
 
 SIZE = (160, 512)
@@ -43,21 +43,12 @@ VARIANTS = {
     },  # fmt: skip
     "huber 5 px + consensus": {"loss": "huber", "loss_scale": 5.0, "selection": "consensus"},
     "capped behind 100 px + consensus": {"max_behind": 100.0, "selection": "consensus"},
-    "robust default + inlier refinement 20 px": {
-        "outside_residual": "min", "coarse_outside_residual": "sum", "selection": "consensus", "boundary_margin": 2.0,
-        "inlier_threshold": 20.0,
-    },  # fmt: skip
+    "robust default + inlier refinement 20 px": {**ROBUST_OPTIONS, "inlier_threshold": 20.0},
     # the configs' default: the same with the paper's sum residual in the coarse search
-    "robust default (coarse sum, min outside, consensus, 2 m boundary)": {
-        "outside_residual": "min", "coarse_outside_residual": "sum", "selection": "consensus", "boundary_margin": 2.0,
-    },  # fmt: skip
+    "robust default (coarse sum, min outside, consensus, 2 m boundary)": ROBUST_OPTIONS,
     # the dead zone's width against the band of boundary errors
-    "robust default, 1 m boundary": {
-        "outside_residual": "min", "coarse_outside_residual": "sum", "selection": "consensus", "boundary_margin": 1.0,
-    },  # fmt: skip
-    "robust default, 3 m boundary": {
-        "outside_residual": "min", "coarse_outside_residual": "sum", "selection": "consensus", "boundary_margin": 3.0,
-    },  # fmt: skip
+    "robust default, 1 m boundary": {**ROBUST_OPTIONS, "boundary_margin": 1.0},
+    "robust default, 3 m boundary": {**ROBUST_OPTIONS, "boundary_margin": 3.0},
 }
 
 NOISES = {

@@ -24,7 +24,7 @@ from bench_label_noise import VARIANTS
 
 from deepi2p.evaluate import build_parser, load_checkpoint
 from deepi2p.geometry import registration_errors, registration_success
-from deepi2p.solvers import InverseProjectionSolver
+from deepi2p.solvers import ROBUST_OPTIONS, InverseProjectionSolver
 
 # Variants that need the classifier's probabilities (with oracle 0/1 labels
 # they are the hard-label solver).
@@ -40,10 +40,7 @@ GRID_VARIANTS = {
     "grid cells + min outside + consensus": {"grid_cells": True, "outside_residual": "min", "selection": "consensus"},
     "grid cells + min outside": {"grid_cells": True, "outside_residual": "min"},
     "grid cells, paper cost": {"grid_cells": True},
-    "grid cells + robust default (coarse sum, min outside, consensus, 2 m boundary)": {
-        "grid_cells": True, "outside_residual": "min", "coarse_outside_residual": "sum", "selection": "consensus",
-        "boundary_margin": 2.0,
-    },  # fmt: skip
+    "grid cells + robust default (coarse sum, min outside, consensus, 2 m boundary)": {"grid_cells": True, **ROBUST_OPTIONS},
 }
 
 

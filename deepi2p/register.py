@@ -21,7 +21,7 @@ from jsonargparse import ArgumentParser
 from .datasets.files import write_atomic
 from .datasets.kitti_io import DatasetError, read_calib
 from .evaluate import UserError, read_checkpoint
-from .solvers import PoseSolver
+from .solvers import ROBUST_OPTIONS, PoseSolver
 
 
 def read_intrinsics(path: str | Path, camera: int = 2) -> np.ndarray:
@@ -45,11 +45,8 @@ def read_intrinsics(path: str | Path, camera: int = 2) -> np.ndarray:
     return numbers.reshape(3, -1)[:, :3].copy()
 
 
-# The solver of configs/kitti.yaml and configs/oxford.yaml (benchmarks/RESULTS.md, issue 9).
-DEFAULT_SOLVER = {
-    "class_path": "deepi2p.solvers.InverseProjectionSolver",
-    "init_args": {"outside_residual": "min", "coarse_outside_residual": "sum", "selection": "consensus", "boundary_margin": 2.0},
-}
+# The solver of configs/kitti.yaml and configs/oxford.yaml.
+DEFAULT_SOLVER = {"class_path": "deepi2p.solvers.InverseProjectionSolver", "init_args": dict(ROBUST_OPTIONS)}
 
 PREPROCESSING = ("crop_top", "crop_bottom", "image_scale", "num_points", "max_range", "num_nodes1", "num_nodes2")
 

@@ -35,6 +35,16 @@ def test_base_configs_parse(capsys, config):
     assert resolved["data"]["class_path"].startswith("deepi2p.datasets.")
 
 
+@pytest.mark.parametrize("config", ["kitti.yaml", "oxford.yaml"])
+def test_real_data_configs_use_the_robust_solver_options(config):
+    # `deepi2p register` and the benchmarks take ROBUST_OPTIONS for the configs' solver
+    from deepi2p.solvers import ROBUST_OPTIONS
+
+    solver = yaml.safe_load((CONFIGS / config).read_text())["model"]["init_args"]["solvers"][0]
+    assert solver["class_path"] == "deepi2p.solvers.InverseProjectionSolver"
+    assert {k: v for k, v in solver["init_args"].items() if k != "dof"} == ROBUST_OPTIONS
+
+
 @pytest.mark.parametrize("overlay", OVERLAYS)
 def test_overlays_compose_on_kitti(capsys, overlay):
     resolved = print_config(capsys, "kitti.yaml", overlay)

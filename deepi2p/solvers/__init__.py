@@ -6,10 +6,11 @@ Every solver is a :class:`PoseSolver`; LightningCLI resolves them by class name
 
 from .base import PoseSolver, SolverResult
 from .grid_pnp import GridPnPSolver
-from .inverse_projection import InverseProjectionSolver, SolverTrace, TraceStage
+from .inverse_projection import ROBUST_OPTIONS, InverseProjectionSolver, SolverTrace, TraceStage
 from .noise import corrupt_labels, flip_far_edges, flip_near_boundary, flip_random, frustum_boundary_distance
 
 __all__ = [
+    "ROBUST_OPTIONS",
     "GridPnPSolver",
     "InverseProjectionSolver",
     "PoseSolver",
