@@ -89,6 +89,7 @@ def build_parser() -> ArgumentParser:
     parser.add_argument("--num_points", type=Optional[int], default=None, help="points sampled from the cloud (default: as in training)")
     parser.add_argument("--max_range", type=Optional[float], default=None, help="points farther than this are dropped, m (default: as in training)")
     parser.add_argument("--output", type=str, default="runs/register", help="folder for registration.json / .png")
+    parser.add_argument("--overwrite", type=bool, default=False, help="replace an earlier registration in --output")
     parser.add_argument("--device", type=str, default="cpu")
     return parser
 
@@ -100,7 +101,11 @@ def main(argv: list[str] | None = None) -> int:
 
     parser = build_parser()
     cfg = parser.parse_args(argv)
+    output = Path(cfg.output)
     try:
+        # before the model runs: the default --output is shared by every registration
+        if (output / "registration.json").exists() and not cfg.overwrite:
+            raise UserError(f"{output / 'registration.json'} exists: choose another --output or pass --overwrite true")
         solver = parser.instantiate(cfg).solver
         checkpoint = read_checkpoint(cfg.ckpt)
         try:
@@ -129,7 +134,6 @@ def main(argv: list[str] | None = None) -> int:
     print(f"pose (point-cloud frame -> camera frame), {solver.name}, cost {float(result.cost[0]):.4g}, "
           f"{'solved' if bool(result.success[0]) else 'FLAGGED AS FAILED'}, {times[solver.name]:.2f} s:")
     print(G)
-    output = Path(cfg.output)
     report = {
         "image": str(cfg.image), "points": str(cfg.points), "calib": str(cfg.calib), "checkpoint": str(cfg.ckpt),
         "solver": solver.name, "pose": G.tolist(), "camera_in_cloud": np.linalg.inv(G).tolist(),

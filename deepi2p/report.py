@@ -124,7 +124,11 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("runs", nargs="+", type=Path, help="run folders (each holding a CSV log and/or metrics.json)")
     parser.add_argument("--output", type=Path, default=Path("report"), help="folder for report.md, report.html, curves.png")
+    parser.add_argument("--overwrite", action="store_true", help="replace an earlier report in --output")
     args = parser.parse_args(argv)
+    written = [args.output / name for name in ("report.md", "report.html", "curves.png")]
+    if not args.overwrite and any(path.exists() for path in written):
+        parser.error(f"{args.output} already holds a report: choose another --output or pass --overwrite")
     try:
         runs = [summarise_run(run) for run in args.runs]
     except FileNotFoundError as error:
@@ -135,11 +139,11 @@ def main(argv: list[str] | None = None) -> int:
             run["name"] = str(path)
     args.output.mkdir(parents=True, exist_ok=True)
     table = markdown_table(runs)
-    (args.output / "report.md").write_text(table)
-    (args.output / "report.html").write_text(html_table(runs))
-    plot_curves(runs, args.output / "curves.png")
+    written[0].write_text(table)
+    written[1].write_text(html_table(runs))
+    plot_curves(runs, written[2])
     print(table)
-    print(f"wrote {args.output / 'report.md'}, {args.output / 'report.html'}, {args.output / 'curves.png'}")
+    print(f"wrote {', '.join(str(path) for path in written)}")
     return 0
 
 

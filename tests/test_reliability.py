@@ -226,6 +226,21 @@ def test_register_writes_pose_json_and_png(kitti_sample, tiny_checkpoint, tmp_pa
     assert "pose (point-cloud frame -> camera frame)" in capsys.readouterr().out
 
 
+def test_register_keeps_an_earlier_registration(kitti_sample, tiny_checkpoint, tmp_path, capsys):
+    assert main(register_args(kitti_sample, tiny_checkpoint, tmp_path)) == 0
+    first = tmp_path / "reg" / "registration.json"
+    first.write_text("earlier")
+    # another image into the same (default-like) folder: refused, the earlier one untouched
+    other = kitti_sample / "sequences" / "00" / "image_2" / "000001.png"
+    capsys.readouterr()
+    assert main(register_args(kitti_sample, tiny_checkpoint, tmp_path, **{"--image": other})) == 2
+    err = capsys.readouterr().err
+    assert "registration.json exists" in err and "--overwrite true" in err and "pose (" not in err
+    assert first.read_text() == "earlier"
+    assert main(register_args(kitti_sample, tiny_checkpoint, tmp_path, **{"--image": other, "--overwrite": "true"})) == 0
+    assert json.loads(first.read_text())["image"] == str(other)
+
+
 def test_register_preprocesses_as_in_training(kitti_sample, tiny_checkpoint, tmp_path, capsys):
     # the checkpoint's saved DataModule settings are the defaults; a flag overrides one
     checkpoint = torch.load(tiny_checkpoint, map_location="cpu", weights_only=False)

@@ -37,6 +37,19 @@ def test_report_renders_two_runs(tmp_path):
     assert (out / "curves.png").stat().st_size > 1000
 
 
+def test_report_keeps_an_earlier_report(tmp_path, capsys):
+    _write_run(tmp_path / "a", [0.1, 0.4])
+    out = tmp_path / "report"
+    out.mkdir()
+    (out / "report.md").write_text("earlier")
+    with pytest.raises(SystemExit) as exit_info:
+        report.main([str(tmp_path / "a"), "--output", str(out)])
+    assert exit_info.value.code == 2 and "--overwrite" in capsys.readouterr().err
+    assert (out / "report.md").read_text() == "earlier" and not (out / "curves.png").exists()
+    assert report.main([str(tmp_path / "a"), "--output", str(out), "--overwrite"]) == 0
+    assert "val/InverseProjectionSolver/success" in (out / "report.md").read_text()
+
+
 def test_report_names_a_missing_run(tmp_path, capsys):
     with pytest.raises(SystemExit) as exit_info:
         report.main([str(tmp_path / "nope")])
