@@ -90,8 +90,27 @@ def build_parser() -> ArgumentParser:
     parser.add_argument("--max_range", type=Optional[float], default=None, help="points farther than this are dropped, m (default: as in training)")
     parser.add_argument("--output", type=str, default="runs/register", help="folder for registration.json / .png")
     parser.add_argument("--overwrite", type=bool, default=False, help="replace an earlier registration in --output")
-    parser.add_argument("--device", type=str, default="cpu")
+    parser.add_argument("--device", type=str, default="cpu", help="torch device: cpu, cuda, cuda:1, mps")
     return parser
+
+
+def check_device(name: str) -> torch.device:
+    """``name`` as a torch device this machine has, or a UserError saying why not."""
+    try:
+        device = torch.device(name)
+    except (RuntimeError, ValueError):
+        raise UserError(f"--device {name}: not a torch device (cpu, cuda, cuda:1, mps)") from None
+    if device.type == "cuda":
+        count = torch.cuda.device_count() if torch.cuda.is_available() else 0
+        if count == 0:
+            raise UserError(f"--device {name}: this machine has no usable CUDA GPU; use --device cpu")
+        if device.index is not None and device.index >= count:
+            raise UserError(f"--device {name}: this machine has {count} CUDA GPU(s) (cuda:0 to cuda:{count - 1})")
+    elif device.type == "mps" and not torch.backends.mps.is_available():
+        raise UserError(f"--device {name}: MPS is not available here; use --device cpu")
+    elif device.type not in ("cpu", "cuda", "mps"):
+        raise UserError(f"--device {name}: register runs on cpu, cuda or mps")
+    return device
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -106,6 +125,7 @@ def main(argv: list[str] | None = None) -> int:
         # before the model runs: the default --output is shared by every registration
         if (output / "registration.json").exists() and not cfg.overwrite:
             raise UserError(f"{output / 'registration.json'} exists: choose another --output or pass --overwrite true")
+        device = check_device(cfg.device)
         solver = parser.instantiate(cfg).solver
         checkpoint = read_checkpoint(cfg.ckpt)
         try:
@@ -123,8 +143,8 @@ def main(argv: list[str] | None = None) -> int:
     except (UserError, DatasetError, ValueError) as error:
         print(f"deepi2p register: error: {error}", file=sys.stderr)
         return 2
-    batch = {k: v[None].to(cfg.device) if torch.is_tensor(v) else [v] for k, v in sample.items()}
-    model = model.to(cfg.device).eval()
+    batch = {k: v[None].to(device) if torch.is_tensor(v) else [v] for k, v in sample.items()}
+    model = model.to(device).eval()
     with torch.no_grad():
         out = model(batch)
         _, results, times = model.solve(batch, out, 0)

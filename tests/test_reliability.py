@@ -241,6 +241,15 @@ def test_register_keeps_an_earlier_registration(kitti_sample, tiny_checkpoint, t
     assert json.loads(first.read_text())["image"] == str(other)
 
 
+@pytest.mark.parametrize("device", ["gpu", "cuda:99"])
+def test_register_names_a_device_it_cannot_use(kitti_sample, tiny_checkpoint, tmp_path, capsys, device):
+    # checked before the model runs: one line, no traceback, nothing written
+    assert main(register_args(kitti_sample, tiny_checkpoint, tmp_path, **{"--device": device})) == 2
+    err = capsys.readouterr().err
+    assert f"--device {device}:" in err and "Traceback" not in err
+    assert not (tmp_path / "reg").exists()
+
+
 def test_register_preprocesses_as_in_training(kitti_sample, tiny_checkpoint, tmp_path, capsys):
     # the checkpoint's saved DataModule settings are the defaults; a flag overrides one
     checkpoint = torch.load(tiny_checkpoint, map_location="cpu", weights_only=False)
