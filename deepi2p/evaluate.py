@@ -79,6 +79,25 @@ def build_parser() -> ArgumentParser:
     return parser
 
 
+def check_device(name: str) -> torch.device:
+    """``name`` as a torch device this machine has, or a UserError saying why not."""
+    try:
+        device = torch.device(name)
+    except (RuntimeError, ValueError):
+        raise UserError(f"--device {name}: not a torch device (cpu, cuda, cuda:1, mps)") from None
+    if device.type == "cuda":
+        count = torch.cuda.device_count() if torch.cuda.is_available() else 0
+        if count == 0:
+            raise UserError(f"--device {name}: this machine has no usable CUDA GPU; use --device cpu")
+        if device.index is not None and device.index >= count:
+            raise UserError(f"--device {name}: this machine has {count} CUDA GPU(s) (cuda:0 to cuda:{count - 1})")
+    elif device.type == "mps" and not torch.backends.mps.is_available():
+        raise UserError(f"--device {name}: MPS is not available here; use --device cpu")
+    elif device.type not in ("cpu", "cuda", "mps"):
+        raise UserError(f"--device {name}: register runs on cpu, cuda or mps")
+    return device
+
+
 def read_checkpoint(path: str) -> dict:
     """The contents of a Lightning checkpoint file, or a :class:`UserError` naming it."""
     if not Path(path).is_file():
@@ -273,6 +292,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if (output / "metrics.json").exists() and not cfg.overwrite:
             raise UserError(f"{output / 'metrics.json'} exists: choose another --output or pass --overwrite true")
+        check_device(cfg.device)
         if cfg.ckpt_path is None and not cfg.oracle:
             raise UserError("give --ckpt_path CHECKPOINT, or --oracle true to evaluate the solvers on ground-truth labels")
         objects = parser.instantiate(cfg)

@@ -20,7 +20,7 @@ from jsonargparse import ArgumentParser
 
 from .datasets.files import write_atomic
 from .datasets.kitti_io import DatasetError, read_calib
-from .evaluate import UserError, read_checkpoint
+from .evaluate import UserError, check_device, read_checkpoint
 from .solvers import ROBUST_OPTIONS, PoseSolver
 
 
@@ -92,25 +92,6 @@ def build_parser() -> ArgumentParser:
     parser.add_argument("--overwrite", type=bool, default=False, help="replace an earlier registration in --output")
     parser.add_argument("--device", type=str, default="cpu", help="torch device: cpu, cuda, cuda:1, mps")
     return parser
-
-
-def check_device(name: str) -> torch.device:
-    """``name`` as a torch device this machine has, or a UserError saying why not."""
-    try:
-        device = torch.device(name)
-    except (RuntimeError, ValueError):
-        raise UserError(f"--device {name}: not a torch device (cpu, cuda, cuda:1, mps)") from None
-    if device.type == "cuda":
-        count = torch.cuda.device_count() if torch.cuda.is_available() else 0
-        if count == 0:
-            raise UserError(f"--device {name}: this machine has no usable CUDA GPU; use --device cpu")
-        if device.index is not None and device.index >= count:
-            raise UserError(f"--device {name}: this machine has {count} CUDA GPU(s) (cuda:0 to cuda:{count - 1})")
-    elif device.type == "mps" and not torch.backends.mps.is_available():
-        raise UserError(f"--device {name}: MPS is not available here; use --device cpu")
-    elif device.type not in ("cpu", "cuda", "mps"):
-        raise UserError(f"--device {name}: register runs on cpu, cuda or mps")
-    return device
 
 
 def main(argv: list[str] | None = None) -> int:

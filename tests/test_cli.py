@@ -149,6 +149,15 @@ def test_evaluate_without_checkpoint_or_oracle_is_a_usage_error(tmp_path, capsys
     assert "give --config" in err and "loose.ckpt" in err
 
 
+def test_evaluate_names_a_device_it_cannot_use(tmp_path, capsys):
+    # before any data or model is built: one line naming the flag
+    code = main(["evaluate", "--config", str(CONFIGS / "synthetic.yaml"), "--oracle", "true", "--device", "gpu",
+                 "--output", str(tmp_path / "x")])  # fmt: skip
+    err = capsys.readouterr().err
+    assert code == 2 and "--device gpu: not a torch device" in err and "Traceback" not in err
+    assert not (tmp_path / "x").exists()
+
+
 @pytest.mark.slow
 def test_demo_trains_evaluates_and_writes_metrics_into_the_run_folder(tiny_world, tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
