@@ -59,14 +59,19 @@ def main(argv: list[str] | None = None) -> int:
         return int(module.main(rest) or 0)
     if name in LIGHTNING_SUBCOMMANDS:
         from .datasets import DatasetError
-        from .datasets.kitti_io import error_message
+        from .datasets.kitti_io import error_message, find_cause
         from .lightning_cli import run_lightning_cli
+        from .models import WeightsUnavailableError
 
         try:
             run_lightning_cli(argv)
-        except (DatasetError, FileNotFoundError) as error:
-            # a user's data problem, named with its file: no traceback
-            print(f"deepi2p {name}: error: {error_message(error)}", file=sys.stderr)
+        except Exception as error:
+            # a user's data or set-up problem, named with its file: no traceback
+            # (also when jsonargparse wrapped it while building the model)
+            cause = find_cause(error, (DatasetError, FileNotFoundError, WeightsUnavailableError))
+            if cause is None:
+                raise
+            print(f"deepi2p {name}: error: {error_message(cause)}", file=sys.stderr)
             return 2
         return 0
     print(_usage(), file=sys.stderr)

@@ -30,7 +30,7 @@ from lightning.pytorch import LightningDataModule, LightningModule
 from tqdm import tqdm
 
 from .datasets.files import write_atomic
-from .datasets.kitti_io import error_message
+from .datasets.kitti_io import DatasetError, error_message, find_cause
 from .geometry import RegistrationMetrics, registration_success
 
 SUMMARY_KEYS = (
@@ -289,6 +289,12 @@ def main(argv: list[str] | None = None) -> int:
         argv = ["--config", str(saved), *argv]
     cfg = parser.parse_args(argv)
     output = Path(cfg.output)
+    if cfg.ckpt_path is not None or cfg.oracle:
+        # the checkpoint's weights replace the ImageNet ones (and oracle labels
+        # need none): an evaluation machine, often offline, need not fetch them
+        for key, value in (("pretrained", False), ("weights_path", None)):
+            if f"model.init_args.image_encoder.init_args.{key}" in cfg:
+                cfg[f"model.init_args.image_encoder.init_args.{key}"] = value
     try:
         if (output / "metrics.json").exists() and not cfg.overwrite:
             raise UserError(f"{output / 'metrics.json'} exists: choose another --output or pass --overwrite true")
@@ -309,8 +315,15 @@ def main(argv: list[str] | None = None) -> int:
     except UserError as error:
         print(f"deepi2p evaluate: error: {error}", file=sys.stderr)
         return 2
-    except (FileNotFoundError, ValueError) as error:
-        print(f"deepi2p evaluate: error: {error_message(error)}", file=sys.stderr)
+    except Exception as error:
+        # a data or set-up problem, also when jsonargparse wrapped it while
+        # building the model or the data: its own message, no traceback
+        from .models import WeightsUnavailableError
+
+        cause = find_cause(error, (DatasetError, FileNotFoundError, WeightsUnavailableError))
+        if cause is None and not isinstance(error, ValueError):
+            raise
+        print(f"deepi2p evaluate: error: {error_message(cause or error)}", file=sys.stderr)
         return 2
     print(format_table(summary))
     print(f"wrote {output / 'metrics.json'}, per_sample.csv, histograms.png, classification.png, iterations.png")

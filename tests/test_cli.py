@@ -3,6 +3,7 @@ import os
 from pathlib import Path
 
 import pytest
+import torch
 import yaml
 
 from deepi2p.cli import main
@@ -73,6 +74,31 @@ def test_unknown_component_is_a_usage_error(capsys):
     assert "NoFusoin" in err and "Traceback" not in err
 
 
+def offline(monkeypatch, hub):
+    """An empty torch hub cache and no network: a weights download fails at once."""
+    from urllib.error import URLError
+
+    def refuse(*args, **kwargs):
+        raise URLError("offline (test)")
+
+    monkeypatch.setattr(torch.hub, "get_dir", lambda: str(hub))
+    monkeypatch.setattr(torch.hub, "urlopen", refuse)
+
+
+def test_fit_offline_without_imagenet_weights_says_where_to_put_them(tmp_path, monkeypatch, capsys):
+    offline(monkeypatch, tmp_path / "hub")
+    encoder = "--model.init_args.image_encoder.init_args."
+    code = main(["fit", "--config", str(CONFIGS / "synthetic.yaml"), f"{encoder}arch", "resnet18", f"{encoder}pretrained", "true",
+                 "--trainer.default_root_dir", str(tmp_path / "runs")])  # fmt: skip
+    err = capsys.readouterr().err
+    # one line from the encoder, not jsonargparse's dump of the whole config
+    assert code == 2 and "deepi2p fit: error: could not download the ImageNet weights of resnet18" in err
+    assert str(tmp_path / "hub" / "checkpoints" / "resnet18-f37072fd.pth") in err
+    # (not "Traceback": run after other tests, Lightning's log handler may hold
+    # an earlier test's closed stream and print a logging error here)
+    assert "Does not validate against any of the Union subtypes" not in err and "During handling" not in err
+
+
 def test_top_level_help_and_unknown_subcommand(capsys):
     assert main(["--help"]) == 0
     out = capsys.readouterr().out
@@ -114,6 +140,19 @@ def test_fit_writes_logs_config_checkpoints_figures_then_evaluate(tiny_world, tm
     assert main(["evaluate", "--config", str(run / "config.yaml"), "--ckpt_path", str(run / "checkpoints" / "last.ckpt"),
                  "--output", str(out)]) == 2
     assert "exists" in capsys.readouterr().err
+
+    # a config asking for ImageNet weights: the checkpoint's replace them, so an
+    # offline machine evaluates without them
+    offline(monkeypatch, tmp_path / "hub")
+    assert main(["evaluate", "--config", str(run / "config.yaml"), "--ckpt_path", str(run / "checkpoints" / "last.ckpt"),
+                 "--model.init_args.image_encoder.init_args.arch", "resnet18",
+                 "--model.init_args.image_encoder.init_args.pretrained", "true", "--max_batches", "1",
+                 "--output", str(tmp_path / "eval_offline")]) == 2  # resnet18 is not the run's encoder
+    assert "does not fit the configured DeepI2P" in capsys.readouterr().err
+    assert main(["evaluate", "--config", str(run / "config.yaml"), "--ckpt_path", str(run / "checkpoints" / "last.ckpt"),
+                 "--model.init_args.image_encoder.init_args.pretrained", "true", "--max_batches", "1",
+                 "--output", str(tmp_path / "eval_offline")]) == 0
+    capsys.readouterr()
 
     # without --config: the run's own config.yaml, beside the checkpoint's folder
     again = tmp_path / "eval_again"

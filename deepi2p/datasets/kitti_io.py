@@ -31,6 +31,21 @@ def error_message(error: BaseException) -> str:
     return text.strip().splitlines()[-1]
 
 
+def find_cause(error: BaseException, kinds: tuple[type[BaseException], ...]) -> BaseException | None:
+    """The first exception of ``kinds`` in ``error``'s chain (itself, then its
+    ``__cause__`` / ``__context__``), or None. jsonargparse reports a component
+    whose constructor raised as "Does not validate against any of the Union
+    subtypes" with the whole config namespace; the constructor's own error is
+    in the chain."""
+    seen = set()
+    while error is not None and id(error) not in seen:
+        if isinstance(error, kinds):
+            return error
+        seen.add(id(error))
+        error = error.__cause__ or error.__context__
+    return None
+
+
 def read_velodyne(path: str | Path) -> np.ndarray:
     """A scan ``(N, 4)`` float32 (x, y, z, reflectance, velodyne frame) from a ``.bin``."""
     path = Path(path)

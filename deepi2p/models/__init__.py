@@ -12,7 +12,7 @@ from .deepi2p_module import DeepI2P
 from .regression import DirectRegression
 from .fusion import AttentionFusion, Fusion, NoFusion
 from .heads import FrustumHead, GridHead
-from .image_encoders import ImageEncoder, ImageFeatures, ResNetEncoder, imagenet_state_dict
+from .image_encoders import ImageEncoder, ImageFeatures, ResNetEncoder, WeightsUnavailableError, imagenet_state_dict
 from .losses import frustum_loss, grid_loss
 from .point_encoders import PointEncoder, PointFeatures, SONetEncoder
 from .point_ops import farthest_point_sampling, gather_features, gather_points, interpolate, knn
@@ -42,6 +42,7 @@ __all__ = [
     "gather_points",
     "grid_loss",
     "imagenet_state_dict",
+    "WeightsUnavailableError",
     "interpolate",
     "knn",
     "shared_mlp",

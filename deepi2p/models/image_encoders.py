@@ -53,6 +53,11 @@ class ImageEncoder(Component):
     out_channels: tuple[int, int, int]
 
 
+class WeightsUnavailableError(RuntimeError):
+    """ImageNet weights that are neither in the torch hub cache nor downloadable
+    (an offline machine); the message says where to put the file."""
+
+
 def imagenet_state_dict(arch: str, timeout: float = 10.0) -> dict[str, torch.Tensor]:
     """torchvision's ImageNet weights of ``arch``, from the torch hub cache or
     downloaded with a ``timeout`` (s) per socket operation, so that an offline
@@ -68,9 +73,9 @@ def imagenet_state_dict(arch: str, timeout: float = 10.0) -> dict[str, torch.Ten
     try:
         return weights.get_state_dict(progress=False)
     except (URLError, OSError) as error:
-        raise RuntimeError(
+        raise WeightsUnavailableError(
             f"could not download the ImageNet weights of {arch} from {weights.url} ({error}). "
-            f"Offline: copy that file to {cached}, or pass weights_path=..., or pretrained=False."
+            f"Offline: copy that file to {cached}, or set the image encoder's weights_path (a local copy) or pretrained: false."
         ) from error
     finally:
         socket.setdefaulttimeout(previous)
