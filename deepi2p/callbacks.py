@@ -1,13 +1,17 @@
-"""Lightning callbacks that write the paper's figures into the run folder."""
+"""Lightning callbacks that write the paper's figures and the predicted labels into the run folder."""
 
 from __future__ import annotations
 
+import io
 from pathlib import Path
+from typing import Any
 
 import torch
 from lightning.pytorch import Callback, LightningModule, Trainer
+from lightning.pytorch.callbacks import BasePredictionWriter
 from lightning.pytorch.loggers import WandbLogger
 
+from .datasets.files import write_atomic
 from .figures import classification_figure, error_histograms, solver_iterations_figure
 
 
@@ -68,3 +72,45 @@ class FigureCallback(Callback):
                 # one key per figure: wandb expects the images of a key to share a size
                 for name, path in written.items():
                     logger.log_image(key=f"figures/{name}", images=[str(path)], step=trainer.global_step)
+
+
+# what a prediction file keeps of its batch, beside the predictions: the
+# points the labels belong to (the sampled, perturbed cloud), how to map them
+# back (G_r), the ground truth where the data has it and which pair they came from
+PREDICTION_CONTEXT = ("points", "G_r", "G_gt", "K", "frustum_label", "sequence", "image_frame", "cloud_frame")
+
+
+class PredictionWriter(BasePredictionWriter):
+    """``deepi2p predict`` writes each batch's predictions to
+    ``<run folder>/predictions/batch_XXXXX.pt`` (``torch.load`` it): the
+    module's ``predict_step`` output (``frustum_prob``, ``grid_prob``,
+    ``grid_pred``) and, from the batch, :data:`PREDICTION_CONTEXT`. Each file is
+    written atomically; DDP ranks write their own batches (``rank_R`` in the name).
+
+    Args:
+        output_dir: folder for the files (default: ``predictions/`` in the run folder).
+    """
+
+    def __init__(self, output_dir: str | None = None) -> None:
+        super().__init__(write_interval="batch")
+        self.output_dir = output_dir
+        self.written = 0
+
+    def folder(self, trainer: Trainer) -> Path:
+        return Path(self.output_dir) if self.output_dir else Path(trainer.log_dir or trainer.default_root_dir) / "predictions"
+
+    def on_predict_start(self, trainer: Trainer, pl_module: LightningModule) -> None:
+        self.written = 0
+
+    def write_on_batch_end(self, trainer, pl_module, prediction: Any, batch_indices, batch, batch_idx: int, dataloader_idx: int = 0) -> None:
+        record = {k: v.detach().cpu() if torch.is_tensor(v) else v for k, v in dict(prediction).items()}
+        record.update({k: batch[k].detach().cpu() if torch.is_tensor(batch[k]) else batch[k] for k in PREDICTION_CONTEXT if k in batch})
+        rank = f"_rank_{trainer.global_rank}" if trainer.world_size > 1 else ""
+        buffer = io.BytesIO()
+        torch.save(record, buffer)
+        write_atomic(self.folder(trainer) / f"batch_{batch_idx:05d}{rank}.pt", buffer.getvalue())
+        self.written += 1
+
+    def on_predict_end(self, trainer: Trainer, pl_module: LightningModule) -> None:
+        if trainer.is_global_zero:
+            print(f"wrote {self.written} batch file(s) of predictions to {self.folder(trainer)}")

@@ -16,7 +16,7 @@ LIGHTNING_SUBCOMMANDS = {
     "fit": "train a model (LightningCLI; --config configs/synthetic.yaml)",
     "validate": "run the validation split with the solvers",
     "test": "run the test split with the solvers",
-    "predict": "predict frustum labels",
+    "predict": "write the frustum / grid labels of the test split (RUN/predictions/)",
 }
 
 # name -> (module with main(argv) -> int, one-line help)

@@ -32,10 +32,23 @@ def find_last_checkpoint(roots: list[Path]) -> Path | None:
 class DeepI2PCLI(LightningCLI):
     """LightningCLI that saves the resolved config with each run and resolves
     ``--ckpt_path last`` to the newest ``last.ckpt`` of any earlier version of the
-    run (Lightning alone looks only in the new version's folder, which is empty)."""
+    run (Lightning alone looks only in the new version's folder, which is empty),
+    and gives ``predict`` a :class:`~deepi2p.callbacks.PredictionWriter`."""
+
+    def before_predict(self) -> None:
+        # `deepi2p predict` keeps what it predicts: a writer unless the config has one
+        from lightning.pytorch.callbacks import BasePredictionWriter
+
+        from .callbacks import PredictionWriter
+
+        if not any(isinstance(c, BasePredictionWriter) for c in self.trainer.callbacks):
+            self.trainer.callbacks.append(PredictionWriter())
 
     def _prepare_subcommand_kwargs(self, subcommand: str) -> dict[str, Any]:
         kwargs = super()._prepare_subcommand_kwargs(subcommand)
+        if subcommand == "predict":
+            # written by the PredictionWriter, so not also held in memory
+            kwargs["return_predictions"] = False
         if kwargs.get("ckpt_path") == "last":
             roots = {Path(self.trainer.default_root_dir)}
             roots |= {Path(logger.save_dir) for logger in self.trainer.loggers if getattr(logger, "save_dir", None)}

@@ -154,6 +154,22 @@ def test_fit_writes_logs_config_checkpoints_figures_then_evaluate(tiny_world, tm
                  "--output", str(tmp_path / "eval_offline")]) == 0
     capsys.readouterr()
 
+    # predict keeps its labels: one file per batch, with the points they label
+    predicted = tmp_path / "predicted"
+    assert main(["predict", "--config", str(run / "config.yaml"), "--ckpt_path", str(run / "checkpoints" / "last.ckpt"),
+                 "--trainer.limit_predict_batches", "2", "--trainer.logger", "false",
+                 "--trainer.default_root_dir", str(predicted)]) == 0  # fmt: skip
+    assert f"wrote 2 batch file(s) of predictions to {predicted / 'predictions'}" in capsys.readouterr().out
+    first = torch.load(predicted / "predictions" / "batch_00000.pt", weights_only=False)
+    prob, cells = first["frustum_prob"], first["grid_pred"]
+    assert prob.shape == cells.shape == first["points"].shape[:2] and ((prob >= 0) & (prob <= 1)).all()
+    assert torch.equal(cells >= 0, prob > 0.5)
+    # the saved points, pose and intrinsics belong together: they reproduce the data's labels
+    from deepi2p.geometry import frustum_labels
+
+    assert torch.equal(frustum_labels(first["points"], first["G_gt"], first["K"], (64, 256)), first["frustum_label"].bool())
+    assert len(first["sequence"]) == len(prob) and (predicted / "predictions" / "batch_00001.pt").is_file()
+
     # without --config: the run's own config.yaml, beside the checkpoint's folder
     again = tmp_path / "eval_again"
     assert main(["evaluate", "--ckpt_path", str(run / "checkpoints" / "last.ckpt"), "--output", str(again), "--split", "test"]) == 0
