@@ -86,6 +86,7 @@ class PredictionWriter(BasePredictionWriter):
     module's ``predict_step`` output (``frustum_prob``, ``grid_prob``,
     ``grid_pred``) and, from the batch, :data:`PREDICTION_CONTEXT`. Each file is
     written atomically; DDP ranks write their own batches (``rank_R`` in the name).
+    A folder that already holds prediction files is refused, not overwritten.
 
     Args:
         output_dir: folder for the files (default: ``predictions/`` in the run folder).
@@ -101,6 +102,12 @@ class PredictionWriter(BasePredictionWriter):
 
     def on_predict_start(self, trainer: Trainer, pl_module: LightningModule) -> None:
         self.written = 0
+        earlier = sorted(self.folder(trainer).glob("batch_*.pt"))
+        if earlier:
+            raise FileExistsError(
+                f"{self.folder(trainer)}: {len(earlier)} prediction file(s) of an earlier run are there; "
+                "write elsewhere (--trainer.default_root_dir, or the loggers' save_dir) or remove them"
+            )
 
     def write_on_batch_end(self, trainer, pl_module, prediction: Any, batch_indices, batch, batch_idx: int, dataloader_idx: int = 0) -> None:
         record = {k: v.detach().cpu() if torch.is_tensor(v) else v for k, v in dict(prediction).items()}

@@ -68,7 +68,7 @@ def main(argv: list[str] | None = None) -> int:
         except Exception as error:
             # a user's data or set-up problem, named with its file: no traceback
             # (also when jsonargparse wrapped it while building the model)
-            cause = find_cause(error, (DatasetError, FileNotFoundError, WeightsUnavailableError))
+            cause = find_cause(error, (DatasetError, FileNotFoundError, FileExistsError, WeightsUnavailableError))
             if cause is None:
                 raise
             print(f"deepi2p {name}: error: {error_message(cause)}", file=sys.stderr)

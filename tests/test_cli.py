@@ -169,6 +169,13 @@ def test_fit_writes_logs_config_checkpoints_figures_then_evaluate(tiny_world, tm
 
     assert torch.equal(frustum_labels(first["points"], first["G_gt"], first["K"], (64, 256)), first["frustum_label"].bool())
     assert len(first["sequence"]) == len(prob) and (predicted / "predictions" / "batch_00001.pt").is_file()
+    # the same folder again: refused, the earlier files kept
+    again_args = ["predict", "--config", str(run / "config.yaml"), "--ckpt_path", str(run / "checkpoints" / "last.ckpt"),
+                  "--trainer.limit_predict_batches", "1", "--trainer.logger", "false", "--trainer.default_root_dir", str(predicted)]
+    capsys.readouterr()
+    assert main(again_args) == 2
+    assert "2 prediction file(s) of an earlier run are there" in capsys.readouterr().err
+    assert torch.equal(torch.load(predicted / "predictions" / "batch_00000.pt", weights_only=False)["frustum_prob"], prob)
 
     # without --config: the run's own config.yaml, beside the checkpoint's folder
     again = tmp_path / "eval_again"
