@@ -97,12 +97,17 @@ class PredictionWriter(BasePredictionWriter):
         self.output_dir = output_dir
         self.written = 0
 
+    @staticmethod
+    def _rank(trainer: Trainer) -> str:
+        return f"_rank_{trainer.global_rank}" if trainer.world_size > 1 else ""
+
     def folder(self, trainer: Trainer) -> Path:
         return Path(self.output_dir) if self.output_dir else Path(trainer.log_dir or trainer.default_root_dir) / "predictions"
 
     def on_predict_start(self, trainer: Trainer, pl_module: LightningModule) -> None:
         self.written = 0
-        earlier = sorted(self.folder(trainer).glob("batch_*.pt"))
+        # each DDP rank checks only its own files: another rank may already be writing
+        earlier = sorted(self.folder(trainer).glob(f"batch_*{self._rank(trainer)}.pt"))
         if earlier:
             raise FileExistsError(
                 f"{self.folder(trainer)}: {len(earlier)} prediction file(s) of an earlier run are there; "
@@ -112,10 +117,9 @@ class PredictionWriter(BasePredictionWriter):
     def write_on_batch_end(self, trainer, pl_module, prediction: Any, batch_indices, batch, batch_idx: int, dataloader_idx: int = 0) -> None:
         record = {k: v.detach().cpu() if torch.is_tensor(v) else v for k, v in dict(prediction).items()}
         record.update({k: batch[k].detach().cpu() if torch.is_tensor(batch[k]) else batch[k] for k in PREDICTION_CONTEXT if k in batch})
-        rank = f"_rank_{trainer.global_rank}" if trainer.world_size > 1 else ""
         buffer = io.BytesIO()
         torch.save(record, buffer)
-        write_atomic(self.folder(trainer) / f"batch_{batch_idx:05d}{rank}.pt", buffer.getvalue())
+        write_atomic(self.folder(trainer) / f"batch_{batch_idx:05d}{self._rank(trainer)}.pt", buffer.getvalue())
         self.written += 1
 
     def on_predict_end(self, trainer: Trainer, pl_module: LightningModule) -> None:

@@ -472,3 +472,21 @@ def test_same_seed_same_metrics_and_evaluate_is_deterministic(tiny_world, tmp_pa
         for entry in outputs[-1].values():
             entry.pop("time_per_frame")
     assert outputs[0] == outputs[1]
+
+
+def test_prediction_writer_ranks_write_beside_each_other_but_not_over_an_earlier_run(tmp_path):
+    import types
+
+    from deepi2p.callbacks import PredictionWriter
+
+    writer = PredictionWriter(str(tmp_path))
+    ranks = [types.SimpleNamespace(world_size=2, global_rank=r, is_global_zero=r == 0) for r in (0, 1)]
+    for trainer in ranks:
+        # rank 1 starts after rank 0 has written: its own files only are checked
+        writer.on_predict_start(trainer, None)
+        writer.write_on_batch_end(trainer, None, {"frustum_prob": torch.rand(1, 4)}, None, {"points": torch.rand(1, 4, 3), "sequence": ["00"]}, 0)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["batch_00000_rank_0.pt", "batch_00000_rank_1.pt"]
+    saved = torch.load(tmp_path / "batch_00000_rank_1.pt", weights_only=False)
+    assert saved["points"].shape == (1, 4, 3) and saved["sequence"] == ["00"]
+    with pytest.raises(FileExistsError, match="1 prediction file"):
+        writer.on_predict_start(ranks[0], None)
