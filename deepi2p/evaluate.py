@@ -94,7 +94,7 @@ def check_device(name: str) -> torch.device:
     elif device.type == "mps" and not torch.backends.mps.is_available():
         raise UserError(f"--device {name}: MPS is not available here; use --device cpu")
     elif device.type not in ("cpu", "cuda", "mps"):
-        raise UserError(f"--device {name}: register runs on cpu, cuda or mps")
+        raise UserError(f"--device {name}: use cpu, cuda or mps")
     return device
 
 
