@@ -7,7 +7,7 @@ variant of ``bench_label_noise.VARIANTS`` and ``PROBABILITY_VARIANTS`` (frustum 
 (batches of 8, as ``deepi2p evaluate``), so the variants differ only in the solver.
 
     python benchmarks/bench_trained_labels.py --config configs/synthetic.yaml \\
-        --ckpt_path runs/synthetic/csv/version_0/checkpoints/last.ckpt
+        --ckpt_path runs/synthetic/csv/version_0/checkpoints/last.ckpt [--seeds 0 1 2 3]
 
 Prints a markdown table for benchmarks/RESULTS.md.
 """
@@ -44,10 +44,15 @@ GRID_VARIANTS = {
 }
 
 
-def model_labels(config: str, ckpt_path: str) -> dict:
-    """The test split's points, K, G_gt, true labels and the model's probabilities."""
+def model_labels(config: str, ckpt_path: str, seed: int | None = None) -> dict:
+    """The test split's points, K, G_gt, true labels and the model's probabilities.
+
+    ``seed``: the data module's seed of the test draws (each frame's ``G_r`` and
+    point sample), instead of the config's: another seed is another set of pairs.
+    """
     parser = build_parser()
-    cfg = parser.parse_args(["--config", config, "--ckpt_path", ckpt_path])
+    overrides = [] if seed is None else ["--data.init_args.seed", str(seed)]
+    cfg = parser.parse_args(["--config", config, "--ckpt_path", ckpt_path, *overrides])
     objects = parser.instantiate(cfg)
     model, datamodule = objects.model, objects.data
     load_checkpoint(model, ckpt_path)
@@ -71,14 +76,21 @@ def main() -> None:
     parser.add_argument("--config", default="configs/synthetic.yaml")
     parser.add_argument("--ckpt_path", required=True)
     parser.add_argument("--batch_size", type=int, default=8)
+    parser.add_argument(
+        "--seeds", type=int, nargs="*", default=None,
+        help="seeds of the test draws (G_r, point sample), one test split each, all pooled: "
+        "4 seeds = 4 x 150 pairs, for a rate with half the binomial error (default: the config's seed)",
+    )  # fmt: skip
     every = {**VARIANTS, **PROBABILITY_VARIANTS, **GRID_VARIANTS}
     parser.add_argument("--variants", nargs="*", default=list(every), choices=list(every))
     args = parser.parse_args()
-    data = model_labels(args.config, args.ckpt_path)
+    splits = [model_labels(args.config, args.ckpt_path, seed) for seed in (args.seeds or [None])]
+    data = {key: torch.cat([split[key] for split in splits]) for key in splits[0] if key != "image_size"}
+    data["image_size"] = splits[0]["image_size"]
     predicted, truth = data["prob"] > 0.5, data["truth"]
     n = len(truth)
     print(f"machine: {platform.processor() or platform.machine()}, {torch.get_num_threads()} threads, torch {torch.__version__}")
-    print(f"{n} test pairs; model labels: frustum accuracy {(predicted == truth).float().mean():.2%}, "
+    print(f"{n} test pairs (test-draw seeds: {args.seeds or 'the config'}); model labels: frustum accuracy {(predicted == truth).float().mean():.2%}, "
           f"inside IoU {(predicted & truth).sum() / (predicted | truth).sum():.2%}\n")  # fmt: skip
     print("| InverseProjectionSolver (dof 2d) | success | RTE mean / median (m) | RRE mean / median (deg) | s / frame |")
     print("|---|---|---|---|---|")
