@@ -252,7 +252,7 @@ def test_cache_serves_decoded_samples(world, tmp_path):
 
 
 def test_missing_folders_fail_at_construction(tmp_path, world):
-    with pytest.raises(DatasetError, match="KITTI root folder not found"):
+    with pytest.raises(DatasetError, match=r"nowhere: KITTI root folder not found .*deepi2p synth"):
         KittiOdometry(tmp_path / "nowhere", ["00"], **SMALL)
     with pytest.raises(DatasetError, match=r"sequences/07: sequence folder not found"):
         KittiOdometry(world, ["07"], **SMALL)

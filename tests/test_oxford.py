@@ -225,6 +225,9 @@ def test_oxford_default_image_pipeline_and_intrinsics(tmp_path):
 
 
 def test_oxford_bad_layouts_raise_naming_the_file(tmp_path):
+    # a missing root says how to make one
+    with pytest.raises(DatasetError, match=r"nowhere: Oxford root folder not found .*deepi2p prepare-oxford"):
+        Oxford(tmp_path / "nowhere")
     folder = write_layout(tmp_path)
     np.save(folder / "camera_poses.npy", np.stack([np.eye(4)] * 2))
     with pytest.raises(DatasetError, match=r"camera_poses.npy: shape \(2, 4, 4\), expected \(3, 4, 4\)"):

@@ -135,7 +135,10 @@ class KittiOdometry(PairDataset):
         self.accumulation_offsets = sorted(set(accumulation_offsets) - {0})
         self.cache_dir = None if cache_dir is None else Path(cache_dir)
         if not self.root.is_dir():
-            raise DatasetError(f"{self.root}: KITTI root folder not found")
+            raise DatasetError(
+                f"{self.root}: KITTI root folder not found (the folder holding sequences/XX/; "
+                "set data.init_args.root, or generate a world in this layout with `deepi2p synth`)"
+            )
         if not sequences:
             raise ValueError("no sequences given")
         for camera in self.cameras:

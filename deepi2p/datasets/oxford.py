@@ -89,7 +89,10 @@ class Oxford(PairDataset):
         self.max_translation = max_translation
         self.window = math.ceil(max_translation / cloud_interval)
         if not self.root.is_dir():
-            raise DatasetError(f"{self.root}: Oxford root folder not found")
+            raise DatasetError(
+                f"{self.root}: Oxford root folder not found (set data.init_args.root; "
+                "build it from the raw RobotCar release with `deepi2p prepare-oxford`)"
+            )
         if traversals is None:
             traversals = read_traversal_list(self.root / ("train.txt" if split == "train" else "val.txt"))
         if not traversals:
