@@ -82,6 +82,16 @@ def build_parser() -> ArgumentParser:
     parser.add_argument("--ckpt", type=str, required=True, help="DeepI2P checkpoint of `deepi2p fit`")
     parser.add_subclass_arguments(PoseSolver, "solver", default=DEFAULT_SOLVER, help="the pose solver (default: the KITTI / Oxford configs' label-noise-robust InverseProjectionSolver)")
     parser.add_argument("--cloud_axes", type=str, default="lidar", help="lidar (x fwd, y left, z up) or camera (x right, y down, z fwd)")
+    parser.add_argument(
+        "--near", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"),
+        help="the camera's approximate position in the cloud's frame, m (a lidar map: e.g. from GPS; "
+        "the solver searches around it, within its translation_range); default: the cloud's origin (a scan of the car's lidar)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--heading", type=float, default=0.0,
+        help="the camera's approximate viewing direction, degrees counter-clockwise seen from above from the "
+        "cloud's forward axis (x for lidar axes, z for camera axes); matters for a model trained with a small yaw range",
+    )  # fmt: skip
     # None: the checkpoint's training data settings (what `deepi2p fit` saved)
     parser.add_argument("--crop_top", type=Optional[int], default=None, help="image rows dropped from the top (default: as in training)")
     parser.add_argument("--crop_bottom", type=Optional[int], default=None, help="image rows dropped from the bottom (default: as in training)")
@@ -119,7 +129,8 @@ def main(argv: list[str] | None = None) -> int:
         settings.update(given)
         print(f"preprocessing: {', '.join(f'{k} {v:g}' for k, v in settings.items())} "
               f"({source}{'; given: ' + ', '.join(given) if given else ''})")
-        pair = SinglePair(cfg.image, cfg.points, K, cfg.cloud_axes, image_size=model.image_size, **settings)
+        pair = SinglePair(cfg.image, cfg.points, K, cfg.cloud_axes, image_size=model.image_size, **settings,
+                          near=cfg.near, heading=cfg.heading)  # fmt: skip
         sample = pair[0]
     except (UserError, DatasetError, ValueError) as error:
         print(f"deepi2p register: error: {error}", file=sys.stderr)
@@ -130,7 +141,8 @@ def main(argv: list[str] | None = None) -> int:
         out = model(batch)
         _, results, times = model.solve(batch, out, 0)
     result = results[solver.name]
-    G = result.pose[0].double().cpu().numpy() @ pair.axes
+    G_sample = result.pose[0].double().cpu().numpy()
+    G = G_sample @ pair.to_sample
     np.set_printoptions(precision=6, suppress=True)
     print(f"pose (point-cloud frame -> camera frame), {solver.name}, cost {float(result.cost[0]):.4g}, "
           f"{'solved' if bool(result.success[0]) else 'FLAGGED AS FAILED'}, {times[solver.name]:.2f} s:")
@@ -139,11 +151,12 @@ def main(argv: list[str] | None = None) -> int:
         "image": str(cfg.image), "points": str(cfg.points), "calib": str(cfg.calib), "checkpoint": str(cfg.ckpt),
         "solver": solver.name, "pose": G.tolist(), "camera_in_cloud": np.linalg.inv(G).tolist(),
         "cost": float(result.cost[0]), "success": bool(result.success[0]), "seconds": times[solver.name],
-        "preprocessing": settings,
+        "preprocessing": settings, "near": pair.near.tolist(), "heading": cfg.heading,
     }
     write_atomic(output / "registration.json", (json.dumps(report, indent=2) + "\n").encode())
     image = torch.from_numpy(pair.image).permute(2, 0, 1).float() / 255.0
-    projection_figure(image, torch.from_numpy(pair.cloud[:, :3]), torch.from_numpy(G), torch.from_numpy(K),
+    # the points near the camera, centred on --near (a map's coordinates would lose precision)
+    projection_figure(image, torch.from_numpy(pair.local_cloud()[:, :3]), torch.from_numpy(G_sample @ pair.rotation), torch.from_numpy(K),
                       output / "registration.png", title=f"{solver.name}: cost {float(result.cost[0]):.3g}")
     print(f"wrote {output / 'registration.json'} and {output / 'registration.png'}")
     return 0

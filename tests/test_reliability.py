@@ -241,6 +241,77 @@ def test_register_keeps_an_earlier_registration(kitti_sample, tiny_checkpoint, t
     assert json.loads(first.read_text())["image"] == str(other)
 
 
+def test_register_in_a_lidar_map_with_near_and_heading(kitti_sample, tiny_checkpoint, tmp_path, capsys):
+    # The scan placed in a "map" frame at UTM-like coordinates (float64 .npy),
+    # turned 30 deg: with --near at the scan's origin and --heading 30 the same
+    # registration comes back, expressed in the map's frame.
+    from deepi2p.datasets.kitti_io import read_velodyne
+
+    scan = kitti_sample / "sequences" / "00" / "velodyne" / "000000.bin"
+    cloud = read_velodyne(scan).astype(np.float64)
+    yaw = np.deg2rad(30.0)
+    M = np.eye(4)
+    M[:2, :2] = [[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]]
+    M[:3, 3] = [500123.25, 5400321.5, 35.0]
+    world = cloud.copy()
+    world[:, :3] = cloud[:, :3] @ M[:3, :3].T + M[:3, 3]
+    # far-away points of the map that must not enter the registration
+    world = np.vstack([world, world[:5000] + [0.0, 400.0, 0.0, 0.0]])
+    np.save(tmp_path / "map.npy", world)
+
+    assert main(register_args(kitti_sample, tiny_checkpoint, tmp_path / "a")) == 0
+    G_scan = np.array(json.loads((tmp_path / "a" / "reg" / "registration.json").read_text())["pose"])
+    args = register_args(kitti_sample, tiny_checkpoint, tmp_path / "b", **{"--points": tmp_path / "map.npy"})
+    assert main(args + ["--near", *map(str, M[:3, 3]), "--heading", "30"]) == 0
+    report = json.loads((tmp_path / "b" / "reg" / "registration.json").read_text())
+    # (the untrained model's solve may fail, giving the identity in the sample's
+    # frame; the frames' algebra is checked on real samples below)
+    G_map = np.array(report["pose"])
+    np.testing.assert_allclose(G_map @ M, G_scan, atol=2e-3)
+    assert report["near"] == list(M[:3, 3]) and report["heading"] == 30.0
+    # without --near the map's points are hundreds of km from its origin
+    capsys.readouterr()
+    assert main(register_args(kitti_sample, tiny_checkpoint, tmp_path / "c", **{"--points": tmp_path / "map.npy"})) == 2
+    assert "no points within" in capsys.readouterr().err
+
+
+def test_a_map_sample_is_the_scan_sample_and_poses_map_back(kitti_sample, tmp_path):
+    from deepi2p.datasets.kitti_io import read_calib, read_velodyne
+    from deepi2p.datasets.single import SinglePair
+
+    sequence = kitti_sample / "sequences" / "00"
+    K = read_calib(sequence / "calib.txt")["P2"][:, :3]
+    scan = read_velodyne(sequence / "velodyne" / "000000.bin").astype(np.float64)
+    yaw = np.deg2rad(-75.0)
+    M = np.eye(4)
+    M[:2, :2] = [[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]]
+    M[:3, 3] = [500123.25, 5400321.5, 35.0]
+    world = scan.copy()
+    world[:, :3] = scan[:, :3] @ M[:3, :3].T + M[:3, 3]
+    world = np.vstack([world, world[:5000] + [0.0, 400.0, 0.0, 0.0]])
+    np.save(tmp_path / "map.npy", world)
+    settings = dict(num_points=2048, image_size=(64, 256), image_scale=0.25, num_nodes1=16, num_nodes2=8)
+    image = sequence / "image_2" / "000000.png"
+    from_scan = SinglePair(image, sequence / "velodyne" / "000000.bin", K, **settings)
+    from_map = SinglePair(image, tmp_path / "map.npy", K, near=M[:3, 3], heading=-75.0, **settings)
+    assert from_map.cloud.dtype == np.float64  # the .npy's doubles are kept
+    a, b = from_scan[0], from_map[0]
+    # the same points reach the model (float64 centring: no metres lost to float32 at 5e6 m)
+    torch.testing.assert_close(b["points"], a["points"], atol=1e-4, rtol=0)
+    torch.testing.assert_close(b["features"], a["features"])
+    # a pose G solved on the sample is G @ to_sample in either file's frame: in
+    # the map's it is the scan's moved by M (for every G)
+    np.testing.assert_allclose(from_map.to_sample @ M, from_scan.to_sample, atol=1e-6)
+    G = np.eye(4)
+    G[:3, 3] = [0.5, 0.0, -2.0]
+    point = np.array([3.0, -1.0, 1.5, 1.0])  # in the scan's frame
+    np.testing.assert_allclose(G @ from_map.to_sample @ (M @ point), G @ from_scan.to_sample @ point, atol=1e-6)
+    # points beyond max_range of --near are not used
+    assert len(from_map.local_cloud()) == len(from_scan.local_cloud())
+    with pytest.raises(ValueError, match="near must be 3 finite numbers"):
+        SinglePair(image, tmp_path / "map.npy", K, near=[1.0, np.nan, 0.0], **settings)
+
+
 @pytest.mark.parametrize("device", ["gpu", "cuda:99"])
 def test_register_names_a_device_it_cannot_use(kitti_sample, tiny_checkpoint, tmp_path, capsys, device):
     # checked before the model runs: one line, no traceback, nothing written

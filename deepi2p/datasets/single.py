@@ -5,6 +5,11 @@ The cloud is read from ``.bin`` (KITTI float32 x, y, z, reflectance), ``.npy``
 an optional intensity property), rotated into camera axes (the 2D solvers
 search yaw about the camera's vertical axis, so 'up' must be -y) and processed
 like a test sample of the training data: same crop, scale, point count, nodes.
+
+A scan of the car's own lidar has the camera near its origin. A larger cloud
+(a lidar map) is re-centred on an approximate camera position, ``near``, and
+turned by an approximate ``heading``, so that the camera sits where training
+put it: at the origin, looking along the cloud's forward axis.
 """
 
 from __future__ import annotations
@@ -22,7 +27,9 @@ LIDAR_TO_CAMERA_AXES = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 
 
 
 def read_points(path: str | Path) -> np.ndarray:
-    """A point cloud file as ``(P, 4)`` float32: x, y, z, intensity (0 when absent)."""
+    """A point cloud file as ``(P, 4)``: x, y, z, intensity (0 when absent);
+    float64 where the file stores doubles (a map in UTM coordinates keeps its
+    centimetres), otherwise float32."""
     path = Path(path)
     if not path.is_file():
         raise DatasetError(f"{path}: point cloud file not found")
@@ -44,9 +51,9 @@ def read_points(path: str | Path) -> np.ndarray:
         raise DatasetError(f"{path}: unknown point cloud format {suffix!r} (use .bin, .npy or .ply)")
     if cloud.ndim != 2 or cloud.shape[1] not in (3, 4):
         raise DatasetError(f"{path}: array of shape {cloud.shape}, expected (P, 3) or (P, 4)")
-    cloud = cloud.astype(np.float32)
+    cloud = cloud.astype(np.float64 if cloud.dtype == np.float64 else np.float32)
     if cloud.shape[1] == 3:
-        cloud = np.hstack([cloud, np.zeros((len(cloud), 1), np.float32)])
+        cloud = np.hstack([cloud, np.zeros((len(cloud), 1), cloud.dtype)])
     if len(cloud) == 0:
         raise DatasetError(f"{path}: no points")
     if not np.isfinite(cloud).all():
@@ -94,7 +101,9 @@ def _read_ply(path: Path) -> np.ndarray:
         raise DatasetError(f"{path}: PLY format {fmt!r} not supported (ascii or binary_little_endian)")
     intensity_name = next((n for n in ("intensity", "reflectance", "scalar_intensity") if n in names), None)
     columns = [table["x"], table["y"], table["z"], table[intensity_name] if intensity_name else np.zeros(count)]
-    return np.stack([np.asarray(c, dtype=np.float32) for c in columns], 1)
+    # doubles (or text) stay float64: a map's large coordinates keep their precision
+    double = fmt == "ascii" or any(types[names.index(axis)] == "f8" for axis in "xyz")
+    return np.stack([np.asarray(c, dtype=np.float64 if double else np.float32) for c in columns], 1)
 
 
 class SinglePair(PairDataset):
@@ -102,8 +111,15 @@ class SinglePair(PairDataset):
 
     ``cloud_axes`` says how the cloud is oriented: ``lidar`` (x forward, y left,
     z up: KITTI's velodyne and most lidars) or ``camera`` (x right, y down,
-    z forward). :attr:`axes` ``(4, 4)`` is the rotation applied to reach camera
-    axes, so a pose solved for the sample, ``G``, is ``G @ axes`` for the file's
+    z forward). ``near (3,)``: the camera's approximate position in the cloud's
+    frame (metres; default its origin); ``heading``: the approximate direction
+    of its optical axis, degrees counter-clockwise seen from above from the
+    cloud's forward axis (x for lidar axes, z for camera axes). Only points
+    within ``max_range`` of ``near`` (horizontally) are used.
+
+    :attr:`to_sample` ``(4, 4)`` is the rigid transform from the file's cloud to
+    the sample's (camera axes, ``near`` at the origin, turned by ``heading``),
+    so a pose solved for the sample, ``G``, is ``G @ to_sample`` for the file's
     cloud. ``G_gt`` of the sample is meaningless (the pose is what is sought).
     """
 
@@ -121,6 +137,8 @@ class SinglePair(PairDataset):
         max_range: float = 80.0,
         num_nodes1: int = 128,
         num_nodes2: int = 64,
+        near: tuple[float, float, float] | None = None,
+        heading: float = 0.0,
     ) -> None:
         super().__init__(
             "test", num_points, image_size, crop_top, crop_bottom, image_scale, max_range, 0.0,
@@ -128,22 +146,43 @@ class SinglePair(PairDataset):
         )  # fmt: skip
         if cloud_axes not in ("lidar", "camera"):
             raise ValueError(f"cloud_axes must be 'lidar' or 'camera', not {cloud_axes!r}")
+        near = np.zeros(3) if near is None else np.asarray(near, dtype=np.float64)
+        if near.shape != (3,) or not np.isfinite(near).all() or not np.isfinite(heading):
+            raise ValueError(f"near must be 3 finite numbers (x y z, metres) and heading a finite angle, not {near} / {heading}")
         self.image_path = Path(image_path)
         self.points_path = Path(points_path)
         self.K = np.asarray(K, dtype=np.float64)
-        self.axes = np.eye(4)
-        if cloud_axes == "lidar":
-            self.axes[:3, :3] = LIDAR_TO_CAMERA_AXES
+        axes = LIDAR_TO_CAMERA_AXES if cloud_axes == "lidar" else np.eye(3)
+        # the cloud's horizontal axes (lidar x, y; camera x, z)
+        self._horizontal = [0, 1] if cloud_axes == "lidar" else [0, 2]
+        c, s = np.cos(np.deg2rad(heading)), np.sin(np.deg2rad(heading))
+        # about camera y: turns the optical axis (-sin, 0, cos), in camera axes, onto +z
+        turn = np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+        self.near = near
+        # the sample's points are the file's minus `near` (in float64), turned:
+        # `rotation`; from the file's frame, `to_sample` = rotation @ shift
+        self.rotation = np.eye(4)
+        self.rotation[:3, :3] = turn @ axes
+        self.to_sample = self.rotation.copy()
+        self.to_sample[:3, 3] = -self.rotation[:3, :3] @ near
         self.cloud = read_points(self.points_path)
         self.image = read_image(self.image_path)
 
     def __len__(self) -> int:
         return 1
 
+    def local_cloud(self) -> np.ndarray:
+        """``(P', 4)`` float32: the file's points within ``max_range`` of ``near``
+        along both horizontal axes (a superset of those the range filter keeps),
+        minus ``near`` (still in the file's axes; :attr:`rotation` turns them
+        into the sample's frame)."""
+        keep = (np.abs(self.cloud[:, self._horizontal] - self.near[self._horizontal]) <= self.max_range).all(1)
+        local = self.cloud[keep]
+        local[:, :3] -= self.near
+        return local.astype(np.float32)
+
     def _read(self, index: int, rng: np.random.Generator) -> RawPair:
-        cloud = self.cloud.copy()
-        cloud[:, :3] = cloud[:, :3] @ self.axes[:3, :3].T
         return RawPair(
-            image=self.image, image_path=self.image_path, K=self.K, cloud=cloud, cloud_path=self.points_path,
-            G_pc_cam=np.eye(4), sequence=self.image_path.stem, image_frame=0, cloud_frame=0,
+            image=self.image, image_path=self.image_path, K=self.K, cloud=self.local_cloud(), cloud_path=self.points_path,
+            G_pc_cam=np.eye(4), sequence=self.image_path.stem, image_frame=0, cloud_frame=0, cloud_to_camera=self.rotation,
         )
