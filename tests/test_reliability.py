@@ -241,24 +241,28 @@ def test_register_keeps_an_earlier_registration(kitti_sample, tiny_checkpoint, t
     assert json.loads(first.read_text())["image"] == str(other)
 
 
+def write_map(sample: Path, path: Path, heading: float) -> np.ndarray:
+    """The sample's first scan placed in a "map" at UTM-like coordinates, turned
+    by ``heading`` degrees about the up axis, plus far-away points that must not
+    enter a registration; saved as float64 ``.npy``. Returns the scan -> map ``M (4, 4)``."""
+    from deepi2p.datasets.kitti_io import read_velodyne
+
+    scan = read_velodyne(sample / "sequences" / "00" / "velodyne" / "000000.bin").astype(np.float64)
+    yaw = np.deg2rad(heading)
+    M = np.eye(4)
+    M[:2, :2] = [[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]]
+    M[:3, 3] = [500123.25, 5400321.5, 35.0]
+    world = scan.copy()
+    world[:, :3] = scan[:, :3] @ M[:3, :3].T + M[:3, 3]
+    np.save(path, np.vstack([world, world[:5000] + [0.0, 400.0, 0.0, 0.0]]))
+    return M
+
+
 def test_register_in_a_lidar_map_with_near_and_heading(kitti_sample, tiny_checkpoint, tmp_path, capsys):
     # The scan placed in a "map" frame at UTM-like coordinates (float64 .npy),
     # turned 30 deg: with --near at the scan's origin and --heading 30 the same
     # registration comes back, expressed in the map's frame.
-    from deepi2p.datasets.kitti_io import read_velodyne
-
-    scan = kitti_sample / "sequences" / "00" / "velodyne" / "000000.bin"
-    cloud = read_velodyne(scan).astype(np.float64)
-    yaw = np.deg2rad(30.0)
-    M = np.eye(4)
-    M[:2, :2] = [[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]]
-    M[:3, 3] = [500123.25, 5400321.5, 35.0]
-    world = cloud.copy()
-    world[:, :3] = cloud[:, :3] @ M[:3, :3].T + M[:3, 3]
-    # far-away points of the map that must not enter the registration
-    world = np.vstack([world, world[:5000] + [0.0, 400.0, 0.0, 0.0]])
-    np.save(tmp_path / "map.npy", world)
-
+    M = write_map(kitti_sample, tmp_path / "map.npy", 30.0)
     assert main(register_args(kitti_sample, tiny_checkpoint, tmp_path / "a")) == 0
     G_scan = np.array(json.loads((tmp_path / "a" / "reg" / "registration.json").read_text())["pose"])
     args = register_args(kitti_sample, tiny_checkpoint, tmp_path / "b", **{"--points": tmp_path / "map.npy"})
@@ -276,20 +280,12 @@ def test_register_in_a_lidar_map_with_near_and_heading(kitti_sample, tiny_checkp
 
 
 def test_a_map_sample_is_the_scan_sample_and_poses_map_back(kitti_sample, tmp_path):
-    from deepi2p.datasets.kitti_io import read_calib, read_velodyne
+    from deepi2p.datasets.kitti_io import read_calib
     from deepi2p.datasets.single import SinglePair
 
     sequence = kitti_sample / "sequences" / "00"
     K = read_calib(sequence / "calib.txt")["P2"][:, :3]
-    scan = read_velodyne(sequence / "velodyne" / "000000.bin").astype(np.float64)
-    yaw = np.deg2rad(-75.0)
-    M = np.eye(4)
-    M[:2, :2] = [[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]]
-    M[:3, 3] = [500123.25, 5400321.5, 35.0]
-    world = scan.copy()
-    world[:, :3] = scan[:, :3] @ M[:3, :3].T + M[:3, 3]
-    world = np.vstack([world, world[:5000] + [0.0, 400.0, 0.0, 0.0]])
-    np.save(tmp_path / "map.npy", world)
+    M = write_map(kitti_sample, tmp_path / "map.npy", -75.0)
     settings = dict(num_points=2048, image_size=(64, 256), image_scale=0.25, num_nodes1=16, num_nodes2=8)
     image = sequence / "image_2" / "000000.png"
     from_scan = SinglePair(image, sequence / "velodyne" / "000000.bin", K, **settings)
