@@ -3,14 +3,19 @@
 Runs a trained DeepI2P checkpoint on the pair, solves the pose with the chosen
 solver, prints the 4 x 4 pose (point-cloud frame -> camera frame) and its cost,
 and writes ``registration.json`` and ``registration.png`` (the cloud projected
-into the image with the solved pose) into ``--output``.
+into the image with the solved pose) into ``--output``. With ``--pairs`` it
+registers every row of a CSV (images of a drive against one lidar map, say),
+reading the model and each cloud once.
 """
 
 from __future__ import annotations
 
+import csv
 import inspect
+import io
 import json
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional
 
@@ -75,8 +80,14 @@ def build_parser() -> ArgumentParser:
     from . import solvers  # noqa: F401  (short solver names)
 
     parser = ArgumentParser(prog="deepi2p register", description=__doc__.splitlines()[0])
-    parser.add_argument("--image", type=str, required=True, help="camera image (png / jpg)")
-    parser.add_argument("--points", type=str, required=True, help="point cloud: .bin (KITTI), .npy (P x 3|4) or .ply")
+    parser.add_argument("--image", type=Optional[str], default=None, help="camera image (png / jpg); or --pairs")
+    parser.add_argument(
+        "--pairs", type=Optional[str], default=None,
+        help="CSV of many registrations, one per row (the model and each cloud are read once): a header with "
+        "'image' and optionally 'points', 'near_x', 'near_y', 'near_z', 'heading' (empty or absent: the flags' values); "
+        "relative paths are relative to the CSV. Writes NNNNN_<image>.json / .png per row and registrations.csv",
+    )  # fmt: skip
+    parser.add_argument("--points", type=Optional[str], default=None, help="point cloud: .bin (KITTI), .npy (P x 3|4) or .ply (required unless every --pairs row names one)")
     parser.add_argument("--calib", type=str, required=True, help="KITTI calib.txt, or 9 numbers (K) / 12 numbers (P)")
     parser.add_argument("--camera", type=int, default=2, help="which P<camera> of a KITTI calib.txt")
     parser.add_argument("--ckpt", type=str, required=True, help="DeepI2P checkpoint of `deepi2p fit`")
@@ -98,24 +109,73 @@ def build_parser() -> ArgumentParser:
     parser.add_argument("--image_scale", type=Optional[float], default=None, help="image scale (default: as in training)")
     parser.add_argument("--num_points", type=Optional[int], default=None, help="points sampled from the cloud (default: as in training)")
     parser.add_argument("--max_range", type=Optional[float], default=None, help="points farther than this are dropped, m (default: as in training)")
-    parser.add_argument("--output", type=str, default="runs/register", help="folder for registration.json / .png")
-    parser.add_argument("--overwrite", type=bool, default=False, help="replace an earlier registration in --output")
+    parser.add_argument("--output", type=str, default="runs/register", help="folder for registration.json / .png (--pairs: registrations.csv and a .json / .png per row)")
+    parser.add_argument("--overwrite", type=bool, default=False, help="replace an earlier registration (or --pairs run) in --output")
     parser.add_argument("--device", type=str, default="cpu", help="torch device: cpu, cuda, cuda:1, mps")
     return parser
 
 
+@dataclass
+class Job:
+    """One registration: an image, its cloud, the camera's approximate place."""
+
+    image: str
+    points: str
+    near: Optional[list[float]]
+    heading: float
+
+
+def read_pairs(path: str | Path, points: Optional[str], near: Optional[list[float]], heading: float) -> list[Job]:
+    """The rows of a ``--pairs`` CSV as jobs (see ``build_parser``), or a :class:`UserError`
+    naming the file and row."""
+    path = Path(path)
+    if not path.is_file():
+        raise UserError(f"{path}: pairs file not found")
+    with path.open(newline="") as file:
+        rows = list(csv.DictReader(file))
+    if not rows or "image" not in rows[0]:
+        raise UserError(f"{path}: expected a CSV with a header naming an 'image' column (and optionally points, near_x, near_y, near_z, heading)")
+
+    def resolve(name: str) -> str:
+        return str(Path(name) if Path(name).is_absolute() else path.parent / name)
+
+    jobs = []
+    for line, row in enumerate(rows, start=2):
+        try:
+            image = (row.get("image") or "").strip()
+            cloud = (row.get("points") or "").strip()
+            if not image or not (cloud or points):
+                raise ValueError("needs an image and a points file (a 'points' column or --points)")
+            given = [(row.get(f"near_{axis}") or "").strip() for axis in "xyz"]
+            if any(given) and not all(given):
+                raise ValueError("near_x, near_y and near_z go together")
+            jobs.append(Job(
+                resolve(image), resolve(cloud) if cloud else points,
+                [float(v) for v in given] if all(given) else near,
+                float(row["heading"]) if (row.get("heading") or "").strip() else heading,
+            ))  # fmt: skip
+        except ValueError as error:
+            raise UserError(f"{path}, line {line}: {error}") from None
+    return jobs
+
+
 def main(argv: list[str] | None = None) -> int:
-    from .datasets.single import SinglePair
-    from .figures import projection_figure
     from .models import DeepI2P
 
     parser = build_parser()
     cfg = parser.parse_args(argv)
     output = Path(cfg.output)
+    batch = cfg.pairs is not None
     try:
+        if batch == (cfg.image is not None):
+            raise UserError("give --image (one registration) or --pairs (a CSV of many), not both or neither")
+        if not batch and cfg.points is None:
+            raise UserError("--points is required with --image")
         # before the model runs: the default --output is shared by every registration
-        if (output / "registration.json").exists() and not cfg.overwrite:
-            raise UserError(f"{output / 'registration.json'} exists: choose another --output or pass --overwrite true")
+        first = output / ("registrations.csv" if batch else "registration.json")
+        if first.exists() and not cfg.overwrite:
+            raise UserError(f"{first} exists: choose another --output or pass --overwrite true")
+        jobs = read_pairs(cfg.pairs, cfg.points, cfg.near, cfg.heading) if batch else [Job(cfg.image, cfg.points, cfg.near, cfg.heading)]
         device = check_device(cfg.device)
         solver = parser.instantiate(cfg).solver
         checkpoint = read_checkpoint(cfg.ckpt)
@@ -129,14 +189,26 @@ def main(argv: list[str] | None = None) -> int:
         settings.update(given)
         print(f"preprocessing: {', '.join(f'{k} {v:g}' for k, v in settings.items())} "
               f"({source}{'; given: ' + ', '.join(given) if given else ''})")
-        pair = SinglePair(cfg.image, cfg.points, K, cfg.cloud_axes, image_size=model.image_size, **settings,
-                          near=cfg.near, heading=cfg.heading)  # fmt: skip
-        sample = pair[0]
+        model = model.to(device).eval()
+        if not batch:
+            register_one(model, solver, jobs[0], K, settings, cfg, device, output / "registration")
+            return 0
     except (UserError, DatasetError, ValueError) as error:
         print(f"deepi2p register: error: {error}", file=sys.stderr)
         return 2
+    return register_many(model, solver, jobs, K, settings, cfg, device, output)
+
+
+def register_one(model, solver: PoseSolver, job: Job, K: np.ndarray, settings: dict, cfg, device, stem: Path, cloud=None) -> dict:
+    """Register one job; print the pose, write ``stem``.json / .png; return the report.
+    ``cloud``: the job's points already read (one map for many images)."""
+    from .datasets.single import SinglePair
+    from .figures import projection_figure
+
+    pair = SinglePair(job.image, job.points, K, cfg.cloud_axes, image_size=model.image_size, **settings,
+                      near=job.near, heading=job.heading, cloud=cloud)  # fmt: skip
+    sample = pair[0]
     batch = {k: v[None].to(device) if torch.is_tensor(v) else [v] for k, v in sample.items()}
-    model = model.to(device).eval()
     with torch.no_grad():
         out = model(batch)
         _, results, times = model.solve(batch, out, 0)
@@ -144,22 +216,62 @@ def main(argv: list[str] | None = None) -> int:
     G_sample = result.pose[0].double().cpu().numpy()
     G = G_sample @ pair.to_sample
     np.set_printoptions(precision=6, suppress=True)
-    print(f"pose (point-cloud frame -> camera frame), {solver.name}, cost {float(result.cost[0]):.4g}, "
+    print(f"{job.image}: pose (point-cloud frame -> camera frame), {solver.name}, cost {float(result.cost[0]):.4g}, "
           f"{'solved' if bool(result.success[0]) else 'FLAGGED AS FAILED'}, {times[solver.name]:.2f} s:")
     print(G)
     report = {
-        "image": str(cfg.image), "points": str(cfg.points), "calib": str(cfg.calib), "checkpoint": str(cfg.ckpt),
+        "image": str(job.image), "points": str(job.points), "calib": str(cfg.calib), "checkpoint": str(cfg.ckpt),
         "solver": solver.name, "pose": G.tolist(), "camera_in_cloud": np.linalg.inv(G).tolist(),
         "cost": float(result.cost[0]), "success": bool(result.success[0]), "seconds": times[solver.name],
-        "preprocessing": settings, "near": pair.near.tolist(), "heading": cfg.heading,
+        "preprocessing": settings, "near": pair.near.tolist(), "heading": job.heading,
     }
-    write_atomic(output / "registration.json", (json.dumps(report, indent=2) + "\n").encode())
+    json_path, png_path = stem.with_name(stem.name + ".json"), stem.with_name(stem.name + ".png")
+    write_atomic(json_path, (json.dumps(report, indent=2) + "\n").encode())
     image = torch.from_numpy(pair.image).permute(2, 0, 1).float() / 255.0
     # the points near the camera, centred on --near (a map's coordinates would lose precision)
     projection_figure(image, torch.from_numpy(pair.local_cloud()[:, :3]), torch.from_numpy(G_sample @ pair.rotation), torch.from_numpy(K),
-                      output / "registration.png", title=f"{solver.name}: cost {float(result.cost[0]):.3g}")
-    print(f"wrote {output / 'registration.json'} and {output / 'registration.png'}")
-    return 0
+                      png_path, title=f"{solver.name}: cost {float(result.cost[0]):.3g}")  # fmt: skip
+    print(f"wrote {json_path} and {png_path}")
+    return report
+
+
+SUMMARY_COLUMNS = ("row", "image", "points", "success", "cost", "camera_x", "camera_y", "camera_z", "seconds", "json", "error")
+
+
+def register_many(model, solver: PoseSolver, jobs: list[Job], K: np.ndarray, settings: dict, cfg, device, output: Path) -> int:
+    """Every ``--pairs`` row, each cloud read once (rows sharing a file in a run);
+    a row that fails is reported and skipped. ``registrations.csv`` sums them up.
+    Exit status 0 when every row was registered (solved or flagged), 2 otherwise."""
+    from .datasets.single import read_points
+
+    rows, cloud_path, cloud = [], None, None
+    for index, job in enumerate(jobs):
+        stem = output / f"{index:05d}_{Path(job.image).stem}"
+        row = dict.fromkeys(SUMMARY_COLUMNS, "")
+        row.update(row=index, image=job.image, points=job.points)
+        print(f"[{index + 1}/{len(jobs)}] {job.image}")
+        try:
+            if job.points != cloud_path:
+                cloud_path, cloud = job.points, None
+                cloud = read_points(job.points)
+            report = register_one(model, solver, job, K, settings, cfg, device, stem, cloud)
+            centre = np.array(report["camera_in_cloud"])[:3, 3]
+            row.update(success=report["success"], cost=f"{report['cost']:.6g}", seconds=f"{report['seconds']:.3f}",
+                       camera_x=f"{centre[0]:.4f}", camera_y=f"{centre[1]:.4f}", camera_z=f"{centre[2]:.4f}",
+                       json=stem.name + ".json")  # fmt: skip
+        except (UserError, DatasetError, ValueError) as error:
+            print(f"deepi2p register: error (row {index}, skipped): {error}", file=sys.stderr)
+            row["error"] = str(error)
+        rows.append(row)
+    lines = io.StringIO()
+    writer = csv.DictWriter(lines, SUMMARY_COLUMNS)
+    writer.writeheader()
+    writer.writerows(rows)
+    write_atomic(output / "registrations.csv", lines.getvalue().encode())
+    failed = sum(bool(row["error"]) for row in rows)
+    print(f"registered {len(rows) - failed} of {len(rows)} images"
+          f"{f' ({failed} failed to load: see the error column)' if failed else ''}; wrote {output / 'registrations.csv'}")
+    return 2 if failed else 0
 
 
 if __name__ == "__main__":

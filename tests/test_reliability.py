@@ -3,6 +3,7 @@ interrupted runs that resume, one process vs two, reproducibility."""
 
 from __future__ import annotations
 
+import csv
 import json
 import os
 import shutil
@@ -277,6 +278,52 @@ def test_register_in_a_lidar_map_with_near_and_heading(kitti_sample, tiny_checkp
     capsys.readouterr()
     assert main(register_args(kitti_sample, tiny_checkpoint, tmp_path / "c", **{"--points": tmp_path / "map.npy"})) == 2
     assert "no points within" in capsys.readouterr().err
+
+
+def test_register_pairs_reads_the_map_once_and_keeps_going(kitti_sample, tiny_checkpoint, tmp_path, capsys, monkeypatch):
+    import deepi2p.datasets.single as single
+
+    M = write_map(kitti_sample, tmp_path / "map.npy", 30.0)
+    images = kitti_sample / "sequences" / "00" / "image_2"
+    near = ",".join(map(str, M[:3, 3]))
+    (tmp_path / "pairs.csv").write_text(
+        "image,points,near_x,near_y,near_z,heading\n"
+        f"{images / '000000.png'},map.npy,{near},30\n"
+        f"missing.png,map.npy,{near},30\n"
+        f"{images / '000001.png'},map.npy,{near},\n"
+    )
+    reads = []
+    monkeypatch.setattr(single, "read_points", lambda path, real=single.read_points: reads.append(path) or real(path))
+    args = register_args(kitti_sample, tiny_checkpoint, tmp_path)
+    del args[args.index("--image") : args.index("--image") + 2]
+    del args[args.index("--points") : args.index("--points") + 2]
+    assert main(args + ["--pairs", str(tmp_path / "pairs.csv"), "--heading", "10"]) == 2  # one row failed
+    captured = capsys.readouterr()
+    assert "row 1, skipped" in captured.err and "missing.png" in captured.err and "registered 2 of 3" in captured.out
+    assert reads == [str(tmp_path / "map.npy")]  # one map for the three rows
+    with (tmp_path / "reg" / "registrations.csv").open() as file:
+        rows = list(csv.DictReader(file))
+    assert [bool(row["error"]) for row in rows] == [False, True, False]
+    first = json.loads((tmp_path / "reg" / rows[0]["json"]).read_text())
+    third = json.loads((tmp_path / "reg" / rows[2]["json"]).read_text())
+    assert first["near"] == list(M[:3, 3]) and first["heading"] == 30.0 and third["heading"] == 10.0  # empty: the flag
+    assert (tmp_path / "reg" / "00000_000000.png").stat().st_size > 1000
+    # the batch's row is the single registration of the same image
+    single_args = register_args(kitti_sample, tiny_checkpoint, tmp_path / "one", **{"--points": tmp_path / "map.npy"})
+    assert main(single_args + ["--near", *map(str, M[:3, 3]), "--heading", "30"]) == 0
+    alone = json.loads((tmp_path / "one" / "reg" / "registration.json").read_text())
+    np.testing.assert_allclose(first["pose"], alone["pose"])
+    # a second run into the same folder is refused; bad CSVs name the file and line
+    capsys.readouterr()
+    assert main(args + ["--pairs", str(tmp_path / "pairs.csv")]) == 2
+    assert "registrations.csv exists" in capsys.readouterr().err
+    (tmp_path / "bad.csv").write_text("image,points,near_x\nx.png,map.npy,3\n")
+    (tmp_path / "nohead.csv").write_text("x.png,map.npy\n")
+    for name, message in (("bad.csv", "bad.csv, line 2: near_x, near_y and near_z go together"), ("nohead.csv", "'image' column")):
+        assert main(args + ["--pairs", str(tmp_path / name), "--output", str(tmp_path / name)]) == 2
+        assert message in capsys.readouterr().err
+    assert main(args + ["--pairs", str(tmp_path / "pairs.csv"), "--image", "x.png", "--output", str(tmp_path / "both")]) == 2
+    assert "not both or neither" in capsys.readouterr().err
 
 
 def test_a_map_sample_is_the_scan_sample_and_poses_map_back(kitti_sample, tmp_path):

@@ -121,6 +121,7 @@ class SinglePair(PairDataset):
     the sample's (camera axes, ``near`` at the origin, turned by ``heading``),
     so a pose solved for the sample, ``G``, is ``G @ to_sample`` for the file's
     cloud. ``G_gt`` of the sample is meaningless (the pose is what is sought).
+    ``cloud``: the points of ``points_path`` already read with :func:`read_points`.
     """
 
     def __init__(
@@ -139,6 +140,7 @@ class SinglePair(PairDataset):
         num_nodes2: int = 64,
         near: tuple[float, float, float] | None = None,
         heading: float = 0.0,
+        cloud: np.ndarray | None = None,
     ) -> None:
         super().__init__(
             "test", num_points, image_size, crop_top, crop_bottom, image_scale, max_range, 0.0,
@@ -165,7 +167,8 @@ class SinglePair(PairDataset):
         self.rotation[:3, :3] = turn @ axes
         self.to_sample = self.rotation.copy()
         self.to_sample[:3, 3] = -self.rotation[:3, :3] @ near
-        self.cloud = read_points(self.points_path)
+        # `cloud`: the file's points already read (read_points), e.g. one map for many images
+        self.cloud = read_points(self.points_path) if cloud is None else cloud
         self.image = read_image(self.image_path)
 
     def __len__(self) -> int:
