@@ -24,7 +24,7 @@ SUBCOMMANDS = {
     "synth": ("deepi2p.synth.cli", "generate a synthetic street world in the KITTI Odometry layout"),
     "prepare-oxford": ("deepi2p.datasets.oxford_prepare", "build the Oxford RobotCar training layout from the raw release"),
     "evaluate": ("deepi2p.evaluate", "run the pose solvers on a split, write metrics.json, CSV and histograms"),
-    "register": ("deepi2p.register", "register one image to one point cloud with a trained model"),
+    "register": ("deepi2p.register", "register an image (or a CSV of many) to a point cloud with a trained model"),
     "report": ("deepi2p.report", "compare runs: Markdown / HTML table and overlaid curves"),
     "demo": ("deepi2p.demo", "the end-to-end demo on the synthetic world (what `make demo` runs)"),
 }
