@@ -193,19 +193,31 @@ def solver_iterations_figure(solvers, batch: dict, labels: dict[str, torch.Tenso
     return iterations_figure(trace, points, given, G_gt, path, title=title or f"{solver.name}: LM iterations")
 
 
+# More points than this in view (a dense map) are thinned evenly: the figure
+# looks the same, and drawing millions of markers takes minutes.
+MAX_DRAWN_POINTS = 100_000
+
+
 def projection_figure(image: torch.Tensor, points: torch.Tensor, G: torch.Tensor, K: torch.Tensor, path: str | Path, title: str = "") -> Path:
-    """``points (N, 3)`` seen through pose ``G (4, 4)`` and ``K (3, 3)`` on ``image (3, H, W)``, coloured by depth."""
+    """``points (N, 3)`` seen through pose ``G (4, 4)`` and ``K (3, 3)`` on ``image (3, H, W)``, coloured by depth
+    (at most :data:`MAX_DRAWN_POINTS` of those in view drawn)."""
     plt = _pyplot()
     cam = transform_points(G.double().cpu(), points.double().cpu())
     uv, front = project_points_masked(cam, K.double().cpu())
     H, W = image.shape[-2:]
     keep = (front & (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)).numpy()
+    in_view = int(keep.sum())
+    # numpy, not tensors: matplotlib would iterate a tensor element by element
+    uv, depth = uv.numpy()[keep], cam[:, 2].numpy()[keep]
+    if in_view > MAX_DRAWN_POINTS:
+        drawn = np.linspace(0, in_view - 1, MAX_DRAWN_POINTS).astype(np.int64)
+        uv, depth = uv[drawn], depth[drawn]
     fig, ax = plt.subplots(figsize=(12, 12 * H / W + 0.6))
     ax.imshow(_image_hwc(image))
-    scatter = ax.scatter(uv[keep, 0], uv[keep, 1], s=1.5, c=cam[keep, 2], cmap="jet", vmin=0, vmax=float(np.percentile(cam[keep, 2], 95)) if keep.any() else 1)
+    scatter = ax.scatter(uv[:, 0], uv[:, 1], s=1.5, c=depth, cmap="jet", vmin=0, vmax=float(np.percentile(depth, 95)) if in_view else 1)
     fig.colorbar(scatter, ax=ax, fraction=0.02, label="depth (m)")
     ax.set_axis_off()
-    ax.set_title(title or f"{int(keep.sum())} points in the image")
+    ax.set_title(title or f"{in_view} points in the image")
     return _save(fig, path)
 
 
