@@ -53,7 +53,7 @@ def read_intrinsics(path: str | Path, camera: int = 2) -> np.ndarray:
 # The solver of configs/kitti.yaml and configs/oxford.yaml.
 DEFAULT_SOLVER = {"class_path": "deepi2p.solvers.InverseProjectionSolver", "init_args": dict(ROBUST_OPTIONS)}
 
-PREPROCESSING = ("crop_top", "crop_bottom", "image_scale", "num_points", "max_range", "num_nodes1", "num_nodes2")
+PREPROCESSING = ("crop_top", "crop_bottom", "image_scale", "num_points", "max_range", "num_nodes1", "num_nodes2", "voxel_size")
 
 
 def training_preprocessing(checkpoint: dict) -> tuple[dict, str]:
@@ -109,6 +109,7 @@ def build_parser() -> ArgumentParser:
     parser.add_argument("--image_scale", type=Optional[float], default=None, help="image scale (default: as in training)")
     parser.add_argument("--num_points", type=Optional[int], default=None, help="points sampled from the cloud (default: as in training)")
     parser.add_argument("--max_range", type=Optional[float], default=None, help="points farther than this are dropped, m (default: as in training)")
+    parser.add_argument("--voxel_size", type=Optional[float], default=None, help="voxel grid (m) before sampling the points, 0: none (default: as in training; Oxford's 0.2)")
     parser.add_argument("--output", type=str, default="runs/register", help="folder for registration.json / .png (--pairs: registrations.csv and a .json / .png per row)")
     parser.add_argument("--overwrite", type=bool, default=False, help="replace an earlier registration (or --pairs run) in --output")
     parser.add_argument("--device", type=str, default="cpu", help="torch device: cpu, cuda, cuda:1, mps")

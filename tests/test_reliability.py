@@ -381,7 +381,7 @@ def test_register_preprocesses_as_in_training(kitti_sample, tiny_checkpoint, tmp
     assert "the checkpoint's SyntheticDataModule settings; given: max_range" in out
     used = json.loads((tmp_path / "reg" / "registration.json").read_text())["preprocessing"]
     assert used == {"crop_top": 40, "crop_bottom": 0, "image_scale": 0.25, "num_points": 1536, "max_range": 70.0,
-                    "num_nodes1": 32, "num_nodes2": 16}  # fmt: skip
+                    "num_nodes1": 32, "num_nodes2": 16, "voxel_size": 0.0}  # fmt: skip
 
 
 def test_training_preprocessing_falls_back_to_the_datasets_defaults():
@@ -390,10 +390,12 @@ def test_training_preprocessing_falls_back_to_the_datasets_defaults():
     kitti, source = training_preprocessing({"state_dict": {}})
     assert "KITTI's defaults" in source
     assert kitti == {"crop_top": 50, "crop_bottom": 0, "image_scale": 0.5, "num_points": 20480, "max_range": 80.0,
-                     "num_nodes1": 128, "num_nodes2": 64}  # fmt: skip
+                     "num_nodes1": 128, "num_nodes2": 64, "voxel_size": 0.0}  # fmt: skip
     # Oxford's DataModule does not expose its crops: the dataset's own (no top crop, 160 rows of ego car)
     oxford, _ = training_preprocessing({"datamodule_hyper_parameters": {"_class_path": "deepi2p.datasets.OxfordDataModule", "num_points": 4096}})
     assert (oxford["crop_top"], oxford["crop_bottom"], oxford["image_scale"], oxford["num_points"], oxford["max_range"]) == (0, 160, 0.5, 4096, 50.0)
+    # Oxford's clouds are voxel-gridded in training: register must do the same
+    assert oxford["voxel_size"] == 0.2
 
 
 @pytest.mark.parametrize("case", ["missing image", "corrupt image", "calib without P2", "bad points", "missing ckpt", "corrupt ckpt", "other ckpt"])

@@ -138,12 +138,13 @@ class SinglePair(PairDataset):
         max_range: float = 80.0,
         num_nodes1: int = 128,
         num_nodes2: int = 64,
+        voxel_size: float = 0.0,
         near: tuple[float, float, float] | None = None,
         heading: float = 0.0,
         cloud: np.ndarray | None = None,
     ) -> None:
         super().__init__(
-            "test", num_points, image_size, crop_top, crop_bottom, image_scale, max_range, 0.0,
+            "test", num_points, image_size, crop_top, crop_bottom, image_scale, max_range, voxel_size,
             (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), 0.0, (0.0, 0.0, 0.0, 0.0), num_nodes1, num_nodes2, 0, "raise",
         )  # fmt: skip
         if cloud_axes not in ("lidar", "camera"):
