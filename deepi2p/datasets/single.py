@@ -170,6 +170,7 @@ class SinglePair(PairDataset):
         self.to_sample[:3, 3] = -self.rotation[:3, :3] @ near
         # `cloud`: the file's points already read (read_points), e.g. one map for many images
         self.cloud = read_points(self.points_path) if cloud is None else cloud
+        self._local = None
         self.image = read_image(self.image_path)
 
     def __len__(self) -> int:
@@ -179,11 +180,13 @@ class SinglePair(PairDataset):
         """``(P', 4)`` float32: the file's points within ``max_range`` of ``near``
         along both horizontal axes (a superset of those the range filter keeps),
         minus ``near`` (still in the file's axes; :attr:`rotation` turns them
-        into the sample's frame)."""
-        keep = (np.abs(self.cloud[:, self._horizontal] - self.near[self._horizontal]) <= self.max_range).all(1)
-        local = self.cloud[keep]
-        local[:, :3] -= self.near
-        return local.astype(np.float32)
+        into the sample's frame). Computed once: the sample and the figure share it."""
+        if self._local is None:
+            keep = (np.abs(self.cloud[:, self._horizontal] - self.near[self._horizontal]) <= self.max_range).all(1)
+            local = self.cloud[keep]
+            local[:, :3] -= self.near
+            self._local = local.astype(np.float32)
+        return self._local
 
     def _read(self, index: int, rng: np.random.Generator) -> RawPair:
         return RawPair(
