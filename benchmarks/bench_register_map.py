@@ -33,13 +33,8 @@ import numpy as np
 import torch
 
 from deepi2p.cli import main as deepi2p
-from deepi2p.datasets.kitti_io import read_calib, read_velodyne
+from deepi2p.datasets.kitti_io import camera_from_calib, read_calib, read_poses, read_velodyne
 from deepi2p.geometry import registration_errors, registration_success
-
-
-def read_poses(path: Path) -> np.ndarray:
-    poses = np.loadtxt(path).reshape(-1, 3, 4)
-    return np.concatenate([poses, np.tile([[[0.0, 0.0, 0.0, 1.0]]], (len(poses), 1, 1))], 1)
 
 
 def build(world: Path, sequence: str, out: Path, args) -> np.ndarray:
@@ -48,9 +43,8 @@ def build(world: Path, sequence: str, out: Path, args) -> np.ndarray:
     folder = world.resolve() / "sequences" / sequence  # absolute: CSV paths are relative to the CSV
     calib = read_calib(folder / "calib.txt")
     Tr = np.vstack([calib["Tr"], [0.0, 0.0, 0.0, 1.0]])
-    K = calib["P2"][:, :3]
-    cam0_to_cam2 = np.eye(4)
-    cam0_to_cam2[:3, 3] = np.linalg.solve(K, calib["P2"][:, 3])
+    K, velo_to_cam2 = camera_from_calib(calib, 2)
+    cam0_to_cam2 = velo_to_cam2 @ np.linalg.inv(Tr)
     poses = read_poses(world / "poses" / f"{sequence}.txt")
 
     def in_map(frame: int) -> np.ndarray:

@@ -17,7 +17,9 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import torch
 
+from ..geometry import rotation_about_y
 from .files import read_image
 from .kitti_io import DatasetError, read_velodyne
 from .sample import PairDataset, RawPair
@@ -158,9 +160,8 @@ class SinglePair(PairDataset):
         axes = LIDAR_TO_CAMERA_AXES if cloud_axes == "lidar" else np.eye(3)
         # the cloud's horizontal axes (lidar x, y; camera x, z)
         self._horizontal = [0, 1] if cloud_axes == "lidar" else [0, 2]
-        c, s = np.cos(np.deg2rad(heading)), np.sin(np.deg2rad(heading))
         # about camera y: turns the optical axis (-sin, 0, cos), in camera axes, onto +z
-        turn = np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+        turn = rotation_about_y(torch.tensor(np.deg2rad(heading), dtype=torch.float64)).numpy()
         self.near = near
         # the sample's points are the file's minus `near` (in float64), turned:
         # `rotation`; from the file's frame, `to_sample` = rotation @ shift
