@@ -20,7 +20,7 @@ import time
 
 import numpy as np
 import torch
-from bench_label_noise import VARIANTS
+from bench_label_noise import GRID_VARIANTS, VARIANTS
 
 from deepi2p.evaluate import build_parser, load_checkpoint
 from deepi2p.geometry import registration_errors, registration_success
@@ -34,13 +34,6 @@ PROBABILITY_VARIANTS = {
     "soft labels + confidence weights + min outside + consensus": {
         "soft_labels": True, "confidence_weights": True, "outside_residual": "min", "selection": "consensus",
     },  # fmt: skip
-}
-
-GRID_VARIANTS = {
-    "grid cells + min outside + consensus": {"grid_cells": True, "outside_residual": "min", "selection": "consensus"},
-    "grid cells + min outside": {"grid_cells": True, "outside_residual": "min"},
-    "grid cells, paper cost": {"grid_cells": True},
-    "grid cells + robust default (coarse sum, min outside, consensus, 2 m boundary)": {"grid_cells": True, **ROBUST_OPTIONS},
 }
 
 

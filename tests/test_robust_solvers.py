@@ -5,7 +5,14 @@ import torch
 from test_solvers import SIZE, success, synthetic_scene
 
 from deepi2p.geometry import grid_labels, registration_errors, yaw_translation_pose
-from deepi2p.solvers import InverseProjectionSolver, flip_far_edges, flip_near_boundary, flip_random
+from deepi2p.solvers import (
+    InverseProjectionSolver,
+    flip_far_edges,
+    flip_near_boundary,
+    flip_random,
+    grid_from_frustum,
+    shift_cells,
+)
 from deepi2p.solvers.inverse_projection import _Problem, _rho
 
 torch.set_num_threads(1)
@@ -281,3 +288,46 @@ def test_grid_cells_need_pixel_residuals_and_hard_labels():
         InverseProjectionSolver(grid_cells=True, residual_units="metres")
     with pytest.raises(ValueError, match="grid_cells"):
         InverseProjectionSolver(grid_cells=True, soft_labels=True)
+
+
+def test_shift_cells_moves_to_a_neighbouring_cell_at_the_given_rate():
+    # 160 x 512 in 32 px cells: 5 rows x 16 columns; cell 35 is row 2, column 3 (interior)
+    cells = torch.full((1, 20000), 35)
+    cells[0, :1000] = -1
+    moved = shift_cells(cells, SIZE, 0.4, generator=torch.Generator().manual_seed(0))
+    assert (moved[0, :1000] == -1).all()
+    changed = moved[0, 1000:] != 35
+    assert 0.38 < changed.float().mean() < 0.42
+    row, col = torch.div(moved[0, 1000:][changed], 16, rounding_mode="floor"), moved[0, 1000:][changed] % 16
+    assert ((row - 2).abs() <= 1).all() and ((col - 3).abs() <= 1).all()
+    assert len(set(zip(row.tolist(), col.tolist()))) == 8  # every neighbour is drawn
+    # a corner cell moves only onto the grid
+    corner = shift_cells(torch.zeros(1, 500, dtype=torch.long), SIZE, 1.0, generator=torch.Generator().manual_seed(1))
+    assert set(corner[0].tolist()) <= {0, 1, 16, 17}
+    assert (shift_cells(cells, SIZE, 0.0) == cells).all()
+
+
+def test_grid_from_frustum_keeps_true_cells_and_gives_flipped_points_the_nearest():
+    points, G_gt, K, labels = synthetic_scene(1, n=2048, seed=5)
+    truth = grid_labels(points, G_gt, K, SIZE)
+    noisy = flip_random(labels, 0.1, torch.Generator().manual_seed(2))
+    grid = grid_from_frustum(noisy, truth, points, G_gt, K, SIZE)
+    assert ((grid >= 0) == noisy).all()
+    kept, flipped_in = noisy & labels, noisy & ~labels
+    assert (grid[kept] == truth[kept]).all()
+    assert flipped_in.sum() > 50 and (grid[flipped_in] >= 0).all() and (grid[flipped_in] < 80).all()
+    # the nearest cell of a point flipped in lies on the image border when it projects outside
+    from deepi2p.geometry import project_points_masked, transform_points
+
+    uv, front = project_points_masked(transform_points(G_gt, points), K)
+    beside = flipped_in & front & (uv[..., 0] > 512) & (uv[..., 1] > 0) & (uv[..., 1] < 160)
+    assert beside.any() and (grid[beside] % 16 == 15).all()
+
+
+def test_grid_cells_recover_the_pose_under_flips_and_shifted_cells():
+    points, G_gt, K, labels = synthetic_scene(2, seed=14)
+    g = torch.Generator().manual_seed(3)
+    noisy = flip_random(labels, 0.05, g)
+    cells = shift_cells(grid_from_frustum(noisy, grid_labels(points, G_gt, K, SIZE), points, G_gt, K, SIZE), SIZE, 0.4, generator=g)
+    result = InverseProjectionSolver(grid_cells=True, outside_residual="min", selection="consensus")(points, cells, K, SIZE)
+    assert success(result, G_gt).all()

@@ -15,10 +15,9 @@ from torchmetrics.classification import (
     MulticlassAccuracy,
 )
 
-from ..geometry import nearest_grid_cells
 from ..solvers import PoseSolver
 from ..solvers.base import SolverResult
-from ..solvers.noise import corrupt_labels
+from ..solvers.noise import corrupt_labels, grid_from_frustum
 from .component import build_component
 from .decoder import Decoder
 from .fusion import Fusion
@@ -227,11 +226,8 @@ class DeepI2P(RegistrationModule):
                 frustum, batch["points"], batch["G_gt"], batch["K"], tuple(batch["image"].shape[-2:]),
                 flip_rate=self.label_noise, boundary_distance=self.boundary_noise, generator=generator,
             )
-        grid = torch.where(frustum, batch["grid_label"], torch.full_like(batch["grid_label"], -1))
-        flipped_in = frustum & (grid < 0)
-        if flipped_in.any():
-            # a point flipped to inside has no true cell: the cell nearest its projection
-            grid = torch.where(flipped_in, nearest_grid_cells(batch["points"], batch["G_gt"], batch["K"], tuple(batch["image"].shape[-2:])), grid)
+        # a point flipped to inside has no true cell: the cell nearest its projection
+        grid = grid_from_frustum(frustum, batch["grid_label"], batch["points"], batch["G_gt"], batch["K"], tuple(batch["image"].shape[-2:]))
         return {"frustum": frustum, "grid": grid}
 
     @torch.no_grad()

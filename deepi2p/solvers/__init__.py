@@ -7,7 +7,15 @@ Every solver is a :class:`PoseSolver`; LightningCLI resolves them by class name
 from .base import PoseSolver, SolverResult
 from .grid_pnp import GridPnPSolver
 from .inverse_projection import ROBUST_OPTIONS, InverseProjectionSolver, SolverTrace, TraceStage
-from .noise import corrupt_labels, flip_far_edges, flip_near_boundary, flip_random, frustum_boundary_distance
+from .noise import (
+    corrupt_labels,
+    flip_far_edges,
+    flip_near_boundary,
+    flip_random,
+    frustum_boundary_distance,
+    grid_from_frustum,
+    shift_cells,
+)
 
 __all__ = [
     "ROBUST_OPTIONS",
@@ -22,4 +30,6 @@ __all__ = [
     "flip_near_boundary",
     "flip_random",
     "frustum_boundary_distance",
+    "grid_from_frustum",
+    "shift_cells",
 ]

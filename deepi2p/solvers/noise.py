@@ -8,9 +8,13 @@ time (``shared/notes/solver-prototype.md``, "Noise model"):
 - :func:`flip_near_boundary`: with probability 0.5, each label of a point within
   ``d`` m (camera frame) of the frustum's side faces;
 - :func:`flip_far_edges`: a network-like pattern, far points just outside the
-  image edges falsely labelled inside (the classifier's hardest case).
+  image edges falsely labelled inside (the classifier's hardest case);
+- :func:`shift_cells`: grid labels moved to a neighbouring cell (the grid
+  head's typical error: its wrong cells are mostly neighbours of the right one).
 
-Every function takes and returns ``(B, N)`` bool labels and draws from the given
+The frustum corruptions take and return ``(B, N)`` bool labels,
+:func:`shift_cells` ``(B, N)`` long grid labels; :func:`grid_from_frustum` gives
+the grid labels of corrupted frustum labels. Every function draws from the given
 ``torch.Generator``, so a corruption is reproducible.
 """
 
@@ -18,7 +22,7 @@ from __future__ import annotations
 
 import torch
 
-from ..geometry import Z_MIN, project_points_masked, transform_points
+from ..geometry import GRID_CELL, Z_MIN, nearest_grid_cells, project_points_masked, transform_points
 
 
 def _draw(labels: torch.Tensor, probability: float, generator: torch.Generator | None) -> torch.Tensor:
@@ -145,3 +149,45 @@ def corrupt_labels(
     if flip_rate > 0:
         labels = flip_random(labels, flip_rate, generator)
     return labels
+
+
+def grid_from_frustum(
+    frustum: torch.Tensor,
+    grid_truth: torch.Tensor,
+    points: torch.Tensor,
+    G: torch.Tensor,
+    K: torch.Tensor,
+    image_size: tuple[int, int],
+    cell: int = GRID_CELL,
+) -> torch.Tensor:
+    """Grid labels ``(B, N)`` long of (corrupted) frustum labels ``frustum (B, N)``
+    bool: a point labelled inside keeps its true cell ``grid_truth (B, N)`` (-1
+    outside the frustum), a point flipped to inside gets the cell nearest its
+    projection (it has no true cell), a point labelled outside gets -1."""
+    grid = torch.where(frustum, grid_truth, torch.full_like(grid_truth, -1))
+    flipped_in = frustum & (grid < 0)
+    if flipped_in.any():
+        grid = torch.where(flipped_in, nearest_grid_cells(points, G, K, image_size, cell), grid)
+    return grid
+
+
+def shift_cells(
+    cells: torch.Tensor,
+    image_size: tuple[int, int],
+    probability: float,
+    cell: int = GRID_CELL,
+    generator: torch.Generator | None = None,
+) -> torch.Tensor:
+    """Move, with ``probability``, each grid label of ``cells (B, N)`` long (-1: no
+    cell, kept) to one of its eight neighbouring cells, drawn uniformly; a move
+    across the image border is clamped back onto the grid (so a border cell
+    moves less often)."""
+    H, W = image_size
+    rows, cols = H // cell, W // cell
+    offsets = torch.tensor([(dv, du) for dv in (-1, 0, 1) for du in (-1, 0, 1) if dv or du], device=cells.device)
+    pick = torch.randint(0, 8, cells.shape, generator=generator, device=cells.device)
+    dv, du = offsets[pick].unbind(-1)
+    row = (torch.div(cells, cols, rounding_mode="floor") + dv).clamp(0, rows - 1)
+    col = (cells % cols + du).clamp(0, cols - 1)
+    moved = _draw(cells, probability, generator) & (cells >= 0)
+    return torch.where(moved, row * cols + col, cells)
