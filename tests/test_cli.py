@@ -41,9 +41,11 @@ def test_real_data_configs_use_the_robust_solver_options(config):
     # `deepi2p register` and the benchmarks take ROBUST_OPTIONS for the configs' solver
     from deepi2p.solvers import ROBUST_OPTIONS
 
-    solver = yaml.safe_load((CONFIGS / config).read_text())["model"]["init_args"]["solvers"][0]
-    assert solver["class_path"] == "deepi2p.solvers.InverseProjectionSolver"
-    assert {k: v for k, v in solver["init_args"].items() if k != "dof"} == ROBUST_OPTIONS
+    solvers = yaml.safe_load((CONFIGS / config).read_text())["model"]["init_args"]["solvers"]
+    assert [s["class_path"].rsplit(".", 1)[1] for s in solvers] == ["InverseProjectionSolver"] * 2 + ["GridPnPSolver"]
+    assert {k: v for k, v in solvers[0]["init_args"].items() if k != "dof"} == ROBUST_OPTIONS
+    # the same options on grid labels, logged beside it
+    assert {k: v for k, v in solvers[1]["init_args"].items() if k != "dof"} == {**ROBUST_OPTIONS, "grid_cells": True}
 
 
 @pytest.mark.parametrize("overlay", OVERLAYS)
