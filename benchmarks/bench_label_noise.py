@@ -64,8 +64,9 @@ GRID_VARIANTS = {
     "grid cells + robust default (coarse sum, min outside, consensus, 2 m boundary)": {"grid_cells": True, **ROBUST_OPTIONS},
 }
 
-# `cell_shift`: the probability that a cell is moved to a neighbour (grid labels
-# only; the frustum labels of such a row are those of the row without it).
+# `cell_shift`: the probability that a cell is moved to a neighbour, `coherent`:
+# all of a pair's the same way (grid labels only; the frustum labels of such a
+# row are those of the row without them).
 NOISES = {
     "clean": {},
     "random 2%": {"flip_rate": 0.02},
@@ -77,6 +78,8 @@ NOISES = {
     "network-like": {"far_edge_probability": 0.5},
     "neighbour cells 40%": {"cell_shift": 0.4},
     "random 5% + neighbour cells 40%": {"flip_rate": 0.05, "cell_shift": 0.4},
+    # every moved cell of a pair in one direction (the trained grid head's pattern)
+    "coherent neighbour cells 40%": {"cell_shift": 0.4, "coherent": True},
 }
 
 
@@ -86,6 +89,7 @@ def corrupted(problems: list[dict], noise: dict, seed: int = 0) -> tuple[list[to
     row with ``cell_shift`` has the frustum labels of the row without it)."""
     noise = dict(noise)
     cell_shift = noise.pop("cell_shift", 0.0)
+    coherent = noise.pop("coherent", False)
     generator = torch.Generator().manual_seed(seed)
     frustum = [
         corrupt_labels(p["frustum_label"][None], p["points"][None], p["G_gt"][None], p["K"][None], SIZE,
@@ -95,7 +99,7 @@ def corrupted(problems: list[dict], noise: dict, seed: int = 0) -> tuple[list[to
     grid = []
     for p, lab in zip(problems, frustum):
         cells = grid_from_frustum(lab[None], p["grid_label"][None], p["points"][None], p["G_gt"][None], p["K"][None], SIZE)
-        grid.append(shift_cells(cells, SIZE, cell_shift, generator=generator)[0] if cell_shift > 0 else cells[0])
+        grid.append(shift_cells(cells, SIZE, cell_shift, generator=generator, coherent=coherent)[0] if cell_shift > 0 else cells[0])
     return frustum, grid
 
 
@@ -108,7 +112,7 @@ def table(name: str, problems: list[dict], device: torch.device, variants: dict,
     for noise_name, noise in noises.items():
         frustum, grid = corrupted(problems, noise)
         flipped = np.mean([(lab != p["frustum_label"]).float().mean().item() for lab, p in zip(frustum, problems)])
-        same = tuple(sorted((k, v) for k, v in noise.items() if k != "cell_shift"))
+        same = tuple(sorted((k, v) for k, v in noise.items() if k not in ("cell_shift", "coherent")))
         # Variants take turns on each problem, so a machine that speeds up or
         # slows down during the run (this VM does, by +-20%) shifts them alike.
         runs: list[dict] = [{"ok": [], "rte": [], "rre": [], "seconds": []} for _ in solvers]

@@ -331,3 +331,14 @@ def test_grid_cells_recover_the_pose_under_flips_and_shifted_cells():
     cells = shift_cells(grid_from_frustum(noisy, grid_labels(points, G_gt, K, SIZE), points, G_gt, K, SIZE), SIZE, 0.4, generator=g)
     result = InverseProjectionSolver(grid_cells=True, outside_residual="min", selection="consensus")(points, cells, K, SIZE)
     assert success(result, G_gt).all()
+
+
+def test_coherent_shift_moves_every_cell_of_an_item_the_same_way():
+    cells = torch.full((6, 3000), 35)  # interior: no clamping
+    moved = shift_cells(cells, SIZE, 0.5, generator=torch.Generator().manual_seed(4), coherent=True)
+    directions = []
+    for item in moved:
+        changed = item[item != 35]
+        assert 0.45 < len(changed) / 3000 < 0.55 and len(set(changed.tolist())) == 1
+        directions.append(changed[0].item())
+    assert len(set(directions)) > 1  # drawn per item

@@ -177,15 +177,23 @@ def shift_cells(
     probability: float,
     cell: int = GRID_CELL,
     generator: torch.Generator | None = None,
+    coherent: bool = False,
 ) -> torch.Tensor:
     """Move, with ``probability``, each grid label of ``cells (B, N)`` long (-1: no
     cell, kept) to one of its eight neighbouring cells, drawn uniformly; a move
     across the image border is clamped back onto the grid (so a border cell
-    moves less often)."""
+    moves less often).
+
+    ``coherent``: every moved cell of a batch item moves the same way (one
+    neighbour direction drawn per item), the trained grid head's pattern: on
+    the demo model's labels a median 85% of a pair's wrong cells are off in the
+    same column direction, as if the image were turned by a cell
+    (benchmarks/RESULTS.md, "Grid-cell variants under label noise")."""
     H, W = image_size
     rows, cols = H // cell, W // cell
     offsets = torch.tensor([(dv, du) for dv in (-1, 0, 1) for du in (-1, 0, 1) if dv or du], device=cells.device)
-    pick = torch.randint(0, 8, cells.shape, generator=generator, device=cells.device)
+    shape = (cells.shape[0], 1) if coherent else cells.shape
+    pick = torch.randint(0, 8, shape, generator=generator, device=cells.device).expand(cells.shape)
     dv, du = offsets[pick].unbind(-1)
     row = (torch.div(cells, cols, rounding_mode="floor") + dv).clamp(0, rows - 1)
     col = (cells % cols + du).clamp(0, cols - 1)
