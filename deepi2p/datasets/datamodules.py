@@ -27,6 +27,17 @@ KITTI_TRAIN = ["00", "01", "02", "03", "04", "05", "06", "07", "08"]
 KITTI_TEST = ["09", "10"]
 
 
+def sequence_names(sequences: list[str | int]) -> list[str]:
+    """KITTI sequence folder names: numbers as two digits (YAML reads an
+    unquoted ``00`` or ``07`` as the integer 0 or 7, but ``08`` as a string)."""
+    names = []
+    for s in sequences:
+        if isinstance(s, bool) or not isinstance(s, (str, int)):
+            raise ValueError(f"a sequence is a folder name such as '00', not {s!r}")
+        names.append(f"{s:02d}" if isinstance(s, int) else s)
+    return names
+
+
 class _PairDataModule(LightningDataModule):
     """Loaders shared by the KITTI and Oxford data modules: shuffled training
     batches, ordered validation / test batches."""
@@ -81,7 +92,8 @@ class KittiDataModule(_PairDataModule):
     Args:
         root: folder holding ``sequences/`` and ``poses/`` (the KITTI layout).
         pairing: ``nearby`` (the paper's, needs poses) or ``same_frame`` (CorrI2P's).
-        train_sequences: sequences of the training split.
+        train_sequences: sequences of the training split (folder names; a number
+            is a two-digit name, so YAML's ``[00, 01]``, read as ``[0, 1]``, works).
         val_sequences: sequences of the validation split.
         test_sequences: sequences of the test split.
         cameras: colour cameras paired with the clouds (2 and / or 3).
@@ -109,9 +121,9 @@ class KittiDataModule(_PairDataModule):
         self,
         root: str,
         pairing: Pairing = "nearby",
-        train_sequences: list[str] = KITTI_TRAIN,
-        val_sequences: list[str] = KITTI_TEST,
-        test_sequences: list[str] = KITTI_TEST,
+        train_sequences: list[str | int] = KITTI_TRAIN,
+        val_sequences: list[str | int] = KITTI_TEST,
+        test_sequences: list[str | int] = KITTI_TEST,
         cameras: list[int] = [2, 3],
         num_points: int = 20480,
         max_translation: float = 10.0,
@@ -135,7 +147,9 @@ class KittiDataModule(_PairDataModule):
         super().__init__(batch_size, num_workers)
         self.save_hyperparameters()
         self.root = root
-        self.sequences = {"train": list(train_sequences), "val": list(val_sequences), "test": list(test_sequences)}
+        self.sequences = {
+            "train": sequence_names(train_sequences), "val": sequence_names(val_sequences), "test": sequence_names(test_sequences),
+        }  # fmt: skip
         self.options = dict(
             pairing=pairing,
             cameras=list(cameras),
@@ -187,9 +201,9 @@ class SyntheticDataModule(KittiDataModule):
         num_sequences: int = 2,
         frames: int = 100,
         world_seed: int = 0,
-        train_sequences: list[str] | None = None,
-        val_sequences: list[str] | None = None,
-        test_sequences: list[str] | None = None,
+        train_sequences: list[str | int] | None = None,
+        val_sequences: list[str | int] | None = None,
+        test_sequences: list[str | int] | None = None,
         cameras: list[int] = [2],
         num_workers: int = 2,
         **kwargs,
