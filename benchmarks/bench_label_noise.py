@@ -5,7 +5,8 @@ Oracle labels of ``same_frame`` pairs, corrupted by the noise models of
 1 and 2 m of the frustum's side planes; (c) a network-like pattern (far points
 just outside the image edges labelled inside); (d) for the grid-cell variants
 (``GRID_VARIANTS``, which take grid labels: the cells of the points labelled
-inside), 40% of the cells moved to a neighbour, alone and with 5% flips.
+inside), 40% of the cells moved to a neighbour, alone, with 5% flips, and all
+of a pair's the same way (coherent).
 Frames: the shared real KITTI
 sample and a synthetic street world (``deepi2p.synth``, written in the KITTI
 layout and read back by the same dataset class). Every variant sees the same
@@ -117,7 +118,7 @@ def table(name: str, problems: list[dict], device: torch.device, variants: dict,
         # slows down during the run (this VM does, by +-20%) shifts them alike.
         runs: list[dict] = [{"ok": [], "rte": [], "rre": [], "seconds": []} for _ in solvers]
         reused = [not s.grid_cells and (i, same) in done for i, s in enumerate(solvers)]
-        for k, (p, lab, cells) in enumerate(zip(problems, frustum, grid)):
+        for p, lab, cells in zip(problems, frustum, grid):
             for i, (solver, r) in enumerate(zip(solvers, runs)):
                 if reused[i]:
                     continue

@@ -24,7 +24,7 @@ from bench_label_noise import GRID_VARIANTS, VARIANTS
 
 from deepi2p.evaluate import build_parser, load_checkpoint
 from deepi2p.geometry import registration_errors, registration_success
-from deepi2p.solvers import ROBUST_OPTIONS, InverseProjectionSolver
+from deepi2p.solvers import InverseProjectionSolver
 
 # Variants that need the classifier's probabilities (with oracle 0/1 labels
 # they are the hard-label solver).

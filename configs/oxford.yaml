@@ -79,10 +79,11 @@ model:
           selection: consensus
           boundary_margin: 2.0
       # the same options on the grid head's labels (each point labelled inside
-      # held to its 32 px cell): real KITTI, oracle labels, 32 pairs: random 5%
-      # / 10% flips 100% / 97%, flips within 2 m of the boundary 100%, with 40%
-      # of the cells moved to a neighbour (see RESULTS.md); the synthetic
-      # demo's trained labels: 63% vs 46% with frustum labels
+      # held to its 32 px cell), logged beside it: real KITTI, oracle labels,
+      # 32 pairs: random 5% / 10% flips 100% / 97%, flips within 2 m of the
+      # boundary 100%, still 100% with 40% of the cells moved to a neighbour;
+      # the synthetic demo's trained labels: 63% vs 46% with frustum labels
+      # (benchmarks/RESULTS.md, "Grid-cell variants under label noise")
       - class_path: deepi2p.solvers.InverseProjectionSolver
         init_args:
           dof: 2d
