@@ -4,7 +4,7 @@ import pytest
 import torch
 from test_solvers import SIZE, success, synthetic_scene
 
-from deepi2p.geometry import grid_labels, registration_errors, yaw_translation_pose
+from deepi2p.geometry import grid_labels, project_points_masked, registration_errors, transform_points, yaw_translation_pose
 from deepi2p.solvers import (
     InverseProjectionSolver,
     flip_far_edges,
@@ -317,8 +317,6 @@ def test_grid_from_frustum_keeps_true_cells_and_gives_flipped_points_the_nearest
     assert (grid[kept] == truth[kept]).all()
     assert flipped_in.sum() > 50 and (grid[flipped_in] >= 0).all() and (grid[flipped_in] < 80).all()
     # the nearest cell of a point flipped in lies on the image border when it projects outside
-    from deepi2p.geometry import project_points_masked, transform_points
-
     uv, front = project_points_masked(transform_points(G_gt, points), K)
     beside = flipped_in & front & (uv[..., 0] > 512) & (uv[..., 1] > 0) & (uv[..., 1] < 160)
     assert beside.any() and (grid[beside] % 16 == 15).all()
