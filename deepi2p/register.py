@@ -21,8 +21,10 @@ from typing import Optional
 
 import numpy as np
 import torch
+import yaml
 from jsonargparse import ArgumentParser
 
+from .configurable import build_from_config
 from .datasets.files import write_atomic
 from .datasets.kitti_io import DatasetError, read_calib
 from .evaluate import UserError, check_device, read_checkpoint
@@ -50,8 +52,48 @@ def read_intrinsics(path: str | Path, camera: int = 2) -> np.ndarray:
     return numbers.reshape(3, -1)[:, :3].copy()
 
 
-# The solver of configs/kitti.yaml and configs/oxford.yaml.
+# The solver of configs/kitti.yaml and configs/oxford.yaml: for a checkpoint
+# that names no validated solver.
 DEFAULT_SOLVER = {"class_path": "deepi2p.solvers.InverseProjectionSolver", "init_args": dict(ROBUST_OPTIONS)}
+
+
+def checkpoint_solver(checkpoint: dict) -> tuple[dict, str]:
+    """The solver config ``register`` defaults to, and why: of the solvers a
+    ``deepi2p fit`` checkpoint was validated with, the one with the best
+    recorded ``val/<name>/success`` (the first configured on a tie, or when
+    none was recorded); :data:`DEFAULT_SOLVER` for a checkpoint without
+    solvers, or whose solver this installation cannot build."""
+    from .models.deepi2p_module import SOLVERS_KEY
+
+    entries = [e for e in checkpoint.get(SOLVERS_KEY) or [] if isinstance(e, dict) and "config" in e]
+    if not entries:
+        return DEFAULT_SOLVER, "the KITTI / Oxford configs' label-noise-robust solver; the checkpoint names no validated solver"
+    scored = [e for e in entries if e.get("val_success") is not None]
+    # max keeps the first of equals: the configured order breaks ties
+    chosen = max(scored, key=lambda e: e["val_success"]) if scored else entries[0]
+    try:
+        solver = build_from_config(chosen["config"], PoseSolver)
+    except Exception as error:  # a solver of another version or of the user's own module
+        return DEFAULT_SOLVER, f"the configs' robust solver: the checkpoint's {chosen.get('name')} cannot be built here ({type(error).__name__}: {error})"
+    # only the options that differ from the class's defaults: `--solver OtherSolver`
+    # then keeps none of them (jsonargparse carries shared init_args over)
+    defaults = inspect.signature(type(solver).__init__).parameters
+    init_args = {k: v for k, v in chosen["config"].get("init_args", {}).items() if k not in defaults or defaults[k].default != v}
+    config = {"class_path": chosen["config"]["class_path"], "init_args": init_args}
+    if not scored:
+        return config, "the checkpoint's first solver; no validation success recorded"
+    others = ", ".join(f"{e['name']} {e['val_success']:.1%}" for e in scored if e is not chosen)
+    return config, f"the checkpoint's best validated solver, val success {chosen['val_success']:.1%}" + (f" (vs {others})" if others else "")
+
+
+def _argument(argv: list[str], flag: str) -> str | None:
+    """The value of ``flag`` in ``argv`` (``--flag V`` or ``--flag=V``), before parsing."""
+    for i, arg in enumerate(argv):
+        if arg == flag and i + 1 < len(argv):
+            return argv[i + 1]
+        if arg.startswith(flag + "="):
+            return arg[len(flag) + 1 :]
+    return None
 
 PREPROCESSING = ("crop_top", "crop_bottom", "image_scale", "num_points", "max_range", "num_nodes1", "num_nodes2", "voxel_size")
 
@@ -91,7 +133,11 @@ def build_parser() -> ArgumentParser:
     parser.add_argument("--calib", type=str, required=True, help="KITTI calib.txt, or 9 numbers (K) / 12 numbers (P)")
     parser.add_argument("--camera", type=int, default=2, help="which P<camera> of a KITTI calib.txt")
     parser.add_argument("--ckpt", type=str, required=True, help="DeepI2P checkpoint of `deepi2p fit`")
-    parser.add_subclass_arguments(PoseSolver, "solver", default=DEFAULT_SOLVER, help="the pose solver (default: the KITTI / Oxford configs' label-noise-robust InverseProjectionSolver)")
+    parser.add_subclass_arguments(
+        PoseSolver, "solver", default=DEFAULT_SOLVER,
+        help="the pose solver (default: the one the checkpoint validated best, else the KITTI / Oxford configs' "
+        "label-noise-robust InverseProjectionSolver); --solver.init_args.* change the default's options",
+    )  # fmt: skip
     parser.add_argument("--cloud_axes", type=str, default="lidar", help="lidar (x fwd, y left, z up) or camera (x right, y down, z fwd)")
     parser.add_argument(
         "--near", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"),
@@ -160,11 +206,44 @@ def read_pairs(path: str | Path, points: Optional[str], near: Optional[list[floa
     return jobs
 
 
+def parse_arguments(argv: list[str]):
+    """``(parser, cfg, checkpoint, solver_source)``: the parsed command line, the
+    checkpoint when it was read to pick the default solver (else None: read it
+    later, where a bad path is reported), and why that solver (None: given)."""
+    parser = build_parser()
+    ckpt_path, checkpoint, solver_source = _argument(argv, "--ckpt"), None, None
+    given_class = _argument(argv, "--solver")
+    if given_class is not None:
+        # a class named on the command line starts from its own defaults
+        # (jsonargparse would carry the default solver's shared options over:
+        # GridPnPSolver got the inverse projection's 20 iterations)
+        if given_class.lstrip().startswith("{"):
+            try:
+                given_class = (yaml.safe_load(given_class) or {}).get("class_path")
+            except (yaml.YAMLError, AttributeError):
+                given_class = None  # jsonargparse reports it
+        if isinstance(given_class, str) and given_class:
+            try:
+                parser.set_defaults(solver={"class_path": given_class})
+            except Exception:  # not a solver: parse_args names the choices
+                pass
+    elif ckpt_path is not None and not {"-h", "--help"} & set(argv):
+        # the checkpoint decides the default solver (what its training validated)
+        try:
+            checkpoint = read_checkpoint(ckpt_path)
+        except UserError:
+            pass
+        else:
+            default, solver_source = checkpoint_solver(checkpoint)
+            parser.set_defaults(solver=default)
+    return parser, parser.parse_args(argv), checkpoint, solver_source
+
+
 def main(argv: list[str] | None = None) -> int:
     from .models import DeepI2P
 
-    parser = build_parser()
-    cfg = parser.parse_args(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser, cfg, checkpoint, solver_source = parse_arguments(argv)
     output = Path(cfg.output)
     batch = cfg.pairs is not None
     try:
@@ -179,9 +258,12 @@ def main(argv: list[str] | None = None) -> int:
         jobs = read_pairs(cfg.pairs, cfg.points, cfg.near, cfg.heading) if batch else [Job(cfg.image, cfg.points, cfg.near, cfg.heading)]
         device = check_device(cfg.device)
         solver = parser.instantiate(cfg).solver
-        checkpoint = read_checkpoint(cfg.ckpt)
+        if checkpoint is None:
+            checkpoint = read_checkpoint(cfg.ckpt)
         try:
-            model = DeepI2P.load_from_checkpoint(cfg.ckpt, map_location="cpu", solvers=[solver])
+            hparams = {k: v for k, v in checkpoint.get("hyper_parameters", {}).items() if not k.startswith("_")}
+            model = DeepI2P(**hparams, solvers=[solver])
+            model.load_state_dict(checkpoint["state_dict"])
         except (KeyError, TypeError, RuntimeError) as error:
             raise UserError(f"{cfg.ckpt}: not a DeepI2P checkpoint ({type(error).__name__}: {error})") from None
         K = read_intrinsics(cfg.calib, cfg.camera)
@@ -190,6 +272,10 @@ def main(argv: list[str] | None = None) -> int:
         settings.update(given)
         print(f"preprocessing: {', '.join(f'{k} {v:g}' for k, v in settings.items())} "
               f"({source}{'; given: ' + ', '.join(given) if given else ''})")
+        options = sorted({a.split("=")[0] for a in argv if a.startswith("--solver")})
+        if "--solver" in options or solver_source is None:
+            solver_source = "given"
+        print(f"solver: {solver.name} ({solver_source}{'; given: ' + ', '.join(options) if options else ''})")
         model = model.to(device).eval()
         if not batch:
             register_one(model, solver, jobs[0], K, settings, cfg, device, output / "registration")

@@ -121,6 +121,15 @@ def test_fit_writes_logs_config_checkpoints_figures_then_evaluate(tiny_world, tm
     assert saved["data"]["init_args"]["root"] == str(tiny_world)
     checkpoints = sorted(p.name for p in (run / "checkpoints").glob("*.ckpt"))
     assert "last.ckpt" in checkpoints and any(name.startswith("best-") for name in checkpoints)
+    # the checkpoint keeps its solvers and how they validated: register's default
+    saved = torch.load(run / "checkpoints" / "last.ckpt", weights_only=False)["deepi2p_solvers"]
+    assert [e["name"] for e in saved] == ["InverseProjectionCells2D", "GridPnPSolver"]
+    assert all(0.0 <= e["val_success"] <= 1.0 for e in saved) and saved[0]["config"]["init_args"]["grid_cells"] is True
+    frame = tiny_world / "sequences" / "00"
+    assert main(["register", "--image", str(frame / "image_2" / "000000.png"), "--points", str(frame / "velodyne" / "000000.bin"),
+                 "--calib", str(frame / "calib.txt"), "--ckpt", str(run / "checkpoints" / "last.ckpt"), "--output", str(tmp_path / "reg")]) == 0
+    best = max(saved, key=lambda e: e["val_success"])["name"]  # the first on a tie
+    assert f"solver: {best} (the checkpoint's best validated solver" in capsys.readouterr().out
     figures = sorted(p.name for p in (run / "figures").glob("*.png"))
     assert figures == ["epoch_000_classification.png", "epoch_000_histograms.png", "epoch_000_iterations.png"]
 

@@ -193,16 +193,24 @@ def test_evaluate_rejects_a_checkpoint_of_another_model(tmp_path, tiny_world, ca
 
 @pytest.fixture(scope="module")
 def tiny_checkpoint(tmp_path_factory) -> Path:
+    return save_tiny_checkpoint(tmp_path_factory.mktemp("ckpt") / "tiny.ckpt")
+
+
+def save_tiny_checkpoint(path: Path, solvers: tuple = (), metrics: dict | None = None) -> Path:
+    """An untrained tiny DeepI2P saved as `deepi2p fit` saves it, with ``solvers``
+    and, as if a validation had logged them, ``metrics``."""
     from deepi2p.models import Decoder, DeepI2P, NoFusion, ResNetEncoder, SONetEncoder
     from lightning.pytorch import Trainer
 
     model = DeepI2P(
         SONetEncoder(num_nodes=(16, 8), channels=(8, 16, 32)), ResNetEncoder("resnet18", channels=(8, 16, 32)),
         NoFusion(), Decoder((8, 16, 32), (8, 16, 32), (32, 16, 16), k_interp=3), image_size=(64, 256),
+        solvers=list(solvers),
     )
     trainer = Trainer(logger=False, enable_checkpointing=False, enable_progress_bar=False, max_steps=0)
     trainer.strategy.connect(model)
-    path = tmp_path_factory.mktemp("ckpt") / "tiny.ckpt"
+    model.trainer = trainer  # as in fit: the validation's metrics are the trainer's
+    trainer.callback_metrics.update({k: torch.tensor(v) for k, v in (metrics or {}).items()})
     trainer.save_checkpoint(path)
     return path
 
@@ -240,6 +248,68 @@ def test_register_keeps_an_earlier_registration(kitti_sample, tiny_checkpoint, t
     assert first.read_text() == "earlier"
     assert main(register_args(kitti_sample, tiny_checkpoint, tmp_path, **{"--image": other, "--overwrite": "true"})) == 0
     assert json.loads(first.read_text())["image"] == str(other)
+
+
+def test_register_defaults_to_the_solver_the_checkpoint_validated_best(kitti_sample, tmp_path, capsys):
+    cells = InverseProjectionSolver(dof="2d", num_inits=4, grid_cells=True, outside_residual="min")
+    solvers = (InverseProjectionSolver(dof="2d", num_inits=4), cells, GridPnPSolver(iterations=50))
+    metrics = {"val/InverseProjection2D/success": 0.25, "val/InverseProjectionCells2D/success": 0.5, "val/GridPnPSolver/success": 0.125}
+    ckpt = save_tiny_checkpoint(tmp_path / "validated.ckpt", solvers, metrics)
+    saved = torch.load(ckpt, weights_only=False)["deepi2p_solvers"]
+    assert [e["name"] for e in saved] == ["InverseProjection2D", "InverseProjectionCells2D", "GridPnPSolver"]
+    assert [e["val_success"] for e in saved] == [0.25, 0.5, 0.125]
+    assert saved[1]["config"]["init_args"]["grid_cells"] is True and saved[1]["config"]["init_args"]["num_inits"] == 4
+
+    args = register_args(kitti_sample, ckpt, tmp_path)
+    del args[args.index("--solver.init_args.num_inits") : args.index("--solver.init_args.num_inits") + 2]
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    assert "solver: InverseProjectionCells2D (the checkpoint's best validated solver, val success 50.0%" in out
+    report = json.loads((tmp_path / "reg" / "registration.json").read_text())
+    assert report["solver"] == "InverseProjectionCells2D"
+    # an option changes the checkpoint's solver; it stays that solver
+    assert main([*args, "--overwrite", "true", "--solver.init_args.outside_residual", "sum"]) == 0
+    assert "solver: InverseProjectionCells2D (the checkpoint's best validated solver" in capsys.readouterr().out
+    # another class replaces it
+    assert main([*args, "--overwrite", "true", "--solver", "GridPnPSolver"]) == 0
+    assert "solver: GridPnPSolver (given; given: --solver)" in capsys.readouterr().out
+    assert json.loads((tmp_path / "reg" / "registration.json").read_text())["solver"] == "GridPnPSolver"
+
+
+def test_register_solver_named_on_the_command_line_gets_its_own_defaults(tiny_checkpoint):
+    from deepi2p.register import parse_arguments
+
+    base = ["--calib", "c.txt", "--ckpt", str(tiny_checkpoint)]
+    # not the default inverse projection's 20 iterations / 10 points (jsonargparse carries shared options over)
+    _, cfg, _, source = parse_arguments([*base, "--solver", "GridPnPSolver"])
+    assert cfg.solver.class_path.endswith("GridPnPSolver") and source is None
+    assert (cfg.solver.init_args.iterations, cfg.solver.init_args.min_points) == (500, 6)
+    _, cfg, _, _ = parse_arguments([*base, "--solver", '{"class_path": "GridPnPSolver", "init_args": {"iterations": 100}}'])
+    assert (cfg.solver.init_args.iterations, cfg.solver.init_args.min_points) == (100, 6)
+    # no class given: the checkpoint's (this one names none: the configs' robust solver), options on top
+    _, cfg, checkpoint, source = parse_arguments([*base, "--solver.init_args.num_inits", "4"])
+    assert cfg.solver.init_args.num_inits == 4 and cfg.solver.init_args.selection == "consensus"
+    assert checkpoint is not None and "names no validated solver" in source
+
+
+def test_checkpoint_solver_choice():
+    from deepi2p.register import DEFAULT_SOLVER, checkpoint_solver
+
+    def entry(name, success, **init_args):
+        config = {"class_path": "deepi2p.solvers.InverseProjectionSolver", "init_args": {"num_inits": 4, **init_args}}
+        return {"name": name, "config": config, "val_success": success}
+
+    assert checkpoint_solver({})[0] == DEFAULT_SOLVER
+    # a tie goes to the first configured; no success recorded: the first
+    tie = {"deepi2p_solvers": [entry("A", 0.5), entry("B", 0.5, grid_cells=True)]}
+    # (the options that differ from the class's defaults: a class given on the command line keeps none)
+    assert checkpoint_solver(tie)[0]["init_args"] == {"num_inits": 4}
+    unvalidated = {"deepi2p_solvers": [entry("A", None, grid_cells=True), entry("B", None)]}
+    config, why = checkpoint_solver(unvalidated)
+    assert config["init_args"]["grid_cells"] is True and "no validation success" in why
+    # a solver this version cannot build: the configs' default, saying why
+    config, why = checkpoint_solver({"deepi2p_solvers": [entry("A", 0.9, no_such_option=1)]})
+    assert config == DEFAULT_SOLVER and "cannot be built here" in why and "no_such_option" in why
 
 
 def write_map(sample: Path, path: Path, heading: float) -> np.ndarray:

@@ -9,46 +9,18 @@ and :func:`build_component` turns that form back into a module.
 
 from __future__ import annotations
 
-import functools
-import importlib
-import inspect
 from typing import Any, TypeVar
 
 from torch import nn
 
+from ..configurable import RecordsConfig, build_from_config
+
 T = TypeVar("T", bound=nn.Module)
 
 
-class Component(nn.Module):
+class Component(RecordsConfig, nn.Module):
     """An ``nn.Module`` whose :attr:`config` is ``{"class_path", "init_args"}``
     of the arguments it was constructed with (defaults included)."""
-
-    def __init_subclass__(cls, **kwargs: Any) -> None:
-        super().__init_subclass__(**kwargs)
-        if "__init__" not in cls.__dict__:
-            return
-        init = cls.__init__
-        signature = inspect.signature(init)
-
-        @functools.wraps(init)
-        def recording_init(self, *args: Any, **kwargs: Any) -> None:
-            # The most derived __init__ runs first: its arguments are the config.
-            if "_config" not in self.__dict__:
-                bound = signature.bind(self, *args, **kwargs)
-                bound.apply_defaults()
-                init_args = {k: v for k, v in bound.arguments.items() if k != "self"}
-                path = f"{type(self).__module__}.{type(self).__qualname__}"
-                object.__setattr__(self, "_config", {"class_path": path, "init_args": init_args})
-            init(self, *args, **kwargs)
-
-        cls.__init__ = recording_init
-
-    @property
-    def config(self) -> dict[str, Any]:
-        """``{"class_path": "package.module.Class", "init_args": {...}}``."""
-        # A class whose chain defines no __init__ of its own takes no arguments.
-        recorded = self.__dict__.get("_config", {"class_path": f"{type(self).__module__}.{type(self).__qualname__}"})
-        return {"class_path": recorded["class_path"], "init_args": dict(recorded.get("init_args", {}))}
 
 
 def build_component(value: T | dict[str, Any], base: type[T]) -> T:
@@ -56,11 +28,7 @@ def build_component(value: T | dict[str, Any], base: type[T]) -> T:
     ``{"class_path", "init_args"}`` config names, constructed."""
     if isinstance(value, nn.Module):
         return value
-    module_name, _, class_name = value["class_path"].rpartition(".")
-    cls = getattr(importlib.import_module(module_name), class_name)
-    if not (isinstance(cls, type) and issubclass(cls, base)):
-        raise TypeError(f"{value['class_path']} is not a {base.__name__}")
-    return cls(**value.get("init_args", {}))
+    return build_from_config(value, base)
 
 
 def shared_mlp(channels: list[int] | tuple[int, ...], last_activation: bool = True) -> nn.Sequential:

@@ -33,6 +33,8 @@ COMPONENTS = ("point_encoder", "image_encoder", "fusion", "decoder")
 # so x50 matches the grid cross-entropy at the start (log 80 = 4.4 for 160 x 512)
 # and keeps the frustum head from being drowned once easy points dominate.
 FOCAL_WEIGHT = 50.0
+# The checkpoint key of the solvers a model was validated with (see on_save_checkpoint).
+SOLVERS_KEY = "deepi2p_solvers"
 
 
 class DeepI2P(RegistrationModule):
@@ -53,9 +55,11 @@ class DeepI2P(RegistrationModule):
             channel widths must agree (checked here).
         image_size: ``(H, W)`` of the input images (multiples of 32).
         solvers: pose solvers run in validation and test. They are evaluation
-            plugins, not weights: a checkpoint of a model built in Python does
-            not keep them (pass ``solvers=`` to ``load_from_checkpoint``);
-            LightningCLI keeps them in its config.
+            plugins, not hyperparameters: ``load_from_checkpoint`` does not
+            rebuild them (pass ``solvers=``); LightningCLI keeps them in its
+            config, and a checkpoint records their configs and latest
+            validation success under ``SOLVERS_KEY`` (``deepi2p register``'s
+            default solver).
         frustum_loss: ``"focal"`` (reference code) or ``"ce"``.
         focal_alpha, focal_gamma: focal-loss parameters (reference: 0.5, 2).
         frustum_weight: weight of the frustum loss against the grid loss;
@@ -250,6 +254,18 @@ class DeepI2P(RegistrationModule):
         _, results, _ = self.solve(batch, out, batch_idx)
         for name, result in results.items():
             self.registration[stage][name].update(result.pose, batch["G_gt"])
+
+    def on_save_checkpoint(self, checkpoint: dict) -> None:
+        """Keep the solvers as configs with their latest ``val/<name>/success``
+        (None before a validation that ran them): not hyperparameters (loading
+        does not rebuild them), but what ``deepi2p register`` defaults to."""
+        metrics = self._trainer.callback_metrics if self._trainer is not None else {}
+
+        def success(name: str) -> float | None:
+            value = metrics.get(f"val/{name}/success")
+            return None if value is None else float(value)
+
+        checkpoint[SOLVERS_KEY] = [{"name": s.name, "config": s.config, "val_success": success(s.name)} for s in self.solvers]
 
 
 def _predictions(out: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:

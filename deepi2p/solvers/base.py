@@ -11,6 +11,8 @@ from dataclasses import dataclass
 
 import torch
 
+from ..configurable import RecordsConfig
+
 
 @dataclass
 class SolverResult:
@@ -27,13 +29,15 @@ class SolverResult:
     success: torch.Tensor
 
 
-class PoseSolver:
+class PoseSolver(RecordsConfig):
     """Base class (and registry, for LightningCLI) of pose solvers.
 
     Call as ``solver(points (B, N, 3), labels, K (B, 3, 3), image_size (H, W))``.
     ``labels`` is ``(B, N)`` bool or float probability of 'inside the frustum'
     for frustum solvers, or ``(B, N)`` long grid cells (-1 outside) for grid
-    solvers; :attr:`label_kind` says which one a solver wants.
+    solvers; :attr:`label_kind` says which one a solver wants. :attr:`config`
+    is how it was built (``{"class_path", "init_args"}``): a checkpoint keeps
+    its model's solvers that way.
     """
 
     label_kind: str = "frustum"
