@@ -346,7 +346,7 @@ def test_more_nodes_than_points_is_rejected(world):
         KittiOdometry(world, ["00"], **{**SMALL, "num_points": 100, "num_nodes1": 128})
 
 
-def test_sequences_written_as_yaml_numbers_are_folder_names():
+def test_sequences_written_as_yaml_numbers_are_folder_names(world):
     # unquoted YAML reads 00 and 07 as the integers 0 and 7, 08 as the string "08"
     from deepi2p.evaluate import build_parser
 
@@ -354,7 +354,9 @@ def test_sequences_written_as_yaml_numbers_are_folder_names():
     config = str(Path(__file__).parents[1] / "configs" / "synthetic.yaml")
     cfg = parser.parse_args(["--config", config, "--oracle", "true", "--data.init_args.test_sequences", "[00, 07, 08, 10]"])
     assert parser.instantiate(cfg).data.sequences["test"] == ["00", "07", "08", "10"]
-    from deepi2p.datasets.datamodules import sequence_names
+    from deepi2p.datasets.kitti import sequence_names
 
     with pytest.raises(ValueError, match="folder name"):
         sequence_names([True])
+    # the dataset itself takes numbers too: the same frames as its folder name
+    assert len(KittiOdometry(world, [0], split="val", **SMALL)) == len(KittiOdometry(world, ["00"], split="val", **SMALL)) > 0

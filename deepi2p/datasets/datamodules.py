@@ -17,7 +17,7 @@ from pathlib import Path
 from lightning.pytorch import LightningDataModule
 from torch.utils.data import DataLoader, Dataset
 
-from .kitti import KittiOdometry, Pairing
+from .kitti import KittiOdometry, Pairing, sequence_names
 from .oxford import Oxford
 from .sample import OnError
 
@@ -25,17 +25,6 @@ log = logging.getLogger(__name__)
 
 KITTI_TRAIN = ["00", "01", "02", "03", "04", "05", "06", "07", "08"]
 KITTI_TEST = ["09", "10"]
-
-
-def sequence_names(sequences: list[str | int]) -> list[str]:
-    """KITTI sequence folder names: numbers as two digits (YAML reads an
-    unquoted ``00`` or ``07`` as the integer 0 or 7, but ``08`` as a string)."""
-    names = []
-    for s in sequences:
-        if isinstance(s, bool) or not isinstance(s, (str, int)):
-            raise ValueError(f"a sequence is a folder name such as '00', not {s!r}")
-        names.append(f"{s:02d}" if isinstance(s, int) else s)
-    return names
 
 
 class _PairDataModule(LightningDataModule):

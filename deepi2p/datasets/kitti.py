@@ -23,6 +23,17 @@ Pairing = Literal["nearby", "same_frame"]
 log = logging.getLogger(__name__)
 
 
+def sequence_names(sequences: list[str | int]) -> list[str]:
+    """KITTI sequence folder names: numbers as two digits (YAML reads an
+    unquoted ``00`` or ``07`` as the integer 0 or 7, but ``08`` as a string)."""
+    names = []
+    for s in sequences:
+        if isinstance(s, bool) or not isinstance(s, (str, int)):
+            raise ValueError(f"a sequence is a folder name such as '00', not {s!r}")
+        names.append(f"{s:02d}" if isinstance(s, int) else s)
+    return names
+
+
 @dataclass
 class _Camera:
     K: np.ndarray  # (3, 3) intrinsics of image_<c>
@@ -54,7 +65,8 @@ class KittiOdometry(PairDataset):
 
     Args:
         root: folder holding ``sequences/`` (and ``poses/`` for ``nearby`` or accumulation).
-        sequences: sequence names, e.g. ``["00", "01"]``.
+        sequences: sequence names, e.g. ``["00", "01"]`` (numbers name the
+            two-digit folders: ``[0, 7]`` is ``["00", "07"]``).
         split: ``train``, ``val`` or ``test`` (see :class:`~deepi2p.datasets.sample.PairDataset`).
         pairing: ``nearby``, the paper's protocol: the image of a frame ``j`` whose
             camera lies within ``max_translation`` of frame ``i``'s (and at most
@@ -96,7 +108,7 @@ class KittiOdometry(PairDataset):
     def __init__(
         self,
         root: str | Path,
-        sequences: list[str],
+        sequences: list[str | int],
         split: Split = "train",
         pairing: Pairing = "nearby",
         num_points: int = 20480,
@@ -144,7 +156,7 @@ class KittiOdometry(PairDataset):
         for camera in self.cameras:
             if camera not in (2, 3):
                 raise ValueError(f"cameras must be 2 and / or 3 (the colour cameras), not {camera}")
-        self.sequences = [self._open_sequence(str(name)) for name in sequences]
+        self.sequences = [self._open_sequence(name) for name in sequence_names(sequences)]
         self.items = [
             (s, camera, position)
             for s, sequence in enumerate(self.sequences)
