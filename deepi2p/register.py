@@ -78,7 +78,7 @@ def checkpoint_solver(checkpoint: dict) -> tuple[dict, str]:
     # only the options that differ from the class's defaults: `--solver OtherSolver`
     # then keeps none of them (jsonargparse carries shared init_args over)
     defaults = inspect.signature(type(solver).__init__).parameters
-    init_args = {k: v for k, v in chosen["config"].get("init_args", {}).items() if k not in defaults or defaults[k].default != v}
+    init_args = {k: v for k, v in chosen["config"].get("init_args", {}).items() if k not in defaults or not _equal(defaults[k].default, v)}
     config = {"class_path": chosen["config"]["class_path"], "init_args": init_args}
     if not scored:
         return config, "the checkpoint's first solver; no validation success recorded"
@@ -94,6 +94,14 @@ def _argument(argv: list[str], flag: str) -> str | None:
         if arg.startswith(flag + "="):
             return arg[len(flag) + 1 :]
     return None
+
+
+def _equal(a, b) -> bool:
+    try:
+        return bool(a == b)
+    except Exception:  # arrays and the like: kept as given
+        return False
+
 
 PREPROCESSING = ("crop_top", "crop_bottom", "image_scale", "num_points", "max_range", "num_nodes1", "num_nodes2", "voxel_size")
 
