@@ -72,14 +72,10 @@ def checkpoint_solver(checkpoint: dict) -> tuple[dict, str]:
     # max keeps the first of equals: the configured order breaks ties
     chosen = max(scored, key=lambda e: e["val_success"]) if scored else entries[0]
     try:
-        solver = build_from_config(chosen["config"], PoseSolver)
+        build_from_config(chosen["config"], PoseSolver)
     except Exception as error:  # a solver of another version or of the user's own module
         return DEFAULT_SOLVER, f"the configs' robust solver: the checkpoint's {chosen.get('name')} cannot be built here ({type(error).__name__}: {error})"
-    # only the options that differ from the class's defaults: `--solver OtherSolver`
-    # then keeps none of them (jsonargparse carries shared init_args over)
-    defaults = inspect.signature(type(solver).__init__).parameters
-    init_args = {k: v for k, v in chosen["config"].get("init_args", {}).items() if k not in defaults or not _equal(defaults[k].default, v)}
-    config = {"class_path": chosen["config"]["class_path"], "init_args": init_args}
+    config = chosen["config"]
     if not scored:
         return config, "the checkpoint's first solver; no validation success recorded"
     others = ", ".join(f"{e['name']} {e['val_success']:.1%}" for e in scored if e is not chosen)
@@ -94,13 +90,6 @@ def _argument(argv: list[str], flag: str) -> str | None:
         if arg.startswith(flag + "="):
             return arg[len(flag) + 1 :]
     return None
-
-
-def _equal(a, b) -> bool:
-    try:
-        return bool(a == b)
-    except Exception:  # arrays and the like: kept as given
-        return False
 
 
 PREPROCESSING = ("crop_top", "crop_bottom", "image_scale", "num_points", "max_range", "num_nodes1", "num_nodes2", "voxel_size")

@@ -302,7 +302,6 @@ def test_checkpoint_solver_choice():
     assert checkpoint_solver({})[0] == DEFAULT_SOLVER
     # a tie goes to the first configured; no success recorded: the first
     tie = {"deepi2p_solvers": [entry("A", 0.5), entry("B", 0.5, grid_cells=True)]}
-    # (the options that differ from the class's defaults: a class given on the command line keeps none)
     assert checkpoint_solver(tie)[0]["init_args"] == {"num_inits": 4}
     unvalidated = {"deepi2p_solvers": [entry("A", None, grid_cells=True), entry("B", None)]}
     config, why = checkpoint_solver(unvalidated)
