@@ -150,50 +150,6 @@ def test_fusions_give_one_image_feature_per_node():
         parts["fusion"](parts["image_encoder"](torch.rand(1, 3, 64, 64)), point)
 
 
-def test_position_embeddings_tell_where_a_node_attended():
-    from deepi2p.models.image_encoders import ImageFeatures
-
-    batch = make_batch(N=256)
-    parts = tiny_parts()
-    point = parts["point_encoder"](batch["points"], batch["features"])
-    image = parts["image_encoder"](batch["image"])
-    plain = parts["fusion"]
-    located = AttentionFusion(IMAGE_SIZE, (16, 32), 64, hidden=32, position_channels=(32, 64))
-    located.load_state_dict(plain.state_dict(), strict=False)
-    # The embeddings start at zero: the paper's fusion until they are learned.
-    for a, b in zip(plain(image, point), located(image, point)):
-        assert torch.equal(a, b)
-    # A featureless image: without embeddings every node gets the same feature
-    # wherever it attends; with them, the feature says which position it was.
-    blank = ImageFeatures(torch.ones_like(image.I1), torch.ones_like(image.I2), image.I3)
-    with torch.no_grad():
-        for embedding in located.positions:
-            embedding.normal_()
-
-    def attending_to(fusion, position):
-        last = fusion.score1[-1]
-        with torch.no_grad():
-            last.weight.zero_()
-            last.bias.fill_(-30.0)
-            last.bias[position] = 30.0
-        return fusion(blank, point)[0]
-
-    assert torch.allclose(attending_to(plain, 0), attending_to(plain, 3))
-    at0, at3 = attending_to(located, 0), attending_to(located, 3)
-    assert torch.allclose(at0, 1 + located.positions[0][:, 0, 0, None], atol=1e-5)
-    assert torch.allclose(at3, 1 + located.positions[0][:, 0, 3, None], atol=1e-5)
-    assert not torch.allclose(at0, at3)
-    # They are trained with the rest of the model, and must match the encoder.
-    model = DeepI2P(**{**tiny_parts(), "fusion": located.config}, image_size=IMAGE_SIZE)
-    train = make_batch(N=256)
-    out = model(train)
-    (frustum_loss(out["frustum_logits"], train["frustum_label"]) + grid_loss(out["grid_logits"], train["grid_label"])).backward()
-    assert all(embedding.grad is not None and embedding.grad.abs().sum() > 0 for embedding in model.fusion.positions)
-    wrong = AttentionFusion(IMAGE_SIZE, (16, 32), 64, hidden=32, position_channels=(32, 32))
-    with pytest.raises(ValueError, match="position_channels"):
-        DeepI2P(**{**tiny_parts(), "fusion": wrong}, image_size=IMAGE_SIZE)
-
-
 def test_model_outputs_and_width_checks():
     model = tiny_model().eval()
     out = model(make_batch(N=300))

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import torch
-from torch import nn
 
 from .component import Component, shared_mlp
 from .image_encoders import ImageFeatures
@@ -32,21 +31,12 @@ class AttentionFusion(Fusion):
     The scores are a softmax over image positions (a weighted average); the
     reference code averages unnormalised scores instead, which only rescales.
 
-    The weighted sum carries what the image shows where a node attends, not
-    where that is: a CNN's features hardly encode their own position, yet the
-    grid head must name a cell. ``position_channels`` (not in the paper) adds
-    a learned embedding of each position to the maps before the sum (as a ViT
-    adds one to its patches), so a node's image feature also says where its
-    attention went; the embeddings start at zero (the paper's fusion).
-
     Args:
         image_size: ``(H, W)`` of the input image, which fixes the number of
             scored positions ``(H/16)(W/16)`` and ``(H/32)(W/32)``.
         node_channels: ``(C_P1, C_P2)`` of the point encoder.
         global_channels: ``C_I3`` of the image encoder.
         hidden: width of the hidden layer of the scoring MLPs (256 in the reference).
-        position_channels: ``(C_I1, C_I2)`` of the image encoder to add learned
-            position embeddings to ``I1`` and ``I2``; ``None`` (the paper): none.
     """
 
     def __init__(
@@ -55,7 +45,6 @@ class AttentionFusion(Fusion):
         node_channels: tuple[int, int] = (64, 256),
         global_channels: int = 512,
         hidden: int = 256,
-        position_channels: tuple[int, int] | None = None,
     ) -> None:
         super().__init__()
         H, W = image_size
@@ -67,13 +56,6 @@ class AttentionFusion(Fusion):
         self.feature_sizes = ((H // 16, W // 16), (H // 32, W // 32))
         self.score1 = shared_mlp([node_channels[0] + global_channels, hidden, (H // 16) * (W // 16)], False)
         self.score2 = shared_mlp([node_channels[1] + global_channels, hidden, (H // 32) * (W // 32)], False)
-        self.position_channels = None if position_channels is None else tuple(position_channels)
-        if self.position_channels is None:
-            self.positions = None
-        else:
-            self.positions = nn.ParameterList(
-                nn.Parameter(torch.zeros(channels, *size)) for channels, size in zip(self.position_channels, self.feature_sizes)
-            )
 
     def check(self, point_channels: tuple[int, ...], image_channels: tuple[int, ...], image_size: tuple[int, int]) -> None:
         expected = (self.node_channels, self.global_channels, self.image_size)
@@ -83,11 +65,6 @@ class AttentionFusion(Fusion):
                 f"AttentionFusion has (node_channels, global_channels, image_size) = {expected}, "
                 f"the encoders and the model give {actual}: set them to agree"
             )
-        if self.position_channels is not None and self.position_channels != tuple(image_channels[:2]):
-            raise ValueError(
-                f"AttentionFusion has position_channels = {self.position_channels}, the image encoder's "
-                f"I1, I2 have {tuple(image_channels[:2])} channels: set them to agree"
-            )
 
     def forward(self, image: ImageFeatures, points: PointFeatures) -> tuple[torch.Tensor, torch.Tensor]:
         for level, (feature_map, size) in enumerate(zip((image.I1, image.I2), self.feature_sizes), 1):
@@ -96,11 +73,8 @@ class AttentionFusion(Fusion):
                     f"I{level} is {tuple(feature_map.shape[2:])}, AttentionFusion was built for "
                     f"{size} (image_size={self.image_size}): set image_size to the input images' size"
                 )
-        maps = (image.I1, image.I2)
-        if self.positions is not None:
-            maps = tuple(feature_map + position for feature_map, position in zip(maps, self.positions))
-        fused1 = self._attend(maps[0], image.I3, points.P1, self.score1)
-        fused2 = self._attend(maps[1], image.I3, points.P2, self.score2)
+        fused1 = self._attend(image.I1, image.I3, points.P1, self.score1)
+        fused2 = self._attend(image.I2, image.I3, points.P2, self.score2)
         return fused1, fused2
 
     @staticmethod
