@@ -101,8 +101,9 @@ def main() -> None:
     parser.add_argument("--heading_error", type=float, default=10.0, help="+- deg of the --heading prior")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument(
-        "--solver", nargs="*", default=["--solver.init_args.grid_cells", "true", "--solver.init_args.boundary_margin", "0"],
-        help="register's solver flags (default: the synthetic config's grid-cell solver)",
+        "--solver", nargs="*", default=[],
+        help="register's solver flags, e.g. --solver GridPnPSolver (default: none, so register uses the solver "
+             "the checkpoint validated best, as it does for a user)",
     )  # fmt: skip
     args = parser.parse_args()
     print("| cloud | pairs | success | RTE mean / median (m) | RRE mean / median (deg) | solve s / image | wall s / image |")
@@ -111,17 +112,21 @@ def main() -> None:
         out = Path(tmp)
         truth = build(args.world, args.sequence, out, args)
         points = len(np.load(out / "map.npy", mmap_mode="r"))
+        solvers: set[str] = set()
         for name, table in ((f"map ({points} points, 1 scan in {args.map_step})", "map.csv"), ("the image's own scan", "scans.csv")):
             start = time.perf_counter()
-            with contextlib.redirect_stdout(io.StringIO()):
+            printed = io.StringIO()
+            with contextlib.redirect_stdout(printed):
                 code = deepi2p(["register", "--pairs", str(out / table), "--calib", str(out / "K.txt"), "--ckpt", args.ckpt,
                                 "--cloud_axes", "camera", "--output", str(out / table.replace(".csv", "")), *args.solver])  # fmt: skip
             wall = (time.perf_counter() - start) / len(truth)
             if code != 0:
                 raise SystemExit(f"deepi2p register failed on {table} (exit status {code})")
             r = score(out / table.replace(".csv", ""), truth)
+            solvers.update(line for line in printed.getvalue().splitlines() if line.startswith("solver:"))
             print(f"| {name} | {r['n']} | {r['success']:.1%} | {r['rte'][0]:.2f} / {r['rte'][1]:.2f} | "
                   f"{r['rre'][0]:.2f} / {r['rre'][1]:.2f} | {r['solve_s']:.2f} | {wall:.2f} |", flush=True)  # fmt: skip
+    print(f"\nregister's {' / '.join(sorted(solvers))}")
 
 
 if __name__ == "__main__":
