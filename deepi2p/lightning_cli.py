@@ -14,7 +14,7 @@ import warnings
 from pathlib import Path
 from typing import Any
 
-from lightning.pytorch import LightningDataModule, LightningModule
+from lightning.pytorch import LightningDataModule, LightningModule, Trainer
 from lightning.pytorch.cli import LightningCLI
 
 # imported so their classes resolve by short name from YAML
@@ -27,6 +27,41 @@ def find_last_checkpoint(roots: list[Path]) -> Path | None:
     """The newest ``last*.ckpt`` below any of ``roots`` (each run version keeps its own)."""
     found = [p for root in roots if root.is_dir() for p in root.rglob("last*.ckpt")]
     return max(found, key=lambda p: p.stat().st_mtime) if found else None
+
+
+class DeepI2PTrainer(Trainer):
+    """Lightning's ``Trainer`` with ``limit_{train,val,test,predict}_batches``
+    typed int before float, so that ``--trainer.limit_val_batches 1`` (or
+    ``limit_val_batches: 1`` in YAML) means one batch, as ``Trainer(limit_val_batches=1)``
+    does in Python. Lightning annotates them ``float | int``, and the parser,
+    taking the first type that fits, turned ``1`` into ``1.0``: every batch.
+    ``1.0`` still means all of them, ``0.25`` a quarter.
+
+    Args:
+        limit_train_batches: training batches per epoch: an int is a count
+            (1 = one batch), a float a fraction (1.0 = all). Default: all.
+        limit_val_batches: validation batches, counted or as a fraction. Default: all.
+        limit_test_batches: test batches, counted or as a fraction. Default: all.
+        limit_predict_batches: prediction batches, counted or as a fraction. Default: all.
+    """
+
+    def __init__(
+        self,
+        *args: Any,
+        limit_train_batches: int | float | None = None,
+        limit_val_batches: int | float | None = None,
+        limit_test_batches: int | float | None = None,
+        limit_predict_batches: int | float | None = None,
+        **kwargs: Any,
+    ) -> None:
+        super().__init__(
+            *args,
+            limit_train_batches=limit_train_batches,
+            limit_val_batches=limit_val_batches,
+            limit_test_batches=limit_test_batches,
+            limit_predict_batches=limit_predict_batches,
+            **kwargs,
+        )
 
 
 class DeepI2PCLI(LightningCLI):
@@ -71,6 +106,7 @@ def run_lightning_cli(argv: list[str]) -> DeepI2PCLI:
         datamodule_class=LightningDataModule,
         subclass_mode_model=True,
         subclass_mode_data=True,
+        trainer_class=DeepI2PTrainer,
         save_config_kwargs={"overwrite": True},
         args=argv,
     )

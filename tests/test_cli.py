@@ -29,6 +29,20 @@ def test_every_config_file_is_covered():
     assert sorted(p.name for p in CONFIGS.glob("*.yaml")) == sorted(BASE_CONFIGS + OVERLAYS)
 
 
+def test_batch_limits_of_1_mean_one_batch(capsys, tmp_path):
+    # Lightning types limit_*_batches float-first, so the parser used to read
+    # `1` as 1.0 (every batch); int 1 is one batch, 1.0 still all of them
+    overlay = tmp_path / "limits.yaml"
+    overlay.write_text("trainer:\n  limit_test_batches: 1\n  limit_predict_batches: 3\n")
+    resolved = print_config(capsys, "synthetic.yaml", str(overlay), extra=(
+        "--trainer.limit_val_batches", "1", "--trainer.limit_train_batches", "1.0"))["trainer"]
+    assert resolved["limit_val_batches"] == 1 and isinstance(resolved["limit_val_batches"], int)
+    assert resolved["limit_test_batches"] == 1 and isinstance(resolved["limit_test_batches"], int)
+    assert resolved["limit_predict_batches"] == 3 and isinstance(resolved["limit_predict_batches"], int)
+    assert resolved["limit_train_batches"] == 1.0 and isinstance(resolved["limit_train_batches"], float)
+    assert resolved["max_epochs"] == 44  # the rest of the Trainer's arguments pass through
+
+
 @pytest.mark.parametrize("config", BASE_CONFIGS)
 def test_base_configs_parse(capsys, config):
     resolved = print_config(capsys, config)
