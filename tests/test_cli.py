@@ -102,6 +102,7 @@ def offline(monkeypatch, hub):
 
 
 def test_fit_offline_without_imagenet_weights_says_where_to_put_them(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)  # the config's loggers make runs/synthetic before the model fails
     offline(monkeypatch, tmp_path / "hub")
     encoder = "--model.init_args.image_encoder.init_args."
     code = main(["fit", "--config", str(CONFIGS / "synthetic.yaml"), f"{encoder}arch", "resnet18", f"{encoder}pretrained", "true",
