@@ -9,7 +9,9 @@ variant of ``bench_label_noise.VARIANTS`` and ``PROBABILITY_VARIANTS`` (frustum 
     python benchmarks/bench_trained_labels.py --config configs/synthetic.yaml \\
         --ckpt_path runs/synthetic/csv/version_0/checkpoints/last.ckpt [--seeds 0 1 2 3]
 
-Prints a markdown table for benchmarks/RESULTS.md.
+Prints a markdown table for benchmarks/RESULTS.md. ``--true_cells 0.5`` gives
+half of the points the model labels inside correctly (drawn at random) their
+true grid cell first: what the grid variants would do with a better grid head.
 """
 
 from __future__ import annotations
@@ -51,17 +53,23 @@ def model_labels(config: str, ckpt_path: str, seed: int | None = None) -> dict:
     load_checkpoint(model, ckpt_path)
     datamodule.setup("test")
     model.eval()
-    keep: dict[str, list] = {"points": [], "prob": [], "grid": [], "truth": [], "K": [], "G_gt": []}
+    keep: dict[str, list] = {"points": [], "prob": [], "grid": [], "truth": [], "true_grid": [], "K": [], "G_gt": []}
     with torch.no_grad():
         for batch_idx, batch in enumerate(datamodule.test_dataloader()):
             labels = model.solver_labels(batch, model(batch), batch_idx)
             for key, value in (("points", batch["points"]), ("prob", labels["frustum"].float()), ("grid", labels["grid"]),
-                               ("truth", batch["frustum_label"].bool()), ("K", batch["K"]), ("G_gt", batch["G_gt"])):  # fmt: skip
+                               ("truth", batch["frustum_label"].bool()), ("true_grid", batch["grid_label"]),
+                               ("K", batch["K"]), ("G_gt", batch["G_gt"])):  # fmt: skip
                 keep[key].append(value)
             image_size = tuple(batch["image"].shape[-2:])
     data = {key: torch.cat(values) for key, values in keep.items()}
     data["image_size"] = image_size
     return data
+
+
+def cells_right(grid: torch.Tensor, true_grid: torch.Tensor, mask: torch.Tensor) -> float:
+    """Share of the ``mask``ed points whose grid cell is the true one."""
+    return (grid[mask] == true_grid[mask]).float().mean().item()
 
 
 def main() -> None:
@@ -74,17 +82,30 @@ def main() -> None:
         help="seeds of the test draws (G_r, point sample), one test split each, all pooled: "
         "4 seeds = 4 x 150 pairs, for a rate with half the binomial error (default: the config's seed)",
     )  # fmt: skip
+    parser.add_argument(
+        "--true_cells", type=float, default=0.0, metavar="FRACTION",
+        help="an upper bound for better grid heads: give this fraction (drawn at random, seed 0) of the points the "
+        "model labels inside correctly their true cell before the grid variants solve (default 0: the model's cells)",
+    )  # fmt: skip
     every = {**VARIANTS, **PROBABILITY_VARIANTS, **GRID_VARIANTS}
     parser.add_argument("--variants", nargs="*", default=list(every), choices=list(every))
     args = parser.parse_args()
+    if not 0.0 <= args.true_cells <= 1.0:
+        parser.error(f"--true_cells must be a fraction in [0, 1], got {args.true_cells}")
     splits = [model_labels(args.config, args.ckpt_path, seed) for seed in (args.seeds or [None])]
     data = {key: torch.cat([split[key] for split in splits]) for key in splits[0] if key != "image_size"}
     data["image_size"] = splits[0]["image_size"]
     predicted, truth = data["prob"] > 0.5, data["truth"]
     n = len(truth)
+    both = predicted & truth  # the points whose cell the grid variants use and the truth defines
+    cells = f"cells right for {cells_right(data['grid'], data['true_grid'], both):.2%} of the points correctly labelled inside"
+    if args.true_cells > 0:
+        draw = torch.rand(data["grid"].shape, generator=torch.Generator().manual_seed(0)) < args.true_cells
+        data["grid"] = torch.where(both & draw, data["true_grid"], data["grid"])
+        cells += f" ({cells_right(data['grid'], data['true_grid'], both):.2%} with --true_cells {args.true_cells:g})"
     print(f"machine: {platform.processor() or platform.machine()}, {torch.get_num_threads()} threads, torch {torch.__version__}")
     print(f"{n} test pairs (test-draw seeds: {args.seeds or 'the config'}); model labels: frustum accuracy {(predicted == truth).float().mean():.2%}, "
-          f"inside IoU {(predicted & truth).sum() / (predicted | truth).sum():.2%}\n")  # fmt: skip
+          f"inside IoU {(predicted & truth).sum() / (predicted | truth).sum():.2%}, {cells}\n")  # fmt: skip
     print("| InverseProjectionSolver (dof 2d) | success | RTE mean / median (m) | RRE mean / median (deg) | s / frame |")
     print("|---|---|---|---|---|")
     for name in args.variants:
