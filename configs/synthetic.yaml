@@ -42,8 +42,9 @@ trainer:
         every_n_epochs: 1
         filename: best-{epoch}-{step}
     # step checkpoints plus last.ckpt: a killed run resumes with
-    # --ckpt_path last and loses at most every_n_train_steps steps
-    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
+    # --ckpt_path last and loses at most every_n_train_steps steps; deepi2p's
+    # ModelCheckpoint also writes last.ckpt at the final step of a finished run
+    - class_path: deepi2p.callbacks.ModelCheckpoint
       init_args:
         every_n_train_steps: 50
         save_last: true

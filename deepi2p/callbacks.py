@@ -8,11 +8,30 @@ from typing import Any
 
 import torch
 from lightning.pytorch import Callback, LightningModule, Trainer
+from lightning.pytorch import callbacks
 from lightning.pytorch.callbacks import BasePredictionWriter
 from lightning.pytorch.loggers import WandbLogger
 
 from .datasets.files import write_atomic
 from .figures import classification_figure, error_histograms, solver_iterations_figure
+
+
+class ModelCheckpoint(callbacks.ModelCheckpoint):
+    """Lightning's ``ModelCheckpoint`` whose ``last.ckpt`` holds the final
+    weights once training ends.
+
+    Lightning writes ``last.ckpt`` only together with another checkpoint, so
+    with ``every_n_train_steps`` a finished run kept the weights of its last
+    multiple of that interval (the demo: step 1600 of 1628), and ``deepi2p
+    evaluate --ckpt_path .../last.ckpt`` evaluated stale weights. At the end
+    of training this one writes ``last.ckpt`` again when the final step has
+    not been saved.
+    """
+
+    def on_train_end(self, trainer: Trainer, pl_module: LightningModule) -> None:
+        super().on_train_end(trainer, pl_module)
+        if self.save_last and trainer.global_step != self._last_global_step_saved:
+            self._save_last_checkpoint(trainer, self._monitor_candidates(trainer))
 
 
 class FigureCallback(Callback):

@@ -562,7 +562,7 @@ def fit_config(tmp_path: Path, world: Path, every_n_steps: int, max_steps: int, 
                              check_val_every_n_epoch=None, enable_progress_bar=False, log_every_n_steps=1)
     config["trainer"]["logger"] = [{"class_path": "lightning.pytorch.loggers.CSVLogger",
                                     "init_args": {"save_dir": str(tmp_path / "runs"), "name": "csv"}}]
-    config["trainer"]["callbacks"] = [{"class_path": "lightning.pytorch.callbacks.ModelCheckpoint",
+    config["trainer"]["callbacks"] = [{"class_path": "deepi2p.callbacks.ModelCheckpoint",
                                        "init_args": {"every_n_train_steps": every_n_steps, "save_last": True,
                                                      "filename": "step-{step}"}}]
     config["data"]["init_args"].update(root=str(world), num_sequences=2, num_points=1024, batch_size=batch_size, num_workers=0)
@@ -603,6 +603,18 @@ def test_killed_run_resumes_from_last_losing_at_most_one_interval(tiny_world, tm
     first_step = int(log[1].split(",")[1])
     # the resumed run starts where the checkpoint was taken, not at 0
     assert saved <= first_step <= saved + interval
+
+
+def test_finished_run_leaves_its_final_step_in_last(tiny_world, tmp_path):
+    # 3 steps with step checkpoints every 2: Lightning's ModelCheckpoint leaves last.ckpt at step 2
+    config = fit_config(tmp_path, tiny_world, every_n_steps=2, max_steps=3)
+    process = run_cli(["fit", "--config", str(config)], tmp_path)
+    output, _ = process.communicate(timeout=240)
+    assert process.returncode == 0, output
+    checkpoints = tmp_path / "runs" / "csv" / "version_0" / "checkpoints"
+    assert sorted(path.name for path in checkpoints.iterdir()) == ["last.ckpt", "step-step=2.ckpt"]
+    assert torch.load(checkpoints / "last.ckpt", map_location="cpu", weights_only=False)["global_step"] == 3
+    assert torch.load(checkpoints / "step-step=2.ckpt", map_location="cpu", weights_only=False)["global_step"] == 2
 
 
 def val_metrics(run_dir: Path) -> dict[str, float]:
