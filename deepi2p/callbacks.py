@@ -1,4 +1,5 @@
-"""Lightning callbacks that write the paper's figures and the predicted labels into the run folder."""
+"""Lightning callbacks: the paper's figures and the predicted labels into the run folder, and a
+checkpoint callback whose ``last.ckpt`` ends at the final step."""
 
 from __future__ import annotations
 
@@ -7,8 +8,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from lightning.pytorch import Callback, LightningModule, Trainer
-from lightning.pytorch import callbacks
+from lightning.pytorch import Callback, LightningModule, Trainer, callbacks
 from lightning.pytorch.callbacks import BasePredictionWriter
 from lightning.pytorch.loggers import WandbLogger
 
@@ -22,7 +22,7 @@ class ModelCheckpoint(callbacks.ModelCheckpoint):
 
     Lightning writes ``last.ckpt`` only together with another checkpoint, so
     with ``every_n_train_steps`` a finished run kept the weights of its last
-    multiple of that interval (the demo: step 1600 of 1628), and ``deepi2p
+    multiple of that interval (configs/synthetic.yaml: step 1600 of 1628), and ``deepi2p
     evaluate --ckpt_path .../last.ckpt`` evaluated stale weights. At the end
     of training this one writes ``last.ckpt`` again when the final step has
     not been saved.
