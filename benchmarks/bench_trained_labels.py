@@ -105,7 +105,7 @@ def main() -> None:
         cells += f" ({cells_right(data['grid'], data['true_grid'], both):.2%} with --true_cells {args.true_cells:g})"
     print(f"machine: {platform.processor() or platform.machine()}, {torch.get_num_threads()} threads, torch {torch.__version__}")
     print(f"{n} test pairs (test-draw seeds: {args.seeds or 'the config'}); model labels: frustum accuracy {(predicted == truth).float().mean():.2%}, "
-          f"inside IoU {(predicted & truth).sum() / (predicted | truth).sum():.2%}, {cells}\n")  # fmt: skip
+          f"inside IoU {both.sum() / (predicted | truth).sum():.2%}, {cells}\n")  # fmt: skip
     print("| InverseProjectionSolver (dof 2d) | success | RTE mean / median (m) | RRE mean / median (deg) | s / frame |")
     print("|---|---|---|---|---|")
     for name in args.variants:
