@@ -25,10 +25,15 @@ class ModelCheckpoint(callbacks.ModelCheckpoint):
     multiple of that interval (configs/synthetic.yaml: step 1600 of 1628), and ``deepi2p
     evaluate --ckpt_path .../last.ckpt`` evaluated stale weights. At the end
     of training this one writes ``last.ckpt`` again when the final step has
-    not been saved.
+    not been saved. Under ``fast_dev_run``, which promises no checkpoints, it
+    writes none: Lightning's own ``on_train_end`` still wrote a last
+    checkpoint there (``last-v1.ckpt`` beside a real run's ``last.ckpt`` in
+    the same folder), and ``--ckpt_path last`` resumes from the newest one.
     """
 
     def on_train_end(self, trainer: Trainer, pl_module: LightningModule) -> None:
+        if trainer.fast_dev_run:
+            return
         super().on_train_end(trainer, pl_module)
         if self.save_last and trainer.global_step != self._last_global_step_saved:
             self._save_last_checkpoint(trainer, self._monitor_candidates(trainer))

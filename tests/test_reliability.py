@@ -617,6 +617,28 @@ def test_finished_run_leaves_its_final_step_in_last(tiny_world, tmp_path):
     assert torch.load(checkpoints / "step-step=2.ckpt", map_location="cpu", weights_only=False)["global_step"] == 2
 
 
+def test_fast_dev_run_leaves_an_earlier_last_checkpoint_alone(tmp_path):
+    # a smoke run (--trainer.fast_dev_run) promises no checkpoints; Lightning's class still wrote
+    # last-v1.ckpt beside the real run's last.ckpt, and --ckpt_path last picks the newest
+    import lightning
+    from lightning.pytorch.demos.boring_classes import BoringModel
+
+    from deepi2p.callbacks import ModelCheckpoint
+
+    def fit(**trainer_args):
+        callback = ModelCheckpoint(dirpath=tmp_path, every_n_train_steps=2, save_last=True, filename="step-{step}")
+        trainer = lightning.Trainer(callbacks=[callback], logger=False, enable_progress_bar=False,
+                                    enable_model_summary=False, accelerator="cpu", **trainer_args)
+        trainer.fit(BoringModel())
+
+    fit(max_steps=3)
+    before = (tmp_path / "last.ckpt").read_bytes()
+    assert torch.load(tmp_path / "last.ckpt", map_location="cpu", weights_only=False)["global_step"] == 3
+    fit(fast_dev_run=2)
+    assert (tmp_path / "last.ckpt").read_bytes() == before
+    assert sorted(path.name for path in tmp_path.iterdir()) == ["last.ckpt", "step-step=2.ckpt"]
+
+
 def val_metrics(run_dir: Path) -> dict[str, float]:
     import csv
 
