@@ -60,6 +60,7 @@ def main(argv: list[str] | None = None) -> int:
     if name in LIGHTNING_SUBCOMMANDS:
         from .datasets import DatasetError
         from .datasets.kitti_io import error_message, find_cause
+        from .evaluate import UserError
         from .lightning_cli import run_lightning_cli
         from .models import WeightsUnavailableError
 
@@ -68,7 +69,7 @@ def main(argv: list[str] | None = None) -> int:
         except Exception as error:
             # a user's data or set-up problem, named with its file: no traceback
             # (also when jsonargparse wrapped it while building the model)
-            cause = find_cause(error, (DatasetError, FileNotFoundError, FileExistsError, WeightsUnavailableError))
+            cause = find_cause(error, (DatasetError, FileNotFoundError, FileExistsError, WeightsUnavailableError, UserError))
             if cause is None:
                 raise
             print(f"deepi2p {name}: error: {error_message(cause)}", file=sys.stderr)

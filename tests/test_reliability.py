@@ -191,6 +191,29 @@ def test_evaluate_rejects_a_checkpoint_of_another_model(tmp_path, tiny_world, ca
     assert "not a readable checkpoint" in capsys.readouterr().err
 
 
+def test_a_checkpoint_of_another_config_is_named_before_loading(tmp_path, tiny_world, capsys, monkeypatch):
+    # --ckpt_path last finds the newest last.ckpt below the run's folders, which may be another
+    # config's (here: no attention): one line naming the file and the config it was trained with, not
+    # load_state_dict's traceback, and nothing written for the new run. (An explicit path to a
+    # `deepi2p fit` checkpoint takes the model config saved in it: Lightning's CLI does that.)
+    monkeypatch.chdir(tmp_path)
+    data = ["--data.init_args.root", str(tiny_world), "--data.init_args.num_sequences", "2",
+            "--data.init_args.num_points", "1024", "--data.init_args.batch_size", "2", "--data.init_args.num_workers", "0"]
+    base = ["--config", str(REPO / "configs" / "synthetic.yaml"), *data, "--trainer.enable_progress_bar", "false"]
+    assert main(["fit", *base, "--model.init_args.fusion", "NoFusion", "--trainer.max_steps", "1",
+                 "--trainer.limit_val_batches", "0"]) == 0
+    run = Path("runs", "synthetic", "csv", "version_0")  # the config's save_dir, relative to the working folder
+    ckpt = run / "checkpoints" / "last.ckpt"
+    capsys.readouterr()
+    for stage in ("fit", "validate"):
+        assert main([stage, *base, "--ckpt_path", "last"]) == 2
+        err = capsys.readouterr().err
+        assert f"deepi2p {stage}: error: {ckpt}: checkpoint does not fit the configured DeepI2P" in err
+        assert "missing (fusion.score1" in err and f"trained with {run / 'config.yaml'}" in err
+        assert "Traceback" not in err
+    assert sorted(path.name for path in run.parent.iterdir()) == ["version_0"]
+
+
 @pytest.fixture(scope="module")
 def tiny_checkpoint(tmp_path_factory) -> Path:
     return save_tiny_checkpoint(tmp_path_factory.mktemp("ckpt") / "tiny.ckpt")
