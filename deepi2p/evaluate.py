@@ -111,14 +111,38 @@ def read_checkpoint(path: str) -> dict:
     return checkpoint
 
 
+def check_checkpoint_fits(model: LightningModule, checkpoint: dict, path: str) -> None:
+    """Raise a :class:`UserError` naming ``path`` when ``checkpoint``'s weights
+    are not the ones ``model`` has (other keys or shapes: a checkpoint of
+    another config), before ``load_state_dict`` fails with its traceback."""
+    state = checkpoint["state_dict"]
+    own = model.state_dict()
+    missing = [key for key in own if key not in state]
+    unexpected = [key for key in state if key not in own]
+    reshaped = [
+        f"{key} {tuple(state[key].shape)} here {tuple(value.shape)}"
+        for key, value in own.items()
+        if key in state and hasattr(state[key], "shape") and tuple(state[key].shape) != tuple(value.shape)
+    ]
+    problems = [
+        f"{len(keys)} {what} ({', '.join(keys[:3])}{', ...' if len(keys) > 3 else ''})"
+        for what, keys in (("missing", missing), ("unexpected", unexpected), ("of another shape", reshaped))
+        if keys
+    ]
+    if problems:
+        config = Path(path).parent.parent / "config.yaml"
+        trained = f"; it was trained with {config}" if config.is_file() else ""
+        raise UserError(
+            f"{path}: checkpoint does not fit the configured {type(model).__name__}: weights {'; '.join(problems)}"
+            f"{trained}: give the config it was trained with, or another checkpoint"
+        )
+
+
 def load_checkpoint(model: LightningModule, path: str) -> None:
     """Load the weights of a ``deepi2p fit`` checkpoint into ``model`` (built from the config)."""
     checkpoint = read_checkpoint(path)
-    try:
-        model.load_state_dict(checkpoint["state_dict"], strict=True)
-    except RuntimeError as error:
-        first = str(error).splitlines()[:3]
-        raise UserError(f"{path}: checkpoint does not fit the configured {type(model).__name__}: {' '.join(first)}") from None
+    check_checkpoint_fits(model, checkpoint, path)
+    model.load_state_dict(checkpoint["state_dict"], strict=True)
 
 
 def evaluate(

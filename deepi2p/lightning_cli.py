@@ -29,35 +29,6 @@ def find_last_checkpoint(roots: list[Path]) -> Path | None:
     return max(found, key=lambda p: p.stat().st_mtime) if found else None
 
 
-def check_checkpoint_fits(model: LightningModule, path: Path) -> None:
-    """Raise a ``UserError`` naming ``path`` when its weights are not the ones
-    ``model`` has (other keys or shapes: a checkpoint of another config), before
-    Lightning loads it and fails with the whole ``load_state_dict`` traceback."""
-    from .evaluate import UserError, read_checkpoint
-
-    state = read_checkpoint(str(path))["state_dict"]
-    own = model.state_dict()
-    missing = [key for key in own if key not in state]
-    unexpected = [key for key in state if key not in own]
-    reshaped = [
-        f"{key} {tuple(state[key].shape)} here {tuple(value.shape)}"
-        for key, value in own.items()
-        if key in state and hasattr(state[key], "shape") and tuple(state[key].shape) != tuple(value.shape)
-    ]
-    problems = [
-        f"{len(keys)} {what} ({', '.join(keys[:3])}{', ...' if len(keys) > 3 else ''})"
-        for what, keys in (("missing", missing), ("unexpected", unexpected), ("of another shape", reshaped))
-        if keys
-    ]
-    if problems:
-        config = path.parent.parent / "config.yaml"
-        trained = f"; it was trained with {config}" if config.is_file() else ""
-        raise UserError(
-            f"{path}: checkpoint does not fit the configured {type(model).__name__}: weights {'; '.join(problems)}"
-            f"{trained}: give the config it was trained with, or another --ckpt_path"
-        )
-
-
 class DeepI2PTrainer(Trainer):
     """Lightning's ``Trainer`` with ``limit_{train,val,test,predict}_batches``
     typed int before float, so that ``--trainer.limit_val_batches 1`` (or
@@ -98,7 +69,7 @@ class DeepI2PCLI(LightningCLI):
     ``--ckpt_path last`` to the newest ``last.ckpt`` of any earlier version of the
     run (Lightning alone looks only in the new version's folder, which is empty),
     refuses a checkpoint whose weights are not the configured model's in one
-    line (:func:`check_checkpoint_fits`), and gives ``predict`` a
+    line (:func:`deepi2p.evaluate.check_checkpoint_fits`), and gives ``predict`` a
     :class:`~deepi2p.callbacks.PredictionWriter`."""
 
     def before_predict(self) -> None:
@@ -128,7 +99,9 @@ class DeepI2PCLI(LightningCLI):
         ckpt_path = kwargs.get("ckpt_path")
         # "best" / "hpc" and a missing file are Lightning's to resolve or report
         if ckpt_path not in (None, "last", "best", "hpc") and Path(ckpt_path).is_file():
-            check_checkpoint_fits(self.model, Path(ckpt_path))
+            from .evaluate import check_checkpoint_fits, read_checkpoint
+
+            check_checkpoint_fits(self.model, read_checkpoint(str(ckpt_path)), str(ckpt_path))
         return kwargs
 
 
