@@ -26,6 +26,7 @@ from deepi2p.datasets import DatasetError, KittiOdometry, read_calib, read_poses
 from deepi2p.datasets.files import read_image
 from deepi2p.datasets.single import read_points
 from deepi2p.solvers import GridPnPSolver, InverseProjectionSolver
+from tests.conftest import tiny_fit_args
 
 REPO = Path(__file__).resolve().parents[1]
 SYNTHETIC = yaml.safe_load((REPO / "configs" / "synthetic.yaml").read_text())
@@ -197,12 +198,11 @@ def test_a_checkpoint_of_another_config_is_named_before_loading(tmp_path, tiny_w
     # load_state_dict's traceback, and nothing written for the new run. (An explicit path to a
     # `deepi2p fit` checkpoint takes the model config saved in it: Lightning's CLI does that.)
     monkeypatch.chdir(tmp_path)
-    data = ["--data.init_args.root", str(tiny_world), "--data.init_args.num_sequences", "2",
-            "--data.init_args.num_points", "1024", "--data.init_args.batch_size", "2", "--data.init_args.num_workers", "0"]
-    base = ["--config", str(REPO / "configs" / "synthetic.yaml"), *data, "--trainer.enable_progress_bar", "false"]
+    # run folders relative to tmp_path, as the config's CSV save_dir is, so the file is named one way
+    base = ["--config", str(REPO / "configs" / "synthetic.yaml"), *tiny_fit_args(tiny_world, Path("runs"))]
     assert main(["fit", *base, "--model.init_args.fusion", "NoFusion", "--trainer.max_steps", "1",
                  "--trainer.limit_val_batches", "0"]) == 0
-    run = Path("runs", "synthetic", "csv", "version_0")  # the config's save_dir, relative to the working folder
+    run = Path("runs", "synthetic", "csv", "version_0")
     ckpt = run / "checkpoints" / "last.ckpt"
     capsys.readouterr()
     for stage in ("fit", "validate"):
