@@ -16,7 +16,10 @@ from deepi2p.models import (
     Decoder,
     DeepI2P,
     DirectRegression,
+    FrustumHead,
+    GridHead,
     NoFusion,
+    PairContext,
     ResNetEncoder,
     SONetEncoder,
     farthest_point_sampling,
@@ -163,6 +166,54 @@ def test_model_outputs_and_width_checks():
         DeepI2P(**tiny_parts(), image_size=(64, 64))
 
 
+
+def test_pair_context_heads_see_the_whole_cloud_and_keep_point_order():
+    torch.manual_seed(0)
+    features = torch.randn(2, 8, 50)
+    order = torch.randperm(50)
+    for head in (FrustumHead(8, context=16), GridHead(8, (64, 128), context=16)):
+        head.eval()
+        out = head(features)
+        # equivariant: permuting the points permutes their logits
+        torch.testing.assert_close(head(features[..., order]), out[..., order])
+        # a point's logits depend on the other points of its own pair only
+        changed = features.clone()
+        changed[0, :, 1:] += 3.0
+        moved = head(changed)
+        assert not torch.allclose(moved[0, :, 0], out[0, :, 0])
+        torch.testing.assert_close(moved[1], out[1])
+    plain = FrustumHead(8).eval()
+    torch.testing.assert_close(plain(changed)[0, :, 0], plain(features)[0, :, 0])
+    # the paper's heads (context 0) keep the weight names of earlier checkpoints
+    assert set(GridHead(8, (64, 128)).state_dict()) == {"classify.weight", "classify.bias"}
+    with pytest.raises(ValueError, match="width"):
+        PairContext(8, -1)
+
+
+def test_pair_context_learns_a_label_only_the_cloud_defines():
+    """Each point is inside when its feature exceeds the median of its own
+    pair's: the paper's per-point head cannot know that, the context head can."""
+    torch.manual_seed(0)
+
+    def draw(B=8, N=32):
+        offset = torch.randn(B, 1, 1) * 2.0
+        features = offset + torch.randn(B, 1, N)
+        return features, (features > features.median(2, keepdim=True).values).squeeze(1).long()
+
+    accuracy = {}
+    for context in (0, 8):
+        head = FrustumHead(1, context=context)
+        optimiser = torch.optim.Adam(head.parameters(), lr=1e-2)
+        for _ in range(200):
+            features, labels = draw()
+            loss = torch.nn.functional.cross_entropy(head(features), labels)
+            optimiser.zero_grad(), loss.backward(), optimiser.step()
+        head.eval()
+        features, labels = draw(B=64)
+        with torch.no_grad():
+            accuracy[context] = (head(features).argmax(1) == labels).float().mean().item()
+    assert accuracy[8] > 0.9 and accuracy[0] < 0.8, accuracy
+
 def test_losses():
     logits = torch.tensor([[[4.0, -4.0], [-4.0, 4.0]]])  # (1, 2, 2): point 0 outside, point 1 inside
     right = torch.tensor([[False, True]])
@@ -270,7 +321,7 @@ def test_predict_step():
 
 def test_checkpoint_round_trip(tmp_path):
     batch = make_batch(N=256)
-    model = tiny_model(fusion="none", frustum_loss="ce", lr=5e-4)
+    model = tiny_model(fusion="none", frustum_loss="ce", lr=5e-4, grid_context=8)
     trainer = Trainer(max_steps=2, logger=False, enable_checkpointing=False, enable_progress_bar=False,
                       enable_model_summary=False, accelerator="cpu")
     trainer.fit(model, _loader(batch))
@@ -278,6 +329,7 @@ def test_checkpoint_round_trip(tmp_path):
     trainer.save_checkpoint(path)
     loaded = DeepI2P.load_from_checkpoint(path, weights_only=True)
     assert isinstance(loaded.fusion, NoFusion) and loaded.lr == 5e-4 and loaded.frustum_loss_kind == "ce"
+    assert isinstance(loaded.grid_head.context, PairContext) and not isinstance(loaded.frustum_head.context, PairContext)
     model.eval(), loaded.eval()
     with torch.no_grad():
         a, b = model(batch), loaded(batch)

@@ -11,7 +11,7 @@ from .decoder import Decoder
 from .deepi2p_module import DeepI2P
 from .regression import DirectRegression
 from .fusion import AttentionFusion, Fusion, NoFusion
-from .heads import FrustumHead, GridHead
+from .heads import FrustumHead, GridHead, PairContext
 from .image_encoders import ImageEncoder, ImageFeatures, ResNetEncoder, WeightsUnavailableError, imagenet_state_dict
 from .losses import frustum_loss, grid_loss
 from .point_encoders import PointEncoder, PointFeatures, SONetEncoder
@@ -30,6 +30,7 @@ __all__ = [
     "ImageEncoder",
     "ImageFeatures",
     "NoFusion",
+    "PairContext",
     "PointEncoder",
     "PointFeatures",
     "RegistrationModule",

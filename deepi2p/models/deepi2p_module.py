@@ -65,6 +65,11 @@ class DeepI2P(RegistrationModule):
         frustum_weight: weight of the frustum loss against the grid loss;
             ``None`` is 50 for focal (see ``FOCAL_WEIGHT``), 1 for ``"ce"``.
         grid_weight: weight of the grid cross-entropy (inside points only).
+        frustum_context, grid_context: width of a pair context in that head
+            (:class:`~deepi2p.models.heads.PairContext`: each point's decoder
+            features joined with their max and mean over the pair's cloud
+            before the logits); 0, the paper: each point classified from its
+            own features alone.
         lr, lr_step_epochs, lr_decay, lr_min: Adam, x``lr_decay`` every
             ``lr_step_epochs`` (20 KITTI, 10 Oxford), floored at ``lr_min``.
         solve_every_n_epochs: run the solvers in validation every n-th epoch.
@@ -91,6 +96,8 @@ class DeepI2P(RegistrationModule):
         focal_gamma: float = 2.0,
         frustum_weight: float | None = None,
         grid_weight: float = 1.0,
+        frustum_context: int = 0,
+        grid_context: int = 0,
         lr: float = 1e-3,
         lr_step_epochs: int = 20,
         lr_decay: float = 0.5,
@@ -116,8 +123,8 @@ class DeepI2P(RegistrationModule):
         self.fusion.check(self.point_encoder.out_channels, self.image_encoder.out_channels, tuple(image_size))
 
         self.image_size = tuple(image_size)
-        self.frustum_head = FrustumHead(self.decoder.out_channels)
-        self.grid_head = GridHead(self.decoder.out_channels, self.image_size)
+        self.frustum_head = FrustumHead(self.decoder.out_channels, frustum_context)
+        self.grid_head = GridHead(self.decoder.out_channels, self.image_size, context=grid_context)
         self.frustum_loss_kind = frustum_loss
         self.focal_alpha = focal_alpha
         self.focal_gamma = focal_gamma

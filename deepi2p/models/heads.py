@@ -5,31 +5,82 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from .component import shared_mlp
+
+
+class PairContext(nn.Module):
+    """Every point's features joined with those of its whole cloud: ``(B, C, N)``
+    -> ``(B, width, N)``.
+
+    A shared MLP maps each point to ``width`` channels; their max and mean over
+    the ``N`` points of the pair are appended to every point, and a second
+    shared MLP mixes the three. The paper's heads classify each point from its
+    own decoder features alone; with the pair's summary a head can make its
+    points agree with one another (benchmarks/RESULTS.md, "Trained-model
+    labels", eleventh session).
+    """
+
+    def __init__(self, in_channels: int, width: int) -> None:
+        super().__init__()
+        if width < 1:
+            raise ValueError(f"the pair context's width must be positive, got {width}")
+        self.out_channels = width
+        self.embed = shared_mlp([in_channels, width])
+        self.mix = shared_mlp([3 * width, width, width])
+
+    def forward(self, features: torch.Tensor) -> torch.Tensor:
+        x = self.embed(features)
+        pooled = torch.cat([x.amax(2, keepdim=True), x.mean(2, keepdim=True)], 1)
+        return self.mix(torch.cat([x, pooled.expand(-1, -1, x.shape[2])], 1))
+
+
+def _context(in_channels: int, context: int) -> tuple[nn.Module, int]:
+    if context == 0:
+        return nn.Identity(), in_channels
+    module = PairContext(in_channels, context)
+    return module, module.out_channels
+
 
 class FrustumHead(nn.Module):
     """Frustum classification: ``(B, C, N)`` decoder features -> ``(B, 2, N)``
-    logits of (outside, inside)."""
+    logits of (outside, inside).
 
-    def __init__(self, in_channels: int) -> None:
+    Args:
+        in_channels: ``C``.
+        context: width of a :class:`PairContext` before the logits; 0 (the
+            paper): one 1x1 convolution of each point's own features.
+    """
+
+    def __init__(self, in_channels: int, context: int = 0) -> None:
         super().__init__()
-        self.classify = nn.Conv1d(in_channels, 2, 1)
+        self.context, channels = _context(in_channels, context)
+        self.classify = nn.Conv1d(channels, 2, 1)
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
-        return self.classify(features)
+        return self.classify(self.context(features))
 
 
 class GridHead(nn.Module):
     """Grid classification: ``(B, C, N)`` -> ``(B, (H/32)(W/32), N)`` logits of
     the 32x32-pixel cell each point projects into (the label of
-    :func:`deepi2p.geometry.grid_labels`)."""
+    :func:`deepi2p.geometry.grid_labels`).
 
-    def __init__(self, in_channels: int, image_size: tuple[int, int], cell: int = 32) -> None:
+    Args:
+        in_channels: ``C``.
+        image_size: ``(H, W)``, multiples of ``cell``.
+        cell: the cell's side in pixels.
+        context: width of a :class:`PairContext` before the logits; 0 (the
+            paper): one 1x1 convolution of each point's own features.
+    """
+
+    def __init__(self, in_channels: int, image_size: tuple[int, int], cell: int = 32, context: int = 0) -> None:
         super().__init__()
         H, W = image_size
         if H % cell or W % cell:
             raise ValueError(f"image size {H}x{W} is not a multiple of the grid cell {cell}")
         self.num_cells = (H // cell) * (W // cell)
-        self.classify = nn.Conv1d(in_channels, self.num_cells, 1)
+        self.context, channels = _context(in_channels, context)
+        self.classify = nn.Conv1d(channels, self.num_cells, 1)
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
-        return self.classify(features)
+        return self.classify(self.context(features))
