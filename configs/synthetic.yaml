@@ -80,6 +80,13 @@ model:
         point_channels: [32, 64, 128]
         image_channels: [64, 128, 128]
         channels: [128, 64, 64]
+    # a pair context in both heads (each point's decoder features joined with
+    # their max and mean over its cloud before the logits; the paper's heads
+    # see one point each): frustum accuracy 98.8% vs 97.2%, and with it the
+    # solvers below on 600 test pairs (benchmarks/RESULTS.md, "Trained-model
+    # labels", eleventh session)
+    frustum_context: 64
+    grid_context: 64
     solvers:
       # the label-noise-robust variant (benchmarks/RESULTS.md, issue 9):
       # continuous outside residual, inits chosen by the Eq. 8 label count,
