@@ -94,6 +94,11 @@ model:
           boundary_margin: 2.0
           grid_cells: true
       - class_path: deepi2p.solvers.GridPnPSolver
+    # the paper's per-point heads; 64 puts a pair context in a head (the
+    # synthetic demo: frustum errors 2.8% -> 1.2% of the points, its solver
+    # 63% -> 89%; not measured on real data here; README "Swapping components")
+    frustum_context: 0
+    grid_context: 0
     frustum_loss: focal
     lr: 0.001
     lr_step_epochs: 20

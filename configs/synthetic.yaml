@@ -91,9 +91,9 @@ model:
       # the label-noise-robust variant (benchmarks/RESULTS.md, issue 9):
       # continuous outside residual, inits chosen by the Eq. 8 label count,
       # and each point labelled inside held to its predicted grid cell (the
-      # classifier's second head): 70.7% vs 54.0% with frustum labels alone
-      # (51.3% with the paper's cost) on this config's model
-      # (benchmarks/RESULTS.md, "Trained-model labels", fourth session)
+      # classifier's second head): 89.2% vs 74.0% with the paper's cost on
+      # this config's model, 600 test pairs (with the paper's per-point heads
+      # 63.3% vs 44.5%; benchmarks/RESULTS.md, "Trained-model labels")
       - class_path: deepi2p.solvers.InverseProjectionSolver
         init_args:
           dof: 2d
