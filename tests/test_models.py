@@ -166,7 +166,6 @@ def test_model_outputs_and_width_checks():
         DeepI2P(**tiny_parts(), image_size=(64, 64))
 
 
-
 def test_pair_context_heads_see_the_whole_cloud_and_keep_point_order():
     torch.manual_seed(0)
     features = torch.randn(2, 8, 50)
