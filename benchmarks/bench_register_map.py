@@ -7,7 +7,9 @@ first frame's camera 0 with poses/XX.txt (float64 ``.npy``). Every
 camera 2's true position plus a uniform horizontal error of +-``--gps_error``
 m and ``--heading`` = its true heading plus +-``--heading_error`` deg, once
 against the map and once against the image's own scan placed in the map frame,
-through the command's own ``--pairs`` path. Errors are taken in a frame at
+through the command's own ``--pairs`` path: the map as ``register`` takes it by
+default (a virtual scan at ``--near``) and as it is (``--virtual_scan false``),
+the own scan as it is and virtually re-scanned. Errors are taken in a frame at
 ``--near`` (the protocol's cloud frame has its origin near the sensor; in map
 coordinates the translation of ``inv(G_pred) @ G_gt`` grows with the distance
 to the map's origin).
@@ -113,16 +115,22 @@ def main() -> None:
         truth = build(args.world, args.sequence, out, args)
         points = len(np.load(out / "map.npy", mmap_mode="r"))
         solvers: set[str] = set()
-        for name, table in ((f"map ({points} points, 1 scan in {args.map_step})", "map.csv"), ("the image's own scan", "scans.csv")):
+        runs = (
+            (f"map ({points} points, 1 scan in {args.map_step}), virtual scan at --near (the default)", "map.csv", "map_vscan", []),
+            ("map, as it is (--virtual_scan false)", "map.csv", "map", ["--virtual_scan", "false"]),
+            ("the image's own scan, as it is (--virtual_scan false)", "scans.csv", "scan", ["--virtual_scan", "false"]),
+            ("the image's own scan, virtual scan at --near", "scans.csv", "scan_vscan", []),
+        )
+        for name, table, folder, flags in runs:
             start = time.perf_counter()
             printed = io.StringIO()
             with contextlib.redirect_stdout(printed):
                 code = deepi2p(["register", "--pairs", str(out / table), "--calib", str(out / "K.txt"), "--ckpt", args.ckpt,
-                                "--cloud_axes", "camera", "--output", str(out / table.replace(".csv", "")), *args.solver])  # fmt: skip
+                                "--cloud_axes", "camera", "--output", str(out / folder), *flags, *args.solver])  # fmt: skip
             wall = (time.perf_counter() - start) / len(truth)
             if code != 0:
                 raise SystemExit(f"deepi2p register failed on {table} (exit status {code})")
-            r = score(out / table.replace(".csv", ""), truth)
+            r = score(out / folder, truth)
             solvers.update(line for line in printed.getvalue().splitlines() if line.startswith("solver:"))
             print(f"| {name} | {r['n']} | {r['success']:.1%} | {r['rte'][0]:.2f} / {r['rte'][1]:.2f} | "
                   f"{r['rre'][0]:.2f} / {r['rre'][1]:.2f} | {r['solve_s']:.2f} | {wall:.2f} |", flush=True)  # fmt: skip

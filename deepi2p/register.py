@@ -15,7 +15,7 @@ import inspect
 import io
 import json
 import sys
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Optional
 
@@ -153,6 +153,18 @@ def build_parser() -> ArgumentParser:
     parser.add_argument("--num_points", type=Optional[int], default=None, help="points sampled from the cloud (default: as in training)")
     parser.add_argument("--max_range", type=Optional[float], default=None, help="points farther than this are dropped, m (default: as in training)")
     parser.add_argument("--voxel_size", type=Optional[float], default=None, help="voxel grid (m) before sampling the points, 0: none (default: as in training; Oxford's 0.2)")
+    parser.add_argument(
+        "--virtual_scan", type=Optional[bool], default=None,
+        help="re-sample the cloud as a lidar at --near would scan it (each beam-and-azimuth bin keeps the nearest point), "
+        "so that a lidar map reaches the model spread like the single scans it was trained on; default: on with --near "
+        "(or near_x/y/z in --pairs) unless the model was trained on Oxford's accumulated clouds",
+    )  # fmt: skip
+    parser.add_argument("--scan_beams", type=int, default=64, help="the virtual scan's beams (default: a Velodyne HDL-64E's, KITTI's lidar)")
+    parser.add_argument(
+        "--scan_elevation", type=float, nargs=2, default=[2.0, -24.8], metavar=("TOP", "BOTTOM"),
+        help="elevation of the virtual scan's highest and lowest beam, degrees above the horizon at --near (default: the HDL-64E's)",
+    )  # fmt: skip
+    parser.add_argument("--scan_columns", type=int, default=1024, help="the virtual scan's azimuth bins over 360 degrees")
     parser.add_argument("--output", type=str, default="runs/register", help="folder for registration.json / .png (--pairs: registrations.csv and a .json / .png per row)")
     parser.add_argument("--overwrite", type=bool, default=False, help="replace an earlier registration (or --pairs run) in --output")
     parser.add_argument("--device", type=str, default="cpu", help="torch device: cpu, cuda, cuda:1, mps")
@@ -264,6 +276,7 @@ def main(argv: list[str] | None = None) -> int:
         except (KeyError, TypeError, RuntimeError) as error:
             raise UserError(f"{cfg.ckpt}: not a DeepI2P checkpoint ({type(error).__name__}: {error})") from None
         K = read_intrinsics(cfg.calib, cfg.camera)
+        pattern = scan_pattern(cfg, checkpoint)
         settings, source = training_preprocessing(checkpoint)
         given = {name: cfg[name] for name in PREPROCESSING if cfg.get(name) is not None}
         settings.update(given)
@@ -273,25 +286,56 @@ def main(argv: list[str] | None = None) -> int:
         if "--solver" in options or solver_source is None:
             solver_source = "given"
         print(f"solver: {solver.name} ({solver_source}{'; given: ' + ', '.join(options) if options else ''})")
+        if pattern is None and cfg.virtual_scan is None and any(job.near is not None for job in jobs):
+            print("virtual scan: off (the model was trained on Oxford's accumulated clouds; --virtual_scan true turns it on)")
         model = model.to(device).eval()
         if not batch:
-            register_one(model, solver, jobs[0], K, settings, cfg, device, output / "registration")
+            register_one(model, solver, jobs[0], K, settings, cfg, device, output / "registration", pattern=pattern)
             return 0
     except (UserError, DatasetError, ValueError) as error:
         print(f"deepi2p register: error: {error}", file=sys.stderr)
         return 2
-    return register_many(model, solver, jobs, K, settings, cfg, device, output)
+    return register_many(model, solver, jobs, K, settings, cfg, device, output, pattern)
 
 
-def register_one(model, solver: PoseSolver, job: Job, K: np.ndarray, settings: dict, cfg, device, stem: Path, cloud=None) -> dict:
+def scan_pattern(cfg, checkpoint: dict):
+    """The :class:`VirtualScan` of the flags, or None: ``--virtual_scan false``,
+    or left to the default for a model trained on Oxford's clouds (accumulated
+    pushbroom scans, map-like already; KITTI's and the synthetic world's are
+    single scans). A :class:`UserError` for a nonsensical pattern."""
+    from .datasets.single import VirtualScan
+
+    saved = checkpoint.get("datamodule_hyper_parameters") or {}
+    if cfg.virtual_scan is False or (cfg.virtual_scan is None and str(saved.get("_class_path", "")).endswith("OxfordDataModule")):
+        return None
+    try:
+        return VirtualScan(cfg.scan_beams, cfg.scan_elevation[0], cfg.scan_elevation[1], cfg.scan_columns)
+    except ValueError as error:
+        raise UserError(f"--scan_beams / --scan_elevation / --scan_columns: {error}") from None
+
+
+def job_scan(job: Job, cfg, pattern):
+    """The virtual scan of one job: the pattern when ``--virtual_scan true``,
+    by default only for a cloud with a ``near`` (a map, not the car's own scan)."""
+    return pattern if cfg.virtual_scan or job.near is not None else None
+
+
+def register_one(model, solver: PoseSolver, job: Job, K: np.ndarray, settings: dict, cfg, device, stem: Path,
+                 cloud=None, pattern=None) -> dict:  # fmt: skip
     """Register one job; print the pose, write ``stem``.json / .png; return the report.
-    ``cloud``: the job's points already read (one map for many images)."""
+    ``cloud``: the job's points already read (one map for many images);
+    ``pattern``: :func:`scan_pattern`'s, applied as :func:`job_scan` says."""
     from .datasets.single import SinglePair
     from .figures import projection_figure
 
+    scan = job_scan(job, cfg, pattern)
     pair = SinglePair(job.image, job.points, K, cfg.cloud_axes, image_size=model.image_size, **settings,
-                      near=job.near, heading=job.heading, cloud=cloud)  # fmt: skip
+                      near=job.near, heading=job.heading, cloud=cloud, virtual_scan=scan)  # fmt: skip
     sample = pair[0]
+    if scan is not None:
+        print(f"virtual scan at {'--near' if job.near is not None else 'the cloud origin'} ({scan.beams} beams "
+              f"{scan.top:+g}..{scan.bottom:+g} deg, {scan.columns} columns): {len(pair.local_cloud()):,} of "
+              f"{pair.cropped_points:,} points within max_range; --virtual_scan false uses them all")  # fmt: skip
     batch = {k: v[None].to(device) if torch.is_tensor(v) else [v] for k, v in sample.items()}
     with torch.no_grad():
         out = model(batch)
@@ -308,6 +352,7 @@ def register_one(model, solver: PoseSolver, job: Job, K: np.ndarray, settings: d
         "solver": solver.name, "pose": G.tolist(), "camera_in_cloud": np.linalg.inv(G).tolist(),
         "cost": float(result.cost[0]), "success": bool(result.success[0]), "seconds": times[solver.name],
         "preprocessing": settings, "near": pair.near.tolist(), "heading": job.heading,
+        "virtual_scan": None if scan is None else {**asdict(scan), "points": len(pair.local_cloud()), "of": pair.cropped_points},
     }
     json_path, png_path = stem.with_name(stem.name + ".json"), stem.with_name(stem.name + ".png")
     write_atomic(json_path, (json.dumps(report, indent=2) + "\n").encode())
@@ -322,7 +367,8 @@ def register_one(model, solver: PoseSolver, job: Job, K: np.ndarray, settings: d
 SUMMARY_COLUMNS = ("row", "image", "points", "success", "cost", "camera_x", "camera_y", "camera_z", "seconds", "json", "error")
 
 
-def register_many(model, solver: PoseSolver, jobs: list[Job], K: np.ndarray, settings: dict, cfg, device, output: Path) -> int:
+def register_many(model, solver: PoseSolver, jobs: list[Job], K: np.ndarray, settings: dict, cfg, device, output: Path,
+                  pattern=None) -> int:  # fmt: skip
     """Every ``--pairs`` row, each cloud read once (rows sharing a file in a run);
     a row that fails is reported and skipped. ``registrations.csv`` sums them up.
     Exit status 0 when every row was registered (solved or flagged), 2 otherwise."""
@@ -338,7 +384,7 @@ def register_many(model, solver: PoseSolver, jobs: list[Job], K: np.ndarray, set
             if job.points != cloud_path:
                 cloud_path, cloud = job.points, None
                 cloud = read_points(job.points)
-            report = register_one(model, solver, job, K, settings, cfg, device, stem, cloud)
+            report = register_one(model, solver, job, K, settings, cfg, device, stem, cloud, pattern)
             centre = np.array(report["camera_in_cloud"])[:3, 3]
             row.update(success=report["success"], cost=f"{report['cost']:.6g}", seconds=f"{report['seconds']:.3f}",
                        camera_x=f"{centre[0]:.4f}", camera_y=f"{centre[1]:.4f}", camera_z=f"{centre[2]:.4f}",

@@ -359,7 +359,8 @@ def test_register_in_a_lidar_map_with_near_and_heading(kitti_sample, tiny_checkp
     assert main(register_args(kitti_sample, tiny_checkpoint, tmp_path / "a")) == 0
     G_scan = np.array(json.loads((tmp_path / "a" / "reg" / "registration.json").read_text())["pose"])
     args = register_args(kitti_sample, tiny_checkpoint, tmp_path / "b", **{"--points": tmp_path / "map.npy"})
-    assert main(args + ["--near", *map(str, M[:3, 3]), "--heading", "30"]) == 0
+    # (the scan itself, so --virtual_scan false: the same points as the scan's registration)
+    assert main(args + ["--near", *map(str, M[:3, 3]), "--heading", "30", "--virtual_scan", "false"]) == 0
     report = json.loads((tmp_path / "b" / "reg" / "registration.json").read_text())
     # (the untrained model's solve may fail, giving the identity in the sample's
     # frame; the frames' algebra is checked on real samples below)
@@ -416,6 +417,115 @@ def test_register_pairs_reads_the_map_once_and_keeps_going(kitti_sample, tiny_ch
         assert message in capsys.readouterr().err
     assert main(args + ["--pairs", str(tmp_path / "pairs.csv"), "--image", "x.png", "--output", str(tmp_path / "both")]) == 2
     assert "not both or neither" in capsys.readouterr().err
+
+
+def ground_and_walls(camera_axes: bool) -> np.ndarray:
+    """A dense 'map' around a sensor at the origin: flat ground 1.73 m below it
+    out to 80 m (1.5 M random points, as dense at 80 m as at 5 m), a wall 10 m
+    ahead and a second one, wider, 20 m ahead; ``(P, 4)`` in camera axes
+    (x right, y down, z forward) or lidar axes."""
+    x, z = np.random.default_rng(0).uniform(-80.0, 80.0, (2, 1_500_000))
+    ground = np.stack([x, np.full_like(x, 1.73), z], 1)
+    u, v = (a.ravel() for a in np.meshgrid(np.arange(-4.0, 4.0, 0.05), np.arange(-2.0, 1.7, 0.05)))
+    near_wall = np.stack([u, v, np.full_like(u, 10.0)], 1)
+    far_wall = np.stack([3 * u, v, np.full_like(u, 20.0)], 1)
+    xyz = np.vstack([ground, near_wall, far_wall])
+    if not camera_axes:  # camera (x right, y down, z forward) -> lidar (x forward, y left, z up)
+        xyz = np.stack([xyz[:, 2], -xyz[:, 0], -xyz[:, 1]], 1)
+    return np.hstack([xyz, np.arange(len(xyz))[:, None]])  # the 4th column names each point
+
+
+def test_a_virtual_scan_keeps_the_nearest_point_of_each_beam_and_azimuth():
+    from deepi2p.datasets.single import VirtualScan
+
+    scan = VirtualScan()  # 64 beams +2 .. -24.8 deg, 1024 columns
+    cloud = ground_and_walls(camera_axes=True)
+    kept = cloud[scan.select(cloud[:, :3])]
+    x, y, z = kept[:, 0], kept[:, 1], kept[:, 2]
+    horizontal, spacing = np.hypot(x, z), 26.8 / 63
+    elevation = np.degrees(np.arctan2(-y, horizontal))
+    row = np.rint((2.0 - elevation) / spacing)
+    column = np.floor((np.arctan2(x, z) + np.pi) * 1024 / (2 * np.pi))
+    # one point per (beam, azimuth) bin, none above the top beam or below the bottom one
+    assert len(np.unique(row * 1024 + column)) == len(kept)
+    assert row.min() >= 0 and row.max() <= 63
+    # the near wall hides the far wall behind it: no far-wall point in the near wall's angles
+    far = np.isclose(z, 20.0) & (np.abs(x) < 7.5)
+    assert far.sum() == 0 and (np.isclose(z, 20.0) & (np.abs(x) > 8.5)).sum() > 0
+    # far ground points lie on rings, one per beam (there 10-20% of the range apart), not spread
+    # over the ground: a bin's nearest ground point is at its lower edge, h / tan(-(elevation - spacing / 2))
+    ring = 1.73 / np.tan(np.radians(-(2.0 - (row + 0.5) * spacing)))
+    far_ground = np.isclose(y, 1.73) & (ring > 40)
+    assert far_ground.sum() > 1000
+    np.testing.assert_allclose(horizontal[far_ground], ring[far_ground], rtol=0.02)
+    inside = np.hypot(cloud[:, 0], cloud[:, 2]) < 80
+    assert np.median(horizontal[horizontal < 80]) < 12 < 40 < np.median(np.hypot(cloud[inside, 0], cloud[inside, 2]))
+    # each kept point is the nearest of the cloud's points in its bin (checked against a slower count)
+    everything = cloud[:, :3]
+    e_row = np.rint((2.0 - np.degrees(np.arctan2(-everything[:, 1], np.hypot(everything[:, 0], everything[:, 2])))) / spacing)
+    e_col = np.floor((np.arctan2(everything[:, 0], everything[:, 2]) + np.pi) * 1024 / (2 * np.pi))
+    e_range = np.linalg.norm(everything, axis=1)
+    crowded = 0
+    for k in np.random.default_rng(0).choice(len(kept), 100, replace=False):
+        same = (e_row == row[k]) & (e_col == column[k])
+        crowded += same.sum() > 1
+        assert np.linalg.norm(kept[k, :3]) == pytest.approx(e_range[same].min(), rel=1e-12)
+    assert crowded > 50  # most of those bins held several points
+    with pytest.raises(ValueError, match="beams >= 2"):
+        VirtualScan(beams=1)
+
+
+def test_a_map_sample_takes_the_virtual_scan_in_either_cloud_axes(kitti_sample, tmp_path):
+    from deepi2p.datasets.single import SinglePair, VirtualScan
+
+    K = np.array([[100.0, 0, 128], [0, 100.0, 32], [0, 0, 1]])
+    image = kitti_sample / "sequences" / "00" / "image_2" / "000000.png"
+    settings = dict(num_points=2048, image_size=(64, 256), image_scale=0.25, num_nodes1=16, num_nodes2=8, max_range=60.0)
+    near = np.array([1000.0, 2000.0, 30.0])  # the sensor in a map's frame (lidar axes: z up)
+    kept = {}
+    for axes in ("camera", "lidar"):
+        cloud = ground_and_walls(camera_axes=axes == "camera")
+        shift = near if axes == "lidar" else near[[1, 2, 0]] * [1, -1, 1]
+        cloud[:, :3] += shift
+        pair = SinglePair(image, tmp_path / "map.npy", K, axes, near=shift, cloud=cloud, virtual_scan=VirtualScan(), **settings)
+        kept[axes] = np.sort(pair.local_cloud()[:, 3])
+        assert len(pair.local_cloud()) < pair.cropped_points / 20
+        plain = SinglePair(image, tmp_path / "map.npy", K, axes, near=shift, cloud=cloud, **settings)
+        assert len(plain.local_cloud()) == pair.cropped_points
+    # the same points (named by the 4th column) whichever axes the map is stored in
+    np.testing.assert_array_equal(kept["camera"], kept["lidar"])
+
+
+def test_register_virtually_scans_a_map_by_default(kitti_sample, tiny_checkpoint, tmp_path, capsys):
+    from deepi2p.register import build_parser, scan_pattern
+
+    M = write_map(kitti_sample, tmp_path / "map.npy", 30.0)
+    near = ["--near", *map(str, M[:3, 3]), "--heading", "30"]
+    args = register_args(kitti_sample, tiny_checkpoint, tmp_path / "a", **{"--points": tmp_path / "map.npy"})
+    assert main(args + near) == 0
+    assert "virtual scan at --near (64 beams +2..-24.8 deg, 1024 columns)" in capsys.readouterr().out
+    report = json.loads((tmp_path / "a" / "reg" / "registration.json").read_text())
+    # KITTI's scan (~2000 columns) scanned again from its own origin with 1024 columns keeps about 40%
+    # of its points; the map's copy 400 m away is cropped first
+    assert 0.25 * report["virtual_scan"]["of"] < report["virtual_scan"]["points"] < 0.6 * report["virtual_scan"]["of"]
+    assert report["virtual_scan"]["of"] == len(np.load(tmp_path / "map.npy")) - 5000
+    # --virtual_scan false: the map's points as they are; no --near (the car's own scan): none either
+    assert main(register_args(kitti_sample, tiny_checkpoint, tmp_path / "b", **{"--points": tmp_path / "map.npy"}) + near
+                + ["--virtual_scan", "false"]) == 0  # fmt: skip
+    assert json.loads((tmp_path / "b" / "reg" / "registration.json").read_text())["virtual_scan"] is None
+    assert main(register_args(kitti_sample, tiny_checkpoint, tmp_path / "c")) == 0
+    assert "virtual scan" not in capsys.readouterr().out
+    assert json.loads((tmp_path / "c" / "reg" / "registration.json").read_text())["virtual_scan"] is None
+    # a pattern that cannot be is named before the model runs
+    assert main(args + near + ["--scan_beams", "1", "--output", str(tmp_path / "d")]) == 2
+    assert "--scan_beams / --scan_elevation / --scan_columns: a virtual scan needs beams >= 2" in capsys.readouterr().err
+    # a model trained on Oxford's accumulated (map-like) clouds gets no virtual scan unless asked
+    cfg = build_parser().parse_args(["--calib", "x", "--ckpt", "x"])
+    oxford = {"datamodule_hyper_parameters": {"_class_path": "deepi2p.datasets.OxfordDataModule"}}
+    kitti = {"datamodule_hyper_parameters": {"_class_path": "deepi2p.datasets.KittiDataModule"}}
+    assert scan_pattern(cfg, oxford) is None and scan_pattern(cfg, kitti) is not None
+    cfg.virtual_scan = True
+    assert scan_pattern(cfg, oxford) is not None
 
 
 def test_a_map_sample_is_the_scan_sample_and_poses_map_back(kitti_sample, tmp_path):

@@ -9,11 +9,16 @@ like a test sample of the training data: same crop, scale, point count, nodes.
 A scan of the car's own lidar has the camera near its origin. A larger cloud
 (a lidar map) is re-centred on an approximate camera position, ``near``, and
 turned by an approximate ``heading``, so that the camera sits where training
-put it: at the origin, looking along the cloud's forward axis.
+put it: at the origin, looking along the cloud's forward axis. A model trained
+on single scans also needs the map's points spread like a scan's (dense near
+the sensor, thinning with range; a map crop is as dense at 80 m as at 5 m):
+:class:`VirtualScan` keeps, of each beam-and-azimuth bin of a lidar at
+``near``, the map's nearest point.
 """
 
 from __future__ import annotations
 
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -26,6 +31,42 @@ from .sample import PairDataset, RawPair
 
 # Lidar axes (x forward, y left, z up) -> camera axes (x right, y down, z forward).
 LIDAR_TO_CAMERA_AXES = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])
+
+
+@dataclass(frozen=True)
+class VirtualScan:
+    """A lidar's pattern, to re-sample a map as that lidar would scan it:
+    ``beams`` rows of elevation evenly from ``top`` to ``bottom`` (degrees
+    above the horizon), ``columns`` azimuth bins over 360 degrees. The defaults
+    are a Velodyne HDL-64E's (KITTI's lidar, and the synthetic world's)."""
+
+    beams: int = 64
+    top: float = 2.0
+    bottom: float = -24.8
+    columns: int = 1024
+
+    def __post_init__(self) -> None:
+        if self.beams < 2 or self.columns < 1 or not self.top > self.bottom:
+            raise ValueError(f"a virtual scan needs beams >= 2, columns >= 1 and top > bottom, not {asdict(self)}")
+
+    def select(self, points: np.ndarray) -> np.ndarray:
+        """Indices of the rows of ``points (P, 3+)`` (camera axes: x right,
+        y down, z forward; the sensor at the origin) a scan keeps: in each
+        (beam, azimuth) bin the nearest point; none above ``top`` or below
+        ``bottom`` by more than half a beam's spacing. Sorted."""
+        x, y, z = (np.asarray(points[:, i], dtype=np.float64) for i in range(3))
+        horizontal = np.hypot(x, z)
+        spacing = (self.top - self.bottom) / (self.beams - 1)
+        row = np.rint((self.top - np.degrees(np.arctan2(-y, horizontal))) / spacing).astype(np.int64)
+        column = np.floor((np.arctan2(x, z) + np.pi) * (self.columns / (2 * np.pi))).astype(np.int64) % self.columns
+        candidates = np.flatnonzero((row >= 0) & (row < self.beams))
+        if len(candidates) == 0:
+            return candidates
+        bins = row[candidates] * self.columns + column[candidates]
+        order = np.lexsort((np.hypot(horizontal[candidates], y[candidates]), bins))
+        first = np.ones(len(order), dtype=bool)
+        first[1:] = bins[order[1:]] != bins[order[:-1]]
+        return np.sort(candidates[order[first]])
 
 
 def read_points(path: str | Path) -> np.ndarray:
@@ -124,6 +165,8 @@ class SinglePair(PairDataset):
     so a pose solved for the sample, ``G``, is ``G @ to_sample`` for the file's
     cloud. ``G_gt`` of the sample is meaningless (the pose is what is sought).
     ``cloud``: the points of ``points_path`` already read with :func:`read_points`.
+    ``virtual_scan``: re-sample the points within ``max_range`` as this lidar
+    pattern sees them from ``near`` (:class:`VirtualScan`; None: as they are).
     """
 
     def __init__(
@@ -144,6 +187,7 @@ class SinglePair(PairDataset):
         near: tuple[float, float, float] | None = None,
         heading: float = 0.0,
         cloud: np.ndarray | None = None,
+        virtual_scan: VirtualScan | None = None,
     ) -> None:
         super().__init__(
             "test", num_points, image_size, crop_top, crop_bottom, image_scale, max_range, voxel_size,
@@ -171,6 +215,8 @@ class SinglePair(PairDataset):
         self.to_sample[:3, 3] = -self.rotation[:3, :3] @ near
         # `cloud`: the file's points already read (read_points), e.g. one map for many images
         self.cloud = read_points(self.points_path) if cloud is None else cloud
+        self.virtual_scan = virtual_scan
+        self.cropped_points = 0  # points within max_range of near, before a virtual scan
         self._local = None
         self.image = read_image(self.image_path)
 
@@ -181,11 +227,16 @@ class SinglePair(PairDataset):
         """``(P', 4)`` float32: the file's points within ``max_range`` of ``near``
         along both horizontal axes (a superset of those the range filter keeps),
         minus ``near`` (still in the file's axes; :attr:`rotation` turns them
-        into the sample's frame). Computed once: the sample and the figure share it."""
+        into the sample's frame), only those of the virtual scan when one is
+        given. Computed once: the sample and the figure share it."""
         if self._local is None:
             keep = (np.abs(self.cloud[:, self._horizontal] - self.near[self._horizontal]) <= self.max_range).all(1)
             local = self.cloud[keep]
             local[:, :3] -= self.near
+            self.cropped_points = len(local)
+            if self.virtual_scan is not None:
+                # the bins are taken in camera axes; the heading turns about the vertical and does not matter
+                local = local[self.virtual_scan.select(local[:, :3] @ self.rotation[:3, :3].T)]
             self._local = local.astype(np.float32)
         return self._local
 
