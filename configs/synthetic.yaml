@@ -1,6 +1,6 @@
 # The embedded default: the synthetic street world (generated on first use into
-# data/synthetic), a small DeepI2P that trains usefully on a 2-core CPU in about
-# eleven minutes, and the solvers in validation. `make demo` runs it end to end.
+# data/synthetic), a small DeepI2P that trains usefully on a 2-core CPU in 11 to
+# 18 minutes (the CPU decides), and the solvers in validation. `make demo` runs it end to end.
 #   deepi2p fit --config configs/synthetic.yaml
 # Protocol: CorrI2P's same-frame pairing (image and scan of one frame) with a
 # random yaw in [-0.5, 0.5] rad and +-3 m along camera x and z (the paper's
