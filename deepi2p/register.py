@@ -15,7 +15,7 @@ import inspect
 import io
 import json
 import sys
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional
 
@@ -159,11 +159,12 @@ def build_parser() -> ArgumentParser:
         "so that a lidar map reaches the model spread like the single scans it was trained on; default: on with --near "
         "(or near_x/y/z in --pairs) unless the model was trained on Oxford's accumulated clouds",
     )  # fmt: skip
-    parser.add_argument("--scan_beams", type=int, default=64, help="the virtual scan's beams (default: a Velodyne HDL-64E's, KITTI's lidar)")
     parser.add_argument(
-        "--scan_elevation", type=float, nargs=2, default=[2.0, -24.8], metavar=("TOP", "BOTTOM"),
-        help="elevation of the virtual scan's highest and lowest beam, degrees above the horizon at --near (default: the HDL-64E's)",
+        "--scan_elevation", type=float, nargs=2, default=None, metavar=("TOP", "BOTTOM"),
+        help="the virtual lidar's highest and lowest beam, degrees above the horizon at --near, with --scan_beams evenly "
+        "between (default: a Velodyne HDL-64E's 64 beams, KITTI's lidar: 32 from +2 to -8.33, 32 from -8.83 to -24.8)",
     )  # fmt: skip
+    parser.add_argument("--scan_beams", type=int, default=64, help="the virtual lidar's beams, with --scan_elevation")
     parser.add_argument("--scan_columns", type=int, default=1024, help="the virtual scan's azimuth bins over 360 degrees")
     parser.add_argument("--output", type=str, default="runs/register", help="folder for registration.json / .png (--pairs: registrations.csv and a .json / .png per row)")
     parser.add_argument("--overwrite", type=bool, default=False, help="replace an earlier registration (or --pairs run) in --output")
@@ -309,9 +310,11 @@ def scan_pattern(cfg, checkpoint: dict):
     if cfg.virtual_scan is False or (cfg.virtual_scan is None and str(saved.get("_class_path", "")).endswith("OxfordDataModule")):
         return None
     try:
-        return VirtualScan(cfg.scan_beams, cfg.scan_elevation[0], cfg.scan_elevation[1], cfg.scan_columns)
+        if cfg.scan_elevation is None:
+            return VirtualScan(columns=cfg.scan_columns)
+        return VirtualScan.uniform(cfg.scan_beams, *cfg.scan_elevation, columns=cfg.scan_columns)
     except ValueError as error:
-        raise UserError(f"--scan_beams / --scan_elevation / --scan_columns: {error}") from None
+        raise UserError(f"--scan_elevation / --scan_beams / --scan_columns: {error}") from None
 
 
 def job_scan(job: Job, cfg, pattern):
@@ -333,8 +336,7 @@ def register_one(model, solver: PoseSolver, job: Job, K: np.ndarray, settings: d
                       near=job.near, heading=job.heading, cloud=cloud, virtual_scan=scan)  # fmt: skip
     sample = pair[0]
     if scan is not None:
-        print(f"virtual scan at {'--near' if job.near is not None else 'the cloud origin'} ({scan.beams} beams "
-              f"{scan.top:+g}..{scan.bottom:+g} deg, {scan.columns} columns): {len(pair.local_cloud()):,} of "
+        print(f"virtual scan at {'--near' if job.near is not None else 'the cloud origin'} ({scan}): {len(pair.local_cloud()):,} of "
               f"{pair.cropped_points:,} points within max_range; --virtual_scan false uses them all")  # fmt: skip
     batch = {k: v[None].to(device) if torch.is_tensor(v) else [v] for k, v in sample.items()}
     with torch.no_grad():
@@ -352,7 +354,8 @@ def register_one(model, solver: PoseSolver, job: Job, K: np.ndarray, settings: d
         "solver": solver.name, "pose": G.tolist(), "camera_in_cloud": np.linalg.inv(G).tolist(),
         "cost": float(result.cost[0]), "success": bool(result.success[0]), "seconds": times[solver.name],
         "preprocessing": settings, "near": pair.near.tolist(), "heading": job.heading,
-        "virtual_scan": None if scan is None else {**asdict(scan), "points": len(pair.local_cloud()), "of": pair.cropped_points},
+        "virtual_scan": None if scan is None else {"elevations": list(scan.elevations), "columns": scan.columns,
+                                                   "points": len(pair.local_cloud()), "of": pair.cropped_points},
     }
     json_path, png_path = stem.with_name(stem.name + ".json"), stem.with_name(stem.name + ".png")
     write_atomic(json_path, (json.dumps(report, indent=2) + "\n").encode())

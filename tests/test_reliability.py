@@ -438,7 +438,7 @@ def ground_and_walls(camera_axes: bool) -> np.ndarray:
 def test_a_virtual_scan_keeps_the_nearest_point_of_each_beam_and_azimuth():
     from deepi2p.datasets.single import VirtualScan
 
-    scan = VirtualScan()  # 64 beams +2 .. -24.8 deg, 1024 columns
+    scan = VirtualScan.uniform(64, 2.0, -24.8)  # evenly spaced beams: each bin's edges are known below
     cloud = ground_and_walls(camera_axes=True)
     kept = cloud[scan.select(cloud[:, :3])]
     x, y, z = kept[:, 0], kept[:, 1], kept[:, 2]
@@ -472,7 +472,33 @@ def test_a_virtual_scan_keeps_the_nearest_point_of_each_beam_and_azimuth():
         assert np.linalg.norm(kept[k, :3]) == pytest.approx(e_range[same].min(), rel=1e-12)
     assert crowded > 50  # most of those bins held several points
     with pytest.raises(ValueError, match="beams >= 2"):
-        VirtualScan(beams=1)
+        VirtualScan.uniform(1, 2.0, -24.8)
+    with pytest.raises(ValueError, match="distinct finite beam elevations"):
+        VirtualScan((1.0, 1.0))
+
+
+def test_the_default_virtual_scan_is_the_hdl64e_of_kitti(kitti_sample):
+    from deepi2p.datasets.kitti_io import read_velodyne
+    from deepi2p.datasets.single import LIDAR_TO_CAMERA_AXES, VirtualScan
+
+    scan = VirtualScan()
+    beams = np.sort(scan.elevations)[::-1]
+    assert len(beams) == 64 and beams[0] == 2.0 and beams[-1] == -24.8
+    np.testing.assert_allclose(np.diff(beams)[:31], -10.33 / 31)  # the upper block's third of a degree
+    # a real HDL-64E scan scanned again from its own origin keeps its spread of ranges (KITTI's ~2000
+    # columns become 1024); evenly spaced rows over the same span would merge the upper block's beams
+    # and lose the far points they see (its 90th percentile of range: 30.1 m -> 24.2 m for frame 4)
+    for frame in (2, 4, 6):
+        points = read_velodyne(kitti_sample / "sequences" / "00" / "velodyne" / f"{frame:06d}.bin")[:, :3].astype(np.float64)
+        horizontal = np.hypot(points[:, 0], points[:, 1])
+        for pattern, tolerance in ((scan, 0.12), (VirtualScan.uniform(64, 2.0, -24.8), None)):
+            kept = horizontal[pattern.select(points @ LIDAR_TO_CAMERA_AXES.T)]
+            ratio = np.percentile(kept, 90) / np.percentile(horizontal, 90)
+            assert 0.35 * len(points) < len(kept) < 0.5 * len(points)
+            if tolerance is not None:
+                assert abs(ratio - 1) < tolerance and abs(np.median(kept) / np.median(horizontal) - 1) < 0.05
+            else:
+                assert ratio < 0.9
 
 
 def test_a_map_sample_takes_the_virtual_scan_in_either_cloud_axes(kitti_sample, tmp_path):
@@ -517,8 +543,8 @@ def test_register_virtually_scans_a_map_by_default(kitti_sample, tiny_checkpoint
     assert "virtual scan" not in capsys.readouterr().out
     assert json.loads((tmp_path / "c" / "reg" / "registration.json").read_text())["virtual_scan"] is None
     # a pattern that cannot be is named before the model runs
-    assert main(args + near + ["--scan_beams", "1", "--output", str(tmp_path / "d")]) == 2
-    assert "--scan_beams / --scan_elevation / --scan_columns: a virtual scan needs beams >= 2" in capsys.readouterr().err
+    assert main(args + near + ["--scan_elevation", "2", "-24.8", "--scan_beams", "1", "--output", str(tmp_path / "d")]) == 2
+    assert "--scan_elevation / --scan_beams / --scan_columns: a virtual scan needs beams >= 2" in capsys.readouterr().err
     # a model trained on Oxford's accumulated (map-like) clouds gets no virtual scan unless asked
     cfg = build_parser().parse_args(["--calib", "x", "--ckpt", "x"])
     oxford = {"datamodule_hyper_parameters": {"_class_path": "deepi2p.datasets.OxfordDataModule"}}

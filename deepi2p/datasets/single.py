@@ -18,7 +18,7 @@ the sensor, thinning with range; a map crop is as dense at 80 m as at 5 m):
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -33,33 +33,54 @@ from .sample import PairDataset, RawPair
 LIDAR_TO_CAMERA_AXES = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])
 
 
+def hdl64e_elevations() -> tuple[float, ...]:
+    """A Velodyne HDL-64E's 64 beam elevations in degrees (KITTI's lidar; the
+    synthetic world's is the same): 32 from +2 to -8.33, 32 from -8.83 to -24.8."""
+    from ..synth.sensors import LOWER_BLOCK, UPPER_BLOCK
+
+    return tuple(float(e) for e in np.concatenate([np.linspace(*UPPER_BLOCK, 32), np.linspace(*LOWER_BLOCK, 32)]))
+
+
 @dataclass(frozen=True)
 class VirtualScan:
     """A lidar's pattern, to re-sample a map as that lidar would scan it:
-    ``beams`` rows of elevation evenly from ``top`` to ``bottom`` (degrees
-    above the horizon), ``columns`` azimuth bins over 360 degrees. The defaults
-    are a Velodyne HDL-64E's (KITTI's lidar, and the synthetic world's)."""
+    its beams' ``elevations`` (degrees above the horizon; default a Velodyne
+    HDL-64E's, :func:`hdl64e_elevations`) and ``columns`` azimuth bins over
+    360 degrees. :meth:`uniform` makes evenly spaced beams."""
 
-    beams: int = 64
-    top: float = 2.0
-    bottom: float = -24.8
+    elevations: tuple[float, ...] = field(default_factory=hdl64e_elevations)
     columns: int = 1024
 
     def __post_init__(self) -> None:
-        if self.beams < 2 or self.columns < 1 or not self.top > self.bottom:
-            raise ValueError(f"a virtual scan needs beams >= 2, columns >= 1 and top > bottom, not {asdict(self)}")
+        beams = np.asarray(self.elevations, dtype=np.float64)
+        if beams.ndim != 1 or len(np.unique(beams)) != len(beams) or len(beams) < 2 or not np.isfinite(beams).all() or self.columns < 1:
+            raise ValueError(f"a virtual scan needs two or more distinct finite beam elevations and columns >= 1, "
+                             f"not {len(beams)} beams ({beams.min(initial=np.inf):g}..{beams.max(initial=-np.inf):g} deg) "
+                             f"and {self.columns} columns")  # fmt: skip
+
+    @classmethod
+    def uniform(cls, beams: int, top: float, bottom: float, columns: int = 1024) -> "VirtualScan":
+        """``beams`` evenly from ``top`` to ``bottom`` degrees."""
+        if beams < 2 or not top > bottom:
+            raise ValueError(f"a virtual scan needs beams >= 2 and top > bottom, not {beams} beams from {top:g} to {bottom:g} deg")
+        return cls(tuple(float(e) for e in np.linspace(top, bottom, beams)), columns)
+
+    def __str__(self) -> str:
+        return f"{len(self.elevations)} beams {max(self.elevations):+g}..{min(self.elevations):+g} deg, {self.columns} columns"
 
     def select(self, points: np.ndarray) -> np.ndarray:
         """Indices of the rows of ``points (P, 3+)`` (camera axes: x right,
-        y down, z forward; the sensor at the origin) a scan keeps: in each
-        (beam, azimuth) bin the nearest point; none above ``top`` or below
-        ``bottom`` by more than half a beam's spacing. Sorted."""
+        y down, z forward; the sensor at the origin) a scan keeps: each point
+        goes to its nearest beam (none beyond half a spacing above the top
+        beam or below the bottom one) and azimuth column, and each such bin
+        keeps its nearest point. Sorted."""
         x, y, z = (np.asarray(points[:, i], dtype=np.float64) for i in range(3))
         horizontal = np.hypot(x, z)
-        spacing = (self.top - self.bottom) / (self.beams - 1)
-        row = np.rint((self.top - np.degrees(np.arctan2(-y, horizontal))) / spacing).astype(np.int64)
+        beams = np.sort(np.asarray(self.elevations, dtype=np.float64))  # ascending
+        edges = np.concatenate([[1.5 * beams[0] - 0.5 * beams[1]], (beams[:-1] + beams[1:]) / 2, [1.5 * beams[-1] - 0.5 * beams[-2]]])
+        row = np.searchsorted(edges, np.degrees(np.arctan2(-y, horizontal)), side="right") - 1
         column = np.floor((np.arctan2(x, z) + np.pi) * (self.columns / (2 * np.pi))).astype(np.int64) % self.columns
-        candidates = np.flatnonzero((row >= 0) & (row < self.beams))
+        candidates = np.flatnonzero((row >= 0) & (row < len(beams)))
         if len(candidates) == 0:
             return candidates
         bins = row[candidates] * self.columns + column[candidates]
