@@ -36,9 +36,9 @@ LIDAR_TO_CAMERA_AXES = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 
 def hdl64e_elevations() -> tuple[float, ...]:
     """A Velodyne HDL-64E's 64 beam elevations in degrees (KITTI's lidar; the
     synthetic world's is the same): 32 from +2 to -8.33, 32 from -8.83 to -24.8."""
-    from ..synth.sensors import LOWER_BLOCK, UPPER_BLOCK
+    from ..synth.sensors import beam_elevations
 
-    return tuple(float(e) for e in np.concatenate([np.linspace(*UPPER_BLOCK, 32), np.linspace(*LOWER_BLOCK, 32)]))
+    return tuple(float(e) for e in np.round(np.degrees(beam_elevations(64)), 9))
 
 
 @dataclass(frozen=True)
