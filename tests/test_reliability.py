@@ -440,12 +440,15 @@ def test_a_virtual_scan_keeps_the_nearest_point_of_each_beam_and_azimuth():
 
     scan = VirtualScan.uniform(64, 2.0, -24.8)  # evenly spaced beams: each bin's edges are known below
     cloud = ground_and_walls(camera_axes=True)
-    kept = cloud[scan.select(cloud[:, :3])]
+    # every point's bin, range and distance along the ground, by hand
+    spacing = 26.8 / 63
+    all_horizontal = np.hypot(cloud[:, 0], cloud[:, 2])
+    all_row = np.rint((2.0 - np.degrees(np.arctan2(-cloud[:, 1], all_horizontal))) / spacing)
+    all_column = np.floor((np.arctan2(cloud[:, 0], cloud[:, 2]) + np.pi) * 1024 / (2 * np.pi))
+    all_range = np.linalg.norm(cloud[:, :3], axis=1)
+    chosen = scan.select(cloud[:, :3])
+    kept, horizontal, row, column = cloud[chosen], all_horizontal[chosen], all_row[chosen], all_column[chosen]
     x, y, z = kept[:, 0], kept[:, 1], kept[:, 2]
-    horizontal, spacing = np.hypot(x, z), 26.8 / 63
-    elevation = np.degrees(np.arctan2(-y, horizontal))
-    row = np.rint((2.0 - elevation) / spacing)
-    column = np.floor((np.arctan2(x, z) + np.pi) * 1024 / (2 * np.pi))
     # one point per (beam, azimuth) bin, none above the top beam or below the bottom one
     assert len(np.unique(row * 1024 + column)) == len(kept)
     assert row.min() >= 0 and row.max() <= 63
@@ -458,18 +461,13 @@ def test_a_virtual_scan_keeps_the_nearest_point_of_each_beam_and_azimuth():
     far_ground = np.isclose(y, 1.73) & (ring > 40)
     assert far_ground.sum() > 1000
     np.testing.assert_allclose(horizontal[far_ground], ring[far_ground], rtol=0.02)
-    inside = np.hypot(cloud[:, 0], cloud[:, 2]) < 80
-    assert np.median(horizontal[horizontal < 80]) < 12 < 40 < np.median(np.hypot(cloud[inside, 0], cloud[inside, 2]))
+    assert np.median(horizontal[horizontal < 80]) < 12 < 40 < np.median(all_horizontal[all_horizontal < 80])
     # each kept point is the nearest of the cloud's points in its bin (checked against a slower count)
-    everything = cloud[:, :3]
-    e_row = np.rint((2.0 - np.degrees(np.arctan2(-everything[:, 1], np.hypot(everything[:, 0], everything[:, 2])))) / spacing)
-    e_col = np.floor((np.arctan2(everything[:, 0], everything[:, 2]) + np.pi) * 1024 / (2 * np.pi))
-    e_range = np.linalg.norm(everything, axis=1)
     crowded = 0
     for k in np.random.default_rng(0).choice(len(kept), 100, replace=False):
-        same = (e_row == row[k]) & (e_col == column[k])
+        same = (all_row == row[k]) & (all_column == column[k])
         crowded += same.sum() > 1
-        assert np.linalg.norm(kept[k, :3]) == pytest.approx(e_range[same].min(), rel=1e-12)
+        assert all_range[chosen[k]] == pytest.approx(all_range[same].min(), rel=1e-12)
     assert crowded > 50  # most of those bins held several points
     with pytest.raises(ValueError, match="beams >= 2"):
         VirtualScan.uniform(1, 2.0, -24.8)
