@@ -891,8 +891,7 @@ def test_training_clouds_can_be_virtual_scans_from_a_sensor_beside_the_camera(ti
         # from the moved sensor they are a scan (one point per beam and azimuth), and the scan a
         # VirtualScan there makes of the local map (its own tests: each bin's nearest point)
         assert len(VirtualScan().select(kept_camera - sensor)) == len(kept)
-        within = in_camera[(np.abs(in_camera - sensor)[:, [0, 2]] <= local_map.max_range).all(1)]
-        expected = within[VirtualScan().select(within - sensor)]
+        expected = in_camera[VirtualScan().select(in_camera - sensor)]
         np.testing.assert_allclose(np.sort(kept_camera, axis=0), np.sort(expected, axis=0), atol=1e-5)
         scans.append(len(kept))
     assert len(set(scans)) == 4  # each offset its own scan

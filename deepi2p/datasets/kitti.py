@@ -295,9 +295,7 @@ class KittiOdometry(PairDataset):
         sensor = velo_to_cam[:3, 3] + np.array([dx, 0.0, dz])
         # camera axes at the moved sensor (the scan's bins are taken in camera axes)
         points = cloud[:, :3].astype(np.float64) @ velo_to_cam[:3, :3].T + (velo_to_cam[:3, 3] - sensor)
-        near = (np.abs(points[:, [0, 2]]) <= self.max_range).all(1)  # the range filter comes later; this is cheaper
-        candidates = np.flatnonzero(near)
-        return cloud[candidates[self._virtual_scan.select(points[candidates])]]
+        return cloud[self._virtual_scan.select(points)]
 
     def _cloud_key(self) -> str:
         return hashlib.sha1(repr(self.accumulation_offsets).encode()).hexdigest()[:8]

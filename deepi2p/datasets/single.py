@@ -78,13 +78,16 @@ class VirtualScan:
         horizontal = np.hypot(x, z)
         beams = np.sort(np.asarray(self.elevations, dtype=np.float64))  # ascending
         edges = np.concatenate([[1.5 * beams[0] - 0.5 * beams[1]], (beams[:-1] + beams[1:]) / 2, [1.5 * beams[-1] - 0.5 * beams[-2]]])
-        row = np.searchsorted(edges, np.degrees(np.arctan2(-y, horizontal)), side="right") - 1
-        column = np.floor((np.arctan2(x, z) + np.pi) * (self.columns / (2 * np.pi))).astype(np.int64) % self.columns
+        # the elevation's tangent against the edges' (tan is monotonic within +-90 deg): no arctan per point
+        with np.errstate(divide="ignore", invalid="ignore"):
+            row = np.searchsorted(np.tan(np.radians(edges)), -y / horizontal, side="right") - 1
         candidates = np.flatnonzero((row >= 0) & (row < len(beams)))
         if len(candidates) == 0:
             return candidates
-        bins = row[candidates] * self.columns + column[candidates]
-        distance = np.hypot(horizontal[candidates], y[candidates])
+        x, y, z, horizontal = x[candidates], y[candidates], z[candidates], horizontal[candidates]
+        column = np.floor((np.arctan2(x, z) + np.pi) * (self.columns / (2 * np.pi))).astype(np.int64) % self.columns
+        bins = row[candidates] * self.columns + column
+        distance = np.hypot(horizontal, y)
         # by bin, then by distance within it: one argsort of bin + distance / (max + 1)
         # (distance in [0, 1) of a bin; 8x faster than np.lexsort on 370k points)
         order = np.argsort(bins + distance / (distance.max() + 1.0))
