@@ -12,7 +12,8 @@ trainer:
   accelerator: cpu
   devices: 1
   # bf16 autocast: 1.3x faster steps on a CPU with native bf16 (AVX512-BF16 /
-  # AMX); `deepi2p demo` falls back to 32-true on a CPU without it
+  # AMX); on a CPU without it (emulated bf16: 10x slower steps) `deepi2p fit`
+  # and `deepi2p demo` train in 32-true and say so (trainer.bf16_fallback)
   precision: bf16-mixed
   log_every_n_steps: 10
   limit_val_batches: 4

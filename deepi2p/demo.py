@@ -27,14 +27,6 @@ from .geometry import random_yaw_pose, registration_errors, registration_success
 DEFAULT_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "synthetic.yaml"
 
 
-def cpu_has_bf16() -> bool:
-    """Whether this CPU computes bf16 natively (oneDNN: AVX512-BF16 or AMX)."""
-    try:
-        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
-    except (AttributeError, RuntimeError):
-        return False
-
-
 def trivial_baselines(datamodule, split: str = "test", seed: int = 0) -> dict:
     """What a model that learned nothing scores on ``split``: the accuracy of
     labelling every point outside, and the success rates of two guessed poses:
@@ -76,11 +68,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from .lightning_cli import run_lightning_cli
 
-    if not any(arg.startswith("--trainer.precision") for arg in overrides) and not cpu_has_bf16():
-        # the demo config trains in bf16-mixed, which a CPU without native
-        # bf16 would emulate at a fraction of the float32 speed
-        print("deepi2p demo: this CPU has no native bf16; training in float32 (slower)", file=sys.stderr)
-        overrides = [*overrides, "--trainer.precision", "32-true"]
+    # (the config's bf16-mixed falls back to 32-true on a CPU without native bf16: DeepI2PTrainer)
     start = time.time()
     cli = run_lightning_cli(["fit", "--config", str(args.config), *overrides])
     trainer, model, datamodule = cli.trainer, cli.model, cli.datamodule

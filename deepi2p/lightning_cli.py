@@ -14,6 +14,7 @@ import warnings
 from pathlib import Path
 from typing import Any
 
+import torch
 from lightning.pytorch import LightningDataModule, LightningModule, Trainer
 from lightning.pytorch.cli import LightningCLI
 
@@ -29,6 +30,17 @@ def find_last_checkpoint(roots: list[Path]) -> Path | None:
     return max(found, key=lambda p: p.stat().st_mtime) if found else None
 
 
+def cpu_has_bf16() -> bool:
+    """Whether this CPU computes bf16 natively (oneDNN: AVX512-BF16 or AMX)."""
+    try:
+        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):
+        return False
+
+
+BF16 = ("bf16-mixed", "bf16-true", "bf16")
+
+
 class DeepI2PTrainer(Trainer):
     """Lightning's ``Trainer`` with ``limit_{train,val,test,predict}_batches``
     typed int before float, so that ``--trainer.limit_val_batches 1`` (or
@@ -37,7 +49,13 @@ class DeepI2PTrainer(Trainer):
     taking the first type that fits, turned ``1`` into ``1.0``: every batch.
     ``1.0`` still means all of them, ``0.25`` a quarter.
 
+    A bf16 ``precision`` on a CPU without native bf16 (AVX512-BF16 or AMX)
+    trains in ``32-true`` instead, with a warning: there oneDNN emulates bf16,
+    and the synthetic config's steps ran 10x slower than in float32 (0.14 vs
+    1.34 it/s on a 2-core AVX2 EPYC). ``bf16_fallback: false`` keeps bf16.
+
     Args:
+        bf16_fallback: train in ``32-true`` where bf16 would be emulated on the CPU.
         limit_train_batches: training batches per epoch: an int is a count
             (1 = one batch), a float a fraction (1.0 = all). Default: all.
         limit_val_batches: validation batches, counted or as a fraction. Default: all.
@@ -52,8 +70,18 @@ class DeepI2PTrainer(Trainer):
         limit_val_batches: int | float | None = None,
         limit_test_batches: int | float | None = None,
         limit_predict_batches: int | float | None = None,
+        bf16_fallback: bool = True,
         **kwargs: Any,
     ) -> None:
+        accelerator = kwargs.get("accelerator", "auto")
+        on_cpu = accelerator == "cpu" or (accelerator == "auto" and not torch.cuda.is_available())
+        if bf16_fallback and str(kwargs.get("precision")) in BF16 and on_cpu and not cpu_has_bf16():
+            log.warning(
+                "trainer.precision %s: this CPU has no native bf16 (AVX512-BF16 / AMX), where bf16 is emulated at about "
+                "a tenth of float32's speed; training in 32-true (--trainer.bf16_fallback false keeps bf16)",
+                kwargs["precision"],
+            )
+            kwargs["precision"] = "32-true"
         super().__init__(
             *args,
             limit_train_batches=limit_train_batches,
