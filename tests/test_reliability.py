@@ -866,39 +866,3 @@ def test_prediction_writer_ranks_write_beside_each_other_but_not_over_an_earlier
     assert saved["points"].shape == (1, 4, 3) and saved["sequence"] == ["00"]
     with pytest.raises(FileExistsError, match="1 prediction file"):
         writer.on_predict_start(ranks[0], None)
-
-
-def test_training_clouds_can_be_virtual_scans_from_a_sensor_beside_the_camera(tiny_world):
-    from deepi2p.datasets.single import VirtualScan
-
-    options = dict(pairing="same_frame", accumulation_offsets=[-2, -1, 1, 2], num_points=2048, image_size=(64, 256),
-                   image_scale=0.25, crop_top=50, num_nodes1=16, num_nodes2=8, cameras=[2])  # fmt: skip
-    local_map = KittiOdometry(tiny_world, ["00"], split="val", **options)
-    rescanned = KittiOdometry(tiny_world, ["00"], split="val", virtual_scan_offset=2.0, **options)
-    cloud = local_map._read(2, np.random.default_rng(0)).cloud  # frame 2 and its four neighbours, velodyne frame
-    velo_to_cam = local_map.sequences[0].cameras[2].velo_to_cam
-    in_camera = cloud[:, :3].astype(np.float64) @ velo_to_cam[:3, :3].T + velo_to_cam[:3, 3]
-    lidar = velo_to_cam[:3, 3]
-    scans = []
-    for seed in range(4):
-        dx, dz = np.random.default_rng(seed).uniform(-2.0, 2.0, 2)  # the offset _rescan draws first
-        sensor = lidar + [dx, 0.0, dz]
-        kept = rescanned._rescan(cloud, velo_to_cam, np.random.default_rng(seed))
-        # the points are the local map's own (not moved): the labels and G_gt stay right
-        rows = {row.tobytes() for row in cloud}
-        assert all(row.tobytes() in rows for row in kept) and 0.05 * len(cloud) < len(kept) < 0.6 * len(cloud)
-        kept_camera = kept[:, :3].astype(np.float64) @ velo_to_cam[:3, :3].T + velo_to_cam[:3, 3]
-        # from the moved sensor they are a scan (one point per beam and azimuth), and the scan a
-        # VirtualScan there makes of the local map (its own tests: each bin's nearest point)
-        assert len(VirtualScan().select(kept_camera - sensor)) == len(kept)
-        expected = in_camera[VirtualScan().select(in_camera - sensor)]
-        np.testing.assert_allclose(np.sort(kept_camera, axis=0), np.sort(expected, axis=0), atol=1e-5)
-        scans.append(len(kept))
-    assert len(set(scans)) == 4  # each offset its own scan
-    # samples: fixed per item in val / test, a new draw each time in train
-    a, b = rescanned[2], rescanned[2]
-    torch.testing.assert_close(a["points"], b["points"])
-    train = KittiOdometry(tiny_world, ["00"], split="train", virtual_scan_offset=2.0, **options)
-    assert not torch.equal(train[2]["points"], train[2]["points"])
-    with pytest.raises(ValueError, match="virtual_scan_offset"):
-        KittiOdometry(tiny_world, ["00"], virtual_scan_offset=-1.0, **options)

@@ -89,11 +89,6 @@ class KittiDataModule(_PairDataModule):
         num_points: points per sample.
         max_translation: largest camera distance of a ``nearby`` pair (m).
         accumulation_offsets: neighbouring scans merged into each cloud, e.g. ``[-18, -12, -6, 6, 12, 18]``.
-        virtual_scan_offset: re-sample each (accumulated) cloud as an HDL-64E
-            scan from a sensor up to this many metres (along camera x and z)
-            from the cloud's lidar, 0 disables: for a model that
-            ``deepi2p register`` uses against a lidar map (see
-            :class:`~deepi2p.datasets.kitti.KittiOdometry`).
         voxel_size: voxel grid (m) for clouds of more than twice ``num_points``, 0 disables.
         max_range: range filter in the camera's ground plane (m).
         rotation_range: half-ranges of the augmentation's angles about camera x, y, z (rad).
@@ -122,7 +117,6 @@ class KittiDataModule(_PairDataModule):
         num_points: int = 20480,
         max_translation: float = 10.0,
         accumulation_offsets: list[int] = [],
-        virtual_scan_offset: float = 0.0,
         voxel_size: float = 0.0,
         max_range: float = 80.0,
         rotation_range: tuple[float, float, float] = (0.0, math.pi, 0.0),
@@ -151,7 +145,6 @@ class KittiDataModule(_PairDataModule):
             num_points=num_points,
             max_translation=max_translation,
             accumulation_offsets=list(accumulation_offsets),
-            virtual_scan_offset=virtual_scan_offset,
             voxel_size=voxel_size,
             max_range=max_range,
             rotation_range=tuple(rotation_range),

@@ -17,7 +17,6 @@ import numpy as np
 from .files import read_image, save_atomic
 from .kitti_io import DatasetError, camera_from_calib, read_calib, read_poses, read_velodyne
 from .sample import OnError, PairDataset, RawPair, Split
-from .single import VirtualScan
 
 Pairing = Literal["nearby", "same_frame"]
 
@@ -82,15 +81,6 @@ class KittiOdometry(PairDataset):
         accumulation_offsets: frame offsets of the neighbouring scans merged into
             the cloud of frame ``i`` with the poses, e.g. ``[-18, -12, -6, 6, 12, 18]``
             as the reference code; offsets past the sequence's ends are dropped.
-        virtual_scan_offset: when > 0, each cloud (with its accumulated
-            neighbours: a local map) is re-sampled as a Velodyne HDL-64E would
-            scan it (:class:`~deepi2p.datasets.single.VirtualScan`) from the
-            cloud frame's lidar moved by a random offset of up to this many
-            metres along camera x and along camera z (uniform; fixed per item
-            in ``val`` / ``test``). A model trained so cannot take the cloud's
-            densest point for the camera: what ``deepi2p register`` needs
-            against a lidar map, whose virtual scan sits at the ``--near``
-            prior, not at the camera. 0: the cloud as it is.
         image_size: ``(H, W)`` of the final crop.
         crop_top: rows dropped from the top of the image (sky, where no lidar point
             lands); KITTI's 370-376 rows minus 50, scaled by 0.5, leave 160-163.
@@ -126,7 +116,6 @@ class KittiOdometry(PairDataset):
         max_translation: float = 10.0,
         max_frame_gap: int = 40,
         accumulation_offsets: list[int] = [],
-        virtual_scan_offset: float = 0.0,
         image_size: tuple[int, int] = (160, 512),
         crop_top: int = 50,
         image_scale: float = 0.5,
@@ -156,10 +145,6 @@ class KittiOdometry(PairDataset):
         self.max_translation = max_translation
         self.max_frame_gap = max_frame_gap
         self.accumulation_offsets = sorted(set(accumulation_offsets) - {0})
-        if not virtual_scan_offset >= 0:
-            raise ValueError(f"virtual_scan_offset must be >= 0 metres, not {virtual_scan_offset}")
-        self.virtual_scan_offset = float(virtual_scan_offset)
-        self._virtual_scan = VirtualScan() if virtual_scan_offset > 0 else None
         self.cache_dir = None if cache_dir is None else Path(cache_dir)
         if not self.root.is_dir():
             raise DatasetError(
@@ -256,14 +241,11 @@ class KittiOdometry(PairDataset):
         image_frame = int(sequence.frames[image_position])
         image_path = sequence.folder / f"image_{camera}" / f"{image_frame:06d}.png"
         cloud_path = sequence.folder / "velodyne" / f"{cloud_frame:06d}.bin"
-        cloud = self._cached(cloud_path, f"cloud_{self._cloud_key()}", cloud_frame, lambda: self._cloud(sequence, position))
-        if self._virtual_scan is not None:
-            cloud = self._rescan(cloud, cam.velo_to_cam, rng)
         return RawPair(
             image=self._cached(image_path, f"image_{camera}", image_frame, lambda: read_image(image_path)),
             image_path=image_path,
             K=cam.K,
-            cloud=cloud,
+            cloud=self._cached(cloud_path, f"cloud_{self._cloud_key()}", cloud_frame, lambda: self._cloud(sequence, position)),
             cloud_to_camera=cam.velo_to_cam,
             cloud_path=cloud_path,
             G_pc_cam=G_pc_cam,
@@ -287,15 +269,6 @@ class KittiOdometry(PairDataset):
             scan = read_velodyne(sequence.folder / "velodyne" / f"{frame + offset:06d}.bin")
             parts.append(transform_cloud(velo_j_to_i, scan))
         return parts[0] if len(parts) == 1 else np.concatenate(parts)
-
-    def _rescan(self, cloud: np.ndarray, velo_to_cam: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        """The rows of ``cloud`` (velodyne frame) that a virtual scan from the
-        lidar moved by ``virtual_scan_offset`` along camera x and z keeps."""
-        dx, dz = rng.uniform(-self.virtual_scan_offset, self.virtual_scan_offset, 2)
-        sensor = velo_to_cam[:3, 3] + np.array([dx, 0.0, dz])
-        # camera axes at the moved sensor (the scan's bins are taken in camera axes)
-        points = cloud[:, :3].astype(np.float64) @ velo_to_cam[:3, :3].T + (velo_to_cam[:3, 3] - sensor)
-        return cloud[self._virtual_scan.select(points)]
 
     def _cloud_key(self) -> str:
         return hashlib.sha1(repr(self.accumulation_offsets).encode()).hexdigest()[:8]
