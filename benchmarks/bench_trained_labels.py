@@ -12,6 +12,10 @@ variant of ``bench_label_noise.VARIANTS`` and ``PROBABILITY_VARIANTS`` (frustum 
 Prints a markdown table for benchmarks/RESULTS.md. ``--true_cells 0.5`` gives
 half of the points the model labels inside correctly (drawn at random) their
 true grid cell first: what the grid variants would do with a better grid head.
+``--reclassify 2`` adds the model's re-classification passes after every
+variant's solve (``DeepI2P(reclassify=2)``: the cloud moved into the estimated
+camera frame, classified and solved again); the first pass's labels are still
+the same for every variant.
 """
 
 from __future__ import annotations
@@ -39,11 +43,17 @@ PROBABILITY_VARIANTS = {
 }
 
 
-def model_labels(config: str, ckpt_path: str, seed: int | None = None) -> dict:
+# what a re-classification pass needs of each pair besides the labels
+MODEL_INPUTS = ("image", "points", "features", "nodes1", "nodes2", "K", "G_gt")
+
+
+def model_labels(config: str, ckpt_path: str, seed: int | None = None, keep_inputs: bool = False) -> dict:
     """The test split's points, K, G_gt, true labels and the model's probabilities.
 
     ``seed``: the data module's seed of the test draws (each frame's ``G_r`` and
     point sample), instead of the config's: another seed is another set of pairs.
+    ``keep_inputs``: also keep the model's inputs (``MODEL_INPUTS``) and the model
+    itself (key ``model``), for re-classification passes.
     """
     parser = build_parser()
     overrides = [] if seed is None else ["--data.init_args.seed", str(seed)]
@@ -54,6 +64,8 @@ def model_labels(config: str, ckpt_path: str, seed: int | None = None) -> dict:
     datamodule.setup("test")
     model.eval()
     keep: dict[str, list] = {"points": [], "prob": [], "grid": [], "truth": [], "true_grid": [], "K": [], "G_gt": []}
+    if keep_inputs:
+        keep.update({key: [] for key in MODEL_INPUTS if key not in keep})
     with torch.no_grad():
         for batch_idx, batch in enumerate(datamodule.test_dataloader()):
             labels = model.solver_labels(batch, model(batch), batch_idx)
@@ -61,9 +73,14 @@ def model_labels(config: str, ckpt_path: str, seed: int | None = None) -> dict:
                                ("truth", batch["frustum_label"].bool()), ("true_grid", batch["grid_label"]),
                                ("K", batch["K"]), ("G_gt", batch["G_gt"])):  # fmt: skip
                 keep[key].append(value)
+            for key in ("image", "features", "nodes1", "nodes2"):
+                if key in keep:
+                    keep[key].append(batch[key])
             image_size = tuple(batch["image"].shape[-2:])
     data = {key: torch.cat(values) for key, values in keep.items()}
     data["image_size"] = image_size
+    if keep_inputs:
+        data["model"] = model
     return data
 
 
@@ -87,14 +104,22 @@ def main() -> None:
         help="an upper bound for better grid heads: give this fraction (drawn at random, seed 0) of the points the "
         "model labels inside correctly their true cell before the grid variants solve (default 0: the model's cells)",
     )  # fmt: skip
+    parser.add_argument(
+        "--reclassify", type=int, default=0, metavar="PASSES",
+        help="re-classification passes after each solve, as DeepI2P(reclassify=PASSES) (default 0: labels of one pass)",
+    )  # fmt: skip
     every = {**VARIANTS, **PROBABILITY_VARIANTS, **GRID_VARIANTS}
     parser.add_argument("--variants", nargs="*", default=list(every), choices=list(every))
     args = parser.parse_args()
     if not 0.0 <= args.true_cells <= 1.0:
         parser.error(f"--true_cells must be a fraction in [0, 1], got {args.true_cells}")
-    splits = [model_labels(args.config, args.ckpt_path, seed) for seed in (args.seeds or [None])]
-    data = {key: torch.cat([split[key] for split in splits]) for key in splits[0] if key != "image_size"}
+    if args.reclassify < 0:
+        parser.error(f"--reclassify must be >= 0, got {args.reclassify}")
+    keep_inputs = args.reclassify > 0
+    splits = [model_labels(args.config, args.ckpt_path, seed, keep_inputs) for seed in (args.seeds or [None])]
+    data = {key: torch.cat([split[key] for split in splits]) for key in splits[0] if key not in ("image_size", "model")}
     data["image_size"] = splits[0]["image_size"]
+    model = splits[0].get("model")
     predicted, truth = data["prob"] > 0.5, data["truth"]
     n = len(truth)
     both = predicted & truth  # the points whose cell the grid variants use and the truth defines
@@ -104,7 +129,7 @@ def main() -> None:
         data["grid"] = torch.where(both & draw, data["true_grid"], data["grid"])
         cells += f" ({cells_right(data['grid'], data['true_grid'], both):.2%} with --true_cells {args.true_cells:g})"
     print(f"machine: {platform.processor() or platform.machine()}, {torch.get_num_threads()} threads, torch {torch.__version__}")
-    print(f"{n} test pairs (test-draw seeds: {args.seeds or 'the config'}); model labels: frustum accuracy {(predicted == truth).float().mean():.2%}, "
+    print(f"{n} test pairs (test-draw seeds: {args.seeds or 'the config'}), {args.reclassify} re-classification passes; model labels: frustum accuracy {(predicted == truth).float().mean():.2%}, "
           f"inside IoU {both.sum() / (predicted | truth).sum():.2%}, {cells}\n")  # fmt: skip
     print("| InverseProjectionSolver (dof 2d) | success | RTE mean / median (m) | RRE mean / median (deg) | s / frame |")
     print("|---|---|---|---|---|")
@@ -114,7 +139,13 @@ def main() -> None:
         poses, start = [], time.perf_counter()
         for i in range(0, n, args.batch_size):
             items = slice(i, i + args.batch_size)
-            poses.append(solver(data["points"][items], labels[items], data["K"][items], data["image_size"]).pose)
+            result = solver(data["points"][items], labels[items], data["K"][items], data["image_size"])
+            if keep_inputs:
+                batch = {key: data[key][items] for key in MODEL_INPUTS}
+                with torch.no_grad():
+                    for _ in range(args.reclassify):
+                        result = model.reclassified(batch, result, solver, 0)
+            poses.append(result.pose)
         seconds = (time.perf_counter() - start) / n
         errors = registration_errors(torch.cat(poses), data["G_gt"])
         rte, rre = errors["rte"].numpy(), errors["rre"].numpy()

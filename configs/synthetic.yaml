@@ -102,6 +102,12 @@ model:
           selection: consensus
           grid_cells: true
       - class_path: deepi2p.solvers.GridPnPSolver
+    # after each solve, one pass of: move the cloud into the estimated camera
+    # frame, classify it again, solve again (the classifier's errors pull the
+    # pose towards the middle of its training perturbations; from nearer,
+    # less): 93.0% vs 89.7% for the grid-cell solver on 600 test pairs, two
+    # passes 94.0% (benchmarks/RESULTS.md, "Re-classification passes")
+    reclassify: 1
     lr: 0.002
     lr_step_epochs: 13
     solve_every_n_epochs: 1

@@ -23,6 +23,7 @@ import numpy as np
 import torch
 import yaml
 from jsonargparse import ArgumentParser
+from jsonargparse.typing import NonNegativeInt
 
 from .configurable import build_from_config
 from .datasets.files import write_atomic
@@ -134,6 +135,11 @@ def build_parser() -> ArgumentParser:
         PoseSolver, "solver", default=DEFAULT_SOLVER,
         help="the pose solver (default: the one the checkpoint validated best, else the KITTI / Oxford configs' "
         "label-noise-robust InverseProjectionSolver); --solver.init_args.* change the default's options",
+    )  # fmt: skip
+    parser.add_argument(
+        "--reclassify", type=Optional[NonNegativeInt], default=None,
+        help="passes of: move the cloud into the estimated camera frame, classify and solve again (more accurate, "
+        "one more network pass and solve each; default: as the checkpoint's model was configured)",
     )  # fmt: skip
     parser.add_argument("--cloud_axes", type=str, default="lidar", help="lidar (x fwd, y left, z up) or camera (x right, y down, z fwd)")
     parser.add_argument(
@@ -272,6 +278,8 @@ def main(argv: list[str] | None = None) -> int:
             checkpoint = read_checkpoint(cfg.ckpt)
         try:
             hparams = {k: v for k, v in checkpoint.get("hyper_parameters", {}).items() if not k.startswith("_")}
+            if cfg.reclassify is not None:
+                hparams["reclassify"] = cfg.reclassify
             model = DeepI2P(**hparams, solvers=[solver])
             model.load_state_dict(checkpoint["state_dict"])
         except (KeyError, TypeError, RuntimeError) as error:
@@ -353,6 +361,7 @@ def register_one(model, solver: PoseSolver, job: Job, K: np.ndarray, settings: d
         "image": str(job.image), "points": str(job.points), "calib": str(cfg.calib), "checkpoint": str(cfg.ckpt),
         "solver": solver.name, "pose": G.tolist(), "camera_in_cloud": np.linalg.inv(G).tolist(),
         "cost": float(result.cost[0]), "success": bool(result.success[0]), "seconds": times[solver.name],
+        "reclassify": model.reclassify,
         "preprocessing": settings, "near": pair.near.tolist(), "heading": job.heading,
         "virtual_scan": None if scan is None else {"elevations": list(scan.elevations), "columns": scan.columns,
                                                    "points": len(pair.local_cloud()), "of": pair.cropped_points},

@@ -195,3 +195,22 @@ def test_real_kitti_scans_project_like_kitti(kitti_sample):
         uv_p = p[:, :2] / p[:, 2:3]
         uv, _ = project_points_masked(transform_points(G, scan), torch.from_numpy(K2))
         assert np.allclose(uv.numpy()[inside.numpy()], uv_p[inside.numpy()], atol=1e-6)
+
+
+def test_upright_pose_keeps_yaw_and_horizontal_centre_and_drops_the_rest():
+    from deepi2p.geometry import upright_pose
+
+    g = torch.Generator().manual_seed(0)
+    flat = random_yaw_pose(6, math.pi, (5.0, 0.0, 5.0), generator=g)
+    assert torch.allclose(upright_pose(flat), flat, atol=1e-5)  # a 2D pose is its own
+    tilted = random_se3(6, (0.3, math.pi, 0.3), (5.0, 2.0, 5.0), generator=g).detach()
+    up = upright_pose(tilted)
+    R, Ru = tilted[:, :3, :3], up[:, :3, :3]
+    assert torch.allclose(Ru[:, 1], Ru.new_tensor([0.0, 1.0, 0.0]).expand(6, 3), atol=1e-6)  # level
+    # the camera's forward axis seen from above points the same way
+    forward, forward_up = R[:, 2, [0, 2]], Ru[:, 2, [0, 2]]
+    cosine = (forward * forward_up).sum(-1) / forward.norm(dim=-1)
+    assert torch.allclose(cosine, torch.ones_like(cosine), atol=1e-5)
+    centre = -(R.transpose(1, 2) @ tilted[:, :3, 3:])[..., 0]
+    centre_up = -(Ru.transpose(1, 2) @ up[:, :3, 3:])[..., 0]
+    assert torch.allclose(centre_up[:, [0, 2]], centre[:, [0, 2]], atol=1e-5) and centre_up[:, 1].abs().max() < 1e-6

@@ -381,3 +381,53 @@ def test_oracle_grid_labels_follow_the_corrupted_frustum_labels():
     assert torch.equal(labels["grid"] >= 0, labels["frustum"])
     kept = labels["frustum"] & batch["frustum_label"].bool()
     assert torch.equal(labels["grid"][kept], batch["grid_label"][kept])
+
+
+def _halfway(G: torch.Tensor) -> torch.Tensor:
+    """The 2D pose with half of ``G``'s yaw and half of its camera centre: a
+    classifier whose labels are pulled towards the identity (the middle of its
+    training perturbations)."""
+    yaw = torch.atan2(G[:, 0, 2], G[:, 2, 2])
+    centre = -(G[:, :3, :3].transpose(1, 2) @ G[:, :3, 3:])[..., 0]
+    c, s, zero, one = torch.cos(yaw / 2), torch.sin(yaw / 2), torch.zeros_like(yaw), torch.ones_like(yaw)
+    R = torch.stack([c, zero, s, zero, one, zero, -s, zero, c], -1).reshape(-1, 3, 3)
+    H = torch.eye(4).repeat(len(G), 1, 1)
+    H[:, :3, :3] = R
+    H[:, :3, 3] = -(R @ (centre / 2)[..., None])[..., 0]
+    return H
+
+
+def test_reclassify_passes_undo_a_classifier_pulled_towards_the_identity(monkeypatch):
+    from deepi2p.geometry import registration_errors
+    from deepi2p.solvers import InverseProjectionSolver
+
+    image_size = (64, 128)
+    batch = make_batch(B=2, N=4096, seed=5, image_size=image_size)
+    # a large true pose in the 2D family: yaw 0.5 rad, the camera 3-4 m from the origin
+    G_gt = random_yaw_pose(2, 0.0, (0.0, 0.0, 0.0))
+    yaw = torch.tensor([0.5, -0.5])
+    G_gt[:, 0, 0], G_gt[:, 0, 2], G_gt[:, 2, 0], G_gt[:, 2, 2] = yaw.cos(), yaw.sin(), -yaw.sin(), yaw.cos()
+    G_gt[:, :3, 3] = torch.tensor([[3.0, 0.0, -2.0], [-2.0, 0.0, 3.0]])
+    batch["G_gt"] = G_gt
+    batch["image"] = torch.rand(2, 3, *image_size)
+
+    def biased_forward(b):
+        # labels of the halfway pose of the batch's own G_gt (moved along by each pass)
+        inside = frustum_labels(b["points"], _halfway(b["G_gt"]), b["K"], image_size).float()
+        logits = torch.stack([1 - inside, inside], 1) * 8 - 4
+        return {"frustum_logits": logits, "grid_logits": torch.zeros(len(inside), 2, inside.shape[1])}
+
+    def solve(passes):
+        model = tiny_model(solvers=[InverseProjectionSolver()], reclassify=passes)
+        monkeypatch.setattr(model, "forward", biased_forward)
+        _, results, _ = model.solve(batch, biased_forward(batch), 0)
+        (result,) = results.values()
+        assert result.success.all()
+        return registration_errors(result.pose, G_gt)
+
+    once = solve(0)
+    assert (once["rre"] > 10).all() and (once["rte"] > 1.0).all()  # half of the pose is missing
+    thrice = solve(3)  # each pass halves the error: 1/16 of it left
+    assert (thrice["rre"] < 3).all() and (thrice["rte"] < 0.5).all(), thrice
+    with pytest.raises(ValueError, match="reclassify"):
+        tiny_model(reclassify=-1)

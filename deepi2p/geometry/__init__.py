@@ -27,6 +27,7 @@ from .transforms import (
     se3_exp,
     se3_log,
     transform_points,
+    upright_pose,
     yaw_translation_pose,
 )
 
@@ -53,5 +54,6 @@ __all__ = [
     "se3_exp",
     "se3_log",
     "transform_points",
+    "upright_pose",
     "yaw_translation_pose",
 ]

@@ -95,6 +95,19 @@ def yaw_translation_pose(yaw: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
     return make_pose(rotation_about_y(yaw), t)
 
 
+def upright_pose(G: torch.Tensor) -> torch.Tensor:
+    """The 2D-family pose nearest ``G (*, 4, 4)`` (point-cloud frame -> camera):
+    the same viewing direction seen from above (the camera's z axis in the
+    cloud's frame, R's last row, projected onto x, z) and camera centre x, z, at
+    height y = 0; roll, pitch and height dropped. A 2D pose is returned as it is."""
+    R = G[..., :3, :3]
+    yaw = torch.atan2(-R[..., 2, 0], R[..., 2, 2])
+    centre = -(R.transpose(-1, -2) @ G[..., :3, 3:])[..., 0]
+    centre = centre * centre.new_tensor([1.0, 0.0, 1.0])
+    Ry = rotation_about_y(yaw)
+    return make_pose(Ry, -(Ry @ centre[..., None])[..., 0])
+
+
 def _uniform(shape, low, high, generator, dtype, device) -> torch.Tensor:
     u = torch.rand(shape, generator=generator, dtype=dtype, device=device)
     return low + (high - low) * u

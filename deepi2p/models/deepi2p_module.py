@@ -15,6 +15,7 @@ from torchmetrics.classification import (
     MulticlassAccuracy,
 )
 
+from ..geometry import invert, transform_points, upright_pose
 from ..solvers import PoseSolver
 from ..solvers.base import SolverResult
 from ..solvers.noise import corrupt_labels, grid_from_frustum
@@ -81,6 +82,12 @@ class DeepI2P(RegistrationModule):
             with this probability (seeded by the batch index, so reproducible);
             grid solvers then see the grid labels of the points still labelled
             inside. :meth:`configure_oracle` also sets boundary noise.
+        reclassify: after each solver's pose, this many more passes of: move
+            the cloud into the estimated camera frame, classify it again, solve
+            again, compose (see :meth:`solve`). The classifier is most accurate
+            near the middle of its training perturbations, and its errors pull
+            the pose towards it; each pass starts nearer. 0: one solve, the paper.
+            Ignored with ``oracle_labels`` (exact labels need no second look).
     """
 
     def __init__(
@@ -106,6 +113,7 @@ class DeepI2P(RegistrationModule):
         max_solve_batches: int | None = None,
         oracle_labels: bool = False,
         label_noise: float = 0.0,
+        reclassify: int = 0,
     ) -> None:
         names = [solver.name for solver in solvers or []]
         if len(set(names)) != len(names):
@@ -134,6 +142,9 @@ class DeepI2P(RegistrationModule):
         self.grid_weight = grid_weight
         self.solve_every_n_epochs = solve_every_n_epochs
         self.max_solve_batches = max_solve_batches
+        if reclassify < 0:
+            raise ValueError(f"reclassify must be >= 0 passes, got {reclassify}")
+        self.reclassify = reclassify
         self.configure_oracle(oracle_labels, label_noise)
 
         def classification_metrics(stage: str) -> MetricCollection:
@@ -250,12 +261,35 @@ class DeepI2P(RegistrationModule):
         ``deepi2p evaluate`` / ``register``."""
         labels = self.solver_labels(batch, out, batch_idx)
         image_size = tuple(batch["image"].shape[-2:])
+        passes = 0 if self.oracle_labels else self.reclassify
         results, seconds = {}, {}
         for solver in self.solvers:
             start = time.perf_counter()
-            results[solver.name] = solver(batch["points"], labels[solver.label_kind], batch["K"], image_size)
+            result = solver(batch["points"], labels[solver.label_kind], batch["K"], image_size)
+            for _ in range(passes):
+                result = self.reclassified(batch, result, solver, batch_idx)
+            results[solver.name] = result
             seconds[solver.name] = time.perf_counter() - start
         return labels, results, seconds
+
+    def reclassified(self, batch: dict[str, torch.Tensor], result: SolverResult, solver: PoseSolver, batch_idx: int) -> SolverResult:
+        """One ``reclassify`` pass: the cloud (points, nodes) moved by ``result``'s
+        pose, projected onto the 2D family (:func:`upright_pose`: the training
+        perturbations' yaw and horizontal shift, so the moved cloud stays level
+        as the classifier knows it), classified and solved again; the composed
+        pose, or ``result``'s where the new solve failed."""
+        G = upright_pose(result.pose.to(batch["points"].dtype))
+        moved = dict(batch)
+        for key in ("points", "nodes1", "nodes2"):
+            if key in batch:
+                moved[key] = transform_points(G, batch[key])
+        if "G_gt" in batch:
+            moved["G_gt"] = batch["G_gt"] @ invert(G)
+        labels = self.solver_labels(moved, self(moved), batch_idx)
+        second = solver(moved["points"], labels[solver.label_kind], batch["K"], tuple(batch["image"].shape[-2:]))
+        ok = second.success
+        pose = torch.where(ok[:, None, None], second.pose.to(G.dtype) @ G, result.pose.to(G.dtype)).to(result.pose.dtype)
+        return SolverResult(pose=pose, cost=torch.where(ok, second.cost, result.cost), success=ok | result.success)
 
     def _solve(self, batch: dict[str, torch.Tensor], out: dict[str, torch.Tensor], stage: str, batch_idx: int) -> None:
         _, results, _ = self.solve(batch, out, batch_idx)
