@@ -107,7 +107,13 @@ def main() -> None:
         help="register's solver flags, e.g. --solver GridPnPSolver (default: none, so register uses the solver "
              "the checkpoint validated best, as it does for a user)",
     )  # fmt: skip
+    parser.add_argument(
+        "--reclassify", type=int, default=None,
+        help="register's --reclassify (default: the checkpoint's model's setting)",
+    )  # fmt: skip
     args = parser.parse_args()
+    if args.reclassify is not None:
+        args.solver = [*args.solver, "--reclassify", str(args.reclassify)]
     print("| cloud | pairs | success | RTE mean / median (m) | RRE mean / median (deg) | solve s / image | wall s / image |")
     print("|---|---|---|---|---|---|---|")
     with tempfile.TemporaryDirectory() as tmp:
