@@ -137,9 +137,11 @@ def build_parser() -> ArgumentParser:
         "label-noise-robust InverseProjectionSolver); --solver.init_args.* change the default's options",
     )  # fmt: skip
     parser.add_argument(
-        "--reclassify", type=Optional[NonNegativeInt], default=None,
-        help="passes of: move the cloud into the estimated camera frame, classify and solve again (more accurate, "
-        "one more network pass and solve each; default: as the checkpoint's model was configured)",
+        "--reclassify", type=NonNegativeInt, default=0,
+        help="passes of: move the cloud into the estimated camera frame, classify and solve again, one more network "
+        "pass and solve each (default 0, whatever the model was trained with: they correct a pull towards the "
+        "middle of the training perturbations, which is large far from the cloud's origin and heading; with "
+        "--near / --heading priors within a few m / 10 deg one pass gained nothing, benchmarks/RESULTS.md)",
     )  # fmt: skip
     parser.add_argument("--cloud_axes", type=str, default="lidar", help="lidar (x fwd, y left, z up) or camera (x right, y down, z fwd)")
     parser.add_argument(
@@ -278,8 +280,7 @@ def main(argv: list[str] | None = None) -> int:
             checkpoint = read_checkpoint(cfg.ckpt)
         try:
             hparams = {k: v for k, v in checkpoint.get("hyper_parameters", {}).items() if not k.startswith("_")}
-            if cfg.reclassify is not None:
-                hparams["reclassify"] = cfg.reclassify
+            hparams["reclassify"] = cfg.reclassify
             model = DeepI2P(**hparams, solvers=[solver])
             model.load_state_dict(checkpoint["state_dict"])
         except (KeyError, TypeError, RuntimeError) as error:

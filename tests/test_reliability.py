@@ -256,7 +256,7 @@ def test_register_writes_pose_json_and_png(kitti_sample, tiny_checkpoint, tmp_pa
     assert np.allclose(pose[:3, :3] @ pose[:3, :3].T, np.eye(3), atol=1e-4)
     assert (tmp_path / "reg" / "registration.png").stat().st_size > 1000
     assert "pose (point-cloud frame -> camera frame)" in capsys.readouterr().out
-    assert report["reclassify"] == 0  # the tiny checkpoint's model: one solve
+    assert report["reclassify"] == 0  # register's default: one solve
     # --reclassify: the cloud moved into the estimated camera frame, classified and solved again
     again = register_args(kitti_sample, tiny_checkpoint, tmp_path, **{"--output": tmp_path / "again", "--reclassify": 1})
     assert main(again) == 0
