@@ -29,9 +29,9 @@ import torch
 from scipy.optimize import least_squares
 
 from deepi2p.datasets.kitti import KittiOdometry
-from deepi2p.geometry import registration_errors, registration_success, rotation_about_y
+from deepi2p.geometry import pose_from_centre, registration_errors, registration_success, rotation_about_y
 from deepi2p.solvers import GridPnPSolver, InverseProjectionSolver, flip_random
-from deepi2p.solvers.inverse_projection import _pose_from_centre, _Problem
+from deepi2p.solvers.inverse_projection import _Problem
 
 ROOT = Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti_real_sample"
 SIZE = (160, 512)
@@ -97,7 +97,7 @@ def scipy_solve(solver: InverseProjectionSolver, p: dict, starts: torch.Tensor) 
         # theta = (yaw, centre x, centre z): X = R(yaw) (P - c), so dr/dyaw is
         # the left yaw derivative z c_x - x c_z and dr/dc = -R^T c.
         yaw = torch.tensor([theta[0]], dtype=torch.float64)
-        G = _pose_from_centre(yaw, torch.from_numpy(theta[None, 1:].copy()))[None]
+        G = pose_from_centre(yaw, torch.from_numpy(theta[None, 1:].copy()))[None]
         X = points[:, None] @ G[..., :3, :3].transpose(-1, -2) + G[..., None, :3, 3]
         [(r, c, _)] = problem._residuals(X, grad=True)
         r, c, X = r[0, 0], c[0, 0], X[0, 0]

@@ -95,17 +95,22 @@ def yaw_translation_pose(yaw: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
     return make_pose(rotation_about_y(yaw), t)
 
 
+def pose_from_centre(yaw: torch.Tensor, centres: torch.Tensor) -> torch.Tensor:
+    """2D-family poses ``(*, 4, 4)`` (point-cloud frame -> camera) with ``yaw (*)``
+    about y and camera centre ``centres (*, 2)`` (x, z; height y = 0)."""
+    c = torch.stack([centres[..., 0], torch.zeros_like(yaw), centres[..., 1]], -1)
+    R = rotation_about_y(yaw)
+    return make_pose(R, -(R @ c[..., None])[..., 0])
+
+
 def upright_pose(G: torch.Tensor) -> torch.Tensor:
     """The 2D-family pose nearest ``G (*, 4, 4)`` (point-cloud frame -> camera):
     the same viewing direction seen from above (the camera's z axis in the
     cloud's frame, R's last row, projected onto x, z) and camera centre x, z, at
     height y = 0; roll, pitch and height dropped. A 2D pose is returned as it is."""
     R = G[..., :3, :3]
-    yaw = torch.atan2(-R[..., 2, 0], R[..., 2, 2])
     centre = -(R.transpose(-1, -2) @ G[..., :3, 3:])[..., 0]
-    centre = centre * centre.new_tensor([1.0, 0.0, 1.0])
-    Ry = rotation_about_y(yaw)
-    return make_pose(Ry, -(Ry @ centre[..., None])[..., 0])
+    return pose_from_centre(torch.atan2(-R[..., 2, 0], R[..., 2, 2]), centre[..., [0, 2]])
 
 
 def _uniform(shape, low, high, generator, dtype, device) -> torch.Tensor:

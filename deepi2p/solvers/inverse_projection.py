@@ -37,7 +37,7 @@ from typing import Literal
 
 import torch
 
-from ..geometry import GRID_CELL, Z_MIN, grid_cell_centres, se3_exp, transform_points, yaw_translation_pose
+from ..geometry import GRID_CELL, Z_MIN, grid_cell_centres, pose_from_centre, se3_exp, transform_points
 from .base import PoseSolver, SolverResult
 
 Dof = Literal["2d", "4dof", "3d"]
@@ -338,14 +338,6 @@ def _yaw_towards(inside_xz: torch.Tensor, weight: torch.Tensor, centres: torch.T
     return torch.atan2(-mean[..., 0], mean[..., 1])
 
 
-def _pose_from_centre(yaw: torch.Tensor, centres: torch.Tensor) -> torch.Tensor:
-    """2D poses ``(*, 4, 4)`` with ``yaw (*)`` and camera centre ``centres (*, 2)`` (x, z)."""
-    c = torch.stack([centres[..., 0], torch.zeros_like(yaw), centres[..., 1]], -1)
-    pose = yaw_translation_pose(yaw, torch.zeros_like(c))
-    pose[..., :3, 3] = -(pose[..., :3, :3] @ c[..., None])[..., 0]
-    return pose
-
-
 # The label-noise-robust options of configs/kitti.yaml and configs/oxford.yaml
 # (benchmarks/RESULTS.md, issue 9; tests/test_cli.py checks the configs agree).
 ROBUST_OPTIONS = {"outside_residual": "min", "coarse_outside_residual": "sum", "selection": "consensus", "boundary_margin": 2.0}
@@ -606,7 +598,7 @@ class InverseProjectionSolver(PoseSolver):
             centre = -(R.transpose(-1, -2) @ G[:, :3, 3:])[:, [0, 2], 0]
             yaw = torch.cat([yaw, torch.atan2(R[:, 0, 2], R[:, 2, 2])[:, None]], 1)
             centres = torch.cat([centres, centre[:, None]], 1)
-        return _pose_from_centre(yaw.double(), centres.double())
+        return pose_from_centre(yaw.double(), centres.double())
 
     def starts(self, points, inside, K, image_size, generator, init_pose=None, cells=None) -> tuple[_Problem, torch.Tensor]:
         """The global search: the subsample's problem and the ``num_inits`` best
