@@ -109,7 +109,7 @@ def main() -> None:
     )  # fmt: skip
     parser.add_argument(
         "--reclassify", type=int, default=None,
-        help="register's --reclassify (default: the checkpoint's model's setting)",
+        help="register's --reclassify: re-classification passes (default: register's, none)",
     )  # fmt: skip
     args = parser.parse_args()
     if args.reclassify is not None:
