@@ -64,8 +64,8 @@ def model_labels(config: str, ckpt_path: str, seed: int | None = None, keep_inpu
     datamodule.setup("test")
     model.eval()
     keep: dict[str, list] = {"points": [], "prob": [], "grid": [], "truth": [], "true_grid": [], "K": [], "G_gt": []}
-    if keep_inputs:
-        keep.update({key: [] for key in MODEL_INPUTS if key not in keep})
+    inputs = [key for key in MODEL_INPUTS if key not in keep] if keep_inputs else []  # kept as the batch has them
+    keep.update({key: [] for key in inputs})
     with torch.no_grad():
         for batch_idx, batch in enumerate(datamodule.test_dataloader()):
             labels = model.solver_labels(batch, model(batch), batch_idx)
@@ -73,9 +73,8 @@ def model_labels(config: str, ckpt_path: str, seed: int | None = None, keep_inpu
                                ("truth", batch["frustum_label"].bool()), ("true_grid", batch["grid_label"]),
                                ("K", batch["K"]), ("G_gt", batch["G_gt"])):  # fmt: skip
                 keep[key].append(value)
-            for key in ("image", "features", "nodes1", "nodes2"):
-                if key in keep:
-                    keep[key].append(batch[key])
+            for key in inputs:
+                keep[key].append(batch[key])
             image_size = tuple(batch["image"].shape[-2:])
     data = {key: torch.cat(values) for key, values in keep.items()}
     data["image_size"] = image_size

@@ -10,7 +10,15 @@ from jsonargparse import ArgumentParser
 from lightning.pytorch import Trainer, seed_everything
 from torch.utils.data import DataLoader
 
-from deepi2p.geometry import frustum_labels, grid_labels, invert, random_yaw_pose, transform_points
+from deepi2p.geometry import (
+    frustum_labels,
+    grid_labels,
+    invert,
+    pose_from_centre,
+    random_yaw_pose,
+    transform_points,
+    yaw_translation_pose,
+)
 from deepi2p.models import (
     AttentionFusion,
     Decoder,
@@ -389,12 +397,7 @@ def _halfway(G: torch.Tensor) -> torch.Tensor:
     training perturbations)."""
     yaw = torch.atan2(G[:, 0, 2], G[:, 2, 2])
     centre = -(G[:, :3, :3].transpose(1, 2) @ G[:, :3, 3:])[..., 0]
-    c, s, zero, one = torch.cos(yaw / 2), torch.sin(yaw / 2), torch.zeros_like(yaw), torch.ones_like(yaw)
-    R = torch.stack([c, zero, s, zero, one, zero, -s, zero, c], -1).reshape(-1, 3, 3)
-    H = torch.eye(4).repeat(len(G), 1, 1)
-    H[:, :3, :3] = R
-    H[:, :3, 3] = -(R @ (centre / 2)[..., None])[..., 0]
-    return H
+    return pose_from_centre(yaw / 2, centre[:, [0, 2]] / 2)
 
 
 def test_reclassify_passes_undo_a_classifier_pulled_towards_the_identity(monkeypatch):
@@ -404,10 +407,7 @@ def test_reclassify_passes_undo_a_classifier_pulled_towards_the_identity(monkeyp
     image_size = (64, 128)
     batch = make_batch(B=2, N=4096, seed=5, image_size=image_size)
     # a large true pose in the 2D family: yaw 0.5 rad, the camera 3-4 m from the origin
-    G_gt = random_yaw_pose(2, 0.0, (0.0, 0.0, 0.0))
-    yaw = torch.tensor([0.5, -0.5])
-    G_gt[:, 0, 0], G_gt[:, 0, 2], G_gt[:, 2, 0], G_gt[:, 2, 2] = yaw.cos(), yaw.sin(), -yaw.sin(), yaw.cos()
-    G_gt[:, :3, 3] = torch.tensor([[3.0, 0.0, -2.0], [-2.0, 0.0, 3.0]])
+    G_gt = yaw_translation_pose(torch.tensor([0.5, -0.5]), torch.tensor([[3.0, 0.0, -2.0], [-2.0, 0.0, 3.0]]))
     batch["G_gt"] = G_gt
     batch["image"] = torch.rand(2, 3, *image_size)
 
