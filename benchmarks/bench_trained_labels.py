@@ -14,8 +14,9 @@ half of the points the model labels inside correctly (drawn at random) their
 true grid cell first: what the grid variants would do with a better grid head.
 ``--reclassify 2`` adds the model's re-classification passes after every
 variant's solve (``DeepI2P(reclassify=2)``: the cloud moved into the estimated
-camera frame, classified and solved again); the first pass's labels are still
-the same for every variant.
+camera frame, classified and solved again, within ``--reclassify_radius`` m of
+the pose before it); the first pass's labels are still the same for every
+variant.
 """
 
 from __future__ import annotations
@@ -88,6 +89,16 @@ def cells_right(grid: torch.Tensor, true_grid: torch.Tensor, mask: torch.Tensor)
     return (grid[mask] == true_grid[mask]).float().mean().item()
 
 
+def radius(text: str) -> float | None:
+    """``--reclassify_radius``: metres > 0, or 'none'."""
+    if text.lower() == "none":
+        return None
+    value = float(text)
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"must be > 0 m or 'none', got {text}")
+    return value
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--config", default="configs/synthetic.yaml")
@@ -107,6 +118,11 @@ def main() -> None:
         "--reclassify", type=int, default=0, metavar="PASSES",
         help="re-classification passes after each solve, as DeepI2P(reclassify=PASSES) (default 0: labels of one pass)",
     )  # fmt: skip
+    parser.add_argument(
+        "--reclassify_radius", type=radius, default=2.0, metavar="M",
+        help="how far (m) each pass's solve searches around the pose before it, as DeepI2P(reclassify_radius=M); "
+        "'none': the solver's full search every pass (default 2, the model's default)",
+    )  # fmt: skip
     every = {**VARIANTS, **PROBABILITY_VARIANTS, **GRID_VARIANTS}
     parser.add_argument("--variants", nargs="*", default=list(every), choices=list(every))
     args = parser.parse_args()
@@ -119,6 +135,8 @@ def main() -> None:
     data = {key: torch.cat([split[key] for split in splits]) for key in splits[0] if key not in ("image_size", "model")}
     data["image_size"] = splits[0]["image_size"]
     model = splits[0].get("model")
+    if model is not None:
+        model.reclassify_radius = args.reclassify_radius
     predicted, truth = data["prob"] > 0.5, data["truth"]
     n = len(truth)
     both = predicted & truth  # the points whose cell the grid variants use and the truth defines
@@ -128,7 +146,7 @@ def main() -> None:
         data["grid"] = torch.where(both & draw, data["true_grid"], data["grid"])
         cells += f" ({cells_right(data['grid'], data['true_grid'], both):.2%} with --true_cells {args.true_cells:g})"
     print(f"machine: {platform.processor() or platform.machine()}, {torch.get_num_threads()} threads, torch {torch.__version__}")
-    print(f"{n} test pairs (test-draw seeds: {args.seeds or 'the config'}), {args.reclassify} re-classification passes; model labels: frustum accuracy {(predicted == truth).float().mean():.2%}, "
+    print(f"{n} test pairs (test-draw seeds: {args.seeds or 'the config'}), {args.reclassify} re-classification passes{f' (radius {args.reclassify_radius} m)' if args.reclassify else ''}; model labels: frustum accuracy {(predicted == truth).float().mean():.2%}, "
           f"inside IoU {both.sum() / (predicted | truth).sum():.2%}, {cells}\n")  # fmt: skip
     print("| InverseProjectionSolver (dof 2d) | success | RTE mean / median (m) | RRE mean / median (deg) | s / frame |")
     print("|---|---|---|---|---|")

@@ -362,7 +362,7 @@ def register_one(model, solver: PoseSolver, job: Job, K: np.ndarray, settings: d
         "image": str(job.image), "points": str(job.points), "calib": str(cfg.calib), "checkpoint": str(cfg.ckpt),
         "solver": solver.name, "pose": G.tolist(), "camera_in_cloud": np.linalg.inv(G).tolist(),
         "cost": float(result.cost[0]), "success": bool(result.success[0]), "seconds": times[solver.name],
-        "reclassify": model.reclassify,
+        "reclassify": model.reclassify, "reclassify_radius": model.reclassify_radius,
         "preprocessing": settings, "near": pair.near.tolist(), "heading": job.heading,
         "virtual_scan": None if scan is None else {"elevations": list(scan.elevations), "columns": scan.columns,
                                                    "points": len(pair.local_cloud()), "of": pair.cropped_points},

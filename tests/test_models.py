@@ -417,8 +417,8 @@ def test_reclassify_passes_undo_a_classifier_pulled_towards_the_identity(monkeyp
         logits = torch.stack([1 - inside, inside], 1) * 8 - 4
         return {"frustum_logits": logits, "grid_logits": torch.zeros(len(inside), 2, inside.shape[1])}
 
-    def solve(passes):
-        model = tiny_model(solvers=[InverseProjectionSolver()], reclassify=passes)
+    def solve(passes, radius=2.0):
+        model = tiny_model(solvers=[InverseProjectionSolver()], reclassify=passes, reclassify_radius=radius)
         monkeypatch.setattr(model, "forward", biased_forward)
         _, results, _ = model.solve(batch, biased_forward(batch), 0)
         (result,) = results.values()
@@ -429,5 +429,9 @@ def test_reclassify_passes_undo_a_classifier_pulled_towards_the_identity(monkeyp
     assert (once["rre"] > 10).all() and (once["rte"] > 1.0).all()  # half of the pose is missing
     thrice = solve(3)  # each pass halves the error: 1/16 of it left
     assert (thrice["rre"] < 3).all() and (thrice["rte"] < 0.5).all(), thrice
+    full = solve(3, radius=None)  # the passes' local search finds what the full one does
+    assert (full["rte"] - thrice["rte"]).abs().max() < 0.05 and (full["rre"] - thrice["rre"]).abs().max() < 0.2
     with pytest.raises(ValueError, match="reclassify"):
         tiny_model(reclassify=-1)
+    with pytest.raises(ValueError, match="reclassify_radius"):
+        tiny_model(reclassify=1, reclassify_radius=0.0)

@@ -261,7 +261,7 @@ def test_register_writes_pose_json_and_png(kitti_sample, tiny_checkpoint, tmp_pa
     again = register_args(kitti_sample, tiny_checkpoint, tmp_path, **{"--output": tmp_path / "again", "--reclassify": 1})
     assert main(again) == 0
     second = json.loads((tmp_path / "again" / "registration.json").read_text())
-    assert second["reclassify"] == 1  # (what the passes do: tests/test_models.py)
+    assert second["reclassify"] == 1 and second["reclassify_radius"] == 2.0  # (what the passes do: tests/test_models.py)
 
 
 def test_register_keeps_an_earlier_registration(kitti_sample, tiny_checkpoint, tmp_path, capsys):

@@ -9,6 +9,7 @@ from deepi2p.geometry import (
     grid_labels,
     invert,
     nearest_grid_cells,
+    pose_from_centre,
     random_yaw_pose,
     registration_errors,
     registration_success,
@@ -104,6 +105,29 @@ def test_init_pose_is_used_as_a_start():
     solver = InverseProjectionSolver(num_inits=1, grid_size=0, refine_top=1)
     near_truth = yaw_translation_pose(torch.full((2,), 0.05), torch.zeros(2, 3)) @ G_gt
     assert success(solver(points, labels, K, SIZE, init_pose=near_truth), G_gt).all()
+
+
+def test_a_local_solver_searches_only_near_the_identity():
+    full = InverseProjectionSolver()
+    local = full.local(2.0)
+    # the coarse grid's 1 m spacing and the starts' density per metre kept
+    assert (local.translation_range, local.grid_size, local.num_inits) == ((2.0, 0.0, 2.0), 5, 12)
+    assert (full.translation_range, full.grid_size, full.num_inits) == ((10.0, 0.0, 10.0), 21, 60)
+    assert local.name == full.name and local.config == full.config
+    assert full.local(10.0) is full and full.local(0.5).grid_size == 3 and full.local(0.5).num_inits == 5
+    pnp = GridPnPSolver()
+    assert pnp.local(2.0) is pnp  # nothing to narrow
+    with pytest.raises(ValueError, match="radius"):
+        full.local(0.0)
+    # the same street seen from a camera 1.4 m and one 8.5 m from the cloud's origin
+    points, G_gt, K, _ = synthetic_scene(1, seed=3)
+    cloud = points @ G_gt[:, :3, :3].transpose(1, 2) + G_gt[:, None, :3, 3]  # camera frame
+    G = pose_from_centre(torch.tensor([0.1, -0.2]), torch.tensor([[1.0, -1.0], [6.0, 6.0]]))
+    moved = (cloud.expand(2, -1, -1) - G[:, None, :3, 3]) @ G[:, :3, :3]  # inv(G) applied: G maps them back
+    labels = frustum_labels(moved, G, K.expand(2, 3, 3), SIZE)
+    near, far = success(local(moved, labels, K.expand(2, 3, 3), SIZE), G).tolist()
+    assert near and not far  # the far camera lies beyond 2 m + the 2 m margin of the start range
+    assert success(full(moved, labels, K.expand(2, 3, 3), SIZE), G).all()
 
 
 def test_trace_keeps_every_iteration_and_matches_the_batch_solve():

@@ -88,6 +88,11 @@ class DeepI2P(RegistrationModule):
             near the middle of its training perturbations, and its errors pull
             the pose towards it; each pass starts nearer. 0: one solve, the paper.
             Ignored with ``oracle_labels`` (exact labels need no second look).
+        reclassify_radius: how far (m, per axis) a pass's solve searches around
+            the pose before it (each solver's :meth:`PoseSolver.local`: the
+            inverse-projection solver's starts within that range, a fraction
+            of its full search's time; RANSAC PnP runs as it is). ``None``: the
+            solver's full search every pass.
     """
 
     def __init__(
@@ -114,6 +119,7 @@ class DeepI2P(RegistrationModule):
         oracle_labels: bool = False,
         label_noise: float = 0.0,
         reclassify: int = 0,
+        reclassify_radius: float | None = 2.0,
     ) -> None:
         names = [solver.name for solver in solvers or []]
         if len(set(names)) != len(names):
@@ -145,6 +151,9 @@ class DeepI2P(RegistrationModule):
         if reclassify < 0:
             raise ValueError(f"reclassify must be >= 0 passes, got {reclassify}")
         self.reclassify = reclassify
+        if reclassify_radius is not None and not reclassify_radius > 0:
+            raise ValueError(f"reclassify_radius must be > 0 m or None (the full search), got {reclassify_radius}")
+        self.reclassify_radius = reclassify_radius
         self.configure_oracle(oracle_labels, label_noise)
 
         def classification_metrics(stage: str) -> MetricCollection:
@@ -276,8 +285,9 @@ class DeepI2P(RegistrationModule):
         """One ``reclassify`` pass: the cloud (points, nodes) moved by ``result``'s
         pose, projected onto the 2D family (:func:`upright_pose`: the training
         perturbations' yaw and horizontal shift, so the moved cloud stays level
-        as the classifier knows it), classified and solved again; the composed
-        pose, or ``result``'s where the new solve failed."""
+        as the classifier knows it), classified and solved again (within
+        ``reclassify_radius`` of it); the composed pose, or ``result``'s where
+        the new solve failed."""
         G = upright_pose(result.pose.to(batch["points"].dtype))
         moved = dict(batch)
         for key in ("points", "nodes1", "nodes2"):
@@ -286,6 +296,8 @@ class DeepI2P(RegistrationModule):
         if "G_gt" in batch:
             moved["G_gt"] = batch["G_gt"] @ invert(G)
         labels = self.solver_labels(moved, self(moved), batch_idx)
+        if self.reclassify_radius is not None:
+            solver = solver.local(self.reclassify_radius)
         second = solver(moved["points"], labels[solver.label_kind], batch["K"], tuple(batch["image"].shape[-2:]))
         ok = second.success
         pose = torch.where(ok[:, None, None], second.pose.to(G.dtype) @ G, result.pose.to(G.dtype)).to(result.pose.dtype)

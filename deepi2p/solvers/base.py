@@ -55,3 +55,10 @@ class PoseSolver(RecordsConfig):
         image_size: tuple[int, int],
     ) -> SolverResult:
         raise NotImplementedError
+
+    def local(self, radius: float) -> "PoseSolver":
+        """A solver for a cloud already moved near its camera (into the frame of
+        an earlier estimate, as :meth:`DeepI2P.reclassified` does): one whose
+        search stays within ``radius`` m of the identity. This base class has no
+        bounded search to narrow and returns the solver itself."""
+        return self

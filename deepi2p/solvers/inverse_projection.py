@@ -37,7 +37,7 @@ from typing import Literal
 
 import torch
 
-from ..geometry import GRID_CELL, Z_MIN, grid_cell_centres, pose_from_centre, se3_exp, transform_points
+from ..geometry import GRID_CELL, Z_MIN, grid_cell_centres, pose_from_centre, se3_exp, transform_points, upright_pose
 from .base import PoseSolver, SolverResult
 
 Dof = Literal["2d", "4dof", "3d"]
@@ -541,6 +541,28 @@ class InverseProjectionSolver(PoseSolver):
     def name(self) -> str:
         return f"InverseProjection{'Cells' if self.grid_cells else ''}{self.dof.upper()}"
 
+    def local(self, radius: float) -> "InverseProjectionSolver":
+        """A copy whose global search covers only ``radius`` m around the
+        identity on each axis (``translation_range`` capped at it), with the
+        coarse grid's spacing and the random starts' density along an axis kept
+        (``grid_size`` and ``num_inits`` scaled down with the range, at least
+        3 and 5): for a cloud already moved into the frame of an earlier
+        estimate, a fraction of the full search's time. The copy keeps
+        :attr:`config` and :attr:`name` (it is the same solver, searching less).
+        ``radius`` at or above the range: the solver itself."""
+        if not radius > 0:
+            raise ValueError(f"radius must be > 0 m, got {radius}")
+        widest = max(self.translation_range)
+        if radius >= widest:
+            return self
+        shrink = radius / widest
+        local = copy.copy(self)
+        local.translation_range = tuple(min(r, radius) for r in self.translation_range)
+        if self.grid_size > 0:
+            local.grid_size = max(3, 2 * round((self.grid_size - 1) / 2 * shrink) + 1)
+        local.num_inits = min(self.num_inits, max(5, math.ceil(self.num_inits * shrink)))
+        return local
+
     def _problem(self, points, inside, weight, K, image_size, cells=None, outside=None) -> _Problem:
         return _Problem(
             points, inside, weight, K, image_size, self.alpha, self.z_min, self.loss, self.loss_scale,
@@ -591,14 +613,11 @@ class InverseProjectionSolver(PoseSolver):
         yaw = _yaw_towards(xz, inside if self.soft_labels else (inside > 0.5).to(xz.dtype), centres)
         noise = torch.randn(1, self.num_inits, generator=generator, **opts).expand(B, -1) * self.yaw_noise
         yaw = yaw + torch.cat([noise, torch.zeros_like(yaw[:, self.num_inits :])], 1)
+        poses = pose_from_centre(yaw.double(), centres.double())
         if init_pose is not None:
-            # Project the given pose onto the 2D family: its yaw and its centre's x, z.
-            G = init_pose.to(xz.dtype)
-            R = G[:, :3, :3]
-            centre = -(R.transpose(-1, -2) @ G[:, :3, 3:])[:, [0, 2], 0]
-            yaw = torch.cat([yaw, torch.atan2(R[:, 0, 2], R[:, 2, 2])[:, None]], 1)
-            centres = torch.cat([centres, centre[:, None]], 1)
-        return pose_from_centre(yaw.double(), centres.double())
+            # the given pose projected onto the 2D family: its heading and its centre's x, z
+            poses = torch.cat([poses, upright_pose(init_pose.double())[:, None]], 1)
+        return poses
 
     def starts(self, points, inside, K, image_size, generator, init_pose=None, cells=None) -> tuple[_Problem, torch.Tensor]:
         """The global search: the subsample's problem and the ``num_inits`` best
