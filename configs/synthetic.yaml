@@ -106,8 +106,11 @@ model:
     # frame, classify it again, solve again (the classifier's errors pull the
     # pose towards the middle of its training perturbations; from nearer,
     # less): 93.0% vs 89.7% for the grid-cell solver on 600 test pairs, two
-    # passes 94.0% (benchmarks/RESULTS.md, "Re-classification passes")
+    # passes 94.0% (benchmarks/RESULTS.md, "Re-classification passes"); the
+    # pass's solve searches within 2 m of the first pose: as many pairs (93.3%)
+    # at 0.6x a full solve's time ("Local re-classification solves")
     reclassify: 1
+    reclassify_radius: 2.0
     lr: 0.002
     lr_step_epochs: 13
     solve_every_n_epochs: 1
