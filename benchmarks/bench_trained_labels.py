@@ -119,9 +119,9 @@ def main() -> None:
         help="re-classification passes after each solve, as DeepI2P(reclassify=PASSES) (default 0: labels of one pass)",
     )  # fmt: skip
     parser.add_argument(
-        "--reclassify_radius", type=radius, default=2.0, metavar="M",
+        "--reclassify_radius", type=radius, default=argparse.SUPPRESS, metavar="M",
         help="how far (m) each pass's solve searches around the pose before it, as DeepI2P(reclassify_radius=M); "
-        "'none': the solver's full search every pass (default 2, the model's default)",
+        "'none': the solver's full search every pass (default: the config's model, 2 m in configs/synthetic.yaml)",
     )  # fmt: skip
     every = {**VARIANTS, **PROBABILITY_VARIANTS, **GRID_VARIANTS}
     parser.add_argument("--variants", nargs="*", default=list(every), choices=list(every))
@@ -135,7 +135,7 @@ def main() -> None:
     data = {key: torch.cat([split[key] for split in splits]) for key in splits[0] if key not in ("image_size", "model")}
     data["image_size"] = splits[0]["image_size"]
     model = splits[0].get("model")
-    if model is not None:
+    if model is not None and hasattr(args, "reclassify_radius"):
         model.reclassify_radius = args.reclassify_radius
     predicted, truth = data["prob"] > 0.5, data["truth"]
     n = len(truth)
@@ -146,7 +146,7 @@ def main() -> None:
         data["grid"] = torch.where(both & draw, data["true_grid"], data["grid"])
         cells += f" ({cells_right(data['grid'], data['true_grid'], both):.2%} with --true_cells {args.true_cells:g})"
     print(f"machine: {platform.processor() or platform.machine()}, {torch.get_num_threads()} threads, torch {torch.__version__}")
-    print(f"{n} test pairs (test-draw seeds: {args.seeds or 'the config'}), {args.reclassify} re-classification passes{f' (radius {args.reclassify_radius} m)' if args.reclassify else ''}; model labels: frustum accuracy {(predicted == truth).float().mean():.2%}, "
+    print(f"{n} test pairs (test-draw seeds: {args.seeds or 'the config'}), {args.reclassify} re-classification passes{f' (radius {model.reclassify_radius} m)' if args.reclassify else ''}; model labels: frustum accuracy {(predicted == truth).float().mean():.2%}, "
           f"inside IoU {both.sum() / (predicted | truth).sum():.2%}, {cells}\n")  # fmt: skip
     print("| InverseProjectionSolver (dof 2d) | success | RTE mean / median (m) | RRE mean / median (deg) | s / frame |")
     print("|---|---|---|---|---|")
