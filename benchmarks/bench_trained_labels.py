@@ -123,6 +123,10 @@ def main() -> None:
         help="how far (m) each pass's solve searches around the pose before it, as DeepI2P(reclassify_radius=M); "
         "'none': the solver's full search every pass (default: the config's model, 2 m in configs/synthetic.yaml)",
     )  # fmt: skip
+    parser.add_argument(
+        "--dof", choices=("2d", "4dof", "3d"), default="2d",
+        help="every variant's degrees of freedom (default 2d, the configs'; 3d: the paper's Inv.Proj. 3D)",
+    )  # fmt: skip
     every = {**VARIANTS, **PROBABILITY_VARIANTS, **GRID_VARIANTS}
     parser.add_argument("--variants", nargs="*", default=list(every), choices=list(every))
     args = parser.parse_args()
@@ -148,10 +152,10 @@ def main() -> None:
     print(f"machine: {platform.processor() or platform.machine()}, {torch.get_num_threads()} threads, torch {torch.__version__}")
     print(f"{n} test pairs (test-draw seeds: {args.seeds or 'the config'}), {args.reclassify} re-classification passes{f' (radius {model.reclassify_radius} m)' if args.reclassify else ''}; model labels: frustum accuracy {(predicted == truth).float().mean():.2%}, "
           f"inside IoU {both.sum() / (predicted | truth).sum():.2%}, {cells}\n")  # fmt: skip
-    print("| InverseProjectionSolver (dof 2d) | success | RTE mean / median (m) | RRE mean / median (deg) | s / frame |")
+    print(f"| InverseProjectionSolver (dof {args.dof}) | success | RTE mean / median (m) | RRE mean / median (deg) | s / frame |")
     print("|---|---|---|---|---|")
     for name in args.variants:
-        solver = InverseProjectionSolver(**every[name])
+        solver = InverseProjectionSolver(**{**every[name], "dof": args.dof})
         labels = data["grid"] if solver.grid_cells else data["prob"]
         poses, start = [], time.perf_counter()
         for i in range(0, n, args.batch_size):

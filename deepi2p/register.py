@@ -17,13 +17,13 @@ import json
 import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional
+from typing import Literal, Optional, Union
 
 import numpy as np
 import torch
 import yaml
 from jsonargparse import ArgumentParser
-from jsonargparse.typing import NonNegativeInt
+from jsonargparse.typing import NonNegativeInt, PositiveFloat
 
 from .configurable import build_from_config
 from .datasets.files import write_atomic
@@ -142,6 +142,11 @@ def build_parser() -> ArgumentParser:
         "pass and solve each (default 0, whatever the model was trained with: they correct a pull towards the "
         "middle of the training perturbations, which is large far from the cloud's origin and heading; with "
         "--near / --heading priors within a few m / 10 deg one pass gained nothing, benchmarks/RESULTS.md)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--reclassify_radius", type=Optional[Union[PositiveFloat, Literal["full"]]], default=None,
+        help="how far (m) each --reclassify pass's solve searches around the pose before it; 'full': the solver's "
+        "whole search every pass (default: the checkpoint's, 2 m unless it was trained with another)",
     )  # fmt: skip
     parser.add_argument("--cloud_axes", type=str, default="lidar", help="lidar (x fwd, y left, z up) or camera (x right, y down, z fwd)")
     parser.add_argument(
@@ -281,6 +286,8 @@ def main(argv: list[str] | None = None) -> int:
         try:
             hparams = {k: v for k, v in checkpoint.get("hyper_parameters", {}).items() if not k.startswith("_")}
             hparams["reclassify"] = cfg.reclassify
+            if cfg.reclassify_radius is not None:
+                hparams["reclassify_radius"] = None if cfg.reclassify_radius == "full" else cfg.reclassify_radius
             model = DeepI2P(**hparams, solvers=[solver])
             model.load_state_dict(checkpoint["state_dict"])
         except (KeyError, TypeError, RuntimeError) as error:

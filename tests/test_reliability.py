@@ -262,6 +262,12 @@ def test_register_writes_pose_json_and_png(kitti_sample, tiny_checkpoint, tmp_pa
     assert main(again) == 0
     second = json.loads((tmp_path / "again" / "registration.json").read_text())
     assert second["reclassify"] == 1 and second["reclassify_radius"] == 2.0  # (what the passes do: tests/test_models.py)
+    for given, recorded in (("0.5", 0.5), ("full", None)):  # the checkpoint's radius, overridden
+        other = {"--output": tmp_path / f"radius_{given}", "--reclassify": 1, "--reclassify_radius": given}
+        assert main(register_args(kitti_sample, tiny_checkpoint, tmp_path, **other)) == 0
+        assert json.loads((tmp_path / f"radius_{given}" / "registration.json").read_text())["reclassify_radius"] == recorded
+    with pytest.raises(SystemExit):  # a radius must be > 0 m
+        main(register_args(kitti_sample, tiny_checkpoint, tmp_path, **{"--reclassify": 1, "--reclassify_radius": "0"}))
 
 
 def test_register_keeps_an_earlier_registration(kitti_sample, tiny_checkpoint, tmp_path, capsys):
