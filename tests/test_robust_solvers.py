@@ -2,9 +2,18 @@ import math
 
 import pytest
 import torch
+from scipy.spatial.transform import Rotation
 from test_solvers import SIZE, success, synthetic_scene
 
-from deepi2p.geometry import grid_labels, project_points_masked, registration_errors, transform_points, yaw_translation_pose
+from deepi2p.geometry import (
+    frustum_labels,
+    grid_labels,
+    make_pose,
+    project_points_masked,
+    registration_errors,
+    transform_points,
+    yaw_translation_pose,
+)
 from deepi2p.solvers import (
     InverseProjectionSolver,
     flip_far_edges,
@@ -340,3 +349,20 @@ def test_coherent_shift_moves_every_cell_of_an_item_the_same_way():
         assert 0.45 < len(changed) / 3000 < 0.55 and len(set(changed.tolist())) == 1
         directions.append(changed[0].item())
     assert len(set(directions)) > 1  # drawn per item
+
+
+def test_grid_cells_in_3d_recover_a_tilted_camera_under_flips_and_shifted_cells():
+    # the camera pitched 3 deg and rolled 2 deg: outside the 2D family, which
+    # the 3D stage's six degrees of freedom must leave (configs/solver_3d.yaml)
+    points, G_gt, K, _ = synthetic_scene(2, seed=15)
+    tilt = torch.tensor(Rotation.from_euler("xz", [3.0, -2.0], degrees=True).as_matrix(), dtype=torch.float32)
+    G_gt = make_pose(tilt, torch.zeros(3)) @ G_gt
+    labels = frustum_labels(points, G_gt, K, SIZE)
+    g = torch.Generator().manual_seed(4)
+    noisy = flip_random(labels, 0.05, g)
+    cells = shift_cells(grid_from_frustum(noisy, grid_labels(points, G_gt, K, SIZE), points, G_gt, K, SIZE), SIZE, 0.4, generator=g)
+    options = {"grid_cells": True, "outside_residual": "min", "selection": "consensus"}
+    tilted = registration_errors(InverseProjectionSolver(dof="3d", **options)(points, cells, K, SIZE).pose, G_gt)
+    level = registration_errors(InverseProjectionSolver(dof="2d", **options)(points, cells, K, SIZE).pose, G_gt)
+    assert (tilted["rte"] < 0.4).all() and (tilted["rre_geodesic"] < 1.0).all(), tilted
+    assert (level["rre_geodesic"] > 3.0).all()  # a level camera cannot explain the tilt
