@@ -62,6 +62,7 @@ GRID_VARIANTS = {
     "grid cells + min outside + consensus": {"grid_cells": True, "outside_residual": "min", "selection": "consensus"},
     "grid cells + min outside": {"grid_cells": True, "outside_residual": "min"},
     "grid cells, paper cost": {"grid_cells": True},
+    "grid cells + consensus": {"grid_cells": True, "selection": "consensus"},
     "grid cells + robust default (coarse sum, min outside, consensus, 2 m boundary)": {"grid_cells": True, **ROBUST_OPTIONS},
 }
 

@@ -71,7 +71,9 @@ def test_overlays_compose_on_kitti(capsys, overlay):
     elif overlay == "grid_pnp.yaml":
         assert [s["class_path"] for s in model["init_args"]["solvers"]] == ["deepi2p.solvers.GridPnPSolver"]
     elif overlay == "solver_3d.yaml":
-        assert [s["init_args"]["dof"] for s in model["init_args"]["solvers"]] == ["2d", "3d"]
+        solvers = model["init_args"]["solvers"]
+        assert [s["init_args"]["dof"] for s in solvers] == ["2d", "3d"]
+        assert all(s["init_args"]["grid_cells"] for s in solvers)  # 3D on frustum labels alone loses pitch and roll
     else:
         assert model["class_path"] == "deepi2p.models.DirectRegression"
         assert model["init_args"]["image_encoder"]["init_args"]["arch"] == "resnet34"

@@ -351,9 +351,11 @@ def test_coherent_shift_moves_every_cell_of_an_item_the_same_way():
     assert len(set(directions)) > 1  # drawn per item
 
 
-def test_grid_cells_in_3d_recover_a_tilted_camera_under_flips_and_shifted_cells():
+@pytest.mark.parametrize("options", [{}, {"outside_residual": "min", "selection": "consensus"}])
+def test_grid_cells_in_3d_recover_a_tilted_camera_under_flips_and_shifted_cells(options):
     # the camera pitched 3 deg and rolled 2 deg: outside the 2D family, which
-    # the 3D stage's six degrees of freedom must leave (configs/solver_3d.yaml)
+    # the 3D stage's six degrees of freedom must leave; {}: the paper's cost on
+    # the cells, configs/solver_3d.yaml's 3D solver
     points, G_gt, K, _ = synthetic_scene(2, seed=15)
     tilt = torch.tensor(Rotation.from_euler("xz", [3.0, -2.0], degrees=True).as_matrix(), dtype=torch.float32)
     G_gt = make_pose(tilt, torch.zeros(3)) @ G_gt
@@ -361,7 +363,7 @@ def test_grid_cells_in_3d_recover_a_tilted_camera_under_flips_and_shifted_cells(
     g = torch.Generator().manual_seed(4)
     noisy = flip_random(labels, 0.05, g)
     cells = shift_cells(grid_from_frustum(noisy, grid_labels(points, G_gt, K, SIZE), points, G_gt, K, SIZE), SIZE, 0.4, generator=g)
-    options = {"grid_cells": True, "outside_residual": "min", "selection": "consensus"}
+    options = {"grid_cells": True, **options}
     tilted = registration_errors(InverseProjectionSolver(dof="3d", **options)(points, cells, K, SIZE).pose, G_gt)
     level = registration_errors(InverseProjectionSolver(dof="2d", **options)(points, cells, K, SIZE).pose, G_gt)
     assert (tilted["rte"] < 0.4).all() and (tilted["rre_geodesic"] < 1.0).all(), tilted
