@@ -16,7 +16,7 @@ true grid cell first: what the grid variants would do with a better grid head.
 variant's solve (``DeepI2P(reclassify=2)``: the cloud moved into the estimated
 camera frame, classified and solved again, within ``--reclassify_radius`` m of
 the pose before it); the first pass's labels are still the same for every
-variant.
+variant. ``--dof 3d`` solves every variant in 6 DoF (the paper's Inv.Proj. 3D).
 """
 
 from __future__ import annotations
@@ -24,6 +24,7 @@ from __future__ import annotations
 import argparse
 import platform
 import time
+from typing import get_args
 
 import numpy as np
 import torch
@@ -32,6 +33,7 @@ from bench_label_noise import GRID_VARIANTS, VARIANTS
 from deepi2p.evaluate import build_parser, load_checkpoint
 from deepi2p.geometry import registration_errors, registration_success
 from deepi2p.solvers import InverseProjectionSolver
+from deepi2p.solvers.inverse_projection import Dof
 
 # Variants that need the classifier's probabilities (with oracle 0/1 labels
 # they are the hard-label solver).
@@ -124,7 +126,7 @@ def main() -> None:
         "'none': the solver's full search every pass (default: the config's model, 2 m in configs/synthetic.yaml)",
     )  # fmt: skip
     parser.add_argument(
-        "--dof", choices=("2d", "4dof", "3d"), default="2d",
+        "--dof", choices=get_args(Dof), default="2d",
         help="every variant's degrees of freedom (default 2d, the configs'; 3d: the paper's Inv.Proj. 3D)",
     )  # fmt: skip
     every = {**VARIANTS, **PROBABILITY_VARIANTS, **GRID_VARIANTS}
