@@ -4,7 +4,7 @@
 #   deepi2p fit --config configs/synthetic.yaml
 # Protocol: CorrI2P's same-frame pairing (image and scan of one frame) with a
 # random yaw in [-0.5, 0.5] rad and +-3 m along camera x and z (the paper's
-# +-pi / +-10 m need hours of GPU training), 4096 points, a 64 x 256 crop of
+# +-pi / +-10 m: configs/synthetic_paper.yaml), 4096 points, a 64 x 256 crop of
 # the 0.25-scaled image.
 seed_everything: 0
 trainer:
@@ -51,6 +51,8 @@ trainer:
         save_last: true
         filename: step-{step}
     - class_path: deepi2p.callbacks.FigureCallback
+    # Lightning's bar with the whole run's progress and ETA
+    - class_path: deepi2p.callbacks.RunProgressBar
 model:
   class_path: deepi2p.models.DeepI2P
   init_args:
@@ -119,7 +121,8 @@ data:
   class_path: deepi2p.datasets.SyntheticDataModule
   init_args:
     root: data/synthetic
-    num_sequences: 3
+    # 00 and 01 train, 02 validates (and chooses), 03 is the test sequence
+    num_sequences: 4
     frames: 150
     pairing: same_frame
     num_points: 4096

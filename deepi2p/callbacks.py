@@ -1,15 +1,17 @@
-"""Lightning callbacks: the paper's figures and the predicted labels into the run folder, and a
-checkpoint callback whose ``last.ckpt`` ends at the final step."""
+"""Lightning callbacks: the paper's figures and the predicted labels into the run folder, a
+checkpoint callback whose ``last.ckpt`` ends at the final step, and a progress bar with the
+whole run's ETA."""
 
 from __future__ import annotations
 
 import io
+import time
 from pathlib import Path
 from typing import Any
 
 import torch
 from lightning.pytorch import Callback, LightningModule, Trainer, callbacks
-from lightning.pytorch.callbacks import BasePredictionWriter
+from lightning.pytorch.callbacks import BasePredictionWriter, TQDMProgressBar
 from lightning.pytorch.loggers import WandbLogger
 
 from .datasets.files import write_atomic
@@ -37,6 +39,45 @@ class ModelCheckpoint(callbacks.ModelCheckpoint):
         super().on_train_end(trainer, pl_module)
         if self.save_last and trainer.global_step != self._last_global_step_saved:
             self._save_last_checkpoint(trainer, self._monitor_candidates(trainer))
+
+
+class RunProgressBar(TQDMProgressBar):
+    """Lightning's progress bar with the whole run's progress beside each
+    epoch's: ``run`` (per cent of the planned steps, or of ``max_time`` when
+    that ends the run first) and ``eta`` (wall time left, validation
+    included, from the pace so far). Lightning's own bar times one epoch."""
+
+    def on_train_start(self, trainer: Trainer, pl_module: LightningModule) -> None:
+        super().on_train_start(trainer, pl_module)
+        self._started = time.monotonic()
+        self._first_step = trainer.global_step
+
+    def get_metrics(self, trainer: Trainer, pl_module: LightningModule) -> dict:
+        metrics = super().get_metrics(trainer, pl_module)
+        done = run_fraction(trainer, self._first_step)
+        if done > 0:
+            elapsed = time.monotonic() - self._started
+            metrics["run"] = f"{done:.0%}"
+            metrics["eta"] = _clock(elapsed * (1 - done) / done)
+        return metrics
+
+
+def run_fraction(trainer: Trainer, first_step: int = 0) -> float:
+    """Share of the run done, in [0, 1]: steps taken since ``first_step`` of
+    those planned, or the time used of ``max_time`` where that is further."""
+    planned = trainer.estimated_stepping_batches - first_step
+    done = (trainer.global_step - first_step) / planned if planned and planned != float("inf") else 0.0
+    timer = next((c for c in trainer.callbacks if isinstance(c, callbacks.Timer)), None)
+    limit = timer.time_remaining("train") if timer is not None else None
+    if limit is not None and timer.time_elapsed("train") > 0:
+        done = max(done, timer.time_elapsed("train") / (timer.time_elapsed("train") + limit))
+    return min(max(done, 0.0), 1.0)
+
+
+def _clock(seconds: float) -> str:
+    minutes, secs = divmod(int(seconds), 60)
+    hours, minutes = divmod(minutes, 60)
+    return f"{hours}:{minutes:02d}:{secs:02d}"
 
 
 class FigureCallback(Callback):

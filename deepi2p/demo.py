@@ -75,15 +75,14 @@ def main(argv: list[str] | None = None) -> int:
     run_dir = Path(trainer.log_dir)
     trained = time.time() - start
 
-    # The final weights, not the best validation checkpoint: the synthetic
-    # world's validation and test splits are the same held-out sequence, so
-    # choosing by validation would peek at the test split.
-    # last.ckpt is written every 50 steps, so it can lag the final step:
-    # the weights evaluated here are saved as final.ckpt.
+    # The final weights, chosen by no metric (validation picks configs, the
+    # test sequence only scores them); last.ckpt is written every N steps and
+    # can lag the final step, so the weights evaluated here are saved as final.ckpt.
     final = run_dir / "checkpoints" / "final.ckpt"
     trainer.save_checkpoint(final)
     summary, rows, first = evaluate(model, datamodule, "test")
     summary["checkpoint"] = str(final)
+    summary["sequences"] = getattr(datamodule, "sequences", None)
     summary["baselines"] = trivial_baselines(datamodule)
     write_outputs(run_dir, summary, rows, first)
     print()
@@ -94,7 +93,7 @@ def main(argv: list[str] | None = None) -> int:
           f"{base['identity_success_rate']:.1%}, of a random yaw in +-{base['random_yaw_range']:.2f} rad "
           f"{base['random_yaw_success_rate']:.1%}")
     print(f"trained in {trained / 60:.1f} min, whole demo {(time.time() - start) / 60:.1f} min")
-    print(f"run folder: {run_dir}  (metrics.json, per_sample.csv, histograms.png, classification.png, iterations.png, figures/, checkpoints/)")
+    print(f"run folder: {run_dir}  (metrics.json, per_sample.csv, histograms.png, classification.png, iterations.png, yaw_errors.png, accuracy_by_yaw.png, figures/, checkpoints/)")
     return 0
 
 

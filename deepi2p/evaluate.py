@@ -9,9 +9,12 @@ checkpoint, or ``--oracle true`` to give the solvers the ground-truth labels
   ``success_rate``, ``time_per_frame``; and ``frustum_accuracy`` and
   ``frustum_iou`` (inside class) of the frustum labels the solvers were given
   (the model's predictions at 0.5, or the oracle labels after corruption);
-- ``per_sample.csv``: one row per pair and solver, with its identifiers;
-- ``histograms.png`` (Fig. 4), ``classification.png`` (Fig. 5, first pair) and
-  ``iterations.png`` (Fig. 3, the first inverse-projection solver on that pair).
+- ``per_sample.csv``: one row per pair and solver, with its identifiers, the
+  true heading, the signed heading error and the pair's frustum accuracy;
+- ``histograms.png`` (Fig. 4), ``classification.png`` (Fig. 5, first pair),
+  ``iterations.png`` (Fig. 3, the first inverse-projection solver on that pair),
+  ``yaw_errors.png`` (the signed heading errors) and ``accuracy_by_yaw.png``
+  (frustum accuracy and success binned by the true heading).
 """
 
 from __future__ import annotations
@@ -31,7 +34,7 @@ from tqdm import tqdm
 
 from .datasets.files import write_atomic
 from .datasets.kitti_io import DatasetError, error_message, find_cause
-from .geometry import RegistrationMetrics, registration_success
+from .geometry import RegistrationMetrics, invert, pose_yaw, registration_success
 
 SUMMARY_KEYS = (
     "n",
@@ -175,18 +178,23 @@ def evaluate(
             batch = {k: v.to(device) if torch.is_tensor(v) else v for k, v in batch.items()}
             out = model(batch)
             labels, results, times = model.solve(batch, out, batch_idx)
+            pair_accuracy = torch.full((len(batch["G_gt"]),), math.nan)
             if "frustum" in labels:
                 given = labels["frustum"] > 0.5 if labels["frustum"].is_floating_point() else labels["frustum"]
                 truth = batch["frustum_label"].bool()
+                pair_accuracy = (given == truth).float().mean(1).cpu()
                 correct += int((given == truth).sum())
                 total += given.numel()
                 intersection += int((given & truth).sum())
                 union += int((given | truth).sum())
                 if not first:
                     first = {"batch": batch, "frustum": given, "labels": labels, "solvers": getattr(model, "solvers", [])}
+            true_yaw = pose_yaw(batch["G_gt"].cpu().double())
             for name, result in results.items():
                 metrics.setdefault(name, RegistrationMetrics()).update(result.pose.cpu(), batch["G_gt"].cpu())
                 seconds[name] = seconds.get(name, 0.0) + times[name]
+                # signed heading error in (-pi, pi]: inv(G_pred) @ G_gt's yaw
+                yaw_error = pose_yaw(invert(result.pose.cpu().double()) @ batch["G_gt"].cpu().double())
                 for i in range(len(result.pose)):
                     pairs.setdefault(name, []).append(
                         {
@@ -196,6 +204,9 @@ def evaluate(
                             "cloud_frame": int(batch["cloud_frame"][i]) if "cloud_frame" in batch else -1,
                             "solver_success": bool(result.success[i]),
                             "cost": float(result.cost[i]),
+                            "true_yaw_deg": math.degrees(float(true_yaw[i])),
+                            "yaw_error_deg": math.degrees(float(yaw_error[i])),
+                            "frustum_accuracy": float(pair_accuracy[i]),
                         }
                     )
     # the per-pair errors the metrics already computed, in the order of the pairs
@@ -244,20 +255,29 @@ def format_table(summary: dict) -> str:
 
 def write_outputs(output: Path, summary: dict, rows: list[dict], first: dict) -> None:
     """metrics.json (atomically), per_sample.csv and the figures into ``output``."""
-    from .figures import classification_figure, error_histograms, solver_iterations_figure
+    from .figures import accuracy_by_yaw, classification_figure, error_histograms, solver_iterations_figure, yaw_error_histogram
 
     table = io.StringIO(newline="")
     writer = csv.DictWriter(table, fieldnames=list(rows[0]) if rows else ["solver"])
     writer.writeheader()
     writer.writerows(rows)
     write_atomic(output / "per_sample.csv", table.getvalue().encode())
-    errors: dict[str, dict[str, list[float]]] = {}
+    errors: dict[str, dict[str, list]] = {}
     for row in rows:
-        entry = errors.setdefault(row["solver"], {"rte": [], "rre": []})
+        entry = errors.setdefault(row["solver"], {"rte": [], "rre": [], "yaw_error": [], "success": []})
         entry["rte"].append(row["rte"])
         entry["rre"].append(row["rre"])
+        entry["yaw_error"].append(row["yaw_error_deg"])
+        entry["success"].append(row["success"])
     if errors:
         error_histograms(errors, output / "histograms.png")
+        yaw_error_histogram({name: e["yaw_error"] for name, e in errors.items()}, output / "yaw_errors.png")
+        # the pairs of one solver: each solver sees the same pairs and labels
+        pairs = [row for row in rows if row["solver"] == rows[0]["solver"]]
+        accuracy_by_yaw(
+            [row["true_yaw_deg"] for row in pairs], [row["frustum_accuracy"] for row in pairs],
+            {name: e["success"] for name, e in errors.items()}, output / "accuracy_by_yaw.png",
+        )
     if first:
         batch = first["batch"]
         classification_figure(
@@ -350,7 +370,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"deepi2p evaluate: error: {error_message(cause or error)}", file=sys.stderr)
         return 2
     print(format_table(summary))
-    print(f"wrote {output / 'metrics.json'}, per_sample.csv, histograms.png, classification.png, iterations.png")
+    print(f"wrote {output / 'metrics.json'}, per_sample.csv, histograms.png, classification.png, iterations.png, yaw_errors.png, accuracy_by_yaw.png")
     return 0
 
 

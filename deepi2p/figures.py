@@ -6,6 +6,9 @@
   image with the points that truly project into it, right a bird's-eye view
   (camera x-z plane) of every point.
 - :func:`error_histograms`: RTE / RRE histograms per solver (Fig. 4).
+- :func:`yaw_error_histogram`: the signed heading error per solver over
+  (-180, 180] deg: whether failures are 180-degree flips or scattered.
+- :func:`accuracy_by_yaw`: frustum accuracy and success binned by the true yaw.
 - :func:`iterations_figure`: the inverse-projection solver's iterations (Fig. 3):
   the cost of every init per LM iteration, the chosen init's errors, and its
   camera centre moving over the bird's-eye view of the labelled points.
@@ -218,6 +221,54 @@ def projection_figure(image: torch.Tensor, points: torch.Tensor, G: torch.Tensor
     fig.colorbar(scatter, ax=ax, fraction=0.02, label="depth (m)")
     ax.set_axis_off()
     ax.set_title(title or f"{in_view} points in the image")
+    return _save(fig, path)
+
+
+def yaw_error_histogram(yaw_errors: dict[str, np.ndarray], path: str | Path, bins: int = 72) -> Path:
+    """The signed heading error (deg) per solver, ``yaw_errors[solver] = (n,)``
+    in (-180, 180], in 5-degree bins over the whole circle: a peak at +-180
+    is a camera turned round (the view along the street the other way), a
+    flat floor scattered failures."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(8, 3.5))
+    for solver, values in yaw_errors.items():
+        ax.hist(np.asarray(values, dtype=np.float64), bins=bins, range=(-180, 180), histtype="step", linewidth=1.5, label=solver)
+    ax.set_yscale("log")
+    ax.set_xticks(np.arange(-180, 181, 45))
+    ax.set_xlabel("heading error (deg, signed)")
+    ax.set_ylabel("pairs")
+    ax.legend(fontsize=7)
+    return _save(fig, path)
+
+
+def accuracy_by_yaw(true_yaw: np.ndarray, accuracy: np.ndarray, success: dict[str, np.ndarray], path: str | Path, bins: int = 12) -> Path:
+    """Frustum accuracy (mean per pair) and each solver's success rate binned
+    by the true heading ``true_yaw (n,)`` (deg, (-180, 180]); ``accuracy (n,)``
+    per pair, ``success[solver] = (n,)`` bool. Each bin's pair count is printed
+    under it."""
+    plt = _pyplot()
+    true_yaw = np.asarray(true_yaw, dtype=np.float64)
+    edges = np.linspace(-180, 180, bins + 1)
+    index = np.clip(np.digitize(true_yaw, edges) - 1, 0, bins - 1)
+    centres = (edges[:-1] + edges[1:]) / 2
+    counts = np.bincount(index, minlength=bins)
+
+    def binned(values: np.ndarray) -> np.ndarray:
+        sums = np.bincount(index, weights=np.asarray(values, dtype=np.float64), minlength=bins)
+        return np.where(counts > 0, sums / np.maximum(counts, 1), np.nan)
+
+    fig, (top, bottom) = plt.subplots(2, 1, figsize=(8, 5.5), sharex=True)
+    top.plot(centres, 100 * binned(accuracy), "o-")
+    top.set_ylabel("frustum accuracy (%)")
+    for solver, values in success.items():
+        bottom.plot(centres, 100 * binned(values), "o-", label=solver)
+    bottom.set_ylabel("success (%)")
+    bottom.set_ylim(-5, 105)
+    bottom.set_xticks(edges[::2])
+    bottom.set_xlabel("true heading (deg; pairs per bin below)")
+    for x, n in zip(centres, counts):
+        bottom.annotate(str(n), (x, -4), ha="center", fontsize=7)
+    bottom.legend(fontsize=7)
     return _save(fig, path)
 
 

@@ -18,12 +18,13 @@ def kitti_sample() -> Path:
 
 @pytest.fixture(scope="session")
 def tiny_world(tmp_path_factory) -> Path:
-    """A small synthetic world (2 sequences x 6 frames) in the KITTI layout,
-    generated once per test session by the project's own generator."""
+    """A small synthetic world (3 sequences x 6 frames: train 00, val 01, test
+    02) in the KITTI layout, generated once per test session by the project's
+    own generator."""
     from deepi2p.synth import generate
 
     root = tmp_path_factory.mktemp("world") / "synthetic"
-    generate(root, sequences=2, frames=6, seed=3, progress=False)
+    generate(root, sequences=3, frames=6, seed=3, progress=False)
     return root
 
 
@@ -31,7 +32,7 @@ def tiny_fit_args(world: Path, run_dir: Path) -> list[str]:
     """`deepi2p fit` overrides that train configs/synthetic.yaml for a few steps on ``world``."""
     return [
         "--data.init_args.root", str(world),
-        "--data.init_args.num_sequences", "2",
+        "--data.init_args.num_sequences", "3",
         "--data.init_args.num_points", "1024",
         "--data.init_args.batch_size", "2",
         "--data.init_args.num_workers", "0",

@@ -1,4 +1,6 @@
+import csv
 import json
+import math
 import os
 from pathlib import Path
 
@@ -161,8 +163,17 @@ def test_fit_writes_logs_config_checkpoints_figures_then_evaluate(tiny_world, tm
         assert {"rte_mean", "rte_std", "rte_median", "rre_mean", "rre_std", "rre_median", "rre_geodesic_mean", "success_rate"} <= set(entry)
     assert 0.0 <= metrics["frustum_accuracy"] <= 1.0
     assert (out / "per_sample.csv").read_text().count("\n") == 1 + 2 * 6
-    assert all((out / name).stat().st_size > 1000 for name in ("histograms.png", "classification.png", "iterations.png"))
+    figures = ("histograms.png", "classification.png", "iterations.png", "yaw_errors.png", "accuracy_by_yaw.png")
+    assert all((out / name).stat().st_size > 1000 for name in figures)
     assert "InverseProjectionCells2D" in capsys.readouterr().out
+    rows = list(csv.DictReader((out / "per_sample.csv").open()))
+    # the pairs' frustum accuracies average to the split's (equal point counts)
+    pairs = [r for r in rows if r["solver"] == "GridPnPSolver"]
+    assert sum(float(r["frustum_accuracy"]) for r in pairs) / len(pairs) == pytest.approx(metrics["frustum_accuracy"])
+    for r in rows:
+        assert -180 <= float(r["yaw_error_deg"]) <= 180 and abs(float(r["true_yaw_deg"])) <= math.degrees(0.5) + 1e-6
+        if r["solver"] == "InverseProjectionCells2D":  # a 2D pose against a yaw-only truth: the whole rotation error
+            assert abs(float(r["yaw_error_deg"])) == pytest.approx(float(r["rre_geodesic"]), abs=1e-3)
 
     # the same output folder again is refused, not overwritten
     assert main(["evaluate", "--config", str(run / "config.yaml"), "--ckpt_path", str(run / "checkpoints" / "last.ckpt"),
@@ -219,7 +230,7 @@ def test_fit_writes_logs_config_checkpoints_figures_then_evaluate(tiny_world, tm
 def test_evaluate_oracle_labels_register_the_pose(tiny_world, tmp_path, capsys):
     out = tmp_path / "oracle"
     args = ["evaluate", "--config", str(CONFIGS / "synthetic.yaml"), "--oracle", "true", "--output", str(out),
-            "--data.init_args.root", str(tiny_world), "--data.init_args.num_sequences", "2",
+            "--data.init_args.root", str(tiny_world), "--data.init_args.num_sequences", "3",
             "--data.init_args.num_workers", "0", "--data.init_args.num_points", "4096"]
     assert main(args) == 0
     metrics = json.loads((out / "metrics.json").read_text())
@@ -264,6 +275,10 @@ def test_demo_trains_evaluates_and_writes_metrics_into_the_run_folder(tiny_world
     # the checkpoint named in metrics.json holds the weights the demo evaluated
     final = Path(metrics["checkpoint"])
     assert final.name == "final.ckpt" and final.is_file()
+    # the weights scored are those of the last step, chosen by no metric, on a
+    # test sequence that validation never saw
+    assert torch.load(final, weights_only=False)["global_step"] == 3  # tiny_fit_args' max_steps
+    assert metrics["sequences"] == {"train": ["00"], "val": ["01"], "test": ["02"]} and metrics["split"] == "test"
     assert main(["evaluate", "--config", str(run / "config.yaml"), "--ckpt_path", str(final), "--output", str(tmp_path / "again")]) == 0
     again = json.loads((tmp_path / "again" / "metrics.json").read_text())
     for name, entry in metrics["solvers"].items():

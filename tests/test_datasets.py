@@ -25,6 +25,8 @@ from deepi2p.datasets import (
     read_velodyne,
 )
 
+REPO = Path(__file__).resolve().parents[1]
+
 # A small camera for the generated worlds: 140 x 280 images, halved, cropped to 64 x 128.
 SMALL = dict(image_size=(64, 128), crop_top=0, image_scale=0.5, num_points=256, num_nodes1=16, num_nodes2=8, cameras=[2])
 K_SMALL = np.array([[150.0, 0.0, 140.0], [0.0, 150.0, 70.0], [0.0, 0.0, 1.0]])
@@ -210,7 +212,8 @@ def test_collate_and_datamodule_batches(world):
 def test_synthetic_datamodule_splits_and_cli_options(tmp_path):
     root = make_world(tmp_path / "synthetic", sequences=("00", "01", "02"), frames=3)
     module = SyntheticDataModule(str(root), num_sequences=3, batch_size=2, num_workers=0)
-    assert module.sequences == {"train": ["00", "01"], "val": ["02"], "test": ["02"]}
+    # three splits, each its own street grid: the test sequence chooses nothing
+    assert module.sequences == {"train": ["00"], "val": ["01"], "test": ["02"]}
     module.prepare_data()  # the world exists: nothing generated
     assert sorted(p.name for p in (root / "sequences").iterdir()) == ["00", "01", "02"]
 
@@ -222,6 +225,23 @@ def test_synthetic_datamodule_splits_and_cli_options(tmp_path):
     assert config.root == "DIR" and config.pairing == "same_frame" and config.train_sequences[0] == "00"
     with pytest.raises(SystemExit):
         parser.parse_args(["--data.root", "DIR", "--data.pairing", "sideways"])
+
+
+def test_synthetic_datamodule_with_two_sequences_warns_that_val_is_test(caplog):
+    with caplog.at_level("WARNING", logger="deepi2p.datasets.datamodules"):
+        module = SyntheticDataModule("unused", num_sequences=2)
+    assert module.sequences == {"train": ["00"], "val": ["01"], "test": ["01"]}
+    assert "validation and test share sequences ['01']" in caplog.text
+
+
+@pytest.mark.parametrize("config", ["synthetic.yaml", "synthetic_paper.yaml"])
+def test_synthetic_configs_validate_and_test_on_different_sequences(config):
+    import yaml
+
+    init = yaml.safe_load((REPO / "configs" / config).read_text())["data"]["init_args"]
+    module = SyntheticDataModule(**init)
+    train, val, test = (set(module.sequences[split]) for split in ("train", "val", "test"))
+    assert val and test and not val & test and not (val | test) & train, module.sequences
 
 
 @pytest.mark.slow

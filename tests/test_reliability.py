@@ -852,7 +852,7 @@ def test_same_seed_same_metrics_and_evaluate_is_deterministic(tiny_world, tmp_pa
     for name in ("e1", "e2"):
         out = tmp_path / name
         assert main(["evaluate", "--config", str(REPO / "configs" / "synthetic.yaml"), "--oracle", "true",
-                     "--label_noise", "0.05", "--data.init_args.root", str(tiny_world), "--data.init_args.num_sequences", "2",
+                     "--label_noise", "0.05", "--data.init_args.root", str(tiny_world), "--data.init_args.num_sequences", "3",
                      "--data.init_args.num_workers", "0",
                      "--data.init_args.num_points", "2048", "--output", str(out)]) == 0
         metrics = json.loads((out / "metrics.json").read_text())

@@ -215,6 +215,31 @@ def test_grid_pnp_recovers_the_pose_from_exact_grid_labels(kitti_sample):
     assert torch.equal(result.pose, again.pose)
 
 
+def test_grid_pnp_rejects_wrong_cells_by_ransac():
+    # 30% of the inside points moved to a random wrong cell: RANSAC keeps the rest
+    points, G_gt, K, _ = synthetic_scene(2, n=4096, seed=21)
+    cells = grid_labels(points, G_gt, K, SIZE)
+    g = torch.Generator().manual_seed(0)
+    num_cells = (SIZE[0] // 32) * (SIZE[1] // 32)
+    moved = (cells >= 0) & (torch.rand(cells.shape, generator=g) < 0.3)
+    shifted = (cells + torch.randint(1, num_cells, cells.shape, generator=g)) % num_cells
+    wrong = torch.where(moved, shifted, cells)
+    assert (wrong != cells).sum() > 0.25 * (cells >= 0).sum()
+    result = GridPnPSolver()(points, wrong, K, SIZE)
+    assert result.success.all() and success(result, G_gt).all(), registration_errors(result.pose, G_gt)
+    assert (result.cost > 0.2).all()  # the moved cells are counted as outliers
+
+
+def test_grid_pnp_flags_a_camera_outside_the_cloud():
+    # cells that only a camera far beyond the cloud explains: every point in
+    # one cell (EPnP answers with a distant camera); flagged, not returned
+    points, G_gt, K, _ = synthetic_scene(1, n=1024, seed=22)
+    cells = torch.full((1, 1024), 7)
+    result = GridPnPSolver()(points, cells, K, SIZE)
+    assert not result.success.any() and torch.isinf(result.cost).all()
+    assert torch.equal(result.pose, torch.eye(4)[None])
+
+
 def test_nearest_grid_cells_match_grid_labels_inside_and_clamp_outside():
     points, G_gt, K, labels = synthetic_scene(1, n=2048, seed=14)
     cells = grid_labels(points, G_gt, K, SIZE)

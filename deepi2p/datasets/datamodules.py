@@ -175,9 +175,13 @@ class SyntheticDataModule(KittiDataModule):
         num_sequences: sequences generated (``00`` .. ``num_sequences - 1``).
         frames: frames per generated sequence.
         world_seed: seed of the generated world.
-        train_sequences: defaults to every generated sequence but the last.
-        val_sequences: defaults to the last generated sequence.
-        test_sequences: defaults to the last generated sequence.
+        train_sequences: defaults to every generated sequence but the last two.
+        val_sequences: defaults to the second-to-last generated sequence: the
+            one that chooses configs, options and checkpoints.
+        test_sequences: defaults to the last generated sequence, used for
+            nothing but the reported numbers. Each sequence is its own street
+            grid, so the three splits share no street. With fewer than three
+            sequences, validation and test share the last one (a warning says so).
         cameras: camera 2 only by default: the world renders the left colour camera.
         num_workers: loader processes.
         kwargs: every other argument of :class:`KittiDataModule` (``pairing``,
@@ -200,17 +204,23 @@ class SyntheticDataModule(KittiDataModule):
         if num_sequences < 1:
             raise ValueError(f"num_sequences must be at least 1, not {num_sequences}")
         names = [f"{i:02d}" for i in range(num_sequences)]
-        held_out = names[-1:]
+        if num_sequences >= 3:
+            train, val, test = names[:-2], names[-2:-1], names[-1:]
+        else:
+            train, val, test = names[:-1] or names, names[-1:], names[-1:]
         super().__init__(
             root,
-            train_sequences=train_sequences if train_sequences is not None else (names[:-1] or names),
-            val_sequences=val_sequences if val_sequences is not None else held_out,
-            test_sequences=test_sequences if test_sequences is not None else held_out,
+            train_sequences=train_sequences if train_sequences is not None else train,
+            val_sequences=val_sequences if val_sequences is not None else val,
+            test_sequences=test_sequences if test_sequences is not None else test,
             cameras=cameras,
             num_workers=num_workers,
             **kwargs,
         )
         self.save_hyperparameters()
+        if set(self.sequences["val"]) & set(self.sequences["test"]):
+            log.warning("validation and test share sequences %s: a choice made on validation is then "
+                        "made on the test split too", sorted(set(self.sequences["val"]) & set(self.sequences["test"])))
         self.num_sequences = num_sequences
         self.frames = frames
         self.world_seed = world_seed

@@ -103,6 +103,18 @@ def pose_from_centre(yaw: torch.Tensor, centres: torch.Tensor) -> torch.Tensor:
     return make_pose(R, -(R @ c[..., None])[..., 0])
 
 
+def pose_yaw(G: torch.Tensor) -> torch.Tensor:
+    """Heading ``(*,)`` in (-pi, pi] of poses ``G (*, 4, 4)``: the angle about y
+    of the camera's z axis in the cloud's frame (R's last row) seen from above;
+    for a 2D-family pose exactly its yaw.
+
+    >>> float(pose_yaw(yaw_translation_pose(torch.tensor(0.3), torch.zeros(3))))  # doctest: +ELLIPSIS
+    0.3...
+    """
+    R = G[..., :3, :3]
+    return torch.atan2(-R[..., 2, 0], R[..., 2, 2])
+
+
 def upright_pose(G: torch.Tensor) -> torch.Tensor:
     """The 2D-family pose nearest ``G (*, 4, 4)`` (point-cloud frame -> camera):
     the same viewing direction seen from above (the camera's z axis in the
@@ -110,7 +122,7 @@ def upright_pose(G: torch.Tensor) -> torch.Tensor:
     height y = 0; roll, pitch and height dropped. A 2D pose is returned as it is."""
     R = G[..., :3, :3]
     centre = -(R.transpose(-1, -2) @ G[..., :3, 3:])[..., 0]
-    return pose_from_centre(torch.atan2(-R[..., 2, 0], R[..., 2, 2]), centre[..., [0, 2]])
+    return pose_from_centre(pose_yaw(G), centre[..., [0, 2]])
 
 
 def _uniform(shape, low, high, generator, dtype, device) -> torch.Tensor:

@@ -31,7 +31,11 @@ class GridPnPSolver(PoseSolver):
     Call with ``points (B, N, 3)``, ``labels (B, N)`` long grid cells (-1: outside),
     ``K (B, 3, 3)``, ``image_size (H, W)``. ``cost`` is the fraction of labelled
     points that are not RANSAC inliers. A failed solve gives the identity, an
-    infinite cost and ``success`` False.
+    infinite cost and ``success`` False: so does an EPnP answer that no
+    registration can be, a camera farther from the cloud's origin than the
+    cloud's farthest point, or one with fewer than ``min_points`` inliers in
+    front of it (EPnP on wrong cells can return cameras millions of metres
+    away, which would swamp every mean).
     """
 
     label_kind = "grid"
@@ -100,5 +104,9 @@ class GridPnPSolver(PoseSolver):
         if not ok or inliers is None or not (np.isfinite(rvec).all() and np.isfinite(tvec).all()):
             return None, None
         R, _ = cv2.Rodrigues(rvec)
+        centre = -R.T @ tvec[:, 0]
+        depth = (object_points[inliers[:, 0]] @ R.T + tvec[:, 0])[:, 2]
+        if np.linalg.norm(centre) > np.linalg.norm(points, axis=1).max() or (depth > 0).sum() < self.min_points:
+            return None, None
         pose = make_pose(torch.from_numpy(R), torch.from_numpy(tvec[:, 0])).numpy()
         return pose, 1.0 - len(inliers) / len(object_points)
