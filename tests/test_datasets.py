@@ -380,3 +380,30 @@ def test_sequences_written_as_yaml_numbers_are_folder_names(world):
         sequence_names([True])
     # the dataset itself takes numbers too: the same frames as its folder name
     assert len(KittiOdometry(world, [0], split="val", **SMALL)) == len(KittiOdometry(world, ["00"], split="val", **SMALL)) > 0
+
+
+@pytest.mark.parametrize("yaw_range", [math.pi, 0.5])
+def test_training_yaws_cover_their_range_uniformly(world, yaw_range):
+    # the augmentation's yaw (read off G_r) is uniform on [-range, range]: a
+    # G_r that never turns, or turns over a tenth of the range, fails here
+    from scipy.stats import kstest
+
+    from deepi2p.geometry import pose_yaw
+
+    dataset = KittiOdometry(world, ["00"], split="train", pairing="same_frame", rotation_range=(0.0, yaw_range, 0.0),
+                            translation_range=(10.0, 0.0, 10.0), **SMALL)  # fmt: skip
+    torch.manual_seed(0)
+    samples = [dataset[i % len(dataset)] for i in range(300)]
+    yaws = torch.stack([pose_yaw(s["G_r"].double()) for s in samples]).numpy()
+    assert kstest(yaws, "uniform", args=(-yaw_range, 2 * yaw_range)).pvalue > 0.01
+    shifts = torch.stack([s["G_r"][:3, 3] for s in samples]).numpy()
+    assert kstest(shifts[:, 0], "uniform", args=(-10.0, 20.0)).pvalue > 0.01 and np.abs(shifts[:, 1]).max() < 1e-6
+    # the labels are those of the rotated cloud: projected with G_gt, which
+    # undoes G_r, each point lands where its unrotated twin does
+    from deepi2p.geometry import frustum_labels, invert, transform_points
+
+    for s in samples[:20]:
+        labels = frustum_labels(s["points"][None], s["G_gt"][None], s["K"][None], SMALL["image_size"])[0]
+        assert torch.equal(labels, s["frustum_label"])
+        unrotated = transform_points(invert(s["G_r"].double()), s["points"].double()).float()
+        assert torch.equal(frustum_labels(unrotated[None], torch.eye(4)[None], s["K"][None], SMALL["image_size"])[0], labels)
