@@ -1,9 +1,57 @@
+import ipaddress
 import os
+import socket
 from pathlib import Path
 
 import pytest
 
 os.environ.setdefault("WANDB_MODE", "disabled")
+
+
+def _on_this_machine(host) -> bool:
+    if host in (None, "", "localhost") or isinstance(host, bytes):
+        return True
+    try:
+        return ipaddress.ip_address(str(host).split("%")[0]).is_loopback
+    except ValueError:
+        return False  # a host name elsewhere
+
+
+class NetworkRefused(ConnectionRefusedError):
+    """A test tried to reach another machine."""
+
+
+@pytest.fixture(autouse=True, scope="session")
+def no_network():
+    """No test reaches the network: a connection to, or a name look-up of,
+    anything but this machine (loopback, Unix sockets) raises
+    :class:`NetworkRefused` at once, so a test that would download fails
+    loudly instead of passing because the machine happens to be offline."""
+    connect, connect_ex, getaddrinfo = socket.socket.connect, socket.socket.connect_ex, socket.getaddrinfo
+
+    def check(address) -> None:
+        host = address if isinstance(address, (str, bytes)) and not isinstance(address, tuple) else address[0]
+        if isinstance(address, (str, bytes)):  # a Unix socket path
+            return
+        if not _on_this_machine(host):
+            raise NetworkRefused(f"tests may not reach the network (connection to {address!r})")
+
+    def guarded_connect(self, address):
+        check(address)
+        return connect(self, address)
+
+    def guarded_connect_ex(self, address):
+        check(address)
+        return connect_ex(self, address)
+
+    def guarded_getaddrinfo(host, *args, **kwargs):
+        if not _on_this_machine(host.decode() if isinstance(host, bytes) else host):
+            raise NetworkRefused(f"tests may not reach the network (name look-up of {host!r})")
+        return getaddrinfo(host, *args, **kwargs)
+
+    socket.socket.connect, socket.socket.connect_ex, socket.getaddrinfo = guarded_connect, guarded_connect_ex, guarded_getaddrinfo
+    yield
+    socket.socket.connect, socket.socket.connect_ex, socket.getaddrinfo = connect, connect_ex, getaddrinfo
 
 KITTI_SAMPLE = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "kitti_real_sample"
 
@@ -12,7 +60,10 @@ KITTI_SAMPLE = Path(__file__).resolve().parents[1].parent / "shared" / "data" / 
 def kitti_sample() -> Path:
     """The shared eight real KITTI frames (../shared/data/kitti_real_sample)."""
     if not (KITTI_SAMPLE / "sequences" / "00" / "calib.txt").is_file():
-        pytest.skip(f"real KITTI sample not found at {KITTI_SAMPLE} (it lives in ../shared beside the checkout)")
+        message = f"real KITTI sample not found at {KITTI_SAMPLE} (it lives in ../shared beside the checkout)"
+        if os.environ.get("CI"):
+            pytest.fail(f"{message}: CI runs every real-data test")
+        pytest.skip(message)
     return KITTI_SAMPLE
 
 

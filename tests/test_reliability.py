@@ -878,3 +878,35 @@ def test_prediction_writer_ranks_write_beside_each_other_but_not_over_an_earlier
     assert saved["points"].shape == (1, 4, 3) and saved["sequence"] == ["00"]
     with pytest.raises(FileExistsError, match="1 prediction file"):
         writer.on_predict_start(ranks[0], None)
+
+
+def test_no_test_reaches_the_network():
+    # the autouse no_network fixture: a download fails at once, loopback works
+    import socket
+    import urllib.request
+    from urllib.error import URLError
+
+    with pytest.raises(URLError, match="may not reach the network"):
+        urllib.request.urlopen("http://download.pytorch.org/models/resnet18-f37072fd.pth", timeout=5)
+    with pytest.raises(ConnectionRefusedError, match="may not reach the network"):
+        socket.create_connection(("192.0.2.1", 80), timeout=5)
+    server = socket.socket()
+    server.bind(("127.0.0.1", 0))
+    server.listen(1)
+    with socket.create_connection(server.getsockname(), timeout=5):
+        pass
+    server.close()
+
+
+def test_a_missing_shared_sample_fails_in_ci(monkeypatch, tmp_path):
+    # CI runs every real-data test: there a missing ../shared is a failure, not a skip
+    from tests import conftest
+
+    monkeypatch.setattr(conftest, "KITTI_SAMPLE", tmp_path / "absent")
+    fixture = conftest.kitti_sample.__wrapped__
+    monkeypatch.setenv("CI", "true")
+    with pytest.raises(pytest.fail.Exception, match="CI runs every real-data test"):
+        fixture()
+    monkeypatch.delenv("CI")
+    with pytest.raises(pytest.skip.Exception):
+        fixture()
