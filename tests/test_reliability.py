@@ -905,8 +905,14 @@ def test_a_missing_shared_sample_fails_in_ci(monkeypatch, tmp_path):
     monkeypatch.setattr(conftest, "KITTI_SAMPLE", tmp_path / "absent")
     fixture = conftest.kitti_sample.__wrapped__
     monkeypatch.setenv("CI", "true")
-    with pytest.raises(pytest.fail.Exception, match="CI runs every real-data test"):
+    try:
         fixture()
+    except pytest.skip.Exception:
+        pytest.fail("under CI the missing sample skipped its tests")
+    except pytest.fail.Exception as failure:
+        assert "CI runs every real-data test" in str(failure)
+    else:
+        pytest.fail("under CI the missing sample was not reported")
     monkeypatch.delenv("CI")
     with pytest.raises(pytest.skip.Exception):
         fixture()
