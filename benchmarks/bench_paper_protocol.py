@@ -55,12 +55,17 @@ PAPER = {
 
 def load(ckpt: str, pairing: str | None = None, overrides: list[str] = ()):
     """The model and data module of ``ckpt``'s run (its saved config.yaml) with
-    its weights, the data's pairing replaced by ``pairing``."""
+    its weights, the data's pairing replaced by ``pairing`` (``nearby`` with
+    the dataset's own translation: none beyond the frames' offset)."""
     config = run_config(ckpt)
     if config is None:
         raise SystemExit(f"{ckpt}: no config.yaml in its run folder")
     args = ["--config", str(config), "--ckpt_path", ckpt, *overrides]
-    if pairing is not None:
+    if pairing == "nearby":
+        # the paper's pairs: the frames' own offset (within 10 m) is the
+        # translation, no random shift on top (the dataset's default for nearby)
+        args += ["--data.init_args.pairing", pairing, "--data.init_args.translation_range", "null"]
+    elif pairing is not None:
         args += ["--data.init_args.pairing", pairing]
     parser = build_parser()
     cfg = parser.parse_args(args)

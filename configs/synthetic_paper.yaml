@@ -5,8 +5,9 @@
 # about an hour on a 2-core CPU; `deepi2p demo --config
 # configs/synthetic_paper.yaml` trains, saves final.ckpt and scores the test
 # sequence. The paper's nearby pairing (a scan within 10 m of the image's
-# frame) is scored on the same test sequence with `--data.init_args.pairing
-# nearby` (benchmarks/bench_paper_protocol.py does both).
+# frame, whose offset is then the translation) is scored on the same test
+# sequence with `--data.init_args.pairing nearby --data.init_args.translation_range
+# null` (benchmarks/bench_paper_protocol.py scores both pairings).
 seed_everything: 0
 trainer:
   max_epochs: 24
