@@ -435,3 +435,35 @@ def test_reclassify_passes_undo_a_classifier_pulled_towards_the_identity(monkeyp
         tiny_model(reclassify=-1)
     with pytest.raises(ValueError, match="reclassify_radius"):
         tiny_model(reclassify=1, reclassify_radius=0.0)
+
+
+@pytest.mark.slow
+def test_fit_learns_the_frustum_through_the_modules_own_step_and_optimiser(tiny_world, tmp_path):
+    # Trainer.fit of the real DeepI2P (the demo's parts, narrower): its
+    # training_step, loss weights and configure_optimizers lower the loss
+    # on the training frames and lift frustum accuracy well above labelling
+    # every point outside. A step that returns loss * 0 fails here.
+    from deepi2p.datasets import SyntheticDataModule
+
+    seed_everything(0)
+    data = SyntheticDataModule(
+        str(tiny_world), num_sequences=3, val_sequences=["00"], pairing="same_frame", num_points=1024,
+        num_nodes1=32, num_nodes2=16, image_size=(64, 256), crop_top=50, image_scale=0.25,
+        rotation_range=(0.0, 0.3, 0.0), translation_range=(1.0, 0.0, 1.0), batch_size=3, num_workers=0,
+    )  # fmt: skip
+    model = DeepI2P(
+        SONetEncoder(num_nodes=(32, 16), channels=(16, 32, 64)),
+        ResNetEncoder("resnet10", channels=(32, 64, 64)),
+        AttentionFusion((64, 256), node_channels=(16, 32), global_channels=64, hidden=32),
+        Decoder(point_channels=(16, 32, 64), image_channels=(32, 64, 64), channels=(64, 32, 32)),
+        image_size=(64, 256), lr=3e-3,
+    )  # fmt: skip
+    quiet = dict(accelerator="cpu", logger=False, enable_checkpointing=False, enable_progress_bar=False, enable_model_summary=False)
+    before = Trainer(**quiet).validate(model, datamodule=data, verbose=False)[0]
+    Trainer(max_steps=60, limit_val_batches=0, **quiet).fit(model, datamodule=data)
+    after = Trainer(**quiet).validate(model, datamodule=data, verbose=False)[0]
+    data.setup("validate")
+    inside = torch.cat([b["frustum_label"].float() for b in data.val_dataloader()]).mean().item()
+    assert after["val/loss"] < 0.5 * before["val/loss"], (before, after)
+    assert after["val/frustum_acc"] > (1 - inside) + 0.5 * inside, (after, inside)  # half the inside points won back
+    assert after["val/frustum_iou"] > 0.3

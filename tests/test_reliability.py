@@ -817,23 +817,38 @@ def val_metrics(run_dir: Path) -> dict[str, float]:
 
 
 @pytest.mark.slow
-def test_two_process_ddp_validation_equals_one_process(tiny_world, tmp_path):
+def test_two_process_ddp_validation_equals_one_process(tmp_path):
+    # a trained model's own labels on a validation split of 5 pairs, which
+    # two processes cannot split evenly: DistributedSampler would pad one
+    # process with a repeated pair and count it twice
+    from deepi2p.synth import generate
+
+    world = generate(tmp_path / "world", sequences=2, frames=5, seed=3, progress=False)
+    train = tmp_path / "train"
+    train.mkdir()
+    process = run_cli(["fit", "--config", str(fit_config(train, world, every_n_steps=1000, max_steps=4)),
+                       "--trainer.limit_val_batches", "0"], train)  # fmt: skip
+    output, _ = process.communicate(timeout=300)
+    assert process.returncode == 0, output
+    (checkpoint,) = (train / "runs").rglob("last.ckpt")
     results = {}
     for devices in (1, 2):
         folder = tmp_path / f"devices{devices}"
         folder.mkdir()
-        config = fit_config(folder, tiny_world, every_n_steps=1000, max_steps=0, batch_size=1)
-        args = ["validate", "--config", str(config), "--trainer.accelerator", "cpu", "--trainer.devices", str(devices),
-                "--trainer.strategy", "ddp" if devices > 1 else "auto", "--model.init_args.oracle_labels", "true",
-                "--trainer.limit_val_batches", "1.0", "--model.init_args.max_solve_batches", "null"]
+        config = fit_config(folder, world, every_n_steps=1000, max_steps=0, batch_size=2)
+        args = ["validate", "--config", str(config), "--ckpt_path", str(checkpoint), "--trainer.accelerator", "cpu",
+                "--trainer.devices", str(devices), "--trainer.strategy", "ddp" if devices > 1 else "auto",
+                "--trainer.limit_val_batches", "1.0", "--model.init_args.max_solve_batches", "null"]  # fmt: skip
         process = run_cli(args, folder)
         output, _ = process.communicate(timeout=300)
         assert process.returncode == 0, output
         results[devices] = val_metrics(folder / "runs")
-    keys = [k for k in results[1] if "InverseProjection" in k or "GridPnP" in k]
-    assert keys and set(results[1]) == set(results[2])
-    for key in keys:
-        assert results[2][key] == pytest.approx(results[1][key], rel=1e-6, abs=1e-9), key
+    keys = set(results[1])
+    assert {"val/loss", "val/frustum_acc", "val/frustum_iou", "val/grid_acc"} <= keys
+    assert any("InverseProjection" in k for k in keys) and any("GridPnP" in k for k in keys)
+    assert keys == set(results[2])
+    for key in sorted(keys):
+        assert results[2][key] == pytest.approx(results[1][key], rel=1e-5, abs=1e-6), key
 
 
 @pytest.mark.slow

@@ -368,3 +368,26 @@ def test_grid_cells_in_3d_recover_a_tilted_camera_under_flips_and_shifted_cells(
     level = registration_errors(InverseProjectionSolver(dof="2d", **options)(points, cells, K, SIZE).pose, G_gt)
     assert (tilted["rte"] < 0.4).all() and (tilted["rre_geodesic"] < 1.0).all(), tilted
     assert (level["rre_geodesic"] > 3.0).all()  # a level camera cannot explain the tilt
+
+
+@pytest.mark.slow
+def test_the_robust_default_keeps_its_published_real_kitti_numbers(kitti_sample):
+    # the numbers the README and the KITTI / Oxford configs quote: on the
+    # shared real sample (8 frames x 4 perturbations, 20480 points, oracle
+    # labels) the robust default registers every clean pair and >= 90% with
+    # 5% random flips or with flips within 2 m of the frustum's sides
+    from test_solvers import kitti_batch
+
+    from deepi2p.solvers import ROBUST_OPTIONS, corrupt_labels
+
+    batches = [kitti_batch(kitti_sample, 8, seed=seed) for seed in range(4)]
+    solver = InverseProjectionSolver(**ROBUST_OPTIONS)
+    rates = {}
+    for name, noise in {"clean": {}, "random 5%": {"flip_rate": 0.05}, "boundary 2 m": {"boundary_distance": 2.0}}.items():
+        generator = torch.Generator().manual_seed(0)
+        ok = []
+        for b in batches:
+            labels = corrupt_labels(b["frustum_label"], b["points"], b["G_gt"], b["K"], SIZE, generator=generator, **noise)
+            ok.append(success(solver(b["points"], labels, b["K"], SIZE), b["G_gt"]))
+        rates[name] = torch.cat(ok).float().mean().item()
+    assert rates["clean"] == 1.0 and rates["random 5%"] >= 0.9 and rates["boundary 2 m"] >= 0.9, rates
