@@ -116,7 +116,8 @@ def table(name: str, problems: list[dict], device: torch.device, variants: dict,
         flipped = np.mean([(lab != p["frustum_label"]).float().mean().item() for lab, p in zip(frustum, problems)])
         same = tuple(sorted((k, v) for k, v in noise.items() if k not in ("cell_shift", "coherent")))
         # Variants take turns on each problem, so a machine that speeds up or
-        # slows down during the run (this VM does, by +-20%) shifts them alike.
+        # slows down during the run (a shared 2-core AMD EPYC does, by +-20%)
+        # shifts them alike.
         runs: list[dict] = [{"ok": [], "rte": [], "rre": [], "seconds": []} for _ in solvers]
         reused = [not s.grid_cells and (i, same) in done for i, s in enumerate(solvers)]
         for p, lab, cells in zip(problems, frustum, grid):

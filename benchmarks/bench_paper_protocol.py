@@ -106,11 +106,6 @@ def table1(args, out: Path) -> tuple[list[str], dict]:
             f"{(time.time() - start) / 60:.1f} min)\n",
             HEADER,
         ]
-        if pairing == args.pairings[0] and args.regression_ckpt:
-            regression, rdata = load(args.regression_ckpt, pairing)
-            rsummary, _, _ = evaluate(regression, rdata, "test", args.max_batches)
-            results[pairing]["regression"] = rsummary
-            lines.append(row("Direct Regression", rsummary["solvers"]["regression"], PAPER["Direct Regression"]))
         for solver_name, m in summary["solvers"].items():
             lines.append(row(names[solver_name], m, PAPER.get(names[solver_name], ("", ""))))
         lines.append(
@@ -118,6 +113,17 @@ def table1(args, out: Path) -> tuple[list[str], dict]:
             f"unperturbed pose {base['identity_success_rate']:.1%}, of a random yaw in +-{base['random_yaw_range']:.2f} rad "
             f"{base['random_yaw_success_rate']:.1%}."
         )
+    return lines, results
+
+
+def regression_row(args) -> tuple[list[str], dict]:
+    """Table 1's Direct Regression row, on each pairing."""
+    lines, results = ["\n**Table 1, Direct Regression**\n", HEADER], {}
+    for pairing in args.pairings:
+        model, data = load(args.regression_ckpt, pairing)
+        summary, _, _ = evaluate(model, data, "test", args.max_batches)
+        results[pairing] = summary
+        lines.append(row(f"Direct Regression ({pairing})", summary["solvers"]["regression"], PAPER["Direct Regression"]))
     return lines, results
 
 
@@ -171,7 +177,8 @@ def main() -> None:
     parser.add_argument("--inits", nargs="+", type=int, default=[1, 10, 30, 60], help="Table 2's numbers of random inits")
     parser.add_argument("--max_batches", type=int, help="score only this many test batches")
     parser.add_argument("--output", type=Path, default=Path("runs/paper_tables"))
-    parser.add_argument("--tables", nargs="+", default=["1", "2"], choices=["1", "2"])
+    parser.add_argument("--tables", nargs="*", default=["1", "2"], choices=["1", "2"],
+                        help="which tables (the Direct Regression row comes with --regression_ckpt)")
     args = parser.parse_args()
     if args.output.exists() and any(args.output.iterdir()):
         raise SystemExit(f"{args.output} is not empty: choose another --output")
@@ -180,6 +187,9 @@ def main() -> None:
     results: dict = {}
     if "1" in args.tables:
         more, results["table1"] = table1(args, args.output)
+        lines += more
+    if args.regression_ckpt:
+        more, results["regression"] = regression_row(args)
         lines += more
     if "2" in args.tables:
         more, results["table2"] = table2(args)

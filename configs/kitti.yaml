@@ -65,7 +65,8 @@ model:
       init_args:
         k_interp: 16
     solvers:
-      # the label-noise-robust variant (benchmarks/RESULTS.md, issue 9):
+      # the label-noise-robust variant (benchmarks/RESULTS.md, "The configs'
+      # default"):
       # continuous outside residual (the paper's in the coarse search, which
       # converges faster), inits chosen by the Eq. 8 label count,
       # and a second hypothesis that ignores disagreements within 2 m of the

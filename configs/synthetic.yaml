@@ -1,6 +1,6 @@
 # The embedded default: the synthetic street world (generated on first use into
-# data/synthetic), a small DeepI2P that trains usefully on a 2-core CPU in 11 to
-# 18 minutes (the CPU decides), and the solvers in validation. `make demo` runs it end to end.
+# data/synthetic), a small DeepI2P that trains usefully in minutes on a 2-core
+# CPU, and the solvers in validation. `make demo` runs it end to end.
 #   deepi2p fit --config configs/synthetic.yaml
 # Protocol: CorrI2P's same-frame pairing (image and scan of one frame) with a
 # random yaw in [-0.5, 0.5] rad and +-3 m along camera x and z (the paper's
@@ -86,12 +86,12 @@ model:
     # a pair context in both heads (each point's decoder features joined with
     # their max and mean over its cloud before the logits; the paper's heads
     # see one point each): frustum accuracy 98.8% vs 97.2%, and with it the
-    # solvers below on 600 test pairs (benchmarks/RESULTS.md, "Trained-model
-    # labels", eleventh session)
+    # solvers below on 600 pairs (benchmarks/RESULTS.md, "Trained-model
+    # labels", "Pair-context heads")
     frustum_context: 64
     grid_context: 64
     solvers:
-      # the label-noise-robust variant (benchmarks/RESULTS.md, issue 9):
+      # the label-noise-robust variant (benchmarks/RESULTS.md, "Label noise"):
       # continuous outside residual, inits chosen by the Eq. 8 label count,
       # and each point labelled inside held to its predicted grid cell (the
       # classifier's second head): 89.2% vs 74.0% with the paper's cost on

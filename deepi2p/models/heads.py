@@ -17,7 +17,7 @@ class PairContext(nn.Module):
     shared MLP mixes the three. The paper's heads classify each point from its
     own decoder features alone; with the pair's summary a head can make its
     points agree with one another (benchmarks/RESULTS.md, "Trained-model
-    labels", eleventh session).
+    labels").
     """
 
     def __init__(self, in_channels: int, width: int) -> None:

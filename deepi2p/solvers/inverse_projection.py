@@ -2,7 +2,7 @@
 the points labelled inside the frustum project into the image and the others
 do not, by Levenberg-Marquardt on every initialisation of every batch item at once.
 
-The pipeline follows the prototype's measured lessons
+The pipeline follows what the solver prototype measured
 (``shared/notes/solver-prototype.md``):
 
 1. a coarse global search: candidate camera centres on a grid (plus the paper's
@@ -130,8 +130,8 @@ class _Problem:
             mu = mv = torch.ones_like(z)
         # Eq. 11-12, label inside: distance of the projection outside the borders,
         # plus alpha * depth behind the camera. Behind the camera the pixel terms
-        # are dropped (they blow up as z -> 0-, lesson 6), so only the depth term,
-        # capped at max_behind px, pulls the point forward.
+        # are dropped (they blow up as z -> 0-; the prototype's item 6), so only
+        # the depth term, capped at max_behind px, pulls the point forward.
         u0, u1, v0, v1 = self.bounds if self.bounds is not None else (0.0, W, 0.0, H)
         out_u = (torch.relu(u0 - u) + torch.relu(u - u1)) * mu
         out_v = (torch.relu(v0 - v) + torch.relu(v - v1)) * mv
@@ -143,7 +143,7 @@ class _Problem:
         # axis, summed (the paper), or the nearest of the two ("min": continuous
         # where a point leaves the image and as large as the inside residual of
         # a point just past the border, so flipped labels near the boundary
-        # pull both ways alike; lesson 5).
+        # pull both ways alike; the prototype's item 5).
         seen = front & (u >= 0) & (u < W) & (v >= 0) & (v < H)
         du, dv = u - W / 2, v - H / 2
         to_u, to_v = (W / 2 - du.abs()) * mu, (H / 2 - dv.abs()) * mv
@@ -339,7 +339,8 @@ def _yaw_towards(inside_xz: torch.Tensor, weight: torch.Tensor, centres: torch.T
 
 
 # The label-noise-robust options of configs/kitti.yaml and configs/oxford.yaml
-# (benchmarks/RESULTS.md, issue 9; tests/test_cli.py checks the configs agree).
+# (benchmarks/RESULTS.md, "The configs' default"; tests/test_cli.py checks the
+# configs agree).
 ROBUST_OPTIONS = {"outside_residual": "min", "coarse_outside_residual": "sum", "selection": "consensus", "boundary_margin": 2.0}
 
 
