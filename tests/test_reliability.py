@@ -820,14 +820,20 @@ def val_metrics(run_dir: Path) -> dict[str, float]:
 def test_two_process_ddp_validation_equals_one_process(tmp_path):
     # a trained model's own labels on a validation split of 5 pairs, which
     # two processes cannot split evenly: DistributedSampler would pad one
-    # process with a repeated pair and count it twice
+    # process with a repeated pair and count it twice, and a mean per process
+    # averaged over processes would weigh 3 pairs like 2. One pair per batch,
+    # so that every pair meets the network and the solver in the same batch
+    # in both runs (batched float sums differ in the last bits with the batch)
     from deepi2p.synth import generate
 
     world = generate(tmp_path / "world", sequences=2, frames=5, seed=3, progress=False)
     train = tmp_path / "train"
     train.mkdir()
-    process = run_cli(["fit", "--config", str(fit_config(train, world, every_n_steps=1000, max_steps=4)),
-                       "--trainer.limit_val_batches", "0"], train)  # fmt: skip
+    # validate --ckpt_path takes the model's arguments from the checkpoint over
+    # the command line (LightningCLI): solving every batch is set at training
+    process = run_cli(["fit", "--config", str(fit_config(train, world, every_n_steps=1000, max_steps=30)),
+                       "--trainer.limit_val_batches", "0", "--model.init_args.max_solve_batches", "null",
+                       "--model.init_args.lr", "0.005"], train)  # fmt: skip
     output, _ = process.communicate(timeout=300)
     assert process.returncode == 0, output
     (checkpoint,) = (train / "runs").rglob("last.ckpt")
@@ -835,10 +841,10 @@ def test_two_process_ddp_validation_equals_one_process(tmp_path):
     for devices in (1, 2):
         folder = tmp_path / f"devices{devices}"
         folder.mkdir()
-        config = fit_config(folder, world, every_n_steps=1000, max_steps=0, batch_size=2)
+        config = fit_config(folder, world, every_n_steps=1000, max_steps=0, batch_size=1)
         args = ["validate", "--config", str(config), "--ckpt_path", str(checkpoint), "--trainer.accelerator", "cpu",
                 "--trainer.devices", str(devices), "--trainer.strategy", "ddp" if devices > 1 else "auto",
-                "--trainer.limit_val_batches", "1.0", "--model.init_args.max_solve_batches", "null"]  # fmt: skip
+                "--trainer.limit_val_batches", "1.0"]  # fmt: skip
         process = run_cli(args, folder)
         output, _ = process.communicate(timeout=300)
         assert process.returncode == 0, output
@@ -847,8 +853,11 @@ def test_two_process_ddp_validation_equals_one_process(tmp_path):
     assert {"val/loss", "val/frustum_acc", "val/frustum_iou", "val/grid_acc"} <= keys
     assert any("InverseProjection" in k for k in keys) and any("GridPnP" in k for k in keys)
     assert keys == set(results[2])
-    for key in sorted(keys):
-        assert results[2][key] == pytest.approx(results[1][key], rel=1e-5, abs=1e-6), key
+    # the labels are the model's: some points inside, not all
+    assert 0 < results[1]["val/frustum_iou"] < 1
+    differ = {key: (results[1][key], results[2][key]) for key in sorted(keys)
+              if results[2][key] != pytest.approx(results[1][key], rel=1e-5, abs=1e-6)}
+    assert not differ, differ
 
 
 @pytest.mark.slow

@@ -15,6 +15,7 @@ import os
 from pathlib import Path
 
 from lightning.pytorch import LightningDataModule
+from lightning.pytorch.overrides.distributed import UnrepeatedDistributedSampler
 from torch.utils.data import DataLoader, Dataset
 
 from .kitti import KittiOdometry, Pairing, sequence_names
@@ -50,10 +51,17 @@ class _PairDataModule(LightningDataModule):
         if split not in self.datasets:
             self.datasets[split] = self._make(split)
         dataset = self.datasets[split]
+        sampler = None
+        trainer = getattr(self, "trainer", None)
+        if not shuffle and trainer is not None and trainer.world_size > 1:
+            # Every pair once over the processes: Lightning's DistributedSampler
+            # would repeat pairs to even out the shards and count them twice.
+            sampler = UnrepeatedDistributedSampler(dataset, num_replicas=trainer.world_size, rank=trainer.global_rank, shuffle=False)
         return DataLoader(
             dataset,
             batch_size=self.batch_size,
             shuffle=shuffle,
+            sampler=sampler,
             num_workers=self.num_workers,
             # A last batch of one would break batch norm in training.
             drop_last=shuffle and len(dataset) > self.batch_size,

@@ -95,6 +95,8 @@ class DeepI2P(RegistrationModule):
             solver's full search every pass.
     """
 
+    loss_names = ("loss", "frustum_loss", "grid_loss")
+
     def __init__(
         self,
         point_encoder: PointEncoder,
@@ -196,14 +198,7 @@ class DeepI2P(RegistrationModule):
         grid_metric = self.classification[f"{stage}_grid"]
         frustum_metrics.update(prob, batch["frustum_label"].long())
         grid_metric.update(out["grid_logits"].argmax(1), batch["grid_label"])
-        on_step = stage == "train"
-        self.log_dict(
-            {f"{stage}/loss": loss, f"{stage}/frustum_loss": frustum, f"{stage}/grid_loss": grid},
-            on_step=on_step,
-            on_epoch=True,
-            batch_size=B,
-            sync_dist=not on_step,
-        )
+        self._log_losses(stage, {"loss": loss, "frustum_loss": frustum, "grid_loss": grid}, B)
         self.log_dict(frustum_metrics, on_step=False, on_epoch=True, batch_size=B)
         self.log(f"{stage}/grid_acc", grid_metric, on_step=False, on_epoch=True, batch_size=B)
         return out, loss

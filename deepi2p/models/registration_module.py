@@ -6,6 +6,7 @@ from __future__ import annotations
 import torch
 from lightning.pytorch import LightningModule
 from torch import nn
+from torchmetrics import MeanMetric
 
 from ..geometry import RegistrationMetrics
 from .component import Component
@@ -22,11 +23,16 @@ class RegistrationModule(LightningModule):
     ``rre``, ``rre_geodesic`` and ``success``, and ``<stage>/success``, the best
     method's success rate (what checkpoints monitor); the per-pair errors of the last
     epoch stay in :attr:`registration_errors` ``[stage][method]`` (dict of
-    ``(n,)`` tensors) for histograms and figures.
+    ``(n,)`` tensors) for histograms and figures. Validation and test losses
+    are pair-weighted means over the whole split (:meth:`_log_losses`), the
+    same in one process as in many.
     """
+
+    loss_names: tuple[str, ...] = ("loss",)
 
     def __init__(self, methods: list[str], lr: float, lr_step_epochs: int, lr_decay: float, lr_min: float) -> None:
         super().__init__()
+        self.losses = nn.ModuleDict({f"{stage}_{name}": MeanMetric() for stage in STAGES for name in self.loss_names})
         self.lr = lr
         self.lr_step_epochs = lr_step_epochs
         self.lr_decay = lr_decay
@@ -35,6 +41,20 @@ class RegistrationModule(LightningModule):
             {stage: nn.ModuleDict({name: RegistrationMetrics() for name in methods}) for stage in STAGES}
         )
         self.registration_errors: dict[str, dict[str, dict[str, torch.Tensor]]] = {stage: {} for stage in STAGES}
+
+    def _log_losses(self, stage: str, losses: dict[str, torch.Tensor], batch_size: int) -> None:
+        """Log ``losses`` (keyed by :attr:`loss_names`) as ``<stage>/<name>``:
+        per step and epoch in training; in validation and test as metrics that
+        sum over every pair of every process, so that a split the processes
+        share unevenly gives the one-process number (a per-process mean
+        averaged over processes would not)."""
+        if stage == "train":
+            self.log_dict({f"train/{name}": value for name, value in losses.items()}, on_step=True, on_epoch=True, batch_size=batch_size)
+            return
+        for name, value in losses.items():
+            metric = self.losses[f"{stage}_{name}"]
+            metric.update(value.detach(), weight=batch_size)
+            self.log(f"{stage}/{name}", metric, on_step=False, on_epoch=True, batch_size=batch_size)
 
     def _save_components(self, components: dict[str, Component]) -> None:
         """Store ``components`` in the hyperparameters as their configs, so the

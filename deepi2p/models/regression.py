@@ -33,6 +33,7 @@ class DirectRegression(RegistrationModule):
     """
 
     method = "regression"
+    loss_names = ("loss", "translation_loss", "rotation_loss")
 
     def __init__(
         self,
@@ -74,14 +75,7 @@ class DirectRegression(RegistrationModule):
     def _step(self, batch: dict[str, torch.Tensor], stage: str) -> tuple[torch.Tensor, torch.Tensor]:
         G = self(batch)
         terms = self.loss(G, batch["G_gt"])
-        on_step = stage == "train"
-        self.log_dict(
-            {f"{stage}/{name}_loss" if name != "loss" else f"{stage}/loss": value for name, value in terms.items()},
-            on_step=on_step,
-            on_epoch=True,
-            batch_size=G.shape[0],
-            sync_dist=not on_step,
-        )
+        self._log_losses(stage, {f"{name}_loss" if name != "loss" else name: value for name, value in terms.items()}, G.shape[0])
         return G, terms["loss"]
 
     def training_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> torch.Tensor:
