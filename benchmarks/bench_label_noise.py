@@ -30,7 +30,7 @@ import numpy as np
 import torch
 from bench_solvers import ROOT, kitti_problems, run_solver
 
-from deepi2p.solvers import ROBUST_OPTIONS, InverseProjectionSolver, corrupt_labels, grid_from_frustum, shift_cells
+from deepi2p.solvers import ROBUST_OPTIONS, FrustumCost, InverseProjectionSolver, corrupt_labels, grid_from_frustum, shift_cells
 from deepi2p.synth.writer import generate
 
 SIZE = (160, 512)
@@ -39,16 +39,10 @@ VARIANTS = {
     "paper (cauchy 1 px, min cost)": {},
     "consensus": {"selection": "consensus"},
     "min outside + consensus": {"outside_residual": "min", "selection": "consensus"},
-    "cauchy 5 px + consensus": {"loss_scale": 5.0, "selection": "consensus"},
-    "truncated 30 px + consensus": {"loss": "truncated", "loss_scale": 30.0, "selection": "consensus"},
-    "metres, min outside": {"residual_units": "metres", "outside_residual": "min"},
-    "metres, min outside, 2 m margin": {"residual_units": "metres", "outside_residual": "min", "margin": 2.0},
+    "cauchy 5 px + consensus": {"frustum_cost": FrustumCost(loss_scale=5.0), "selection": "consensus"},
     "min outside + consensus + 2 m boundary hypothesis": {
         "outside_residual": "min", "selection": "consensus", "boundary_margin": 2.0,
     },  # fmt: skip
-    "huber 5 px + consensus": {"loss": "huber", "loss_scale": 5.0, "selection": "consensus"},
-    "capped behind 100 px + consensus": {"max_behind": 100.0, "selection": "consensus"},
-    "robust default + inlier refinement 20 px": {**ROBUST_OPTIONS, "inlier_threshold": 20.0},
     # the configs' default: the same with the paper's sum residual in the coarse search
     "robust default (coarse sum, min outside, consensus, 2 m boundary)": ROBUST_OPTIONS,
     # the dead zone's width against the band of boundary errors

@@ -30,8 +30,8 @@ from scipy.optimize import least_squares
 
 from deepi2p.datasets.kitti import KittiOdometry
 from deepi2p.geometry import pose_from_centre, registration_errors, registration_success, rotation_about_y
-from deepi2p.solvers import GridPnPSolver, InverseProjectionSolver, flip_random
-from deepi2p.solvers.inverse_projection import _Problem
+from deepi2p.solvers import GridPnPSolver, InverseProjectionSolver, SolverSchedule, flip_random
+from deepi2p.solvers.core import FrustumProblem
 
 ROOT = Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti_real_sample"
 SIZE = (160, 512)
@@ -87,11 +87,8 @@ def scipy_solve(solver: InverseProjectionSolver, p: dict, starts: torch.Tensor) 
     with ``scipy.optimize.least_squares`` (trf, analytic Jacobian), one after
     another; returns (best final cost, seconds)."""
     points = p["points"][None].double()
-    inside = p["frustum_label"][None].double()
-    problem = _Problem(
-        points, inside, torch.ones_like(inside), p["K"][None].double(), SIZE,
-        solver.alpha, solver.z_min, solver.loss, solver.loss_scale, False,
-    )  # fmt: skip
+    cost = solver.frustum_cost
+    problem = FrustumProblem(points, p["frustum_label"][None].bool(), p["K"][None].double(), SIZE, cost.alpha, cost.z_min, cost.loss_scale)
 
     def residual_and_jacobian(theta: np.ndarray):
         # theta = (yaw, centre x, centre z): X = R(yaw) (P - c), so dr/dyaw is
@@ -99,7 +96,7 @@ def scipy_solve(solver: InverseProjectionSolver, p: dict, starts: torch.Tensor) 
         yaw = torch.tensor([theta[0]], dtype=torch.float64)
         G = pose_from_centre(yaw, torch.from_numpy(theta[None, 1:].copy()))[None]
         X = points[:, None] @ G[..., :3, :3].transpose(-1, -2) + G[..., None, :3, 3]
-        [(r, c, _)] = problem._residuals(X, grad=True)
+        r, c = problem.residual(X, grad=True)
         r, c, X = r[0, 0], c[0, 0], X[0, 0]
         R = rotation_about_y(yaw[0])
         dc = -(c @ R)[:, [0, 2]]
@@ -116,8 +113,8 @@ def scipy_solve(solver: InverseProjectionSolver, p: dict, starts: torch.Tensor) 
             cache[key] = residual_and_jacobian(theta)
         return cache[key]
 
-    r = solver.translation_range
-    bound = np.array([math.inf, r[0] + solver.translation_margin, r[2] + solver.translation_margin])
+    r, margin = solver.translation_range, solver.schedule.translation_margin
+    bound = np.array([math.inf, r[0] + margin, r[2] + margin])
     start = time.perf_counter()
     best = math.inf
     for G in starts.double():
@@ -126,7 +123,7 @@ def scipy_solve(solver: InverseProjectionSolver, p: dict, starts: torch.Tensor) 
         theta0[1:] = np.clip(theta0[1:], -bound[1:] + 1e-6, bound[1:] - 1e-6)
         fit = least_squares(
             lambda x: evaluate(x)[0], theta0, jac=lambda x: evaluate(x)[1], bounds=(-bound, bound),
-            loss="cauchy", f_scale=solver.loss_scale,
+            loss="cauchy", f_scale=cost.loss_scale,
         )  # fmt: skip
         best = min(best, float(fit.cost))
     return best, time.perf_counter() - start
@@ -139,8 +136,8 @@ def main() -> None:
     # Under a shared, loaded CPU 2 threads ran 3x slower than 1 (OpenMP spin-waits).
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--perturbations", type=int, default=2, help="random G_r per frame")
-    parser.add_argument("--scipy_frames", type=int, default=1, help="frames of the scipy comparison (~3 min each)")
-    parser.add_argument("--sweep_frames", type=int, default=8, help="problems of the init / point sweeps")
+    parser.add_argument("--scipy_frames", type=int, default=1, help="frames of the scipy comparison (~3 min each; 0 skips it)")
+    parser.add_argument("--sweep_frames", type=int, default=8, help="problems of the init / point sweeps (0 skips them)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     device = torch.device(args.device)
@@ -151,22 +148,23 @@ def main() -> None:
     # Warm-up (allocator, kernels) so the first timing is not an outlier.
     run_solver(InverseProjectionSolver(), problems[:1], device)
 
-    print("\n### Batched LM vs scipy least_squares, same starts (2d, 60 inits, 20480 points)\n")
-    print("| frame | batched s | scipy s | speed-up | batched cost | scipy best cost |")
-    print("|---|---|---|---|---|---|")
-    solver = InverseProjectionSolver()
-    ratios = []
-    for i, p in enumerate(problems[: args.scipy_frames]):
-        # The batched time is the median of 3 runs: the CPU is shared and noisy.
-        batched = run_solver(solver, [p] * 3, device)
-        starts = solver.starts(p["points"][None], p["frustum_label"][None].float(), p["K"][None], SIZE,
-                               torch.Generator().manual_seed(solver.seed))[1][0]  # fmt: skip
-        scipy_cost, scipy_s = scipy_solve(solver, p, starts)
-        batched_s = statistics.median(batched["seconds"])
-        ratios.append(scipy_s / batched_s)
-        print(f"| {i} | {batched_s:.3f} | {scipy_s:.2f} | {ratios[-1]:.0f}x | "
-              f"{batched['cost'][0]:.3f} | {scipy_cost:.3f} |")  # fmt: skip
-    print(f"\nmedian speed-up {statistics.median(ratios):.0f}x")
+    if args.scipy_frames:
+        print("\n### Batched LM vs scipy least_squares, same starts (2d, 60 inits, 20480 points)\n")
+        print("| frame | batched s | scipy s | speed-up | batched cost | scipy best cost |")
+        print("|---|---|---|---|---|---|")
+        solver = InverseProjectionSolver()
+        ratios = []
+        for i, p in enumerate(problems[: args.scipy_frames]):
+            # The batched time is the median of 3 runs: the CPU is shared and noisy.
+            batched = run_solver(solver, [p] * 3, device)
+            starts = solver.starts(p["points"][None], p["frustum_label"][None].bool(), p["K"][None], SIZE,
+                                   torch.Generator().manual_seed(solver.seed))[1][0]  # fmt: skip
+            scipy_cost, scipy_s = scipy_solve(solver, p, starts)
+            batched_s = statistics.median(batched["seconds"])
+            ratios.append(scipy_s / batched_s)
+            print(f"| {i} | {batched_s:.3f} | {scipy_s:.2f} | {ratios[-1]:.0f}x | "
+                  f"{batched['cost'][0]:.3f} | {scipy_cost:.3f} |")  # fmt: skip
+        print(f"\nmedian speed-up {statistics.median(ratios):.0f}x")
 
     print("\n### Solvers, oracle labels\n")
     print("| solver | pairs | success | median RTE (m) | median RRE (deg) | s / frame |")
@@ -185,12 +183,14 @@ def main() -> None:
         print(summary(name, run_solver(InverseProjectionSolver(), problems, device, noise=noise)))
 
     sweep = problems[: args.sweep_frames]
+    if not sweep:
+        return
     print(f"\n### Number of inits (Table 2), dof=2d, {len(sweep)} pairs\n")
     print("| inits | grid | pairs | success | median RTE (m) | median RRE (deg) | s / frame |")
     print("|---|---|---|---|---|---|---|")
     for grid in (21, 0):
         for inits in (1, 10, 30, 60):
-            r = run_solver(InverseProjectionSolver(num_inits=inits, grid_size=grid), sweep, device)
+            r = run_solver(InverseProjectionSolver(num_inits=inits, schedule=SolverSchedule(grid_size=grid)), sweep, device)
             print(summary(f"{inits} | {'21x21' if grid else 'none (paper)'}", r))
 
     print(f"\n### Number of points, dof=2d, 60 inits, {len(sweep)} pairs\n")

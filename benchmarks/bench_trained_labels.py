@@ -2,9 +2,10 @@
 
 Runs the model of a ``deepi2p fit`` checkpoint once over the test split, keeps
 its frustum probabilities and grid cells, then solves every pair with each
-variant of ``bench_label_noise.VARIANTS`` and ``PROBABILITY_VARIANTS`` (frustum labels) and of
-``GRID_VARIANTS`` (grid labels, ``grid_cells=True``) on exactly those labels
-(batches of 8, as ``deepi2p evaluate``), so the variants differ only in the solver.
+variant of ``bench_label_noise.VARIANTS`` (frustum labels: the probabilities,
+which the solver thresholds at 0.5) and of ``GRID_VARIANTS`` (grid labels,
+``grid_cells=True``) on exactly those labels (batches of 8, as ``deepi2p
+evaluate``), so the variants differ only in the solver.
 
     python benchmarks/bench_trained_labels.py --config configs/synthetic.yaml \\
         --ckpt_path runs/synthetic/csv/version_0/checkpoints/last.ckpt [--seeds 0 1 2 3]
@@ -33,18 +34,7 @@ from bench_label_noise import GRID_VARIANTS, VARIANTS
 from deepi2p.evaluate import build_parser, load_checkpoint
 from deepi2p.geometry import registration_errors, registration_success
 from deepi2p.solvers import InverseProjectionSolver
-from deepi2p.solvers.inverse_projection import Dof
-
-# Variants that need the classifier's probabilities (with oracle 0/1 labels
-# they are the hard-label solver).
-PROBABILITY_VARIANTS = {
-    "soft labels + min outside + consensus": {"soft_labels": True, "outside_residual": "min", "selection": "consensus"},
-    "confidence weights + min outside + consensus": {"confidence_weights": True, "outside_residual": "min", "selection": "consensus"},
-    "soft labels + confidence weights + min outside + consensus": {
-        "soft_labels": True, "confidence_weights": True, "outside_residual": "min", "selection": "consensus",
-    },  # fmt: skip
-}
-
+from deepi2p.solvers.core import Dof
 
 # what a re-classification pass needs of each pair besides the labels
 MODEL_INPUTS = ("image", "points", "features", "nodes1", "nodes2", "K", "G_gt")
@@ -129,7 +119,7 @@ def main() -> None:
         "--dof", choices=get_args(Dof), default="2d",
         help="every variant's degrees of freedom (default 2d, the configs'; 3d: the paper's Inv.Proj. 3D)",
     )  # fmt: skip
-    every = {**VARIANTS, **PROBABILITY_VARIANTS, **GRID_VARIANTS}
+    every = {**VARIANTS, **GRID_VARIANTS}
     parser.add_argument("--variants", nargs="*", default=list(every), choices=list(every))
     args = parser.parse_args()
     if not 0.0 <= args.true_cells <= 1.0:

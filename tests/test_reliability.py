@@ -25,7 +25,7 @@ from deepi2p.cli import main
 from deepi2p.datasets import DatasetError, KittiOdometry, read_calib, read_poses, read_velodyne
 from deepi2p.datasets.files import read_image
 from deepi2p.datasets.single import read_points
-from deepi2p.solvers import GridPnPSolver, InverseProjectionSolver
+from deepi2p.solvers import GridPnPSolver, InverseProjectionSolver, SolverSchedule
 from tests.conftest import tiny_fit_args
 
 REPO = Path(__file__).resolve().parents[1]
@@ -712,7 +712,7 @@ def test_solvers_never_crash_or_return_nan(seed, n, inside_rate, nan, dof):
     K = torch.tensor([[100.0, 0, 128], [0, 100, 32], [0, 0, 1]]).expand(2, 3, 3)
     grid = torch.where(labels, torch.randint(0, 16, (2, n), generator=g), torch.full((2, n), -1))
     for solver, given_labels in (
-        (InverseProjectionSolver(dof=dof, num_inits=4, coarse_iterations=3, iterations=3), labels),
+        (InverseProjectionSolver(dof=dof, num_inits=4, schedule=SolverSchedule(coarse_iterations=3, iterations=3)), labels),
         (GridPnPSolver(iterations=20), grid),
     ):
         result = solver(points, given_labels, K, (64, 256))
@@ -814,6 +814,48 @@ def val_metrics(run_dir: Path) -> dict[str, float]:
     (log,) = run_dir.rglob("metrics.csv")
     rows = list(csv.DictReader(log.open()))
     return {k: float(v) for row in rows for k, v in row.items() if k.startswith("val/") and v}
+
+
+@pytest.mark.slow
+def test_killed_and_resumed_run_ends_with_the_weights_of_an_uninterrupted_run(tiny_world, tmp_path):
+    # 6 training frames in batches of 2: 3 steps an epoch, a checkpoint at each
+    # epoch's end; the killed run resumes from it and must redo the draws
+    # (shuffle, augmentation) of the uninterrupted run exactly
+    epoch, steps = 3, 9
+    whole, killed = tmp_path / "whole", tmp_path / "killed"
+    for folder in (whole, killed):
+        folder.mkdir()
+    process = run_cli(["fit", "--config", str(fit_config(whole, tiny_world, every_n_steps=epoch, max_steps=steps))], whole)
+    output, _ = process.communicate(timeout=300)
+    assert process.returncode == 0, output
+    config = fit_config(killed, tiny_world, every_n_steps=epoch, max_steps=1000)
+    process = run_cli(["fit", "--config", str(config)], killed)
+    checkpoints = killed / "runs" / "csv" / "version_0" / "checkpoints"
+    deadline = time.time() + 240
+    # last.ckpt follows the step file: once both exist, last holds step 3 or 6
+    while time.time() < deadline and not (list(checkpoints.glob(f"step-step={epoch}*.ckpt")) and (checkpoints / "last.ckpt").exists()):
+        assert process.poll() is None, process.stdout.read()
+        time.sleep(0.05)
+    time.sleep(0.2)
+    process.send_signal(signal.SIGKILL)
+    process.wait(timeout=60)
+    saved = torch.load(checkpoints / "last.ckpt", map_location="cpu", weights_only=False)["global_step"]
+    assert saved in (epoch, 2 * epoch)
+    resumed = run_cli(["fit", "--config", str(config), "--ckpt_path", "last", "--trainer.max_steps", str(steps)], killed)
+    output, _ = resumed.communicate(timeout=300)
+    assert resumed.returncode == 0, output
+
+    def final(folder: Path) -> dict:
+        # the newest last.ckpt: the resumed run writes its own version folder
+        return torch.load(max((folder / "runs").rglob("last.ckpt"), key=lambda p: p.stat().st_mtime), map_location="cpu", weights_only=False)
+
+    a, b = final(whole), final(killed)
+    assert a["global_step"] == b["global_step"] == steps
+    assert a["state_dict"].keys() == b["state_dict"].keys()
+    differ = [k for k in a["state_dict"] if not torch.equal(a["state_dict"][k], b["state_dict"][k])]
+    assert not differ, differ
+    moments = [(s["exp_avg"], t["exp_avg"]) for s, t in zip(a["optimizer_states"][0]["state"].values(), b["optimizer_states"][0]["state"].values())]
+    assert all(torch.equal(s, t) for s, t in moments)
 
 
 @pytest.mark.slow

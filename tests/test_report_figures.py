@@ -8,7 +8,7 @@ import torch
 from deepi2p import report
 from deepi2p.figures import classification_figure, error_histograms, iterations_figure, projection_figure
 from deepi2p.geometry import frustum_labels, yaw_translation_pose
-from deepi2p.solvers import InverseProjectionSolver
+from deepi2p.solvers import InverseProjectionSolver, SolverSchedule
 
 
 def _write_run(folder, success_curve):
@@ -81,12 +81,12 @@ def test_iterations_figure_is_written(tmp_path):
     K = torch.tensor([[200.0, 0.0, 128.0], [0.0, 200.0, 32.0], [0.0, 0.0, 1.0]])
     G = yaw_translation_pose(torch.tensor(0.3), torch.tensor([1.0, 0.0, -2.0]))
     label = frustum_labels(points, G, K, (64, 256))
-    trace = InverseProjectionSolver(num_inits=8, coarse_iterations=5, iterations=5).trace(points, label, K, (64, 256))
+    trace = InverseProjectionSolver(num_inits=8, schedule=SolverSchedule(coarse_iterations=5, iterations=5)).trace(points, label, K, (64, 256))
     with_truth = iterations_figure(trace, points, label, G, tmp_path / "it.png")
     without = iterations_figure(trace, points, label, None, tmp_path / "it_nogt.png")
     assert with_truth.stat().st_size > 1000 and without.stat().st_size > 1000
     # a dead-zone stage off the chosen path (clean labels: the exact pose wins)
-    robust = InverseProjectionSolver(num_inits=8, coarse_iterations=5, iterations=5, selection="consensus", boundary_margin=2.0)
+    robust = InverseProjectionSolver(num_inits=8, schedule=SolverSchedule(coarse_iterations=5, iterations=5), selection="consensus", boundary_margin=2.0)
     trace = robust.trace(points, label, K, (64, 256))
     assert trace.stages[-1].chosen is None
     assert iterations_figure(trace, points, label, G, tmp_path / "it_robust.png").stat().st_size > 1000

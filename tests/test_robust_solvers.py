@@ -15,43 +15,38 @@ from deepi2p.geometry import (
     yaw_translation_pose,
 )
 from deepi2p.solvers import (
+    FrustumCost,
     InverseProjectionSolver,
+    SolverSchedule,
     flip_far_edges,
     flip_near_boundary,
     flip_random,
     grid_from_frustum,
     shift_cells,
 )
-from deepi2p.solvers.inverse_projection import _Problem, _rho
+from deepi2p.solvers.core import FrustumProblem, cauchy, cell_bounds, frustum_residuals
 
 torch.set_num_threads(1)
 
 
-def test_robust_kernels_known_values():
+def test_cauchy_kernel_known_values():
     s = torch.tensor([0.0, 4.0, 25.0, 100.0])
-    rho, w = _rho(s, "cauchy", 2.0)
+    rho, w = cauchy(s, 2.0)
     assert torch.allclose(rho, 4 * torch.log1p(s / 4)) and torch.allclose(w, 1 / (1 + s / 4))
-    rho, w = _rho(s, "huber", 2.0)
-    # Quadratic up to the scale, then linear in |r| = sqrt(s) and continuous.
-    assert torch.allclose(rho, torch.tensor([0.0, 4.0, 2 * 2 * 5 - 4, 2 * 2 * 10 - 4]))
-    assert torch.allclose(w, torch.tensor([1.0, 1.0, 2 / 5, 2 / 10]))
-    rho, w = _rho(s, "truncated", 2.0)
-    assert rho.tolist() == [0.0, 4.0, 4.0, 4.0] and w.tolist() == [1.0, 1.0, 0.0, 0.0]
 
 
-def test_behind_camera_term_is_capped():
-    points = torch.tensor([[[0.0, 0.0, -5.0], [0.0, 0.0, -500.0]]])
-    K = torch.tensor([[[360.0, 0.0, 256.0], [0.0, 360.0, 80.0], [0.0, 0.0, 1.0]]])
-    inside = torch.ones(1, 2)
-    problem = _Problem(points, inside, torch.ones(1, 2), K, SIZE, 10.0, 0.1, "l2", 1.0, False, max_behind=100.0)
-    (r1, c1), _ = problem._terms(points[:, None], grad=True)
-    assert r1[0, 0].tolist() == pytest.approx([51.0, 100.0])
-    assert c1[0, 0, :, 2].tolist() == [-10.0, 0.0]  # no pull beyond the cap
+def test_behind_camera_term_is_alpha_times_the_depth_behind():
+    X = torch.tensor([[0.0, 0.0, -5.0], [0.0, 0.0, -500.0]])
+    K = torch.tensor([[360.0, 0.0, 256.0], [0.0, 360.0, 80.0], [0.0, 0.0, 1.0]])
+    (r1, c1), (r0, _) = frustum_residuals(X, K, SIZE, alpha=10.0, z_min=0.1, grad=True)
+    assert r1.tolist() == pytest.approx([51.0, 5001.0])
+    assert c1.tolist() == [[0.0, 0.0, -10.0], [0.0, 0.0, -10.0]]  # only the depth pulls
+    assert r0.tolist() == [0.0, 0.0]  # a point behind the camera is outside
 
 
 def test_agreement_counts_the_labels_a_pose_reproduces():
     points, G_gt, K, labels = synthetic_scene(1, n=2048, seed=8)
-    problem = _Problem(points, labels.float(), torch.ones(1, 2048), K, SIZE, 10.0, 0.1, "cauchy", 1.0, False)
+    problem = FrustumProblem(points, labels, K, SIZE, 10.0, 0.1, 1.0)
     away = yaw_translation_pose(torch.tensor(math.pi / 2), torch.zeros(3)) @ G_gt[0]
     count = problem.agreement(torch.stack([G_gt[0], away])[None].double())
     assert count[0, 0] == 2048 and count[0, 1] < 2048
@@ -65,14 +60,10 @@ NOISE = {
 VARIANTS = {
     "paper": {},
     "consensus": {"selection": "consensus"},
-    "cauchy 5 px": {"loss_scale": 5.0, "selection": "consensus"},
-    "truncated": {"loss": "truncated", "loss_scale": 30.0, "selection": "consensus"},
-    "capped behind": {"max_behind": 100.0},
+    "cauchy 5 px": {"frustum_cost": FrustumCost(loss_scale=5.0), "selection": "consensus"},
     "min outside + consensus": {"outside_residual": "min", "selection": "consensus"},
     "boundary 2 m": {"outside_residual": "min", "selection": "consensus", "boundary_margin": 2.0},
     "robust default": {"outside_residual": "min", "coarse_outside_residual": "sum", "selection": "consensus", "boundary_margin": 2.0},
-    "inlier refinement": {"outside_residual": "min", "selection": "consensus", "inlier_threshold": 20.0},
-    "huber 5 px": {"loss": "huber", "loss_scale": 5.0, "selection": "consensus"},
 }
 
 
@@ -94,93 +85,72 @@ def test_consensus_beats_the_truth_under_boundary_flips():
     noisy = flip_near_boundary(labels, points, G_gt, K, SIZE, 2.0, generator=torch.Generator().manual_seed(0))
     solver = InverseProjectionSolver(outside_residual="min", selection="consensus")
     result = solver(points, noisy, K, SIZE)
-    problem = solver._problem(points, noisy.float(), torch.ones(2, points.shape[1]), K, SIZE)
+    problem = solver._problem(points, noisy, K, SIZE)
     count = problem.agreement(torch.stack([G_gt.double(), result.pose.double()], 1))
     assert (count[:, 1] >= count[:, 0]).all()
 
 
 def test_min_outside_residual_is_the_nearest_border_distance():
-    K = torch.tensor([[[360.0, 0.0, 256.0], [0.0, 360.0, 80.0], [0.0, 0.0, 1.0]]])
+    K = torch.tensor([[360.0, 0.0, 256.0], [0.0, 360.0, 80.0], [0.0, 0.0, 1.0]])
     # Projects to (u, v) = (10, 40): 10 px from the left border, 40 px from the top.
-    X = torch.tensor([[[[(10 - 256) / 360 * 2, (40 - 80) / 360 * 2, 2.0]]]])
+    X = torch.tensor([[(10 - 256) / 360 * 2, (40 - 80) / 360 * 2, 2.0]])
     for outside, expected in (("sum", 50.0), ("min", 10.0)):
-        inside, weight = torch.zeros(1, 1), torch.ones(1, 1)
-        problem = _Problem(X[0], inside, weight, K, SIZE, 10.0, 0.1, "l2", 1.0, False, outside=outside)
-        _, (r0, c0) = problem._terms(X, grad=True)
+        _, (r0, c0) = frustum_residuals(X, K, SIZE, 10.0, 0.1, outside, grad=True)
         assert r0.item() == pytest.approx(expected, abs=1e-3)
     # "min": only the u border pulls (the gradient has no v part through y).
     assert c0[..., 1].item() == 0.0
 
 
-def test_soft_labels_with_confidence_weights_under_noise():
-    points, G_gt, K, labels = synthetic_scene(2, seed=10)
-    noisy = flip_random(labels, 0.05, torch.Generator().manual_seed(1))
-    # A classifier unsure of its flipped labels: 0.6 on the wrong side, 0.95 elsewhere.
-    confident = torch.where(noisy, 0.95, 0.05)
-    probability = torch.where(noisy != labels, torch.where(noisy, 0.6, 0.4), confident)
-    solver = InverseProjectionSolver(soft_labels=True, confidence_weights=True, selection="consensus")
-    assert success(solver(points, probability, K, SIZE), G_gt).all()
-
-
 def test_metric_residuals_are_distances_to_the_side_planes():
-    K = torch.tensor([[[360.0, 0.0, 256.0], [0.0, 360.0, 80.0], [0.0, 0.0, 1.0]]])
+    # (the boundary hypothesis's residuals, `boundary_margin`)
+    K = torch.tensor([[360.0, 0.0, 256.0], [0.0, 360.0, 80.0], [0.0, 0.0, 1.0]])
     # 1 m past the right side plane (u = W) at depth 10, and one inside the
     # image, 0.5 m from the top side plane (v = 0) and far from the others.
     right = torch.tensor([512.0 - 256.0, 360.0]) / math.hypot(256.0, 360.0)  # unit normal (x, z) of u = W
     x_on_plane = 10 * 256.0 / 360.0
     top = torch.tensor([360.0, 80.0]) / math.hypot(360.0, 80.0)  # unit normal (y, z) of v = 0, pointing inside
-    X = torch.tensor([[[[x_on_plane + right[1].item(), 0.0, 10.0 - right[0].item()],
-                        [0.0, -10 * 80 / 360 + 0.5 / top[0].item(), 10.0]]]])  # fmt: skip
-    labels = torch.tensor([[1.0, 0.0]])
-    problem = _Problem(X[0], labels, torch.ones(1, 2), K, SIZE, 1.0, 0.1, "l2", 1.0, False, outside="min", metres=True)
-    (r1, _), (r0, _) = problem._terms(X, grad=False)
-    assert r1[0, 0, 0].item() == pytest.approx(1.0, rel=1e-4)
-    assert r0[0, 0, 1].item() == pytest.approx(0.5, rel=1e-3)
+    X = torch.tensor([[x_on_plane + right[1].item(), 0.0, 10.0 - right[0].item()],
+                      [0.0, -10 * 80 / 360 + 0.5 / top[0].item(), 10.0]])  # fmt: skip
+    (r1, _), (r0, _) = frustum_residuals(X, K, SIZE, 1.0, 0.1, "min", metres=True)
+    assert r1[0].item() == pytest.approx(1.0, rel=1e-4)
+    assert r0[1].item() == pytest.approx(0.5, rel=1e-3)
     # In pixels the same points are tens of pixels away.
-    pixels = _Problem(X[0], labels, torch.ones(1, 2), K, SIZE, 10.0, 0.1, "l2", 1.0, False, outside="min")
-    (p1, _), (p0, _) = pixels._terms(X, grad=False)
-    assert p1[0, 0, 0].item() > 20 and p0[0, 0, 1].item() > 10
+    (p1, _), (p0, _) = frustum_residuals(X, K, SIZE, 10.0, 0.1, "min")
+    assert p1[0].item() > 20 and p0[1].item() > 10
 
 
-def test_metric_residual_gradient_matches_finite_differences():
-    K = torch.tensor([[[360.0, 0.0, 256.0], [0.0, 360.0, 80.0], [0.0, 0.0, 1.0]]], dtype=torch.float64)
+@pytest.mark.parametrize("metres, outside, margin", [(False, "sum", 0.0), (False, "min", 0.0), (True, "sum", 0.0),
+                                                    (True, "min", 0.0), (True, "min", 0.5)])  # fmt: skip
+def test_residual_gradients_match_finite_differences(metres, outside, margin):
+    K = torch.tensor([[360.0, 0.0, 256.0], [0.0, 360.0, 80.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
     g = torch.Generator().manual_seed(0)
-    X = (torch.rand(1, 1, 300, 3, generator=g, dtype=torch.float64) - 0.5) * 20 + torch.tensor([0.0, 0.0, 8.0], dtype=torch.float64)
-    for outside, margin in (("sum", 0.0), ("min", 0.0), ("min", 0.5)):
-        problem = _Problem(X[0], torch.zeros(1, 300, dtype=torch.float64), torch.ones(1, 300, dtype=torch.float64), K, SIZE,
-                           1.0, 0.1, "l2", 1.0, False, outside=outside, metres=True, margin=margin)  # fmt: skip
-        (_, c1), (_, c0) = problem._terms(X, grad=True)
-        for k in range(3):
-            step = torch.zeros(3, dtype=torch.float64)
-            step[k] = 1e-6
-            (r1p, _), (r0p, _) = problem._terms(X + step, grad=False)
-            (r1m, _), (r0m, _) = problem._terms(X - step, grad=False)
-            assert torch.allclose((r1p - r1m) / 2e-6, c1[..., k], atol=1e-5)
-            assert torch.allclose((r0p - r0m) / 2e-6, c0[..., k], atol=1e-5)
+    X = (torch.rand(300, 3, generator=g, dtype=torch.float64) - 0.5) * 20 + torch.tensor([0.0, 0.0, 8.0], dtype=torch.float64)
+
+    def residuals(X, grad=False):
+        alpha = 1.0 if metres else 10.0
+        return frustum_residuals(X, K, SIZE, alpha, 0.1, outside, metres=metres, margin=margin, grad=grad)
+
+    (_, c1), (_, c0) = residuals(X, grad=True)
+    for k in range(3):
+        step = torch.zeros(3, dtype=torch.float64)
+        step[k] = 1e-6
+        (r1p, _), (r0p, _) = residuals(X + step)
+        (r1m, _), (r0m, _) = residuals(X - step)
+        assert torch.allclose((r1p - r1m) / 2e-6, c1[..., k], atol=1e-5)
+        assert torch.allclose((r0p - r0m) / 2e-6, c0[..., k], atol=1e-5)
 
 
 def test_margin_is_a_dead_zone_that_counts_as_explained():
+    # (the boundary hypothesis's problem)
     points, G_gt, K, labels = synthetic_scene(1, n=2048, seed=8)
     nudged = yaw_translation_pose(torch.tensor(0.0), torch.tensor([0.3, 0.0, 0.0])) @ G_gt[0]
     poses = torch.stack([G_gt[0], nudged])[None].double()
     for margin, zero in ((0.0, False), (1.0, True)):
-        problem = _Problem(points, labels.float(), torch.ones(1, 2048), K, SIZE, 1.0, 0.1, "cauchy", 1.0, False,
-                           outside="min", metres=True, margin=margin)  # fmt: skip
+        problem = FrustumProblem(points, labels, K, SIZE, 1.0, 0.1, 1.0, "min", metres=True, margin=margin)
         cost, count = problem.cost(poses), problem.agreement(poses)
         assert cost[0, 0] == 0 and count[0, 0] == 2048
         # 0.3 m sideways contradicts some labels by less than 1 m
         assert (cost[0, 1] == 0) == zero and (count[0, 1] == 2048) == zero
-
-
-def test_margin_in_metres_recovers_the_pose_under_boundary_flips():
-    # Flips within 2 m of the side faces defeat the pixel cost (the camera
-    # backs off to take in the flipped points near it); a 2 m dead zone in
-    # metres ignores exactly those disagreements.
-    points, G_gt, K, labels = synthetic_scene(2, seed=9)
-    noisy = flip_near_boundary(labels, points, G_gt, K, SIZE, 2.0, generator=torch.Generator().manual_seed(0))
-    solver = InverseProjectionSolver(residual_units="metres", outside_residual="min", margin=2.0)
-    assert success(solver(points, noisy, K, SIZE), G_gt).all()
-    assert not success(InverseProjectionSolver()(points, noisy, K, SIZE), G_gt).any()
 
 
 def test_boundary_margin_recovers_the_pose_under_boundary_flips_and_keeps_clean_labels_exact():
@@ -221,29 +191,12 @@ def test_boundary_margin_trace_has_the_dead_zone_stage():
 def test_coarse_outside_residual_is_the_subsample_problems():
     points, G_gt, K, labels = synthetic_scene(1, seed=9)
     solver = InverseProjectionSolver(outside_residual="min", coarse_outside_residual="sum")
-    sub, _ = solver.starts(points, labels.float(), K, SIZE, torch.Generator().manual_seed(0))
-    full = solver._problem(points, labels.float(), torch.ones(1, points.shape[1]), K, SIZE)
+    sub, _ = solver.starts(points, labels, K, SIZE, torch.Generator().manual_seed(0))
+    full = solver._problem(points, labels, K, SIZE)
     assert sub.outside == "sum" and full.outside == "min"
-    assert InverseProjectionSolver(outside_residual="min").starts(points, labels.float(), K, SIZE, torch.Generator())[0].outside == "min"
+    assert InverseProjectionSolver(outside_residual="min").starts(points, labels, K, SIZE, torch.Generator())[0].outside == "min"
     with pytest.raises(ValueError, match="coarse_outside_residual"):
         InverseProjectionSolver(coarse_outside_residual="max")
-
-
-def test_inlier_refinement_drops_the_labels_the_pose_contradicts():
-    points, G_gt, K, labels = synthetic_scene(1, seed=11)
-    noisy = flip_random(labels, 0.05, torch.Generator().manual_seed(2))
-    solver = InverseProjectionSolver(outside_residual="min", selection="consensus", inlier_threshold=20.0)
-    trace = solver.trace(points[0], noisy[0], K[0], SIZE)
-    before, last = trace.stages[-2], trace.stages[-1]
-    assert last.name == "2D, inliers (<= 20)" and last.chosen == 0
-    # it starts from the chosen pose and its result is kept only if no worse
-    assert torch.allclose(last.poses[0, 0], before.poses[-1, before.chosen])
-    refined = last.poses[-1, 0].to(trace.result.pose.dtype)
-    assert torch.allclose(trace.result.pose, refined) or torch.allclose(trace.result.pose, before.poses[-1, before.chosen].to(refined.dtype))
-    errors = registration_errors(trace.result.pose[None], G_gt)
-    assert errors["rte"].item() < 0.5 and errors["rre"].item() < 2.0
-    with pytest.raises(ValueError, match="inlier_threshold"):
-        InverseProjectionSolver(inlier_threshold=-1.0)
 
 
 def test_boundary_margin_is_validated():
@@ -253,15 +206,14 @@ def test_boundary_margin_is_validated():
         InverseProjectionSolver(boundary_margin=-1.0, selection="consensus")
     for option in ("boundary_top", "boundary_iterations"):
         with pytest.raises(ValueError, match=option):
-            InverseProjectionSolver(boundary_margin=2.0, selection="consensus", **{option: 0})
+            SolverSchedule(**{option: 0})
 
 
-def test_cell_bounds_are_the_dilated_cells_clipped_to_the_image():
-    solver = InverseProjectionSolver(grid_cells=True, cell=32, cell_dilation=4.0)
+def test_cell_bounds_are_the_cells_and_the_image_without_a_cell():
     # a 160 x 512 image has 16 columns of 32 px: cell 17 is row 1, column 1
-    u0, u1, v0, v1 = solver._cell_bounds(torch.tensor([[17, 0, -1]]), SIZE)
-    assert [u0[0, 0].item(), u1[0, 0].item(), v0[0, 0].item(), v1[0, 0].item()] == [28.0, 68.0, 28.0, 68.0]
-    assert [u0[0, 1].item(), v0[0, 1].item()] == [0.0, 0.0]  # clipped at the image border
+    u0, u1, v0, v1 = cell_bounds(torch.tensor([[17, 0, -1]]), SIZE, 32)
+    assert [u0[0, 0].item(), u1[0, 0].item(), v0[0, 0].item(), v1[0, 0].item()] == [32.0, 64.0, 32.0, 64.0]
+    assert [u0[0, 1].item(), u1[0, 1].item(), v0[0, 1].item(), v1[0, 1].item()] == [0.0, 32.0, 0.0, 32.0]
     assert [u0[0, 2].item(), u1[0, 2].item(), v0[0, 2].item(), v1[0, 2].item()] == [0.0, 512.0, 0.0, 160.0]
 
 
@@ -273,9 +225,8 @@ def test_grid_cells_constrain_the_pose_more_than_the_frustum():
     poses = torch.stack([G_gt[0], turned])[None].double()
     plain = InverseProjectionSolver()
     gridded = InverseProjectionSolver(grid_cells=True)
-    inside = labels.float()
-    frustum_cost = plain._problem(points, inside, torch.ones_like(inside), K, SIZE).cost(poses)
-    cell_cost = gridded._problem(points, inside, torch.ones_like(inside), K, SIZE, cells).cost(poses)
+    frustum_cost = plain._problem(points, labels, K, SIZE).cost(poses)
+    cell_cost = gridded._problem(points, labels, K, SIZE, cells).cost(poses)
     assert frustum_cost[0, 0] == 0 and cell_cost[0, 0] == 0
     assert cell_cost[0, 1] > 3 * frustum_cost[0, 1] > 0
     assert gridded.name == "InverseProjectionCells2D" and gridded.label_kind == "grid"
@@ -290,13 +241,6 @@ def test_grid_cells_recover_the_pose_under_noisy_cells():
     noisy = torch.where(wrong, (cells + torch.where(torch.rand(cells.shape, generator=g) < 0.5, 1, -1)).clamp(0, 79), cells)
     result = InverseProjectionSolver(grid_cells=True, outside_residual="min", selection="consensus")(points, noisy, K, SIZE)
     assert success(result, G_gt).all()
-
-
-def test_grid_cells_need_pixel_residuals_and_hard_labels():
-    with pytest.raises(ValueError, match="grid_cells"):
-        InverseProjectionSolver(grid_cells=True, residual_units="metres")
-    with pytest.raises(ValueError, match="grid_cells"):
-        InverseProjectionSolver(grid_cells=True, soft_labels=True)
 
 
 def test_shift_cells_moves_to_a_neighbouring_cell_at_the_given_rate():

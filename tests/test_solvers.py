@@ -1,4 +1,5 @@
 import math
+from dataclasses import asdict
 
 import pytest
 import torch
@@ -15,10 +16,13 @@ from deepi2p.geometry import (
     registration_success,
     yaw_translation_pose,
 )
+from deepi2p.configurable import build_from_config
 from deepi2p.solvers import (
+    FrustumCost,
     GridPnPSolver,
     InverseProjectionSolver,
     PoseSolver,
+    SolverSchedule,
     corrupt_labels,
     flip_far_edges,
     flip_near_boundary,
@@ -92,17 +96,18 @@ def test_inverse_projection_on_real_kitti(kitti_sample):
         assert registration_errors(result.pose, batch["G_gt"])["rte"].median() < 0.3
 
 
-def test_soft_labels_recover_the_pose():
+def test_probabilities_are_thresholded_at_one_half():
     points, G_gt, K, labels = synthetic_scene(2, seed=1)
-    probability = torch.where(labels, 0.8, 0.2)
-    result = InverseProjectionSolver(soft_labels=True)(points, probability, K, SIZE)
-    assert success(result, G_gt).all()
+    probability = torch.where(labels, 0.8, 0.3)
+    solver = InverseProjectionSolver(num_inits=10, schedule=SolverSchedule(coarse_iterations=10, iterations=10))
+    result = solver(points, probability, K, SIZE)
+    assert torch.equal(result.pose, solver(points, labels, K, SIZE).pose) and success(result, G_gt).all()
 
 
 def test_init_pose_is_used_as_a_start():
     points, G_gt, K, labels = synthetic_scene(2, seed=2)
     # One random start and no grid rarely finds the basin; the given pose does.
-    solver = InverseProjectionSolver(num_inits=1, grid_size=0, refine_top=1)
+    solver = InverseProjectionSolver(num_inits=1, schedule=SolverSchedule(grid_size=0, refine_top=1))
     near_truth = yaw_translation_pose(torch.full((2,), 0.05), torch.zeros(2, 3)) @ G_gt
     assert success(solver(points, labels, K, SIZE, init_pose=near_truth), G_gt).all()
 
@@ -111,10 +116,11 @@ def test_a_local_solver_searches_only_near_the_identity():
     full = InverseProjectionSolver()
     local = full.local(2.0)
     # the coarse grid's 1 m spacing and the starts' density per metre kept
-    assert (local.translation_range, local.grid_size, local.num_inits) == ((2.0, 0.0, 2.0), 5, 12)
-    assert (full.translation_range, full.grid_size, full.num_inits) == ((10.0, 0.0, 10.0), 21, 60)
+    assert (local.translation_range, local.schedule.grid_size, local.num_inits) == ((2.0, 0.0, 2.0), 5, 12)
+    assert (full.translation_range, full.schedule.grid_size, full.num_inits) == ((10.0, 0.0, 10.0), 21, 60)
+    assert local.schedule.iterations == full.schedule.iterations  # the rest of the schedule kept
     assert local.name == full.name and local.config == full.config
-    assert full.local(10.0) is full and full.local(0.5).grid_size == 3 and full.local(0.5).num_inits == 5
+    assert full.local(10.0) is full and full.local(0.5).schedule.grid_size == 3 and full.local(0.5).num_inits == 5
     pnp = GridPnPSolver()
     assert pnp.local(2.0) is pnp  # nothing to narrow
     with pytest.raises(ValueError, match="radius"):
@@ -133,7 +139,7 @@ def test_a_local_solver_searches_only_near_the_identity():
 def test_trace_keeps_every_iteration_and_matches_the_batch_solve():
     points, G_gt, K, labels = synthetic_scene(1, n=2048, seed=5)
     noisy = flip_random(labels, 0.03, torch.Generator().manual_seed(0))
-    solver = InverseProjectionSolver(dof="3d", num_inits=12, coarse_iterations=8, iterations=6)
+    solver = InverseProjectionSolver(dof="3d", num_inits=12, schedule=SolverSchedule(coarse_iterations=8, iterations=6))
     batch = solver(points, noisy, K, SIZE)
     trace = solver.trace(points[0], noisy[0], K[0], SIZE)
     # the same solve: the traced result is the batch-of-one result
@@ -161,7 +167,7 @@ def test_trace_keeps_every_iteration_and_matches_the_batch_solve():
 def test_solver_is_deterministic_given_its_seed():
     points, _, K, labels = synthetic_scene(1, n=2048, seed=3)
     noisy = flip_random(labels, 0.05, torch.Generator().manual_seed(0))
-    solver = dict(seed=7, num_inits=10, coarse_iterations=10, iterations=10)
+    solver = dict(seed=7, num_inits=10, schedule=SolverSchedule(coarse_iterations=10, iterations=10))
     first = InverseProjectionSolver(**solver)(points, noisy, K, SIZE)
     second = InverseProjectionSolver(**solver)(points, noisy, K, SIZE)
     assert torch.equal(first.pose, second.pose) and torch.equal(first.cost, second.cost)
@@ -173,7 +179,8 @@ def test_an_items_pose_does_not_depend_on_its_batch(options):
     points, _, K, labels = synthetic_scene(3, n=2048, seed=4)
     noisy = flip_random(labels, 0.05, torch.Generator().manual_seed(1))
     # few random starts and no grid: the result depends on the draws
-    solver = InverseProjectionSolver(num_inits=4, grid_size=0, refine_top=2, coarse_iterations=10, iterations=10, **options)
+    schedule = SolverSchedule(grid_size=0, refine_top=2, coarse_iterations=10, iterations=10)
+    solver = InverseProjectionSolver(num_inits=4, schedule=schedule, **options)
     batch = solver(points, noisy, K, SIZE)
     reordered = solver(points.flip(0), noisy.flip(0), K, SIZE)
     for b in range(3):
@@ -183,6 +190,20 @@ def test_an_items_pose_does_not_depend_on_its_batch(options):
         assert math.isclose(float(batch.cost[b]), float(alone.cost[0]), rel_tol=1e-5, abs_tol=1e-6)
     # and the three items do not all land on one pose (the draws are shared, not the results)
     assert not torch.allclose(batch.pose[0], batch.pose[1], atol=1e-3)
+
+
+def test_the_settings_are_recorded_as_mappings_and_rebuilt():
+    solver = InverseProjectionSolver(grid_cells=True, schedule=SolverSchedule(iterations=7), frustum_cost=FrustumCost(loss_scale=2.0))
+    init_args = solver.config["init_args"]
+    # plain values, as a checkpoint keeps them and `deepi2p register` parses them
+    assert init_args["schedule"] == asdict(SolverSchedule(iterations=7))
+    assert init_args["frustum_cost"] == asdict(FrustumCost(loss_scale=2.0)) and init_args["grid_cells"] is True
+    rebuilt = build_from_config(solver.config, PoseSolver)
+    assert (rebuilt.schedule, rebuilt.frustum_cost) == (SolverSchedule(iterations=7), FrustumCost(loss_scale=2.0))
+    assert rebuilt.config == solver.config
+    for option in ("boundary_top", "boundary_iterations", "boundary_weight"):
+        with pytest.raises(ValueError, match=option):
+            SolverSchedule(**{option: -1})
 
 
 def test_degenerate_inputs_are_flagged_failures():

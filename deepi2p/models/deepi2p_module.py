@@ -307,6 +307,7 @@ class DeepI2P(RegistrationModule):
         """Keep the solvers as configs with their latest ``val/<name>/success``
         (None before a validation that ran them): not hyperparameters (loading
         does not rebuild them), but what ``deepi2p register`` defaults to."""
+        super().on_save_checkpoint(checkpoint)
         metrics = self._trainer.callback_metrics if self._trainer is not None else {}
 
         def success(name: str) -> float | None:

@@ -1,8 +1,13 @@
 """What DeepI2P and DirectRegression share: the optimiser and its schedule,
-saving their components as configuration, and registration metrics per method."""
+saving their components as configuration, registration metrics per method,
+and the random state in the checkpoint (a resumed run continues the draws of
+an uninterrupted one)."""
 
 from __future__ import annotations
 
+import random
+
+import numpy as np
 import torch
 from lightning.pytorch import LightningModule
 from torch import nn
@@ -12,6 +17,8 @@ from ..geometry import RegistrationMetrics
 from .component import Component
 
 STAGES = ("val", "test")
+# The checkpoint key of the random states (see on_save_checkpoint).
+RNG_KEY = "deepi2p_rng_states"
 
 
 class RegistrationModule(LightningModule):
@@ -61,6 +68,24 @@ class RegistrationModule(LightningModule):
         checkpoint holds no pickled module and ``load_from_checkpoint`` rebuilds
         them; call after ``save_hyperparameters(ignore=[their names, ...])``."""
         self.hparams.update({name: component.config for name, component in components.items()})
+
+    def on_save_checkpoint(self, checkpoint: dict) -> None:
+        """Store the process's random states: training draws its augmentation
+        and shuffling from them, so a run resumed from an epoch's end goes on
+        exactly as the uninterrupted run would have."""
+        _, keys, pos, has_gauss, gauss = np.random.get_state()
+        # tensors and plain numbers only: the CLI reads checkpoints with weights_only
+        numpy_state = {"keys": torch.from_numpy(keys.astype(np.int64)), "pos": pos, "has_gauss": has_gauss, "gauss": gauss}
+        checkpoint[RNG_KEY] = {"torch": torch.get_rng_state(), "numpy": numpy_state, "python": random.getstate()}
+
+    def on_load_checkpoint(self, checkpoint: dict) -> None:
+        states = checkpoint.get(RNG_KEY)
+        if states is None:
+            return
+        torch.set_rng_state(states["torch"])
+        n = states["numpy"]
+        np.random.set_state(("MT19937", n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"], n["gauss"]))
+        random.setstate(states["python"])
 
     def configure_optimizers(self):
         optimizer = torch.optim.Adam(self.parameters(), lr=self.lr)

@@ -1,12 +1,13 @@
 """Pose solvers: frustum labels (or grid labels) + K -> camera pose.
 
 Every solver is a :class:`PoseSolver`; LightningCLI resolves them by class name
-(``class_path: InverseProjectionSolver, init_args: {dof: 2d}``).
+(``class_path: InverseProjectionSolver, init_args: {dof: 2d}``); the
+inverse-projection solver's functional core is :mod:`deepi2p.solvers.core`.
 """
 
 from .base import PoseSolver, SolverResult
 from .grid_pnp import GridPnPSolver
-from .inverse_projection import ROBUST_OPTIONS, InverseProjectionSolver, SolverTrace, TraceStage
+from .inverse_projection import ROBUST_OPTIONS, FrustumCost, InverseProjectionSolver, SolverSchedule, SolverTrace, TraceStage
 from .noise import (
     corrupt_labels,
     flip_far_edges,
@@ -19,10 +20,12 @@ from .noise import (
 
 __all__ = [
     "ROBUST_OPTIONS",
+    "FrustumCost",
     "GridPnPSolver",
     "InverseProjectionSolver",
     "PoseSolver",
     "SolverResult",
+    "SolverSchedule",
     "SolverTrace",
     "TraceStage",
     "corrupt_labels",
