@@ -14,7 +14,7 @@ the own scan as it is and virtually re-scanned. Errors are taken in a frame at
 coordinates the translation of ``inv(G_pred) @ G_gt`` grows with the distance
 to the map's origin).
 
-    python benchmarks/bench_register_map.py --world data/synthetic --sequence 02 \\
+    python benchmarks/bench_register_map.py --world data/synthetic --sequence 03 \\
         --ckpt runs/synthetic/csv/version_0/checkpoints/final.ckpt
 
 Prints a markdown table for benchmarks/RESULTS.md.
@@ -95,7 +95,8 @@ def score(folder: Path, truth: np.ndarray) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--world", type=Path, default=Path("data/synthetic"))
-    parser.add_argument("--sequence", default="02")
+    # configs/synthetic.yaml's test sequence: nothing was chosen on it
+    parser.add_argument("--sequence", default="03", help="the world's sequence to map (default: the demo's test sequence)")
     parser.add_argument("--ckpt", required=True)
     parser.add_argument("--map_step", type=int, default=3, help="every n-th scan goes into the map")
     parser.add_argument("--every", type=int, default=5, help="every n-th image is registered")

@@ -244,6 +244,29 @@ def test_synthetic_configs_validate_and_test_on_different_sequences(config):
     assert val and test and not val & test and not (val | test) & train, module.sequences
 
 
+@pytest.mark.parametrize("config", sorted(p.name for p in (REPO / "configs").glob("*.yaml")))
+def test_no_config_chooses_a_checkpoint_by_a_test_metric(config):
+    # checkpoints are chosen on validation (or not at all: the demo scores its
+    # final weights); a monitor on test/ would select on the test split
+    import yaml
+
+    text = (REPO / "configs" / config).read_text()
+    monitors = []
+
+    def walk(node):
+        if isinstance(node, dict):
+            monitors.extend(v for k, v in node.items() if k == "monitor")
+            for value in node.values():
+                walk(value)
+        elif isinstance(node, list):
+            for value in node:
+                walk(value)
+
+    walk(yaml.safe_load(text))
+    assert all(isinstance(m, str) and m.startswith(("val/", "train/")) for m in monitors), monitors
+    assert "test/" not in text
+
+
 @pytest.mark.slow
 def test_synthetic_world_is_generated_on_first_use(tmp_path):
     synth = pytest.importorskip("deepi2p.synth")
