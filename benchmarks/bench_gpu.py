@@ -27,7 +27,8 @@ import torch
 from lightning.pytorch import Callback, Trainer
 
 from deepi2p.datasets import SyntheticDataModule
-from deepi2p.evaluate import build_parser, evaluate
+from deepi2p.cli.evaluate import build_parser
+from deepi2p.evaluate import evaluate
 
 CONFIG = Path(__file__).resolve().parents[1] / "configs" / "kitti.yaml"
 

@@ -30,8 +30,8 @@ from pathlib import Path
 
 import torch
 
-from deepi2p.demo import trivial_baselines
-from deepi2p.evaluate import build_parser, evaluate, load_checkpoint, run_config, write_outputs
+from deepi2p.cli.evaluate import build_parser
+from deepi2p.evaluate import evaluate, load_checkpoint, run_config, trivial_baselines, write_outputs
 from deepi2p.solvers import GridPnPSolver, InverseProjectionSolver
 
 # (row name, solver): the paper's rows first, then this project's solvers

@@ -31,7 +31,8 @@ import numpy as np
 import torch
 from bench_label_noise import GRID_VARIANTS, VARIANTS
 
-from deepi2p.evaluate import build_parser, load_checkpoint
+from deepi2p.cli.evaluate import build_parser
+from deepi2p.evaluate import load_checkpoint
 from deepi2p.geometry import registration_errors, registration_success
 from deepi2p.solvers import InverseProjectionSolver
 from deepi2p.solvers.core import Dof

@@ -23,18 +23,14 @@ import csv
 import io
 import json
 import math
-import sys
-import time
 from pathlib import Path
 
 import torch
-from jsonargparse import ActionConfigFile, ArgumentParser
 from lightning.pytorch import LightningDataModule, LightningModule
 from tqdm import tqdm
 
 from .datasets.files import write_atomic
-from .datasets.kitti_io import DatasetError, error_message, find_cause
-from .geometry import RegistrationMetrics, invert, pose_yaw, registration_success
+from .geometry import RegistrationMetrics, invert, pose_yaw, random_yaw_pose, registration_errors, registration_success
 
 SUMMARY_KEYS = (
     "n",
@@ -52,34 +48,6 @@ SUMMARY_KEYS = (
 
 class UserError(Exception):
     """Bad input from the user: printed as one line, exit status 2."""
-
-
-def build_parser() -> ArgumentParser:
-    from . import datasets, models, solvers  # noqa: F401  (short class names in configs)
-
-    parser = ArgumentParser(
-        prog="deepi2p evaluate",
-        description="Run the pose solvers on a split and write metrics.json, per_sample.csv and figures.",
-        exit_on_error=True,
-    )
-    parser.add_argument("--config", action=ActionConfigFile, help="config file(s) of `deepi2p fit` (default: the config.yaml that fit saved in the checkpoint's run folder)")
-    parser.add_subclass_arguments(LightningModule, "model", required=True, help="the model (and its solvers)")
-    parser.add_subclass_arguments(LightningDataModule, "data", required=True, help="the data module")
-    # keys of a `deepi2p fit` config (and of the config.yaml a run saves) that evaluation does not use
-    for key in ("trainer", "optimizer", "lr_scheduler"):
-        parser.add_argument(f"--{key}", type=dict | None, default=None, help="accepted from fit configs; unused here")
-    parser.add_argument("--seed_everything", type=int | bool | None, default=None, help="accepted from fit configs")
-    parser.add_argument("--weights_only", type=bool | None, default=None, help="accepted from fit configs")
-    parser.add_argument("--ckpt_path", type=str | None, default=None, help="checkpoint of `deepi2p fit`")
-    parser.add_argument("--oracle", type=bool, default=False, help="give the solvers the ground-truth labels")
-    parser.add_argument("--label_noise", type=float, default=0.0, help="with --oracle: flip each label with this probability")
-    parser.add_argument("--boundary_noise", type=float, default=0.0, help="with --oracle: flip (p=0.5) labels within this many m of the frustum boundary")
-    parser.add_argument("--split", type=str, default="test", help="val or test")
-    parser.add_argument("--max_batches", type=int | None, default=None, help="evaluate only this many batches")
-    parser.add_argument("--device", type=str, default="cpu", help="cpu, cuda, cuda:1, ...")
-    parser.add_argument("--output", type=str, default="runs/evaluate", help="folder for metrics.json, CSV and figures")
-    parser.add_argument("--overwrite", type=bool, default=False, help="replace an earlier evaluation in --output")
-    return parser
 
 
 def check_device(name: str) -> torch.device:
@@ -236,6 +204,38 @@ def evaluate(
     return summary, rows, first
 
 
+def trivial_baselines(datamodule, split: str = "test", seed: int = 0) -> dict:
+    """What a model that learned nothing scores on ``split``: the accuracy of
+    labelling every point outside, and the success rates of two guessed poses:
+    the unperturbed one (identity: what the augmentation is centred on) and a
+    random yaw drawn from the augmentation's own yaw range."""
+    loader = datamodule.test_dataloader() if split == "test" else datamodule.val_dataloader()
+    yaw_range = float(getattr(datamodule, "options", {}).get("rotation_range", (0.0, math.pi, 0.0))[1])
+    generator = torch.Generator().manual_seed(seed)
+    outside = total = pairs = 0
+    successes = {"identity": 0, "random_yaw": 0}
+    for batch in loader:
+        labels = batch["frustum_label"].bool()
+        outside += int((~labels).sum())
+        total += labels.numel()
+        guesses = {
+            "identity": torch.eye(4).expand(len(labels), 4, 4),
+            "random_yaw": random_yaw_pose(len(labels), yaw_range, (0.0, 0.0, 0.0), generator=generator),
+        }
+        for name, guess in guesses.items():
+            errors = registration_errors(guess, batch["G_gt"])
+            successes[name] += int(registration_success(errors["rte"], errors["rre"]).sum())
+        pairs += len(labels)
+    return {
+        "all_outside_accuracy": outside / max(total, 1),
+        "inside_fraction": 1 - outside / max(total, 1),
+        "identity_success_rate": successes["identity"] / max(pairs, 1),
+        "random_yaw_success_rate": successes["random_yaw"] / max(pairs, 1),
+        "random_yaw_range": yaw_range,
+    }
+
+
+
 def format_table(summary: dict) -> str:
     """The metrics as a fixed-width table for the terminal."""
     header = f"{'solver':<28} {'n':>5} {'RTE mean':>9} {'RTE med':>8} {'RRE mean':>9} {'RRE med':>8} {'success':>8} {'s/frame':>8}"
@@ -298,17 +298,6 @@ def _finite(value):
     return value
 
 
-def _flag(argv: list[str], name: str) -> str | None:
-    """The value of ``name`` in ``argv`` (``--name V`` or ``--name=V``; the last wins)."""
-    value = None
-    for i, arg in enumerate(argv):
-        if arg == name and i + 1 < len(argv):
-            value = argv[i + 1]
-        elif arg.startswith(name + "="):
-            value = arg.split("=", 1)[1]
-    return value
-
-
 def run_config(ckpt_path: str) -> Path | None:
     """The ``config.yaml`` that ``deepi2p fit`` saved in the run folder of
     ``ckpt_path`` (``<run>/checkpoints/x.ckpt`` -> ``<run>/config.yaml``), or None."""
@@ -317,62 +306,3 @@ def run_config(ckpt_path: str) -> Path | None:
             return folder / "config.yaml"
     return None
 
-
-def main(argv: list[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    parser = build_parser()
-    if not any(a.split("=")[0] in ("--config", "--model", "--data", "-h", "--help", "--print_config") for a in argv):
-        ckpt_path = _flag(argv, "--ckpt_path")
-        saved = run_config(ckpt_path) if ckpt_path else None
-        if saved is None:
-            beside = f"; no config.yaml in the run folder of {ckpt_path}" if ckpt_path else ""
-            print(f"deepi2p evaluate: error: give --config CONFIG (the config of `deepi2p fit`){beside}", file=sys.stderr)
-            return 2
-        # the run's own config first, so the command line still overrides it
-        print(f"deepi2p evaluate: using the run's config {saved}")
-        argv = ["--config", str(saved), *argv]
-    cfg = parser.parse_args(argv)
-    output = Path(cfg.output)
-    if cfg.ckpt_path is not None or cfg.oracle:
-        # the checkpoint's weights replace the ImageNet ones (and oracle labels
-        # need none): an evaluation machine, often offline, need not fetch them
-        for key, value in (("pretrained", False), ("weights_path", None)):
-            if f"model.init_args.image_encoder.init_args.{key}" in cfg:
-                cfg[f"model.init_args.image_encoder.init_args.{key}"] = value
-    try:
-        if (output / "metrics.json").exists() and not cfg.overwrite:
-            raise UserError(f"{output / 'metrics.json'} exists: choose another --output or pass --overwrite true")
-        check_device(cfg.device)
-        if cfg.ckpt_path is None and not cfg.oracle:
-            raise UserError("give --ckpt_path CHECKPOINT, or --oracle true to evaluate the solvers on ground-truth labels")
-        objects = parser.instantiate(cfg)
-        model, datamodule = objects.model, objects.data
-        if not hasattr(model, "solve"):
-            raise UserError(f"{type(model).__name__} has no solve hook: it cannot be evaluated")
-        if cfg.ckpt_path is not None:
-            load_checkpoint(model, cfg.ckpt_path)
-        if cfg.oracle:
-            model.configure_oracle(True, cfg.label_noise, cfg.boundary_noise)
-        summary, rows, first = evaluate(model, datamodule, cfg.split, cfg.max_batches, cfg.device)
-        summary.update(checkpoint=cfg.ckpt_path, oracle=cfg.oracle, label_noise=cfg.label_noise, boundary_noise=cfg.boundary_noise)
-        write_outputs(output, summary, rows, first)
-    except UserError as error:
-        print(f"deepi2p evaluate: error: {error}", file=sys.stderr)
-        return 2
-    except Exception as error:
-        # a data or set-up problem, also when jsonargparse wrapped it while
-        # building the model or the data: its own message, no traceback
-        from .models import WeightsUnavailableError
-
-        cause = find_cause(error, (DatasetError, FileNotFoundError, WeightsUnavailableError))
-        if cause is None and not isinstance(error, ValueError):
-            raise
-        print(f"deepi2p evaluate: error: {error_message(cause or error)}", file=sys.stderr)
-        return 2
-    print(format_table(summary))
-    print(f"wrote {output / 'metrics.json'}, per_sample.csv, histograms.png, classification.png, iterations.png, yaw_errors.png, accuracy_by_yaw.png")
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -1,4 +1,4 @@
-"""``deepi2p register``: the pose of one camera image in one point cloud.
+"""The pose of one camera image in one point cloud (``deepi2p register``).
 
 Runs a trained DeepI2P checkpoint on the pair, solves the pose with the chosen
 solver, prints the 4 x 4 pose (point-cloud frame -> camera frame) and its cost,
@@ -17,18 +17,14 @@ import json
 import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal, Optional, Union
+from typing import Optional
 
 import numpy as np
 import torch
-import yaml
-from jsonargparse import ArgumentParser
-from jsonargparse.typing import NonNegativeInt, PositiveFloat
 
-from .configurable import build_from_config
 from .datasets.files import write_atomic
 from .datasets.kitti_io import DatasetError, read_calib
-from .evaluate import UserError, check_device, read_checkpoint
+from .evaluate import UserError
 from .solvers import ROBUST_OPTIONS, PoseSolver
 
 
@@ -64,6 +60,7 @@ def checkpoint_solver(checkpoint: dict) -> tuple[dict, str]:
     recorded ``val/<name>/success`` (the first configured on a tie, or when
     none was recorded); :data:`DEFAULT_SOLVER` for a checkpoint without
     solvers, or whose solver this installation cannot build."""
+    from .models import as_component
     from .models.deepi2p_module import SOLVERS_KEY
 
     entries = [e for e in checkpoint.get(SOLVERS_KEY) or [] if isinstance(e, dict) and "config" in e]
@@ -73,7 +70,7 @@ def checkpoint_solver(checkpoint: dict) -> tuple[dict, str]:
     # max keeps the first of equals: the configured order breaks ties
     chosen = max(scored, key=lambda e: e["val_success"]) if scored else entries[0]
     try:
-        build_from_config(chosen["config"], PoseSolver)
+        as_component(chosen["config"], PoseSolver)
     except Exception as error:  # a solver of another version or of the user's own module
         return DEFAULT_SOLVER, f"the configs' robust solver: the checkpoint's {chosen.get('name')} cannot be built here ({type(error).__name__}: {error})"
     config = chosen["config"]
@@ -81,16 +78,6 @@ def checkpoint_solver(checkpoint: dict) -> tuple[dict, str]:
         return config, "the checkpoint's first solver; no validation success recorded"
     others = ", ".join(f"{e['name']} {e['val_success']:.1%}" for e in scored if e is not chosen)
     return config, f"the checkpoint's best validated solver, val success {chosen['val_success']:.1%}" + (f" (vs {others})" if others else "")
-
-
-def _argument(argv: list[str], flag: str) -> str | None:
-    """The value of ``flag`` in ``argv`` (``--flag V`` or ``--flag=V``), before parsing."""
-    for i, arg in enumerate(argv):
-        if arg == flag and i + 1 < len(argv):
-            return argv[i + 1]
-        if arg.startswith(flag + "="):
-            return arg[len(flag) + 1 :]
-    return None
 
 
 PREPROCESSING = ("crop_top", "crop_bottom", "image_scale", "num_points", "max_range", "num_nodes1", "num_nodes2", "voxel_size")
@@ -114,75 +101,6 @@ def training_preprocessing(checkpoint: dict) -> tuple[dict, str]:
     settings = {name: saved.get(name, defaults[name]) for name in PREPROCESSING}
     source = f"the checkpoint's {path.rsplit('.', 1)[-1]} settings" if saved else "KITTI's defaults (the checkpoint saved no data settings)"
     return settings, source
-
-
-def build_parser() -> ArgumentParser:
-    from . import solvers  # noqa: F401  (short solver names)
-
-    parser = ArgumentParser(prog="deepi2p register", description=__doc__.splitlines()[0])
-    parser.add_argument("--image", type=Optional[str], default=None, help="camera image (png / jpg); or --pairs")
-    parser.add_argument(
-        "--pairs", type=Optional[str], default=None,
-        help="CSV of many registrations, one per row (the model and each cloud are read once): a header with "
-        "'image' and optionally 'points', 'near_x', 'near_y', 'near_z', 'heading' (empty or absent: the flags' values); "
-        "relative paths are relative to the CSV. Writes NNNNN_<image>.json / .png per row and registrations.csv",
-    )  # fmt: skip
-    parser.add_argument("--points", type=Optional[str], default=None, help="point cloud: .bin (KITTI), .npy (P x 3|4) or .ply (required unless every --pairs row names one)")
-    parser.add_argument("--calib", type=str, required=True, help="KITTI calib.txt, or 9 numbers (K) / 12 numbers (P)")
-    parser.add_argument("--camera", type=int, default=2, help="which P<camera> of a KITTI calib.txt")
-    parser.add_argument("--ckpt", type=str, required=True, help="DeepI2P checkpoint of `deepi2p fit`")
-    parser.add_subclass_arguments(
-        PoseSolver, "solver", default=DEFAULT_SOLVER,
-        help="the pose solver (default: the one the checkpoint validated best, else the KITTI / Oxford configs' "
-        "label-noise-robust InverseProjectionSolver); --solver.init_args.* change the default's options",
-    )  # fmt: skip
-    parser.add_argument(
-        "--reclassify", type=NonNegativeInt, default=0,
-        help="passes of: move the cloud into the estimated camera frame, classify and solve again, one more network "
-        "pass and solve each (default 0, whatever the model was trained with: they correct a pull towards the "
-        "middle of the training perturbations, which is large far from the cloud's origin and heading; with "
-        "--near / --heading priors within a few m / 10 deg one pass gained nothing, benchmarks/RESULTS.md)",
-    )  # fmt: skip
-    parser.add_argument(
-        "--reclassify_radius", type=Optional[Union[PositiveFloat, Literal["full"]]], default=None,
-        help="how far (m) each --reclassify pass's solve searches around the pose before it; 'full': the solver's "
-        "whole search every pass (default: the checkpoint's, 2 m unless it was trained with another)",
-    )  # fmt: skip
-    parser.add_argument("--cloud_axes", type=str, default="lidar", help="lidar (x fwd, y left, z up) or camera (x right, y down, z fwd)")
-    parser.add_argument(
-        "--near", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"),
-        help="the camera's approximate position in the cloud's frame, m (a lidar map: e.g. from GPS; "
-        "the solver searches around it, within its translation_range); default: the cloud's origin (a scan of the car's lidar)",
-    )  # fmt: skip
-    parser.add_argument(
-        "--heading", type=float, default=0.0,
-        help="the camera's approximate viewing direction, degrees counter-clockwise seen from above from the "
-        "cloud's forward axis (x for lidar axes, z for camera axes); matters for a model trained with a small yaw range",
-    )  # fmt: skip
-    # None: the checkpoint's training data settings (what `deepi2p fit` saved)
-    parser.add_argument("--crop_top", type=Optional[int], default=None, help="image rows dropped from the top (default: as in training)")
-    parser.add_argument("--crop_bottom", type=Optional[int], default=None, help="image rows dropped from the bottom (default: as in training)")
-    parser.add_argument("--image_scale", type=Optional[float], default=None, help="image scale (default: as in training)")
-    parser.add_argument("--num_points", type=Optional[int], default=None, help="points sampled from the cloud (default: as in training)")
-    parser.add_argument("--max_range", type=Optional[float], default=None, help="points farther than this are dropped, m (default: as in training)")
-    parser.add_argument("--voxel_size", type=Optional[float], default=None, help="voxel grid (m) before sampling the points, 0: none (default: as in training; Oxford's 0.2)")
-    parser.add_argument(
-        "--virtual_scan", type=Optional[bool], default=None,
-        help="re-sample the cloud as a lidar at --near would scan it (each beam-and-azimuth bin keeps the nearest point), "
-        "so that a lidar map reaches the model spread like the single scans it was trained on; default: on with --near "
-        "(or near_x/y/z in --pairs) unless the model was trained on Oxford's accumulated clouds",
-    )  # fmt: skip
-    parser.add_argument(
-        "--scan_elevation", type=float, nargs=2, default=None, metavar=("TOP", "BOTTOM"),
-        help="the virtual lidar's highest and lowest beam, degrees above the horizon at --near, with --scan_beams evenly "
-        "between (default: a Velodyne HDL-64E's 64 beams, KITTI's lidar: 32 from +2 to -8.33, 32 from -8.83 to -24.8)",
-    )  # fmt: skip
-    parser.add_argument("--scan_beams", type=int, default=64, help="the virtual lidar's beams, with --scan_elevation")
-    parser.add_argument("--scan_columns", type=int, default=1024, help="the virtual scan's azimuth bins over 360 degrees")
-    parser.add_argument("--output", type=str, default="runs/register", help="folder for registration.json / .png (--pairs: registrations.csv and a .json / .png per row)")
-    parser.add_argument("--overwrite", type=bool, default=False, help="replace an earlier registration (or --pairs run) in --output")
-    parser.add_argument("--device", type=str, default="cpu", help="torch device: cpu, cuda, cuda:1, mps")
-    return parser
 
 
 @dataclass
@@ -227,92 +145,6 @@ def read_pairs(path: str | Path, points: Optional[str], near: Optional[list[floa
         except ValueError as error:
             raise UserError(f"{path}, line {line}: {error}") from None
     return jobs
-
-
-def parse_arguments(argv: list[str]):
-    """``(parser, cfg, checkpoint, solver_source)``: the parsed command line, the
-    checkpoint when it was read to pick the default solver (else None: read it
-    later, where a bad path is reported), and why that solver (None: given)."""
-    parser = build_parser()
-    ckpt_path, checkpoint, solver_source = _argument(argv, "--ckpt"), None, None
-    given_class = _argument(argv, "--solver")
-    if given_class is not None:
-        # a class named on the command line starts from its own defaults
-        # (jsonargparse would carry the default solver's shared options over:
-        # GridPnPSolver got the inverse projection's 20 iterations)
-        if given_class.lstrip().startswith("{"):
-            try:
-                given_class = (yaml.safe_load(given_class) or {}).get("class_path")
-            except (yaml.YAMLError, AttributeError):
-                given_class = None  # jsonargparse reports it
-        if isinstance(given_class, str) and given_class:
-            try:
-                parser.set_defaults(solver={"class_path": given_class})
-            except Exception:  # not a solver: parse_args names the choices
-                pass
-    elif ckpt_path is not None and not {"-h", "--help"} & set(argv):
-        # the checkpoint decides the default solver (what its training validated)
-        try:
-            checkpoint = read_checkpoint(ckpt_path)
-        except UserError:
-            pass
-        else:
-            default, solver_source = checkpoint_solver(checkpoint)
-            parser.set_defaults(solver=default)
-    return parser, parser.parse_args(argv), checkpoint, solver_source
-
-
-def main(argv: list[str] | None = None) -> int:
-    from .models import DeepI2P
-
-    argv = sys.argv[1:] if argv is None else list(argv)
-    parser, cfg, checkpoint, solver_source = parse_arguments(argv)
-    output = Path(cfg.output)
-    batch = cfg.pairs is not None
-    try:
-        if batch == (cfg.image is not None):
-            raise UserError("give --image (one registration) or --pairs (a CSV of many), not both or neither")
-        if not batch and cfg.points is None:
-            raise UserError("--points is required with --image")
-        # before the model runs: the default --output is shared by every registration
-        first = output / ("registrations.csv" if batch else "registration.json")
-        if first.exists() and not cfg.overwrite:
-            raise UserError(f"{first} exists: choose another --output or pass --overwrite true")
-        jobs = read_pairs(cfg.pairs, cfg.points, cfg.near, cfg.heading) if batch else [Job(cfg.image, cfg.points, cfg.near, cfg.heading)]
-        device = check_device(cfg.device)
-        solver = parser.instantiate(cfg).solver
-        if checkpoint is None:
-            checkpoint = read_checkpoint(cfg.ckpt)
-        try:
-            hparams = {k: v for k, v in checkpoint.get("hyper_parameters", {}).items() if not k.startswith("_")}
-            hparams["reclassify"] = cfg.reclassify
-            if cfg.reclassify_radius is not None:
-                hparams["reclassify_radius"] = None if cfg.reclassify_radius == "full" else cfg.reclassify_radius
-            model = DeepI2P(**hparams, solvers=[solver])
-            model.load_state_dict(checkpoint["state_dict"])
-        except (KeyError, TypeError, RuntimeError) as error:
-            raise UserError(f"{cfg.ckpt}: not a DeepI2P checkpoint ({type(error).__name__}: {error})") from None
-        K = read_intrinsics(cfg.calib, cfg.camera)
-        pattern = scan_pattern(cfg, checkpoint)
-        settings, source = training_preprocessing(checkpoint)
-        given = {name: cfg[name] for name in PREPROCESSING if cfg.get(name) is not None}
-        settings.update(given)
-        print(f"preprocessing: {', '.join(f'{k} {v:g}' for k, v in settings.items())} "
-              f"({source}{'; given: ' + ', '.join(given) if given else ''})")
-        options = sorted({a.split("=")[0] for a in argv if a.startswith("--solver")})
-        if "--solver" in options or solver_source is None:
-            solver_source = "given"
-        print(f"solver: {solver.name} ({solver_source}{'; given: ' + ', '.join(options) if options else ''})")
-        if pattern is None and cfg.virtual_scan is None and any(job.near is not None for job in jobs):
-            print("virtual scan: off (the model was trained on Oxford's accumulated clouds; --virtual_scan true turns it on)")
-        model = model.to(device).eval()
-        if not batch:
-            register_one(model, solver, jobs[0], K, settings, cfg, device, output / "registration", pattern=pattern)
-            return 0
-    except (UserError, DatasetError, ValueError) as error:
-        print(f"deepi2p register: error: {error}", file=sys.stderr)
-        return 2
-    return register_many(model, solver, jobs, K, settings, cfg, device, output, pattern)
 
 
 def scan_pattern(cfg, checkpoint: dict):
@@ -423,6 +255,3 @@ def register_many(model, solver: PoseSolver, jobs: list[Job], K: np.ndarray, set
           f"{f' ({failed} failed to load: see the error column)' if failed else ''}; wrote {output / 'registrations.csv'}")
     return 2 if failed else 0
 
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -91,7 +91,43 @@ def test_unknown_component_is_a_usage_error(capsys):
         main(["fit", "--config", str(CONFIGS / "synthetic.yaml"), "--model.init_args.fusion", "NoFusoin"])
     assert exit_info.value.code == 2
     err = capsys.readouterr().err
-    assert "NoFusoin" in err and "Traceback" not in err
+    # one line naming the key, the name and the valid choices
+    assert err == "deepi2p: error: model.init_args.fusion: no Fusion 'NoFusoin'; choose one of AttentionFusion, NoFusion\n"
+
+
+def test_unknown_solver_in_yaml_is_one_line_with_the_choices(tmp_path, capsys):
+    config = tmp_path / "typo.yaml"
+    config.write_text("model:\n  init_args:\n    solvers:\n      - class_path: GridPnPSolvr\n")
+    with pytest.raises(SystemExit) as exit_info:
+        main(["fit", "--config", str(CONFIGS / "synthetic.yaml"), "--config", str(config)])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err.splitlines()
+    assert len(err) == 1 and "GridPnPSolvr" in err[0] and "GridPnPSolver, InverseProjectionSolver" in err[0], err
+
+
+def test_no_library_module_imports_the_cli():
+    # the CLI is the roof: deepi2p/cli/ imports the library, never the reverse
+    import ast
+
+    package = REPO / "deepi2p"
+    offenders = []
+    for path in package.rglob("*.py"):
+        if (package / "cli") in path.parents:
+            continue
+        # the package a relative import starts from: deepi2p.models for deepi2p/models/x.py
+        parts = list(path.relative_to(REPO).with_suffix("").parts[:-1])
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom):
+                base = parts[: len(parts) - node.level + 1] if node.level else []
+                modules = [".".join([*base, *([node.module] if node.module else [])])]
+                modules += [f"{modules[0]}.{alias.name}" for alias in node.names]
+            elif isinstance(node, ast.Import):
+                modules = [alias.name for alias in node.names]
+            else:
+                continue
+            if any(m == "deepi2p.cli" or m.startswith("deepi2p.cli.") for m in modules):
+                offenders.append(f"{path.relative_to(REPO)}:{node.lineno}")
+    assert not offenders, offenders
 
 
 def offline(monkeypatch, hub):
@@ -290,11 +326,11 @@ def test_demo_trains_evaluates_and_writes_metrics_into_the_run_folder(tiny_world
 def test_bf16_on_a_cpu_without_native_bf16_trains_in_float32(monkeypatch, caplog):
     # configs/synthetic.yaml trains in bf16-mixed; where the CPU lacks AVX512-BF16 / AMX, oneDNN
     # emulates it (the config's steps 10x slower), so the trainer falls back to 32-true and says so
-    from deepi2p import lightning_cli
+    from deepi2p.cli import lightning_cli
 
     quiet = dict(accelerator="cpu", logger=False, enable_checkpointing=False, enable_progress_bar=False)
     monkeypatch.setattr(lightning_cli, "cpu_has_bf16", lambda: False)
-    with caplog.at_level("WARNING", logger="deepi2p.lightning_cli"):
+    with caplog.at_level("WARNING", logger="deepi2p.cli.lightning_cli"):
         trainer = lightning_cli.DeepI2PTrainer(precision="bf16-mixed", **quiet)
     assert trainer.precision == "32-true"
     assert "no native bf16" in caplog.text and "--trainer.bf16_fallback false" in caplog.text

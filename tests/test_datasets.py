@@ -391,7 +391,7 @@ def test_more_nodes_than_points_is_rejected(world):
 
 def test_sequences_written_as_yaml_numbers_are_folder_names(world):
     # unquoted YAML reads 00 and 07 as the integers 0 and 7, 08 as the string "08"
-    from deepi2p.evaluate import build_parser
+    from deepi2p.cli.evaluate import build_parser
 
     parser = build_parser()
     config = str(Path(__file__).parents[1] / "configs" / "synthetic.yaml")

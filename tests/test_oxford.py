@@ -12,7 +12,7 @@ import torch
 
 from deepi2p.datasets import DatasetError, Oxford, OxfordDataModule
 from deepi2p.datasets.oxford import OXFORD_K, ROBOTCAR_TO_CV
-from deepi2p.datasets.oxford_prepare import main
+from deepi2p.cli.prepare_oxford import main
 
 T0 = 1_400_000_000_000_000  # us
 SPEED = 5.0  # m/s along the vehicle's x (forward)

@@ -312,7 +312,7 @@ def test_register_defaults_to_the_solver_the_checkpoint_validated_best(kitti_sam
 
 
 def test_register_solver_named_on_the_command_line_gets_its_own_defaults(tiny_checkpoint):
-    from deepi2p.register import parse_arguments
+    from deepi2p.cli.register import parse_arguments
 
     base = ["--calib", "c.txt", "--ckpt", str(tiny_checkpoint)]
     # not the default inverse projection's 20 iterations / 10 points (jsonargparse carries shared options over)
@@ -533,7 +533,8 @@ def test_a_map_sample_takes_the_virtual_scan_in_either_cloud_axes(kitti_sample, 
 
 
 def test_register_virtually_scans_a_map_by_default(kitti_sample, tiny_checkpoint, tmp_path, capsys):
-    from deepi2p.register import build_parser, scan_pattern
+    from deepi2p.cli.register import build_parser
+    from deepi2p.register import scan_pattern
 
     M = write_map(kitti_sample, tmp_path / "map.npy", 30.0)
     near = ["--near", *map(str, M[:3, 3]), "--heading", "30"]

@@ -16,7 +16,7 @@ from deepi2p.geometry import (
     registration_success,
     yaw_translation_pose,
 )
-from deepi2p.configurable import build_from_config
+from deepi2p.models import as_component
 from deepi2p.solvers import (
     FrustumCost,
     GridPnPSolver,
@@ -119,7 +119,7 @@ def test_a_local_solver_searches_only_near_the_identity():
     assert (local.translation_range, local.schedule.grid_size, local.num_inits) == ((2.0, 0.0, 2.0), 5, 12)
     assert (full.translation_range, full.schedule.grid_size, full.num_inits) == ((10.0, 0.0, 10.0), 21, 60)
     assert local.schedule.iterations == full.schedule.iterations  # the rest of the schedule kept
-    assert local.name == full.name and local.config == full.config
+    assert local.name == full.name
     assert full.local(10.0) is full and full.local(0.5).schedule.grid_size == 3 and full.local(0.5).num_inits == 5
     pnp = GridPnPSolver()
     assert pnp.local(2.0) is pnp  # nothing to narrow
@@ -198,7 +198,7 @@ def test_the_settings_are_recorded_as_mappings_and_rebuilt():
     # plain values, as a checkpoint keeps them and `deepi2p register` parses them
     assert init_args["schedule"] == asdict(SolverSchedule(iterations=7))
     assert init_args["frustum_cost"] == asdict(FrustumCost(loss_scale=2.0)) and init_args["grid_cells"] is True
-    rebuilt = build_from_config(solver.config, PoseSolver)
+    rebuilt = as_component(solver.config, PoseSolver)
     assert (rebuilt.schedule, rebuilt.frustum_cost) == (SolverSchedule(iterations=7), FrustumCost(loss_scale=2.0))
     assert rebuilt.config == solver.config
     for option in ("boundary_top", "boundary_iterations", "boundary_weight"):

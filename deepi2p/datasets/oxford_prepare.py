@@ -24,7 +24,6 @@ import argparse
 import csv
 import logging
 import math
-import sys
 from pathlib import Path
 
 import cv2
@@ -292,43 +291,6 @@ def find_traversals(raw: Path) -> list[str]:
     return sorted(p.name for p in raw.iterdir() if p.is_dir() and (p / "lms_front").is_dir())
 
 
-def parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog=PROG,
-        description="Build the Oxford RobotCar layout of DeepI2P (clouds every 2 m from 100 m of front "
-        "pushbroom scans, demosaiced centre images, poses, train.txt / val.txt) from the raw release.",
-    )
-    p.add_argument("--raw", type=Path, required=True, help="folder of raw traversals (and extrinsics/)")
-    p.add_argument("--out", type=Path, required=True, help="output folder (the Oxford dataset root)")
-    p.add_argument("--extrinsics", type=Path, help="robotcar-dataset-sdk extrinsics folder (default: RAW/extrinsics)")
-    p.add_argument("--traversals", nargs="+", help="traversal names (default: every RAW subfolder with lms_front/)")
-    p.add_argument("--val", nargs="+", help="validation traversals (default: the last one, given two or more)")
-    p.add_argument("--poses", choices=("auto", "vo", "ins"), default="auto", help="pose source (auto: VO, else INS)")
-    p.add_argument("--cloud-interval", type=float, default=2.0, help="metres between clouds (2)")
-    p.add_argument("--accumulation", type=float, default=100.0, help="metres of scans per cloud (100)")
-    p.add_argument("--voxel", type=float, default=0.1, help="voxel grid in metres, 0 disables (0.1)")
-    p.add_argument("--skip-seconds", type=float, default=20.0, help="seconds left out at the start while VO settles (20)")
-    p.add_argument(
-        "--night-brightness", type=float, default=0.15,
-        help="skip traversals whose mean image brightness (0-1) is below this, 0 disables (0.15)",
-    )  # fmt: skip
-    p.add_argument("--quiet", action="store_true", help="no progress bars")
-    return p
-
-
-def main(argv: list[str] | None = None) -> int:
-    try:
-        args = parser().parse_args(argv)
-    except SystemExit as exit:
-        return int(exit.code or 0)
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s: %(message)s")
-    try:
-        return run(args)
-    except DatasetError as error:
-        print(f"{PROG}: error: {error}", file=sys.stderr)
-        return 2
-
-
 def run(args: argparse.Namespace) -> int:
     if not args.raw.is_dir():
         raise DatasetError(f"{args.raw}: raw folder not found")
@@ -360,6 +322,3 @@ def run(args: argparse.Namespace) -> int:
     log.info("%d traversals prepared in %s (%d for validation)", len(prepared), args.out, len(val))
     return 0
 
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -6,21 +6,27 @@ against (``fusion: NoFusion``); importing this package makes every
 implementation visible.
 """
 
-from .component import Component, build_component, shared_mlp
 from .decoder import Decoder
 from .deepi2p_module import DeepI2P
 from .regression import DirectRegression
 from .fusion import AttentionFusion, Fusion, NoFusion
 from .heads import FrustumHead, GridHead, PairContext
-from .image_encoders import ImageEncoder, ImageFeatures, ResNetEncoder, WeightsUnavailableError, imagenet_state_dict
+from .image_encoders import (
+    ImageEncoder,
+    ImageFeatures,
+    ResNetEncoder,
+    WeightsUnavailableError,
+    imagenet_state_dict,
+    without_pretrained_weights,
+)
+from .layers import shared_mlp
 from .losses import frustum_loss, grid_loss
 from .point_encoders import PointEncoder, PointFeatures, SONetEncoder
 from .point_ops import farthest_point_sampling, gather_features, gather_points, interpolate, knn
-from .registration_module import RegistrationModule
+from .registration_module import RegistrationModule, as_component
 
 __all__ = [
     "AttentionFusion",
-    "Component",
     "Decoder",
     "DeepI2P",
     "DirectRegression",
@@ -36,7 +42,7 @@ __all__ = [
     "RegistrationModule",
     "ResNetEncoder",
     "SONetEncoder",
-    "build_component",
+    "as_component",
     "farthest_point_sampling",
     "frustum_loss",
     "gather_features",
@@ -47,4 +53,5 @@ __all__ = [
     "interpolate",
     "knn",
     "shared_mlp",
+    "without_pretrained_weights",
 ]

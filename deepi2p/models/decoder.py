@@ -3,14 +3,15 @@
 from __future__ import annotations
 
 import torch
+from torch import nn
 
-from .component import Component, shared_mlp
+from .layers import shared_mlp
 from .image_encoders import ImageFeatures
 from .point_encoders import PointFeatures
 from .point_ops import interpolate
 
 
-class Decoder(Component):
+class Decoder(nn.Module):
     """The point-wise decoder (Sec. 4.1, supp. B), coarse to fine.
 
     1. At the ``M2`` nodes: ``[I3, I2~, P3, P2]`` -> shared MLP.

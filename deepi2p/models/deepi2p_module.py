@@ -19,14 +19,13 @@ from ..geometry import invert, transform_points, upright_pose
 from ..solvers import PoseSolver
 from ..solvers.base import SolverResult
 from ..solvers.noise import corrupt_labels, grid_from_frustum
-from .component import build_component
 from .decoder import Decoder
 from .fusion import Fusion
 from .heads import FrustumHead, GridHead
 from .image_encoders import ImageEncoder
 from .losses import frustum_loss, grid_loss
 from .point_encoders import PointEncoder
-from .registration_module import RegistrationModule
+from .registration_module import RegistrationModule, as_component
 
 COMPONENTS = ("point_encoder", "image_encoder", "fusion", "decoder")
 # The reference code multiplies its focal loss by 50 ("coarse_loss_alpha"): with
@@ -55,12 +54,10 @@ class DeepI2P(RegistrationModule):
         point_encoder, image_encoder, fusion, decoder: the swappable parts; their
             channel widths must agree (checked here).
         image_size: ``(H, W)`` of the input images (multiples of 32).
-        solvers: pose solvers run in validation and test. They are evaluation
-            plugins, not hyperparameters: ``load_from_checkpoint`` does not
-            rebuild them (pass ``solvers=``); LightningCLI keeps them in its
-            config, and a checkpoint records their configs and latest
-            validation success under ``SOLVERS_KEY`` (``deepi2p register``'s
-            default solver).
+        solvers: pose solvers run in validation and test. A ``deepi2p fit``
+            checkpoint rebuilds them with the model, and records their configs
+            and latest validation success under ``SOLVERS_KEY`` (``deepi2p
+            register``'s default solver).
         frustum_loss: ``"focal"`` (reference code) or ``"ce"``.
         focal_alpha, focal_gamma: focal-loss parameters (reference: 0.5, 2).
         frustum_weight: weight of the frustum loss against the grid loss;
@@ -123,17 +120,17 @@ class DeepI2P(RegistrationModule):
         reclassify: int = 0,
         reclassify_radius: float | None = 2.0,
     ) -> None:
-        names = [solver.name for solver in solvers or []]
+        solvers = [as_component(solver, PoseSolver) for solver in solvers or []]
+        names = [solver.name for solver in solvers]
         if len(set(names)) != len(names):
             raise ValueError(f"solver names must be unique (they name the log keys), got {names}")
         super().__init__(names, lr, lr_step_epochs, lr_decay, lr_min)
-        self.solvers = list(solvers or [])
-        self.save_hyperparameters(ignore=[*COMPONENTS, "solvers"])
-        self.point_encoder = build_component(point_encoder, PointEncoder)
-        self.image_encoder = build_component(image_encoder, ImageEncoder)
-        self.fusion = build_component(fusion, Fusion)
-        self.decoder = build_component(decoder, Decoder)
-        self._save_components({name: getattr(self, name) for name in COMPONENTS})
+        self.solvers = solvers
+        self._save_hyperparameters((*COMPONENTS, "solvers"))
+        self.point_encoder = as_component(point_encoder, PointEncoder)
+        self.image_encoder = as_component(image_encoder, ImageEncoder)
+        self.fusion = as_component(fusion, Fusion)
+        self.decoder = as_component(decoder, Decoder)
         _check_widths("decoder.point_channels", self.decoder.point_channels, self.point_encoder.out_channels)
         _check_widths("decoder.image_channels", self.decoder.image_channels, self.image_encoder.out_channels)
         self.fusion.check(self.point_encoder.out_channels, self.image_encoder.out_channels, tuple(image_size))
@@ -305,8 +302,8 @@ class DeepI2P(RegistrationModule):
 
     def on_save_checkpoint(self, checkpoint: dict) -> None:
         """Keep the solvers as configs with their latest ``val/<name>/success``
-        (None before a validation that ran them): not hyperparameters (loading
-        does not rebuild them), but what ``deepi2p register`` defaults to."""
+        (None before a validation that ran them): what ``deepi2p register``
+        defaults to, also for a model built in Python."""
         super().on_save_checkpoint(checkpoint)
         metrics = self._trainer.callback_metrics if self._trainer is not None else {}
 

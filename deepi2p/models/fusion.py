@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import torch
+from torch import nn
 
-from .component import Component, shared_mlp
+from .layers import shared_mlp
 from .image_encoders import ImageFeatures
 from .point_encoders import PointFeatures
 
 
-class Fusion(Component):
+class Fusion(nn.Module):
     """Base class (and LightningCLI registry) of image-to-node fusion.
 
     ``forward(image: ImageFeatures, points: PointFeatures) -> (I1~ (B, C_I1, M1),

@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from .component import shared_mlp
+from .layers import shared_mlp
 
 
 class PairContext(nn.Module):

@@ -5,7 +5,9 @@ from __future__ import annotations
 import socket
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from contextlib import contextmanager
+from contextvars import ContextVar
+from typing import Iterator, Literal
 from urllib.error import URLError
 from urllib.parse import urlparse
 
@@ -13,7 +15,6 @@ import torch
 import torchvision
 from torch import nn
 
-from .component import Component
 
 # torchvision's ImageNet statistics: the normalisation belongs to the encoder
 # (CONVENTIONS.md), since the loader hands over images in [0, 1].
@@ -43,7 +44,7 @@ class ImageFeatures:
     I3: torch.Tensor
 
 
-class ImageEncoder(Component):
+class ImageEncoder(nn.Module):
     """Base class (and LightningCLI registry) of image encoders.
 
     ``forward(image (B, 3, H, W) in [0, 1]) -> ImageFeatures``; :attr:`out_channels`
@@ -56,6 +57,22 @@ class ImageEncoder(Component):
 class WeightsUnavailableError(RuntimeError):
     """ImageNet weights that are neither in the torch hub cache nor downloadable
     (an offline machine); the message says where to put the file."""
+
+
+# Set while a checkpoint rebuilds its model: its weights replace ImageNet's.
+_REBUILDING = ContextVar("deepi2p_rebuilding_from_checkpoint", default=False)
+
+
+@contextmanager
+def without_pretrained_weights() -> Iterator[None]:
+    """Within it, :class:`ResNetEncoder` starts from random weights whatever
+    ``pretrained`` / ``weights_path`` say: a checkpoint being loaded holds the
+    trained weights, and loading it must not fetch ImageNet's (nor fail offline)."""
+    token = _REBUILDING.set(True)
+    try:
+        yield
+    finally:
+        _REBUILDING.reset(token)
 
 
 def imagenet_state_dict(arch: str, timeout: float = 10.0) -> dict[str, torch.Tensor]:
@@ -112,9 +129,10 @@ class ResNetEncoder(ImageEncoder):
         if arch not in _ARCHS:
             raise ValueError(f"arch must be one of {sorted(_ARCHS)}, got {arch!r}")
         resnet = _ARCHS[arch][0](weights=None)
-        if weights_path is not None:
+        rebuilding = _REBUILDING.get()
+        if weights_path is not None and not rebuilding:
             resnet.load_state_dict(torch.load(weights_path, map_location="cpu", weights_only=True))
-        elif pretrained:
+        elif pretrained and not rebuilding:
             resnet.load_state_dict(imagenet_state_dict(arch, download_timeout))
         self.stem = nn.Sequential(resnet.conv1, resnet.bn1, resnet.relu, resnet.maxpool, resnet.layer1, resnet.layer2)
         self.layer3 = resnet.layer3
@@ -130,14 +148,6 @@ class ResNetEncoder(ImageEncoder):
             self.project2 = nn.Conv2d(512, c2, 1)
             self.project3 = nn.Linear(512, c3)
             self.out_channels = (c1, c2, c3)
-
-    @property
-    def config(self) -> dict[str, Any]:
-        # The checkpoint holds the trained weights: rebuilding from it must not
-        # fetch ImageNet weights (and must work offline).
-        config = super().config
-        config["init_args"].update(pretrained=False, weights_path=None)
-        return config
 
     def forward(self, image: torch.Tensor) -> ImageFeatures:
         x = self.stem((image - self.mean) / self.std)

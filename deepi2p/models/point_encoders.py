@@ -6,7 +6,9 @@ from dataclasses import dataclass
 
 import torch
 
-from .component import Component, shared_mlp
+from torch import nn
+
+from .layers import shared_mlp
 from .point_ops import farthest_point_sampling, gather_features, gather_points, knn
 
 
@@ -26,7 +28,7 @@ class PointFeatures:
     nodes2: torch.Tensor
 
 
-class PointEncoder(Component):
+class PointEncoder(nn.Module):
     """Base class (and LightningCLI registry) of point-cloud encoders.
 
     ``forward(points (B, N, 3), features (B, N, F), nodes1 (B, M1, 3) | None,

@@ -1,24 +1,49 @@
 """What DeepI2P and DirectRegression share: the optimiser and its schedule,
-saving their components as configuration, registration metrics per method,
-and the random state in the checkpoint (a resumed run continues the draws of
-an uninterrupted one)."""
+hyperparameters that rebuild the model from a ``deepi2p fit`` checkpoint,
+registration metrics per method, and the random state in the checkpoint (a
+resumed run continues the draws of an uninterrupted one)."""
 
 from __future__ import annotations
 
+import inspect
 import random
+from typing import Any, TypeVar
 
 import numpy as np
 import torch
 from lightning.pytorch import LightningModule
+from lightning.pytorch.cli import instantiate_class
 from torch import nn
 from torchmetrics import MeanMetric
 
 from ..geometry import RegistrationMetrics
-from .component import Component
+from .image_encoders import without_pretrained_weights
 
 STAGES = ("val", "test")
 # The checkpoint key of the random states (see on_save_checkpoint).
 RNG_KEY = "deepi2p_rng_states"
+
+T = TypeVar("T")
+
+
+def as_component(value: T | dict[str, Any], base: type[T]) -> T:
+    """``value`` if it is a ``base``; a ``{"class_path", "init_args"}`` mapping
+    (how LightningCLI writes a component, and how checkpoints of deepi2p 0.x
+    store them) built with Lightning's :func:`instantiate_class`."""
+    if isinstance(value, dict):
+        value = instantiate_class((), value)
+    if not isinstance(value, base):
+        raise TypeError(f"expected a {base.__name__}, got {type(value).__name__}")
+    return value
+
+
+def _is_config(value: Any) -> bool:
+    """Plain configuration (what a checkpoint can hold without pickling)."""
+    if isinstance(value, dict):
+        return all(_is_config(v) for v in value.values())
+    if isinstance(value, (list, tuple)):
+        return all(_is_config(v) for v in value)
+    return value is None or isinstance(value, (str, int, float, bool))
 
 
 class RegistrationModule(LightningModule):
@@ -63,11 +88,27 @@ class RegistrationModule(LightningModule):
             metric.update(value.detach(), weight=batch_size)
             self.log(f"{stage}/{name}", metric, on_step=False, on_epoch=True, batch_size=batch_size)
 
-    def _save_components(self, components: dict[str, Component]) -> None:
-        """Store ``components`` in the hyperparameters as their configs, so the
-        checkpoint holds no pickled module and ``load_from_checkpoint`` rebuilds
-        them; call after ``save_hyperparameters(ignore=[their names, ...])``."""
-        self.hparams.update({name: component.config for name, component in components.items()})
+    def _save_hyperparameters(self, components: tuple[str, ...]) -> None:
+        """``save_hyperparameters()`` of the subclass's ``__init__``, keeping the
+        ``components`` arguments only as configuration. Built by LightningCLI
+        (``deepi2p fit``), the hyperparameters are its config, components and
+        solvers as ``{"class_path", "init_args"}``, and
+        :meth:`load_from_checkpoint` rebuilds the model from them alone. Built
+        in Python, the components are modules: they are left out (pass them to
+        :meth:`load_from_checkpoint`), never pickled."""
+        self.save_hyperparameters(frame=inspect.currentframe().f_back)
+        for name in components:
+            if not _is_config(self.hparams.get(name)):
+                self.hparams.pop(name, None)
+                self._hparams_initial.pop(name, None)
+
+    @classmethod
+    def load_from_checkpoint(cls, checkpoint_path, map_location=None, hparams_file=None, strict=None, weights_only=None, **kwargs):
+        """Lightning's, with the image encoder's ImageNet weights not fetched
+        (the checkpoint's replace them; a model trained with ``pretrained:
+        true`` loads offline)."""
+        with without_pretrained_weights():
+            return super().load_from_checkpoint(checkpoint_path, map_location, hparams_file, strict, weights_only, **kwargs)
 
     def on_save_checkpoint(self, checkpoint: dict) -> None:
         """Store the process's random states: training draws its augmentation

@@ -8,10 +8,9 @@ from torch import nn
 
 from ..geometry import make_pose
 from ..solvers.base import SolverResult
-from .component import build_component
 from .image_encoders import ImageEncoder
 from .point_encoders import PointEncoder
-from .registration_module import RegistrationModule
+from .registration_module import RegistrationModule, as_component
 
 COMPONENTS = ("point_encoder", "image_encoder")
 
@@ -47,10 +46,9 @@ class DirectRegression(RegistrationModule):
         lr_min: float = 1e-5,
     ) -> None:
         super().__init__([self.method], lr, lr_step_epochs, lr_decay, lr_min)
-        self.save_hyperparameters(ignore=list(COMPONENTS))
-        self.point_encoder = build_component(point_encoder, PointEncoder)
-        self.image_encoder = build_component(image_encoder, ImageEncoder)
-        self._save_components({name: getattr(self, name) for name in COMPONENTS})
+        self._save_hyperparameters(COMPONENTS)
+        self.point_encoder = as_component(point_encoder, PointEncoder)
+        self.image_encoder = as_component(image_encoder, ImageEncoder)
         self.rotation_weight = rotation_weight
         widths = [self.point_encoder.out_channels[2] + self.image_encoder.out_channels[2], *hidden]
         layers: list[nn.Module] = []

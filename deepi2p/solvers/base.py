@@ -7,11 +7,11 @@ pose. Validation/test hooks run every configured solver
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import inspect
+from dataclasses import asdict, dataclass, is_dataclass
+from typing import Any
 
 import torch
-
-from ..configurable import RecordsConfig
 
 
 @dataclass
@@ -29,18 +29,30 @@ class SolverResult:
     success: torch.Tensor
 
 
-class PoseSolver(RecordsConfig):
+class PoseSolver:
     """Base class (and registry, for LightningCLI) of pose solvers.
 
     Call as ``solver(points (B, N, 3), labels, K (B, 3, 3), image_size (H, W))``.
     ``labels`` is ``(B, N)`` bool or float probability of 'inside the frustum'
     for frustum solvers, or ``(B, N)`` long grid cells (-1 outside) for grid
-    solvers; :attr:`label_kind` says which one a solver wants. :attr:`config`
-    is how it was built (``{"class_path", "init_args"}``): a checkpoint keeps
-    its model's solvers that way.
+    solvers; :attr:`label_kind` says which one a solver wants. A solver keeps
+    each constructor argument as the attribute of that name: :attr:`config` is
+    then its ``{"class_path", "init_args"}`` (a checkpoint records its model's
+    solvers that way).
     """
 
     label_kind: str = "frustum"
+
+    @property
+    def config(self) -> dict[str, Any]:
+        """``{"class_path": "package.module.Class", "init_args": {...}}``, the
+        form LightningCLI reads: every constructor argument's attribute,
+        dataclass settings as plain mappings."""
+        init_args = {}
+        for name in inspect.signature(type(self)).parameters:
+            value = getattr(self, name)
+            init_args[name] = asdict(value) if is_dataclass(value) else list(value) if isinstance(value, tuple) else value
+        return {"class_path": f"{type(self).__module__}.{type(self).__qualname__}", "init_args": init_args}
 
     @property
     def name(self) -> str:

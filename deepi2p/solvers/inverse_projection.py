@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import copy
 import math
-from dataclasses import asdict, dataclass, is_dataclass, replace
+from dataclasses import dataclass, replace
 from typing import Any
 
 import torch
@@ -253,15 +253,6 @@ class InverseProjectionSolver(PoseSolver):
     def name(self) -> str:
         return f"InverseProjection{'Cells' if self.grid_cells else ''}{self.dof.upper()}"
 
-    @property
-    def config(self) -> dict[str, Any]:
-        # the settings as plain mappings: a checkpoint's solver config is
-        # parsed again by jsonargparse (`deepi2p register`), which takes no
-        # dataclass instance there
-        config = super().config
-        config["init_args"] = {k: asdict(v) if is_dataclass(v) else v for k, v in config["init_args"].items()}
-        return config
-
     def local(self, radius: float) -> "InverseProjectionSolver":
         """A copy whose global search covers only ``radius`` m around the
         identity on each axis (``translation_range`` capped at it), with the
@@ -269,7 +260,7 @@ class InverseProjectionSolver(PoseSolver):
         (``schedule.grid_size`` and ``num_inits`` scaled down with the range, at
         least 3 and 5): for a cloud already moved into the frame of an earlier
         estimate, a fraction of the full search's time. The copy keeps
-        :attr:`config` and :attr:`name` (it is the same solver, searching less).
+        :attr:`name` (it is the same solver, searching less).
         ``radius`` at or above the range: the solver itself."""
         if not radius > 0:
             raise ValueError(f"radius must be > 0 m, got {radius}")

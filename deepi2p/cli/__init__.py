@@ -1,8 +1,11 @@
 """The ``deepi2p`` console script.
 
 ``fit``, ``validate``, ``test`` and ``predict`` go to LightningCLI (see
-:mod:`deepi2p.lightning_cli`); the other subcommands are small programs of
-their own, imported only when asked for so ``--help`` stays fast.
+:mod:`deepi2p.cli.lightning_cli`); the other subcommands are small programs of
+their own in this package, imported only when asked for so ``--help`` stays
+fast. Every subcommand's parsing, printing and exit codes live here; the
+library below (``deepi2p.evaluate``, ``deepi2p.register``, ...) never imports
+this package.
 """
 
 from __future__ import annotations
@@ -10,7 +13,7 @@ from __future__ import annotations
 import importlib
 import sys
 
-from . import __version__
+from .. import __version__
 
 LIGHTNING_SUBCOMMANDS = {
     "fit": "train a model (LightningCLI; --config configs/synthetic.yaml)",
@@ -21,12 +24,12 @@ LIGHTNING_SUBCOMMANDS = {
 
 # name -> (module with main(argv) -> int, one-line help)
 SUBCOMMANDS = {
-    "synth": ("deepi2p.synth.cli", "generate a synthetic street world in the KITTI Odometry layout"),
-    "prepare-oxford": ("deepi2p.datasets.oxford_prepare", "build the Oxford RobotCar training layout from the raw release"),
-    "evaluate": ("deepi2p.evaluate", "run the pose solvers on a split, write metrics.json, CSV and histograms"),
-    "register": ("deepi2p.register", "register an image (or a CSV of many) to a point cloud with a trained model"),
-    "report": ("deepi2p.report", "compare runs: Markdown / HTML table and overlaid curves"),
-    "demo": ("deepi2p.demo", "the end-to-end demo on the synthetic world (what `make demo` runs)"),
+    "synth": ("deepi2p.cli.synth", "generate a synthetic street world in the KITTI Odometry layout"),
+    "prepare-oxford": ("deepi2p.cli.prepare_oxford", "build the Oxford RobotCar training layout from the raw release"),
+    "evaluate": ("deepi2p.cli.evaluate", "run the pose solvers on a split, write metrics.json, CSV and histograms"),
+    "register": ("deepi2p.cli.register", "register an image (or a CSV of many) to a point cloud with a trained model"),
+    "report": ("deepi2p.cli.report", "compare runs: Markdown / HTML table and overlaid curves"),
+    "demo": ("deepi2p.cli.demo", "the end-to-end demo on the synthetic world (what `make demo` runs)"),
 }
 
 
@@ -58,11 +61,11 @@ def main(argv: list[str] | None = None) -> int:
         module = importlib.import_module(SUBCOMMANDS[name][0])
         return int(module.main(rest) or 0)
     if name in LIGHTNING_SUBCOMMANDS:
-        from .datasets import DatasetError
-        from .datasets.kitti_io import error_message, find_cause
-        from .evaluate import UserError
+        from ..datasets import DatasetError
+        from ..datasets.kitti_io import error_message, find_cause
+        from ..evaluate import UserError
+        from ..models import WeightsUnavailableError
         from .lightning_cli import run_lightning_cli
-        from .models import WeightsUnavailableError
 
         try:
             run_lightning_cli(argv)

@@ -13,49 +13,13 @@ synthetic world, on a CPU, with nothing downloaded.
 from __future__ import annotations
 
 import argparse
-import json
-import math
 import sys
 import time
 from pathlib import Path
 
-import torch
+from ..evaluate import evaluate, format_table, trivial_baselines, write_outputs
 
-from .evaluate import evaluate, format_table, write_outputs
-from .geometry import random_yaw_pose, registration_errors, registration_success
-
-DEFAULT_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "synthetic.yaml"
-
-
-def trivial_baselines(datamodule, split: str = "test", seed: int = 0) -> dict:
-    """What a model that learned nothing scores on ``split``: the accuracy of
-    labelling every point outside, and the success rates of two guessed poses:
-    the unperturbed one (identity: what the augmentation is centred on) and a
-    random yaw drawn from the augmentation's own yaw range."""
-    loader = datamodule.test_dataloader() if split == "test" else datamodule.val_dataloader()
-    yaw_range = float(getattr(datamodule, "options", {}).get("rotation_range", (0.0, math.pi, 0.0))[1])
-    generator = torch.Generator().manual_seed(seed)
-    outside = total = pairs = 0
-    successes = {"identity": 0, "random_yaw": 0}
-    for batch in loader:
-        labels = batch["frustum_label"].bool()
-        outside += int((~labels).sum())
-        total += labels.numel()
-        guesses = {
-            "identity": torch.eye(4).expand(len(labels), 4, 4),
-            "random_yaw": random_yaw_pose(len(labels), yaw_range, (0.0, 0.0, 0.0), generator=generator),
-        }
-        for name, guess in guesses.items():
-            errors = registration_errors(guess, batch["G_gt"])
-            successes[name] += int(registration_success(errors["rte"], errors["rre"]).sum())
-        pairs += len(labels)
-    return {
-        "all_outside_accuracy": outside / max(total, 1),
-        "inside_fraction": 1 - outside / max(total, 1),
-        "identity_success_rate": successes["identity"] / max(pairs, 1),
-        "random_yaw_success_rate": successes["random_yaw"] / max(pairs, 1),
-        "random_yaw_range": yaw_range,
-    }
+DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / "configs" / "synthetic.yaml"
 
 
 def main(argv: list[str] | None = None) -> int:

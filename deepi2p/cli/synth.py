@@ -6,9 +6,9 @@ import argparse
 import os
 import sys
 
-from .render import SynthConfig
-from .scene import Density
-from .writer import generate
+from ..synth.render import SynthConfig
+from ..synth.scene import Density
+from ..synth.writer import generate
 
 _DESCRIPTION = """\
 Write procedural street scenes as a KITTI Odometry dataset:

@@ -16,10 +16,11 @@ from typing import Any
 
 import torch
 from lightning.pytorch import LightningDataModule, LightningModule, Trainer
-from lightning.pytorch.cli import LightningCLI
+from lightning.pytorch.cli import LightningArgumentParser, LightningCLI
 
 # imported so their classes resolve by short name from YAML
-from . import datasets, loggers, models, solvers  # noqa: F401
+from .. import datasets, loggers, models, solvers  # noqa: F401
+from .errors import OneLineErrors
 
 log = logging.getLogger(__name__)
 
@@ -92,6 +93,10 @@ class DeepI2PTrainer(Trainer):
         )
 
 
+class DeepI2PArgumentParser(OneLineErrors, LightningArgumentParser):
+    """LightningCLI's parser; a mistyped component name is one line with the choices."""
+
+
 class DeepI2PCLI(LightningCLI):
     """LightningCLI that saves the resolved config with each run and resolves
     ``--ckpt_path last`` to the newest ``last.ckpt`` of any earlier version of the
@@ -104,7 +109,7 @@ class DeepI2PCLI(LightningCLI):
         # `deepi2p predict` keeps what it predicts: a writer unless the config has one
         from lightning.pytorch.callbacks import BasePredictionWriter
 
-        from .callbacks import PredictionWriter
+        from ..callbacks import PredictionWriter
 
         if not any(isinstance(c, BasePredictionWriter) for c in self.trainer.callbacks):
             self.trainer.callbacks.append(PredictionWriter())
@@ -127,7 +132,7 @@ class DeepI2PCLI(LightningCLI):
         ckpt_path = kwargs.get("ckpt_path")
         # "best" / "hpc" and a missing file are Lightning's to resolve or report
         if ckpt_path not in (None, "last", "best", "hpc") and Path(ckpt_path).is_file():
-            from .evaluate import check_checkpoint_fits, read_checkpoint
+            from ..evaluate import check_checkpoint_fits, read_checkpoint
 
             check_checkpoint_fits(self.model, read_checkpoint(str(ckpt_path)), str(ckpt_path))
         return kwargs
@@ -143,6 +148,7 @@ def run_lightning_cli(argv: list[str]) -> DeepI2PCLI:
         subclass_mode_model=True,
         subclass_mode_data=True,
         trainer_class=DeepI2PTrainer,
+        parser_class=DeepI2PArgumentParser,
         save_config_kwargs={"overwrite": True},
         args=argv,
     )
