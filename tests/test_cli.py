@@ -13,7 +13,7 @@ from tests.conftest import tiny_fit_args
 
 REPO = Path(__file__).resolve().parents[1]
 CONFIGS = REPO / "configs"
-BASE_CONFIGS = ["kitti.yaml", "oxford.yaml", "synthetic.yaml"]
+BASE_CONFIGS = ["kitti.yaml", "oxford.yaml", "synthetic.yaml", "synthetic_paper.yaml"]
 OVERLAYS = ["no_attention.yaml", "grid_pnp.yaml", "solver_3d.yaml", "regression.yaml"]
 
 
