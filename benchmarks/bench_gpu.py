@@ -28,6 +28,7 @@ from lightning.pytorch import Callback, Trainer
 
 from deepi2p.datasets import SyntheticDataModule
 from deepi2p.cli.evaluate import build_parser
+from deepi2p.models.deepi2p_module import predicted_labels
 from deepi2p.evaluate import evaluate
 
 CONFIG = Path(__file__).resolve().parents[1] / "configs" / "kitti.yaml"
@@ -119,7 +120,7 @@ def main() -> None:
     with torch.autocast(args.device.split(":")[0], dtype=torch.bfloat16, enabled=gpu):
         inference = timed(lambda: model(batch), 5) / B
     out = model(batch)
-    labels = model.solver_labels(batch, out, 0)
+    labels = predicted_labels(out)
     solver = model.solvers[0]
     image_size = tuple(batch["image"].shape[-2:])
     solve = timed(lambda: solver(batch["points"], labels[solver.label_kind], batch["K"], image_size), 3) / B

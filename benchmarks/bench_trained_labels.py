@@ -13,10 +13,10 @@ evaluate``), so the variants differ only in the solver.
 Prints a markdown table for benchmarks/RESULTS.md. ``--true_cells 0.5`` gives
 half of the points the model labels inside correctly (drawn at random) their
 true grid cell first: what the grid variants would do with a better grid head.
-``--reclassify 2`` adds the model's re-classification passes after every
-variant's solve (``DeepI2P(reclassify=2)``: the cloud moved into the estimated
-camera frame, classified and solved again, within ``--reclassify_radius`` m of
-the pose before it); the first pass's labels are still the same for every
+``--reclassify 2`` wraps every variant in two re-classification passes
+(``Reclassified(solver, passes=2)``: the cloud moved into the estimated camera
+frame, classified and solved again, within ``--reclassify_radius`` m of the
+pose before it); the first pass's labels are still the same for every
 variant. ``--dof 3d`` solves every variant in 6 DoF (the paper's Inv.Proj. 3D).
 """
 
@@ -34,7 +34,8 @@ from bench_label_noise import GRID_VARIANTS, VARIANTS
 from deepi2p.cli.evaluate import build_parser
 from deepi2p.evaluate import load_checkpoint
 from deepi2p.geometry import registration_errors, registration_success
-from deepi2p.solvers import InverseProjectionSolver
+from deepi2p.models.deepi2p_module import predicted_labels
+from deepi2p.solvers import InverseProjectionSolver, Reclassified
 from deepi2p.solvers.core import Dof
 
 # what a re-classification pass needs of each pair besides the labels
@@ -62,7 +63,7 @@ def model_labels(config: str, ckpt_path: str, seed: int | None = None, keep_inpu
     keep.update({key: [] for key in inputs})
     with torch.no_grad():
         for batch_idx, batch in enumerate(datamodule.test_dataloader()):
-            labels = model.solver_labels(batch, model(batch), batch_idx)
+            labels = predicted_labels(model(batch))
             for key, value in (("points", batch["points"]), ("prob", labels["frustum"].float()), ("grid", labels["grid"]),
                                ("truth", batch["frustum_label"].bool()), ("true_grid", batch["grid_label"]),
                                ("K", batch["K"]), ("G_gt", batch["G_gt"])):  # fmt: skip
@@ -109,12 +110,12 @@ def main() -> None:
     )  # fmt: skip
     parser.add_argument(
         "--reclassify", type=int, default=0, metavar="PASSES",
-        help="re-classification passes after each solve, as DeepI2P(reclassify=PASSES) (default 0: labels of one pass)",
+        help="re-classification passes after each solve, as Reclassified(solver, PASSES) (default 0: labels of one pass)",
     )  # fmt: skip
     parser.add_argument(
-        "--reclassify_radius", type=radius, default=argparse.SUPPRESS, metavar="M",
-        help="how far (m) each pass's solve searches around the pose before it, as DeepI2P(reclassify_radius=M); "
-        "'none': the solver's full search every pass (default: the config's model, 2 m in configs/synthetic.yaml)",
+        "--reclassify_radius", type=radius, default=2.0, metavar="M",
+        help="how far (m) each pass's solve searches around the pose before it, as Reclassified(radius=M); "
+        "'none': the solver's full search every pass (default 2, as configs/synthetic.yaml)",
     )  # fmt: skip
     parser.add_argument(
         "--dof", choices=get_args(Dof), default="2d",
@@ -132,8 +133,6 @@ def main() -> None:
     data = {key: torch.cat([split[key] for split in splits]) for key in splits[0] if key not in ("image_size", "model")}
     data["image_size"] = splits[0]["image_size"]
     model = splits[0].get("model")
-    if model is not None and hasattr(args, "reclassify_radius"):
-        model.reclassify_radius = args.reclassify_radius
     predicted, truth = data["prob"] > 0.5, data["truth"]
     n = len(truth)
     both = predicted & truth  # the points whose cell the grid variants use and the truth defines
@@ -143,7 +142,7 @@ def main() -> None:
         data["grid"] = torch.where(both & draw, data["true_grid"], data["grid"])
         cells += f" ({cells_right(data['grid'], data['true_grid'], both):.2%} with --true_cells {args.true_cells:g})"
     print(f"machine: {platform.processor() or platform.machine()}, {torch.get_num_threads()} threads, torch {torch.__version__}")
-    print(f"{n} test pairs (test-draw seeds: {args.seeds or 'the config'}), {args.reclassify} re-classification passes{f' (radius {model.reclassify_radius} m)' if args.reclassify else ''}; model labels: frustum accuracy {(predicted == truth).float().mean():.2%}, "
+    print(f"{n} test pairs (test-draw seeds: {args.seeds or 'the config'}), {args.reclassify} re-classification passes{f' (radius {args.reclassify_radius} m)' if args.reclassify else ''}; model labels: frustum accuracy {(predicted == truth).float().mean():.2%}, "
           f"inside IoU {both.sum() / (predicted | truth).sum():.2%}, {cells}\n")  # fmt: skip
     print(f"| InverseProjectionSolver (dof {args.dof}) | success | RTE mean / median (m) | RRE mean / median (deg) | s / frame |")
     print("|---|---|---|---|---|")
@@ -153,12 +152,13 @@ def main() -> None:
         poses, start = [], time.perf_counter()
         for i in range(0, n, args.batch_size):
             items = slice(i, i + args.batch_size)
-            result = solver(data["points"][items], labels[items], data["K"][items], data["image_size"])
             if keep_inputs:
                 batch = {key: data[key][items] for key in MODEL_INPUTS}
+                wrapped = Reclassified(solver, args.reclassify, args.reclassify_radius)
                 with torch.no_grad():
-                    for _ in range(args.reclassify):
-                        result = model.reclassified(batch, result, solver, 0)
+                    result = wrapped.solve(batch, {solver.label_kind: labels[items]}, lambda moved: predicted_labels(model(moved)))
+            else:
+                result = solver(data["points"][items], labels[items], data["K"][items], data["image_size"])
             poses.append(result.pose)
         seconds = (time.perf_counter() - start) / n
         errors = registration_errors(torch.cat(poses), data["G_gt"])

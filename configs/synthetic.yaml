@@ -91,28 +91,36 @@ model:
     frustum_context: 64
     grid_context: 64
     solvers:
-      # the label-noise-robust variant (benchmarks/RESULTS.md, "Label noise"):
-      # continuous outside residual, inits chosen by the Eq. 8 label count,
-      # and each point labelled inside held to its predicted grid cell (the
-      # classifier's second head): 89.2% vs 74.0% with the paper's cost on
-      # this config's model, 600 test pairs (with the paper's per-point heads
-      # 63.3% vs 44.5%; benchmarks/RESULTS.md, "Trained-model labels")
-      - class_path: deepi2p.solvers.InverseProjectionSolver
+      # each solver followed by one pass of: move the cloud into the estimated
+      # camera frame, classify it again, solve again (the classifier's errors
+      # pull the pose towards the middle of its training perturbations; from
+      # nearer, less): 93.0% vs 89.7% for the grid-cell solver on 600 test
+      # pairs, two passes 94.0% (benchmarks/RESULTS.md, "Re-classification
+      # passes"); the pass's solve searches within 2 m of the first pose: as
+      # many pairs (93.3%) at 0.6x a full solve's time
+      - class_path: deepi2p.solvers.Reclassified
         init_args:
-          dof: 2d
-          outside_residual: min
-          selection: consensus
-          grid_cells: true
-      - class_path: deepi2p.solvers.GridPnPSolver
-    # after each solve, one pass of: move the cloud into the estimated camera
-    # frame, classify it again, solve again (the classifier's errors pull the
-    # pose towards the middle of its training perturbations; from nearer,
-    # less): 93.0% vs 89.7% for the grid-cell solver on 600 test pairs, two
-    # passes 94.0% (benchmarks/RESULTS.md, "Re-classification passes"); the
-    # pass's solve searches within 2 m of the first pose: as many pairs (93.3%)
-    # at 0.6x a full solve's time ("Local re-classification solves")
-    reclassify: 1
-    reclassify_radius: 2.0
+          # the label-noise-robust variant (benchmarks/RESULTS.md, "Label
+          # noise"): continuous outside residual, inits chosen by the Eq. 8
+          # label count, and each point labelled inside held to its predicted
+          # grid cell (the classifier's second head): 89.2% vs 74.0% with the
+          # paper's cost on this config's model, 600 test pairs (with the
+          # paper's per-point heads 63.3% vs 44.5%; "Trained-model labels")
+          solver:
+            class_path: deepi2p.solvers.InverseProjectionSolver
+            init_args:
+              dof: 2d
+              outside_residual: min
+              selection: consensus
+              grid_cells: true
+          passes: 1
+          radius: 2.0
+      - class_path: deepi2p.solvers.Reclassified
+        init_args:
+          solver:
+            class_path: deepi2p.solvers.GridPnPSolver
+          passes: 1
+          radius: 2.0
     lr: 0.002
     lr_step_epochs: 13
     solve_every_n_epochs: 1

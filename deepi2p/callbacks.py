@@ -123,8 +123,10 @@ class FigureCallback(Callback):
                     title=f"epoch {trainer.current_epoch}: frustum classification",
                 )
                 solvers = getattr(pl_module, "solvers", [])
-                if solvers and hasattr(pl_module, "solver_labels"):
-                    labels = pl_module.solver_labels(batch, out, 0)
+                if solvers:
+                    from .models.deepi2p_module import predicted_labels
+
+                    labels = predicted_labels(out)
                     path = solver_iterations_figure(solvers, batch, labels, folder / f"{epoch}_iterations.png")
                     if path is not None:
                         written["iterations"] = path

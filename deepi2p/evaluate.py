@@ -31,6 +31,7 @@ from tqdm import tqdm
 
 from .datasets.files import write_atomic
 from .geometry import RegistrationMetrics, invert, pose_yaw, random_yaw_pose, registration_errors, registration_success
+from .solvers import OracleLabels
 
 SUMMARY_KEYS = (
     "n",
@@ -122,8 +123,11 @@ def evaluate(
     split: str = "test",
     max_batches: int | None = None,
     device: str = "cpu",
+    labels: OracleLabels | None = None,
 ) -> tuple[dict, list[dict], dict]:
-    """Evaluate ``model`` (its ``solve`` hook) on a split of ``datamodule``.
+    """Evaluate ``model`` (its ``solve`` hook) on a split of ``datamodule``,
+    its solvers given the network's labels or those of ``labels``
+    (ground truth, optionally corrupted).
 
     Returns ``(summary, rows, first)``: the metrics.json content, per-pair rows and
     the first batch with its labels (for the classification figure)."""
@@ -138,6 +142,7 @@ def evaluate(
     rows: list[dict] = []
     correct = total = intersection = union = 0
     first: dict = {}
+    source = labels
     total_batches = len(loader) if max_batches is None else min(max_batches, len(loader))
     with torch.no_grad():
         for batch_idx, batch in enumerate(tqdm(loader, total=total_batches, desc=f"evaluate {split}", unit="batch")):
@@ -145,7 +150,7 @@ def evaluate(
                 break
             batch = {k: v.to(device) if torch.is_tensor(v) else v for k, v in batch.items()}
             out = model(batch)
-            labels, results, times = model.solve(batch, out, batch_idx)
+            labels, results, times = model.solve(batch, out, batch_idx, labels=source)
             pair_accuracy = torch.full((len(batch["G_gt"]),), math.nan)
             if "frustum" in labels:
                 given = labels["frustum"] > 0.5 if labels["frustum"].is_floating_point() else labels["frustum"]

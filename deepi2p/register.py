@@ -25,7 +25,7 @@ import torch
 from .datasets.files import write_atomic
 from .datasets.kitti_io import DatasetError, read_calib
 from .evaluate import UserError
-from .solvers import ROBUST_OPTIONS, PoseSolver
+from .solvers import ROBUST_OPTIONS, PoseSolver, Reclassified
 
 
 def read_intrinsics(path: str | Path, camera: int = 2) -> np.ndarray:
@@ -201,7 +201,8 @@ def register_one(model, solver: PoseSolver, job: Job, K: np.ndarray, settings: d
         "image": str(job.image), "points": str(job.points), "calib": str(cfg.calib), "checkpoint": str(cfg.ckpt),
         "solver": solver.name, "pose": G.tolist(), "camera_in_cloud": np.linalg.inv(G).tolist(),
         "cost": float(result.cost[0]), "success": bool(result.success[0]), "seconds": times[solver.name],
-        "reclassify": model.reclassify, "reclassify_radius": model.reclassify_radius,
+        "reclassify": solver.passes if isinstance(solver, Reclassified) else 0,
+        "reclassify_radius": solver.radius if isinstance(solver, Reclassified) else None,
         "preprocessing": settings, "near": pair.near.tolist(), "heading": job.heading,
         "virtual_scan": None if scan is None else {"elevations": list(scan.elevations), "columns": scan.columns,
                                                    "points": len(pair.local_cloud()), "of": pair.cropped_points},

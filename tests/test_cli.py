@@ -1,7 +1,6 @@
 import csv
 import json
 import math
-import os
 from pathlib import Path
 
 import pytest
@@ -179,7 +178,7 @@ def test_fit_writes_logs_config_checkpoints_figures_then_evaluate(tiny_world, tm
     # the checkpoint keeps its solvers and how they validated: register's default
     saved = torch.load(run / "checkpoints" / "last.ckpt", weights_only=False)["deepi2p_solvers"]
     assert [e["name"] for e in saved] == ["InverseProjectionCells2D", "GridPnPSolver"]
-    assert all(0.0 <= e["val_success"] <= 1.0 for e in saved) and saved[0]["config"]["init_args"]["grid_cells"] is True
+    assert all(0.0 <= e["val_success"] <= 1.0 for e in saved) and saved[0]["config"]["init_args"]["solver"]["init_args"]["grid_cells"] is True
     frame = tiny_world / "sequences" / "00"
     assert main(["register", "--image", str(frame / "image_2" / "000000.png"), "--points", str(frame / "velodyne" / "000000.bin"),
                  "--calib", str(frame / "calib.txt"), "--ckpt", str(run / "checkpoints" / "last.ckpt"), "--output", str(tmp_path / "reg")]) == 0

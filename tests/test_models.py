@@ -37,7 +37,8 @@ from deepi2p.models import (
     imagenet_state_dict,
     interpolate,
 )
-from deepi2p.solvers import PoseSolver, SolverResult
+from deepi2p.models.deepi2p_module import predicted_labels
+from deepi2p.solvers import PoseSolver, Reclassified, SolverResult
 
 torch.set_num_threads(2)
 
@@ -286,7 +287,8 @@ class OracleSolver(PoseSolver):
         self.batch = batch
 
     def __call__(self, points, labels, K, image_size):
-        exact = (labels.bool() == self.batch["frustum_label"]).all(1)
+        given = labels > 0.5 if labels.is_floating_point() else labels.bool()
+        exact = (given == self.batch["frustum_label"]).all(1)
         eye = torch.eye(4).expand_as(self.batch["G_gt"])
         pose = torch.where(exact[:, None, None], self.batch["G_gt"], eye)
         return SolverResult(pose, torch.zeros(len(pose)), exact)
@@ -297,10 +299,18 @@ def _loader(batch, repeat=1):
     return DataLoader([batch] * repeat, batch_size=None)
 
 
+def ground_truth_forward(batch):
+    """A network whose 'predictions' are the batch's ground-truth labels."""
+    inside = batch["frustum_label"].float()
+    return {"frustum_logits": torch.stack([1 - inside, inside], 1) * 8 - 4,
+            "grid_logits": torch.zeros(len(inside), 2, inside.shape[1])}
+
+
 def test_validation_logs_classification_and_solver_metrics():
     batch = make_batch(B=2, N=256)
     solver = OracleSolver(batch)
-    model = tiny_model(solvers=[solver], oracle_labels=True)
+    model = tiny_model(solvers=[solver])
+    model.forward = ground_truth_forward
     trainer = Trainer(max_epochs=1, logger=False, enable_checkpointing=False, enable_progress_bar=False,
                       enable_model_summary=False, num_sanity_val_steps=0, accelerator="cpu")
     metrics = trainer.validate(model, _loader(batch, 2), verbose=False)[0]
@@ -310,11 +320,25 @@ def test_validation_logs_classification_and_solver_metrics():
     assert metrics["val/OracleSolver/rte"] == pytest.approx(0.0, abs=1e-4)
     assert metrics["val/OracleSolver/success"] == 1.0
     assert model.registration_errors["val"]["OracleSolver"]["rte"].shape == (4,)
-    # Flipped oracle labels reach the solver: it no longer sees the exact labels.
-    model = tiny_model(solvers=[solver], oracle_labels=True, label_noise=0.2, max_solve_batches=1)
-    metrics = trainer.validate(model, _loader(batch, 2), verbose=False)[0]
-    assert metrics["val/OracleSolver/success"] == 0.0
+    model = tiny_model(solvers=[solver], max_solve_batches=1)
+    model.forward = ground_truth_forward
+    trainer.validate(model, _loader(batch, 2), verbose=False)
     assert model.registration_errors["val"]["OracleSolver"]["rte"].shape == (2,)
+
+
+def test_oracle_label_sources_reach_the_solvers():
+    from deepi2p.solvers import OracleLabels
+
+    batch = make_batch(B=2, N=256)
+    model = tiny_model(solvers=[OracleSolver(batch)])
+    out = {}  # the network's output is not read with a label source
+    labels, results, _ = model.solve(batch, out, 0, labels=OracleLabels())
+    assert results["OracleSolver"].success.all() and torch.equal(labels["frustum"], batch["frustum_label"].bool())
+    # flipped oracle labels reach the solver: it no longer sees the exact labels
+    _, results, _ = model.solve(batch, out, 0, labels=OracleLabels(flip_rate=0.2))
+    assert not results["OracleSolver"].success.any()
+    with pytest.raises(ValueError, match="flip_rate"):
+        OracleLabels(flip_rate=1.5)
 
 
 def test_predict_step():
@@ -416,10 +440,10 @@ def test_direct_regression_learns_a_fixed_batch(tmp_path):
 
 
 def test_oracle_grid_labels_follow_the_corrupted_frustum_labels():
+    from deepi2p.solvers import OracleLabels
+
     batch = make_batch(B=2, N=1024, seed=3)
-    model = tiny_model()
-    model.configure_oracle(True, 0.1, 0.0)
-    labels = model.solver_labels(batch, {}, 0)
+    labels = OracleLabels(flip_rate=0.1)(batch, 0)
     flipped_in = labels["frustum"] & ~batch["frustum_label"].bool()
     assert flipped_in.any()
     # inside exactly where the frustum label says so; true cells kept
@@ -455,7 +479,8 @@ def test_reclassify_passes_undo_a_classifier_pulled_towards_the_identity(monkeyp
         return {"frustum_logits": logits, "grid_logits": torch.zeros(len(inside), 2, inside.shape[1])}
 
     def solve(passes, radius=2.0):
-        model = tiny_model(solvers=[InverseProjectionSolver()], reclassify=passes, reclassify_radius=radius)
+        solver = InverseProjectionSolver()
+        model = tiny_model(solvers=[Reclassified(solver, passes, radius) if passes else solver])
         monkeypatch.setattr(model, "forward", biased_forward)
         _, results, _ = model.solve(batch, biased_forward(batch), 0)
         (result,) = results.values()
@@ -468,10 +493,20 @@ def test_reclassify_passes_undo_a_classifier_pulled_towards_the_identity(monkeyp
     assert (thrice["rre"] < 3).all() and (thrice["rte"] < 0.5).all(), thrice
     full = solve(3, radius=None)  # the passes' local search finds what the full one does
     assert (full["rte"] - thrice["rte"]).abs().max() < 0.05 and (full["rre"] - thrice["rre"]).abs().max() < 0.2
-    with pytest.raises(ValueError, match="reclassify"):
-        tiny_model(reclassify=-1)
-    with pytest.raises(ValueError, match="reclassify_radius"):
-        tiny_model(reclassify=1, reclassify_radius=0.0)
+    # with a label source there is no classifier to ask again: one solve
+    model = tiny_model(solvers=[Reclassified(InverseProjectionSolver(), 3)])
+    model.forward = biased_forward
+    (result,) = model.solve(batch, {}, 0, labels=lambda b, i: predicted_labels(biased_forward(b)))[1].values()
+    assert torch.allclose(registration_errors(result.pose, G_gt)["rre"], once["rre"])
+    # logged under the inner solver's name; its config rebuilds it
+    wrapped = Reclassified(InverseProjectionSolver(dof="2d"), 2, None)
+    assert wrapped.name == "InverseProjection2D" and wrapped.label_kind == "frustum"
+    rebuilt = Reclassified(**wrapped.config["init_args"])
+    assert rebuilt.config == wrapped.config and rebuilt.solver.dof == "2d"
+    with pytest.raises(ValueError, match="passes"):
+        Reclassified(InverseProjectionSolver(), 0)
+    with pytest.raises(ValueError, match="radius"):
+        Reclassified(InverseProjectionSolver(), 1, 0.0)
 
 
 @pytest.mark.slow

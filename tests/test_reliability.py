@@ -220,15 +220,20 @@ def tiny_checkpoint(tmp_path_factory) -> Path:
 
 
 def save_tiny_checkpoint(path: Path, solvers: tuple = (), metrics: dict | None = None) -> Path:
-    """An untrained tiny DeepI2P saved as `deepi2p fit` saves it, with ``solvers``
-    and, as if a validation had logged them, ``metrics``."""
-    from deepi2p.models import Decoder, DeepI2P, NoFusion, ResNetEncoder, SONetEncoder
+    """An untrained tiny DeepI2P saved as `deepi2p fit` saves it (its parts as
+    LightningCLI gives them: configs, which the checkpoint keeps), with
+    ``solvers`` and, as if a validation had logged them, ``metrics``."""
+    from deepi2p.models import DeepI2P
     from lightning.pytorch import Trainer
 
+    def part(name: str, **init_args) -> dict:
+        return {"class_path": f"deepi2p.models.{name}", "init_args": init_args}
+
     model = DeepI2P(
-        SONetEncoder(num_nodes=(16, 8), channels=(8, 16, 32)), ResNetEncoder("resnet18", channels=(8, 16, 32)),
-        NoFusion(), Decoder((8, 16, 32), (8, 16, 32), (32, 16, 16), k_interp=3), image_size=(64, 256),
-        solvers=list(solvers),
+        part("SONetEncoder", num_nodes=[16, 8], channels=[8, 16, 32]),
+        part("ResNetEncoder", arch="resnet18", channels=[8, 16, 32]),
+        part("NoFusion"), part("Decoder", point_channels=[8, 16, 32], image_channels=[8, 16, 32], channels=[32, 16, 16], k_interp=3),
+        image_size=(64, 256), solvers=list(solvers),
     )
     trainer = Trainer(logger=False, enable_checkpointing=False, enable_progress_bar=False, max_steps=0)
     trainer.strategy.connect(model)
@@ -262,10 +267,10 @@ def test_register_writes_pose_json_and_png(kitti_sample, tiny_checkpoint, tmp_pa
     assert main(again) == 0
     second = json.loads((tmp_path / "again" / "registration.json").read_text())
     assert second["reclassify"] == 1 and second["reclassify_radius"] == 2.0  # (what the passes do: tests/test_models.py)
-    for given, recorded in (("0.5", 0.5), ("full", None)):  # the checkpoint's radius, overridden
-        other = {"--output": tmp_path / f"radius_{given}", "--reclassify": 1, "--reclassify_radius": given}
+    for radius, recorded in (("0.5", 0.5), ("full", None)):  # the default 2 m radius, overridden
+        other = {"--output": tmp_path / f"radius_{radius}", "--reclassify": 1, "--reclassify_radius": radius}
         assert main(register_args(kitti_sample, tiny_checkpoint, tmp_path, **other)) == 0
-        assert json.loads((tmp_path / f"radius_{given}" / "registration.json").read_text())["reclassify_radius"] == recorded
+        assert json.loads((tmp_path / f"radius_{radius}" / "registration.json").read_text())["reclassify_radius"] == recorded
     with pytest.raises(SystemExit):  # a radius must be > 0 m
         main(register_args(kitti_sample, tiny_checkpoint, tmp_path, **{"--reclassify": 1, "--reclassify_radius": "0"}))
 

@@ -16,6 +16,7 @@ from jsonargparse import ActionConfigFile, ArgumentParser
 from lightning.pytorch import LightningDataModule, LightningModule
 
 from ..datasets.kitti_io import DatasetError, error_message, find_cause
+from ..solvers import OracleLabels
 from ..evaluate import (
     UserError,
     check_device,
@@ -100,9 +101,8 @@ def main(argv: list[str] | None = None) -> int:
             raise UserError(f"{type(model).__name__} has no solve hook: it cannot be evaluated")
         if cfg.ckpt_path is not None:
             load_checkpoint(model, cfg.ckpt_path)
-        if cfg.oracle:
-            model.configure_oracle(True, cfg.label_noise, cfg.boundary_noise)
-        summary, rows, first = evaluate(model, datamodule, cfg.split, cfg.max_batches, cfg.device)
+        labels = OracleLabels(cfg.label_noise, cfg.boundary_noise) if cfg.oracle else None
+        summary, rows, first = evaluate(model, datamodule, cfg.split, cfg.max_batches, cfg.device, labels)
         summary.update(checkpoint=cfg.ckpt_path, oracle=cfg.oracle, label_noise=cfg.label_noise, boundary_noise=cfg.boundary_noise)
         write_outputs(output, summary, rows, first)
     except UserError as error:

@@ -16,6 +16,7 @@ from typing import Any
 
 import torch
 from lightning.pytorch import LightningDataModule, LightningModule, Trainer
+from lightning.pytorch.callbacks import ProgressBar
 from lightning.pytorch.cli import LightningArgumentParser, LightningCLI
 
 # imported so their classes resolve by short name from YAML
@@ -54,6 +55,8 @@ class DeepI2PTrainer(Trainer):
     trains in ``32-true`` instead, with a warning: there oneDNN emulates bf16,
     and the synthetic config's steps ran 10x slower than in float32 (0.14 vs
     1.34 it/s on a 2-core AVX2 EPYC). ``bf16_fallback: false`` keeps bf16.
+``enable_progress_bar: false`` also drops a config's progress-bar callback
+(:class:`~deepi2p.callbacks.RunProgressBar`).
 
     Args:
         bf16_fallback: train in ``32-true`` where bf16 would be emulated on the CPU.
@@ -83,6 +86,11 @@ class DeepI2PTrainer(Trainer):
                 kwargs["precision"],
             )
             kwargs["precision"] = "32-true"
+        callbacks = kwargs.get("callbacks")
+        if kwargs.get("enable_progress_bar") is False and callbacks:
+            # Lightning refuses a bar callback with the bar turned off: off wins
+            callbacks = callbacks if isinstance(callbacks, list) else [callbacks]
+            kwargs["callbacks"] = [c for c in callbacks if not isinstance(c, ProgressBar)]
         super().__init__(
             *args,
             limit_train_batches=limit_train_batches,

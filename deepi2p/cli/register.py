@@ -24,7 +24,7 @@ from ..register import (
     scan_pattern,
     training_preprocessing,
 )
-from ..solvers import PoseSolver
+from ..solvers import PoseSolver, Reclassified
 from .errors import Parser
 
 DESCRIPTION = "The pose of one camera image in one point cloud (or of each row of a CSV) with a trained DeepI2P checkpoint."
@@ -68,9 +68,9 @@ def build_parser() -> ArgumentParser:
         "--near / --heading priors within a few m / 10 deg one pass gained nothing, benchmarks/RESULTS.md)",
     )  # fmt: skip
     parser.add_argument(
-        "--reclassify_radius", type=Optional[Union[PositiveFloat, Literal["full"]]], default=None,
+        "--reclassify_radius", type=Union[PositiveFloat, Literal["full"]], default=2.0,
         help="how far (m) each --reclassify pass's solve searches around the pose before it; 'full': the solver's "
-        "whole search every pass (default: the checkpoint's, 2 m unless it was trained with another)",
+        "whole search every pass (default 2)",
     )  # fmt: skip
     parser.add_argument("--cloud_axes", type=str, default="lidar", help="lidar (x fwd, y left, z up) or camera (x right, y down, z fwd)")
     parser.add_argument(
@@ -161,6 +161,11 @@ def main(argv: list[str] | None = None) -> int:
         jobs = read_pairs(cfg.pairs, cfg.points, cfg.near, cfg.heading) if batch else [Job(cfg.image, cfg.points, cfg.near, cfg.heading)]
         device = check_device(cfg.device)
         solver = parser.instantiate(cfg).solver
+        if isinstance(solver, Reclassified):
+            # the passes are --reclassify's, whatever the model was validated with
+            solver = solver.solver
+        if cfg.reclassify:
+            solver = Reclassified(solver, cfg.reclassify, None if cfg.reclassify_radius == "full" else cfg.reclassify_radius)
         if checkpoint is None:
             checkpoint = read_checkpoint(cfg.ckpt)
         try:
@@ -169,9 +174,6 @@ def main(argv: list[str] | None = None) -> int:
             raise UserError(f"{cfg.ckpt}: not a DeepI2P checkpoint ({type(error).__name__}: {error})") from None
         # the solver and passes of this registration, not those it was validated with
         model.solvers = [solver]
-        model.reclassify = cfg.reclassify
-        if cfg.reclassify_radius is not None:
-            model.reclassify_radius = None if cfg.reclassify_radius == "full" else cfg.reclassify_radius
         K = read_intrinsics(cfg.calib, cfg.camera)
         pattern = scan_pattern(cfg, checkpoint)
         settings, source = training_preprocessing(checkpoint)

@@ -15,10 +15,7 @@ from torchmetrics.classification import (
     MulticlassAccuracy,
 )
 
-from ..geometry import invert, transform_points, upright_pose
-from ..solvers import PoseSolver
-from ..solvers.base import SolverResult
-from ..solvers.noise import corrupt_labels, grid_from_frustum
+from ..solvers import Labels, OracleLabels, PoseSolver, SolverResult
 from .decoder import Decoder
 from .fusion import Fusion
 from .heads import FrustumHead, GridHead
@@ -73,23 +70,6 @@ class DeepI2P(RegistrationModule):
         solve_every_n_epochs: run the solvers in validation every n-th epoch.
         max_solve_batches: solve at most this many validation batches per
             epoch (``None``: all). Test always solves every batch.
-        oracle_labels: give the solvers the ground-truth labels instead of the
-            predictions (an upper bound of the solver, Table 1).
-        label_noise: with ``oracle_labels``, flip each ground-truth frustum label
-            with this probability (seeded by the batch index, so reproducible);
-            grid solvers then see the grid labels of the points still labelled
-            inside. :meth:`configure_oracle` also sets boundary noise.
-        reclassify: after each solver's pose, this many more passes of: move
-            the cloud into the estimated camera frame, classify it again, solve
-            again, compose (see :meth:`solve`). The classifier is most accurate
-            near the middle of its training perturbations, and its errors pull
-            the pose towards it; each pass starts nearer. 0: one solve, the paper.
-            Ignored with ``oracle_labels`` (exact labels need no second look).
-        reclassify_radius: how far (m, per axis) a pass's solve searches around
-            the pose before it (each solver's :meth:`PoseSolver.local`: the
-            inverse-projection solver's starts within that range, a fraction
-            of its full search's time; RANSAC PnP runs as it is). ``None``: the
-            solver's full search every pass.
     """
 
     loss_names = ("loss", "frustum_loss", "grid_loss")
@@ -115,10 +95,6 @@ class DeepI2P(RegistrationModule):
         lr_min: float = 1e-5,
         solve_every_n_epochs: int = 1,
         max_solve_batches: int | None = None,
-        oracle_labels: bool = False,
-        label_noise: float = 0.0,
-        reclassify: int = 0,
-        reclassify_radius: float | None = 2.0,
     ) -> None:
         solvers = [as_component(solver, PoseSolver) for solver in solvers or []]
         names = [solver.name for solver in solvers]
@@ -147,13 +123,6 @@ class DeepI2P(RegistrationModule):
         self.grid_weight = grid_weight
         self.solve_every_n_epochs = solve_every_n_epochs
         self.max_solve_batches = max_solve_batches
-        if reclassify < 0:
-            raise ValueError(f"reclassify must be >= 0 passes, got {reclassify}")
-        self.reclassify = reclassify
-        if reclassify_radius is not None and not reclassify_radius > 0:
-            raise ValueError(f"reclassify_radius must be > 0 m or None (the full search), got {reclassify_radius}")
-        self.reclassify_radius = reclassify_radius
-        self.configure_oracle(oracle_labels, label_noise)
 
         def classification_metrics(stage: str) -> MetricCollection:
             # Precision / recall / IoU of the inside class: about 80 % of a
@@ -227,73 +196,29 @@ class DeepI2P(RegistrationModule):
             return False
         return (self.current_epoch + 1) % self.solve_every_n_epochs == 0
 
-    def configure_oracle(self, oracle: bool, label_noise: float = 0.0, boundary_noise: float = 0.0) -> None:
-        """Give the solvers ground-truth labels (``oracle``), with each flipped at
-        random with probability ``label_noise`` and, with probability 0.5, those
-        within ``boundary_noise`` m of the frustum boundary."""
-        self.oracle_labels = oracle
-        self.label_noise = label_noise
-        self.boundary_noise = boundary_noise
-
-    def solver_labels(self, batch: dict[str, torch.Tensor], out: dict[str, torch.Tensor], batch_idx: int) -> dict[str, torch.Tensor]:
-        """The labels the solvers see, by kind: ``frustum`` (B, N) (probabilities
-        of 'inside', or oracle bools) and ``grid`` (B, N) long, -1 outside."""
-        if not self.oracle_labels:
-            predicted = _predictions(out)
-            return {"frustum": predicted["frustum_prob"], "grid": predicted["grid_pred"]}
-        frustum = batch["frustum_label"].bool()
-        if self.label_noise > 0 or self.boundary_noise > 0:
-            # seeded by the batch index: every evaluation of a split flips the same labels
-            generator = torch.Generator(frustum.device).manual_seed(batch_idx)
-            frustum = corrupt_labels(
-                frustum, batch["points"], batch["G_gt"], batch["K"], tuple(batch["image"].shape[-2:]),
-                flip_rate=self.label_noise, boundary_distance=self.boundary_noise, generator=generator,
-            )
-        # a point flipped to inside has no true cell: the cell nearest its projection
-        grid = grid_from_frustum(frustum, batch["grid_label"], batch["points"], batch["G_gt"], batch["K"], tuple(batch["image"].shape[-2:]))
-        return {"frustum": frustum, "grid": grid}
-
     @torch.no_grad()
     def solve(
-        self, batch: dict[str, torch.Tensor], out: dict[str, torch.Tensor], batch_idx: int
-    ) -> tuple[dict[str, torch.Tensor], dict[str, SolverResult], dict[str, float]]:
+        self, batch: dict[str, torch.Tensor], out: dict[str, torch.Tensor], batch_idx: int,
+        labels: OracleLabels | None = None,
+    ) -> tuple[Labels, dict[str, SolverResult], dict[str, float]]:
         """Run every solver on this batch: ``(labels, results, seconds)``, keyed by
-        label kind and by solver name. Used by the validation / test hooks and by
-        ``deepi2p evaluate`` / ``register``."""
-        labels = self.solver_labels(batch, out, batch_idx)
-        image_size = tuple(batch["image"].shape[-2:])
-        passes = 0 if self.oracle_labels else self.reclassify
+        label kind and by solver name. The labels are the network's predictions
+        in ``out`` (a :class:`~deepi2p.solvers.Reclassified` solver asks the
+        network again for its moved clouds), or those of the label source
+        ``labels`` (:class:`~deepi2p.solvers.OracleLabels`: ground truth,
+        optionally corrupted; exact labels need no second look). Used by the
+        validation / test hooks and by ``deepi2p evaluate`` / ``register``."""
+        if labels is None:
+            given = predicted_labels(out)
+            relabel = lambda moved: predicted_labels(self(moved))  # noqa: E731
+        else:
+            given, relabel = labels(batch, batch_idx), None
         results, seconds = {}, {}
         for solver in self.solvers:
             start = time.perf_counter()
-            result = solver(batch["points"], labels[solver.label_kind], batch["K"], image_size)
-            for _ in range(passes):
-                result = self.reclassified(batch, result, solver, batch_idx)
-            results[solver.name] = result
+            results[solver.name] = solver.solve(batch, given, relabel)
             seconds[solver.name] = time.perf_counter() - start
-        return labels, results, seconds
-
-    def reclassified(self, batch: dict[str, torch.Tensor], result: SolverResult, solver: PoseSolver, batch_idx: int) -> SolverResult:
-        """One ``reclassify`` pass: the cloud (points, nodes) moved by ``result``'s
-        pose, projected onto the 2D family (:func:`upright_pose`: the training
-        perturbations' yaw and horizontal shift, so the moved cloud stays level
-        as the classifier knows it), classified and solved again (within
-        ``reclassify_radius`` of it); the composed pose, or ``result``'s where
-        the new solve failed."""
-        G = upright_pose(result.pose.to(batch["points"].dtype))
-        moved = dict(batch)
-        for key in ("points", "nodes1", "nodes2"):
-            if key in batch:
-                moved[key] = transform_points(G, batch[key])
-        if "G_gt" in batch:
-            moved["G_gt"] = batch["G_gt"] @ invert(G)
-        labels = self.solver_labels(moved, self(moved), batch_idx)
-        if self.reclassify_radius is not None:
-            solver = solver.local(self.reclassify_radius)
-        second = solver(moved["points"], labels[solver.label_kind], batch["K"], tuple(batch["image"].shape[-2:]))
-        ok = second.success
-        pose = torch.where(ok[:, None, None], second.pose.to(G.dtype) @ G, result.pose.to(G.dtype)).to(result.pose.dtype)
-        return SolverResult(pose=pose, cost=torch.where(ok, second.cost, result.cost), success=ok | result.success)
+        return given, results, seconds
 
     def _solve(self, batch: dict[str, torch.Tensor], out: dict[str, torch.Tensor], stage: str, batch_idx: int) -> None:
         _, results, _ = self.solve(batch, out, batch_idx)
@@ -319,6 +244,14 @@ def _predictions(out: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     grid_prob, grid_cell = out["grid_logits"].softmax(1).max(1)
     grid_pred = torch.where(frustum_prob > 0.5, grid_cell, torch.full_like(grid_cell, -1))
     return {"frustum_prob": frustum_prob, "grid_prob": grid_prob, "grid_pred": grid_pred}
+
+
+def predicted_labels(out: dict[str, torch.Tensor]) -> Labels:
+    """The solvers' labels from the network's output: ``frustum`` (B, N) the
+    probability of 'inside', ``grid`` (B, N) the most likely cell (-1 where
+    the point is more likely outside)."""
+    predicted = _predictions(out)
+    return {"frustum": predicted["frustum_prob"], "grid": predicted["grid_pred"]}
 
 
 def _check_widths(name: str, expected: tuple[int, ...], actual: tuple[int, ...]) -> None:

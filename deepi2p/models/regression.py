@@ -87,14 +87,12 @@ class DirectRegression(RegistrationModule):
         G, _ = self._step(batch, "test")
         self.registration["test"][self.method].update(G.detach(), batch["G_gt"])
 
-    def configure_oracle(self, oracle: bool, label_noise: float = 0.0, boundary_noise: float = 0.0) -> None:
-        if oracle:
-            raise ValueError("DirectRegression regresses the pose from features: it has no labels for --oracle")
-
     @torch.no_grad()
-    def solve(self, batch: dict[str, torch.Tensor], out: torch.Tensor, batch_idx: int):
+    def solve(self, batch: dict[str, torch.Tensor], out: torch.Tensor, batch_idx: int, labels=None):
         """The regressed pose as a solver result, ``({}, {"regression": result}, {"regression": 0.0})``,
         the interface of :meth:`DeepI2P.solve` for ``deepi2p evaluate``."""
+        if labels is not None:
+            raise ValueError("DirectRegression regresses the pose from features: it has no labels for --oracle")
         B = out.shape[0]
         result = SolverResult(out, torch.zeros(B, device=out.device), torch.ones(B, dtype=torch.bool, device=out.device))
         return {}, {self.method: result}, {self.method: 0.0}

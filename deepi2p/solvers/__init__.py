@@ -5,9 +5,10 @@ Every solver is a :class:`PoseSolver`; LightningCLI resolves them by class name
 inverse-projection solver's functional core is :mod:`deepi2p.solvers.core`.
 """
 
-from .base import PoseSolver, SolverResult
+from .base import Labels, PoseSolver, SolverResult
 from .grid_pnp import GridPnPSolver
 from .inverse_projection import ROBUST_OPTIONS, FrustumCost, InverseProjectionSolver, SolverSchedule, SolverTrace, TraceStage
+from .labels import OracleLabels
 from .noise import (
     corrupt_labels,
     flip_far_edges,
@@ -17,13 +18,17 @@ from .noise import (
     grid_from_frustum,
     shift_cells,
 )
+from .reclassify import Reclassified
 
 __all__ = [
     "ROBUST_OPTIONS",
     "FrustumCost",
     "GridPnPSolver",
     "InverseProjectionSolver",
+    "Labels",
+    "OracleLabels",
     "PoseSolver",
+    "Reclassified",
     "SolverResult",
     "SolverSchedule",
     "SolverTrace",

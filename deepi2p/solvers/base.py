@@ -9,9 +9,13 @@ from __future__ import annotations
 
 import inspect
 from dataclasses import asdict, dataclass, is_dataclass
-from typing import Any
+from typing import Any, Callable, Optional
 
 import torch
+
+# The labels a batch's solvers see, by kind: "frustum" (B, N) bool or float
+# probability of 'inside', "grid" (B, N) long cells (-1 outside).
+Labels = dict[str, torch.Tensor]
 
 
 @dataclass
@@ -51,6 +55,8 @@ class PoseSolver:
         init_args = {}
         for name in inspect.signature(type(self)).parameters:
             value = getattr(self, name)
+            if isinstance(value, PoseSolver):
+                value = value.config
             init_args[name] = asdict(value) if is_dataclass(value) else list(value) if isinstance(value, tuple) else value
         return {"class_path": f"{type(self).__module__}.{type(self).__qualname__}", "init_args": init_args}
 
@@ -68,9 +74,17 @@ class PoseSolver:
     ) -> SolverResult:
         raise NotImplementedError
 
+    def solve(self, batch: dict[str, torch.Tensor], labels: Labels, relabel: Optional[Callable[[dict], Labels]] = None) -> SolverResult:
+        """Solve a batch of pairs (``points``, ``K``, ``image``'s size) from the
+        labels of this solver's :attr:`label_kind`. ``relabel(moved_batch)``
+        classifies a moved copy of the batch again (the model's network; None
+        where there is no classifier to ask): a plain solver does not use it,
+        :class:`~deepi2p.solvers.Reclassified` does."""
+        return self(batch["points"], labels[self.label_kind], batch["K"], tuple(batch["image"].shape[-2:]))
+
     def local(self, radius: float) -> "PoseSolver":
         """A solver for a cloud already moved near its camera (into the frame of
-        an earlier estimate, as :meth:`DeepI2P.reclassified` does): one whose
+        an earlier estimate, as :class:`~deepi2p.solvers.Reclassified` does): one whose
         search stays within ``radius`` m of the identity. This base class has no
         bounded search to narrow and returns the solver itself."""
         return self
