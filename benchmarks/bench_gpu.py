@@ -26,10 +26,10 @@ from pathlib import Path
 import torch
 from lightning.pytorch import Callback, Trainer
 
-from deepi2p.datasets import SyntheticDataModule
 from deepi2p.cli.evaluate import build_parser
-from deepi2p.models.deepi2p_module import predicted_labels
+from deepi2p.datasets import Augmentation, Preprocessing, SyntheticDataModule
 from deepi2p.evaluate import evaluate
+from deepi2p.models.deepi2p_module import predicted_labels
 
 CONFIG = Path(__file__).resolve().parents[1] / "configs" / "kitti.yaml"
 
@@ -94,8 +94,9 @@ def main() -> None:
     args = parser.parse_args()
     gpu = args.device.startswith("cuda")
     data = SyntheticDataModule(
-        args.world, num_sequences=args.num_sequences, world_seed=1, pairing="same_frame", num_points=20480,
-        rotation_range=(0.0, torch.pi, 0.0), translation_range=(10.0, 0.0, 10.0), image_size=(160, 512),
+        args.world, num_sequences=args.num_sequences, world_seed=1, pairing="same_frame",
+        preprocessing=Preprocessing(num_points=20480, image_size=(160, 512)),
+        augmentation=Augmentation(rotation_range=(0.0, torch.pi, 0.0), translation_range=(10.0, 0.0, 10.0)),
         batch_size=args.batch_size, num_workers=args.num_workers,
     )  # fmt: skip
     model = kitti_model()

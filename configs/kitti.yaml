@@ -112,9 +112,18 @@ data:
   init_args:
     root: data/kitti
     pairing: nearby
-    num_points: 20480
     max_translation: 10.0
-    num_nodes1: 128
-    num_nodes2: 64
+    preprocessing:
+      num_points: 20480
+      image_size: [160, 512]
+      crop_top: 50
+      image_scale: 0.5
+      num_nodes1: 128
+      num_nodes2: 64
+    augmentation:
+      # the paper's: yaw uniform in [-pi, pi]; the translation by pairing
+      # (translation_range null): a nearby pair's own offset, none added;
+      # same_frame pairs +-10 m along camera x and z
+      rotation_range: [0.0, 3.141592653589793, 0.0]
     batch_size: 8
     num_workers: 8

@@ -111,10 +111,19 @@ data:
   class_path: deepi2p.datasets.OxfordDataModule
   init_args:
     root: data/oxford
-    num_points: 20480
     max_translation: 10.0
-    max_range: 50.0
-    num_nodes1: 128
-    num_nodes2: 64
+    preprocessing:
+      num_points: 20480
+      image_size: [384, 640]
+      crop_bottom: 160
+      image_scale: 0.5
+      max_range: 50.0
+      voxel_size: 0.2
+      num_nodes1: 128
+      num_nodes2: 64
+    augmentation:
+      # the paper's: yaw uniform in [-pi, pi], +-10 m along camera x and z
+      rotation_range: [0.0, 3.141592653589793, 0.0]
+      translation_range: [10.0, 0.0, 10.0]
     batch_size: 8
     num_workers: 8

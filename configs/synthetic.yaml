@@ -133,15 +133,17 @@ data:
     num_sequences: 4
     frames: 150
     pairing: same_frame
-    num_points: 4096
-    num_nodes1: 64
-    num_nodes2: 32
-    image_size: [64, 256]
-    crop_top: 50
-    image_scale: 0.25
-    # a smaller perturbation than the paper's (yaw +-pi, +-10 m) so that a
-    # model trained for minutes on a CPU registers most pairs
-    rotation_range: [0.0, 0.5, 0.0]
-    translation_range: [3.0, 0.0, 3.0]
+    preprocessing:
+      num_points: 4096
+      image_size: [64, 256]
+      crop_top: 50
+      image_scale: 0.25
+      num_nodes1: 64
+      num_nodes2: 32
+    augmentation:
+      # a smaller perturbation than the paper's (yaw +-pi, +-10 m) so that a
+      # model trained for minutes on a CPU registers most pairs
+      rotation_range: [0.0, 0.5, 0.0]
+      translation_range: [3.0, 0.0, 3.0]
     batch_size: 8
     num_workers: 1

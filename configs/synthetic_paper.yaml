@@ -6,8 +6,9 @@
 # configs/synthetic_paper.yaml` trains, saves final.ckpt and scores the test
 # sequence. The paper's nearby pairing (a scan within 10 m of the image's
 # frame, whose offset is then the translation) is scored on the same test
-# sequence with `--data.init_args.pairing nearby --data.init_args.translation_range
-# null` (benchmarks/bench_paper_protocol.py scores both pairings).
+# sequence with `--data.init_args.pairing nearby
+# --data.init_args.augmentation.translation_range null`
+# (benchmarks/bench_paper_protocol.py scores both pairings).
 seed_everything: 0
 trainer:
   max_epochs: 24
@@ -96,13 +97,15 @@ data:
     frames: 150
     world_seed: 1
     pairing: same_frame
-    num_points: 4096
-    num_nodes1: 64
-    num_nodes2: 32
-    image_size: [64, 256]
-    crop_top: 50
-    image_scale: 0.25
-    rotation_range: [0.0, 3.141592653589793, 0.0]
-    translation_range: [10.0, 0.0, 10.0]
+    preprocessing:
+      num_points: 4096
+      image_size: [64, 256]
+      crop_top: 50
+      image_scale: 0.25
+      num_nodes1: 64
+      num_nodes2: 32
+    augmentation:
+      rotation_range: [0.0, 3.141592653589793, 0.0]
+      translation_range: [10.0, 0.0, 10.0]
     batch_size: 8
     num_workers: 1

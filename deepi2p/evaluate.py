@@ -215,7 +215,8 @@ def trivial_baselines(datamodule, split: str = "test", seed: int = 0) -> dict:
     the unperturbed one (identity: what the augmentation is centred on) and a
     random yaw drawn from the augmentation's own yaw range."""
     loader = datamodule.test_dataloader() if split == "test" else datamodule.val_dataloader()
-    yaw_range = float(getattr(datamodule, "options", {}).get("rotation_range", (0.0, math.pi, 0.0))[1])
+    augmentation = getattr(datamodule, "options", {}).get("augmentation")
+    yaw_range = float(augmentation.rotation_range[1]) if augmentation is not None else math.pi
     generator = torch.Generator().manual_seed(seed)
     outside = total = pairs = 0
     successes = {"identity": 0, "random_yaw": 0}

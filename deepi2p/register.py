@@ -11,11 +11,10 @@ reading the model and each cloud once.
 from __future__ import annotations
 
 import csv
-import inspect
 import io
 import json
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Optional
 
@@ -24,6 +23,12 @@ import torch
 
 from .datasets.files import write_atomic
 from .datasets.kitti_io import DatasetError, read_calib
+from .datasets.settings import (
+    KITTI_PREPROCESSING,
+    OXFORD_PREPROCESSING,
+    Preprocessing,
+    as_dict,
+)
 from .evaluate import UserError
 from .solvers import ROBUST_OPTIONS, PoseSolver, Reclassified
 
@@ -80,25 +85,26 @@ def checkpoint_solver(checkpoint: dict) -> tuple[dict, str]:
     return config, f"the checkpoint's best validated solver, val success {chosen['val_success']:.1%}" + (f" (vs {others})" if others else "")
 
 
+# the settings register takes from training, each also a flag (the image size is the model's)
 PREPROCESSING = ("crop_top", "crop_bottom", "image_scale", "num_points", "max_range", "num_nodes1", "num_nodes2", "voxel_size")
 
 
-def training_preprocessing(checkpoint: dict) -> tuple[dict, str]:
-    """The data settings a model was trained with, from a ``deepi2p fit``
-    checkpoint's saved DataModule arguments, and where they came from. Settings
-    the DataModule does not expose are its dataset class's defaults (Oxford's
-    fixed crops); a checkpoint without DataModule arguments gets KITTI's."""
-    from .datasets.kitti import KittiOdometry
-    from .datasets.oxford import Oxford
-
+def training_preprocessing(checkpoint: dict) -> tuple[Preprocessing, str]:
+    """The :class:`Preprocessing` a model was trained with, from a ``deepi2p
+    fit`` checkpoint's saved DataModule arguments, and where it came from.
+    Settings the checkpoint does not name are its dataset's defaults
+    (KITTI's, or Oxford's for an ``OxfordDataModule``); a checkpoint without
+    DataModule arguments gets KITTI's."""
     saved = checkpoint.get("datamodule_hyper_parameters") or {}
     path = str(saved.get("_class_path", ""))
-    dataset = Oxford if path.endswith("OxfordDataModule") else KittiOdometry
-    defaults = {name: p.default for name, p in inspect.signature(dataset.__init__).parameters.items()}
-    # Oxford's images are not cropped at the top (its dataset passes 0)
-    defaults.setdefault("crop_top", 0)
-    defaults.setdefault("crop_bottom", 0)
-    settings = {name: saved.get(name, defaults[name]) for name in PREPROCESSING}
+    default = OXFORD_PREPROCESSING if path.endswith("OxfordDataModule") else KITTI_PREPROCESSING
+    given = saved.get("preprocessing")
+    if isinstance(given, Preprocessing):
+        given = as_dict(given)
+    if not isinstance(given, dict):
+        given = saved  # a checkpoint whose DataModule took each setting as its own argument
+    names = {f.name for f in fields(Preprocessing)}
+    settings = replace(default, **{name: value for name, value in given.items() if name in names})
     source = f"the checkpoint's {path.rsplit('.', 1)[-1]} settings" if saved else "KITTI's defaults (the checkpoint saved no data settings)"
     return settings, source
 
@@ -147,40 +153,40 @@ def read_pairs(path: str | Path, points: Optional[str], near: Optional[list[floa
     return jobs
 
 
-def scan_pattern(cfg, checkpoint: dict):
-    """The :class:`VirtualScan` of the flags, or None: ``--virtual_scan false``,
-    or left to the default for a model trained on Oxford's clouds (accumulated
-    pushbroom scans, map-like already; KITTI's and the synthetic world's are
-    single scans). A :class:`UserError` for a nonsensical pattern."""
-    from .datasets.single import VirtualScan
-
-    saved = checkpoint.get("datamodule_hyper_parameters") or {}
-    if cfg.virtual_scan is False or (cfg.virtual_scan is None and str(saved.get("_class_path", "")).endswith("OxfordDataModule")):
-        return None
-    try:
-        if cfg.scan_elevation is None:
-            return VirtualScan(columns=cfg.scan_columns)
-        return VirtualScan.uniform(cfg.scan_beams, *cfg.scan_elevation, columns=cfg.scan_columns)
-    except ValueError as error:
-        raise UserError(f"--scan_elevation / --scan_beams / --scan_columns: {error}") from None
+def job_scan(job: Job, pattern, always: bool = False):
+    """The virtual scan of one job: ``pattern`` for a cloud with a ``near`` (a
+    map, not the car's own scan), or for every cloud when ``always``."""
+    return pattern if always or job.near is not None else None
 
 
-def job_scan(job: Job, cfg, pattern):
-    """The virtual scan of one job: the pattern when ``--virtual_scan true``,
-    by default only for a cloud with a ``near`` (a map, not the car's own scan)."""
-    return pattern if cfg.virtual_scan or job.near is not None else None
+def register_one(
+    model,
+    solver: PoseSolver,
+    job: Job,
+    K: np.ndarray,
+    preprocessing: Preprocessing,
+    stem: Path,
+    cloud_axes: str = "lidar",
+    virtual_scan=None,
+    cloud=None,
+    device="cpu",
+    sources: Optional[dict] = None,
+) -> dict:
+    """Register one job with ``model`` (its solvers replaced by ``solver``);
+    print the pose, write ``stem``.json / .png; return the report.
 
-
-def register_one(model, solver: PoseSolver, job: Job, K: np.ndarray, settings: dict, cfg, device, stem: Path,
-                 cloud=None, pattern=None) -> dict:  # fmt: skip
-    """Register one job; print the pose, write ``stem``.json / .png; return the report.
-    ``cloud``: the job's points already read (one map for many images);
-    ``pattern``: :func:`scan_pattern`'s, applied as :func:`job_scan` says."""
+    ``preprocessing``: as in training (:func:`training_preprocessing`), the
+    image size the model's; ``cloud_axes``: ``lidar`` or ``camera``;
+    ``virtual_scan``: a :class:`~deepi2p.datasets.single.VirtualScan` the cloud
+    is re-sampled with (None: as it is); ``cloud``: the job's points already
+    read (one map for many images); ``sources``: recorded in the report as
+    they are (the calibration and checkpoint files, say)."""
     from .datasets.single import SinglePair
     from .figures import projection_figure
 
-    scan = job_scan(job, cfg, pattern)
-    pair = SinglePair(job.image, job.points, K, cfg.cloud_axes, image_size=model.image_size, **settings,
+    model.solvers = [solver]  # this registration's, not those the model was validated with
+    scan = virtual_scan
+    pair = SinglePair(job.image, job.points, K, cloud_axes, replace(preprocessing, image_size=tuple(model.image_size)),
                       near=job.near, heading=job.heading, cloud=cloud, virtual_scan=scan)  # fmt: skip
     sample = pair[0]
     if scan is not None:
@@ -198,12 +204,12 @@ def register_one(model, solver: PoseSolver, job: Job, K: np.ndarray, settings: d
           f"{'solved' if bool(result.success[0]) else 'FLAGGED AS FAILED'}, {times[solver.name]:.2f} s:")
     print(G)
     report = {
-        "image": str(job.image), "points": str(job.points), "calib": str(cfg.calib), "checkpoint": str(cfg.ckpt),
+        "image": str(job.image), "points": str(job.points), **(sources or {}),
         "solver": solver.name, "pose": G.tolist(), "camera_in_cloud": np.linalg.inv(G).tolist(),
         "cost": float(result.cost[0]), "success": bool(result.success[0]), "seconds": times[solver.name],
         "reclassify": solver.passes if isinstance(solver, Reclassified) else 0,
         "reclassify_radius": solver.radius if isinstance(solver, Reclassified) else None,
-        "preprocessing": settings, "near": pair.near.tolist(), "heading": job.heading,
+        "preprocessing": {name: getattr(preprocessing, name) for name in PREPROCESSING}, "near": pair.near.tolist(), "heading": job.heading,
         "virtual_scan": None if scan is None else {"elevations": list(scan.elevations), "columns": scan.columns,
                                                    "points": len(pair.local_cloud()), "of": pair.cropped_points},
     }
@@ -220,11 +226,24 @@ def register_one(model, solver: PoseSolver, job: Job, K: np.ndarray, settings: d
 SUMMARY_COLUMNS = ("row", "image", "points", "success", "cost", "camera_x", "camera_y", "camera_z", "seconds", "json", "error")
 
 
-def register_many(model, solver: PoseSolver, jobs: list[Job], K: np.ndarray, settings: dict, cfg, device, output: Path,
-                  pattern=None) -> int:  # fmt: skip
-    """Every ``--pairs`` row, each cloud read once (rows sharing a file in a run);
-    a row that fails is reported and skipped. ``registrations.csv`` sums them up.
-    Exit status 0 when every row was registered (solved or flagged), 2 otherwise."""
+def register_many(
+    model,
+    solver: PoseSolver,
+    jobs: list[Job],
+    K: np.ndarray,
+    preprocessing: Preprocessing,
+    output: Path,
+    cloud_axes: str = "lidar",
+    pattern=None,
+    scan_always: bool = False,
+    device="cpu",
+    sources: Optional[dict] = None,
+) -> int:
+    """Every job (``--pairs`` rows) as :func:`register_one`, each cloud read
+    once (rows sharing a file in a run), virtually scanned with ``pattern`` as
+    :func:`job_scan` says; a row that fails is reported and skipped.
+    ``registrations.csv`` sums them up. Exit status 0 when every row was
+    registered (solved or flagged), 2 otherwise."""
     from .datasets.single import read_points
 
     rows, cloud_path, cloud = [], None, None
@@ -237,7 +256,8 @@ def register_many(model, solver: PoseSolver, jobs: list[Job], K: np.ndarray, set
             if job.points != cloud_path:
                 cloud_path, cloud = job.points, None
                 cloud = read_points(job.points)
-            report = register_one(model, solver, job, K, settings, cfg, device, stem, cloud, pattern)
+            report = register_one(model, solver, job, K, preprocessing, stem, cloud_axes, job_scan(job, pattern, scan_always),
+                                  cloud, device, sources)  # fmt: skip
             centre = np.array(report["camera_in_cloud"])[:3, 3]
             row.update(success=report["success"], cost=f"{report['cost']:.6g}", seconds=f"{report['seconds']:.3f}",
                        camera_x=f"{centre[0]:.4f}", camera_y=f"{centre[1]:.4f}", camera_z=f"{centre[2]:.4f}",

@@ -84,7 +84,7 @@ def tiny_fit_args(world: Path, run_dir: Path) -> list[str]:
     return [
         "--data.init_args.root", str(world),
         "--data.init_args.num_sequences", "3",
-        "--data.init_args.num_points", "1024",
+        "--data.init_args.preprocessing.num_points", "1024",
         "--data.init_args.batch_size", "2",
         "--data.init_args.num_workers", "0",
         "--trainer.max_epochs", "1",

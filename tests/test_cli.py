@@ -104,6 +104,22 @@ def test_unknown_solver_in_yaml_is_one_line_with_the_choices(tmp_path, capsys):
     assert len(err) == 1 and "GridPnPSolvr" in err[0] and "GridPnPSolver, InverseProjectionSolver" in err[0], err
 
 
+@pytest.mark.parametrize("given, line", [
+    # a data setting given as the DataModule's own argument names the group that holds it
+    (["--data.init_args.num_points", "5"],
+     "data.init_args: SyntheticDataModule takes no 'num_points'; it is data.init_args.preprocessing.num_points"),
+    (["--data.init_args.preprocessing.num_pointz", "5"],
+     "data.init_args.preprocessing: Preprocessing has no 'num_pointz'; choose from num_points, image_size"),
+    (["--data.init_args.bogus", "5"], "data.init_args: SyntheticDataModule takes no 'bogus'"),
+])  # fmt: skip
+def test_an_argument_a_class_does_not_take_is_one_line(capsys, given, line):
+    with pytest.raises(SystemExit) as exit_info:
+        main(["fit", "--config", str(CONFIGS / "synthetic.yaml"), *given])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err.splitlines()
+    assert len(err) == 1 and err[0].startswith(f"deepi2p: error: {line}"), err
+
+
 def test_no_library_module_imports_the_cli():
     # the CLI is the roof: deepi2p/cli/ imports the library, never the reverse
     import ast
@@ -266,7 +282,7 @@ def test_evaluate_oracle_labels_register_the_pose(tiny_world, tmp_path, capsys):
     out = tmp_path / "oracle"
     args = ["evaluate", "--config", str(CONFIGS / "synthetic.yaml"), "--oracle", "true", "--output", str(out),
             "--data.init_args.root", str(tiny_world), "--data.init_args.num_sequences", "3",
-            "--data.init_args.num_workers", "0", "--data.init_args.num_points", "4096"]
+            "--data.init_args.num_workers", "0", "--data.init_args.preprocessing.num_points", "4096"]
     assert main(args) == 0
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["frustum_accuracy"] == 1.0 and metrics["oracle"] is True

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import logging
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -16,9 +17,11 @@ from torch.utils.data import DataLoader
 
 from deepi2p.datasets import (
     SAMPLE_KEYS,
+    Augmentation,
     DatasetError,
     KittiDataModule,
     KittiOdometry,
+    Preprocessing,
     SyntheticDataModule,
     camera_from_calib,
     read_calib,
@@ -28,7 +31,13 @@ from deepi2p.datasets import (
 REPO = Path(__file__).resolve().parents[1]
 
 # A small camera for the generated worlds: 140 x 280 images, halved, cropped to 64 x 128.
-SMALL = dict(image_size=(64, 128), crop_top=0, image_scale=0.5, num_points=256, num_nodes1=16, num_nodes2=8, cameras=[2])
+PRE = Preprocessing(image_size=(64, 128), crop_top=0, image_scale=0.5, num_points=256, num_nodes1=16, num_nodes2=8)
+SMALL = dict(preprocessing=PRE, cameras=[2])
+
+
+def small(**changes) -> dict:
+    """SMALL with some of its preprocessing changed."""
+    return {**SMALL, "preprocessing": replace(PRE, **changes)}
 K_SMALL = np.array([[150.0, 0.0, 140.0], [0.0, 150.0, 70.0], [0.0, 0.0, 1.0]])
 # KITTI's velodyne -> camera 0 axes (x forward, y left, z up -> x right, y down, z forward), shifted.
 TR = np.array([[0.0, -1.0, 0.0, 0.01], [0.0, 0.0, -1.0, -0.08], [1.0, 0.0, 0.0, -0.27]])
@@ -122,7 +131,8 @@ def test_real_sample_same_frame_matches_calib_projection(kitti_sample):
 
 
 def test_real_sample_translation_stays_in_the_ground_plane(kitti_sample):
-    dataset = KittiOdometry(kitti_sample, ["00"], split="train", pairing="same_frame", cameras=[2], num_nodes1=0, num_nodes2=0)
+    dataset = KittiOdometry(kitti_sample, ["00"], split="train", pairing="same_frame", cameras=[2],
+                            preprocessing=Preprocessing(num_nodes1=0, num_nodes2=0))
     for index in range(3):
         G_r = dataset[index]["G_r"]
         torch.testing.assert_close(G_r[1, :3], torch.tensor([0.0, 1.0, 0.0], dtype=torch.float32))
@@ -165,7 +175,7 @@ def test_nearby_pairs_follow_the_poses(world):
 def test_accumulation_merges_neighbour_scans_in_the_frame_of_the_cloud(tmp_path):
     root = make_world(tmp_path / "acc", frames=4)
     dataset = KittiOdometry(
-        root, ["00"], split="test", pairing="same_frame", accumulation_offsets=[-1, 1, 5], **{**SMALL, "num_points": 1200}
+        root, ["00"], split="test", pairing="same_frame", accumulation_offsets=[-1, 1, 5], **small(num_points=1200)
     )
     s = dataset[1]
     frames = np.unique(np.round(s["features"].numpy()[:, 0] * 100).astype(int))
@@ -183,11 +193,11 @@ def test_accumulation_merges_neighbour_scans_in_the_frame_of_the_cloud(tmp_path)
 
 def test_short_clouds_repeat_points_and_voxels_average(tmp_path):
     root = make_world(tmp_path / "short", frames=2)
-    dataset = KittiOdometry(root, ["00"], split="test", pairing="same_frame", **{**SMALL, "num_points": 1000})
+    dataset = KittiOdometry(root, ["00"], split="test", pairing="same_frame", **small(num_points=1000))
     s = dataset[0]
     assert s["points"].shape == (1000, 3)
     assert len(torch.unique(s["points"], dim=0)) == 400
-    voxels = KittiOdometry(root, ["00"], split="test", pairing="same_frame", voxel_size=50.0, **{**SMALL, "num_points": 100})
+    voxels = KittiOdometry(root, ["00"], split="test", pairing="same_frame", **small(num_points=100, voxel_size=50.0))
     assert len(torch.unique(voxels[0]["points"], dim=0)) < 10
 
 
@@ -200,7 +210,7 @@ def test_collate_and_datamodule_batches(world):
 
     module = KittiDataModule(
         str(world), pairing="same_frame", train_sequences=["00"], val_sequences=["00"], test_sequences=["00"],
-        cameras=[2], num_points=128, batch_size=4, num_workers=0,
+        cameras=[2], preprocessing=Preprocessing(num_points=128), batch_size=4, num_workers=0,
     )  # fmt: skip
     module.setup("fit")
     assert set(module.datasets) == {"train", "val"}
@@ -365,14 +375,14 @@ def test_invalid_options_are_rejected(world):
     with pytest.raises(ValueError, match="pairing"):
         KittiOdometry(world, ["00"], pairing="far", **SMALL)
     with pytest.raises(ValueError, match="multiples of 32"):
-        KittiOdometry(world, ["00"], **{**SMALL, "image_size": (60, 128)})
+        KittiOdometry(world, ["00"], **small(image_size=(60, 128)))
     with pytest.raises(ValueError, match="cameras"):
         KittiOdometry(world, ["00"], **{**SMALL, "cameras": [0]})
 
 
 def test_full_3d_augmentation_tilts_the_cloud(world):
     dataset = KittiOdometry(
-        world, ["00"], split="train", pairing="same_frame", rotation_range=(0.3, math.pi, 0.3), **SMALL
+        world, ["00"], split="train", pairing="same_frame", augmentation=Augmentation(rotation_range=(0.3, math.pi, 0.3)), **SMALL
     )
     assert not torch.allclose(dataset[0]["G_r"][1, :3], torch.tensor([0.0, 1.0, 0.0], dtype=torch.float32))
 
@@ -386,7 +396,7 @@ def test_loader_workers_draw_different_augmentations(world):
 
 def test_more_nodes_than_points_is_rejected(world):
     with pytest.raises(ValueError, match="128 nodes requested from 100 points"):
-        KittiOdometry(world, ["00"], **{**SMALL, "num_points": 100, "num_nodes1": 128})
+        KittiOdometry(world, ["00"], **small(num_points=100, num_nodes1=128))
 
 
 def test_sequences_written_as_yaml_numbers_are_folder_names(world):
@@ -413,8 +423,8 @@ def test_training_yaws_cover_their_range_uniformly(world, yaw_range):
 
     from deepi2p.geometry import pose_yaw
 
-    dataset = KittiOdometry(world, ["00"], split="train", pairing="same_frame", rotation_range=(0.0, yaw_range, 0.0),
-                            translation_range=(10.0, 0.0, 10.0), **SMALL)  # fmt: skip
+    dataset = KittiOdometry(world, ["00"], split="train", pairing="same_frame", **SMALL,
+                            augmentation=Augmentation(rotation_range=(0.0, yaw_range, 0.0), translation_range=(10.0, 0.0, 10.0)))  # fmt: skip
     torch.manual_seed(0)
     samples = [dataset[i % len(dataset)] for i in range(300)]
     yaws = torch.stack([pose_yaw(s["G_r"].double()) for s in samples]).numpy()
@@ -426,7 +436,7 @@ def test_training_yaws_cover_their_range_uniformly(world, yaw_range):
     from deepi2p.geometry import frustum_labels, invert, transform_points
 
     for s in samples[:20]:
-        labels = frustum_labels(s["points"][None], s["G_gt"][None], s["K"][None], SMALL["image_size"])[0]
+        labels = frustum_labels(s["points"][None], s["G_gt"][None], s["K"][None], PRE.image_size)[0]
         assert torch.equal(labels, s["frustum_label"])
         unrotated = transform_points(invert(s["G_r"].double()), s["points"].double()).float()
-        assert torch.equal(frustum_labels(unrotated[None], torch.eye(4)[None], s["K"][None], SMALL["image_size"])[0], labels)
+        assert torch.equal(frustum_labels(unrotated[None], torch.eye(4)[None], s["K"][None], PRE.image_size)[0], labels)

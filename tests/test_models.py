@@ -515,13 +515,13 @@ def test_fit_learns_the_frustum_through_the_modules_own_step_and_optimiser(tiny_
     # training_step, loss weights and configure_optimizers lower the loss
     # on the training frames and lift frustum accuracy well above labelling
     # every point outside. A step that returns loss * 0 fails here.
-    from deepi2p.datasets import SyntheticDataModule
+    from deepi2p.datasets import Augmentation, Preprocessing, SyntheticDataModule
 
     seed_everything(0)
     data = SyntheticDataModule(
-        str(tiny_world), num_sequences=3, val_sequences=["00"], pairing="same_frame", num_points=1024,
-        num_nodes1=32, num_nodes2=16, image_size=(64, 256), crop_top=50, image_scale=0.25,
-        rotation_range=(0.0, 0.3, 0.0), translation_range=(1.0, 0.0, 1.0), batch_size=3, num_workers=0,
+        str(tiny_world), num_sequences=3, val_sequences=["00"], pairing="same_frame",
+        preprocessing=Preprocessing(num_points=1024, num_nodes1=32, num_nodes2=16, image_size=(64, 256), image_scale=0.25),
+        augmentation=Augmentation(rotation_range=(0.0, 0.3, 0.0), translation_range=(1.0, 0.0, 1.0)), batch_size=3, num_workers=0,
     )  # fmt: skip
     model = DeepI2P(
         SONetEncoder(num_nodes=(32, 16), channels=(16, 32, 64)),

@@ -3,6 +3,7 @@ sdk's file formats, and the Oxford dataset / data module on its output."""
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -10,15 +11,17 @@ import numpy as np
 import pytest
 import torch
 
+from deepi2p.cli.prepare_oxford import main
 from deepi2p.datasets import DatasetError, Oxford, OxfordDataModule
 from deepi2p.datasets.oxford import OXFORD_K, ROBOTCAR_TO_CV
-from deepi2p.cli.prepare_oxford import main
+from deepi2p.datasets.settings import OXFORD_PREPROCESSING
 
 T0 = 1_400_000_000_000_000  # us
 SPEED = 5.0  # m/s along the vehicle's x (forward)
 LASER = (1.7, 0.1, -1.2, -0.1, 0.2, 1.5)  # x y z roll pitch yaw of lms_front in the vehicle frame
 CAMERA = (0.3, 0.0, -0.5, 0.0, 0.0, 0.05)  # of the stereo camera
-SMALL = dict(image_size=(32, 64), crop_bottom=16, image_scale=1.0, num_points=256, num_nodes1=16, num_nodes2=8)
+SMALL = dict(preprocessing=replace(OXFORD_PREPROCESSING, image_size=(32, 64), crop_bottom=16, image_scale=1.0, num_points=256,
+                                   num_nodes1=16, num_nodes2=8))  # fmt: skip
 ARGS = ["--accumulation", "8", "--cloud-interval", "2", "--skip-seconds", "1", "--voxel", "0", "--quiet"]
 
 
@@ -189,8 +192,8 @@ def test_oxford_pairs_are_within_range_and_match_the_poses(prepared):
     torch.testing.assert_close(val[4]["points"], val[4]["points"])
     assert val[4]["image_frame"] == val[4]["image_frame"]
 
-    module = OxfordDataModule(str(out), batch_size=4, num_workers=0, num_points=128)
-    module.datasets["train"] = Oxford(out, split="train", **{**SMALL, "num_points": 128})
+    module = OxfordDataModule(str(out), batch_size=4, num_workers=0, preprocessing=replace(OXFORD_PREPROCESSING, num_points=128))
+    module.datasets["train"] = Oxford(out, split="train", preprocessing=replace(SMALL["preprocessing"], num_points=128))
     batch = next(iter(module.train_dataloader()))
     assert batch["points"].shape == (4, 128, 3) and batch["K"].shape == (4, 3, 3)
 
@@ -215,7 +218,7 @@ def write_layout(root: Path, clouds: int = 3, image_size=(960, 1280)) -> Path:
 
 def test_oxford_default_image_pipeline_and_intrinsics(tmp_path):
     write_layout(tmp_path)
-    s = Oxford(tmp_path, split="test", num_points=512)[0]
+    s = Oxford(tmp_path, split="test", preprocessing=replace(OXFORD_PREPROCESSING, num_points=512))[0]
     assert s["image"].shape == (3, 384, 640)
     # 960 x 1280 -> drop the bottom 160 rows -> x0.5 = 400 x 640 -> centred crop from row 8.
     fx = OXFORD_K[0, 0] * 0.5
@@ -246,7 +249,7 @@ def test_oxford_bad_layouts_raise_naming_the_file(tmp_path):
         Oxford(tmp_path)
     with pytest.raises(DatasetError, match=r"image .* smaller than the 384x640 crop"):
         write_layout(tmp_path / "small", image_size=(500, 1280))
-        Oxford(tmp_path / "small", split="val", num_points=256)[0]
+        Oxford(tmp_path / "small", split="val", preprocessing=replace(OXFORD_PREPROCESSING, num_points=256))[0]
 
 
 def test_the_deepi2p_command_reaches_prepare_oxford(capsys):

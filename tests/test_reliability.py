@@ -22,7 +22,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from deepi2p.cli import main
-from deepi2p.datasets import DatasetError, KittiOdometry, read_calib, read_poses, read_velodyne
+from deepi2p.datasets import DatasetError, KittiOdometry, Preprocessing, read_calib, read_poses, read_velodyne
 from deepi2p.datasets.files import read_image
 from deepi2p.datasets.single import read_points
 from deepi2p.solvers import GridPnPSolver, InverseProjectionSolver, SolverSchedule
@@ -40,7 +40,8 @@ def kitti_config(tmp_path: Path, root: Path, **data) -> Path:
                              callbacks=[], enable_checkpointing=False, default_root_dir=str(tmp_path / "runs"))
     init = {k: v for k, v in config["data"]["init_args"].items() if k not in ("num_sequences", "frames")}
     init.update({"root": str(root), "train_sequences": ["00"], "val_sequences": ["01"], "test_sequences": ["01"],
-                 "cameras": [2], "num_points": 1024, "batch_size": 2, "num_workers": 0, **data})
+                 "cameras": [2], "preprocessing": {**init["preprocessing"], "num_points": 1024}, "batch_size": 2, "num_workers": 0,
+                 **data})  # fmt: skip
     config["data"] = {"class_path": "deepi2p.datasets.KittiDataModule", "init_args": init}
     path = tmp_path / "config.yaml"
     path.write_text(yaml.safe_dump(config))
@@ -125,8 +126,8 @@ def test_dataset_names_the_bad_file(world, case):
     path = damage(world)
     with pytest.raises(DatasetError, match=message) as error:
         pairing = "nearby" if case == "poses count" else "same_frame"
-        dataset = KittiOdometry(world, ["00"], split="test", pairing=pairing, num_points=512, image_size=(64, 256),
-                                image_scale=0.25, cameras=[2], num_nodes1=16, num_nodes2=8)
+        small = Preprocessing(num_points=512, image_size=(64, 256), image_scale=0.25, num_nodes1=16, num_nodes2=8)
+        dataset = KittiOdometry(world, ["00"], split="test", pairing=pairing, cameras=[2], preprocessing=small)
         for i in range(len(dataset)):
             dataset[i]
     assert str(path) in str(error.value) or path.name in str(error.value)
@@ -521,7 +522,8 @@ def test_a_map_sample_takes_the_virtual_scan_in_either_cloud_axes(kitti_sample, 
 
     K = np.array([[100.0, 0, 128], [0, 100.0, 32], [0, 0, 1]])
     image = kitti_sample / "sequences" / "00" / "image_2" / "000000.png"
-    settings = dict(num_points=2048, image_size=(64, 256), image_scale=0.25, num_nodes1=16, num_nodes2=8, max_range=60.0)
+    settings = dict(preprocessing=Preprocessing(num_points=2048, image_size=(64, 256), image_scale=0.25, num_nodes1=16, num_nodes2=8,
+                                                max_range=60.0))  # fmt: skip
     near = np.array([1000.0, 2000.0, 30.0])  # the sensor in a map's frame (lidar axes: z up)
     kept = {}
     for axes in ("camera", "lidar"):
@@ -538,8 +540,7 @@ def test_a_map_sample_takes_the_virtual_scan_in_either_cloud_axes(kitti_sample, 
 
 
 def test_register_virtually_scans_a_map_by_default(kitti_sample, tiny_checkpoint, tmp_path, capsys):
-    from deepi2p.cli.register import build_parser
-    from deepi2p.register import scan_pattern
+    from deepi2p.cli.register import build_parser, scan_pattern
 
     M = write_map(kitti_sample, tmp_path / "map.npy", 30.0)
     near = ["--near", *map(str, M[:3, 3]), "--heading", "30"]
@@ -577,7 +578,7 @@ def test_a_map_sample_is_the_scan_sample_and_poses_map_back(kitti_sample, tmp_pa
     sequence = kitti_sample / "sequences" / "00"
     K = read_calib(sequence / "calib.txt")["P2"][:, :3]
     M = write_map(kitti_sample, tmp_path / "map.npy", -75.0)
-    settings = dict(num_points=2048, image_size=(64, 256), image_scale=0.25, num_nodes1=16, num_nodes2=8)
+    settings = dict(preprocessing=Preprocessing(num_points=2048, image_size=(64, 256), image_scale=0.25, num_nodes1=16, num_nodes2=8))
     image = sequence / "image_2" / "000000.png"
     from_scan = SinglePair(image, sequence / "velodyne" / "000000.bin", K, **settings)
     from_map = SinglePair(image, tmp_path / "map.npy", K, near=M[:3, 3], heading=-75.0, **settings)
@@ -612,8 +613,9 @@ def test_register_preprocesses_as_in_training(kitti_sample, tiny_checkpoint, tmp
     # the checkpoint's saved DataModule settings are the defaults; a flag overrides one
     checkpoint = torch.load(tiny_checkpoint, map_location="cpu", weights_only=False)
     checkpoint["datamodule_hyper_parameters"] = {
-        "_class_path": "deepi2p.datasets.SyntheticDataModule", "num_points": 1536, "crop_top": 40, "image_scale": 0.25,
-        "max_range": 60.0, "num_nodes1": 32, "num_nodes2": 16,
+        "_class_path": "deepi2p.datasets.SyntheticDataModule",
+        "preprocessing": {"num_points": 1536, "image_size": [64, 256], "crop_top": 40, "image_scale": 0.25, "max_range": 60.0,
+                          "num_nodes1": 32, "num_nodes2": 16},
     }  # fmt: skip
     ckpt = tmp_path / "trained.ckpt"
     torch.save(checkpoint, ckpt)
@@ -633,13 +635,17 @@ def test_training_preprocessing_falls_back_to_the_datasets_defaults():
 
     kitti, source = training_preprocessing({"state_dict": {}})
     assert "KITTI's defaults" in source
-    assert kitti == {"crop_top": 50, "crop_bottom": 0, "image_scale": 0.5, "num_points": 20480, "max_range": 80.0,
-                     "num_nodes1": 128, "num_nodes2": 64, "voxel_size": 0.0}  # fmt: skip
-    # Oxford's DataModule does not expose its crops: the dataset's own (no top crop, 160 rows of ego car)
-    oxford, _ = training_preprocessing({"datamodule_hyper_parameters": {"_class_path": "deepi2p.datasets.OxfordDataModule", "num_points": 4096}})
-    assert (oxford["crop_top"], oxford["crop_bottom"], oxford["image_scale"], oxford["num_points"], oxford["max_range"]) == (0, 160, 0.5, 4096, 50.0)
+    assert (kitti.crop_top, kitti.crop_bottom, kitti.image_scale, kitti.num_points, kitti.max_range, kitti.num_nodes1,
+            kitti.num_nodes2, kitti.voxel_size) == (50, 0, 0.5, 20480, 80.0, 128, 64, 0.0)  # fmt: skip
+    # settings an Oxford checkpoint does not name are Oxford's (no top crop, 160 rows of ego car)
+    saved = {"_class_path": "deepi2p.datasets.OxfordDataModule", "preprocessing": {"num_points": 4096}}
+    oxford, _ = training_preprocessing({"datamodule_hyper_parameters": saved})
+    assert (oxford.crop_top, oxford.crop_bottom, oxford.image_scale, oxford.num_points, oxford.max_range) == (0, 160, 0.5, 4096, 50.0)
     # Oxford's clouds are voxel-gridded in training: register must do the same
-    assert oxford["voxel_size"] == 0.2
+    assert oxford.voxel_size == 0.2
+    # a checkpoint whose DataModule took each setting as its own argument
+    flat, _ = training_preprocessing({"datamodule_hyper_parameters": {"_class_path": "deepi2p.datasets.KittiDataModule", "num_points": 1536}})
+    assert flat.num_points == 1536 and flat.crop_top == 50
 
 
 @pytest.mark.parametrize("case", ["missing image", "corrupt image", "calib without P2", "bad points", "missing ckpt", "corrupt ckpt", "other ckpt"])
@@ -740,7 +746,8 @@ def fit_config(tmp_path: Path, world: Path, every_n_steps: int, max_steps: int, 
     config["trainer"]["callbacks"] = [{"class_path": "deepi2p.callbacks.ModelCheckpoint",
                                        "init_args": {"every_n_train_steps": every_n_steps, "save_last": True,
                                                      "filename": "step-{step}"}}]
-    config["data"]["init_args"].update(root=str(world), num_sequences=2, num_points=1024, batch_size=batch_size, num_workers=0)
+    config["data"]["init_args"].update(root=str(world), num_sequences=2, batch_size=batch_size, num_workers=0)
+    config["data"]["init_args"]["preprocessing"]["num_points"] = 1024
     path = tmp_path / "fit.yaml"
     path.write_text(yaml.safe_dump(config))
     return path
@@ -926,7 +933,7 @@ def test_same_seed_same_metrics_and_evaluate_is_deterministic(tiny_world, tmp_pa
         assert main(["evaluate", "--config", str(REPO / "configs" / "synthetic.yaml"), "--oracle", "true",
                      "--label_noise", "0.05", "--data.init_args.root", str(tiny_world), "--data.init_args.num_sequences", "3",
                      "--data.init_args.num_workers", "0",
-                     "--data.init_args.num_points", "2048", "--output", str(out)]) == 0
+                     "--data.init_args.preprocessing.num_points", "2048", "--output", str(out)]) == 0
         metrics = json.loads((out / "metrics.json").read_text())
         outputs.append({k: v for k, v in metrics["solvers"].items()})
         for entry in outputs[-1].values():

@@ -9,6 +9,7 @@ AttentionFusion, NoFusion``. The parsers of every subcommand use
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 import re
 import sys
@@ -80,12 +81,44 @@ def unknown_class(message: str) -> str | None:
     return f"{where}: no {base.__name__} {name.group(1)!r}; choose one of {', '.join(choices)}"
 
 
+_OPTION = re.compile(r"Problem with given class_path '([^']+)':\s+(?:Option '([^']+)' is not accepted|unrecognized arguments: --([^=\s]+))")
+
+
+def unknown_option(message: str) -> str | None:
+    """The one-line form of a jsonargparse error ``message`` about an argument
+    a class does not take, naming the settings group that holds it where one
+    does (``num_points`` is ``preprocessing.num_points``); None for any other
+    error."""
+    found = _OPTION.search(message)
+    if found is None:
+        return None
+    owner, option = found.group(1), found.group(2) or found.group(3)
+    keys = _KEY.findall(message[: found.start()])
+    where = ".init_args.".join(keys) + ".init_args" if keys else "init_args"
+    module, _, name = owner.rpartition(".")
+    try:
+        cls = getattr(importlib.import_module(module), name)
+        hints = {}
+        for base in reversed(cls.__mro__):  # a subclass's **kwargs go to its parent's arguments
+            if "__init__" in vars(base):
+                hints.update(typing.get_type_hints(base.__init__))
+    except Exception:  # an owner we cannot inspect: jsonargparse's own report
+        return None
+    group, _, field = option.rpartition(".")
+    if dataclasses.is_dataclass(hints.get(group)):
+        names = [f.name for f in dataclasses.fields(hints[group])]
+        return f"{where}.{group}: {hints[group].__name__} has no {field!r}; choose from {', '.join(names)}"
+    homes = [key for key, hint in hints.items() if dataclasses.is_dataclass(hint) and option in {f.name for f in dataclasses.fields(hint)}]
+    return f"{where}: {name} takes no {option!r}" + (f"; it is {where}.{homes[0]}.{option}" if homes else "")
+
+
 class OneLineErrors:
-    """Mixin for a jsonargparse parser: a mistyped class name exits 2 with one
-    line (:func:`unknown_class`); every other error as jsonargparse reports it."""
+    """Mixin for a jsonargparse parser: a mistyped class name or an argument a
+    class does not take exits 2 with one line (:func:`unknown_class`,
+    :func:`unknown_option`); every other error as jsonargparse reports it."""
 
     def error(self, message: str, ex: Exception | None = None) -> NoReturn:
-        short = unknown_class(message)
+        short = unknown_class(message) or unknown_option(message)
         if short is None or not self.exit_on_error:
             super().error(message, ex)
         sys.stderr.write(f"deepi2p: error: {short}\n")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import sys
+from dataclasses import replace
 from pathlib import Path
 from typing import Literal, Optional, Union
 
@@ -17,11 +18,11 @@ from ..register import (
     PREPROCESSING,
     Job,
     checkpoint_solver,
+    job_scan,
     read_intrinsics,
     read_pairs,
     register_many,
     register_one,
-    scan_pattern,
     training_preprocessing,
 )
 from ..solvers import PoseSolver, Reclassified
@@ -109,6 +110,24 @@ def build_parser() -> ArgumentParser:
     return parser
 
 
+def scan_pattern(cfg, checkpoint: dict):
+    """The :class:`VirtualScan` of the flags, or None: ``--virtual_scan false``,
+    or left to the default for a model trained on Oxford's clouds (accumulated
+    pushbroom scans, map-like already; KITTI's and the synthetic world's are
+    single scans). A :class:`UserError` for a nonsensical pattern."""
+    from ..datasets.single import VirtualScan
+
+    saved = checkpoint.get("datamodule_hyper_parameters") or {}
+    if cfg.virtual_scan is False or (cfg.virtual_scan is None and str(saved.get("_class_path", "")).endswith("OxfordDataModule")):
+        return None
+    try:
+        if cfg.scan_elevation is None:
+            return VirtualScan(columns=cfg.scan_columns)
+        return VirtualScan.uniform(cfg.scan_beams, *cfg.scan_elevation, columns=cfg.scan_columns)
+    except ValueError as error:
+        raise UserError(f"--scan_elevation / --scan_beams / --scan_columns: {error}") from None
+
+
 def parse_arguments(argv: list[str]):
     """``(parser, cfg, checkpoint, solver_source)``: the parsed command line, the
     checkpoint when it was read to pick the default solver (else None: read it
@@ -172,14 +191,12 @@ def main(argv: list[str] | None = None) -> int:
             model = DeepI2P.load_from_checkpoint(cfg.ckpt, map_location="cpu", weights_only=True)
         except (KeyError, TypeError, ValueError, RuntimeError) as error:
             raise UserError(f"{cfg.ckpt}: not a DeepI2P checkpoint ({type(error).__name__}: {error})") from None
-        # the solver and passes of this registration, not those it was validated with
-        model.solvers = [solver]
         K = read_intrinsics(cfg.calib, cfg.camera)
         pattern = scan_pattern(cfg, checkpoint)
         settings, source = training_preprocessing(checkpoint)
         given = {name: cfg[name] for name in PREPROCESSING if cfg.get(name) is not None}
-        settings.update(given)
-        print(f"preprocessing: {', '.join(f'{k} {v:g}' for k, v in settings.items())} "
+        settings = replace(settings, **given)
+        print(f"preprocessing: {', '.join(f'{k} {getattr(settings, k):g}' for k in PREPROCESSING)} "
               f"({source}{'; given: ' + ', '.join(given) if given else ''})")
         options = sorted({a.split("=")[0] for a in argv if a.startswith("--solver")})
         if "--solver" in options or solver_source is None:
@@ -188,13 +205,15 @@ def main(argv: list[str] | None = None) -> int:
         if pattern is None and cfg.virtual_scan is None and any(job.near is not None for job in jobs):
             print("virtual scan: off (the model was trained on Oxford's accumulated clouds; --virtual_scan true turns it on)")
         model = model.to(device).eval()
+        sources = {"calib": str(cfg.calib), "checkpoint": str(cfg.ckpt)}
         if not batch:
-            register_one(model, solver, jobs[0], K, settings, cfg, device, output / "registration", pattern=pattern)
+            scan = job_scan(jobs[0], pattern, bool(cfg.virtual_scan))
+            register_one(model, solver, jobs[0], K, settings, output / "registration", cfg.cloud_axes, scan, device=device, sources=sources)
             return 0
     except (UserError, DatasetError, ValueError) as error:
         print(f"deepi2p register: error: {error}", file=sys.stderr)
         return 2
-    return register_many(model, solver, jobs, K, settings, cfg, device, output, pattern)
+    return register_many(model, solver, jobs, K, settings, output, cfg.cloud_axes, pattern, bool(cfg.virtual_scan), device, sources)
 
 
 

@@ -9,8 +9,8 @@ the default collate.
 
 from __future__ import annotations
 
+import inspect
 import logging
-import math
 import os
 from pathlib import Path
 
@@ -21,6 +21,15 @@ from torch.utils.data import DataLoader, Dataset
 from .kitti import KittiOdometry, Pairing, sequence_names
 from .oxford import Oxford
 from .sample import OnError
+from .settings import (
+    KITTI_PREPROCESSING,
+    OXFORD_AUGMENTATION,
+    OXFORD_PREPROCESSING,
+    Augmentation,
+    Preprocessing,
+    as_dict,
+    coerce,
+)
 
 log = logging.getLogger(__name__)
 
@@ -37,6 +46,16 @@ class _PairDataModule(LightningDataModule):
         self.batch_size = batch_size
         self.num_workers = num_workers
         self.datasets: dict[str, Dataset] = {}
+
+    def _save_settings(self) -> None:
+        """Lightning's ``save_hyperparameters`` of the caller's arguments, the
+        data settings as plain mappings: a checkpoint keeps them without
+        pickling a class (``deepi2p register`` reads them back)."""
+        self.save_hyperparameters(frame=inspect.currentframe().f_back)
+        for name in ("preprocessing", "augmentation"):
+            value = self.hparams.get(name)
+            if isinstance(value, (Preprocessing, Augmentation)):
+                self.hparams[name] = self._hparams_initial[name] = as_dict(value)
 
     def _make(self, split: str) -> Dataset:
         raise NotImplementedError
@@ -94,24 +113,17 @@ class KittiDataModule(_PairDataModule):
         val_sequences: sequences of the validation split.
         test_sequences: sequences of the test split.
         cameras: colour cameras paired with the clouds (2 and / or 3).
-        num_points: points per sample.
         max_translation: largest camera distance of a ``nearby`` pair (m).
         accumulation_offsets: neighbouring scans merged into each cloud, e.g. ``[-18, -12, -6, 6, 12, 18]``.
-        voxel_size: voxel grid (m) for clouds of more than twice ``num_points``, 0 disables.
-        max_range: range filter in the camera's ground plane (m).
-        rotation_range: half-ranges of the augmentation's angles about camera x, y, z (rad).
-        translation_range: half-ranges of its translation (m); ``None``: by pairing.
-        num_nodes1: ``M1`` precomputed nodes, 0 disables.
-        num_nodes2: ``M2`` precomputed nodes, 0 disables.
+        preprocessing: crop and scale, range, voxel grid, points, nodes (:class:`Preprocessing`;
+            KITTI's by default: 160 x 512 from rows 50 on at scale 0.5, 20480 points within 80 m).
+        augmentation: ``G_r``'s ranges and the training noise (:class:`Augmentation`;
+            yaw +-pi, the translation by pairing).
         cache_dir: folder for decoded images and clouds, ``None`` disables.
         seed: seed of the fixed validation / test draws.
         on_error: ``raise`` on a bad file, or ``skip`` it with a warning.
         batch_size: samples per batch.
         num_workers: loader processes (0: in the main process).
-        image_size: ``(H, W)`` of the final crop (multiples of 32).
-        crop_top: image rows dropped from the top before scaling.
-        image_scale: resize factor after the row crop (0.5 in the paper).
-        point_jitter: training noise std on points (m).
     """
 
     def __init__(
@@ -122,27 +134,18 @@ class KittiDataModule(_PairDataModule):
         val_sequences: list[str | int] = KITTI_TEST,
         test_sequences: list[str | int] = KITTI_TEST,
         cameras: list[int] = [2, 3],
-        num_points: int = 20480,
         max_translation: float = 10.0,
         accumulation_offsets: list[int] = [],
-        voxel_size: float = 0.0,
-        max_range: float = 80.0,
-        rotation_range: tuple[float, float, float] = (0.0, math.pi, 0.0),
-        translation_range: tuple[float, float, float] | None = None,
-        num_nodes1: int = 128,
-        num_nodes2: int = 64,
+        preprocessing: Preprocessing = KITTI_PREPROCESSING,
+        augmentation: Augmentation = Augmentation(),
         cache_dir: str | None = None,
         seed: int = 0,
         on_error: OnError = "raise",
         batch_size: int = 8,
         num_workers: int = 4,
-        image_size: tuple[int, int] = (160, 512),
-        crop_top: int = 50,
-        image_scale: float = 0.5,
-        point_jitter: float = 0.01,
     ) -> None:
         super().__init__(batch_size, num_workers)
-        self.save_hyperparameters()
+        self._save_settings()
         self.root = root
         self.sequences = {
             "train": sequence_names(train_sequences), "val": sequence_names(val_sequences), "test": sequence_names(test_sequences),
@@ -150,22 +153,13 @@ class KittiDataModule(_PairDataModule):
         self.options = dict(
             pairing=pairing,
             cameras=list(cameras),
-            num_points=num_points,
             max_translation=max_translation,
             accumulation_offsets=list(accumulation_offsets),
-            voxel_size=voxel_size,
-            max_range=max_range,
-            rotation_range=tuple(rotation_range),
-            translation_range=None if translation_range is None else tuple(translation_range),
-            num_nodes1=num_nodes1,
-            num_nodes2=num_nodes2,
+            preprocessing=coerce(preprocessing, Preprocessing),
+            augmentation=coerce(augmentation, Augmentation),
             cache_dir=cache_dir,
             seed=seed,
             on_error=on_error,
-            image_size=tuple(image_size),
-            crop_top=crop_top,
-            image_scale=image_scale,
-            point_jitter=point_jitter,
         )
 
     def _make(self, split: str) -> KittiOdometry:
@@ -193,7 +187,7 @@ class SyntheticDataModule(KittiDataModule):
         cameras: camera 2 only by default: the world renders the left colour camera.
         num_workers: loader processes.
         kwargs: every other argument of :class:`KittiDataModule` (``pairing``,
-            ``num_points``, ``image_size``, ...), by name.
+            ``preprocessing``, ``augmentation``, ...), by name.
     """
 
     def __init__(
@@ -225,7 +219,7 @@ class SyntheticDataModule(KittiDataModule):
             num_workers=num_workers,
             **kwargs,
         )
-        self.save_hyperparameters()
+        self._save_settings()
         if set(self.sequences["val"]) & set(self.sequences["test"]):
             log.warning("validation and test share sequences %s: a choice made on validation is then "
                         "made on the test split too", sorted(set(self.sequences["val"]) & set(self.sequences["test"])))
@@ -264,14 +258,11 @@ class OxfordDataModule(_PairDataModule):
         root: the prepared folder.
         train_traversals: overrides ``train.txt``.
         val_traversals: overrides ``val.txt`` for validation and test.
-        num_points: points per sample.
         max_translation: largest camera distance of a pair (m).
-        voxel_size: voxel grid (m) for clouds of more than twice ``num_points``.
-        max_range: range filter in the camera's ground plane (m).
-        rotation_range: half-ranges of the augmentation's angles about camera x, y, z (rad).
-        translation_range: half-ranges of its translation along camera x, y, z (m).
-        num_nodes1: ``M1`` precomputed nodes, 0 disables.
-        num_nodes2: ``M2`` precomputed nodes, 0 disables.
+        preprocessing: crop and scale, range, voxel grid, points, nodes (:class:`Preprocessing`;
+            Oxford's by default: 384 x 640 from the frame less its bottom 160 rows at scale 0.5,
+            20480 points within 50 m on a 0.2 m voxel grid).
+        augmentation: ``G_r``'s ranges and the training noise (:class:`Augmentation`; yaw +-pi, +-10 m).
         seed: seed of the fixed validation / test draws.
         on_error: ``raise`` on a bad file, or ``skip`` it with a warning.
         batch_size: samples per batch.
@@ -283,32 +274,22 @@ class OxfordDataModule(_PairDataModule):
         root: str,
         train_traversals: list[str] | None = None,
         val_traversals: list[str] | None = None,
-        num_points: int = 20480,
         max_translation: float = 10.0,
-        voxel_size: float = 0.2,
-        max_range: float = 50.0,
-        rotation_range: tuple[float, float, float] = (0.0, math.pi, 0.0),
-        translation_range: tuple[float, float, float] = (10.0, 0.0, 10.0),
-        num_nodes1: int = 128,
-        num_nodes2: int = 64,
+        preprocessing: Preprocessing = OXFORD_PREPROCESSING,
+        augmentation: Augmentation = OXFORD_AUGMENTATION,
         seed: int = 0,
         on_error: OnError = "raise",
         batch_size: int = 8,
         num_workers: int = 4,
     ) -> None:
         super().__init__(batch_size, num_workers)
-        self.save_hyperparameters()
+        self._save_settings()
         self.root = root
         self.traversals = {"train": train_traversals, "val": val_traversals, "test": val_traversals}
         self.options = dict(
-            num_points=num_points,
             max_translation=max_translation,
-            voxel_size=voxel_size,
-            max_range=max_range,
-            rotation_range=tuple(rotation_range),
-            translation_range=tuple(translation_range),
-            num_nodes1=num_nodes1,
-            num_nodes2=num_nodes2,
+            preprocessing=coerce(preprocessing, Preprocessing),
+            augmentation=coerce(augmentation, Augmentation),
             seed=seed,
             on_error=on_error,
         )

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import hashlib
 import logging
-import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -15,8 +14,15 @@ from typing import Literal
 import numpy as np
 
 from .files import read_image, save_atomic
-from .kitti_io import DatasetError, camera_from_calib, read_calib, read_poses, read_velodyne
+from .kitti_io import (
+    DatasetError,
+    camera_from_calib,
+    read_calib,
+    read_poses,
+    read_velodyne,
+)
 from .sample import OnError, PairDataset, RawPair, Split
+from .settings import KITTI_PREPROCESSING, Augmentation, Preprocessing
 
 Pairing = Literal["nearby", "same_frame"]
 
@@ -73,7 +79,6 @@ class KittiOdometry(PairDataset):
             ``max_frame_gap`` frames away, as the reference code); or ``same_frame``,
             CorrI2P's: the image of frame ``i`` itself, with ``G_r`` adding a random
             translation (+-10 m along camera x and z by default).
-        num_points: ``N`` points per sample (the paper: 20480).
         cameras: which colour cameras to pair with, 2 (left) and / or 3 (right);
             each camera gives one item per frame.
         max_translation: largest camera distance of a ``nearby`` pair (m).
@@ -81,21 +86,16 @@ class KittiOdometry(PairDataset):
         accumulation_offsets: frame offsets of the neighbouring scans merged into
             the cloud of frame ``i`` with the poses, e.g. ``[-18, -12, -6, 6, 12, 18]``
             as the reference code; offsets past the sequence's ends are dropped.
-        image_size: ``(H, W)`` of the final crop.
-        crop_top: rows dropped from the top of the image (sky, where no lidar point
-            lands); KITTI's 370-376 rows minus 50, scaled by 0.5, leave 160-163.
-        image_scale: resize factor after the row crop.
-        max_range: points farther than this in the camera's ground plane are dropped (m).
-        voxel_size: voxel grid (m) for clouds of more than ``2 N`` points, 0 disables;
-            the reference uses 0.3 with accumulation.
-        rotation_range: half-ranges of ``G_r``'s angles about camera x, y, z (rad).
-        translation_range: half-ranges of ``G_r``'s translation along camera x, y, z (m);
-            ``None`` picks ``(0, 0, 0)`` for ``nearby`` (the frames' own offset is the
-            translation, as the reference) and ``(10, 0, 10)`` for ``same_frame``.
-        point_jitter: training noise std on points (m).
-        color_jitter: training brightness, contrast, saturation, hue jitter.
-        num_nodes1: ``M1`` nodes (0 disables).
-        num_nodes2: ``M2`` nodes (0 disables).
+        preprocessing: crop and scale, range, voxel grid, points, nodes
+            (:class:`~deepi2p.datasets.Preprocessing`; KITTI's: 50 rows of sky
+            dropped, 370-376 rows minus 50 scaled by 0.5 leave 160-163, the
+            paper's 20480 points; the reference's voxel grid with
+            accumulation is 0.3 m).
+        augmentation: ``G_r``'s ranges and the training noise
+            (:class:`~deepi2p.datasets.Augmentation`); a ``translation_range``
+            of ``None`` is ``(0, 0, 0)`` for ``nearby`` (the frames' own offset
+            is the translation, as the reference) and ``(10, 0, 10)`` for
+            ``same_frame``.
         cache_dir: when set, decoded images and (accumulated) camera-frame clouds are
             kept there as ``.npy`` and read back instead of the PNG / scans; delete
             it when the data changes.
@@ -111,34 +111,19 @@ class KittiOdometry(PairDataset):
         sequences: list[str | int],
         split: Split = "train",
         pairing: Pairing = "nearby",
-        num_points: int = 20480,
         cameras: list[int] = [2, 3],
         max_translation: float = 10.0,
         max_frame_gap: int = 40,
         accumulation_offsets: list[int] = [],
-        image_size: tuple[int, int] = (160, 512),
-        crop_top: int = 50,
-        image_scale: float = 0.5,
-        max_range: float = 80.0,
-        voxel_size: float = 0.0,
-        rotation_range: tuple[float, float, float] = (0.0, math.pi, 0.0),
-        translation_range: tuple[float, float, float] | None = None,
-        point_jitter: float = 0.01,
-        color_jitter: tuple[float, float, float, float] = (0.2, 0.2, 0.2, 0.1),
-        num_nodes1: int = 128,
-        num_nodes2: int = 64,
+        preprocessing: Preprocessing = KITTI_PREPROCESSING,
+        augmentation: Augmentation = Augmentation(),
         cache_dir: str | Path | None = None,
         seed: int = 0,
         on_error: OnError = "raise",
     ) -> None:
         if pairing not in ("nearby", "same_frame"):
             raise ValueError(f"pairing must be 'nearby' or 'same_frame', not {pairing!r}")
-        if translation_range is None:
-            translation_range = (0.0, 0.0, 0.0) if pairing == "nearby" else (10.0, 0.0, 10.0)
-        super().__init__(
-            split, num_points, image_size, crop_top, 0, image_scale, max_range, voxel_size,
-            rotation_range, translation_range, point_jitter, color_jitter, num_nodes1, num_nodes2, seed, on_error,
-        )  # fmt: skip
+        super().__init__(split, preprocessing, augmentation.for_pairing(pairing), seed, on_error)
         self.root = Path(root)
         self.pairing = pairing
         self.cameras = list(cameras)

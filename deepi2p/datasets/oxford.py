@@ -24,6 +24,12 @@ import numpy as np
 from .files import read_image
 from .kitti_io import DatasetError
 from .sample import OnError, PairDataset, RawPair, Split
+from .settings import (
+    OXFORD_AUGMENTATION,
+    OXFORD_PREPROCESSING,
+    Augmentation,
+    Preprocessing,
+)
 
 # Intrinsics of the Bumblebee XB3 centre camera for the full 960 x 1280 frame.
 OXFORD_K = np.array([[964.828979, 0.0, 643.788025], [0.0, 964.828979, 484.407990], [0.0, 0.0, 1.0]])
@@ -47,16 +53,15 @@ class Oxford(PairDataset):
         root: the prepared folder (``deepi2p prepare-oxford --out``).
         split: ``train`` reads ``train.txt``; ``val`` and ``test`` read ``val.txt``.
         traversals: traversal names overriding the split's list.
-        num_points: ``N`` points per sample.
         max_translation: largest camera distance of a pair (m).
         cloud_interval: distance between consecutive clouds (m), bounds the search.
-        image_size: ``(H, W)`` of the final crop.
-        crop_bottom: rows of the ego car dropped from the bottom of the 960-row frame.
-        image_scale: resize factor after the row crop (800 x 1280 -> 400 x 640).
-        max_range: points farther than this in the camera's ground plane are dropped (m).
-        voxel_size: voxel grid (m) for clouds of more than ``2 N`` points (the reference: 0.2).
-        rotation_range, translation_range, point_jitter, color_jitter, num_nodes1,
-        num_nodes2, seed, on_error: as :class:`~deepi2p.datasets.kitti.KittiOdometry`.
+        preprocessing: crop and scale, range, voxel grid, points, nodes
+            (:class:`~deepi2p.datasets.Preprocessing`; Oxford's: the 160 rows
+            of the ego car dropped from the bottom of the 960-row frame, 800 x
+            1280 scaled to 400 x 640, the reference's 0.2 m voxel grid).
+        augmentation: ``G_r``'s ranges and the training noise
+            (:class:`~deepi2p.datasets.Augmentation`; +-10 m along x and z).
+        seed, on_error: as :class:`~deepi2p.datasets.kitti.KittiOdometry`.
     """
 
     def __init__(
@@ -64,27 +69,14 @@ class Oxford(PairDataset):
         root: str | Path,
         split: Split = "train",
         traversals: list[str] | None = None,
-        num_points: int = 20480,
         max_translation: float = 10.0,
         cloud_interval: float = 2.0,
-        image_size: tuple[int, int] = (384, 640),
-        crop_bottom: int = 160,
-        image_scale: float = 0.5,
-        max_range: float = 50.0,
-        voxel_size: float = 0.2,
-        rotation_range: tuple[float, float, float] = (0.0, math.pi, 0.0),
-        translation_range: tuple[float, float, float] = (10.0, 0.0, 10.0),
-        point_jitter: float = 0.01,
-        color_jitter: tuple[float, float, float, float] = (0.2, 0.2, 0.2, 0.1),
-        num_nodes1: int = 128,
-        num_nodes2: int = 64,
+        preprocessing: Preprocessing = OXFORD_PREPROCESSING,
+        augmentation: Augmentation = OXFORD_AUGMENTATION,
         seed: int = 0,
         on_error: OnError = "raise",
     ) -> None:
-        super().__init__(
-            split, num_points, image_size, 0, crop_bottom, image_scale, max_range, voxel_size,
-            rotation_range, translation_range, point_jitter, color_jitter, num_nodes1, num_nodes2, seed, on_error,
-        )  # fmt: skip
+        super().__init__(split, preprocessing, augmentation.for_pairing("same_frame"), seed, on_error)
         self.root = Path(root)
         self.max_translation = max_translation
         self.window = math.ceil(max_translation / cloud_interval)

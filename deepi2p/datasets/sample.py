@@ -52,6 +52,7 @@ from ..geometry import (
     transform_points,
 )
 from .kitti_io import DatasetError
+from .settings import Augmentation, Preprocessing
 
 SAMPLE_KEYS = (
     "image",
@@ -116,69 +117,27 @@ class PairDataset(Dataset):
 
     Args:
         split: ``train`` (random crop, jitter) or ``val`` / ``test`` (centred crop, fixed seeds).
-        num_points: ``N``, points per sample (random sampling, repeated when short).
-        image_size: ``(H, W)`` of the final crop, multiples of 32.
-        crop_top: rows dropped from the top of the stored image before scaling.
-        crop_bottom: rows dropped from the bottom before scaling.
-        image_scale: resize factor applied after the row crop.
-        max_range: keep points with ``sqrt(x^2 + z^2)`` below this (camera frame), m.
-        voxel_size: when > 0, voxel-downsample a cloud of more than ``2 N`` points first (m).
-        rotation_range: half-ranges of ``G_r``'s angles about camera x, y, z (rad);
-            ``(0, pi, 0)`` is the paper's yaw-only '2D' augmentation.
-        translation_range: half-ranges of ``G_r``'s translation along camera x, y, z (m).
-        point_jitter: std of the Gaussian noise added to points in training (m), clipped at 5 sigma.
-        color_jitter: brightness, contrast, saturation, hue jitter in training (0 disables each).
-        num_nodes1: ``M1`` farthest-point-sampled nodes (0 disables).
-        num_nodes2: ``M2`` nodes (0 disables).
+        preprocessing: crop and scale, range, voxel grid, points, nodes
+            (:class:`~deepi2p.datasets.Preprocessing`).
+        augmentation: ``G_r``'s ranges and the training noise
+            (:class:`~deepi2p.datasets.Augmentation`; its ``translation_range``
+            set, not ``None``).
         seed: seed of the fixed validation / test draws.
         on_error: ``raise`` a :class:`DatasetError` on a bad file, or ``skip`` it
             (logged) and return the next readable sample.
     """
 
-    def __init__(
-        self,
-        split: Split,
-        num_points: int,
-        image_size: tuple[int, int],
-        crop_top: int,
-        crop_bottom: int,
-        image_scale: float,
-        max_range: float,
-        voxel_size: float,
-        rotation_range: tuple[float, float, float],
-        translation_range: tuple[float, float, float],
-        point_jitter: float,
-        color_jitter: tuple[float, float, float, float],
-        num_nodes1: int,
-        num_nodes2: int,
-        seed: int,
-        on_error: OnError,
-    ) -> None:
+    def __init__(self, split: Split, preprocessing: Preprocessing, augmentation: Augmentation, seed: int, on_error: OnError) -> None:
         if split not in ("train", "val", "test"):
             raise ValueError(f"split must be 'train', 'val' or 'test', not {split!r}")
         if on_error not in ("raise", "skip"):
             raise ValueError(f"on_error must be 'raise' or 'skip', not {on_error!r}")
-        if image_size[0] % 32 or image_size[1] % 32:
-            raise ValueError(f"image_size {image_size} must be multiples of 32 (the grid cell)")
-        if num_points < 1:
-            raise ValueError(f"num_points must be positive, not {num_points}")
-        if max(num_nodes1, num_nodes2) > num_points:
-            raise ValueError(f"{max(num_nodes1, num_nodes2)} nodes requested from {num_points} points")
+        if augmentation.translation_range is None:
+            raise ValueError("augmentation.translation_range is None: the dataset sets it by pairing (Augmentation.for_pairing)")
         self.split = split
         self.train = split == "train"
-        self.num_points = num_points
-        self.image_size = tuple(image_size)
-        self.crop_top = crop_top
-        self.crop_bottom = crop_bottom
-        self.image_scale = image_scale
-        self.max_range = max_range
-        self.voxel_size = voxel_size
-        self.rotation_range = tuple(rotation_range)
-        self.translation_range = tuple(translation_range)
-        self.point_jitter = point_jitter
-        self.color_jitter = tuple(color_jitter)
-        self.num_nodes1 = num_nodes1
-        self.num_nodes2 = num_nodes2
+        self.preprocessing = preprocessing
+        self.augmentation = augmentation
         self.seed = seed
         self.on_error = on_error
 
@@ -211,18 +170,19 @@ class PairDataset(Dataset):
 
         # Sec. 4.2: P = G_r P_raw, G = G_pc_cam inv(G_r).
         generator = torch.Generator().manual_seed(int(rng.integers(2**63)))
-        if self.rotation_range[0] == self.rotation_range[2] == 0:
+        rotation, translation = self.augmentation.rotation_range, self.augmentation.translation_range
+        if rotation[0] == rotation[2] == 0:
             # The '2D' family: random_yaw_pose skips random_se3's kornia calls.
-            G_r = random_yaw_pose(1, self.rotation_range[1], self.translation_range, generator, torch.float64)[0]
+            G_r = random_yaw_pose(1, rotation[1], translation, generator, torch.float64)[0]
         else:
             # detach: random_se3 goes through kornia's Se3, whose result requires grad.
-            G_r = random_se3(1, self.rotation_range, self.translation_range, generator, torch.float64)[0].detach()
+            G_r = random_se3(1, rotation, translation, generator, torch.float64)[0].detach()
         G_gt = torch.as_tensor(raw.G_pc_cam, dtype=torch.float64) @ invert(G_r)
         to_points = G_r @ torch.as_tensor(raw.cloud_to_camera, dtype=torch.float64)
         points = transform_points(to_points.float(), torch.from_numpy(np.ascontiguousarray(cloud[:, :3])))
         K = K.float()
         G_gt = G_gt.float()
-        grid = grid_labels(points, G_gt, K, self.image_size)
+        grid = grid_labels(points, G_gt, K, self.preprocessing.image_size)
         nodes1, nodes2 = self._nodes(points.numpy(), rng)
         return {
             "image": image,
@@ -245,18 +205,19 @@ class PairDataset(Dataset):
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Row crop, scale, crop to ``image_size`` (random in train, centred
         otherwise), colour jitter in train; K follows every step."""
-        H, W = self.image_size
-        rows = image.shape[0] - self.crop_top - self.crop_bottom
-        scaled_h = int(round(rows * self.image_scale))
-        scaled_w = int(round(image.shape[1] * self.image_scale))
+        p = self.preprocessing
+        H, W = p.image_size
+        rows = image.shape[0] - p.crop_top - p.crop_bottom
+        scaled_h = int(round(rows * p.image_scale))
+        scaled_w = int(round(image.shape[1] * p.image_scale))
         if scaled_h < H or scaled_w < W:
             raise DatasetError(
                 f"{path}: image {image.shape[0]}x{image.shape[1]} (rows x columns) gives {scaled_h}x{scaled_w} after "
-                f"dropping {self.crop_top} top / {self.crop_bottom} bottom rows and scaling by {self.image_scale}, "
+                f"dropping {p.crop_top} top / {p.crop_bottom} bottom rows and scaling by {p.image_scale}, "
                 f"smaller than the {H}x{W} crop"
             )
-        image = image[self.crop_top : image.shape[0] - self.crop_bottom]
-        K = crop_intrinsics(K, self.crop_top, 0)
+        image = image[p.crop_top : image.shape[0] - p.crop_bottom]
+        K = crop_intrinsics(K, p.crop_top, 0)
         if (scaled_h, scaled_w) != image.shape[:2]:
             # The exact ratios, not image_scale: sizes are rounded to whole pixels.
             K = scale_intrinsics(K, scaled_w / image.shape[1], scaled_h / rows)
@@ -267,8 +228,8 @@ class PairDataset(Dataset):
             top, left = (scaled_h - H) // 2, (scaled_w - W) // 2
         image = image[top : top + H, left : left + W]
         K = crop_intrinsics(K, top, left)
-        if self.train and any(self.color_jitter):
-            image = color_jitter(image, self.color_jitter, rng)
+        if self.train and any(self.augmentation.color_jitter):
+            image = color_jitter(image, self.augmentation.color_jitter, rng)
         tensor = torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).float().div_(255.0)
         return tensor, K
 
@@ -277,27 +238,29 @@ class PairDataset(Dataset):
     ) -> np.ndarray:
         """Range filter (in the camera frame), optional voxel grid, ``N`` points,
         jitter in train: ``(N, 4)`` float32, still in the sensor frame."""
+        p, jitter = self.preprocessing, self.augmentation.point_jitter
         R = to_camera[:3, :3].astype(np.float32)
         t = to_camera[:3, 3].astype(np.float32)
         # Only camera x and z are needed for the range: no full transform of P points.
         x = cloud[:, 0] * R[0, 0] + cloud[:, 1] * R[0, 1] + cloud[:, 2] * R[0, 2] + t[0]
         z = cloud[:, 0] * R[2, 0] + cloud[:, 1] * R[2, 1] + cloud[:, 2] * R[2, 2] + t[2]
-        candidates = np.flatnonzero(x * x + z * z < self.max_range**2)
+        candidates = np.flatnonzero(x * x + z * z < p.max_range**2)
         if len(candidates) == 0:
-            raise DatasetError(f"{path}: no points within {self.max_range} m")
-        if self.voxel_size > 0 and len(candidates) > 2 * self.num_points:
-            cloud = voxel_downsample(cloud[candidates], self.voxel_size)
+            raise DatasetError(f"{path}: no points within {p.max_range} m")
+        if p.voxel_size > 0 and len(candidates) > 2 * p.num_points:
+            cloud = voxel_downsample(cloud[candidates], p.voxel_size)
             candidates = np.arange(len(cloud))
-        cloud = cloud[candidates[sample_indices(len(candidates), self.num_points, rng)]]
-        if self.train and self.point_jitter > 0:
-            noise = rng.normal(0.0, self.point_jitter, (len(cloud), 3)).astype(np.float32)
-            cloud[:, :3] += np.clip(noise, -5 * self.point_jitter, 5 * self.point_jitter)
+        cloud = cloud[candidates[sample_indices(len(candidates), p.num_points, rng)]]
+        if self.train and jitter > 0:
+            noise = rng.normal(0.0, jitter, (len(cloud), 3)).astype(np.float32)
+            cloud[:, :3] += np.clip(noise, -5 * jitter, 5 * jitter)
         return cloud
 
     def _nodes(self, points: np.ndarray, rng: np.random.Generator) -> tuple[torch.Tensor, torch.Tensor]:
         # Greedy FPS from one start: its first M2 picks are themselves an FPS of
         # M2 nodes, so one run serves both levels.
-        count = max(self.num_nodes1, self.num_nodes2)
+        m1, m2 = self.preprocessing.num_nodes1, self.preprocessing.num_nodes2
+        count = max(m1, m2)
         if count == 0:
             empty = torch.zeros(0, 3, dtype=torch.float32)
             return empty, empty
@@ -305,7 +268,7 @@ class PairDataset(Dataset):
         height = max(1, min(7, int(math.log2(len(points)))))
         index = fpsample.bucket_fps_kdline_sampling(points, count, h=height, start_idx=int(rng.integers(len(points))))
         nodes = torch.from_numpy(points[np.asarray(index, dtype=np.int64)])
-        return nodes[: self.num_nodes1].clone(), nodes[: self.num_nodes2].clone()
+        return nodes[:m1].clone(), nodes[:m2].clone()
 
 
 def sample_indices(available: int, count: int, rng: np.random.Generator) -> np.ndarray:

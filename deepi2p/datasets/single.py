@@ -28,6 +28,7 @@ from ..geometry import rotation_about_y
 from .files import read_image
 from .kitti_io import DatasetError, read_velodyne
 from .sample import PairDataset, RawPair
+from .settings import KITTI_PREPROCESSING, NO_AUGMENTATION, Preprocessing
 
 # Lidar axes (x forward, y left, z up) -> camera axes (x right, y down, z forward).
 LIDAR_TO_CAMERA_AXES = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])
@@ -184,8 +185,9 @@ class SinglePair(PairDataset):
     z forward). ``near (3,)``: the camera's approximate position in the cloud's
     frame (metres; default its origin); ``heading``: the approximate direction
     of its optical axis, degrees counter-clockwise seen from above from the
-    cloud's forward axis (x for lidar axes, z for camera axes). Only points
-    within ``max_range`` of ``near`` (horizontally) are used.
+    cloud's forward axis (x for lidar axes, z for camera axes).
+    ``preprocessing``: as the model was trained with; only points within its
+    ``max_range`` of ``near`` (horizontally) are used.
 
     :attr:`to_sample` ``(4, 4)`` is the rigid transform from the file's cloud to
     the sample's (camera axes, ``near`` at the origin, turned by ``heading``),
@@ -202,24 +204,13 @@ class SinglePair(PairDataset):
         points_path: str | Path,
         K: np.ndarray,
         cloud_axes: str = "lidar",
-        num_points: int = 20480,
-        image_size: tuple[int, int] = (160, 512),
-        crop_top: int = 50,
-        crop_bottom: int = 0,
-        image_scale: float = 0.5,
-        max_range: float = 80.0,
-        num_nodes1: int = 128,
-        num_nodes2: int = 64,
-        voxel_size: float = 0.0,
+        preprocessing: Preprocessing = KITTI_PREPROCESSING,
         near: tuple[float, float, float] | None = None,
         heading: float = 0.0,
         cloud: np.ndarray | None = None,
         virtual_scan: VirtualScan | None = None,
     ) -> None:
-        super().__init__(
-            "test", num_points, image_size, crop_top, crop_bottom, image_scale, max_range, voxel_size,
-            (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), 0.0, (0.0, 0.0, 0.0, 0.0), num_nodes1, num_nodes2, 0, "raise",
-        )  # fmt: skip
+        super().__init__("test", preprocessing, NO_AUGMENTATION, 0, "raise")
         if cloud_axes not in ("lidar", "camera"):
             raise ValueError(f"cloud_axes must be 'lidar' or 'camera', not {cloud_axes!r}")
         near = np.zeros(3) if near is None else np.asarray(near, dtype=np.float64)
@@ -257,7 +248,7 @@ class SinglePair(PairDataset):
         into the sample's frame), only those of the virtual scan when one is
         given. Computed once: the sample and the figure share it."""
         if self._local is None:
-            keep = (np.abs(self.cloud[:, self._horizontal] - self.near[self._horizontal]) <= self.max_range).all(1)
+            keep = (np.abs(self.cloud[:, self._horizontal] - self.near[self._horizontal]) <= self.preprocessing.max_range).all(1)
             local = self.cloud[keep]
             local[:, :3] -= self.near
             self.cropped_points = len(local)

@@ -7,7 +7,14 @@ inverse-projection solver's functional core is :mod:`deepi2p.solvers.core`.
 
 from .base import Labels, PoseSolver, SolverResult
 from .grid_pnp import GridPnPSolver
-from .inverse_projection import ROBUST_OPTIONS, FrustumCost, InverseProjectionSolver, SolverSchedule, SolverTrace, TraceStage
+from .inverse_projection import (
+    ROBUST_OPTIONS,
+    FrustumCost,
+    InverseProjectionSolver,
+    SolverSchedule,
+    SolverTrace,
+    TraceStage,
+)
 from .labels import OracleLabels
 from .noise import (
     corrupt_labels,

@@ -22,7 +22,13 @@ from typing import Literal
 
 import torch
 
-from ..geometry import grid_cell_centres, pose_from_centre, se3_exp, transform_points, upright_pose
+from ..geometry import (
+    grid_cell_centres,
+    pose_from_centre,
+    se3_exp,
+    transform_points,
+    upright_pose,
+)
 
 Dof = Literal["2d", "4dof", "3d"]
 Outside = Literal["sum", "min"]

@@ -22,7 +22,13 @@ from __future__ import annotations
 
 import torch
 
-from ..geometry import GRID_CELL, Z_MIN, nearest_grid_cells, project_points_masked, transform_points
+from ..geometry import (
+    GRID_CELL,
+    Z_MIN,
+    nearest_grid_cells,
+    project_points_masked,
+    transform_points,
+)
 
 
 def _draw(labels: torch.Tensor, probability: float, generator: torch.Generator | None) -> torch.Tensor:
