@@ -28,7 +28,7 @@ import numpy as np
 import torch
 from scipy.optimize import least_squares
 
-from deepi2p.datasets.kitti import KittiOdometry
+from deepi2p.datasets import KittiOdometry, Preprocessing
 from deepi2p.geometry import pose_from_centre, registration_errors, registration_success, rotation_about_y
 from deepi2p.solvers import GridPnPSolver, InverseProjectionSolver, SolverSchedule, flip_random
 from deepi2p.solvers.core import FrustumProblem
@@ -43,8 +43,8 @@ def kitti_problems(root: Path, perturbations: int, num_points: int = 20480) -> l
     problems = []
     for seed in range(perturbations):
         dataset = KittiOdometry(
-            root, ["00"], split="test", pairing="same_frame", cameras=[2], num_points=num_points,
-            num_nodes1=0, num_nodes2=0, seed=seed,
+            root, ["00"], split="test", pairing="same_frame", cameras=[2],
+            preprocessing=Preprocessing(num_points=num_points, num_nodes1=0, num_nodes2=0), seed=seed,
         )  # fmt: skip
         problems += [dataset[i] for i in range(len(dataset))]
     return problems

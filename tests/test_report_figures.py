@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from deepi2p import report
+from deepi2p.cli import report
 from deepi2p.figures import classification_figure, error_histograms, iterations_figure, projection_figure
 from deepi2p.geometry import frustum_labels, yaw_translation_pose
 from deepi2p.solvers import InverseProjectionSolver, SolverSchedule

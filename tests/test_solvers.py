@@ -4,7 +4,7 @@ from dataclasses import asdict
 import pytest
 import torch
 
-from deepi2p.datasets.kitti import KittiOdometry
+from deepi2p.datasets import KittiOdometry, Preprocessing
 from deepi2p.geometry import (
     frustum_labels,
     grid_labels,
@@ -58,7 +58,8 @@ def synthetic_scene(batch: int, n: int = 4096, seed: int = 0):
 def kitti_batch(root, count: int, seed: int = 0) -> dict:
     """``count`` test-split ``same_frame`` samples of the shared real sample, stacked."""
     dataset = KittiOdometry(
-        root, ["00"], split="test", pairing="same_frame", cameras=[2], num_nodes1=0, num_nodes2=0, seed=seed
+        root, ["00"], split="test", pairing="same_frame", cameras=[2], preprocessing=Preprocessing(num_nodes1=0, num_nodes2=0),
+        seed=seed,
     )
     samples = [dataset[i] for i in range(count)]
     keys = ("points", "K", "G_gt", "frustum_label", "grid_label")

@@ -108,8 +108,8 @@ def pose_yaw(G: torch.Tensor) -> torch.Tensor:
     of the camera's z axis in the cloud's frame (R's last row) seen from above;
     for a 2D-family pose exactly its yaw.
 
-    >>> float(pose_yaw(yaw_translation_pose(torch.tensor(0.3), torch.zeros(3))))  # doctest: +ELLIPSIS
-    0.3...
+    >>> round(float(pose_yaw(yaw_translation_pose(torch.tensor(0.3), torch.zeros(3)))), 6)
+    0.3
     """
     R = G[..., :3, :3]
     return torch.atan2(-R[..., 2, 0], R[..., 2, 2])
