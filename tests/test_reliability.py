@@ -884,6 +884,9 @@ def test_two_process_ddp_validation_equals_one_process(tmp_path):
     world = generate(tmp_path / "world", sequences=2, frames=5, seed=3, progress=False)
     train = tmp_path / "train"
     train.mkdir()
+    # float32 throughout: CPU bf16 kernels round differently with the thread
+    # count (2 in one process, 1 in each of two), and the configured
+    # re-classification pass carries such a difference into the pose.
     # validate --ckpt_path takes the model's arguments from the checkpoint over
     # the command line (LightningCLI): solving every batch is set at training
     process = run_cli(["fit", "--config", str(fit_config(train, world, every_n_steps=1000, max_steps=80)),
@@ -899,7 +902,7 @@ def test_two_process_ddp_validation_equals_one_process(tmp_path):
         config = fit_config(folder, world, every_n_steps=1000, max_steps=0, batch_size=1)
         args = ["validate", "--config", str(config), "--ckpt_path", str(checkpoint), "--trainer.accelerator", "cpu",
                 "--trainer.devices", str(devices), "--trainer.strategy", "ddp" if devices > 1 else "auto",
-                "--trainer.limit_val_batches", "1.0"]  # fmt: skip
+                "--trainer.limit_val_batches", "1.0", "--trainer.precision", "32-true"]  # fmt: skip
         process = run_cli(args, folder)
         output, _ = process.communicate(timeout=300)
         assert process.returncode == 0, output
