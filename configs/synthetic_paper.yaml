@@ -2,7 +2,7 @@
 # and +-10 m along camera x and z (CorrI2P's same-frame pairing), on a world of
 # 14 independent street grids (12 train, 1 val, 1 test; generated on first use
 # into data/synthetic_paper, ~3 min), with the demo's small network. Trains in
-# about an hour on a 2-core CPU; `deepi2p demo --config
+# about 90 minutes on a 2-core CPU (bf16); `deepi2p demo --config
 # configs/synthetic_paper.yaml` trains, saves final.ckpt and scores the test
 # sequence. The paper's nearby pairing (a scan within 10 m of the image's
 # frame, whose offset is then the translation) is scored on the same test
