@@ -149,12 +149,12 @@ def main() -> None:
     for name in args.variants:
         solver = InverseProjectionSolver(**{**every[name], "dof": args.dof})
         labels = data["grid"] if solver.grid_cells else data["prob"]
+        wrapped = Reclassified(solver, args.reclassify, args.reclassify_radius) if keep_inputs else None
         poses, start = [], time.perf_counter()
         for i in range(0, n, args.batch_size):
             items = slice(i, i + args.batch_size)
             if keep_inputs:
                 batch = {key: data[key][items] for key in MODEL_INPUTS}
-                wrapped = Reclassified(solver, args.reclassify, args.reclassify_radius)
                 with torch.no_grad():
                     result = wrapped.solve(batch, {solver.label_kind: labels[items]}, lambda moved: predicted_labels(model(moved)))
             else:

@@ -142,7 +142,6 @@ def evaluate(
     rows: list[dict] = []
     correct = total = intersection = union = 0
     first: dict = {}
-    source = labels
     total_batches = len(loader) if max_batches is None else min(max_batches, len(loader))
     with torch.no_grad():
         for batch_idx, batch in enumerate(tqdm(loader, total=total_batches, desc=f"evaluate {split}", unit="batch")):
@@ -150,10 +149,10 @@ def evaluate(
                 break
             batch = {k: v.to(device) if torch.is_tensor(v) else v for k, v in batch.items()}
             out = model(batch)
-            labels, results, times = model.solve(batch, out, batch_idx, labels=source)
+            given_labels, results, times = model.solve(batch, out, batch_idx, labels=labels)
             pair_accuracy = torch.full((len(batch["G_gt"]),), math.nan)
-            if "frustum" in labels:
-                given = labels["frustum"] > 0.5 if labels["frustum"].is_floating_point() else labels["frustum"]
+            if "frustum" in given_labels:
+                given = given_labels["frustum"] > 0.5 if given_labels["frustum"].is_floating_point() else given_labels["frustum"]
                 truth = batch["frustum_label"].bool()
                 pair_accuracy = (given == truth).float().mean(1).cpu()
                 correct += int((given == truth).sum())
@@ -161,7 +160,7 @@ def evaluate(
                 intersection += int((given & truth).sum())
                 union += int((given | truth).sum())
                 if not first:
-                    first = {"batch": batch, "frustum": given, "labels": labels, "solvers": getattr(model, "solvers", [])}
+                    first = {"batch": batch, "frustum": given, "labels": given_labels, "solvers": getattr(model, "solvers", [])}
             true_yaw = pose_yaw(batch["G_gt"].cpu().double())
             for name, result in results.items():
                 metrics.setdefault(name, RegistrationMetrics()).update(result.pose.cpu(), batch["G_gt"].cpu())

@@ -185,12 +185,11 @@ def register_one(
     from .figures import projection_figure
 
     model.solvers = [solver]  # this registration's, not those the model was validated with
-    scan = virtual_scan
     pair = SinglePair(job.image, job.points, K, cloud_axes, replace(preprocessing, image_size=tuple(model.image_size)),
-                      near=job.near, heading=job.heading, cloud=cloud, virtual_scan=scan)  # fmt: skip
+                      near=job.near, heading=job.heading, cloud=cloud, virtual_scan=virtual_scan)  # fmt: skip
     sample = pair[0]
-    if scan is not None:
-        print(f"virtual scan at {'--near' if job.near is not None else 'the cloud origin'} ({scan}): {len(pair.local_cloud()):,} of "
+    if virtual_scan is not None:
+        print(f"virtual scan at {'--near' if job.near is not None else 'the cloud origin'} ({virtual_scan}): {len(pair.local_cloud()):,} of "
               f"{pair.cropped_points:,} points within max_range; --virtual_scan false uses them all")  # fmt: skip
     batch = {k: v[None].to(device) if torch.is_tensor(v) else [v] for k, v in sample.items()}
     with torch.no_grad():
@@ -210,7 +209,7 @@ def register_one(
         "reclassify": solver.passes if isinstance(solver, Reclassified) else 0,
         "reclassify_radius": solver.radius if isinstance(solver, Reclassified) else None,
         "preprocessing": {name: getattr(preprocessing, name) for name in PREPROCESSING}, "near": pair.near.tolist(), "heading": job.heading,
-        "virtual_scan": None if scan is None else {"elevations": list(scan.elevations), "columns": scan.columns,
+        "virtual_scan": None if virtual_scan is None else {"elevations": list(virtual_scan.elevations), "columns": virtual_scan.columns,
                                                    "points": len(pair.local_cloud()), "of": pair.cropped_points},
     }
     json_path, png_path = stem.with_name(stem.name + ".json"), stem.with_name(stem.name + ".png")

@@ -26,6 +26,22 @@ _NAME = re.compile(r"Expected a dot import path string: (\S+)")
 TOP_LEVEL = {"model": LightningModule, "data": LightningDataModule}
 
 
+def _init_hints(owner: str) -> dict | None:
+    """The annotations of the constructor arguments of class ``owner`` (a
+    class path), its parents' included (a subclass's ``**kwargs`` go to
+    them), or None for an owner that cannot be inspected."""
+    module, _, name = owner.rpartition(".")
+    try:
+        cls = getattr(importlib.import_module(module), name)
+        hints = {}
+        for base in reversed(cls.__mro__):
+            if "__init__" in vars(base):
+                hints.update(typing.get_type_hints(base.__init__))
+    except Exception:
+        return None
+    return hints
+
+
 def _base(owner: str | None, key: str) -> type | None:
     """The class that argument ``key`` of ``owner`` (a class path; None: the
     top level) is annotated with, through Optional / list / Union."""
@@ -35,10 +51,8 @@ def _base(owner: str | None, key: str) -> type | None:
         from ..solvers import PoseSolver
 
         return PoseSolver if key == "solver" else None
-    module, _, name = owner.rpartition(".")
-    try:
-        hints = typing.get_type_hints(getattr(importlib.import_module(module), name).__init__)
-    except Exception:  # an owner we cannot inspect: jsonargparse's own report
+    hints = _init_hints(owner)
+    if hints is None:  # an owner we cannot inspect: jsonargparse's own report
         return None
     pending = [hints.get(key)]
     while pending:
@@ -95,14 +109,9 @@ def unknown_option(message: str) -> str | None:
     owner, option = found.group(1), found.group(2) or found.group(3)
     keys = _KEY.findall(message[: found.start()])
     where = ".init_args.".join(keys) + ".init_args" if keys else "init_args"
-    module, _, name = owner.rpartition(".")
-    try:
-        cls = getattr(importlib.import_module(module), name)
-        hints = {}
-        for base in reversed(cls.__mro__):  # a subclass's **kwargs go to its parent's arguments
-            if "__init__" in vars(base):
-                hints.update(typing.get_type_hints(base.__init__))
-    except Exception:  # an owner we cannot inspect: jsonargparse's own report
+    name = owner.rpartition(".")[2]
+    hints = _init_hints(owner)
+    if hints is None:  # an owner we cannot inspect: jsonargparse's own report
         return None
     group, _, field = option.rpartition(".")
     if dataclasses.is_dataclass(hints.get(group)):

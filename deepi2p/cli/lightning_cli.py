@@ -55,8 +55,8 @@ class DeepI2PTrainer(Trainer):
     trains in ``32-true`` instead, with a warning: there oneDNN emulates bf16,
     and the synthetic config's steps ran 10x slower than in float32 (0.14 vs
     1.34 it/s on a 2-core AVX2 EPYC). ``bf16_fallback: false`` keeps bf16.
-``enable_progress_bar: false`` also drops a config's progress-bar callback
-(:class:`~deepi2p.callbacks.RunProgressBar`).
+    ``enable_progress_bar: false`` also drops a config's progress-bar callback
+    (:class:`~deepi2p.callbacks.RunProgressBar`).
 
     Args:
         bf16_fallback: train in ``32-true`` where bf16 would be emulated on the CPU.
