@@ -1,4 +1,6 @@
-"""``deepi2p evaluate``: run a split through a model and its pose solvers.
+"""``deepi2p evaluate``: run a split through a model and its pose solvers, in
+the model's own test loop (``Trainer.test``; the per-pair record is the
+module's :class:`~deepi2p.models.registration_module.PairRecord`).
 
 Takes the same config files as ``deepi2p fit`` (model, data, solvers) and a
 checkpoint, or ``--oracle true`` to give the solvers the ground-truth labels
@@ -19,18 +21,20 @@ checkpoint, or ``--oracle true`` to give the solvers the ground-truth labels
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import io
 import json
+import logging
 import math
+import warnings
 from pathlib import Path
 
 import torch
-from lightning.pytorch import LightningDataModule, LightningModule
-from tqdm import tqdm
+from lightning.pytorch import LightningDataModule, LightningModule, Trainer
 
 from .datasets.files import write_atomic
-from .geometry import RegistrationMetrics, invert, pose_yaw, random_yaw_pose, registration_errors, registration_success
+from .geometry import random_yaw_pose, registration_errors, registration_success
 from .solvers import OracleLabels
 
 SUMMARY_KEYS = (
@@ -125,87 +129,61 @@ def evaluate(
     device: str = "cpu",
     labels: OracleLabels | None = None,
 ) -> tuple[dict, list[dict], dict]:
-    """Evaluate ``model`` (its ``solve`` hook) on a split of ``datamodule``,
-    its solvers given the network's labels or those of ``labels``
-    (ground truth, optionally corrupted).
+    """Evaluate ``model`` on a split of ``datamodule`` through its own test
+    loop (Lightning's ``Trainer.test``: the ``test_step`` that ``deepi2p fit``
+    runs, its solvers given the network's labels or those of ``labels``,
+    ground truth, optionally corrupted).
 
     Returns ``(summary, rows, first)``: the metrics.json content, per-pair rows and
     the first batch with its labels (for the classification figure)."""
     if split not in ("val", "test"):
         raise UserError(f"--split must be val or test, got {split!r}")
+    target = check_device(device)
     datamodule.setup("validate" if split == "val" else "test")
     loader = datamodule.val_dataloader() if split == "val" else datamodule.test_dataloader()
-    model = model.to(device).eval()
-    metrics: dict[str, RegistrationMetrics] = {}
-    seconds: dict[str, float] = {}
-    pairs: dict[str, list[dict]] = {}
-    rows: list[dict] = []
-    correct = total = intersection = union = 0
-    first: dict = {}
-    total_batches = len(loader) if max_batches is None else min(max_batches, len(loader))
-    with torch.no_grad():
-        for batch_idx, batch in enumerate(tqdm(loader, total=total_batches, desc=f"evaluate {split}", unit="batch")):
-            if batch_idx == total_batches:
-                break
-            batch = {k: v.to(device) if torch.is_tensor(v) else v for k, v in batch.items()}
-            out = model(batch)
-            given_labels, results, times = model.solve(batch, out, batch_idx, labels=labels)
-            pair_accuracy = torch.full((len(batch["G_gt"]),), math.nan)
-            if "frustum" in given_labels:
-                given = given_labels["frustum"] > 0.5 if given_labels["frustum"].is_floating_point() else given_labels["frustum"]
-                truth = batch["frustum_label"].bool()
-                pair_accuracy = (given == truth).float().mean(1).cpu()
-                correct += int((given == truth).sum())
-                total += given.numel()
-                intersection += int((given & truth).sum())
-                union += int((given | truth).sum())
-                if not first:
-                    first = {"batch": batch, "frustum": given, "labels": given_labels, "solvers": getattr(model, "solvers", [])}
-            true_yaw = pose_yaw(batch["G_gt"].cpu().double())
-            for name, result in results.items():
-                metrics.setdefault(name, RegistrationMetrics()).update(result.pose.cpu(), batch["G_gt"].cpu())
-                seconds[name] = seconds.get(name, 0.0) + times[name]
-                # signed heading error in (-pi, pi]: inv(G_pred) @ G_gt's yaw
-                yaw_error = pose_yaw(invert(result.pose.cpu().double()) @ batch["G_gt"].cpu().double())
-                for i in range(len(result.pose)):
-                    pairs.setdefault(name, []).append(
-                        {
-                            "solver": name,
-                            "sequence": batch["sequence"][i] if "sequence" in batch else "",
-                            "image_frame": int(batch["image_frame"][i]) if "image_frame" in batch else -1,
-                            "cloud_frame": int(batch["cloud_frame"][i]) if "cloud_frame" in batch else -1,
-                            "solver_success": bool(result.success[i]),
-                            "cost": float(result.cost[i]),
-                            "true_yaw_deg": math.degrees(float(true_yaw[i])),
-                            "yaw_error_deg": math.degrees(float(yaw_error[i])),
-                            "frustum_accuracy": float(pair_accuracy[i]),
-                        }
-                    )
-    # the per-pair errors the metrics already computed, in the order of the pairs
-    for name, metric in metrics.items():
-        errors = metric.per_sample()
-        success = registration_success(errors["rte"], errors["rre"])
-        for i, pair in enumerate(pairs[name]):
-            rows.append({
-                **pair,
-                "rte": float(errors["rte"][i]),
-                "rre": float(errors["rre"][i]),
-                "rre_geodesic": float(errors["rre_geodesic"][i]),
-                "success": bool(success[i]),
-            })
+    accelerator = {"cuda": "gpu"}.get(target.type, target.type)
+    model.label_source = labels
+    try:
+        with _quiet_lightning():
+            trainer = Trainer(
+                accelerator=accelerator,
+                devices=[target.index] if target.index is not None else 1,
+                logger=False,
+                enable_checkpointing=False,
+                enable_model_summary=False,
+                limit_test_batches=1.0 if max_batches is None else max_batches,
+            )
+            trainer.test(model, dataloaders=loader, verbose=False)
+    finally:
+        model.label_source = None
+    record = model.records["test"]
     summary = {
         "split": split,
-        "frustum_accuracy": correct / total if total else None,
-        "frustum_iou": intersection / union if union else None,
+        "frustum_accuracy": record.correct / record.total if record.total else None,
+        "frustum_iou": record.intersection / record.union if record.union else None,
         "solvers": {},
     }
-    for name, metric in metrics.items():
-        computed = {key: float(value) for key, value in metric.compute().items()}
+    for name, computed in model.registration_results["test"].items():
         entry = {key: computed[key] for key in SUMMARY_KEYS}
         entry["n"] = int(entry["n"])
-        entry["time_per_frame"] = seconds[name] / max(entry["n"], 1)
+        entry["time_per_frame"] = record.seconds[name] / max(entry["n"], 1)
         summary["solvers"][name] = entry
-    return summary, rows, first
+    return summary, record.rows(model.registration_errors["test"]), record.first
+
+
+@contextlib.contextmanager
+def _quiet_lightning():
+    """Lightning's start-up lines (accelerators, tips, batch limits) and its
+    pytree deprecation warning left out of an evaluation's output."""
+    logger = logging.getLogger("lightning.pytorch")
+    level = logger.level
+    logger.setLevel(logging.WARNING)
+    try:
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message=r".*isinstance\(treespec, LeafSpec\)")
+            yield
+    finally:
+        logger.setLevel(level)
 
 
 def trivial_baselines(datamodule, split: str = "test", seed: int = 0) -> dict:

@@ -539,3 +539,34 @@ def test_fit_learns_the_frustum_through_the_modules_own_step_and_optimiser(tiny_
     assert after["val/loss"] < 0.5 * before["val/loss"], (before, after)
     assert after["val/frustum_acc"] > (1 - inside) + 0.5 * inside, (after, inside)  # half the inside points won back
     assert after["val/frustum_iou"] > 0.3
+
+
+def test_evaluate_runs_the_modules_own_test_loop(tiny_world):
+    # `deepi2p evaluate` and the test hook are one loop: evaluate's summary is
+    # what Trainer.test logs for the same model and labels, and its rows hold
+    # every pair of every solver once.
+    from deepi2p.datasets import Augmentation, Preprocessing, SyntheticDataModule
+    from deepi2p.evaluate import evaluate
+    from deepi2p.solvers import GridPnPSolver, InverseProjectionSolver, OracleLabels, SolverSchedule
+
+    data = SyntheticDataModule(
+        str(tiny_world), num_sequences=3, val_sequences=["01"], test_sequences=["02"], pairing="same_frame",
+        preprocessing=Preprocessing(num_points=1024, num_nodes1=32, num_nodes2=16, image_size=(32, 64), image_scale=0.125),
+        augmentation=Augmentation(rotation_range=(0.0, 0.3, 0.0), translation_range=(1.0, 0.0, 1.0)), batch_size=4, num_workers=0,
+    )  # fmt: skip
+    schedule = SolverSchedule(grid_size=5, subsample=512, coarse_iterations=5, refine_top=2, iterations=5)
+    model = tiny_model(solvers=[InverseProjectionSolver(num_inits=4, schedule=schedule), GridPnPSolver()])
+    labels = OracleLabels(flip_rate=0.05)
+    summary, rows, first = evaluate(model, data, "test", labels=labels)
+    model.label_source = labels
+    quiet = dict(accelerator="cpu", logger=False, enable_checkpointing=False, enable_progress_bar=False, enable_model_summary=False)
+    logged = Trainer(**quiet).test(model, datamodule=data, verbose=False)[0]
+    pairs = len(data.test_dataloader().dataset)
+    assert set(summary["solvers"]) == {solver.name for solver in model.solvers}
+    for name, entry in summary["solvers"].items():
+        assert entry["n"] == pairs
+        for key, logged_key in (("success_rate", "success"), ("rte_mean", "rte"), ("rre_mean", "rre")):
+            assert entry[key] == pytest.approx(float(logged[f"test/{name}/{logged_key}"]), rel=1e-5), (name, key)
+    assert len(rows) == pairs * len(model.solvers)
+    assert 0.9 < summary["frustum_accuracy"] < 1.0  # the oracle's labels after 5% flips
+    assert first["frustum"].shape == first["batch"]["frustum_label"].shape

@@ -175,12 +175,12 @@ class DeepI2P(RegistrationModule):
     def validation_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> None:
         out, _ = self._step(batch, "val")
         if self._should_solve(batch_idx):
-            self._solve(batch, out, "val", batch_idx)
+            self.record_solve("val", batch, out, batch_idx)
 
     def test_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> None:
         out, _ = self._step(batch, "test")
         if self.solvers:
-            self._solve(batch, out, "test", batch_idx)
+            self.record_solve("test", batch, out, batch_idx)
 
     def predict_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> dict[str, torch.Tensor]:
         """``frustum_prob (B, N)`` of 'inside', ``grid_prob (B, N)`` of the best
@@ -219,11 +219,6 @@ class DeepI2P(RegistrationModule):
             results[solver.name] = solver.solve(batch, given, relabel)
             seconds[solver.name] = time.perf_counter() - start
         return given, results, seconds
-
-    def _solve(self, batch: dict[str, torch.Tensor], out: dict[str, torch.Tensor], stage: str, batch_idx: int) -> None:
-        _, results, _ = self.solve(batch, out, batch_idx)
-        for name, result in results.items():
-            self.registration[stage][name].update(result.pose, batch["G_gt"])
 
     def on_save_checkpoint(self, checkpoint: dict) -> None:
         """Keep the solvers as configs with their latest ``val/<name>/success``

@@ -81,11 +81,11 @@ class DirectRegression(RegistrationModule):
 
     def validation_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> None:
         G, _ = self._step(batch, "val")
-        self.registration["val"][self.method].update(G.detach(), batch["G_gt"])
+        self.record_solve("val", batch, G.detach(), batch_idx)
 
     def test_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> None:
         G, _ = self._step(batch, "test")
-        self.registration["test"][self.method].update(G.detach(), batch["G_gt"])
+        self.record_solve("test", batch, G.detach(), batch_idx)
 
     @torch.no_grad()
     def solve(self, batch: dict[str, torch.Tensor], out: torch.Tensor, batch_idx: int, labels=None):
