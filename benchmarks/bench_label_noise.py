@@ -1,4 +1,4 @@
-"""Registration from noisy frustum labels (issue 9): solver variants side by side.
+"""Registration from noisy frustum labels: solver variants side by side.
 
 Oracle labels of ``same_frame`` pairs, corrupted by the noise models of
 :mod:`deepi2p.solvers.noise`: (a) random flips at 2, 5, 10%; (b) flips within

@@ -1,4 +1,4 @@
-"""Benchmark of the pose solvers (issue 6) on the shared real KITTI sample.
+"""Benchmark of the pose solvers on the shared real KITTI sample.
 
 Oracle frustum labels of ``same_frame`` pairs (yaw in [-pi, pi], +-10 m along x
 and z, 160 x 512 crop, 20480 points), in one run on the same inputs:

@@ -1,4 +1,4 @@
-"""Frames per second of the synthetic world generator (issue 3).
+"""Frames per second of the synthetic world generator.
 
 Measures, for the default sensors (64 x 1024 lidar scan plus a 1241 x 376
 image): rendering alone in one process, rendering plus PNG / .bin writing in

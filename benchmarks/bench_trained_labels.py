@@ -1,4 +1,4 @@
-"""Solver variants on a trained model's labels (issue 9, "the trained-model path").
+"""Solver variants on a trained model's labels.
 
 Runs the model of a ``deepi2p fit`` checkpoint once over the test split, keeps
 its frustum probabilities and grid cells, then solves every pair with each

@@ -54,7 +54,7 @@ class DeepI2PTrainer(Trainer):
     A bf16 ``precision`` on a CPU without native bf16 (AVX512-BF16 or AMX)
     trains in ``32-true`` instead, with a warning: there oneDNN emulates bf16,
     and the synthetic config's steps ran 10x slower than in float32 (0.14 vs
-    1.34 it/s on a 2-core AVX2 EPYC). ``bf16_fallback: false`` keeps bf16.
+    1.34 it/s on a 2-core AMD EPYC without AVX512-BF16). ``bf16_fallback: false`` keeps bf16.
     ``enable_progress_bar: false`` also drops a config's progress-bar callback
     (:class:`~deepi2p.callbacks.RunProgressBar`).
 

@@ -15,7 +15,7 @@ The pipeline follows what the solver prototype measured
    from random starts is chaotic);
 4. with ``boundary_margin``, the refined poses once more under residuals in
    metres with a dead zone at the frustum boundary; the final pose is chosen
-   from both sets by a graded label count (issue 9: flips within 2 m of the
+   from both sets by a graded label count (flips within 2 m of the
    boundary pull the exact solution off by metres).
 
 The residuals, their Jacobian, the LM loop and the starts are the pure
