@@ -115,6 +115,88 @@ def test_metric_accumulates_and_keeps_failures():
     assert result["rte_mean"].item() == pytest.approx((0.5 + 0.5 + 30.0) / 3)
 
 
+def test_metric_reports_std_median_every_error_and_its_own_thresholds():
+    # three pairs, RTE 1, 2 and 4 m and yaw errors 1, 2, 6 deg: the std is the
+    # population one, the median the middle pair, and success follows the
+    # metric's thresholds (here 3 m / 5 deg: only the first two pairs)
+    metric = RegistrationMetrics(max_rte=3.0, max_rre=5.0)
+    moves = [(1.0, 1.0), (2.0, 2.0), (4.0, 6.0)]
+    for t, deg in moves:
+        G = make_pose(rotation_about_y(torch.tensor([math.radians(deg)], dtype=torch.float64)),
+                      torch.tensor([[0.0, 0.0, t]], dtype=torch.float64))
+        metric.update(G, torch.eye(4, dtype=torch.float64)[None])
+    result = metric.compute()
+    rte = torch.tensor([t for t, _ in moves], dtype=torch.float64)
+    rre = torch.tensor([d for _, d in moves], dtype=torch.float64)
+    for name, values in (("rte", rte), ("rre", rre), ("rre_geodesic", rre)):
+        assert result[f"{name}_mean"].item() == pytest.approx(values.mean().item(), rel=1e-6), name
+        assert result[f"{name}_std"].item() == pytest.approx(values.std(unbiased=False).item(), rel=1e-5), name
+        assert result[f"{name}_median"].item() == pytest.approx(values.median().item(), rel=1e-6), name
+    assert result["success_rate"].item() == pytest.approx(2 / 3)
+    # a pair with a small RTE but a large RRE fails on the rotation threshold alone
+    tight = RegistrationMetrics(max_rte=10.0, max_rre=1.5)
+    tight.update(make_pose(rotation_about_y(torch.tensor([math.radians(2.0)])), torch.zeros(1, 3)), torch.eye(4)[None])
+    assert tight.compute()["success_rate"].item() == 0.0
+
+
+@pytest.mark.filterwarnings("ignore:The ``compute`` method")
+def test_an_empty_metric_reports_nan_not_zero():
+    metric = RegistrationMetrics()
+    errors = metric.per_sample()
+    assert all(v.shape == (0,) and v.dtype == torch.float64 for v in errors.values())
+    result = metric.compute()
+    assert result["n"].item() == 0
+    assert all(math.isnan(v.item()) for k, v in result.items() if k != "n"), result
+
+
+def test_random_se3_draws_each_angle_about_its_own_axis_and_fills_its_ranges():
+    g = lambda: torch.Generator().manual_seed(7)  # noqa: E731
+    n = 2000
+    # one axis at a time: the rotation about axis i leaves that axis fixed
+    for axis, rotation_range in ((0, (1.0, 0.0, 0.0)), (1, (0.0, 1.0, 0.0)), (2, (0.0, 0.0, 1.0))):
+        G = random_se3(n, rotation_range, (0.0, 0.0, 0.0), generator=g(), dtype=torch.float64)
+        R = G[:, :3, :3]
+        assert torch.allclose(R[:, axis, axis], torch.ones(n, dtype=torch.float64)), axis
+        angle = torch.acos(((R.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1, 1))
+        assert angle.max() <= 1.0 + 1e-9 and angle.max() > 0.95, axis  # |angle| uniform in [0, 1]
+        assert torch.allclose(G[:, :3, 3], torch.zeros(n, 3, dtype=torch.float64))
+    # yaw (y) applied after pitch (x): R = R_y(yaw) @ R_x(pitch) @ R_z(roll)
+    G = random_se3(n, (0.5, 1.0, 0.0), (0.0, 0.0, 0.0), generator=g(), dtype=torch.float64)
+    R = G[:, :3, :3]
+    pitch = torch.asin(-R[:, 1, 2])
+    yaw = torch.atan2(R[:, 0, 2], R[:, 2, 2])
+    assert torch.allclose(R[:, 1, 0], torch.zeros(n, dtype=torch.float64), atol=1e-12)
+    assert pitch.abs().max() <= 0.5 + 1e-9 and yaw.abs().max() <= 1.0 + 1e-9
+    assert pitch.min() < -0.45 and pitch.max() > 0.45 and yaw.min() < -0.95 and yaw.max() > 0.95
+    # translations uniform in [-r, r] per axis
+    G = random_se3(n, (0.0, 0.0, 0.0), (1.0, 0.0, 3.0), generator=g())
+    t = G[:, :3, 3]
+    assert G.dtype == torch.float32 and torch.equal(t[:, 1], torch.zeros(n))
+    for axis, r in ((0, 1.0), (2, 3.0)):
+        assert t[:, axis].abs().max() <= r and t[:, axis].min() < -0.95 * r and t[:, axis].max() > 0.95 * r
+        assert abs(t[:, axis].mean().item()) < 0.1 * r
+    # seeded: the same generator state gives the same poses, another seed others
+    assert torch.equal(random_se3(4, generator=g()), random_se3(4, generator=g()))
+    assert not torch.equal(random_se3(4, generator=g()), random_se3(4, generator=torch.Generator().manual_seed(8)))
+    assert random_se3(3, dtype=torch.float64).dtype == torch.float64
+
+
+def test_scale_intrinsics_scales_skew_and_each_axis_by_its_own_factor():
+    K_skew = torch.tensor([[100.0, 3.0, 64.0], [0.0, 80.0, 32.0], [0.0, 0.0, 1.0]])
+    scaled = scale_intrinsics(K_skew, 0.5, 0.25)
+    expected = torch.tensor([[50.0, 1.5, 64.5 * 0.5 - 0.5], [0.0, 20.0, 32.5 * 0.25 - 0.5], [0.0, 0.0, 1.0]])
+    assert torch.allclose(scaled, expected)
+    assert torch.allclose(scale_intrinsics(K_skew, 0.5), scale_intrinsics(K_skew, 0.5, 0.5))
+
+
+def test_se3_log_keeps_the_batch_shape():
+    G = random_se3(6, generator=torch.Generator().manual_seed(1), dtype=torch.float64).reshape(2, 3, 4, 4)
+    xi = se3_log(G)
+    assert xi.shape == (2, 3, 6)
+    assert torch.allclose(xi.reshape(6, 6), se3_log(G.reshape(6, 4, 4)))
+    assert se3_log(G[0, 0]).shape == (6,)
+
+
 vectors = st.lists(st.floats(-3.0, 3.0), min_size=6, max_size=6)
 
 
