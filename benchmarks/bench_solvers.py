@@ -7,7 +7,9 @@ and z, 160 x 512 crop, 20480 points), in one run on the same inputs:
    by init with ``scipy.optimize.least_squares`` (the stand-in for the reference's
    Ceres loop), from the same starts: time per frame and final cost;
 2. success, median RTE / RRE and time per frame of every solver (2d, 4dof, 3d,
-   RANSAC EPnP on grid labels), and of 2d with 2%, 5%, 10% of labels flipped;
+   2d with the KITTI / Oxford configs' robust options, RANSAC EPnP on grid
+   labels), and of 2d (paper cost and robust options) with 2%, 5%, 10% of
+   labels flipped;
 3. accuracy and time against the number of inits (Table 2) and of points.
 
     python benchmarks/bench_solvers.py [--device cuda] [--perturbations 2]
@@ -30,7 +32,7 @@ from scipy.optimize import least_squares
 
 from deepi2p.datasets import KittiOdometry, Preprocessing
 from deepi2p.geometry import pose_from_centre, registration_errors, registration_success, rotation_about_y
-from deepi2p.solvers import GridPnPSolver, InverseProjectionSolver, SolverSchedule, flip_random
+from deepi2p.solvers import ROBUST_OPTIONS, GridPnPSolver, InverseProjectionSolver, SolverSchedule, flip_random
 from deepi2p.solvers.core import FrustumProblem
 
 ROOT = Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti_real_sample"
@@ -171,6 +173,9 @@ def main() -> None:
     print("|---|---|---|---|---|---|")
     for dof in ("2d", "4dof", "3d"):
         print(summary(f"InverseProjection dof={dof}", run_solver(InverseProjectionSolver(dof=dof), problems, device)))
+    # the KITTI and Oxford configs' solver
+    print(summary("InverseProjection dof=2d, robust options (configs/kitti.yaml)",
+                  run_solver(InverseProjectionSolver(**ROBUST_OPTIONS), problems, device)))
     pnp = run_solver(GridPnPSolver(), problems, torch.device("cpu"), labels_key="grid_label")
     print(summary("GridPnP (RANSAC EPnP, grid labels)", pnp))
     for rate in (0.02, 0.05, 0.10):
@@ -181,6 +186,9 @@ def main() -> None:
 
         name = f"InverseProjection dof=2d, {100 * rate:.0f}% random flips"
         print(summary(name, run_solver(InverseProjectionSolver(), problems, device, noise=noise)))
+        generator.manual_seed(0)  # the same flips for the robust options
+        name = f"InverseProjection dof=2d, robust options, {100 * rate:.0f}% random flips"
+        print(summary(name, run_solver(InverseProjectionSolver(**ROBUST_OPTIONS), problems, device, noise=noise)))
 
     sweep = problems[: args.sweep_frames]
     if not sweep:
