@@ -4,8 +4,9 @@ Oracle frustum labels of ``same_frame`` pairs (yaw in [-pi, pi], +-10 m along x
 and z, 160 x 512 crop, 20480 points), in one run on the same inputs:
 
 1. the batched inverse-projection solver against the same cost minimised init
-   by init with ``scipy.optimize.least_squares`` (the stand-in for the reference's
-   Ceres loop), from the same starts: time per frame and final cost;
+   by init with ``scipy.optimize.least_squares`` and with Ceres (``pyceres``, if
+   installed: the reference's solver library, Cauchy loss, DENSE_QR, up to 500
+   iterations), from the same starts: time per frame, final cost and success;
 2. success, median RTE / RRE and time per frame of every solver (2d, 4dof, 3d,
    2d with the KITTI / Oxford configs' robust options, RANSAC EPnP on grid
    labels), and of 2d (paper cost and robust options) with 2%, 5%, 10% of
@@ -84,27 +85,47 @@ def summary(name: str, r: dict) -> str:
     )
 
 
-def scipy_solve(solver: InverseProjectionSolver, p: dict, starts: torch.Tensor) -> tuple[float, float]:
-    """Minimise the solver's cost (all points, Cauchy) from each start ``(I, 4, 4)``
-    with ``scipy.optimize.least_squares`` (trf, analytic Jacobian), one after
-    another; returns (best final cost, seconds)."""
+def yaw_centre_problem(solver: InverseProjectionSolver, p: dict, starts: torch.Tensor):
+    """The solver's cost on ``p`` (all points, oracle labels) as a function of
+    ``theta = (yaw, centre x, centre z)``: ``(residual_and_jacobian, bound,
+    theta0s, pose)``, with ``theta0s`` the starts ``(I, 4, 4)`` as thetas
+    (centres clipped into the bound) and ``pose(theta) (4, 4)``."""
     points = p["points"][None].double()
     cost = solver.frustum_cost
     problem = FrustumProblem(points, p["frustum_label"][None].bool(), p["K"][None].double(), SIZE, cost.alpha, cost.z_min, cost.loss_scale)
 
+    def pose(theta: np.ndarray) -> torch.Tensor:
+        yaw = torch.tensor([theta[0]], dtype=torch.float64)
+        return pose_from_centre(yaw, torch.from_numpy(np.asarray(theta)[None, 1:].copy()))[0]
+
     def residual_and_jacobian(theta: np.ndarray):
         # theta = (yaw, centre x, centre z): X = R(yaw) (P - c), so dr/dyaw is
         # the left yaw derivative z c_x - x c_z and dr/dc = -R^T c.
-        yaw = torch.tensor([theta[0]], dtype=torch.float64)
-        G = pose_from_centre(yaw, torch.from_numpy(theta[None, 1:].copy()))[None]
+        G = pose(theta)[None, None]
         X = points[:, None] @ G[..., :3, :3].transpose(-1, -2) + G[..., None, :3, 3]
         r, c = problem.residual(X, grad=True)
         r, c, X = r[0, 0], c[0, 0], X[0, 0]
-        R = rotation_about_y(yaw[0])
+        R = rotation_about_y(torch.tensor(theta[0], dtype=torch.float64))
         dc = -(c @ R)[:, [0, 2]]
         J = torch.cat([(X[:, 2] * c[:, 0] - X[:, 0] * c[:, 2])[:, None], dc], 1)
         return r.numpy(), J.numpy()
 
+    r, margin = solver.translation_range, solver.schedule.translation_margin
+    bound = np.array([math.inf, r[0] + margin, r[2] + margin])
+    theta0s = []
+    for G in starts.double():
+        centre = -(G[:3, :3].T @ G[:3, 3])
+        theta0 = np.array([math.atan2(G[0, 2].item(), G[2, 2].item()), centre[0].item(), centre[2].item()])
+        theta0[1:] = np.clip(theta0[1:], -bound[1:] + 1e-6, bound[1:] - 1e-6)
+        theta0s.append(theta0)
+    return residual_and_jacobian, bound, theta0s, pose
+
+
+def scipy_solve(solver: InverseProjectionSolver, p: dict, starts: torch.Tensor) -> tuple[float, float, torch.Tensor]:
+    """Minimise the solver's cost (all points, Cauchy) from each start ``(I, 4, 4)``
+    with ``scipy.optimize.least_squares`` (trf, analytic Jacobian), one after
+    another; returns (best final cost, seconds, best pose)."""
+    residual_and_jacobian, bound, theta0s, pose = yaw_centre_problem(solver, p, starts)
     cache: dict = {}
 
     def evaluate(theta: np.ndarray):
@@ -115,20 +136,59 @@ def scipy_solve(solver: InverseProjectionSolver, p: dict, starts: torch.Tensor) 
             cache[key] = residual_and_jacobian(theta)
         return cache[key]
 
-    r, margin = solver.translation_range, solver.schedule.translation_margin
-    bound = np.array([math.inf, r[0] + margin, r[2] + margin])
     start = time.perf_counter()
-    best = math.inf
-    for G in starts.double():
-        centre = -(G[:3, :3].T @ G[:3, 3])
-        theta0 = np.array([math.atan2(G[0, 2].item(), G[2, 2].item()), centre[0].item(), centre[2].item()])
-        theta0[1:] = np.clip(theta0[1:], -bound[1:] + 1e-6, bound[1:] - 1e-6)
+    best, best_theta = math.inf, theta0s[0]
+    for theta0 in theta0s:
         fit = least_squares(
             lambda x: evaluate(x)[0], theta0, jac=lambda x: evaluate(x)[1], bounds=(-bound, bound),
-            loss="cauchy", f_scale=cost.loss_scale,
+            loss="cauchy", f_scale=solver.frustum_cost.loss_scale,
         )  # fmt: skip
-        best = min(best, float(fit.cost))
-    return best, time.perf_counter() - start
+        if fit.cost < best:
+            best, best_theta = float(fit.cost), fit.x
+    return best, time.perf_counter() - start, pose(best_theta)
+
+
+def ceres_solve(solver: InverseProjectionSolver, p: dict, starts: torch.Tensor) -> tuple[float, float, torch.Tensor]:
+    """The reference implementation's solver on the same cost: Ceres (pyceres)
+    from each start, Cauchy loss, DENSE_QR, up to 500 iterations, one start
+    after another; returns (best final cost, seconds, best pose)."""
+    import pyceres
+
+    residual_and_jacobian, bound, theta0s, pose = yaw_centre_problem(solver, p, starts)
+    n = len(p["points"])
+
+    class Cost(pyceres.CostFunction):
+        def __init__(self):
+            super().__init__()
+            self.set_num_residuals(n)
+            self.set_parameter_block_sizes([3])
+
+        def Evaluate(self, parameters, residuals, jacobians):
+            r, J = residual_and_jacobian(np.array(parameters[0], dtype=np.float64))
+            residuals[:] = r
+            if jacobians is not None and jacobians[0] is not None:
+                jacobians[0][:] = J.reshape(-1)  # row-major (n, 3)
+            return True
+
+    options = pyceres.SolverOptions()
+    options.linear_solver_type = pyceres.LinearSolverType.DENSE_QR
+    options.max_num_iterations = 500
+    options.minimizer_progress_to_stdout = False
+    options.num_threads = torch.get_num_threads()
+    start = time.perf_counter()
+    best, best_theta = math.inf, theta0s[0]
+    for theta0 in theta0s:
+        theta = theta0.copy()
+        problem = pyceres.Problem()
+        problem.add_residual_block(Cost(), pyceres.CauchyLoss(solver.frustum_cost.loss_scale), [theta])
+        for i in (1, 2):
+            problem.set_parameter_lower_bound(theta, i, -bound[i])
+            problem.set_parameter_upper_bound(theta, i, bound[i])
+        summary = pyceres.SolverSummary()
+        pyceres.solve(options, problem, summary)
+        if summary.final_cost < best:
+            best, best_theta = float(summary.final_cost), theta.copy()
+    return best, time.perf_counter() - start, pose(best_theta)
 
 
 def main() -> None:
@@ -151,22 +211,43 @@ def main() -> None:
     run_solver(InverseProjectionSolver(), problems[:1], device)
 
     if args.scipy_frames:
-        print("\n### Batched LM vs scipy least_squares, same starts (2d, 60 inits, 20480 points)\n")
-        print("| frame | batched s | scipy s | speed-up | batched cost | scipy best cost |")
-        print("|---|---|---|---|---|---|")
+        try:
+            import pyceres  # noqa: F401
+
+            engines = {"scipy": scipy_solve, "Ceres": ceres_solve}
+        except ImportError:
+            print("(pyceres not installed: the Ceres column is left out; pip install pyceres)")
+            engines = {"scipy": scipy_solve}
+        print("\n### Batched LM vs the same cost init by init, same starts (2d, 60 inits, 20480 points)\n")
+        names = list(engines)
+        print("| frame | batched s | " + " | ".join(f"{e} s | speed-up vs {e}" for e in names)
+              + " | batched cost | " + " | ".join(f"{e} best cost" for e in names) + " | success batched / " + " / ".join(names) + " |")
+        print("|---" * (3 + 3 * len(names)) + "|")
         solver = InverseProjectionSolver()
-        ratios = []
+        ratios: dict[str, list[float]] = {e: [] for e in names}
+        successes = {e: [] for e in ("batched", *names)}
         for i, p in enumerate(problems[: args.scipy_frames]):
             # The batched time is the median of 3 runs: the CPU is shared and noisy.
             batched = run_solver(solver, [p] * 3, device)
             starts = solver.starts(p["points"][None], p["frustum_label"][None].bool(), p["K"][None], SIZE,
                                    torch.Generator().manual_seed(solver.seed))[1][0]  # fmt: skip
-            scipy_cost, scipy_s = scipy_solve(solver, p, starts)
             batched_s = statistics.median(batched["seconds"])
-            ratios.append(scipy_s / batched_s)
-            print(f"| {i} | {batched_s:.3f} | {scipy_s:.2f} | {ratios[-1]:.0f}x | "
-                  f"{batched['cost'][0]:.3f} | {scipy_cost:.3f} |")  # fmt: skip
-        print(f"\nmedian speed-up {statistics.median(ratios):.0f}x")
+            successes["batched"].append(batched["ok"][0])
+            cells, costs, oks = [], [], []
+            for name, solve in engines.items():
+                cost, seconds, pose = solve(solver, p, starts)
+                errors = registration_errors(pose[None].float(), p["G_gt"][None])
+                ok = bool(registration_success(errors["rte"], errors["rre"]).item())
+                successes[name].append(ok)
+                ratios[name].append(seconds / batched_s)
+                cells.append(f"{seconds:.2f} | {ratios[name][-1]:.0f}x")
+                costs.append(f"{cost:.3f}")
+                oks.append("yes" if ok else "no")
+            print(f"| {i} | {batched_s:.3f} | " + " | ".join(cells) + f" | {batched['cost'][0]:.3f} | " + " | ".join(costs)
+                  + f" | {'yes' if batched['ok'][0] else 'no'} / " + " / ".join(oks) + " |")
+        for name in names:
+            print(f"\nmedian speed-up vs {name}: {statistics.median(ratios[name]):.0f}x")
+        print("success over these frames: " + ", ".join(f"{k} {100 * np.mean(v):.0f}%" for k, v in successes.items()))
 
     print("\n### Solvers, oracle labels\n")
     print("| solver | pairs | success | median RTE (m) | median RRE (deg) | s / frame |")
