@@ -1,0 +1,150 @@
+"""Where a training step of a config's model goes, and how fast it runs.
+
+Builds the model and the data of a ``deepi2p fit`` config (default: the demo,
+``configs/synthetic.yaml``), takes real training batches from its loader (the
+world must exist: ``deepi2p synth`` or a first ``deepi2p fit``), and runs
+forward, the module's own loss, backward and an Adam update in float32 (or
+``--precision bf16``) on ``--threads`` threads:
+
+- the median step time and steps/s over ``--steps`` steps after a warm-up;
+- with ``--profile``, one step under ``torch.profiler``: the forward time of
+  each part (point encoder, image encoder, fusion, decoder, heads), the loss
+  and the backward, and the operators with the most self time;
+- the data loader's own rate (samples/s of one worker), to see whether it
+  can starve the step.
+
+    .venv/bin/python benchmarks/bench_train_step.py [--config configs/synthetic.yaml] [--threads 2] [--profile]
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import platform
+import statistics
+import time
+from pathlib import Path
+
+import torch
+
+PARTS = ("point_encoder", "image_encoder", "fusion", "decoder", "frustum_head", "grid_head")
+
+
+def build(config: str, batch_size: int | None):
+    from deepi2p.cli.evaluate import build_parser
+
+    args = ["--config", config, "--oracle", "true", "--data.init_args.num_workers", "0"]
+    if batch_size is not None:
+        args += ["--data.init_args.batch_size", str(batch_size)]
+    parser = build_parser()
+    objects = parser.instantiate(parser.parse_args(args))
+    return objects.model, objects.data
+
+
+def loss_of(model, batch) -> torch.Tensor:
+    """The module's training loss on ``batch``: its own ``_step`` without the logging."""
+    from deepi2p.models.losses import frustum_loss, grid_loss
+
+    out = model(batch)
+    frustum = frustum_loss(out["frustum_logits"], batch["frustum_label"], model.frustum_loss_kind, model.focal_alpha, model.focal_gamma)
+    return model.frustum_weight * frustum + model.grid_weight * grid_loss(out["grid_logits"], batch["grid_label"])
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--config", default="configs/synthetic.yaml")
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--steps", type=int, default=10)
+    parser.add_argument("--warmup", type=int, default=2)
+    parser.add_argument("--batch_size", type=int, help="default: the config's")
+    parser.add_argument("--precision", choices=["32", "bf16"], default="32")
+    parser.add_argument("--profile", action="store_true")
+    parser.add_argument("--top", type=int, default=20, help="operators listed by self time")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    model, data = build(args.config, args.batch_size)
+    data.setup("fit")
+    loader = iter(data.train_dataloader())
+    batches = [next(loader) for _ in range(args.warmup + args.steps)]
+    model.train()
+    optimizer = model.configure_optimizers()["optimizer"]
+    autocast = (lambda: torch.autocast("cpu", dtype=torch.bfloat16)) if args.precision == "bf16" else contextlib.nullcontext
+
+    def step(batch) -> None:
+        with autocast():
+            loss = loss_of(model, batch)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+
+    for batch in batches[: args.warmup]:
+        step(batch)
+    times = []
+    for batch in batches[args.warmup :]:
+        start = time.perf_counter()
+        step(batch)
+        times.append(time.perf_counter() - start)
+    median = statistics.median(times)
+    B = len(batches[0]["points"])
+    print(f"# {Path(args.config).name}: {platform.processor() or platform.machine()}, {args.threads} threads, "
+          f"torch {torch.__version__}, precision {args.precision}, batch {B}")
+    print(f"step {median:.3f} s (median of {len(times)}), {1 / median:.2f} steps/s")
+
+    # the loader alone: samples per second of one worker's work
+    dataset = data.train_dataloader().dataset
+    start = time.perf_counter()
+    count = 16
+    for i in range(count):
+        dataset[i]
+    rate = count / (time.perf_counter() - start)
+    print(f"data: {rate:.1f} samples/s in one process ({rate / B:.2f} batches/s per worker; the step needs {1 / median:.2f})")
+
+    if not args.profile:
+        return
+    from torch.profiler import ProfilerActivity, profile, record_function
+
+    scopes = {}
+
+    def enter(name):
+        def hook(module, inputs):
+            scopes[name] = record_function(f"forward: {name}")
+            scopes[name].__enter__()
+        return hook
+
+    def leave(name):
+        def hook(module, inputs, output):
+            scopes.pop(name).__exit__(None, None, None)
+        return hook
+
+    handles = []
+    for name in PARTS:
+        part = getattr(model, name)
+        handles += [part.register_forward_pre_hook(enter(name)), part.register_forward_hook(leave(name))]
+    batch = batches[-1]
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        with record_function("forward + loss"), autocast():
+            loss = loss_of(model, batch)
+        optimizer.zero_grad(set_to_none=True)
+        with record_function("backward"):
+            loss.backward()
+        with record_function("optimizer"):
+            optimizer.step()
+    for handle in handles:
+        handle.remove()
+    events = {e.key: e for e in prof.key_averages()}
+    total = sum(events[k].cpu_time_total for k in ("forward + loss", "backward", "optimizer") if k in events)
+    print("\n| part of one step | ms | share |\n|---|---|---|")
+    for key in ("forward + loss", *(f"forward: {name}" for name in PARTS), "backward", "optimizer"):
+        if key in events:
+            ms = events[key].cpu_time_total / 1e3
+            print(f"| {key} | {ms:.0f} | {events[key].cpu_time_total / total:.0%} |")
+    print("\n| operator (self time) | ms | share | calls |\n|---|---|---|---|")
+    ops = sorted((e for e in prof.key_averages() if not e.key.startswith(("forward", "backward", "optimizer"))),
+                 key=lambda e: e.self_cpu_time_total, reverse=True)
+    for e in ops[: args.top]:
+        print(f"| {e.key} | {e.self_cpu_time_total / 1e3:.0f} | {e.self_cpu_time_total / total:.0%} | {e.count} |")
+
+
+if __name__ == "__main__":
+    main()
