@@ -64,7 +64,7 @@ def load(ckpt: str, pairing: str | None = None, overrides: list[str] = ()):
     if pairing == "nearby":
         # the paper's pairs: the frames' own offset (within 10 m) is the
         # translation, no random shift on top (the dataset's default for nearby)
-        args += ["--data.init_args.pairing", pairing, "--data.init_args.augmentation.translation_range", "null"]
+        args += ["--data.init_args.pairing", pairing, "--data.init_args.augmentation.translation_range", "[0,0,0]"]
     elif pairing is not None:
         args += ["--data.init_args.pairing", pairing]
     parser = build_parser()

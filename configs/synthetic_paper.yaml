@@ -7,7 +7,7 @@
 # sequence. The paper's nearby pairing (a scan within 10 m of the image's
 # frame, whose offset is then the translation) is scored on the same test
 # sequence with `--data.init_args.pairing nearby
-# --data.init_args.augmentation.translation_range null`
+# --data.init_args.augmentation.translation_range [0,0,0]`
 # (benchmarks/bench_paper_protocol.py scores both pairings).
 seed_everything: 0
 trainer:

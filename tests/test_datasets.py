@@ -415,6 +415,20 @@ def test_sequences_written_as_yaml_numbers_are_folder_names(world):
     assert len(KittiOdometry(world, [0], split="val", **SMALL)) == len(KittiOdometry(world, ["00"], split="val", **SMALL)) > 0
 
 
+def test_the_documented_nearby_override_parses_into_the_paper_pairs():
+    # configs/synthetic_paper.yaml's header: the nearby pairing with no shift
+    # beyond the frames' own offset, given on the command line
+    from deepi2p.cli.evaluate import build_parser
+
+    parser = build_parser()
+    cfg = parser.parse_args(["--config", str(REPO / "configs" / "synthetic_paper.yaml"), "--oracle", "true",
+                             "--data.init_args.pairing", "nearby", "--data.init_args.augmentation.translation_range", "[0,0,0]"])
+    data = parser.instantiate(cfg).data
+    assert data.options["pairing"] == "nearby"
+    assert data.options["augmentation"].translation_range == (0.0, 0.0, 0.0)
+    assert data.options["augmentation"].rotation_range == (0.0, math.pi, 0.0)  # the rest of the config's augmentation kept
+
+
 @pytest.mark.parametrize("yaw_range", [math.pi, 0.5])
 def test_training_yaws_cover_their_range_uniformly(world, yaw_range):
     # the augmentation's yaw (read off G_r) is uniform on [-range, range]: a
