@@ -7,7 +7,8 @@ frustum residuals, their pose Jacobian, the cell bounds and
 selection), each mutant tested by the fast tests that cover it (mutmut picks
 them from a first coverage run of ``--tests``). The repository is copied into
 ``--workdir`` first, so the checkout gets no ``mutants/`` folder and no mutmut
-settings; ``--resume`` goes on with the mutants a stopped run left unchecked.
+settings; ``--resume`` goes on with the mutants a stopped run left unchecked
+and checks again those that survived (against the tests as they are now).
 Prints the counts and the score and writes the surviving mutants' diffs to
 ``<workdir>/survivors.txt``.
 
@@ -51,12 +52,23 @@ def mutmut_settings(tests: list[str]) -> str:
     )
 
 
+def statuses(mutmut: str, workdir: Path, env: dict) -> dict[str, str]:
+    """mutmut's state of each scored mutant (``killed``, ``survived``, ``not checked``, ...)."""
+    listing = subprocess.run([mutmut, "results", "--all", "true"], cwd=workdir, env=env, capture_output=True, text=True).stdout
+    status = {}
+    for line in listing.splitlines():
+        name, _, state = line.strip().rpartition(": ")
+        if name and any(fnmatch.fnmatch(name, pattern) for pattern in MUTANTS):
+            status[name] = state
+    return status
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--workdir", type=Path, default=Path("/tmp/deepi2p-mutation"))
     parser.add_argument("--max_children", type=int, default=os.cpu_count() or 1)
     parser.add_argument("--tests", nargs="*", default=TESTS)
-    parser.add_argument("--resume", action="store_true", help="keep --workdir and check what it left unchecked")
+    parser.add_argument("--resume", action="store_true", help="keep --workdir; check what it left unchecked or alive")
     args = parser.parse_args()
     mutmut = shutil.which("mutmut", path=str(Path(sys.executable).parent)) or shutil.which("mutmut")
     if mutmut is None:
@@ -80,16 +92,22 @@ def main() -> int:
             (args.workdir / "shared").symlink_to(shared)
     env = {**os.environ, "WANDB_MODE": "disabled", "OMP_NUM_THREADS": "1", "CUDA_VISIBLE_DEVICES": ""}
     start = time.perf_counter()
-    run = subprocess.run([mutmut, "run", "--max-children", str(args.max_children), *MUTANTS], cwd=args.workdir, env=env)
-    if run.returncode != 0:
-        print(f"mutmut run failed ({run.returncode})", file=sys.stderr)
-        return 1
-    listing = subprocess.run([mutmut, "results", "--all", "true"], cwd=args.workdir, env=env, capture_output=True, text=True).stdout
-    status = {}
-    for line in listing.splitlines():
-        name, _, state = line.strip().rpartition(": ")
-        if name and any(fnmatch.fnmatch(name, pattern) for pattern in MUTANTS):
-            status[name] = state
+    if args.resume:
+        # the tests as they are now, beside the mutants' state; then the
+        # mutants not checked and those that survived older tests, by name
+        # (`mutmut run PATTERN` would check every match again)
+        for folder in (args.workdir / "tests", args.workdir / "mutants" / "tests"):
+            shutil.rmtree(folder)
+            shutil.copytree(REPO / "tests", folder, ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
+        todo = [name for name, state in statuses(mutmut, args.workdir, env).items() if state in ("not checked", *NOT_KILLED)]
+    else:
+        todo = MUTANTS
+    if todo:
+        run = subprocess.run([mutmut, "run", "--max-children", str(args.max_children), *todo], cwd=args.workdir, env=env)
+        if run.returncode != 0:
+            print(f"mutmut run failed ({run.returncode})", file=sys.stderr)
+            return 1
+    status = statuses(mutmut, args.workdir, env)
     counts = {state: sum(1 for s in status.values() if s == state) for state in sorted(set(status.values()))}
     killed = sum(counts.get(state, 0) for state in KILLED)
     scored = killed + sum(counts.get(state, 0) for state in NOT_KILLED)

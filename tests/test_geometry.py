@@ -118,8 +118,8 @@ def test_metric_accumulates_and_keeps_failures():
 def test_metric_reports_std_median_every_error_and_its_own_thresholds():
     # three pairs, RTE 1, 2 and 4 m and yaw errors 1, 2, 6 deg: the std is the
     # population one, the median the middle pair, and success follows the
-    # metric's thresholds (here 3 m / 5 deg: only the first two pairs)
-    metric = RegistrationMetrics(max_rte=3.0, max_rre=5.0)
+    # metric's thresholds (here 3 m / 7 deg: only the first two pairs)
+    metric = RegistrationMetrics(max_rte=3.0, max_rre=7.0)
     moves = [(1.0, 1.0), (2.0, 2.0), (4.0, 6.0)]
     for t, deg in moves:
         G = make_pose(rotation_about_y(torch.tensor([math.radians(deg)], dtype=torch.float64)),
@@ -137,6 +137,28 @@ def test_metric_reports_std_median_every_error_and_its_own_thresholds():
     tight = RegistrationMetrics(max_rte=10.0, max_rre=1.5)
     tight.update(make_pose(rotation_about_y(torch.tensor([math.radians(2.0)])), torch.zeros(1, 3)), torch.eye(4)[None])
     assert tight.compute()["success_rate"].item() == 0.0
+
+
+def test_rre_is_the_papers_extrinsic_xzy_euler_sum_of_the_nearest_rotation():
+    from scipy.spatial.transform import Rotation
+
+    R = Rotation.from_euler("xzy", [20.0, -15.0, 30.0], degrees=True).as_matrix()
+    eye = torch.eye(4, dtype=torch.float64)[None]
+    # inv(G_pred) @ G_gt is the rotation R
+    errors = registration_errors(eye, make_pose(torch.from_numpy(R)[None], torch.zeros(1, 3, dtype=torch.float64)))
+    assert errors["rre"].item() == pytest.approx(65.0, abs=1e-6)  # intrinsic "XZY" angles sum to another value
+    assert errors["rre_geodesic"].item() == pytest.approx(math.degrees(Rotation.from_matrix(R).magnitude()), abs=1e-6)
+    # an improper, unequally scaled matrix gets the Euler sum of its nearest rotation: the identity here
+    improper = make_pose(torch.diag(torch.tensor([1.0, 0.9, -0.8], dtype=torch.float64))[None], torch.zeros(1, 3, dtype=torch.float64))
+    assert registration_errors(eye, improper)["rre"].item() == pytest.approx(0.0, abs=1e-6)
+
+
+def test_success_is_strictly_below_both_thresholds():
+    from deepi2p.geometry import registration_success
+
+    rte = torch.tensor([2.0, 1.999, 1.0, 1.0])
+    rre = torch.tensor([1.0, 1.0, 5.0, 4.999])
+    assert registration_success(rte, rre).tolist() == [False, True, False, True]
 
 
 @pytest.mark.filterwarnings("ignore:The ``compute`` method")

@@ -335,3 +335,95 @@ def test_the_robust_default_keeps_its_published_real_kitti_numbers(kitti_sample)
             ok.append(success(solver(b["points"], labels, b["K"], SIZE), b["G_gt"]))
         rates[name] = torch.cat(ok).float().mean().item()
     assert rates["clean"] == 1.0 and rates["random 5%"] >= 0.9 and rates["boundary 2 m"] >= 0.9, rates
+
+
+# A camera with skew and an off-centre principal point: the metric residuals'
+# side planes then differ left from right and top from bottom.
+SKEW_K = torch.tensor([[300.0, 40.0, 200.0], [0.0, 280.0, 70.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
+
+
+def _plane_distance(X: torch.Tensor, normal: torch.Tensor) -> torch.Tensor:
+    return (X @ normal).abs() / normal.norm()
+
+
+def _camera_point(u: float, v: float, z: float) -> torch.Tensor:
+    """The camera-frame point at depth z that SKEW_K projects to pixel (u, v)."""
+    return z * torch.linalg.solve(SKEW_K, torch.tensor([u, v, 1.0], dtype=torch.float64))
+
+
+def test_metric_residuals_are_the_distances_to_the_frustum_side_planes_with_skew():
+    H, W = SIZE
+    k0, k1, k2 = SKEW_K
+    planes = {"left": k0, "right": k0 - W * k2, "top": k1, "bottom": k1 - H * k2}
+    # labelled inside but projecting outside one border: the distance to that border's plane
+    outside = {"left": (-30.0, 80.0), "right": (W + 40.0, 80.0), "top": (250.0, -20.0), "bottom": (250.0, H + 25.0)}
+    X = torch.stack([_camera_point(u, v, 7.0) for u, v in outside.values()])
+    (r1, _), (r0, _) = frustum_residuals(X, SKEW_K, SIZE, alpha=10.0, z_min=0.1, metres=True)
+    expected = torch.stack([_plane_distance(x, planes[side]) for x, side in zip(X, outside)])
+    assert torch.allclose(r1, expected, rtol=1e-6), (r1, expected)
+    assert r0.tolist() == [0.0, 0.0, 0.0, 0.0]
+    # labelled outside but seen: the distance to the nearer plane of each axis, summed;
+    # u = 200 and 300 lie either side of the middle (W / 2 = 256), u = 256 on it
+    seen = {(200.0, 30.0): ("left", "top"), (300.0, 130.0): ("right", "bottom"), (W / 2, H / 2): ("right", "bottom")}
+    X = torch.stack([_camera_point(u, v, 5.0) for u, v in seen])
+    (_, _), (r0, _) = frustum_residuals(X, SKEW_K, SIZE, alpha=10.0, z_min=0.1, outside="sum", metres=True)
+    expected = torch.stack([_plane_distance(x, planes[a]) + _plane_distance(x, planes[b]) for x, (a, b) in zip(X, seen.values())])
+    assert torch.allclose(r0, expected, rtol=1e-6), (r0, expected)
+
+
+def test_pixel_residuals_use_the_skewed_projection_and_the_depth_limit():
+    H, W = SIZE
+    X = torch.stack([_camera_point(W + 40.0, 80.0, 6.0), _camera_point(-25.0, H + 10.0, 3.0)])
+    (r1, c1), _ = frustum_residuals(X, SKEW_K, SIZE, alpha=10.0, z_min=0.1)
+    assert c1 is None  # no gradient unless asked for
+    assert r1.tolist() == pytest.approx([40.0, 35.0])
+    # a point exactly at z_min counts as behind the camera: only the depth term (0 there)
+    at_limit = torch.tensor([[50.0, 0.0, 0.1]], dtype=torch.float64)
+    (r1, _), (r0, _) = frustum_residuals(at_limit, SKEW_K, SIZE, alpha=10.0, z_min=0.1)
+    assert r1.tolist() == [0.0] and r0.tolist() == [0.0]
+
+
+def test_pose_jacobian_columns_match_finite_differences_of_the_left_increment():
+    from deepi2p.geometry import se3_exp
+    from deepi2p.solvers.core import pose_jacobian
+
+    g = torch.Generator().manual_seed(3)
+    X = torch.randn(5, 3, generator=g, dtype=torch.float64) * 4
+    c = torch.randn(5, 3, generator=g, dtype=torch.float64)
+    J = pose_jacobian(X, c, (0, 1, 2, 3, 4, 5))
+    eps = 1e-6
+    for k in range(6):
+        xi = torch.zeros(6, dtype=torch.float64)
+        xi[k] = eps
+        moved = transform_points(se3_exp(xi[None])[0], X)
+        # residuals linear in X with gradient c: r(X') - r(X) = c . (X' - X)
+        numeric = ((moved - X) * c).sum(-1) / eps
+        assert torch.allclose(J[:, k], numeric, atol=1e-5), k
+    assert torch.equal(pose_jacobian(X, c, (4, 0, 2)), J[:, [4, 0, 2]])
+
+
+def test_cell_bounds_follow_the_cell_size():
+    u0, u1, v0, v1 = cell_bounds(torch.tensor([[33]]), SIZE, 16)  # 512 / 16 = 32 columns: row 1, column 1
+    assert [u0.item(), u1.item(), v0.item(), v1.item()] == [16.0, 32.0, 16.0, 32.0]
+
+
+def test_frustum_problem_defaults_to_the_papers_sum_and_reports_in_float64():
+    # one point labelled outside, seen at the image centre: the paper's sum of
+    # both axes' border distances, not the nearer one; the cost is Ceres' 0.5 sum rho
+    H, W = SIZE
+    K = torch.tensor([[[100.0, 0.0, W / 2], [0.0, 100.0, H / 2], [0.0, 0.0, 1.0]]])
+    points = torch.tensor([[[0.0, 0.0, 5.0], [50.0, 0.0, 5.0]]])
+    inside = torch.tensor([[False, True]])
+    problem = FrustumProblem(points, inside, K, SIZE, 10.0, 0.1, 1.0)
+    r, _ = problem.residual(problem._camera_points(torch.eye(4)[None, None]))
+    assert r[0, 0, 0].item() == pytest.approx(W / 2 + H / 2)
+    (_, _), (r0, _) = frustum_residuals(points[0], K[0], SIZE, 10.0, 0.1)
+    assert r0[0].item() == pytest.approx(W / 2 + H / 2)
+    G = torch.eye(4, dtype=torch.float64)[None, None]
+    cost = problem.cost(G)
+    expected = 0.5 * cauchy(r * r, 1.0)[0].sum(-1)
+    assert cost.dtype == torch.float64 and torch.allclose(cost, expected.double())
+    energy, JtJ, JtR = problem.normal_equations(G, (0, 2, 4))
+    assert torch.allclose(energy, cost) and JtJ.dtype == JtR.dtype == energy.dtype == torch.float64
+    count = problem.agreement(G)
+    assert count.dtype == torch.float64 and count.item() == 0.0  # both labels contradicted at the identity
