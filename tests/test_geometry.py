@@ -275,6 +275,11 @@ def test_random_yaw_pose_stays_in_range_and_is_seeded():
     assert torch.allclose(G[:, 1, :3], torch.tensor([0.0, 1.0, 0.0]).expand(256, 3).to(G.dtype))
     again = random_yaw_pose(256, generator=torch.Generator().manual_seed(0))
     assert torch.equal(G, again)
+    # the yaws and translations spread over their whole ranges
+    yaw = torch.atan2(G[:, 0, 2], G[:, 2, 2])
+    assert yaw.min() < -0.9 * math.pi and yaw.max() > 0.9 * math.pi and yaw.mean().abs() < 0.4
+    for axis in (0, 2):
+        assert G[:, axis, 3].min() < -9.0 and G[:, axis, 3].max() > 9.0
 
 
 def test_real_kitti_scans_project_like_kitti(kitti_sample):

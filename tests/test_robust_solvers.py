@@ -364,7 +364,8 @@ def test_metric_residuals_are_the_distances_to_the_frustum_side_planes_with_skew
     assert r0.tolist() == [0.0, 0.0, 0.0, 0.0]
     # labelled outside but seen: the distance to the nearer plane of each axis, summed;
     # u = 200 and 300 lie either side of the middle (W / 2 = 256), u = 256 on it
-    seen = {(200.0, 30.0): ("left", "top"), (300.0, 130.0): ("right", "bottom"), (W / 2, H / 2): ("right", "bottom")}
+    seen = {(200.0, 30.0): ("left", "top"), (300.0, 130.0): ("right", "bottom"), (W / 2, H / 2): ("right", "bottom"),
+            (150.0, 65.0): ("left", "top")}
     X = torch.stack([_camera_point(u, v, 5.0) for u, v in seen])
     (_, _), (r0, _) = frustum_residuals(X, SKEW_K, SIZE, alpha=10.0, z_min=0.1, outside="sum", metres=True)
     expected = torch.stack([_plane_distance(x, planes[a]) + _plane_distance(x, planes[b]) for x, (a, b) in zip(X, seen.values())])
@@ -427,3 +428,21 @@ def test_frustum_problem_defaults_to_the_papers_sum_and_reports_in_float64():
     assert torch.allclose(energy, cost) and JtJ.dtype == JtR.dtype == energy.dtype == torch.float64
     count = problem.agreement(G)
     assert count.dtype == torch.float64 and count.item() == 0.0  # both labels contradicted at the identity
+
+
+def test_residual_gradients_match_finite_differences_with_skew():
+    H, W = SIZE
+    # inside-labelled points outside each border, outside-labelled points seen in the image
+    X = torch.stack([_camera_point(u, v, z) for u, v, z in (
+        (-30.0, 80.0, 7.0), (W + 40.0, 60.0, 4.0), (250.0, -20.0, 6.0), (220.0, H + 25.0, 5.0),
+        (200.0, 30.0, 5.0), (330.0, 120.0, 3.0))])  # fmt: skip
+    for outside in ("sum", "min"):
+        for metres in (False, True):
+            (r1, c1), (r0, c0) = frustum_residuals(X, SKEW_K, SIZE, 10.0, 0.1, outside, metres=metres, grad=True)
+            eps = 1e-6
+            for k in range(3):
+                step = torch.zeros(3, dtype=torch.float64)
+                step[k] = eps
+                (p1, _), (p0, _) = frustum_residuals(X + step, SKEW_K, SIZE, 10.0, 0.1, outside, metres=metres)
+                assert torch.allclose((p1 - r1) / eps, c1[:, k], rtol=1e-4, atol=1e-4), (outside, metres, k)
+                assert torch.allclose((p0 - r0) / eps, c0[:, k], rtol=1e-4, atol=1e-4), (outside, metres, k)
