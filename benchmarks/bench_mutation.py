@@ -38,7 +38,7 @@ MUTANTS = [
 KILLED = ("killed", "timeout")
 NOT_KILLED = ("survived", "no tests", "suspicious")
 # the tests of the geometry and the solvers, without the slow ones
-TESTS = ["tests/test_geometry.py", "tests/test_solvers.py", "tests/test_robust_solvers.py", "deepi2p/geometry"]
+TESTS = ["tests/test_geometry.py", "tests/test_solvers.py", "tests/test_robust_solvers.py"]
 
 
 def mutmut_settings(tests: list[str]) -> str:
