@@ -24,7 +24,7 @@ import time
 import torch
 
 from deepi2p.geometry import frustum_labels, grid_labels, invert, random_yaw_pose, transform_points
-from deepi2p.models import AttentionFusion, Decoder, DeepI2P, ResNetEncoder, SONetEncoder, frustum_loss, grid_loss
+from deepi2p.models import AttentionFusion, Decoder, DeepI2P, ResNetEncoder, SONetEncoder
 
 CONFIGS = {
     "demo": dict(points=4096, image_size=(64, 256), batch=8),
@@ -75,9 +75,7 @@ def bench(name: str, device: str, steps: int, warmup: int) -> dict[str, float]:
     optimizer = torch.optim.Adam(model.parameters(), lr=1e-3)
 
     def step() -> None:
-        out = model(batch)
-        loss = model.frustum_weight * frustum_loss(out["frustum_logits"], batch["frustum_label"])
-        loss = loss + grid_loss(out["grid_logits"], batch["grid_label"])
+        loss = model.losses(model(batch), batch)["loss"]
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()

@@ -11,9 +11,14 @@ forward, the module's own loss, backward and an Adam update in float32 (or
   each part (point encoder, image encoder, fusion, decoder, heads), the loss
   and the backward, and the operators with the most self time;
 - the data loader's own rate (samples/s of one worker), to see whether it
-  can starve the step.
+  can starve the step;
+- with ``--variants``, the same steps side by side on fresh copies of the
+  model: ``eager`` (as ``deepi2p fit`` runs it), ``channels_last`` (the image
+  encoder's input in NHWC) and ``compile`` (``torch.compile`` of the model,
+  its compile time reported apart; needs a C++ compiler on CPU).
 
     .venv/bin/python benchmarks/bench_train_step.py [--config configs/synthetic.yaml] [--threads 2] [--profile]
+    .venv/bin/python benchmarks/bench_train_step.py --variants eager channels_last compile
 """
 
 from __future__ import annotations
@@ -28,6 +33,7 @@ from pathlib import Path
 import torch
 
 PARTS = ("point_encoder", "image_encoder", "fusion", "decoder", "frustum_head", "grid_head")
+VARIANTS = ("eager", "channels_last", "compile")
 
 
 def build(config: str, batch_size: int | None):
@@ -41,15 +47,6 @@ def build(config: str, batch_size: int | None):
     return objects.model, objects.data
 
 
-def loss_of(model, batch) -> torch.Tensor:
-    """The module's training loss on ``batch``: its own ``_step`` without the logging."""
-    from deepi2p.models.losses import frustum_loss, grid_loss
-
-    out = model(batch)
-    frustum = frustum_loss(out["frustum_logits"], batch["frustum_label"], model.frustum_loss_kind, model.focal_alpha, model.focal_gamma)
-    return model.frustum_weight * frustum + model.grid_weight * grid_loss(out["grid_logits"], batch["grid_label"])
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--config", default="configs/synthetic.yaml")
@@ -60,6 +57,7 @@ def main() -> None:
     parser.add_argument("--precision", choices=["32", "bf16"], default="32")
     parser.add_argument("--profile", action="store_true")
     parser.add_argument("--top", type=int, default=20, help="operators listed by self time")
+    parser.add_argument("--variants", nargs="*", choices=VARIANTS, help="compare these ways of running the step")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
@@ -73,23 +71,32 @@ def main() -> None:
 
     def step(batch) -> None:
         with autocast():
-            loss = loss_of(model, batch)
+            loss = model.losses(model(batch), batch)["loss"]
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
 
-    for batch in batches[: args.warmup]:
-        step(batch)
-    times = []
-    for batch in batches[args.warmup :]:
+    def timed(step) -> tuple[float, float]:
+        """(seconds of the warm-up steps, median seconds of the timed steps)."""
         start = time.perf_counter()
-        step(batch)
-        times.append(time.perf_counter() - start)
-    median = statistics.median(times)
+        for batch in batches[: args.warmup]:
+            step(batch)
+        warmup = time.perf_counter() - start
+        times = []
+        for batch in batches[args.warmup :]:
+            start = time.perf_counter()
+            step(batch)
+            times.append(time.perf_counter() - start)
+        return warmup, statistics.median(times)
+
     B = len(batches[0]["points"])
     print(f"# {Path(args.config).name}: {platform.processor() or platform.machine()}, {args.threads} threads, "
           f"torch {torch.__version__}, precision {args.precision}, batch {B}")
-    print(f"step {median:.3f} s (median of {len(times)}), {1 / median:.2f} steps/s")
+    if args.variants:
+        compare(args, timed, autocast)
+        return
+    _, median = timed(step)
+    print(f"step {median:.3f} s (median of {args.steps}), {1 / median:.2f} steps/s")
 
     # the loader alone: samples per second of one worker's work
     dataset = data.train_dataloader().dataset
@@ -124,7 +131,7 @@ def main() -> None:
     batch = batches[-1]
     with profile(activities=[ProfilerActivity.CPU]) as prof:
         with record_function("forward + loss"), autocast():
-            loss = loss_of(model, batch)
+            loss = model.losses(model(batch), batch)["loss"]
         optimizer.zero_grad(set_to_none=True)
         with record_function("backward"):
             loss.backward()
@@ -144,6 +151,34 @@ def main() -> None:
                  key=lambda e: e.self_cpu_time_total, reverse=True)
     for e in ops[: args.top]:
         print(f"| {e.key} | {e.self_cpu_time_total / 1e3:.0f} | {e.self_cpu_time_total / total:.0%} | {e.count} |")
+
+
+def compare(args, timed, autocast) -> None:
+    """Each of ``args.variants`` on a fresh model of the same seed, the same batches."""
+    print(f"\n| variant | step s (median of {args.steps}) | steps/s | vs eager | first {args.warmup} steps s |\n|---|---|---|---|---|")
+    eager = None
+    for variant in args.variants:
+        torch.manual_seed(0)
+        model, _ = build(args.config, args.batch_size)
+        model.train()
+        if variant == "channels_last":
+            model.image_encoder.to(memory_format=torch.channels_last)
+        forward = torch.compile(model) if variant == "compile" else model
+        optimizer = model.configure_optimizers()["optimizer"]
+
+        def step(batch) -> None:
+            if variant == "channels_last":
+                batch = {**batch, "image": batch["image"].contiguous(memory_format=torch.channels_last)}
+            with autocast():
+                loss = model.losses(forward(batch), batch)["loss"]
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+
+        warmup, median = timed(step)
+        eager = median if variant == "eager" else eager
+        versus = f"{eager / median:.2f}x" if eager else "-"
+        print(f"| {variant} | {median:.3f} | {1 / median:.2f} | {versus} | {warmup:.1f} |")
 
 
 if __name__ == "__main__":

@@ -570,3 +570,26 @@ def test_evaluate_runs_the_modules_own_test_loop(tiny_world):
     assert len(rows) == pairs * len(model.solvers)
     assert 0.9 < summary["frustum_accuracy"] < 1.0  # the oracle's labels after 5% flips
     assert first["frustum"].shape == first["batch"]["frustum_label"].shape
+
+
+def test_compile_network_needs_a_cpp_compiler(monkeypatch):
+    monkeypatch.delenv("CXX", raising=False)
+    monkeypatch.setattr("shutil.which", lambda name: None)
+    with pytest.raises(ValueError, match="needs a C\\+\\+ compiler.*compile_network: false"):
+        tiny_model(compile_network=True)
+
+
+@pytest.mark.slow
+def test_compiled_network_gives_the_eager_outputs_with_unchanged_checkpoint_keys():
+    torch.manual_seed(0)
+    eager = tiny_model().eval()
+    compiled = tiny_model(compile_network=True).eval()
+    compiled.load_state_dict(eager.state_dict())
+    assert compiled.state_dict().keys() == eager.state_dict().keys()
+    # the module's own call is compiled (Module.compile), not a wrapper
+    assert compiled._compiled_call_impl is not None and eager._compiled_call_impl is None
+    batch = make_batch(N=512)
+    with torch.no_grad():
+        outputs = [model(batch) for model in (eager, compiled)]
+    for key in ("frustum_logits", "grid_logits"):
+        assert torch.allclose(outputs[0][key], outputs[1][key], atol=1e-4)
