@@ -75,7 +75,7 @@ def bench(name: str, device: str, steps: int, warmup: int) -> dict[str, float]:
     optimizer = torch.optim.Adam(model.parameters(), lr=1e-3)
 
     def step() -> None:
-        loss = model.losses(model(batch), batch)["loss"]
+        loss = model.training_losses(model(batch), batch)["loss"]
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()

@@ -12,6 +12,11 @@ forward, the module's own loss, backward and an Adam update in float32 (or
   and the backward, and the operators with the most self time;
 - the data loader's own rate (samples/s of one worker), to see whether it
   can starve the step;
+- with ``--fit_workers``, the rate of the same steps inside ``Trainer.fit``
+  as ``deepi2p fit`` runs them (the config's loader with that many workers,
+  its callbacks and checkpoints; no validation, logger or progress bar),
+  measured after ``--warmup`` steps: what the loader, the callbacks and
+  Lightning add to the bare step;
 - with ``--variants``, the same steps side by side on fresh copies of the
   model: ``eager`` (as ``deepi2p fit`` runs it), ``channels_last`` (the image
   encoder's input in NHWC) and ``compile`` (``torch.compile`` of the model,
@@ -19,6 +24,7 @@ forward, the module's own loss, backward and an Adam update in float32 (or
 
     .venv/bin/python benchmarks/bench_train_step.py [--config configs/synthetic.yaml] [--threads 2] [--profile]
     .venv/bin/python benchmarks/bench_train_step.py --variants eager channels_last compile
+    .venv/bin/python benchmarks/bench_train_step.py --fit_workers 0 1 2
 """
 
 from __future__ import annotations
@@ -58,7 +64,11 @@ def main() -> None:
     parser.add_argument("--profile", action="store_true")
     parser.add_argument("--top", type=int, default=20, help="operators listed by self time")
     parser.add_argument("--variants", nargs="*", choices=VARIANTS, help="compare these ways of running the step")
+    parser.add_argument("--fit_workers", nargs="*", type=int, help="steps/s inside Trainer.fit with these loader workers")
     args = parser.parse_args()
+    if args.fit_workers:
+        fit_rates(args)
+        return
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     model, data = build(args.config, args.batch_size)
@@ -71,7 +81,7 @@ def main() -> None:
 
     def step(batch) -> None:
         with autocast():
-            loss = model.losses(model(batch), batch)["loss"]
+            loss = model.training_losses(model(batch), batch)["loss"]
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
@@ -131,7 +141,7 @@ def main() -> None:
     batch = batches[-1]
     with profile(activities=[ProfilerActivity.CPU]) as prof:
         with record_function("forward + loss"), autocast():
-            loss = model.losses(model(batch), batch)["loss"]
+            loss = model.training_losses(model(batch), batch)["loss"]
         optimizer.zero_grad(set_to_none=True)
         with record_function("backward"):
             loss.backward()
@@ -170,7 +180,7 @@ def compare(args, timed, autocast) -> None:
             if variant == "channels_last":
                 batch = {**batch, "image": batch["image"].contiguous(memory_format=torch.channels_last)}
             with autocast():
-                loss = model.losses(forward(batch), batch)["loss"]
+                loss = model.training_losses(forward(batch), batch)["loss"]
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
@@ -179,6 +189,47 @@ def compare(args, timed, autocast) -> None:
         eager = median if variant == "eager" else eager
         versus = f"{eager / median:.2f}x" if eager else "-"
         print(f"| {variant} | {median:.3f} | {1 / median:.2f} | {versus} | {warmup:.1f} |")
+
+
+class _StepClock:
+    """Seconds of the training steps after the first ``warmup`` (a Lightning callback)."""
+
+    def __init__(self, warmup: int) -> None:
+        self.warmup, self.start, self.steps = warmup, None, 0
+
+    def on_train_batch_end(self, trainer, *args) -> None:
+        if trainer.global_step == self.warmup:
+            self.start = time.perf_counter()
+        elif self.start is not None:
+            self.steps, self.seconds = trainer.global_step - self.warmup, time.perf_counter() - self.start
+
+
+def fit_rates(args) -> None:
+    """Steps/s of ``Trainer.fit`` on the config for each of ``args.fit_workers``."""
+    import tempfile
+
+    from lightning.pytorch import Callback
+
+    from deepi2p.cli.lightning_cli import run_lightning_cli
+
+    clock_type = type("StepClock", (_StepClock, Callback), {})
+    precision = {"32": "32-true", "bf16": "bf16-mixed"}[args.precision]
+    print(f"# {Path(args.config).name}: {platform.processor() or platform.machine()}, {args.threads} threads, "
+          f"torch {torch.__version__}, precision {precision}, inside Trainer.fit")
+    print(f"\n| loader workers | steps/s (steps {args.warmup + 1}-{args.warmup + args.steps}) |\n|---|---|")
+    for workers in args.fit_workers:
+        with tempfile.TemporaryDirectory() as root:
+            cli = run_lightning_cli([
+                "--config", args.config, "--trainer.max_steps", str(args.warmup + args.steps),
+                "--trainer.limit_val_batches", "0", "--trainer.logger", "false", "--trainer.enable_progress_bar", "false",
+                "--trainer.precision", precision, "--trainer.default_root_dir", root,
+                "--data.init_args.num_workers", str(workers),
+            ], run=False)  # fmt: skip
+            clock = clock_type(args.warmup)
+            cli.trainer.callbacks.append(clock)
+            torch.set_num_threads(args.threads)
+            cli.trainer.fit(cli.model, cli.datamodule)
+        print(f"| {workers} | {clock.steps / clock.seconds:.2f} |")
 
 
 if __name__ == "__main__":

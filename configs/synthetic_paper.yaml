@@ -104,6 +104,9 @@ data:
       image_scale: 0.25
       num_nodes1: 64
       num_nodes2: 32
+      # each image decoded once per loader worker (the 1800 training images take 137 MB; the PNG decode
+      # was half of a sample's time: benchmarks/RESULTS.md, "Datasets")
+      image_cache_mb: 256
     augmentation:
       rotation_range: [0.0, 3.141592653589793, 0.0]
       translation_range: [10.0, 0.0, 10.0]

@@ -454,3 +454,31 @@ def test_training_yaws_cover_their_range_uniformly(world, yaw_range):
         assert torch.equal(labels, s["frustum_label"])
         unrotated = transform_points(invert(s["G_r"].double()), s["points"].double()).float()
         assert torch.equal(frustum_labels(unrotated[None], torch.eye(4)[None], s["K"][None], PRE.image_size)[0], labels)
+
+
+def test_image_cache_decodes_each_image_once_and_changes_no_sample(world, monkeypatch):
+    from deepi2p.datasets import kitti
+
+    reads = []
+    read_image = kitti.read_image
+    monkeypatch.setattr(kitti, "read_image", lambda path: reads.append(path) or read_image(path))
+    plain = KittiOdometry(world, ["00"], split="test", pairing="same_frame", **SMALL)
+    cached = KittiOdometry(world, ["00"], split="test", pairing="same_frame", **small(image_cache_mb=1.0))
+    expected = [plain[i] for i in range(len(plain))]
+    assert len(reads) == len(plain)
+    reads.clear()
+    for _ in range(2):
+        for i, sample in enumerate(expected):
+            got = cached[i]
+            assert torch.equal(got["image"], sample["image"]) and torch.equal(got["K"], sample["K"])
+    assert len(reads) == len(plain)  # the second pass read nothing
+    # the cache holds what fits: a budget of one image decodes the others every time
+    one = 1.5 * (70 * 140 * 3) / 2**20  # 140 x 280 images halved: 29400 bytes each
+    tight = KittiOdometry(world, ["00"], split="test", pairing="same_frame", **small(image_cache_mb=one))
+    reads.clear()
+    for _ in range(2):
+        for i in range(len(tight)):
+            tight[i]
+    assert len(reads) == 2 * len(tight) - 1
+    with pytest.raises(ValueError, match="image_cache_mb"):
+        Preprocessing(image_cache_mb=-1)

@@ -197,6 +197,48 @@ def test_pair_context_heads_see_the_whole_cloud_and_keep_point_order():
         PairContext(8, -1)
 
 
+def test_pair_context_is_its_mix_of_each_point_with_the_clouds_max_and_mean():
+    torch.manual_seed(0)
+    context = PairContext(16, 8)
+    features = torch.randn(3, 16, 50, requires_grad=True)
+    out = context(features)
+    x = context.embed(features)
+    pooled = torch.cat([x.amax(2, keepdim=True), x.mean(2, keepdim=True)], 1).expand(-1, -1, 50)
+    reference = context.mix(torch.cat([x, pooled], 1))
+    torch.testing.assert_close(out, reference, atol=1e-5, rtol=1e-5)
+    # and so are the gradients, of the input and of the mix's first weights
+    grads = [torch.autograd.grad(y.square().sum(), (features, context.mix[0].weight)) for y in (out, reference)]
+    for ours, theirs in zip(*grads):
+        torch.testing.assert_close(ours, theirs, atol=1e-4, rtol=1e-4)
+    assert set(context.state_dict()) >= {"mix.0.weight", "mix.1.weight", "mix.3.weight"}
+
+
+def test_decoder_is_its_mlps_on_interpolated_features():
+    # the written-out forward of the docstring: node2_net, interpolation to the
+    # M1 nodes, node1_net, interpolation to every point, point_net
+    from deepi2p.models.image_encoders import ImageFeatures
+    from deepi2p.models.point_encoders import PointFeatures
+
+    torch.manual_seed(0)
+    decoder = Decoder((16, 32, 64), (32, 64, 64), channels=(64, 32, 32), k_interp=3)
+    B, N, M1, M2 = 2, 300, 32, 16
+    points = torch.randn(B, N, 3) * 10
+    point = PointFeatures(torch.rand(B, 16, N), torch.rand(B, 16, M1), torch.rand(B, 32, M2), torch.rand(B, 64),
+                          points[:, :M1], points[:, :M2])
+    image = ImageFeatures(torch.rand(B, 32, 2, 4), torch.rand(B, 64, 1, 2), torch.rand(B, 64))
+    fused = (torch.rand(B, 32, M1, requires_grad=True), torch.rand(B, 64, M2))
+    out = decoder(points, point, image, fused)
+    x = torch.cat([image.I3[..., None].expand(-1, -1, M2), fused[1], point.P3[..., None].expand(-1, -1, M2), point.P2], 1)
+    x = interpolate(decoder.node2_net(x), point.nodes2, point.nodes1, 3)
+    x = interpolate(decoder.node1_net(torch.cat([x, fused[0], point.P1], 1)), point.nodes1, points, 3)
+    reference = decoder.point_net(torch.cat([x, point.point_features], 1))
+    assert out.shape == (B, 32, N)
+    torch.testing.assert_close(out, reference, atol=1e-5, rtol=1e-5)
+    grads = [torch.autograd.grad(y.square().sum(), (fused[0], decoder.point_net[0].weight)) for y in (out, reference)]
+    for ours, theirs in zip(*grads):
+        torch.testing.assert_close(ours, theirs, atol=1e-4, rtol=1e-4)
+
+
 def test_pair_context_learns_a_label_only_the_cloud_defines():
     """Each point is inside when its feature exceeds the median of its own
     pair's: the paper's per-point head cannot know that, the context head can."""
@@ -571,25 +613,3 @@ def test_evaluate_runs_the_modules_own_test_loop(tiny_world):
     assert 0.9 < summary["frustum_accuracy"] < 1.0  # the oracle's labels after 5% flips
     assert first["frustum"].shape == first["batch"]["frustum_label"].shape
 
-
-def test_compile_network_needs_a_cpp_compiler(monkeypatch):
-    monkeypatch.delenv("CXX", raising=False)
-    monkeypatch.setattr("shutil.which", lambda name: None)
-    with pytest.raises(ValueError, match="needs a C\\+\\+ compiler.*compile_network: false"):
-        tiny_model(compile_network=True)
-
-
-@pytest.mark.slow
-def test_compiled_network_gives_the_eager_outputs_with_unchanged_checkpoint_keys():
-    torch.manual_seed(0)
-    eager = tiny_model().eval()
-    compiled = tiny_model(compile_network=True).eval()
-    compiled.load_state_dict(eager.state_dict())
-    assert compiled.state_dict().keys() == eager.state_dict().keys()
-    # the module's own call is compiled (Module.compile), not a wrapper
-    assert compiled._compiled_call_impl is not None and eager._compiled_call_impl is None
-    batch = make_batch(N=512)
-    with torch.no_grad():
-        outputs = [model(batch) for model in (eager, compiled)]
-    for key in ("frustum_logits", "grid_logits"):
-        assert torch.allclose(outputs[0][key], outputs[1][key], atol=1e-4)

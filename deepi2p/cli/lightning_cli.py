@@ -146,8 +146,10 @@ class DeepI2PCLI(LightningCLI):
         return kwargs
 
 
-def run_lightning_cli(argv: list[str]) -> DeepI2PCLI:
-    """Run LightningCLI on ``argv`` (``["fit", "--config", ...]``) and return it."""
+def run_lightning_cli(argv: list[str], run: bool = True) -> DeepI2PCLI:
+    """Run LightningCLI on ``argv`` (``["fit", "--config", ...]``) and return it;
+    ``run=False``: only build the model, data and trainer of ``argv`` (no
+    subcommand: ``["--config", ...]``)."""
     # The console script hands its own argv over explicitly; that is intended.
     warnings.filterwarnings("ignore", message="LightningCLI's args parameter is intended")
     return DeepI2PCLI(
@@ -159,4 +161,5 @@ def run_lightning_cli(argv: list[str]) -> DeepI2PCLI:
         parser_class=DeepI2PArgumentParser,
         save_config_kwargs={"overwrite": True},
         args=argv,
+        run=run,
     )

@@ -227,7 +227,7 @@ class KittiOdometry(PairDataset):
         image_path = sequence.folder / f"image_{camera}" / f"{image_frame:06d}.png"
         cloud_path = sequence.folder / "velodyne" / f"{cloud_frame:06d}.bin"
         return RawPair(
-            image=self._cached(image_path, f"image_{camera}", image_frame, lambda: read_image(image_path)),
+            image=lambda: self._cached(image_path, f"image_{camera}", image_frame, lambda: read_image(image_path)),
             image_path=image_path,
             K=cam.K,
             cloud=self._cached(cloud_path, f"cloud_{self._cloud_key()}", cloud_frame, lambda: self._cloud(sequence, position)),

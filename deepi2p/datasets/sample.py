@@ -34,7 +34,7 @@ import logging
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import Callable, Literal
 
 import cv2
 import fpsample
@@ -84,7 +84,8 @@ MAX_CONSECUTIVE_SKIPS = 100
 class RawPair:
     """What a dataset reads for one index, before the shared processing.
 
-    ``image (H0, W0, 3)`` uint8 RGB as stored, ``K (3, 3)`` its intrinsics,
+    ``image (H0, W0, 3)`` uint8 RGB as stored (or a function that reads it,
+    called only when ``image_path`` is not in the image cache), ``K (3, 3)`` its intrinsics,
     ``cloud (P, 4)`` float32 xyz + intensity in the sensor frame,
     ``cloud_to_camera (4, 4)`` from the sensor to the camera frame of the cloud's
     own frame (applied after sampling, to N points rather than P; identity when
@@ -92,7 +93,7 @@ class RawPair:
     (4, 4)`` float64 from that camera frame to the image's camera.
     """
 
-    image: np.ndarray
+    image: np.ndarray | Callable[[], np.ndarray]
     image_path: Path
     K: np.ndarray
     cloud: np.ndarray
@@ -137,6 +138,9 @@ class PairDataset(Dataset):
         self.split = split
         self.train = split == "train"
         self.preprocessing = preprocessing
+        # image path -> (row-cropped, scaled image, stored (rows, columns))
+        self._image_cache: dict[str, tuple[np.ndarray, tuple[int, int]]] = {}
+        self._image_cache_bytes = 0
         self.augmentation = augmentation
         self.seed = seed
         self.on_error = on_error
@@ -201,27 +205,19 @@ class PairDataset(Dataset):
         }
 
     def _prepare_image(
-        self, image: np.ndarray, K: torch.Tensor, path: Path, rng: np.random.Generator
+        self, image: np.ndarray | Callable[[], np.ndarray], K: torch.Tensor, path: Path, rng: np.random.Generator
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Row crop, scale, crop to ``image_size`` (random in train, centred
         otherwise), colour jitter in train; K follows every step."""
         p = self.preprocessing
         H, W = p.image_size
-        rows = image.shape[0] - p.crop_top - p.crop_bottom
-        scaled_h = int(round(rows * p.image_scale))
-        scaled_w = int(round(image.shape[1] * p.image_scale))
-        if scaled_h < H or scaled_w < W:
-            raise DatasetError(
-                f"{path}: image {image.shape[0]}x{image.shape[1]} (rows x columns) gives {scaled_h}x{scaled_w} after "
-                f"dropping {p.crop_top} top / {p.crop_bottom} bottom rows and scaling by {p.image_scale}, "
-                f"smaller than the {H}x{W} crop"
-            )
-        image = image[p.crop_top : image.shape[0] - p.crop_bottom]
+        image, (stored_rows, stored_columns) = self._scaled_image(image, path)
+        rows = stored_rows - p.crop_top - p.crop_bottom
+        scaled_h, scaled_w = image.shape[:2]
         K = crop_intrinsics(K, p.crop_top, 0)
-        if (scaled_h, scaled_w) != image.shape[:2]:
+        if (scaled_h, scaled_w) != (rows, stored_columns):
             # The exact ratios, not image_scale: sizes are rounded to whole pixels.
-            K = scale_intrinsics(K, scaled_w / image.shape[1], scaled_h / rows)
-            image = cv2.resize(image, (scaled_w, scaled_h), interpolation=cv2.INTER_LINEAR)
+            K = scale_intrinsics(K, scaled_w / stored_columns, scaled_h / rows)
         if self.train:
             top, left = int(rng.integers(0, scaled_h - H + 1)), int(rng.integers(0, scaled_w - W + 1))
         else:
@@ -232,6 +228,37 @@ class PairDataset(Dataset):
             image = color_jitter(image, self.augmentation.color_jitter, rng)
         tensor = torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).float().div_(255.0)
         return tensor, K
+
+    def _scaled_image(self, image: np.ndarray | Callable[[], np.ndarray], path: Path) -> tuple[np.ndarray, tuple[int, int]]:
+        """The stored ``image`` (or the function that reads it) without the
+        cropped rows, scaled, and the stored ``(rows, columns)``: from the
+        image cache when ``path`` is in it, otherwise computed (and kept while
+        the cache holds less than ``preprocessing.image_cache_mb``)."""
+        cached = self._image_cache.get(str(path))
+        if cached is not None:
+            return cached
+        p = self.preprocessing
+        H, W = p.image_size
+        if callable(image):
+            image = image()
+        rows = image.shape[0] - p.crop_top - p.crop_bottom
+        scaled_h = int(round(rows * p.image_scale))
+        scaled_w = int(round(image.shape[1] * p.image_scale))
+        if scaled_h < H or scaled_w < W:
+            raise DatasetError(
+                f"{path}: image {image.shape[0]}x{image.shape[1]} (rows x columns) gives {scaled_h}x{scaled_w} after "
+                f"dropping {p.crop_top} top / {p.crop_bottom} bottom rows and scaling by {p.image_scale}, "
+                f"smaller than the {H}x{W} crop"
+            )
+        stored = (image.shape[0], image.shape[1])
+        image = image[p.crop_top : image.shape[0] - p.crop_bottom]
+        if (scaled_h, scaled_w) != image.shape[:2]:
+            image = cv2.resize(image, (scaled_w, scaled_h), interpolation=cv2.INTER_LINEAR)
+        entry = (np.ascontiguousarray(image), stored)
+        if self._image_cache_bytes + image.nbytes <= p.image_cache_mb * 2**20:
+            self._image_cache[str(path)] = entry
+            self._image_cache_bytes += image.nbytes
+        return entry
 
     def _prepare_cloud(
         self, cloud: np.ndarray, to_camera: np.ndarray, path: Path, rng: np.random.Generator

@@ -32,6 +32,12 @@ class Preprocessing:
             points first (m; the reference: 0.3 with KITTI accumulation, 0.2 on Oxford).
         num_nodes1: ``M1`` farthest-point-sampled nodes (0 disables).
         num_nodes2: ``M2`` nodes (0 disables).
+        image_cache_mb: keep up to this many MB of row-cropped, scaled images
+            in memory, per process (each loader worker holds its own; workers
+            persist over epochs), so that each stored image is decoded once
+            (0 disables). The demo's 300 training images take 23 MB, and their
+            PNG decode was half of a sample's time (benchmarks/RESULTS.md,
+            "Datasets").
     """
 
     num_points: int = 20480
@@ -43,6 +49,7 @@ class Preprocessing:
     voxel_size: float = 0.0
     num_nodes1: int = 128
     num_nodes2: int = 64
+    image_cache_mb: float = 0.0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "image_size", tuple(int(v) for v in self.image_size))
@@ -54,6 +61,8 @@ class Preprocessing:
             raise ValueError(f"{max(self.num_nodes1, self.num_nodes2)} nodes requested from {self.num_points} points")
         if min(self.crop_top, self.crop_bottom) < 0 or not self.image_scale > 0:
             raise ValueError(f"crops must be >= 0 rows and image_scale > 0, not {self.crop_top} / {self.crop_bottom} / {self.image_scale}")
+        if not self.image_cache_mb >= 0:
+            raise ValueError(f"image_cache_mb must be >= 0, not {self.image_cache_mb}")
         if not self.max_range > 0 or self.voxel_size < 0:
             raise ValueError(f"max_range must be > 0 m and voxel_size >= 0 m, not {self.max_range} / {self.voxel_size}")
 

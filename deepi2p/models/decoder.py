@@ -62,5 +62,11 @@ class Decoder(nn.Module):
         x = self.node2_net(x)
         x = interpolate(x, point.nodes2, point.nodes1, self.k_interp)
         x = self.node1_net(torch.cat([x, fused1, point.P1], 1))
-        x = interpolate(x, point.nodes1, points, self.k_interp)
-        return self.point_net(torch.cat([x, point.point_features], 1))
+        # point_net's first 1x1 convolution (no bias) of [interpolated x, point
+        # features] as its x columns applied at the M1 nodes before the
+        # interpolation, which is linear: the same function and parameters at
+        # M1 instead of N points for those columns.
+        weight = self.point_net[0].weight
+        width = x.shape[1]
+        x = interpolate(nn.functional.conv1d(x, weight[:, :width]), point.nodes1, points, self.k_interp)
+        return self.point_net[1:](x + nn.functional.conv1d(point.point_features, weight[:, width:]))

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import os
-import shutil
 import time
 from typing import Literal
 
@@ -72,11 +70,6 @@ class DeepI2P(RegistrationModule):
         solve_every_n_epochs: run the solvers in validation every n-th epoch.
         max_solve_batches: solve at most this many validation batches per
             epoch (``None``: all). Test always solves every batch.
-        compile_network: run the network through ``torch.compile`` (the
-            module's own ``compile``: checkpoints are unchanged). Its first
-            training, validation and test steps compile it (minutes on a CPU),
-            then each step is faster (benchmarks/RESULTS.md, "Model (speed,
-            memory)"); needs a C++ compiler (``g++``, ``clang++`` or ``$CXX``).
     """
 
     loss_names = ("loss", "frustum_loss", "grid_loss")
@@ -102,7 +95,6 @@ class DeepI2P(RegistrationModule):
         lr_min: float = 1e-5,
         solve_every_n_epochs: int = 1,
         max_solve_batches: int | None = None,
-        compile_network: bool = False,
     ) -> None:
         solvers = [as_component(solver, PoseSolver) for solver in solvers or []]
         names = [solver.name for solver in solvers]
@@ -131,15 +123,6 @@ class DeepI2P(RegistrationModule):
         self.grid_weight = grid_weight
         self.solve_every_n_epochs = solve_every_n_epochs
         self.max_solve_batches = max_solve_batches
-        self.compile_network = compile_network
-        if compile_network:
-            compiler = os.environ.get("CXX") or next((c for c in ("g++", "clang++", "c++") if shutil.which(c)), None)
-            if compiler is None or shutil.which(compiler) is None:
-                raise ValueError(
-                    "compile_network: true needs a C++ compiler for torch.compile (g++, clang++ or $CXX), "
-                    "and none was found on PATH: install one or set model.init_args.compile_network: false"
-                )
-            self.compile()
 
         def classification_metrics(stage: str) -> MetricCollection:
             # Precision / recall / IoU of the inside class: about 80 % of a
@@ -168,7 +151,7 @@ class DeepI2P(RegistrationModule):
         features = self.decoder(points, point, image, fused)
         return {"frustum_logits": self.frustum_head(features), "grid_logits": self.grid_head(features)}
 
-    def losses(self, out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    def training_losses(self, out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """The training objective of ``forward``'s ``out`` on ``batch``: ``loss``,
         the configured weighted sum of ``frustum_loss`` and ``grid_loss``."""
         frustum = frustum_loss(
@@ -179,7 +162,7 @@ class DeepI2P(RegistrationModule):
 
     def _step(self, batch: dict[str, torch.Tensor], stage: str) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
         out = self(batch)
-        losses = self.losses(out, batch)
+        losses = self.training_losses(out, batch)
         B = batch["points"].shape[0]
         prob = out["frustum_logits"].softmax(1)[:, 1]
         frustum_metrics = self.classification[f"{stage}_frustum"]

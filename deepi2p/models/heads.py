@@ -30,8 +30,15 @@ class PairContext(nn.Module):
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
         x = self.embed(features)
-        pooled = torch.cat([x.amax(2, keepdim=True), x.mean(2, keepdim=True)], 1)
-        return self.mix(torch.cat([x, pooled.expand(-1, -1, x.shape[2])], 1))
+        pooled = torch.cat([x.amax(2, keepdim=True), x.mean(2, keepdim=True)], 1)  # (B, 2 width, 1)
+        # The mix's first 1x1 convolution of [x, max, mean] expanded over the
+        # points, computed as its x columns on each point plus its pooled
+        # columns once per cloud: the same function and parameters without
+        # the (B, 3 width, N) concatenation (a third of the FLOPs).
+        weight = self.mix[0].weight
+        width = x.shape[1]
+        mixed = nn.functional.conv1d(x, weight[:, :width]) + weight[:, width:, 0] @ pooled
+        return self.mix[1:](mixed)
 
 
 def _context(in_channels: int, context: int) -> tuple[nn.Module, int]:
