@@ -482,3 +482,22 @@ def test_image_cache_decodes_each_image_once_and_changes_no_sample(world, monkey
     assert len(reads) == 2 * len(tight) - 1
     with pytest.raises(ValueError, match="image_cache_mb"):
         Preprocessing(image_cache_mb=-1)
+
+
+def test_eval_draws_score_each_frame_under_several_fixed_perturbations(world):
+    once = KittiOdometry(world, ["00"], split="test", pairing="same_frame", **SMALL)
+    thrice = KittiOdometry(world, ["00"], split="test", pairing="same_frame", draws=3, **SMALL)
+    n = len(once)
+    assert len(thrice) == 3 * n
+    copies = [thrice[i] for i in (1, 1 + n, 1 + 2 * n)]
+    assert {c["cloud_frame"] for c in copies} == {once[1]["cloud_frame"]}
+    assert torch.equal(copies[0]["G_r"], once[1]["G_r"])  # the first copy is the one-draw split
+    assert not torch.allclose(copies[1]["G_r"], copies[0]["G_r"]) and not torch.allclose(copies[2]["G_r"], copies[1]["G_r"])
+    assert torch.equal(thrice[1 + n]["G_r"], copies[1]["G_r"])  # each copy's draw is fixed
+    data = KittiDataModule(str(world), pairing="same_frame", train_sequences=["00"], val_sequences=["00"],
+                           test_sequences=["00"], num_workers=0, eval_draws=2, **SMALL)  # fmt: skip
+    data.setup("fit")
+    data.setup("test")
+    assert len(data.datasets["train"]) == n and len(data.datasets["val"]) == len(data.datasets["test"]) == 2 * n
+    with pytest.raises(ValueError, match="draws"):
+        KittiOdometry(world, ["00"], split="test", draws=0, **SMALL)

@@ -124,6 +124,9 @@ class KittiDataModule(_PairDataModule):
         on_error: ``raise`` on a bad file, or ``skip`` it with a warning.
         batch_size: samples per batch.
         num_workers: loader processes (0: in the main process).
+        eval_draws: the validation and test splits list every pair this many
+            times, each with its own fixed perturbation (``KittiOdometry``'s
+            ``draws``): e.g. 4 for the 8 frames of the shared real sample.
     """
 
     def __init__(
@@ -143,10 +146,12 @@ class KittiDataModule(_PairDataModule):
         on_error: OnError = "raise",
         batch_size: int = 8,
         num_workers: int = 4,
+        eval_draws: int = 1,
     ) -> None:
         super().__init__(batch_size, num_workers)
         self._save_settings()
         self.root = root
+        self.eval_draws = eval_draws
         self.sequences = {
             "train": sequence_names(train_sequences), "val": sequence_names(val_sequences), "test": sequence_names(test_sequences),
         }  # fmt: skip
@@ -163,7 +168,8 @@ class KittiDataModule(_PairDataModule):
         )
 
     def _make(self, split: str) -> KittiOdometry:
-        return KittiOdometry(self.root, self.sequences[split], split=split, **self.options)
+        draws = 1 if split == "train" else self.eval_draws
+        return KittiOdometry(self.root, self.sequences[split], split=split, draws=draws, **self.options)
 
 
 class SyntheticDataModule(KittiDataModule):

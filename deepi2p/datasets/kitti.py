@@ -103,6 +103,9 @@ class KittiOdometry(PairDataset):
         on_error: ``raise`` a :class:`DatasetError` naming the bad file, or ``skip``
             (logged): frames without an image are dropped at construction, unreadable
             samples replaced by the next one.
+        draws: list every pair this many times; in ``val`` / ``test`` each copy
+            draws its own fixed perturbation and points (seeded by its index),
+            so a split of few frames scores more pairs.
     """
 
     def __init__(
@@ -120,7 +123,10 @@ class KittiOdometry(PairDataset):
         cache_dir: str | Path | None = None,
         seed: int = 0,
         on_error: OnError = "raise",
+        draws: int = 1,
     ) -> None:
+        if draws < 1:
+            raise ValueError(f"draws must be >= 1, not {draws}")
         if pairing not in ("nearby", "same_frame"):
             raise ValueError(f"pairing must be 'nearby' or 'same_frame', not {pairing!r}")
         super().__init__(split, preprocessing, augmentation.for_pairing(pairing), seed, on_error)
@@ -147,7 +153,7 @@ class KittiOdometry(PairDataset):
             for s, sequence in enumerate(self.sequences)
             for camera in self.cameras
             for position in range(len(sequence.frames))
-        ]
+        ] * draws
 
     def __len__(self) -> int:
         return len(self.items)
