@@ -141,7 +141,7 @@ data:
       num_nodes1: 64
       num_nodes2: 32
       # each image decoded once per loader worker (the 300 training images take 23 MB; the PNG decode
-      # was half of a sample's time: benchmarks/RESULTS.md, "Datasets")
+      # was half of a sample's time: benchmarks/RESULTS.md, "Datasets and loading")
       image_cache_mb: 64
     augmentation:
       # a smaller perturbation than the paper's (yaw +-pi, +-10 m) so that a

@@ -105,7 +105,7 @@ data:
       num_nodes1: 64
       num_nodes2: 32
       # each image decoded once per loader worker (the 1800 training images take 137 MB; the PNG decode
-      # was half of a sample's time: benchmarks/RESULTS.md, "Datasets")
+      # was half of a sample's time: benchmarks/RESULTS.md, "Datasets and loading")
       image_cache_mb: 256
     augmentation:
       rotation_range: [0.0, 3.141592653589793, 0.0]

@@ -37,7 +37,7 @@ class Preprocessing:
             persist over epochs), so that each stored image is decoded once
             (0 disables). The demo's 300 training images take 23 MB, and their
             PNG decode was half of a sample's time (benchmarks/RESULTS.md,
-            "Datasets").
+            "Datasets and loading").
     """
 
     num_points: int = 20480
