@@ -35,23 +35,22 @@ CONFIG = Path(__file__).resolve().parents[1] / "configs" / "kitti.yaml"
 
 
 class StepTimer(Callback):
-    """Wall time of the training steps after the first ``warmup``."""
+    """Wall time of the training steps after the first ``warmup``, up to the
+    end of the last one (not what runs after ``fit``)."""
 
     def __init__(self, warmup: int) -> None:
-        self.warmup, self.steps, self.start = warmup, 0, None
+        self.warmup, self.steps, self.start, self.seconds = warmup, 0, None, 0.0
 
     def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
         if trainer.global_step == self.warmup:
             sync()
             self.start = time.perf_counter()
-        elif trainer.global_step > self.warmup:
-            self.steps = trainer.global_step - self.warmup
+        elif trainer.global_step > self.warmup and self.start is not None:
+            sync()
+            self.steps, self.seconds = trainer.global_step - self.warmup, time.perf_counter() - self.start
 
     def steps_per_second(self) -> float | None:
-        if self.start is None or self.steps == 0:
-            return None
-        sync()
-        return self.steps / (time.perf_counter() - self.start)
+        return self.steps / self.seconds if self.steps else None
 
 
 def sync() -> None:

@@ -191,28 +191,14 @@ def compare(args, timed, autocast) -> None:
         print(f"| {variant} | {median:.3f} | {1 / median:.2f} | {versus} | {warmup:.1f} |")
 
 
-class _StepClock:
-    """Seconds of the training steps after the first ``warmup`` (a Lightning callback)."""
-
-    def __init__(self, warmup: int) -> None:
-        self.warmup, self.start, self.steps = warmup, None, 0
-
-    def on_train_batch_end(self, trainer, *args) -> None:
-        if trainer.global_step == self.warmup:
-            self.start = time.perf_counter()
-        elif self.start is not None:
-            self.steps, self.seconds = trainer.global_step - self.warmup, time.perf_counter() - self.start
-
-
 def fit_rates(args) -> None:
     """Steps/s of ``Trainer.fit`` on the config for each of ``args.fit_workers``."""
     import tempfile
 
-    from lightning.pytorch import Callback
+    from bench_gpu import StepTimer
 
     from deepi2p.cli.lightning_cli import run_lightning_cli
 
-    clock_type = type("StepClock", (_StepClock, Callback), {})
     precision = {"32": "32-true", "bf16": "bf16-mixed"}[args.precision]
     print(f"# {Path(args.config).name}: {platform.processor() or platform.machine()}, {args.threads} threads, "
           f"torch {torch.__version__}, precision {precision}, inside Trainer.fit")
@@ -225,11 +211,11 @@ def fit_rates(args) -> None:
                 "--trainer.precision", precision, "--trainer.default_root_dir", root,
                 "--data.init_args.num_workers", str(workers),
             ], run=False)  # fmt: skip
-            clock = clock_type(args.warmup)
-            cli.trainer.callbacks.append(clock)
+            timer = StepTimer(args.warmup)
+            cli.trainer.callbacks.append(timer)
             torch.set_num_threads(args.threads)
             cli.trainer.fit(cli.model, cli.datamodule)
-        print(f"| {workers} | {clock.steps / clock.seconds:.2f} |")
+        print(f"| {workers} | {timer.steps_per_second():.2f} |")
 
 
 if __name__ == "__main__":

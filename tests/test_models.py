@@ -612,4 +612,3 @@ def test_evaluate_runs_the_modules_own_test_loop(tiny_world):
     assert len(rows) == pairs * len(model.solvers)
     assert 0.9 < summary["frustum_accuracy"] < 1.0  # the oracle's labels after 5% flips
     assert first["frustum"].shape == first["batch"]["frustum_label"].shape
-
