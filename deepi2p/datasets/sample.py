@@ -256,6 +256,10 @@ class PairDataset(Dataset):
             image = cv2.resize(image, (scaled_w, scaled_h), interpolation=cv2.INTER_LINEAR)
         entry = (np.ascontiguousarray(image), stored)
         if self._image_cache_bytes + image.nbytes <= p.image_cache_mb * 2**20:
+            # its own pixels: a row-cropped view (no resize) would keep the
+            # whole stored image alive beyond the counted bytes
+            if entry[0].base is not None:
+                entry = (entry[0].copy(), stored)
             self._image_cache[str(path)] = entry
             self._image_cache_bytes += image.nbytes
         return entry
