@@ -15,8 +15,8 @@ install: $(STAMP)
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -c constraints.txt -e '.[dev]'
-	$(PY) -c "import torchvision.ops, kornia, lightning; print('torch / torchvision / kornia import together')"
+	$(PY) -m pip install -q -c constraints.txt -e '.[dev,baselines]'
+	$(PY) -c "import torchvision.ops, kornia, lightning; from deepi2p.solvers.clouds import open3d; open3d(); print('torch / torchvision / kornia / open3d import together')"
 	touch $@
 
 demo: $(STAMP)

@@ -4,6 +4,7 @@ sequence, under the paper's protocol (configs/synthetic_paper.yaml).
     python benchmarks/bench_paper_protocol.py \\
         --ckpt runs/synthetic_paper/csv/version_0/checkpoints/final.ckpt \\
         [--regression_ckpt R.ckpt] [--no_attention_ckpt A.ckpt] [--matched_ckpt M.ckpt] \\
+        [--baselines D.ckpt M.ckpt --without_rotation M.ckpt] \\
         --output runs/paper_tables
 
 Every Table 1 row of the DeepI2P classifier comes from the one checkpoint
@@ -16,7 +17,11 @@ under ``--output/<pairing>``. Table 2: the frustum and grid accuracy of
 ``--ckpt`` (and of ``--matched_ckpt``, the same run at the step count of the
 ablation) beside ``--no_attention_ckpt``'s, and the success of Inv.Proj. 2D
 against the number of random inits. ``--regression_ckpt`` adds the Direct
-Regression row. Nothing here chooses anything: the test split is only scored.
+Regression row; ``--baselines`` the rows of the other families (monocular
+depth + GT-ICP, + ISS/FPFH RANSAC; 2D-3D keypoint matching), each from its
+checkpoint, under the protocol's yaw (and without rotation for those listed
+in ``--without_rotation``). Nothing here chooses anything: the test split is
+only scored.
 Prints the Markdown tables and writes them to ``--output/tables.md``.
 """
 
@@ -50,7 +55,19 @@ PAPER = {
     "Grid Cls. + PnP": ("1.91 / 5.94", "3.22 / 10.15"),
     "Frus. Cls. + Inv.Proj. 3D": ("2.27 / 15.00", "3.17 / 15.52"),
     "Frus. Cls. + Inv.Proj. 2D": ("1.65 / 4.14", "3.28 / 7.56"),
+    "GT-ICP": ("1.3 / 6.4", "2.9 / 12.4"),
+    "ISS+FPFH-RANSAC": ("33.2 / 142.5", "30.4 / 140.6"),
+    "2D3D-MatchNet": ("1.41 / 6.40 (no rotation)", "NA"),
 }
+
+# Table 1's other families: a baseline checkpoint's methods (its log names) as rows
+BASELINE_ROWS = {
+    "GT-ICP": "MonoDepth + GT-ICP (`configs/monodepth.yaml`)",
+    "ISS+FPFH-RANSAC": "MonoDepth + ISS/FPFH RANSAC, the USIP stand-in (`configs/monodepth.yaml`)",
+    "2D3D-MatchNet": "2D-3D MatchNet (`configs/matchnet.yaml`)",
+}
+# the protocol's yaw, and none (2D3D-MatchNet's published number has no rotation)
+ROTATIONS = {"yaw +-pi": "[0.0,3.141592653589793,0.0]", "no rotation": "[0.0,0.0,0.0]"}
 
 
 def load(ckpt: str, pairing: str | None = None, overrides: list[str] = ()):
@@ -127,6 +144,29 @@ def regression_row(args) -> tuple[list[str], dict]:
     return lines, results
 
 
+def baseline_rows(args) -> tuple[list[str], dict]:
+    """Table 1's rows of the other families (``--baselines``), on each pairing,
+    under the protocol's yaw and, for ``--without_rotation``, without it. The
+    test loop's other numbers (a depth network's errors) follow the table."""
+    lines, results, notes = ["\n**Table 1, the other families**\n", HEADER], {}, []
+    for ckpt in args.baselines:
+        rotations = ROTATIONS if ckpt in args.without_rotation else {"yaw +-pi": ROTATIONS["yaw +-pi"]}
+        for pairing in args.pairings:
+            for rotation, value in rotations.items():
+                model, data = load(ckpt, pairing, ["--data.init_args.augmentation.rotation_range", value])
+                start = time.time()
+                summary, _, _ = evaluate(model, data, "test", args.max_batches)
+                results[f"{ckpt} {pairing} {rotation}"] = summary
+                for name, m in summary["solvers"].items():
+                    label = f"{BASELINE_ROWS.get(name, name)}, {pairing}, {rotation}"
+                    lines.append(row(label, m, PAPER.get(name, ("", ""))))
+                logged = {k: v for k, v in summary["logged"].items() if "depth_" in k or k.endswith("match_precision")}
+                if logged:
+                    notes.append(f"`{ckpt}` ({pairing}, {rotation}): " + ", ".join(f"{k} {v:.3f}" for k, v in sorted(logged.items())))
+                notes.append(f"`{ckpt}` ({pairing}, {rotation}): {(time.time() - start) / 60:.1f} min")
+    return lines + [""] + [f"- {note}" for note in notes], results
+
+
 def table2(args) -> tuple[list[str], dict]:
     pairing = args.pairings[0]
     lines = [f"\n**Table 2, {pairing} pairing** (test sequence)\n", "| model | frustum accuracy | inside IoU | grid accuracy | Inv.Proj. 2D success |", "|---|---|---|---|---|"]
@@ -169,9 +209,13 @@ def grid_accuracy(model, data, max_batches: int | None) -> float:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--ckpt", required=True, help="the DeepI2P checkpoint of configs/synthetic_paper.yaml")
+    parser.add_argument("--ckpt", help="the DeepI2P checkpoint of configs/synthetic_paper.yaml (Tables 1 and 2)")
     parser.add_argument("--regression_ckpt", help="a DirectRegression checkpoint trained the same way")
     parser.add_argument("--no_attention_ckpt", help="a checkpoint trained with configs/no_attention.yaml")
+    parser.add_argument("--baselines", nargs="*", default=[],
+                        help="checkpoints of the other families (configs/monodepth.yaml, configs/matchnet.yaml): Table 1 rows")
+    parser.add_argument("--without_rotation", nargs="*", default=[],
+                        help="those of --baselines also scored without the random yaw (2D3D-MatchNet's published setting)")
     parser.add_argument("--matched_ckpt", help="--ckpt's run at the ablation's step count")
     parser.add_argument("--pairings", nargs="+", default=["same_frame", "nearby"], choices=["same_frame", "nearby"])
     parser.add_argument("--inits", nargs="+", type=int, default=[1, 10, 30, 60], help="Table 2's numbers of random inits")
@@ -185,11 +229,16 @@ def main() -> None:
     torch.manual_seed(0)
     lines = [f"Machine: {platform.processor() or platform.machine()}, {torch.get_num_threads()} threads, torch {torch.__version__}"]
     results: dict = {}
+    if ("1" in args.tables or "2" in args.tables) and not args.ckpt:
+        raise SystemExit("--tables 1 and 2 score --ckpt: give it, or --tables with none and --baselines / --regression_ckpt")
     if "1" in args.tables:
         more, results["table1"] = table1(args, args.output)
         lines += more
     if args.regression_ckpt:
         more, results["regression"] = regression_row(args)
+        lines += more
+    if args.baselines:
+        more, results["baselines"] = baseline_rows(args)
         lines += more
     if "2" in args.tables:
         more, results["table2"] = table2(args)

@@ -162,6 +162,8 @@ def evaluate(
         "frustum_accuracy": record.correct / record.total if record.total else None,
         "frustum_iou": record.intersection / record.union if record.union else None,
         "solvers": {},
+        # everything the test loop logged (losses, a depth network's errors, ...)
+        "logged": {name: float(value) for name, value in trainer.callback_metrics.items() if value.numel() == 1},
     }
     for name, computed in model.registration_results["test"].items():
         entry = {key: computed[key] for key in SUMMARY_KEYS}

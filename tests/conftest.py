@@ -70,12 +70,12 @@ def kitti_sample() -> Path:
 @pytest.fixture(scope="session")
 def tiny_world(tmp_path_factory) -> Path:
     """A small synthetic world (3 sequences x 6 frames: train 00, val 01, test
-    02) in the KITTI layout, generated once per test session by the project's
-    own generator."""
+    02) in the KITTI layout, with depth maps, generated once per test session
+    by the project's own generator."""
     from deepi2p.synth import generate
 
     root = tmp_path_factory.mktemp("world") / "synthetic"
-    generate(root, sequences=3, frames=6, seed=3, progress=False)
+    generate(root, sequences=3, frames=6, seed=3, progress=False, depth=True)
     return root
 
 

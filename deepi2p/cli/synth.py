@@ -15,6 +15,7 @@ Write procedural street scenes as a KITTI Odometry dataset:
 
   OUT/sequences/XX/velodyne/NNNNNN.bin  float32 (N, 4) x, y, z, reflectance (velodyne frame)
   OUT/sequences/XX/image_2/NNNNNN.png   camera 2 colour image
+  OUT/sequences/XX/depth_2/NNNNNN.png   with --depth: camera 2 depth, uint16 metres x 256 (0: sky)
   OUT/sequences/XX/calib.txt            P0..P3, Tr (velodyne -> rectified camera 0), KITTI's values
   OUT/poses/XX.txt                      camera 0 -> world per frame (world = first frame's camera 0)
 
@@ -65,6 +66,9 @@ def _parser() -> argparse.ArgumentParser:
     world.add_argument("--pole-density", type=float, default=density.poles,
                        help="chance a pole spot has a pole, 0..1 (default %(default)s)")
     run = parser.add_argument_group("run")
+    run.add_argument("--depth", action="store_true",
+                     help="also write camera 2's depth maps (depth_2/, KITTI's uint16 PNG: metres x 256), "
+                          "what the monocular depth baseline trains on")
     run.add_argument("--preview", type=int, default=0, metavar="N",
                      help="also write N evenly spaced frames per sequence as scan-on-image overlays, "
                           "points coloured by depth, to OUT/preview/ (default 0)")
@@ -88,7 +92,8 @@ def main(argv: list[str] | None = None) -> int:
     )
     try:
         out = generate(args.out, args.sequences, args.frames, args.seed, config, overwrite=args.overwrite,
-                       resume=args.resume, preview=args.preview, workers=args.workers, progress=not args.no_progress)
+                       resume=args.resume, preview=args.preview, workers=args.workers, progress=not args.no_progress,
+                       depth=args.depth)
     except (ValueError, FileExistsError) as error:
         parser.error(str(error))
     except OSError as error:

@@ -19,6 +19,7 @@ from lightning.pytorch.overrides.distributed import UnrepeatedDistributedSampler
 from torch.utils.data import DataLoader, Dataset
 
 from .kitti import KittiOdometry, Pairing, sequence_names
+from .kitti_io import DatasetError
 from .oxford import Oxford
 from .sample import OnError
 from .settings import (
@@ -127,6 +128,11 @@ class KittiDataModule(_PairDataModule):
         eval_draws: the validation and test splits list every pair this many
             times, each with its own fixed perturbation (``KittiOdometry``'s
             ``draws``): e.g. 4 for the 8 frames of the shared real sample.
+        depth: also serve each image's depth map, ``depth (B, 1, H, W)``
+            (``KittiOdometry``'s ``depth``): for the monocular depth baselines.
+        context_offsets: also serve neighbouring frames' images and poses
+            (``KittiOdometry``'s ``context_offsets``): a self-supervised depth
+            network's views.
     """
 
     def __init__(
@@ -147,6 +153,8 @@ class KittiDataModule(_PairDataModule):
         batch_size: int = 8,
         num_workers: int = 4,
         eval_draws: int = 1,
+        depth: bool = False,
+        context_offsets: list[int] = [],
     ) -> None:
         super().__init__(batch_size, num_workers)
         self._save_settings()
@@ -165,6 +173,8 @@ class KittiDataModule(_PairDataModule):
             cache_dir=cache_dir,
             seed=seed,
             on_error=on_error,
+            depth=depth,
+            context_offsets=list(context_offsets),
         )
 
     def _make(self, split: str) -> KittiOdometry:
@@ -234,10 +244,19 @@ class SyntheticDataModule(KittiDataModule):
         self.world_seed = world_seed
 
     def prepare_data(self) -> None:
-        root = Path(self.root)
-        if (root / "sequences").is_dir():
-            return
         from ..synth import generate
+        from ..synth.writer import has_depth
+
+        root = Path(self.root)
+        depth = self.options["depth"]
+        if (root / "sequences").is_dir():
+            if depth and not has_depth(root):
+                raise DatasetError(
+                    f"{root}: this synthetic world has no depth maps, which depth=true needs; regenerate it with "
+                    f"`deepi2p synth --out {root} --overwrite --depth --sequences {self.num_sequences} --frames "
+                    f"{self.frames} --seed {self.world_seed}` (the images and scans come out the same), or delete it"
+                )
+            return
 
         log.info("generating the synthetic world (%d sequences of %d frames) in %s", self.num_sequences, self.frames, root)
         # Generate beside the target and rename, so no reader sees half a world;
@@ -245,7 +264,7 @@ class SyntheticDataModule(KittiDataModule):
         partial = root.with_name(f".{root.name}.partial")
         generate(
             partial, sequences=self.num_sequences, frames=self.frames, seed=self.world_seed,
-            resume=partial.exists(), workers=min(4, os.cpu_count() or 1),
+            resume=partial.exists(), workers=min(4, os.cpu_count() or 1), depth=depth,
         )  # fmt: skip
         root.parent.mkdir(parents=True, exist_ok=True)
         os.replace(partial, root)

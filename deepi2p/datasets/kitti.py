@@ -5,6 +5,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import hashlib
 import logging
 from dataclasses import dataclass
@@ -13,7 +15,7 @@ from typing import Literal
 
 import numpy as np
 
-from .files import read_image, save_atomic
+from .files import read_depth, read_image, save_atomic
 from .kitti_io import (
     DatasetError,
     camera_from_calib,
@@ -106,6 +108,17 @@ class KittiOdometry(PairDataset):
         draws: list every pair this many times; in ``val`` / ``test`` each copy
             draws its own fixed perturbation and points (seeded by its index),
             so a split of few frames scores more pairs.
+        depth: also serve the image's depth map ``depth (1, H, W)`` (metres,
+            0 where unknown), read from ``sequences/XX/depth_<camera>/NNNNNN.png``
+            (KITTI's uint16 PNG, metres x 256; ``deepi2p synth --depth`` writes
+            them), cropped and scaled with the image: what a monocular depth
+            network trains on.
+        context_offsets: also serve the images of these neighbouring frames
+            (e.g. ``[-1, 1]``; an offset past the sequence's end is mirrored)
+            as ``context_images (C, 3, H, W)``, through the image's crop and
+            colour jitter, and ``context_poses (C, 4, 4)`` from the image's
+            camera frame to theirs (from ``poses/XX.txt``): the views of a
+            self-supervised depth network.
     """
 
     def __init__(
@@ -124,6 +137,8 @@ class KittiOdometry(PairDataset):
         seed: int = 0,
         on_error: OnError = "raise",
         draws: int = 1,
+        depth: bool = False,
+        context_offsets: list[int] = [],
     ) -> None:
         if draws < 1:
             raise ValueError(f"draws must be >= 1, not {draws}")
@@ -137,6 +152,10 @@ class KittiOdometry(PairDataset):
         self.max_frame_gap = max_frame_gap
         self.accumulation_offsets = sorted(set(accumulation_offsets) - {0})
         self.cache_dir = None if cache_dir is None else Path(cache_dir)
+        self.depth = depth
+        self.context_offsets = [int(o) for o in context_offsets]
+        if 0 in self.context_offsets:
+            raise ValueError("context_offsets name other frames: 0 is the image itself")
         if not self.root.is_dir():
             raise DatasetError(
                 f"{self.root}: KITTI root folder not found (the folder holding sequences/XX/; "
@@ -190,7 +209,7 @@ class KittiOdometry(PairDataset):
             cameras[camera] = _Camera(K, velo_to_cam, velo_to_cam @ np.linalg.inv(velo_to_cam0), None, None)
         frames = np.asarray(frames)
         cam0_poses = None
-        if self.pairing == "nearby" or self.accumulation_offsets:
+        if self.pairing == "nearby" or self.accumulation_offsets or self.context_offsets:
             poses_path = self.root / "poses" / f"{name}.txt"
             all_poses = read_poses(poses_path)
             if len(all_poses) != scan_count or frames.max() >= len(all_poses):
@@ -232,6 +251,8 @@ class KittiOdometry(PairDataset):
         image_frame = int(sequence.frames[image_position])
         image_path = sequence.folder / f"image_{camera}" / f"{image_frame:06d}.png"
         cloud_path = sequence.folder / "velodyne" / f"{cloud_frame:06d}.bin"
+        depth_path = sequence.folder / f"depth_{camera}" / f"{image_frame:06d}.png"
+        context, context_poses = self._context(sequence, camera, image_position)
         return RawPair(
             image=lambda: self._cached(image_path, f"image_{camera}", image_frame, lambda: read_image(image_path)),
             image_path=image_path,
@@ -243,7 +264,25 @@ class KittiOdometry(PairDataset):
             sequence=sequence.name,
             image_frame=image_frame,
             cloud_frame=cloud_frame,
+            **({"depth": lambda: read_depth(depth_path), "depth_path": depth_path} if self.depth else {}),
+            context=context,
+            context_poses=context_poses,
         )
+
+    def _context(self, sequence: _Sequence, camera: int, position: int):
+        """The readers of the images ``context_offsets`` away from ``position``
+        and the poses from its camera frame to theirs (see the class)."""
+        if not self.context_offsets:
+            return (), None
+        cam, count = sequence.cameras[camera], len(sequence.frames)
+        readers, poses = [], []
+        for offset in self.context_offsets:
+            other = position + offset if 0 <= position + offset < count else position - offset
+            other = min(max(other, 0), count - 1)
+            path = sequence.folder / f"image_{camera}" / f"{int(sequence.frames[other]):06d}.png"
+            readers.append((functools.partial(read_image, path), path))
+            poses.append(np.linalg.inv(cam.poses[other]) @ cam.poses[position])
+        return tuple(readers), np.stack(poses)
 
     def _cloud(self, sequence: _Sequence, position: int) -> np.ndarray:
         """The scan of ``position`` with its accumulated neighbours, in the velodyne

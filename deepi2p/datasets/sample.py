@@ -90,7 +90,10 @@ class RawPair:
     ``cloud_to_camera (4, 4)`` from the sensor to the camera frame of the cloud's
     own frame (applied after sampling, to N points rather than P; identity when
     the cloud is stored in camera axes), ``G_pc_cam
-    (4, 4)`` float64 from that camera frame to the image's camera.
+    (4, 4)`` float64 from that camera frame to the image's camera; ``depth``,
+    when the dataset serves depth, reads the image's ``(H0, W0)`` float32 depth
+    map (metres along the optical axis, 0 where unknown); ``context`` the
+    images of neighbouring frames with ``context_poses``, when it serves them.
     """
 
     image: np.ndarray | Callable[[], np.ndarray]
@@ -103,6 +106,12 @@ class RawPair:
     image_frame: int
     cloud_frame: int
     cloud_to_camera: np.ndarray = field(default_factory=lambda: np.eye(4))
+    depth: Callable[[], np.ndarray] | None = None
+    depth_path: Path | None = None
+    # neighbouring frames' images (reader, path) and the poses from the image's
+    # camera frame to theirs, (C, 4, 4): a self-supervised depth network's views
+    context: tuple[tuple[Callable[[], np.ndarray], Path], ...] = ()
+    context_poses: np.ndarray | None = None
 
 
 class PairDataset(Dataset):
@@ -168,7 +177,10 @@ class PairDataset(Dataset):
         raise DatasetError(f"{MAX_CONSECUTIVE_SKIPS} consecutive samples from index {index} failed to load")
 
     def _build(self, raw: RawPair, rng: np.random.Generator) -> dict:
-        image, K = self._prepare_image(raw.image, torch.as_tensor(raw.K, dtype=torch.float64), raw.image_path, rng)
+        # the neighbouring views get the image's crop and colour jitter (one seed, drawn only then)
+        jitter_seed = int(rng.integers(2**63)) if raw.context else None
+        image, K, window = self._prepare_image(raw.image, torch.as_tensor(raw.K, dtype=torch.float64), raw.image_path, rng,
+                                               jitter_seed)  # fmt: skip
         cloud = self._prepare_cloud(raw.cloud, raw.cloud_to_camera, raw.cloud_path, rng)
         features = torch.from_numpy(np.ascontiguousarray(cloud[:, 3:4]))
 
@@ -188,7 +200,12 @@ class PairDataset(Dataset):
         G_gt = G_gt.float()
         grid = grid_labels(points, G_gt, K, self.preprocessing.image_size)
         nodes1, nodes2 = self._nodes(points.numpy(), rng)
+        extra = {} if raw.depth is None else {"depth": self._prepare_depth(raw.depth, raw.depth_path, window)}
+        if raw.context:
+            extra["context_images"] = torch.stack([self._context_image(read, path, window, jitter_seed) for read, path in raw.context])
+            extra["context_poses"] = torch.as_tensor(raw.context_poses, dtype=torch.float32)
         return {
+            **extra,
             "image": image,
             "points": points,
             "features": features,
@@ -205,10 +222,14 @@ class PairDataset(Dataset):
         }
 
     def _prepare_image(
-        self, image: np.ndarray | Callable[[], np.ndarray], K: torch.Tensor, path: Path, rng: np.random.Generator
-    ) -> tuple[torch.Tensor, torch.Tensor]:
+        self, image: np.ndarray | Callable[[], np.ndarray], K: torch.Tensor, path: Path, rng: np.random.Generator,
+        jitter_seed: int | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor, tuple[int, ...]]:
         """Row crop, scale, crop to ``image_size`` (random in train, centred
-        otherwise), colour jitter in train; K follows every step."""
+        otherwise), colour jitter in train (drawn from ``jitter_seed`` when
+        given, else from ``rng``); K follows every step. Also returns
+        the window ``(stored_rows, stored_columns, scaled_h, scaled_w, top,
+        left)`` that a depth map follows."""
         p = self.preprocessing
         H, W = p.image_size
         image, (stored_rows, stored_columns) = self._scaled_image(image, path)
@@ -225,9 +246,39 @@ class PairDataset(Dataset):
         image = image[top : top + H, left : left + W]
         K = crop_intrinsics(K, top, left)
         if self.train and any(self.augmentation.color_jitter):
-            image = color_jitter(image, self.augmentation.color_jitter, rng)
+            jitter = rng if jitter_seed is None else np.random.default_rng(jitter_seed)
+            image = color_jitter(image, self.augmentation.color_jitter, jitter)
         tensor = torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).float().div_(255.0)
-        return tensor, K
+        return tensor, K, (stored_rows, stored_columns, scaled_h, scaled_w, top, left)
+
+    def _context_image(self, read: Callable[[], np.ndarray], path: Path, window: tuple[int, ...], jitter_seed: int) -> torch.Tensor:
+        """A neighbouring frame's image through the image's window and colour
+        jitter: ``(3, H, W)`` in [0, 1]."""
+        H, W = self.preprocessing.image_size
+        stored_rows, stored_columns, scaled_h, scaled_w, top, left = window
+        image, stored = self._scaled_image(read, path)
+        if stored != (stored_rows, stored_columns):
+            raise DatasetError(f"{path}: {stored[0]}x{stored[1]} image beside its neighbour's {stored_rows}x{stored_columns}")
+        image = image[top : top + H, left : left + W]
+        if self.train and any(self.augmentation.color_jitter):
+            image = color_jitter(image, self.augmentation.color_jitter, np.random.default_rng(jitter_seed))
+        return torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).float().div_(255.0)
+
+    def _prepare_depth(self, read: Callable[[], np.ndarray], path: Path, window: tuple[int, ...]) -> torch.Tensor:
+        """The image's depth map through the image's row crop, scale (nearest:
+        no depth is invented between a façade and the sky) and crop:
+        ``(1, H, W)`` float32 metres, 0 where unknown."""
+        p = self.preprocessing
+        H, W = p.image_size
+        stored_rows, stored_columns, scaled_h, scaled_w, top, left = window
+        depth = read()
+        if depth.shape != (stored_rows, stored_columns):
+            raise DatasetError(f"{path}: depth map of {depth.shape[0]}x{depth.shape[1]} for an image of "
+                               f"{stored_rows}x{stored_columns} (rows x columns)")
+        depth = depth[p.crop_top : depth.shape[0] - p.crop_bottom]
+        if depth.shape != (scaled_h, scaled_w):
+            depth = cv2.resize(depth, (scaled_w, scaled_h), interpolation=cv2.INTER_NEAREST)
+        return torch.from_numpy(np.ascontiguousarray(depth[top : top + H, left : left + W]))[None]
 
     def _scaled_image(self, image: np.ndarray | Callable[[], np.ndarray], path: Path) -> tuple[np.ndarray, tuple[int, int]]:
         """The stored ``image`` (or the function that reads it) without the

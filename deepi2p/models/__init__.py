@@ -8,6 +8,7 @@ implementation visible.
 
 from .decoder import Decoder
 from .deepi2p_module import DeepI2P
+from .depth import DepthNet, MonoDepthRegistration
 from .regression import DirectRegression
 from .fusion import AttentionFusion, Fusion, NoFusion
 from .heads import FrustumHead, GridHead, PairContext
@@ -21,6 +22,7 @@ from .image_encoders import (
 )
 from .layers import shared_mlp
 from .losses import frustum_loss, grid_loss
+from .matchnet import ImagePatchNet, MatchNet2D3D, PointPatchNet, mutual_matches, triplet_loss
 from .point_encoders import PointEncoder, PointFeatures, SONetEncoder
 from .point_ops import farthest_point_sampling, gather_features, gather_points, interpolate, knn
 from .registration_module import RegistrationModule, as_component
@@ -29,16 +31,21 @@ __all__ = [
     "AttentionFusion",
     "Decoder",
     "DeepI2P",
+    "DepthNet",
+    "MonoDepthRegistration",
     "DirectRegression",
     "FrustumHead",
     "Fusion",
     "GridHead",
     "ImageEncoder",
     "ImageFeatures",
+    "ImagePatchNet",
+    "MatchNet2D3D",
     "NoFusion",
     "PairContext",
     "PointEncoder",
     "PointFeatures",
+    "PointPatchNet",
     "RegistrationModule",
     "ResNetEncoder",
     "SONetEncoder",
@@ -52,6 +59,8 @@ __all__ = [
     "WeightsUnavailableError",
     "interpolate",
     "knn",
+    "mutual_matches",
     "shared_mlp",
+    "triplet_loss",
     "without_pretrained_weights",
 ]

@@ -98,6 +98,23 @@ def imagenet_state_dict(arch: str, timeout: float = 10.0) -> dict[str, torch.Ten
         socket.setdefaulttimeout(previous)
 
 
+def build_resnet(arch: str, pretrained: bool = False, weights_path: str | None = None,
+                 download_timeout: float = 10.0) -> torchvision.models.ResNet:
+    """torchvision's ResNet ``arch`` (``resnet10``, ``resnet18``, ``resnet34``)
+    with the weights of ``weights_path`` (a local state dict), else ImageNet's
+    when ``pretrained`` (:func:`imagenet_state_dict`), else random; random
+    too while a checkpoint rebuilds its model (:func:`without_pretrained_weights`)."""
+    if arch not in _ARCHS:
+        raise ValueError(f"arch must be one of {sorted(_ARCHS)}, got {arch!r}")
+    resnet = _ARCHS[arch][0](weights=None)
+    rebuilding = _REBUILDING.get()
+    if weights_path is not None and not rebuilding:
+        resnet.load_state_dict(torch.load(weights_path, map_location="cpu", weights_only=True))
+    elif pretrained and not rebuilding:
+        resnet.load_state_dict(imagenet_state_dict(arch, download_timeout))
+    return resnet
+
+
 class ResNetEncoder(ImageEncoder):
     """torchvision ResNet-34 (the paper's), ResNet-18 or a ResNet-10 as the image encoder.
 
@@ -126,14 +143,7 @@ class ResNetEncoder(ImageEncoder):
         download_timeout: float = 10.0,
     ) -> None:
         super().__init__()
-        if arch not in _ARCHS:
-            raise ValueError(f"arch must be one of {sorted(_ARCHS)}, got {arch!r}")
-        resnet = _ARCHS[arch][0](weights=None)
-        rebuilding = _REBUILDING.get()
-        if weights_path is not None and not rebuilding:
-            resnet.load_state_dict(torch.load(weights_path, map_location="cpu", weights_only=True))
-        elif pretrained and not rebuilding:
-            resnet.load_state_dict(imagenet_state_dict(arch, download_timeout))
+        resnet = build_resnet(arch, pretrained, weights_path, download_timeout)
         self.stem = nn.Sequential(resnet.conv1, resnet.bn1, resnet.relu, resnet.maxpool, resnet.layer1, resnet.layer2)
         self.layer3 = resnet.layer3
         self.layer4 = resnet.layer4

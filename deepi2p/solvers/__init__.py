@@ -6,7 +6,8 @@ inverse-projection solver's functional core is :mod:`deepi2p.solvers.core`.
 """
 
 from .base import Labels, PoseSolver, SolverResult
-from .grid_pnp import GridPnPSolver
+from .clouds import CloudRegistration, FeatureRANSAC, FeatureSettings, GroundTruthICP, iss_keypoints
+from .grid_pnp import GridPnPSolver, pnp_ransac
 from .inverse_projection import (
     ROBUST_OPTIONS,
     FrustumCost,
@@ -28,6 +29,11 @@ from .noise import (
 from .reclassify import Reclassified
 
 __all__ = [
+    "CloudRegistration",
+    "FeatureRANSAC",
+    "FeatureSettings",
+    "GroundTruthICP",
+    "iss_keypoints",
     "ROBUST_OPTIONS",
     "FrustumCost",
     "GridPnPSolver",
@@ -46,5 +52,6 @@ __all__ = [
     "flip_random",
     "frustum_boundary_distance",
     "grid_from_frustum",
+    "pnp_ransac",
     "shift_cells",
 ]

@@ -82,31 +82,72 @@ class GridPnPSolver(PoseSolver):
 
     def _solve(self, points: np.ndarray, centres: np.ndarray, inside: np.ndarray, K: np.ndarray):
         """One item: ``(pose (4, 4), outlier fraction)``, or ``(None, None)`` if it fails."""
-        object_points, image_points = points[inside], centres[inside]
-        finite = np.isfinite(object_points).all(1) & np.isfinite(image_points).all(1)
-        if len(object_points) < self.min_points or not finite.all() or not np.isfinite(K).all():
-            return None, None
-        cv2.setRNGSeed(self.seed)
-        try:
-            ok, rvec, tvec, inliers = cv2.solvePnPRansac(
-                object_points,
-                image_points,
-                K,
-                None,
-                iterationsCount=self.iterations,
-                reprojectionError=self.reprojection_threshold,
-                confidence=self.confidence,
-                flags=cv2.SOLVEPNP_EPNP,
-            )
-        except cv2.error:
-            # Degenerate configurations (e.g. collinear points) make EPnP throw.
-            return None, None
-        if not ok or inliers is None or not (np.isfinite(rvec).all() and np.isfinite(tvec).all()):
-            return None, None
-        R, _ = cv2.Rodrigues(rvec)
-        centre = -R.T @ tvec[:, 0]
-        depth = (object_points[inliers[:, 0]] @ R.T + tvec[:, 0])[:, 2]
-        if np.linalg.norm(centre) > np.linalg.norm(points, axis=1).max() or (depth > 0).sum() < self.min_points:
-            return None, None
-        pose = make_pose(torch.from_numpy(R), torch.from_numpy(tvec[:, 0])).numpy()
-        return pose, 1.0 - len(inliers) / len(object_points)
+        pose, inlier_fraction = pnp_ransac(
+            points[inside], centres[inside], K, self.reprojection_threshold, self.iterations, self.confidence,
+            self.min_points, self.seed, cloud=points,
+        )  # fmt: skip
+        return (None, None) if pose is None else (pose, 1.0 - inlier_fraction)
+
+
+def pnp_ransac(
+    object_points: np.ndarray,
+    image_points: np.ndarray,
+    K: np.ndarray,
+    threshold_px: float,
+    iterations: int = 500,
+    confidence: float = 0.99,
+    min_points: int = 6,
+    seed: int = 0,
+    cloud: np.ndarray | None = None,
+) -> tuple[np.ndarray | None, float | None]:
+    """RANSAC EPnP (OpenCV's ``solvePnPRansac``) on 2D-3D matches, with the
+    sanity checks of :class:`GridPnPSolver`.
+
+    Args:
+        object_points: ``(n, 3)`` float64 points in the point-cloud frame (m).
+        image_points: ``(n, 2)`` float64 pixels matched to them (OpenCV's
+            convention, pixel centres at integers), in the units of ``K``.
+        K: ``(3, 3)`` intrinsics.
+        threshold_px: RANSAC inlier threshold (reprojection error, in the
+            units of ``image_points``).
+        iterations, confidence: RANSAC's.
+        min_points: fewer matches than this (at least 4, what EPnP needs) is a
+            failed solve, and so is a pose with fewer inliers in front of the camera.
+        seed: seed of OpenCV's random generator, set before the solve.
+        cloud: ``(N, 3)`` the whole cloud: a camera farther from its origin
+            than its farthest point is a failed solve (default: ``object_points``).
+
+    Returns ``(pose (4, 4), inlier fraction)``, pose mapping the point-cloud
+    frame to the camera frame, or ``(None, None)`` where the solve fails
+    (too few or non-finite matches, a degenerate configuration, an
+    implausible camera).
+    """
+    min_points = max(min_points, 4)
+    finite = np.isfinite(object_points).all(1) & np.isfinite(image_points).all(1)
+    if len(object_points) < min_points or not finite.all() or not np.isfinite(K).all():
+        return None, None
+    cv2.setRNGSeed(seed)
+    try:
+        ok, rvec, tvec, inliers = cv2.solvePnPRansac(
+            object_points,
+            image_points,
+            K,
+            None,
+            iterationsCount=iterations,
+            reprojectionError=threshold_px,
+            confidence=confidence,
+            flags=cv2.SOLVEPNP_EPNP,
+        )
+    except cv2.error:
+        # Degenerate configurations (e.g. collinear points) make EPnP throw.
+        return None, None
+    if not ok or inliers is None or not (np.isfinite(rvec).all() and np.isfinite(tvec).all()):
+        return None, None
+    R, _ = cv2.Rodrigues(rvec)
+    centre = -R.T @ tvec[:, 0]
+    depth = (object_points[inliers[:, 0]] @ R.T + tvec[:, 0])[:, 2]
+    farthest = np.linalg.norm(object_points if cloud is None else cloud, axis=1).max()
+    if np.linalg.norm(centre) > farthest or (depth > 0).sum() < min_points:
+        return None, None
+    pose = make_pose(torch.from_numpy(R), torch.from_numpy(tvec[:, 0])).numpy()
+    return pose, len(inliers) / len(object_points)

@@ -30,6 +30,8 @@ MANIFEST = "synth.json"
 OWN_ENTRIES = ("sequences", "poses", "preview", MANIFEST)
 _CHUNK = 8  # frames per task handed to a worker process
 PREVIEW_DEPTH = 50.0  # metres that span the preview's colour map
+DEPTH_FOLDER = "depth_2"  # camera 2's depth maps, when asked for
+DEPTH_SCALE = 256.0  # KITTI's depth PNGs: uint16 metres x 256, 0 where nothing is hit (sky)
 
 
 def write_atomic(path: Path, data: bytes) -> None:
@@ -88,10 +90,22 @@ def _world(seed: int, sequence: int, frames: int, config: SynthConfig) -> Sequen
     return build_world(seed, sequence, frames, config)
 
 
-def _frame_paths(out: Path, sequence: int, index: int) -> tuple[Path, Path, Path]:
+def _frame_paths(out: Path, sequence: int, index: int) -> tuple[Path, Path, Path, Path]:
     folder = out / "sequences" / f"{sequence:02d}"
     return (folder / "velodyne" / f"{index:06d}.bin", folder / "image_2" / f"{index:06d}.png",
-            out / "preview" / f"{sequence:02d}_{index:06d}.png")
+            out / "preview" / f"{sequence:02d}_{index:06d}.png", folder / DEPTH_FOLDER / f"{index:06d}.png")
+
+
+def depth_png(frame: Frame, world: SequenceWorld) -> bytes:
+    """Camera 2's depth map as KITTI stores depth: a uint16 PNG of the depth
+    along the optical axis (camera z, not the distance along the ray) in
+    metres x :data:`DEPTH_SCALE`, 0 where the pixel sees the sky."""
+    z = frame.pixel_depth * world.camera_rays[2]
+    z = np.where(np.isfinite(z), np.clip(z * DEPTH_SCALE + 0.5, 0, 65535), 0).astype(np.uint16)
+    ok, data = cv2.imencode(".png", z)
+    if not ok:
+        raise RuntimeError("PNG encoding failed")
+    return data.tobytes()
 
 
 def _png(image_rgb: np.ndarray) -> bytes:
@@ -102,22 +116,35 @@ def _png(image_rgb: np.ndarray) -> bytes:
 
 
 def _write_frames(out: Path, seed: int, sequence: int, frames: int, config: SynthConfig,
-                  indices: list[int], previews: frozenset[int]) -> int:
+                  indices: list[int], previews: frozenset[int], depth: bool = False) -> int:
     """Render and write frames ``indices`` of one sequence; returns how many (a worker's task)."""
     world = _world(seed, sequence, frames, config)
     for index in indices:
         frame = render_frame(world, index)
-        scan_path, image_path, preview_path = _frame_paths(out, sequence, index)
+        scan_path, image_path, preview_path, depth_path = _frame_paths(out, sequence, index)
         write_atomic(scan_path, frame.scan.tobytes())
         write_atomic(image_path, _png(frame.image))
+        if depth:
+            write_atomic(depth_path, depth_png(frame, world))
         if index in previews:
             write_atomic(preview_path, _png(preview_overlay(frame, world)))
     return len(indices)
 
 
-def _manifest(seed: int, sequences: int, frames: int, config: SynthConfig) -> dict:
-    return {"generator": "deepi2p.synth", "format": 1, "seed": seed, "sequences": sequences, "frames": frames,
-            "config": dataclasses.asdict(config)}
+def _manifest(seed: int, sequences: int, frames: int, config: SynthConfig, depth: bool = False) -> dict:
+    manifest = {"generator": "deepi2p.synth", "format": 1, "seed": seed, "sequences": sequences, "frames": frames,
+                "config": dataclasses.asdict(config)}
+    if depth:  # only when written: a world without depth maps keeps the manifest it always had
+        manifest["depth"] = True
+    return manifest
+
+
+def has_depth(root: str | Path) -> bool:
+    """Whether the world in ``root`` was written with depth maps (``--depth``)."""
+    try:
+        return bool(json.loads((Path(root) / MANIFEST).read_text()).get("depth"))
+    except (OSError, ValueError):
+        return False
 
 
 def _prepare(out: Path, manifest: dict, overwrite: bool, resume: bool) -> None:
@@ -133,13 +160,13 @@ def _prepare(out: Path, manifest: dict, overwrite: bool, resume: bool) -> None:
             previous = json.loads((out / MANIFEST).read_text())
         except (OSError, ValueError):
             raise FileExistsError(f"--resume: {out} has no readable {MANIFEST}, so it is not a run of deepi2p synth") from None
-        changed = sorted(k for k in manifest if previous.get(k) != manifest[k])
+        changed = sorted(k for k in manifest.keys() | previous.keys() if previous.get(k) != manifest.get(k))
         if changed:
             raise ValueError(f"--resume: {out} was generated with different settings ({', '.join(changed)}); "
                              "rerun with the same options, or pass --overwrite instead")
         # Leftovers of interrupted writes, only in the folders this module writes to.
         folders = [out, out / "poses", out / "preview", *out.glob("sequences/*/"), *out.glob("sequences/*/velodyne"),
-                   *out.glob("sequences/*/image_2")]
+                   *out.glob("sequences/*/image_2"), *out.glob(f"sequences/*/{DEPTH_FOLDER}")]
         for stale in (path for folder in folders for path in folder.glob(".*.tmp")):
             if stale.is_file() and not stale.is_symlink():
                 stale.unlink()
@@ -158,7 +185,7 @@ def _prepare(out: Path, manifest: dict, overwrite: bool, resume: bool) -> None:
 
 def generate(out: str | Path, sequences: int = 2, frames: int = 200, seed: int = 0, config: SynthConfig = SynthConfig(),
              *, overwrite: bool = False, resume: bool = False, preview: int = 0, workers: int = 1,
-             progress: bool = True) -> Path:
+             progress: bool = True, depth: bool = False) -> Path:
     """Write ``sequences`` sequences of ``frames`` frames of the world of ``seed``
     to ``out`` in the KITTI Odometry layout; returns ``out``.
 
@@ -167,7 +194,9 @@ def generate(out: str | Path, sequences: int = 2, frames: int = 200, seed: int =
     ``synth.json``, and nothing else) or ``resume`` (which continues a run of
     the same settings, keeping its complete frames). ``preview`` frames per
     sequence, evenly spaced, also get a scan-on-image overlay in
-    ``out/preview/XX_NNNNNN.png``. ``workers`` processes render in parallel;
+    ``out/preview/XX_NNNNNN.png``. ``depth`` also writes camera 2's depth
+    maps to ``sequences/XX/depth_2/NNNNNN.png`` (:func:`depth_png`), what a
+    depth network trains on. ``workers`` processes render in parallel;
     the bytes written do not depend on it. Bad arguments raise ``ValueError``
     naming the CLI option; a refused output folder raises ``FileExistsError``.
     """
@@ -182,13 +211,13 @@ def generate(out: str | Path, sequences: int = 2, frames: int = 200, seed: int =
     if overwrite and resume:
         raise ValueError("--overwrite and --resume exclude each other")
     out = Path(out)
-    _prepare(out, _manifest(seed, sequences, frames, config), overwrite, resume)
+    _prepare(out, _manifest(seed, sequences, frames, config, depth), overwrite, resume)
 
     previews = frozenset(np.unique(np.linspace(0, frames - 1, preview).round().astype(int)).tolist())
     tasks, done = [], 0
     for sequence in range(sequences):
         folder = out / "sequences" / f"{sequence:02d}"
-        for sub in ("velodyne", "image_2"):
+        for sub in ("velodyne", "image_2", *([DEPTH_FOLDER] if depth else [])):
             (folder / sub).mkdir(parents=True, exist_ok=True)
         (out / "poses").mkdir(exist_ok=True)
         if previews:
@@ -197,18 +226,19 @@ def generate(out: str | Path, sequences: int = 2, frames: int = 200, seed: int =
         write_atomic(folder / "calib.txt", calib_text(world).encode())
         write_atomic(out / "poses" / f"{sequence:02d}.txt", poses_text(world).encode())
         todo = [i for i in range(frames)
-                if not all(p.is_file() for p in _frame_paths(out, sequence, i)[: 3 if i in previews else 2])]
+                if not all(path.is_file() for k, path in enumerate(_frame_paths(out, sequence, i))
+                           if k < 2 or (k == 2 and i in previews) or (k == 3 and depth))]
         done += frames - len(todo)
         tasks += [(sequence, todo[k:k + _CHUNK]) for k in range(0, len(todo), _CHUNK)]
 
     with tqdm(total=sequences * frames, initial=done, desc="deepi2p synth", unit="frame", disable=not progress) as bar:
         if workers == 1 or len(tasks) <= 1:
             for sequence, indices in tasks:
-                bar.update(_write_frames(out, seed, sequence, frames, config, indices, previews))
+                bar.update(_write_frames(out, seed, sequence, frames, config, indices, previews, depth))
         else:
             # spawn, not fork: the parent may hold threads (torch, tqdm) that a fork would copy mid-lock.
             with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:
-                jobs = [pool.submit(_write_frames, out, seed, sequence, frames, config, indices, previews)
+                jobs = [pool.submit(_write_frames, out, seed, sequence, frames, config, indices, previews, depth)
                         for sequence, indices in tasks]
                 try:
                     for job in as_completed(jobs):
