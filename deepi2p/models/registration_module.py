@@ -10,6 +10,7 @@ from __future__ import annotations
 import inspect
 import math
 import random
+import warnings
 from typing import Any, TypeVar
 
 import numpy as np
@@ -190,7 +191,10 @@ class RegistrationModule(LightningModule):
         :meth:`load_from_checkpoint` rebuilds the model from them alone. Built
         in Python, the components are modules: they are left out (pass them to
         :meth:`load_from_checkpoint`), never pickled."""
-        self.save_hyperparameters(frame=inspect.currentframe().f_back)
+        with warnings.catch_warnings():
+            # a module component is dropped below, or kept as LightningCLI's config: no checkpoint holds it twice
+            warnings.filterwarnings("ignore", message=r"Attribute '\w+' is an instance of `nn.Module`")
+            self.save_hyperparameters(frame=inspect.currentframe().f_back)
         for name in components:
             if not _is_config(self.hparams.get(name)):
                 self.hparams.pop(name, None)
