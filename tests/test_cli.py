@@ -14,6 +14,12 @@ REPO = Path(__file__).resolve().parents[1]
 CONFIGS = REPO / "configs"
 BASE_CONFIGS = ["kitti.yaml", "oxford.yaml", "synthetic.yaml", "synthetic_paper.yaml"]
 OVERLAYS = ["no_attention.yaml", "grid_pnp.yaml", "solver_3d.yaml", "regression.yaml"]
+# Table 1's other families, overlaid on the protocol's config (in this order)
+BASELINE_OVERLAYS = {
+    "monodepth.yaml": ("monodepth.yaml",),
+    "monodepth_self_supervised.yaml": ("monodepth.yaml", "monodepth_self_supervised.yaml"),
+    "matchnet.yaml": ("matchnet.yaml",),
+}
 
 
 def print_config(capsys, *configs: str, extra: tuple[str, ...] = ()) -> dict:
@@ -27,7 +33,23 @@ def print_config(capsys, *configs: str, extra: tuple[str, ...] = ()) -> dict:
 
 
 def test_every_config_file_is_covered():
-    assert sorted(p.name for p in CONFIGS.glob("*.yaml")) == sorted(BASE_CONFIGS + OVERLAYS)
+    assert sorted(p.name for p in CONFIGS.glob("*.yaml")) == sorted(BASE_CONFIGS + OVERLAYS + list(BASELINE_OVERLAYS))
+
+
+@pytest.mark.parametrize("overlay", BASELINE_OVERLAYS)
+def test_baseline_overlays_compose_on_the_protocol(capsys, overlay):
+    resolved = print_config(capsys, "synthetic_paper.yaml", *BASELINE_OVERLAYS[overlay])
+    model, data = resolved["model"], resolved["data"]["init_args"]
+    assert data["augmentation"]["translation_range"] == [10.0, 0.0, 10.0]  # the protocol's data, kept
+    if overlay == "matchnet.yaml":
+        assert model["class_path"] == "deepi2p.models.MatchNet2D3D"
+        assert data["augmentation"]["rotation_range"] == [0.0, 0.0, 0.0]  # trained as the original, without rotation
+        return
+    assert model["class_path"] == "deepi2p.models.MonoDepthRegistration" and data["depth"] is True
+    assert [r["class_path"] for r in model["init_args"]["registrations"]] == [
+        "deepi2p.solvers.GroundTruthICP", "deepi2p.solvers.FeatureRANSAC"]
+    if overlay == "monodepth_self_supervised.yaml":
+        assert model["init_args"]["supervised_weight"] == 0.0 and data["context_offsets"] == [-1, 1]
 
 
 def test_batch_limits_of_1_mean_one_batch(capsys, tmp_path):

@@ -207,7 +207,7 @@ def test_monodepth_config_trains_and_evaluate_scores_both_registrations(tiny_wor
     assert main(["evaluate", *configs, *data, "--ckpt_path", str(ckpt), "--output", str(out)]) == 0
     metrics = json.loads((out / "metrics.json").read_text())
     assert set(metrics["solvers"]) == {"GT-ICP", "ISS+FPFH-RANSAC"}
-    assert metrics["solvers"]["GT-ICP"]["n"] == 2
+    assert metrics["solvers"]["GT-ICP"]["n"] == 6  # the test sequence's six frames
     assert 0 < metrics["logged"]["test/depth_abs_rel"] < 10
 
 
