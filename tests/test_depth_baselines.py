@@ -14,10 +14,10 @@ import torch
 
 from deepi2p.datasets import KittiOdometry, Preprocessing
 from deepi2p.datasets.files import read_depth
+from deepi2p.geometry import frustum_labels
 from deepi2p.models import DepthNet, MonoDepthRegistration
 from deepi2p.models.depth import back_project, depth_errors, photometric_loss
 from deepi2p.solvers import FeatureRANSAC, FeatureSettings, GroundTruthICP
-from deepi2p.solvers.clouds import in_view
 from deepi2p.synth import generate
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
@@ -163,7 +163,7 @@ def test_gt_icp_registers_only_what_the_true_pose_puts_in_view(tiny_world):
     K, size = np.array([[180.0, 0, 128], [0, 180, 32], [0, 0, 1]]), (64, 256)
     camera = scan @ truth[:3, :3].T + truth[:3, 3]
     # the camera's cloud: only the view, as a depth map would give it
-    visible = in_view(scan, truth, K, size)
+    visible = frustum_labels(torch.from_numpy(scan), torch.from_numpy(truth), torch.from_numpy(K), size).numpy()
     assert 0.05 < visible.mean() < 0.5
     target = camera[visible] + rng.normal(0, 0.03, (int(visible.sum()), 3))
     pose, _ = GroundTruthICP()(scan, target, truth, K, size)

@@ -243,26 +243,27 @@ class PairDataset(Dataset):
             top, left = int(rng.integers(0, scaled_h - H + 1)), int(rng.integers(0, scaled_w - W + 1))
         else:
             top, left = (scaled_h - H) // 2, (scaled_w - W) // 2
-        image = image[top : top + H, left : left + W]
         K = crop_intrinsics(K, top, left)
-        if self.train and any(self.augmentation.color_jitter):
-            jitter = rng if jitter_seed is None else np.random.default_rng(jitter_seed)
-            image = color_jitter(image, self.augmentation.color_jitter, jitter)
-        tensor = torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).float().div_(255.0)
+        tensor = self._crop(image, top, left, rng if jitter_seed is None else np.random.default_rng(jitter_seed))
         return tensor, K, (stored_rows, stored_columns, scaled_h, scaled_w, top, left)
+
+    def _crop(self, image: np.ndarray, top: int, left: int, jitter: np.random.Generator) -> torch.Tensor:
+        """The ``image_size`` window at ``(top, left)`` of a scaled image, colour
+        jitter (from ``jitter``) in train: ``(3, H, W)`` in [0, 1]."""
+        H, W = self.preprocessing.image_size
+        image = image[top : top + H, left : left + W]
+        if self.train and any(self.augmentation.color_jitter):
+            image = color_jitter(image, self.augmentation.color_jitter, jitter)
+        return torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).float().div_(255.0)
 
     def _context_image(self, read: Callable[[], np.ndarray], path: Path, window: tuple[int, ...], jitter_seed: int) -> torch.Tensor:
         """A neighbouring frame's image through the image's window and colour
         jitter: ``(3, H, W)`` in [0, 1]."""
-        H, W = self.preprocessing.image_size
-        stored_rows, stored_columns, scaled_h, scaled_w, top, left = window
+        stored_rows, stored_columns, _, _, top, left = window
         image, stored = self._scaled_image(read, path)
         if stored != (stored_rows, stored_columns):
             raise DatasetError(f"{path}: {stored[0]}x{stored[1]} image beside its neighbour's {stored_rows}x{stored_columns}")
-        image = image[top : top + H, left : left + W]
-        if self.train and any(self.augmentation.color_jitter):
-            image = color_jitter(image, self.augmentation.color_jitter, np.random.default_rng(jitter_seed))
-        return torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).float().div_(255.0)
+        return self._crop(image, top, left, np.random.default_rng(jitter_seed))
 
     def _prepare_depth(self, read: Callable[[], np.ndarray], path: Path, window: tuple[int, ...]) -> torch.Tensor:
         """The image's depth map through the image's row crop, scale (nearest:

@@ -28,6 +28,7 @@ import torch.nn.functional as F
 from torch import nn
 from torchmetrics import MeanMetric
 
+from ..geometry import project_points_masked, transform_points
 from ..solvers.base import SolverResult
 from ..solvers.clouds import iss_keypoints
 from ..solvers.grid_pnp import pnp_ransac
@@ -410,27 +411,26 @@ class MatchNet2D3D(RegistrationModule):
 
     # -- training
 
-    def correspondences(self, batch: dict[str, torch.Tensor]) -> list[tuple[torch.Tensor, torch.Tensor]]:
-        """Per pair, the ISS keypoints ``(n_b,)`` that project under the true
-        pose into the image (depth above ``min_depth``, ``border`` px inside),
-        and their pixels ``(n_b, 2)``."""
+    def correspondences(self, batch: dict[str, torch.Tensor], keypoints: list[torch.Tensor] | None = None,
+                        ) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """Per pair, the ISS keypoints ``(n_b,)`` (``keypoints``, else found
+        here) that project under the true pose into the image (depth above
+        ``min_depth``, ``border`` px inside), and their pixels ``(n_b, 2)``."""
         H, W = batch["image"].shape[-2:]
         pairs = []
         for b in range(len(batch["points"])):
-            index = self.keypoints_3d(batch["points"][b])
+            index = self.keypoints_3d(batch["points"][b]) if keypoints is None else keypoints[b]
             G, K = batch["G_gt"][b].double(), batch["K"][b].double()
-            camera = batch["points"][b][index].double() @ G[:3, :3].T + G[:3, 3]
-            z = camera[:, 2]
-            uv = (camera @ K.T)[:, :2] / z.clamp_min(1e-6)[:, None]
-            inside = (z > self.min_depth) & (uv[:, 0] >= self.border) & (uv[:, 0] <= W - 1 - self.border)
+            uv, front = project_points_masked(transform_points(G, batch["points"][b][index].double()), K, self.min_depth)
+            inside = front & (uv[:, 0] >= self.border) & (uv[:, 0] <= W - 1 - self.border)
             inside &= (uv[:, 1] >= self.border) & (uv[:, 1] <= H - 1 - self.border)
             pairs.append((index[inside], uv[inside].float()))
         return pairs
 
-    def loss(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        """``loss`` (:func:`triplet_loss` over the batch's correspondences),
-        ``correspondences`` (anchors per pair) and ``triplet_accuracy``; each
-        branch runs once on the whole batch's patches."""
+    def loss(self, batch: dict[str, torch.Tensor], keypoints: list[torch.Tensor] | None = None) -> dict[str, torch.Tensor]:
+        """``loss`` (:func:`triplet_loss` over the batch's correspondences,
+        from ``keypoints`` when given), ``correspondences`` (anchors per pair)
+        and ``triplet_accuracy``; each branch runs once on the whole batch's patches."""
         H, W = batch["image"].shape[-2:]
         B = len(batch["points"])
         device = batch["image"].device
@@ -438,7 +438,7 @@ class MatchNet2D3D(RegistrationModule):
         lo = torch.tensor([self.border, self.border], dtype=torch.float32, device=device)
         span = torch.tensor([W - 1 - 2 * self.border, H - 1 - 2 * self.border], dtype=torch.float32, device=device)
         point_patches_, image_patches_, pixels, ids, pool_pixels, pool_ids = [], [], [], [], [], []
-        for b, (index, uv) in enumerate(self.correspondences(batch)):
+        for b, (index, uv) in enumerate(self.correspondences(batch, keypoints)):
             random = lo + torch.rand(self.random_negatives, 2, device=device) * span
             point_patches_.append(self._point_patches(batch["points"][b], None if features is None else features[b], index))
             image_patches_.append(self._image_patches(batch["image"][b], torch.cat([uv.to(device), random])))
@@ -482,14 +482,16 @@ class MatchNet2D3D(RegistrationModule):
         return terms["loss"]
 
     def _evaluate(self, stage: str, batch: dict[str, torch.Tensor], batch_idx: int) -> None:
-        terms = self.loss(batch)
+        solving = stage == "test" or self.max_solve_batches is None or batch_idx < self.max_solve_batches
+        # a solved batch's ISS keypoints (the test pipeline's, timed there) serve the loss too
+        out = self(batch) if solving else None
+        terms = self.loss(batch, out["keypoints_3d"] if solving else None)
         B = len(batch["points"])
         self._log_losses(stage, {"loss": terms["loss"]}, B)
         anchors = int(round(float(terms["correspondences"]) * B))
         stats = {k: terms[k] for k in ("correspondences", "triplet_accuracy")}
         weights = {"correspondences": B, "triplet_accuracy": anchors}
-        if stage == "test" or self.max_solve_batches is None or batch_idx < self.max_solve_batches:
-            out = self(batch)
+        if solving:
             matches, true = self.match_statistics(batch, out)
             device = batch["image"].device
             stats.update(matches=torch.tensor(matches / B, device=device),
@@ -523,11 +525,10 @@ class MatchNet2D3D(RegistrationModule):
                 continue
             G, K = batch["G_gt"][b].double().cpu(), batch["K"][b].double().cpu()
             points = batch["points"][b].double().cpu()[out["keypoints_3d"][b].cpu()[matches[:, 0]]]
-            camera = points @ G[:3, :3].T + G[:3, 3]
-            uv = (camera @ K.T)[:, :2] / camera[:, 2:].clamp_min(1e-6)
+            uv, front = project_points_masked(transform_points(G, points), K, 1e-6)
             error = (uv - torch.from_numpy(out["keypoints_2d"][b][matches[:, 1].numpy()])).norm(dim=-1)
             total += len(matches)
-            true += int(((camera[:, 2] > 0) & (error < self.match_radius)).sum())
+            true += int((front & (error < self.match_radius)).sum())
         return total, true
 
     @torch.no_grad()

@@ -17,6 +17,10 @@ from dataclasses import dataclass
 from types import ModuleType
 
 import numpy as np
+import torch
+from scipy.spatial import cKDTree
+
+from ..geometry import frustum_labels
 
 
 @functools.cache
@@ -67,19 +71,18 @@ def iss_keypoints(points: np.ndarray, salient_radius: float = 1.0, non_max_radiu
     if len(found) == 0:
         return np.zeros(0, dtype=np.int64)
     # Open3D returns the points, not their indices: find them again.
-    tree = o3d.geometry.KDTreeFlann(point_cloud(points))
-    index = np.array([tree.search_knn_vector_3d(p, 1)[1][0] for p in found], dtype=np.int64)
+    tree = cKDTree(points)
+    index = tree.query(found)[1].astype(np.int64)
     if max_keypoints is not None and len(index) > max_keypoints:
         index = index[_saliency(points, index, salient_radius, tree).argsort()[::-1][:max_keypoints]]
     return index
 
 
-def _saliency(points: np.ndarray, index: np.ndarray, radius: float, tree) -> np.ndarray:
+def _saliency(points: np.ndarray, index: np.ndarray, radius: float, tree: cKDTree) -> np.ndarray:
     """ISS's saliency of the points ``index``: the smallest eigenvalue of their
     neighbourhood's scatter matrix."""
     saliency = np.zeros(len(index))
-    for k, i in enumerate(index):
-        _, near, _ = tree.search_radius_vector_3d(points[i], radius)
+    for k, near in enumerate(tree.query_ball_point(points[index], radius)):
         if len(near) >= 3:
             saliency[k] = np.linalg.eigvalsh(np.cov(points[np.asarray(near)].T))[0]
     return saliency
@@ -106,16 +109,6 @@ class CloudRegistration:
                  image_size: tuple[int, int]) -> tuple[np.ndarray, float]:
         raise NotImplementedError
 
-
-def in_view(points: np.ndarray, pose: np.ndarray, K: np.ndarray, image_size: tuple[int, int]) -> np.ndarray:
-    """Mask of ``points (N, 3)`` that ``pose`` puts in front of the camera
-    (z > 0.1 m) and inside its ``image_size (H, W)``."""
-    X = points @ pose[:3, :3].T + pose[:3, 3]
-    z = X[:, 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        u, v = (X @ K[:2].T).T / z
-    H, W = image_size
-    return (z > 0.1) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
 
 
 class GroundTruthICP(CloudRegistration):
@@ -149,7 +142,8 @@ class GroundTruthICP(CloudRegistration):
         o3d = open3d()
         registration = o3d.pipelines.registration
         if self.visible_only:
-            source = source[in_view(source, init, K, image_size)]
+            inside = frustum_labels(torch.from_numpy(source), torch.from_numpy(init), torch.from_numpy(K), image_size)
+            source = source[inside.numpy()]
         if len(source) < 3 or len(target) < 3:
             return np.asarray(init, dtype=np.float64), 0.0
         src, dst = point_cloud(source), point_cloud(target)

@@ -225,9 +225,12 @@ def generate(out: str | Path, sequences: int = 2, frames: int = 200, seed: int =
         world = _world(seed, sequence, frames, config)
         write_atomic(folder / "calib.txt", calib_text(world).encode())
         write_atomic(out / "poses" / f"{sequence:02d}.txt", poses_text(world).encode())
-        todo = [i for i in range(frames)
-                if not all(path.is_file() for k, path in enumerate(_frame_paths(out, sequence, i))
-                           if k < 2 or (k == 2 and i in previews) or (k == 3 and depth))]
+        todo = []
+        for i in range(frames):
+            scan, image, preview_image, depth_map = _frame_paths(out, sequence, i)
+            needed = [scan, image, *([preview_image] if i in previews else []), *([depth_map] if depth else [])]
+            if not all(path.is_file() for path in needed):
+                todo.append(i)
         done += frames - len(todo)
         tasks += [(sequence, todo[k:k + _CHUNK]) for k in range(0, len(todo), _CHUNK)]
 
