@@ -192,3 +192,33 @@ class PredictionWriter(BasePredictionWriter):
     def on_predict_end(self, trainer: Trainer, pl_module: LightningModule) -> None:
         if trainer.is_global_zero:
             print(f"wrote {self.written} batch file(s) of predictions to {self.folder(trainer)}")
+
+
+class InitWeights(Callback):
+    """Start training from another run's weights: fine-tuning, e.g. a
+    synthetic-world checkpoint on a few real frames. Only the network's
+    weights are taken (not its optimiser, epoch or schedule), once, when a
+    fit starts from scratch; a run resumed with ``--ckpt_path`` keeps its own.
+
+    Args:
+        checkpoint: a ``.ckpt`` of the same model class and configuration.
+    """
+
+    def __init__(self, checkpoint: str) -> None:
+        self.checkpoint = checkpoint
+
+    def on_fit_start(self, trainer: Trainer, pl_module: LightningModule) -> None:
+        if trainer.ckpt_path is not None or trainer.global_step > 0:
+            return
+        path = Path(self.checkpoint)
+        if not path.is_file():
+            raise FileNotFoundError(f"InitWeights: {path}: checkpoint not found")
+        state = torch.load(path, map_location=pl_module.device, weights_only=False).get("state_dict")
+        if state is None:
+            raise ValueError(f"InitWeights: {path} holds no state_dict (not a Lightning checkpoint)")
+        missing, unexpected = pl_module.load_state_dict(state, strict=False)
+        # Metric states are not weights; a network that differs is an error.
+        missing = [k for k in missing if not k.startswith(("classification.", "registration.", "losses."))]
+        if missing or unexpected:
+            raise ValueError(f"InitWeights: {path} does not fit this model: missing {missing[:5]}, "
+                             f"unexpected {unexpected[:5]} (of {len(missing)} / {len(unexpected)})")

@@ -12,7 +12,7 @@ from tests.conftest import tiny_fit_args
 
 REPO = Path(__file__).resolve().parents[1]
 CONFIGS = REPO / "configs"
-BASE_CONFIGS = ["kitti.yaml", "oxford.yaml", "synthetic.yaml", "synthetic_paper.yaml"]
+BASE_CONFIGS = ["kitti.yaml", "kitti_sample_finetune.yaml", "oxford.yaml", "synthetic.yaml", "synthetic_paper.yaml"]
 OVERLAYS = ["no_attention.yaml", "grid_pnp.yaml", "solver_3d.yaml", "regression.yaml"]
 # Table 1's other families, overlaid on the protocol's config (in this order)
 BASELINE_OVERLAYS = {
@@ -71,6 +71,17 @@ def test_base_configs_parse(capsys, config):
     resolved = print_config(capsys, config)
     assert resolved["model"]["class_path"] == "deepi2p.models.DeepI2P"
     assert resolved["data"]["class_path"].startswith("deepi2p.datasets.")
+
+
+def test_the_fine_tuning_config_takes_the_demos_network_and_holds_frames_out(capsys):
+    demo, tune = print_config(capsys, "synthetic.yaml"), print_config(capsys, "kitti_sample_finetune.yaml")
+    schedule = ("lr", "lr_step_epochs", "solve_every_n_epochs", "max_solve_batches")
+    drop = lambda model: {k: v for k, v in model["init_args"].items() if k not in schedule}  # noqa: E731
+    assert drop(tune["model"]) == drop(demo["model"])  # the demo's weights fit it
+    data = tune["data"]["init_args"]
+    assert data["preprocessing"] == demo["data"]["init_args"]["preprocessing"] | {"image_cache_mb": data["preprocessing"]["image_cache_mb"]}
+    assert data["train_sequences"] == ["00:0-3"] and data["test_sequences"] == ["00:4-7"]
+    assert [c["class_path"] for c in tune["trainer"]["callbacks"]][0] == "deepi2p.callbacks.InitWeights"
 
 
 @pytest.mark.parametrize("config", ["kitti.yaml", "oxford.yaml"])

@@ -65,6 +65,13 @@ def _parser() -> argparse.ArgumentParser:
                        help="chance a tree spot on the sidewalk has a tree, 0..1 (default %(default)s)")
     world.add_argument("--pole-density", type=float, default=density.poles,
                        help="chance a pole spot has a pole, 0..1 (default %(default)s)")
+    world.add_argument("--clutter-density", type=float, default=density.clutter,
+                       help="chance a sidewalk spot every ~7 m holds a hedge, sign, pedestrian or bin, 0..1 "
+                            "(default %(default)s)")
+    sensors.add_argument("--realism", action=argparse.BooleanOptionalAction, default=defaults.realism,
+                         help="KITTI's camera (auto exposure with a blown-out sky, tone curve, white balance, "
+                              "vignetting, blur, noise, Bayer demosaicing) and lidar reflectance response "
+                              "instead of ideal sensors (default %(default)s)")
     run = parser.add_argument_group("run")
     run.add_argument("--depth", action="store_true",
                      help="also write camera 2's depth maps (depth_2/, KITTI's uint16 PNG: metres x 256), "
@@ -86,9 +93,9 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     config = SynthConfig(
         width=args.width, height=args.height, beams=args.beams, columns=args.columns, max_range=args.max_range,
-        frame_spacing=args.frame_spacing,
+        frame_spacing=args.frame_spacing, realism=args.realism,
         density=Density(buildings=args.building_density, cars=args.car_density, trees=args.tree_density,
-                        poles=args.pole_density),
+                        poles=args.pole_density, clutter=args.clutter_density),
     )
     try:
         out = generate(args.out, args.sequences, args.frames, args.seed, config, overwrite=args.overwrite,

@@ -16,12 +16,14 @@ from .kitti_io import (
     read_velodyne,
 )
 from .oxford import Oxford
+from .photometric import PhotometricAugmentation
 from .sample import SAMPLE_KEYS
 from .settings import Augmentation, Preprocessing
 
 __all__ = [
     "SAMPLE_KEYS",
     "Augmentation",
+    "PhotometricAugmentation",
     "DatasetError",
     "KittiDataModule",
     "KittiOdometry",

@@ -21,6 +21,7 @@ from torch.utils.data import DataLoader, Dataset
 from .kitti import KittiOdometry, Pairing, sequence_names
 from .kitti_io import DatasetError
 from .oxford import Oxford
+from .photometric import PhotometricAugmentation, as_photometric
 from .sample import OnError
 from .settings import (
     KITTI_PREPROCESSING,
@@ -47,6 +48,14 @@ class _PairDataModule(LightningDataModule):
         self.batch_size = batch_size
         self.num_workers = num_workers
         self.datasets: dict[str, Dataset] = {}
+        self.photometric: PhotometricAugmentation | None = None
+
+    def on_after_batch_transfer(self, batch: dict, dataloader_idx: int) -> dict:
+        """The photometric augmentation of training images, on the batch's device."""
+        trainer = getattr(self, "_trainer", None)
+        if self.photometric is not None and trainer is not None and trainer.training:
+            batch["image"] = self.photometric(batch["image"])
+        return batch
 
     def _save_settings(self) -> None:
         """Lightning's ``save_hyperparameters`` of the caller's arguments, the
@@ -57,6 +66,8 @@ class _PairDataModule(LightningDataModule):
             value = self.hparams.get(name)
             if isinstance(value, (Preprocessing, Augmentation)):
                 self.hparams[name] = self._hparams_initial[name] = as_dict(value)
+        if isinstance(self.hparams.get("photometric"), PhotometricAugmentation):
+            self.hparams["photometric"] = self._hparams_initial["photometric"] = self.hparams["photometric"].config()
 
     def _make(self, split: str) -> Dataset:
         raise NotImplementedError
@@ -110,7 +121,8 @@ class KittiDataModule(_PairDataModule):
         root: folder holding ``sequences/`` and ``poses/`` (the KITTI layout).
         pairing: ``nearby`` (the paper's, needs poses) or ``same_frame`` (CorrI2P's).
         train_sequences: sequences of the training split (folder names; a number
-            is a two-digit name, so YAML's ``[00, 01]``, read as ``[0, 1]``, works).
+            is a two-digit name, so YAML's ``[00, 01]``, read as ``[0, 1]``, works;
+            ``"00:0-3"`` is frames 0 to 3 of 00: fine-tuning on a few frames).
         val_sequences: sequences of the validation split.
         test_sequences: sequences of the test split.
         cameras: colour cameras paired with the clouds (2 and / or 3).
@@ -133,6 +145,8 @@ class KittiDataModule(_PairDataModule):
         context_offsets: also serve neighbouring frames' images and poses
             (``KittiOdometry``'s ``context_offsets``): a self-supervised depth
             network's views.
+        photometric: exposure, white balance, blur, noise, JPEG and cut-out of
+            training images (:class:`PhotometricAugmentation`), ``None``: none.
     """
 
     def __init__(
@@ -155,9 +169,11 @@ class KittiDataModule(_PairDataModule):
         eval_draws: int = 1,
         depth: bool = False,
         context_offsets: list[int] = [],
+        photometric: PhotometricAugmentation | None = None,
     ) -> None:
         super().__init__(batch_size, num_workers)
         self._save_settings()
+        self.photometric = as_photometric(photometric)
         self.root = root
         self.eval_draws = eval_draws
         self.sequences = {
@@ -292,6 +308,8 @@ class OxfordDataModule(_PairDataModule):
         on_error: ``raise`` on a bad file, or ``skip`` it with a warning.
         batch_size: samples per batch.
         num_workers: loader processes.
+        photometric: photometric augmentation of training images
+            (:class:`PhotometricAugmentation`), ``None``: none.
     """
 
     def __init__(
@@ -306,9 +324,11 @@ class OxfordDataModule(_PairDataModule):
         on_error: OnError = "raise",
         batch_size: int = 8,
         num_workers: int = 4,
+        photometric: PhotometricAugmentation | None = None,
     ) -> None:
         super().__init__(batch_size, num_workers)
         self._save_settings()
+        self.photometric = as_photometric(photometric)
         self.root = root
         self.traversals = {"train": train_traversals, "val": val_traversals, "test": val_traversals}
         self.options = dict(

@@ -41,6 +41,18 @@ def sequence_names(sequences: list[str | int]) -> list[str]:
     return names
 
 
+def split_sequence(name: str) -> tuple[str, tuple[int, int] | None]:
+    """A sequence name and the frames it selects: ``"00"`` is every frame of
+    folder 00, ``"00:4-7"`` frames 4 to 7 of it (inclusive)."""
+    folder, colon, span = name.partition(":")
+    if not colon:
+        return name, None
+    first, dash, last = span.partition("-")
+    if not (folder and dash and first.isdigit() and last.isdigit() and int(first) <= int(last)):
+        raise ValueError(f"sequence {name!r}: expected a folder name, or NAME:FIRST-LAST for frames FIRST..LAST, e.g. '00:0-3'")
+    return folder, (int(first), int(last))
+
+
 @dataclass
 class _Camera:
     K: np.ndarray  # (3, 3) intrinsics of image_<c>
@@ -73,7 +85,8 @@ class KittiOdometry(PairDataset):
     Args:
         root: folder holding ``sequences/`` (and ``poses/`` for ``nearby`` or accumulation).
         sequences: sequence names, e.g. ``["00", "01"]`` (numbers name the
-            two-digit folders: ``[0, 7]`` is ``["00", "07"]``).
+            two-digit folders: ``[0, 7]`` is ``["00", "07"]``); ``"00:4-7"``
+            is frames 4 to 7 of sequence 00.
         split: ``train``, ``val`` or ``test`` (see :class:`~deepi2p.datasets.sample.PairDataset`).
         pairing: ``nearby``, the paper's protocol: the image of a frame ``j`` whose
             camera lies within ``max_translation`` of frame ``i``'s (and at most
@@ -176,7 +189,8 @@ class KittiOdometry(PairDataset):
     def __len__(self) -> int:
         return len(self.items)
 
-    def _open_sequence(self, name: str) -> _Sequence:
+    def _open_sequence(self, spec: str) -> _Sequence:
+        name, frame_range = split_sequence(spec)
         folder = self.root / "sequences" / name
         if not folder.is_dir():
             raise DatasetError(f"{folder}: sequence folder not found")
@@ -199,6 +213,10 @@ class KittiOdometry(PairDataset):
                     raise DatasetError(f"{first}: image not found ({len(missing)} scans of {velodyne} have no image)")
                 log.warning("%s: image not found; skipping %d frames without an image", first, len(missing))
                 frames = [f for f in frames if f in present]
+        if frame_range is not None:
+            frames = [f for f in frames if frame_range[0] <= f <= frame_range[1]]
+            if not frames:
+                raise DatasetError(f"{velodyne}: no frames {frame_range[0]}..{frame_range[1]} (sequence {spec!r})")
         calib_path = folder / "calib.txt"
         calib = read_calib(calib_path)
         cameras = {}

@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from . import shading
+from . import camera, shading
 from .raycast import Rays, cast, nearest_distance, surface
 from .route import drive, route_length
 from .scene import Density, Scene, build_scene, street_grid
@@ -34,6 +34,8 @@ class SynthConfig:
     max_range: float = 120.0
     frame_spacing: float = 1.0
     density: Density = field(default_factory=Density)
+    # KITTI's camera and lidar response (:mod:`deepi2p.synth.camera`) instead of ideal sensors
+    realism: bool = False
 
     def validate(self) -> None:
         """Raise ``ValueError`` naming the CLI option of the first nonsensical setting."""
@@ -48,6 +50,7 @@ class SynthConfig:
             ("--car-density", self.density.cars, 0.0, 1.0, float),
             ("--tree-density", self.density.trees, 0.0, 1.0, float),
             ("--pole-density", self.density.poles, 0.0, 1.0, float),
+            ("--clutter-density", self.density.clutter, 0.0, 1.0, float),
         ]
         for option, value, low, high, kind in checks:
             check_number(option, value, low, high, kind)
@@ -139,7 +142,8 @@ def _scan(world: SequenceWorld, T_world_velo: np.ndarray, rng: np.random.Generat
     keep = (ids > 0) & (t >= MIN_RANGE) & (t <= config.max_range) & (rng.random(len(t)) >= drop)
     t = t[keep] + rng.normal(0.0, RANGE_NOISE, int(keep.sum())).astype(np.float32)
     xyz = velo_rays.reshape(3, -1)[:, keep] * t
-    scan = np.ascontiguousarray(np.vstack([xyz, np.clip(reflectance[keep], 0.0, 1.0)]).T, dtype=np.float32)
+    reflectance = camera.lidar_reflectance(reflectance[keep]) if config.realism else np.clip(reflectance[keep], 0.0, 1.0)
+    scan = np.ascontiguousarray(np.vstack([xyz, reflectance]).T, dtype=np.float32)
     return scan, ids[keep]
 
 
@@ -167,8 +171,10 @@ def _image(world: SequenceWorld, T_world_velo: np.ndarray, rng: np.random.Genera
     image = shading.albedo(world.palette, ids, kind, grain) * (light * haze)[:, None]
     image += shading.SKY_HORIZON * (1.0 - haze)[:, None]
     sky = np.flatnonzero(ids == 0)
-    image[sky] = shading.sky(rays.direction[2].ravel()[sky])
+    image[sky] = shading.sky(rays.direction[2].ravel()[sky]) * (camera.sky_gain(rng) if config.realism else 1.0)
     image = image.reshape(config.height, config.width, 3)
+    if config.realism:
+        return camera.expose(image, (hit != 0).reshape(config.height, config.width), world.calibration.K, rng), hit, depth
     # A lens does not resolve single-pixel aliasing; sensor noise keeps flat areas from being exactly flat.
     image = cv2.GaussianBlur(image, (3, 3), 0.6)
     image += (rng.random((config.height, config.width, 1), dtype=np.float32) - np.float32(0.5)) * np.float32(0.04)

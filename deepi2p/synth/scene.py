@@ -35,6 +35,7 @@ class Material(IntEnum):
     TRUNK = 7
     CROWN = 8
     WHEELS = 9
+    PERSON = 10
 
 
 @dataclass(frozen=True)
@@ -125,12 +126,15 @@ def street_grid(seed: int, sequence: int, extent: float) -> tuple[Streets, Stree
 @dataclass(frozen=True)
 class Density:
     """How full the streets are, each in [0, 1]: the chance that a building plot,
-    a parking slot, a tree spot or a pole spot is occupied."""
+    a parking slot, a tree spot, a pole spot or a clutter spot (a hedge, a sign,
+    a pedestrian or a bin on the sidewalk; every 12 m of a lane, a vehicle standing in
+    a driving lane) is occupied."""
 
     buildings: float = 0.9
     cars: float = 0.5
     trees: float = 0.5
     poles: float = 0.5
+    clutter: float = 0.0
 
 
 class _Builder:
@@ -279,6 +283,94 @@ def _block(b: _Builder, rng: np.random.Generator, x0, x1, y0, y1, parking, densi
                 b.box(lo, hi, material, colour, shine)
 
 
+_SIGN_COLOURS = [(0.75, 0.1, 0.1), (0.1, 0.25, 0.7), (0.9, 0.9, 0.88), (0.9, 0.75, 0.1)]
+
+
+def _clutter(b: _Builder, rng: np.random.Generator, x0, x1, y0, y1, density: float) -> None:
+    """Sidewalk clutter of the block between kerbs ``[x0, x1] x [y0, y1]``, every
+    ~7 m along each kerb with chance ``density``: hedges at the back of the
+    walk, signs, pedestrians and bins near the kerb."""
+    for kerb, (a, c), axis, outward in ((x0, (y0, y1), 0, -1), (x1, (y0, y1), 0, 1),
+                                        (y0, (x0, x1), 1, -1), (y1, (x0, x1), 1, 1)):
+        def point(across, along):
+            return (kerb + outward * across, along) if axis == 0 else (along, kerb + outward * across)
+
+        for along in np.arange(a + 4, c - 4, 7.0) + rng.uniform(-2.5, 2.5):
+            if rng.random() >= density:
+                continue
+            kind = rng.choice(4, p=[0.3, 0.2, 0.35, 0.15])
+            if kind == 0:  # a hedge along the back of the walk
+                length, across = rng.uniform(2.0, 6.0), -rng.uniform(2.4, 3.0)
+                (ax, ay), (bx, by) = point(across - 0.4, along), point(across + 0.4, along + length)
+                green = _hsv(rng.uniform(0.22, 0.33), rng.uniform(0.5, 0.8), rng.uniform(0.2, 0.4))
+                b.box((min(ax, bx), min(ay, by), 0.15), (max(ax, bx), max(ay, by), rng.uniform(0.8, 1.8)),
+                      Material.CROWN, green, rng.uniform(0.8, 1.2))
+            elif kind == 1:  # a sign: a post and a plate facing the street
+                px, py = point(-0.35, along)
+                top = rng.uniform(2.0, 2.8)
+                b.cylinder(px, py, 0.04, 0.0, top, Material.POLE, (0.5, 0.5, 0.52))
+                half = rng.uniform(0.25, 0.45)
+                lo = (px - 0.03, py - half) if axis == 0 else (px - half, py - 0.03)
+                hi = (px + 0.03, py + half) if axis == 0 else (px + half, py + 0.03)
+                b.box((*lo, top), (*hi, top + 2 * half), Material.POLE,
+                      _SIGN_COLOURS[rng.integers(len(_SIGN_COLOURS))], 1.6)
+            elif kind == 2:  # a pedestrian: a body and a head
+                px, py = point(-rng.uniform(0.8, 2.2), along)
+                height = rng.uniform(1.5, 1.9)
+                clothes = _hsv(rng.random(), rng.uniform(0.0, 0.6), rng.uniform(0.1, 0.7))
+                b.cylinder(px, py, rng.uniform(0.18, 0.26), 0.15, 0.15 + 0.87 * height, Material.PERSON, clothes)
+                b.sphere((px, py, 0.15 + 0.93 * height), 0.11, Material.PERSON, (0.6, 0.45, 0.35))
+            else:  # a bin
+                px, py = point(-0.6, along)
+                b.cylinder(px, py, rng.uniform(0.25, 0.35), 0.15, rng.uniform(0.9, 1.2), Material.POLE,
+                           _hsv(rng.uniform(0.0, 1.0), 0.5, 0.35))
+
+
+def _traffic(b: _Builder, rng: np.random.Generator, streets: Streets, cross: Streets, axis: int, near: np.ndarray,
+             radius: float, density: float) -> None:
+    """Vehicles standing in the driving lanes of ``streets`` (centre lines at
+    ``position`` on ``axis``, running along the other axis), one chance in
+    ``density`` every ~12 m of each lane, none at the ``cross`` streets'
+    junctions, none where the drive ``near (n, 2)`` passes (within 1.2 m of
+    its sides, 3 m of its ends) nor beyond ``radius`` of it: queued traffic
+    and oncoming cars, a fifth of them vans or lorries."""
+    lo_along, hi_along = cross.position[0], cross.position[-1]
+    for position, lane in zip(streets.position, streets.lane_width):
+        for side in (-1, 1):
+            across = position + side * lane / 2
+            for along in np.arange(lo_along, hi_along, 12.0) + rng.uniform(0, 12.0):
+                if rng.random() >= density:
+                    continue
+                truck = rng.random() < 0.2
+                length = rng.uniform(6.0, 11.0) if truck else rng.uniform(3.8, 4.8)
+                width = rng.uniform(2.2, 2.5) if truck else rng.uniform(1.65, 1.9)
+                height = rng.uniform(2.6, 3.6) if truck else rng.uniform(1.35, 1.55)
+                mid = along + length / 2
+                d_across, d_along = np.abs(near[:, axis] - across), np.abs(near[:, 1 - axis] - mid)
+                on_path = ((d_across < width / 2 + 1.2) & (d_along < length / 2 + 3.0)).any()
+                junction = np.abs(cross.position - mid) < cross.half_width + length / 2 + 1.0
+                if junction.any() or on_path or np.hypot(d_across, d_along).min() > radius:
+                    continue
+                colour = _CAR_COLOURS[rng.integers(len(_CAR_COLOURS))]
+                parts = [((across - width / 2, along, 0.3), (across + width / 2, along + length, 0.5 * height + 0.3),
+                          Material.CAR_BODY)]
+                if truck:  # a cab and a box body
+                    parts += [((across - width / 2, along, 0.5 * height + 0.3), (across + width / 2, along + 2.0, 0.8 * height),
+                               Material.CAR_CABIN),
+                              ((across - width / 2, along + 2.2, 0.5 * height + 0.3), (across + width / 2, along + length, height),
+                               Material.CAR_BODY)]
+                else:
+                    parts.append(((across - width / 2 + 0.08, along + 0.25 * length, 0.5 * height + 0.3),
+                                  (across + width / 2 - 0.08, along + 0.75 * length, height), Material.CAR_CABIN))
+                for wheel in (along + 0.8, along + length - 0.9):
+                    parts.append(((across - width / 2 - 0.02, wheel - 0.35, 0.0), (across + width / 2 + 0.02, wheel + 0.35, 0.7),
+                                  Material.WHEELS))
+                for lo, hi, material in parts:
+                    if axis == 1:  # the street runs along x: across is y
+                        lo, hi = (lo[1], lo[0], lo[2]), (hi[1], hi[0], hi[2])
+                    b.box(lo, hi, material, colour, rng.uniform(0.6, 1.6))
+
+
 def build_scene(seed: int, sequence: int, streets: tuple[Streets, Streets], near: np.ndarray, radius: float,
                 density: Density) -> Scene:
     """The blocks of the grid that come within ``radius`` of any of the points
@@ -297,4 +389,10 @@ def build_scene(seed: int, sequence: int, streets: tuple[Streets, Streets], near
                 continue
             parking = (sx.parking[i], sx.parking[i + 1], sy.parking[j], sy.parking[j + 1])
             _block(b, np.random.default_rng([seed, sequence, 13, i, j]), x0, x1, y0, y1, parking, density)
+            if density.clutter:
+                # Its own stream: a world without clutter stays the world it always was.
+                _clutter(b, np.random.default_rng([seed, sequence, 17, i, j]), x0, x1, y0, y1, density.clutter)
+    if density.clutter:
+        _traffic(b, np.random.default_rng([seed, sequence, 19]), sx, sy, 0, near, radius, density.clutter)
+        _traffic(b, np.random.default_rng([seed, sequence, 23]), sy, sx, 1, near, radius, density.clutter)
     return b.freeze(sx, sy)

@@ -152,6 +152,7 @@ def finish(scene: Scene, points: np.ndarray, normals: np.ndarray, object_id: np.
     out[material == Material.CAR_BODY] = Finish.PAINTWORK
     out[material == Material.WHEELS] = Finish.RUBBER
     out[material == Material.POLE] = Finish.METAL
+    out[material == Material.PERSON] = Finish.PAINTWORK
     out[material == Material.TRUNK] = Finish.BARK
     crown = np.flatnonzero(material == Material.CROWN)
     out[crown] = Finish.LEAVES
