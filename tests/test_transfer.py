@@ -11,6 +11,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 import torch
+from lightning.pytorch import LightningModule, Trainer, seed_everything
 from torch import nn
 
 from deepi2p.callbacks import InitWeights
@@ -88,10 +89,41 @@ def test_photometric_augmentation_changes_training_images_only(tiny_world):
                              photometric=PhotometricAugmentation(noise=0.1))
     assert dm.hparams["photometric"] == augment.config() | {"init_args": augment.settings | {"noise": 0.1}}
     assert as_photometric(dm.hparams["photometric"]).settings == dm.photometric.settings
-    for training, changed in ((True, True), (False, False)):
-        dm._trainer = SimpleNamespace(training=training)
-        batch = dm.on_after_batch_transfer({"image": image.clone(), "points": torch.zeros(4, 5, 3)}, 0)
-        assert (not torch.equal(batch["image"], image)) is changed
+    # Lightning calls the hook with the trainer attached: training batches come
+    # out changed, validation batches as they were.
+    def first_images(photometric):
+        seen = {}
+
+        class Probe(LightningModule):
+            def __init__(self) -> None:
+                super().__init__()
+                self.weight = nn.Parameter(torch.zeros(1))
+
+            def training_step(self, batch, batch_idx):
+                seen["train"] = batch["image"]
+                return (self.weight - 1.0).pow(2).sum()
+
+            def validation_step(self, batch, batch_idx):
+                seen["val"] = batch["image"]
+
+            def configure_optimizers(self):
+                return torch.optim.SGD(self.parameters(), lr=0.1)
+
+        seed_everything(0)
+        data = SyntheticDataModule(root=str(tiny_world), num_sequences=3, frames=6, num_workers=0, batch_size=2,
+                                   photometric=photometric)
+        trainer = Trainer(max_steps=1, limit_val_batches=1, num_sanity_val_steps=0, logger=False, enable_checkpointing=False,
+                          enable_progress_bar=False, enable_model_summary=False, accelerator="cpu")
+        probe = Probe()
+        trainer.fit(probe, datamodule=data)
+        trainer.validate(probe, datamodule=data, verbose=False)
+        return seen
+
+    plain, again, augmented = first_images(None), first_images(None), first_images(PhotometricAugmentation(noise=0.1))
+    torch.testing.assert_close(plain["train"], again["train"])  # so a difference below is the augmentation's
+    torch.testing.assert_close(augmented["val"], plain["val"])
+    assert (augmented["train"] - plain["train"]).abs().mean() > 0.02
+    assert augmented["train"].min() >= 0 and augmented["train"].max() <= 1
     with pytest.raises(ValueError, match="cutout"):
         PhotometricAugmentation(cutout=1.5)
 

@@ -52,8 +52,7 @@ class _PairDataModule(LightningDataModule):
 
     def on_after_batch_transfer(self, batch: dict, dataloader_idx: int) -> dict:
         """The photometric augmentation of training images, on the batch's device."""
-        trainer = getattr(self, "_trainer", None)
-        if self.photometric is not None and trainer is not None and trainer.training:
+        if self.photometric is not None and self.trainer is not None and self.trainer.training:
             batch["image"] = self.photometric(batch["image"])
         return batch
 
