@@ -4,7 +4,7 @@
 # protocol (yaw +-0.5 rad, +-3 m). The network is configs/synthetic.yaml's,
 # so the weights fit; InitWeights loads them before the first step.
 #   deepi2p fit --config configs/kitti_sample_finetune.yaml \
-#     --trainer.callbacks.checkpoint runs/synthetic/csv/version_0/checkpoints/final.ckpt
+#     --trainer.callbacks.init_args.checkpoint runs/synthetic/csv/version_0/checkpoints/final.ckpt
 #   deepi2p evaluate --ckpt_path runs/kitti_sample_finetune/csv/version_0/checkpoints/last.ckpt
 # (benchmarks/RESULTS.md, "Synthetic to real")
 seed_everything: 0
@@ -24,14 +24,15 @@ trainer:
         save_dir: runs/kitti_sample_finetune
         name: csv
   callbacks:
-    - class_path: deepi2p.callbacks.InitWeights
-      init_args:
-        checkpoint: runs/synthetic/csv/version_0/checkpoints/final.ckpt
     - class_path: deepi2p.callbacks.ModelCheckpoint
       init_args:
         save_last: true
         filename: step-{step}
     - class_path: deepi2p.callbacks.RunProgressBar
+    # last, so that --trainer.callbacks.init_args.checkpoint names its weights
+    - class_path: deepi2p.callbacks.InitWeights
+      init_args:
+        checkpoint: runs/synthetic/csv/version_0/checkpoints/final.ckpt
 model:
   class_path: deepi2p.models.DeepI2P
   init_args:

@@ -33,7 +33,18 @@ def print_config(capsys, *configs: str, extra: tuple[str, ...] = ()) -> dict:
 
 
 def test_every_config_file_is_covered():
-    assert sorted(p.name for p in CONFIGS.glob("*.yaml")) == sorted(BASE_CONFIGS + OVERLAYS + list(BASELINE_OVERLAYS))
+    assert sorted(p.name for p in CONFIGS.glob("*.yaml")) == sorted(
+        BASE_CONFIGS + OVERLAYS + list(BASELINE_OVERLAYS) + ["synthetic_to_real.yaml"])
+
+
+def test_the_synthetic_to_real_overlay_changes_the_world_and_the_images_only(capsys):
+    demo, real = print_config(capsys, "synthetic.yaml"), print_config(capsys, "synthetic.yaml", "synthetic_to_real.yaml")
+    assert real["model"] == demo["model"]
+    data = real["data"]["init_args"]
+    assert data["realism"] is True and data["clutter_density"] == 0.5 and data["root"] != demo["data"]["init_args"]["root"]
+    assert data["photometric"]["class_path"] == "deepi2p.datasets.PhotometricAugmentation"
+    assert {k: v for k, v in data.items() if k not in ("root", "realism", "clutter_density", "photometric")} == {
+        k: v for k, v in demo["data"]["init_args"].items() if k not in ("root", "realism", "clutter_density", "photometric")}
 
 
 @pytest.mark.parametrize("overlay", BASELINE_OVERLAYS)
@@ -81,7 +92,10 @@ def test_the_fine_tuning_config_takes_the_demos_network_and_holds_frames_out(cap
     data = tune["data"]["init_args"]
     assert data["preprocessing"] == demo["data"]["init_args"]["preprocessing"] | {"image_cache_mb": data["preprocessing"]["image_cache_mb"]}
     assert data["train_sequences"] == ["00:0-3"] and data["test_sequences"] == ["00:4-7"]
-    assert [c["class_path"] for c in tune["trainer"]["callbacks"]][0] == "deepi2p.callbacks.InitWeights"
+    # InitWeights last: the command line's `--trainer.callbacks.init_args.checkpoint` reaches it
+    tune = print_config(capsys, "kitti_sample_finetune.yaml", extra=("--trainer.callbacks.init_args.checkpoint", "other.ckpt"))
+    callbacks = {c["class_path"]: c.get("init_args", {}) for c in tune["trainer"]["callbacks"]}
+    assert callbacks["deepi2p.callbacks.InitWeights"] == {"checkpoint": "other.ckpt"}
 
 
 @pytest.mark.parametrize("config", ["kitti.yaml", "oxford.yaml"])

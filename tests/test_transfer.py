@@ -186,3 +186,19 @@ def test_domain_statistics_find_the_rings_of_a_scan(kitti_sample, tiny_world, tm
     assert len(s["points"]) == 2 and s["luma"].size > 0
     stats.figure({"a": s}, tmp_path / "f.png")
     assert (tmp_path / "f.png").stat().st_size > 1000
+
+
+def test_the_data_module_generates_the_world_it_is_configured_for(tmp_path, tiny_world):
+    import shutil
+
+    from deepi2p.synth.writer import sensor_settings
+
+    root = tmp_path / "kitti_like"
+    data = SyntheticDataModule(root=str(root), num_sequences=1, frames=2, realism=True, clutter_density=0.5, num_workers=0)
+    data.prepare_data()
+    assert sensor_settings(root) == (True, 0.5)
+    # A world made with other settings is refused rather than read as this one.
+    copy = tmp_path / "ideal"
+    shutil.copytree(tiny_world, copy)
+    with pytest.raises(DatasetError, match="realism=False, clutter_density=0.0, not the configured realism=True"):
+        SyntheticDataModule(root=str(copy), num_sequences=3, frames=6, realism=True, clutter_density=0.5).prepare_data()

@@ -216,6 +216,10 @@ class SyntheticDataModule(KittiDataModule):
             grid, so the three splits share no street. With fewer than three
             sequences, validation and test share the last one (a warning says so).
         cameras: camera 2 only by default: the world renders the left colour camera.
+        realism: generate the world with KITTI's camera and lidar response
+            (``deepi2p synth --realism``).
+        clutter_density: sidewalk clutter and standing traffic of a generated
+            world (``deepi2p synth --clutter-density``).
         num_workers: loader processes.
         kwargs: every other argument of :class:`KittiDataModule` (``pairing``,
             ``preprocessing``, ``augmentation``, ...), by name.
@@ -231,6 +235,8 @@ class SyntheticDataModule(KittiDataModule):
         val_sequences: list[str | int] | None = None,
         test_sequences: list[str | int] | None = None,
         cameras: list[int] = [2],
+        realism: bool = False,
+        clutter_density: float = 0.0,
         num_workers: int = 2,
         **kwargs,
     ) -> None:
@@ -257,14 +263,23 @@ class SyntheticDataModule(KittiDataModule):
         self.num_sequences = num_sequences
         self.frames = frames
         self.world_seed = world_seed
+        self.realism = realism
+        self.clutter_density = clutter_density
 
     def prepare_data(self) -> None:
-        from ..synth import generate
-        from ..synth.writer import has_depth
+        from ..synth import Density, SynthConfig, generate
+        from ..synth.writer import has_depth, sensor_settings
 
         root = Path(self.root)
         depth = self.options["depth"]
         if (root / "sequences").is_dir():
+            found = sensor_settings(root)
+            if found is not None and found != (self.realism, self.clutter_density):
+                raise DatasetError(
+                    f"{root}: this synthetic world was generated with realism={found[0]}, clutter_density={found[1]}, "
+                    f"not the configured realism={self.realism}, clutter_density={self.clutter_density}; point root at "
+                    f"another folder (it is generated there), or delete this one"
+                )
             if depth and not has_depth(root):
                 raise DatasetError(
                     f"{root}: this synthetic world has no depth maps, which depth=true needs; regenerate it with "
@@ -280,6 +295,7 @@ class SyntheticDataModule(KittiDataModule):
         generate(
             partial, sequences=self.num_sequences, frames=self.frames, seed=self.world_seed,
             resume=partial.exists(), workers=min(4, os.cpu_count() or 1), depth=depth,
+            config=SynthConfig(realism=self.realism, density=Density(clutter=self.clutter_density)),
         )  # fmt: skip
         root.parent.mkdir(parents=True, exist_ok=True)
         os.replace(partial, root)

@@ -147,6 +147,16 @@ def has_depth(root: str | Path) -> bool:
         return False
 
 
+def sensor_settings(root: str | Path) -> tuple[bool, float] | None:
+    """``(realism, clutter density)`` of the world in ``root`` (``None``: no
+    readable manifest); worlds written before those options have neither."""
+    try:
+        config = json.loads((Path(root) / MANIFEST).read_text())["config"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    return bool(config.get("realism", False)), float(config.get("density", {}).get("clutter", 0.0))
+
+
 def _prepare(out: Path, manifest: dict, overwrite: bool, resume: bool) -> None:
     """Check the output folder against overwrite / resume and make it ready; touches nothing outside ``out``."""
     if out.exists() and not out.is_dir():
