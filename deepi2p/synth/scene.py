@@ -1,5 +1,7 @@
 """Procedural street scenes: a Manhattan grid of roads with blocks, buildings,
-trees, poles and parked cars.
+trees, poles and parked cars, and optionally (``Density.clutter``) hedges,
+signs, pedestrians and bins on the sidewalks and vehicles standing in the
+driving lanes.
 
 World frame: metres, z up, the road surface is the plane z = 0. Every solid is
 an axis-aligned box, a vertical cylinder or a sphere, so the ray caster
