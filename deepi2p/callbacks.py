@@ -216,9 +216,8 @@ class InitWeights(Callback):
         state = torch.load(path, map_location=pl_module.device, weights_only=False).get("state_dict")
         if state is None:
             raise ValueError(f"InitWeights: {path} holds no state_dict (not a Lightning checkpoint)")
+        # A checkpoint's state_dict holds the network alone (the metrics' states are not persistent).
         missing, unexpected = pl_module.load_state_dict(state, strict=False)
-        # Metric states are not weights; a network that differs is an error.
-        missing = [k for k in missing if not k.startswith(("classification.", "registration.", "losses."))]
         if missing or unexpected:
             raise ValueError(f"InitWeights: {path} does not fit this model: missing {missing[:5]}, "
                              f"unexpected {unexpected[:5]} (of {len(missing)} / {len(unexpected)})")

@@ -139,20 +139,25 @@ def _manifest(seed: int, sequences: int, frames: int, config: SynthConfig, depth
     return manifest
 
 
+def read_manifest(root: str | Path) -> dict | None:
+    """The ``synth.json`` of the world in ``root``; ``None`` when it is missing or unreadable."""
+    try:
+        manifest = json.loads((Path(root) / MANIFEST).read_text())
+    except (OSError, ValueError):
+        return None
+    return manifest if isinstance(manifest, dict) else None
+
+
 def has_depth(root: str | Path) -> bool:
     """Whether the world in ``root`` was written with depth maps (``--depth``)."""
-    try:
-        return bool(json.loads((Path(root) / MANIFEST).read_text()).get("depth"))
-    except (OSError, ValueError):
-        return False
+    return bool((read_manifest(root) or {}).get("depth"))
 
 
 def sensor_settings(root: str | Path) -> tuple[bool, float] | None:
     """``(realism, clutter density)`` of the world in ``root`` (``None``: no
     readable manifest); worlds written before those options have neither."""
-    try:
-        config = json.loads((Path(root) / MANIFEST).read_text())["config"]
-    except (OSError, ValueError, KeyError, TypeError):
+    config = (read_manifest(root) or {}).get("config")
+    if not isinstance(config, dict):
         return None
     return bool(config.get("realism", False)), float(config.get("density", {}).get("clutter", 0.0))
 
@@ -166,10 +171,9 @@ def _prepare(out: Path, manifest: dict, overwrite: bool, resume: bool) -> None:
         write_atomic(out / MANIFEST, json.dumps(manifest, indent=2).encode())
         return
     if resume:
-        try:
-            previous = json.loads((out / MANIFEST).read_text())
-        except (OSError, ValueError):
-            raise FileExistsError(f"--resume: {out} has no readable {MANIFEST}, so it is not a run of deepi2p synth") from None
+        previous = read_manifest(out)
+        if previous is None:
+            raise FileExistsError(f"--resume: {out} has no readable {MANIFEST}, so it is not a run of deepi2p synth")
         changed = sorted(k for k in manifest.keys() | previous.keys() if previous.get(k) != manifest.get(k))
         if changed:
             raise ValueError(f"--resume: {out} was generated with different settings ({', '.join(changed)}); "
