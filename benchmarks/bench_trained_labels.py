@@ -1,6 +1,8 @@
 """Solver variants on a trained model's labels.
 
-Runs the model of a ``deepi2p fit`` checkpoint once over the test split, keeps
+Runs the model of a ``deepi2p fit`` checkpoint once over the validation split
+(``--split val``, the default: the variants are compared to choose one, so
+never on the test split; ``--split test`` reports a chosen one), keeps
 its frustum probabilities and grid cells, then solves every pair with each
 variant of ``bench_label_noise.VARIANTS`` (frustum labels: the probabilities,
 which the solver thresholds at 0.5) and of ``GRID_VARIANTS`` (grid labels,
@@ -42,8 +44,9 @@ from deepi2p.solvers.core import Dof
 MODEL_INPUTS = ("image", "points", "features", "nodes1", "nodes2", "K", "G_gt")
 
 
-def model_labels(config: str, ckpt_path: str, seed: int | None = None, keep_inputs: bool = False) -> dict:
-    """The test split's points, K, G_gt, true labels and the model's probabilities.
+def model_labels(config: str, ckpt_path: str, seed: int | None = None, keep_inputs: bool = False,
+                 split: str = "val") -> dict:
+    """The ``split``'s (``val`` or ``test``) points, K, G_gt, true labels and the model's probabilities.
 
     ``seed``: the data module's seed of the test draws (each frame's ``G_r`` and
     point sample), instead of the config's: another seed is another set of pairs.
@@ -56,13 +59,14 @@ def model_labels(config: str, ckpt_path: str, seed: int | None = None, keep_inpu
     objects = parser.instantiate(cfg)
     model, datamodule = objects.model, objects.data
     load_checkpoint(model, ckpt_path)
-    datamodule.setup("test")
+    datamodule.setup("validate" if split == "val" else "test")
+    loader = datamodule.val_dataloader() if split == "val" else datamodule.test_dataloader()
     model.eval()
     keep: dict[str, list] = {"points": [], "prob": [], "grid": [], "truth": [], "true_grid": [], "K": [], "G_gt": []}
     inputs = [key for key in MODEL_INPUTS if key not in keep] if keep_inputs else []  # kept as the batch has them
     keep.update({key: [] for key in inputs})
     with torch.no_grad():
-        for batch_idx, batch in enumerate(datamodule.test_dataloader()):
+        for batch_idx, batch in enumerate(loader):
             labels = predicted_labels(model(batch))
             for key, value in (("points", batch["points"]), ("prob", labels["frustum"].float()), ("grid", labels["grid"]),
                                ("truth", batch["frustum_label"].bool()), ("true_grid", batch["grid_label"]),
@@ -98,6 +102,8 @@ def main() -> None:
     parser.add_argument("--config", default="configs/synthetic.yaml")
     parser.add_argument("--ckpt_path", required=True)
     parser.add_argument("--batch_size", type=int, default=8)
+    parser.add_argument("--split", choices=("val", "test"), default="val",
+                        help="the split solved (default val: comparing variants chooses one)")
     parser.add_argument(
         "--seeds", type=int, nargs="*", default=None,
         help="seeds of the test draws (G_r, point sample), one test split each, all pooled: "
@@ -129,7 +135,7 @@ def main() -> None:
     if args.reclassify < 0:
         parser.error(f"--reclassify must be >= 0, got {args.reclassify}")
     keep_inputs = args.reclassify > 0
-    splits = [model_labels(args.config, args.ckpt_path, seed, keep_inputs) for seed in (args.seeds or [None])]
+    splits = [model_labels(args.config, args.ckpt_path, seed, keep_inputs, args.split) for seed in (args.seeds or [None])]
     data = {key: torch.cat([split[key] for split in splits]) for key in splits[0] if key not in ("image_size", "model")}
     data["image_size"] = splits[0]["image_size"]
     model = splits[0].get("model")

@@ -1,7 +1,8 @@
 # DeepI2P on KITTI Odometry, the paper's settings (Sec. 6, supplementary C.1):
 # 160 x 512 crops of the 0.5-scaled left colour camera, 20480 points with
-# intensity, pairs within 10 m, random yaw in [-pi, pi], sequences 00-08 train,
-# 09-10 test. Point --data.root at the folder holding sequences/ and poses/.
+# intensity, pairs within 10 m, random yaw in [-pi, pi]; sequences 00-07 train,
+# 08 validates (the checkpoints below are chosen on it; the paper trains on
+# 00-08), 09-10 test. Point --data.root at the folder holding sequences/ and poses/.
 #   deepi2p fit --config configs/kitti.yaml --data.root /data/kitti/odometry
 seed_everything: 0
 trainer:

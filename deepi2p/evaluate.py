@@ -8,7 +8,8 @@ checkpoint, or ``--oracle true`` to give the solvers the ground-truth labels
 
 - ``metrics.json``: per solver ``n``, ``rte_mean``, ``rte_std``, ``rte_median``,
   ``rre_mean``, ``rre_std``, ``rre_median``, ``rre_geodesic_mean``,
-  ``success_rate``, ``time_per_frame``; and ``frustum_accuracy`` and
+  ``success_rate`` (a failed solve is never a success), ``failure_rate`` (the
+  share of solves the solver reported as failed), ``time_per_frame``; and ``frustum_accuracy`` and
   ``frustum_iou`` (inside class) of the frustum labels the solvers were given
   (the model's predictions at 0.5, or the oracle labels after corruption);
 - ``per_sample.csv``: one row per pair and solver, with its identifiers, the
@@ -48,6 +49,7 @@ SUMMARY_KEYS = (
     "rre_geodesic_mean",
     "rre_geodesic_median",
     "success_rate",
+    "failure_rate",
 )
 
 
@@ -223,12 +225,13 @@ def trivial_baselines(datamodule, split: str = "test", seed: int = 0) -> dict:
 
 def format_table(summary: dict) -> str:
     """The metrics as a fixed-width table for the terminal."""
-    header = f"{'solver':<28} {'n':>5} {'RTE mean':>9} {'RTE med':>8} {'RRE mean':>9} {'RRE med':>8} {'success':>8} {'s/frame':>8}"
+    header = (f"{'solver':<28} {'n':>5} {'RTE mean':>9} {'RTE med':>8} {'RRE mean':>9} {'RRE med':>8} {'success':>8} "
+              f"{'failed':>7} {'s/frame':>8}")
     lines = [header, "-" * len(header)]
     for name, m in summary["solvers"].items():
         lines.append(
             f"{name:<28} {m['n']:>5d} {m['rte_mean']:>9.3f} {m['rte_median']:>8.3f} {m['rre_mean']:>9.3f} "
-            f"{m['rre_median']:>8.3f} {m['success_rate']:>8.1%} {m['time_per_frame']:>8.3f}"
+            f"{m['rre_median']:>8.3f} {m['success_rate']:>8.1%} {m['failure_rate']:>7.1%} {m['time_per_frame']:>8.3f}"
         )
     if summary.get("frustum_accuracy") is not None:
         lines.append(

@@ -114,7 +114,9 @@ def test_depth_errors_are_the_standard_ones():
     assert errors["delta1"].item() == pytest.approx(0.5)
 
 
-def test_the_depth_network_learns_the_ray_cast_depth(tiny_world):
+def test_the_depth_network_learns_the_ray_cast_depth(tiny_world, one_thread):
+    # 60 steps: at 30 the error sits at 0.24-0.26 depending on the CPU's
+    # kernels (AVX2 or AVX-512) and the thread count; at 60 it is 0.10-0.14 on both
     tiny = Preprocessing(num_points=256, image_size=(32, 128), crop_top=50, image_scale=0.125, num_nodes1=0, num_nodes2=0)
     dataset = KittiOdometry(tiny_world, ["00"], split="val", pairing="same_frame", cameras=[2], preprocessing=tiny, depth=True)
     batch = torch.utils.data.default_collate([dataset[i] for i in range(4)])
@@ -122,7 +124,7 @@ def test_the_depth_network_learns_the_ray_cast_depth(tiny_world):
     model = MonoDepthRegistration(DepthNet(decoder_channels=(8, 16, 32, 64, 128)), registrations=[])
     optimiser = torch.optim.Adam(model.parameters(), lr=2e-3)
     before = depth_errors(model(batch).detach(), batch["depth"], 80.0)["abs_rel"].mean()
-    for _ in range(30):
+    for _ in range(60):
         loss = model.training_losses(model(batch), batch)["loss"]
         optimiser.zero_grad()
         loss.backward()

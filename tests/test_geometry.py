@@ -161,10 +161,27 @@ def test_success_is_strictly_below_both_thresholds():
     assert registration_success(rte, rre).tolist() == [False, True, False, True]
 
 
+def test_a_failed_solve_is_never_a_success_and_keeps_its_errors():
+    # two pairs returned at the truth, one of them by a solve that failed (as
+    # a failed solver returns its prior: here the identity is the truth)
+    metric = RegistrationMetrics()
+    G = torch.eye(4).repeat(2, 1, 1)
+    metric.update(G, G, torch.tensor([True, False]))
+    far = make_pose(torch.eye(3), torch.tensor([10.0, 0.0, 0.0]))[None]
+    metric.update(far, torch.eye(4)[None], torch.tensor([False]))
+    result = metric.compute()
+    assert result["success_rate"].item() == pytest.approx(1 / 3)
+    assert result["failure_rate"].item() == pytest.approx(2 / 3)
+    # the failed solves' errors stay in the means, as returned
+    assert result["rte_mean"].item() == pytest.approx(10.0 / 3)
+    assert metric.per_sample()["solved"].tolist() == [True, False, False]
+
+
 @pytest.mark.filterwarnings("ignore:The ``compute`` method")
 def test_an_empty_metric_reports_nan_not_zero():
     metric = RegistrationMetrics()
     errors = metric.per_sample()
+    assert errors.pop("solved").shape == (0,)
     assert all(v.shape == (0,) and v.dtype == torch.float64 for v in errors.values())
     result = metric.compute()
     assert result["n"].item() == 0

@@ -91,7 +91,9 @@ def prepared(tmp_path_factory):
 def test_prepare_writes_the_reference_layout(prepared):
     _, out, world = prepared
     assert (out / "train.txt").read_text() == "2014-05-19-13-20-57\n"
-    assert (out / "val.txt").read_text() == "2014-06-26-09-24-58\n"
+    # two traversals: the last tests, none is left to validate
+    assert (out / "test.txt").read_text() == "2014-06-26-09-24-58\n"
+    assert (out / "val.txt").read_text() == ""
     assert not (out / "2014-12-10-18-10-50").exists() and not (out / "2014-12-16-18-44-24").exists()
 
     folder = out / "2014-05-19-13-20-57"
@@ -187,10 +189,10 @@ def test_oxford_pairs_are_within_range_and_match_the_poses(prepared):
         np.testing.assert_allclose((s["G_gt"].double() @ s["G_r"].double()).numpy(), expected, atol=1e-4)
         assert np.linalg.norm(expected[:3, 3]) < 10.0
         torch.testing.assert_close(s["G_r"][1, :3], torch.tensor([0.0, 1.0, 0.0], dtype=torch.float32))
-    val = Oxford(out, split="val", **SMALL)
-    assert {val[i]["sequence"] for i in range(len(val))} == {"2014-06-26-09-24-58"}
-    torch.testing.assert_close(val[4]["points"], val[4]["points"])
-    assert val[4]["image_frame"] == val[4]["image_frame"]
+    test = Oxford(out, split="test", **SMALL)
+    assert {test[i]["sequence"] for i in range(len(test))} == {"2014-06-26-09-24-58"}
+    torch.testing.assert_close(test[4]["points"], test[4]["points"])
+    assert test[4]["image_frame"] == test[4]["image_frame"]
 
     module = OxfordDataModule(str(out), batch_size=4, num_workers=0, preprocessing=replace(OXFORD_PREPROCESSING, num_points=128))
     module.datasets["train"] = Oxford(out, split="train", preprocessing=replace(SMALL["preprocessing"], num_points=128))
@@ -205,6 +207,7 @@ def write_layout(root: Path, clouds: int = 3, image_size=(960, 1280)) -> Path:
     (folder / "stereo" / "centre").mkdir(parents=True)
     (root / "train.txt").write_text("t\n")
     (root / "val.txt").write_text("t\n")
+    (root / "test.txt").write_text("t\n")
     ts = T0 + np.arange(clouds) * 1_000_000
     poses = np.stack([se3(2.0 * k, 0, 0, 0, 0, 0) for k in range(clouds)])
     for name, array in (("pc_timestamps", ts), ("pc_poses", poses), ("camera_timestamps", ts), ("camera_poses", poses)):

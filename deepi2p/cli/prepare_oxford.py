@@ -15,13 +15,14 @@ def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog=PROG,
         description="Build the Oxford RobotCar layout of DeepI2P (clouds every 2 m from 100 m of front "
-        "pushbroom scans, demosaiced centre images, poses, train.txt / val.txt) from the raw release.",
+        "pushbroom scans, demosaiced centre images, poses, train.txt / val.txt / test.txt) from the raw release.",
     )
     p.add_argument("--raw", type=Path, required=True, help="folder of raw traversals (and extrinsics/)")
     p.add_argument("--out", type=Path, required=True, help="output folder (the Oxford dataset root)")
     p.add_argument("--extrinsics", type=Path, help="robotcar-dataset-sdk extrinsics folder (default: RAW/extrinsics)")
     p.add_argument("--traversals", nargs="+", help="traversal names (default: every RAW subfolder with lms_front/)")
-    p.add_argument("--val", nargs="+", help="validation traversals (default: the last one, given two or more)")
+    p.add_argument("--val", nargs="+", help="validation traversals (default: the one before the last, given three or more)")
+    p.add_argument("--test", nargs="+", help="test traversals (default: the last one, given two or more)")
     p.add_argument("--poses", choices=("auto", "vo", "ins"), default="auto", help="pose source (auto: VO, else INS)")
     p.add_argument("--cloud-interval", type=float, default=2.0, help="metres between clouds (2)")
     p.add_argument("--accumulation", type=float, default=100.0, help="metres of scans per cloud (100)")

@@ -12,15 +12,16 @@ from __future__ import annotations
 import inspect
 import logging
 import os
+import warnings
 from pathlib import Path
 
 from lightning.pytorch import LightningDataModule
 from lightning.pytorch.overrides.distributed import UnrepeatedDistributedSampler
 from torch.utils.data import DataLoader, Dataset
 
-from .kitti import KittiOdometry, Pairing, sequence_names
+from .kitti import KittiOdometry, Pairing, overlapping_sequences, sequence_names
 from .kitti_io import DatasetError
-from .oxford import Oxford
+from .oxford import Oxford, read_traversal_list
 from .photometric import PhotometricAugmentation, as_photometric
 from .sample import OnError
 from .settings import (
@@ -35,7 +36,11 @@ from .settings import (
 
 log = logging.getLogger(__name__)
 
-KITTI_TRAIN = ["00", "01", "02", "03", "04", "05", "06", "07", "08"]
+# The paper trains on 00-08 and tests on 09-10; 08 (4071 frames, a sixth of
+# the training frames) is held back here to validate and choose checkpoints,
+# so that nothing is chosen on the test sequences.
+KITTI_TRAIN = ["00", "01", "02", "03", "04", "05", "06", "07"]
+KITTI_VAL = ["08"]
 KITTI_TEST = ["09", "10"]
 
 
@@ -71,7 +76,28 @@ class _PairDataModule(LightningDataModule):
     def _make(self, split: str) -> Dataset:
         raise NotImplementedError
 
+    def shared_frames(self) -> list[str]:
+        """What the validation split shares with the test split (sequences or
+        traversals, by name): empty when they are apart."""
+        raise NotImplementedError
+
+    def check_splits(self, stage: str | None) -> None:
+        """Validation and test must not share frames: choosing checkpoints on
+        the test split would report a chosen number as a test. An error when
+        fitting (validation then chooses), a warning otherwise (scoring a
+        checkpoint on any folder stays allowed)."""
+        shared = self.shared_frames()
+        if not shared:
+            return
+        message = (f"{self.root}: the validation split shares {', '.join(shared)} with the test split; "
+                   "validate on frames held back from both training and test")
+        if stage == "fit":
+            raise DatasetError(message)
+        warnings.warn(message, stacklevel=2)
+
     def setup(self, stage: str | None = None) -> None:
+        if stage in ("fit", "validate"):
+            self.check_splits(stage)
         splits = {"fit": ["train", "val"], "validate": ["val"], "test": ["test"], "predict": ["test"]}
         for split in splits.get(stage, ["train", "val", "test"]):
             if split not in self.datasets:
@@ -113,8 +139,8 @@ class _PairDataModule(LightningDataModule):
 
 class KittiDataModule(_PairDataModule):
     """KITTI Odometry for training and evaluation (paper, Sec. 6: sequences 00-08
-    train, 09-10 test). Samples are :class:`~deepi2p.datasets.kitti.KittiOdometry`'s
-    (``image (B, 3, 160, 512)``, ``points (B, 20480, 3)``, ...).
+    train, 09-10 test; here 00-07 train and 08 validates, see ``KITTI_VAL``).
+    Samples are :class:`~deepi2p.datasets.kitti.KittiOdometry`'s (``image (B, 3, 160, 512)``, ``points (B, 20480, 3)``, ...).
 
     Args:
         root: folder holding ``sequences/`` and ``poses/`` (the KITTI layout).
@@ -153,7 +179,7 @@ class KittiDataModule(_PairDataModule):
         root: str,
         pairing: Pairing = "nearby",
         train_sequences: list[str | int] = KITTI_TRAIN,
-        val_sequences: list[str | int] = KITTI_TEST,
+        val_sequences: list[str | int] = KITTI_VAL,
         test_sequences: list[str | int] = KITTI_TEST,
         cameras: list[int] = [2, 3],
         max_translation: float = 10.0,
@@ -191,6 +217,9 @@ class KittiDataModule(_PairDataModule):
             depth=depth,
             context_offsets=list(context_offsets),
         )
+
+    def shared_frames(self) -> list[str]:
+        return overlapping_sequences(self.sequences["val"], self.sequences["test"])
 
     def _make(self, split: str) -> KittiOdometry:
         draws = 1 if split == "train" else self.eval_draws
@@ -307,13 +336,14 @@ class SyntheticDataModule(KittiDataModule):
 
 class OxfordDataModule(_PairDataModule):
     """Oxford RobotCar prepared by ``deepi2p prepare-oxford`` (paper, Sec. 6):
-    ``train.txt`` traversals train, ``val.txt`` ones validate and test. Samples
+    ``train.txt`` traversals train, ``val.txt`` ones validate, ``test.txt`` ones test. Samples
     are :class:`~deepi2p.datasets.oxford.Oxford`'s (``image (B, 3, 384, 640)``, ...).
 
     Args:
         root: the prepared folder.
         train_traversals: overrides ``train.txt``.
-        val_traversals: overrides ``val.txt`` for validation and test.
+        val_traversals: overrides ``val.txt``.
+        test_traversals: overrides ``test.txt``.
         max_translation: largest camera distance of a pair (m).
         preprocessing: crop and scale, range, voxel grid, points, nodes (:class:`Preprocessing`;
             Oxford's by default: 384 x 640 from the frame less its bottom 160 rows at scale 0.5,
@@ -332,6 +362,7 @@ class OxfordDataModule(_PairDataModule):
         root: str,
         train_traversals: list[str] | None = None,
         val_traversals: list[str] | None = None,
+        test_traversals: list[str] | None = None,
         max_translation: float = 10.0,
         preprocessing: Preprocessing = OXFORD_PREPROCESSING,
         augmentation: Augmentation = OXFORD_AUGMENTATION,
@@ -345,7 +376,7 @@ class OxfordDataModule(_PairDataModule):
         self._save_settings()
         self.photometric = as_photometric(photometric)
         self.root = root
-        self.traversals = {"train": train_traversals, "val": val_traversals, "test": val_traversals}
+        self.traversals = {"train": train_traversals, "val": val_traversals, "test": test_traversals}
         self.options = dict(
             max_translation=max_translation,
             preprocessing=coerce(preprocessing, Preprocessing),
@@ -353,6 +384,14 @@ class OxfordDataModule(_PairDataModule):
             seed=seed,
             on_error=on_error,
         )
+
+    def shared_frames(self) -> list[str]:
+        def names(split: str) -> list[str]:
+            given = self.traversals[split]
+            path = Path(self.root) / f"{split}.txt"
+            return given if given is not None else read_traversal_list(path) if path.is_file() else []
+
+        return sorted(set(names("val")) & set(names("test")))
 
     def _make(self, split: str) -> Oxford:
         return Oxford(self.root, split=split, traversals=self.traversals[split], **self.options)

@@ -53,6 +53,25 @@ def split_sequence(name: str) -> tuple[str, tuple[int, int] | None]:
     return folder, (int(first), int(last))
 
 
+def overlapping_sequences(a: list[str | int], b: list[str | int]) -> list[str]:
+    """The sequences (with frame ranges) of ``a`` that share a frame with one
+    of ``b``: the same folder, and frame ranges that meet (no range: every frame).
+
+    >>> overlapping_sequences(["08", "00:0-3"], ["00:4-7", "09"])
+    []
+    >>> overlapping_sequences(["00:0-5"], ["00:4-7"])
+    ['00:0-5']
+    """
+    def spans(names: list[str | int]) -> list[tuple[str, str, tuple[int, int] | None]]:
+        return [(name, *split_sequence(name)) for name in sequence_names(names)]
+
+    def meet(x: tuple[int, int] | None, y: tuple[int, int] | None) -> bool:
+        return x is None or y is None or (x[0] <= y[1] and y[0] <= x[1])
+
+    others = spans(b)
+    return [name for name, folder, span in spans(a) if any(folder == f and meet(span, s) for _, f, s in others)]
+
+
 @dataclass
 class _Camera:
     K: np.ndarray  # (3, 3) intrinsics of image_<c>

@@ -1,7 +1,7 @@
 """Oxford RobotCar image / point-cloud pairs, read from the preprocessed layout of
 the reference implementation (written by ``deepi2p prepare-oxford``)::
 
-    ROOT/train.txt, ROOT/val.txt            traversal names, one a line
+    ROOT/train.txt, val.txt, test.txt       traversal names of each split, one a line
     ROOT/<traversal>/pc_timestamps.npy      (P,) int64 cloud timestamps (us)
     ROOT/<traversal>/pc_poses.npy           (P, 4, 4) camera -> origin, RobotCar axes
     ROOT/<traversal>/camera_timestamps.npy  (C,) int64 image timestamps (us)
@@ -51,7 +51,7 @@ class Oxford(PairDataset):
 
     Args:
         root: the prepared folder (``deepi2p prepare-oxford --out``).
-        split: ``train`` reads ``train.txt``; ``val`` and ``test`` read ``val.txt``.
+        split: ``train``, ``val`` or ``test``: reads ``train.txt``, ``val.txt`` or ``test.txt``.
         traversals: traversal names overriding the split's list.
         max_translation: largest camera distance of a pair (m).
         cloud_interval: distance between consecutive clouds (m), bounds the search.
@@ -86,7 +86,7 @@ class Oxford(PairDataset):
                 "build it from the raw RobotCar release with `deepi2p prepare-oxford`)"
             )
         if traversals is None:
-            traversals = read_traversal_list(self.root / ("train.txt" if split == "train" else "val.txt"))
+            traversals = read_traversal_list(self.root / f"{split}.txt")
         if not traversals:
             raise DatasetError(f"{self.root}: no traversals for split {split!r}")
         self.traversals = [_Traversal(self.root / name) for name in traversals]
@@ -161,9 +161,10 @@ class _Traversal:
 
 
 def read_traversal_list(path: Path) -> list[str]:
-    """Traversal names of ``train.txt`` / ``val.txt``, one a line."""
+    """Traversal names of ``train.txt`` / ``val.txt`` / ``test.txt``, one a line."""
     if not path.is_file():
-        raise DatasetError(f"{path}: traversal list not found")
+        raise DatasetError(f"{path}: traversal list not found (deepi2p prepare-oxford writes one per split; "
+                           "or write the split's traversal names into it, one a line)")
     return [line.strip() for line in path.read_text().splitlines() if line.strip()]
 
 

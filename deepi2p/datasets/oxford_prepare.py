@@ -313,12 +313,21 @@ def run(args: argparse.Namespace) -> int:
             prepared.append(name)
         elif prepare_traversal(folder, out, extrinsics, args):
             prepared.append(name)
-    val = args.val if args.val is not None else prepared[-1:] if len(prepared) > 1 else []
-    unknown = sorted(set(val) - set(prepared))
-    if unknown:
-        raise DatasetError(f"--val names traversals that were not prepared: {', '.join(unknown)}")
-    write_atomic(args.out / "train.txt", "".join(f"{n}\n" for n in prepared if n not in val).encode())
-    write_atomic(args.out / "val.txt", "".join(f"{n}\n" for n in val).encode())
-    log.info("%d traversals prepared in %s (%d for validation)", len(prepared), args.out, len(val))
+    # by default the last traversal tests and the one before it validates
+    # (given three or more): validation chooses checkpoints, never on the test's
+    test = args.test if args.test is not None else prepared[-1:] if len(prepared) > 1 else []
+    val = args.val if args.val is not None else prepared[-2:-1] if len(prepared) > 2 else []
+    for option, names in (("--val", val), ("--test", test)):
+        unknown = sorted(set(names) - set(prepared))
+        if unknown:
+            raise DatasetError(f"{option} names traversals that were not prepared: {', '.join(unknown)}")
+    shared = sorted(set(val) & set(test))
+    if shared:
+        raise DatasetError(f"--val and --test share {', '.join(shared)}: validation chooses checkpoints, so keep it apart from test")
+    for name, names in (("train", [n for n in prepared if n not in val and n not in test]), ("val", val), ("test", test)):
+        write_atomic(args.out / f"{name}.txt", "".join(f"{n}\n" for n in names).encode())
+    if not val:
+        log.warning("no validation traversal (fewer than three prepared): val.txt is empty")
+    log.info("%d traversals prepared in %s (%d for validation, %d for test)", len(prepared), args.out, len(val), len(test))
     return 0
 

@@ -3,7 +3,10 @@ torchmetrics ``Metric`` that accumulates them across batches and processes.
 
 ``P_diff = inv(G_pred) @ G_gt``; RTE is the norm of its translation, RRE the sum
 of the absolute 'xzy' Euler angles of its rotation (scipy), RRE geodesic its
-rotation angle. Failed solves are kept: a mean is over all pairs.
+rotation angle. Failed solves are kept: a mean is over all pairs, and a pair
+whose solver reported a failure is never a success, whatever pose it returned
+(a failed solve returns its prior, often the identity, which a small
+perturbation would otherwise score as registered).
 """
 
 from __future__ import annotations
@@ -17,6 +20,7 @@ from .transforms import invert
 
 SUCCESS_RTE = 2.0
 SUCCESS_RRE = 5.0
+ERRORS = ("rte", "rre", "rre_geodesic")
 
 
 def registration_errors(G_pred: torch.Tensor, G_gt: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -55,21 +59,33 @@ def _nearest_rotation(R: np.ndarray) -> np.ndarray:
 
 
 def registration_success(
-    rte: torch.Tensor, rre: torch.Tensor, max_rte: float = SUCCESS_RTE, max_rre: float = SUCCESS_RRE
+    rte: torch.Tensor, rre: torch.Tensor, max_rte: float = SUCCESS_RTE, max_rre: float = SUCCESS_RRE,
+    solved: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """Success mask: RTE < 2 m and RRE < 5 deg (DeepI2P / CorrI2P protocol)."""
-    return (rte < max_rte) & (rre < max_rre)
+    """Success mask: RTE < 2 m and RRE < 5 deg (DeepI2P / CorrI2P protocol),
+    and, when ``solved (B,)`` bool is given, only where the solver succeeded.
+
+    >>> registration_success(torch.tensor([0.5, 0.5, 3.0]), torch.tensor([1.0, 1.0, 1.0]),
+    ...                      solved=torch.tensor([True, False, True])).tolist()
+    [True, False, False]
+    """
+    success = (rte < max_rte) & (rre < max_rre)
+    return success if solved is None else success & solved.to(success.device).bool()
 
 
 class RegistrationMetrics(Metric):
     """Accumulates per-pair RTE / RRE / RRE geodesic and reports their mean, std,
     median and the success rate over every pair seen, on all processes.
 
-    ``update(G_pred (B, 4, 4), G_gt (B, 4, 4))``; ``compute()`` returns a dict with
-    ``n``, ``rte_mean``, ``rte_std``, ``rte_median``, the same for ``rre`` and
-    ``rre_geodesic``, and ``success_rate``. Per-pair errors stay available
-    through :meth:`per_sample` for histograms. Infinite errors (failed solves)
-    make the means infinite by design: a failure is never dropped.
+    ``update(G_pred (B, 4, 4), G_gt (B, 4, 4), solved (B,) bool = all True)``;
+    ``compute()`` returns a dict with ``n``, ``rte_mean``, ``rte_std``,
+    ``rte_median``, the same for ``rre`` and ``rre_geodesic``, ``success_rate``
+    (a pair whose solve failed is not a success) and ``failure_rate`` (the
+    share of failed solves). Per-pair errors (and ``solved``) stay available
+    through :meth:`per_sample` for histograms. A failed solve's errors are
+    those of the pose it returned, kept in the means; infinite errors
+    (non-finite poses) make the means infinite by design: a failure is never
+    dropped.
     """
 
     full_state_update = False
@@ -78,31 +94,39 @@ class RegistrationMetrics(Metric):
         super().__init__(**kwargs)
         self.max_rte = max_rte
         self.max_rre = max_rre
-        for name in ("rte", "rre", "rre_geodesic"):
+        for name in (*ERRORS, "solved"):
             self.add_state(name, default=[], dist_reduce_fx="cat")
 
-    def update(self, G_pred: torch.Tensor, G_gt: torch.Tensor) -> None:
+    def update(self, G_pred: torch.Tensor, G_gt: torch.Tensor, solved: torch.Tensor | None = None) -> None:
         errors = registration_errors(G_pred, G_gt)
         for name, value in errors.items():
             getattr(self, name).append(value)
+        if solved is None:
+            solved = torch.ones(len(G_gt), dtype=torch.bool)
+        self.solved.append(solved.detach().to(G_gt.device).bool())
 
     def per_sample(self) -> dict[str, torch.Tensor]:
-        """Per-pair errors ``(n,)`` seen so far (after a ``compute``, on all processes)."""
+        """Per-pair ``rte``, ``rre``, ``rre_geodesic`` ``(n,)`` float64 and
+        ``solved`` ``(n,)`` bool seen so far (after a ``compute``, on all processes)."""
         out = {}
-        for name in ("rte", "rre", "rre_geodesic"):
+        for name in (*ERRORS, "solved"):
             values = getattr(self, name)
             if isinstance(values, list):
-                values = torch.cat(values) if values else torch.zeros(0, dtype=torch.float64)
+                dtype = torch.bool if name == "solved" else torch.float64
+                values = torch.cat(values) if values else torch.zeros(0, dtype=dtype)
             out[name] = values
         return out
 
     def compute(self) -> dict[str, torch.Tensor]:
         errors = self.per_sample()
+        nan = torch.tensor(float("nan"))
         out: dict[str, torch.Tensor] = {"n": torch.tensor(float(errors["rte"].numel()))}
-        for name, values in errors.items():
-            out[f"{name}_mean"] = values.mean() if values.numel() else torch.tensor(float("nan"))
-            out[f"{name}_std"] = values.std(unbiased=False) if values.numel() else torch.tensor(float("nan"))
-            out[f"{name}_median"] = values.median() if values.numel() else torch.tensor(float("nan"))
-        success = registration_success(errors["rte"], errors["rre"], self.max_rte, self.max_rre)
-        out["success_rate"] = success.double().mean() if success.numel() else torch.tensor(float("nan"))
+        for name in ERRORS:
+            values = errors[name]
+            out[f"{name}_mean"] = values.mean() if values.numel() else nan
+            out[f"{name}_std"] = values.std(unbiased=False) if values.numel() else nan
+            out[f"{name}_median"] = values.median() if values.numel() else nan
+        success = registration_success(errors["rte"], errors["rre"], self.max_rte, self.max_rre, errors["solved"])
+        out["success_rate"] = success.double().mean() if success.numel() else nan
+        out["failure_rate"] = (~errors["solved"]).double().mean() if success.numel() else nan
         return out

@@ -13,6 +13,7 @@ from .regression import DirectRegression
 from .fusion import AttentionFusion, Fusion, NoFusion
 from .heads import FrustumHead, GridHead, PairContext
 from .image_encoders import (
+    EfficientNetLiteEncoder,
     ImageEncoder,
     ImageFeatures,
     ResNetEncoder,
@@ -34,6 +35,7 @@ __all__ = [
     "DepthNet",
     "MonoDepthRegistration",
     "DirectRegression",
+    "EfficientNetLiteEncoder",
     "FrustumHead",
     "Fusion",
     "GridHead",

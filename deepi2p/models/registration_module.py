@@ -108,11 +108,12 @@ class PairRecord:
         """One row per pair and solver: the pair's record with its ``rte``,
         ``rre``, ``rre_geodesic`` and ``success`` from ``errors`` (the metrics'
         per-pair errors, :attr:`RegistrationModule.registration_errors`, in the
-        order of the pairs)."""
+        order of the pairs); a pair whose solve failed is no success."""
         rows = []
         for name, pairs in self.pairs.items():
             error = errors[name]
-            success = registration_success(error["rte"], error["rre"])
+            solved = torch.tensor([pair["solver_success"] for pair in pairs], dtype=torch.bool)
+            success = registration_success(error["rte"], error["rre"], solved=solved)
             for i, pair in enumerate(pairs):
                 rows.append({
                     **pair,
@@ -166,7 +167,7 @@ class RegistrationModule(LightningModule):
         to the stage's metrics and :attr:`records`."""
         labels, results, seconds = self.solve(batch, out, batch_idx, labels=self.label_source)
         for name, result in results.items():
-            self.registration[stage][name].update(result.pose, batch["G_gt"])
+            self.registration[stage][name].update(result.pose, batch["G_gt"], result.success)
         self.records[stage].update(batch, labels, results, seconds, getattr(self, "solvers", []))
 
     def _log_losses(self, stage: str, losses: dict[str, torch.Tensor], batch_size: int) -> None:
@@ -250,6 +251,7 @@ class RegistrationModule(LightningModule):
                     f"{stage}/{name}/rre": result["rre_mean"].float(),
                     f"{stage}/{name}/rre_geodesic": result["rre_geodesic_mean"].float(),
                     f"{stage}/{name}/success": result["success_rate"].float(),
+                    f"{stage}/{name}/failure_rate": result["failure_rate"].float(),
                 }
             )
             metric.reset()

@@ -113,8 +113,11 @@ class CloudRegistration:
 
 class GroundTruthICP(CloudRegistration):
     """Point-to-point ICP (Open3D's) started at the true pose: the paper's
-    "GT-ICP", an upper bound for the depth-then-register family (a real
-    registration would not know where to start).
+    "GT-ICP", an oracle bound for the depth-then-register family (a real
+    registration would not know where to start). It uses the true pose twice:
+    as the start, and (``visible_only``) to choose the lidar points in view.
+    Too few points to register, or no correspondence (fitness 0), is a failed
+    solve: the identity if nothing was registered, never a success.
 
     Args:
         max_distances: correspondence distances (m) of the coarse-to-fine ICP
@@ -145,7 +148,8 @@ class GroundTruthICP(CloudRegistration):
             inside = frustum_labels(torch.from_numpy(source), torch.from_numpy(init), torch.from_numpy(K), image_size)
             source = source[inside.numpy()]
         if len(source) < 3 or len(target) < 3:
-            return np.asarray(init, dtype=np.float64), 0.0
+            # a failure, and not the true start it was given: the identity, as every solver fails
+            return np.eye(4), 0.0
         src, dst = point_cloud(source), point_cloud(target)
         pose, fitness = np.asarray(init, dtype=np.float64), 0.0
         for distance in self.max_distances:
