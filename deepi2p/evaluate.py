@@ -53,8 +53,70 @@ SUMMARY_KEYS = (
 )
 
 
+# The weights the repository ships (trained on the synthetic world alone):
+# what `deepi2p evaluate` and `deepi2p register` use when given no checkpoint.
+SHIPPED_WEIGHTS = Path(__file__).resolve().parent.parent / "weights" / "deepi2p_synthetic.ckpt"
+# SyntheticDataModule's settings of the world it generates, which KittiDataModule has not
+_WORLD_SETTINGS = ("num_sequences", "frames", "world_seed", "realism", "clutter_density")
+
+
+def shipped_weights() -> str:
+    """The path of the shipped weights, or a :class:`UserError` when this install has none."""
+    if not SHIPPED_WEIGHTS.is_file():
+        raise UserError(f"{SHIPPED_WEIGHTS}: the shipped weights are not in this install; give a checkpoint")
+    return str(SHIPPED_WEIGHTS)
+
+
+def checkpoint_config(checkpoint: dict, root: str | None = None) -> dict:
+    """The ``{"model", "data"}`` config that a ``deepi2p fit`` checkpoint was
+    trained with, from the settings it carries (its model's and data module's
+    hyperparameters), with the data's ``root`` replaced by ``root`` when given.
+    A synthetic-world data module whose ``root`` holds no generated world
+    (no ``synth.json``) becomes a :class:`~deepi2p.datasets.KittiDataModule`
+    with the same preprocessing and protocol: a real KITTI-layout folder is
+    read as KITTI, never generated into."""
+    from .synth.writer import read_manifest
+
+    def component(settings: dict | None, what: str) -> dict:
+        if not settings or "_class_path" not in settings:
+            raise UserError(f"the checkpoint holds no {what} settings (not saved by `deepi2p fit`): give --config")
+        init = {k: v for k, v in settings.items() if not k.startswith("_")}
+        return {"class_path": settings["_class_path"], "init_args": init}
+
+    model = component(checkpoint.get("hyper_parameters"), "model")
+    data = component(checkpoint.get("datamodule_hyper_parameters"), "data")
+    if root is not None:
+        data["init_args"]["root"] = root
+    if data["class_path"].endswith(".SyntheticDataModule") and read_manifest(data["init_args"]["root"]) is None:
+        data["class_path"] = "deepi2p.datasets.KittiDataModule"
+        for key in (*_WORLD_SETTINGS, "train_sequences", "val_sequences", "test_sequences"):
+            data["init_args"].pop(key, None)
+    return {"model": model, "data": data}
+
+
 class UserError(Exception):
     """Bad input from the user: printed as one line, exit status 2."""
+
+
+# what a weights-only checkpoint keeps of a training checkpoint
+_WEIGHTS_KEYS = ("state_dict", "hyper_parameters", "hparams_name", "datamodule_hyper_parameters",
+                 "datamodule_hparams_name", "deepi2p_solvers", "epoch", "global_step", "pytorch-lightning_version")
+
+
+def export_weights(ckpt_path: str, out: str, overwrite: bool = False) -> Path:
+    """Write the weights and settings of a ``deepi2p fit`` checkpoint to
+    ``out`` (no optimiser state, loops or callbacks: a third of the size),
+    which ``deepi2p evaluate`` and ``register`` read with no config file."""
+    target = Path(out)
+    if target.exists() and not overwrite:
+        raise UserError(f"{target} exists: pass overwrite=True to replace it")
+    checkpoint = read_checkpoint(ckpt_path)
+    kept = {key: checkpoint[key] for key in _WEIGHTS_KEYS if key in checkpoint}
+    buffer = io.BytesIO()
+    torch.save(kept, buffer)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    write_atomic(target, buffer.getvalue())
+    return target
 
 
 def check_device(name: str) -> torch.device:

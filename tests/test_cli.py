@@ -34,7 +34,71 @@ def print_config(capsys, *configs: str, extra: tuple[str, ...] = ()) -> dict:
 
 def test_every_config_file_is_covered():
     assert sorted(p.name for p in CONFIGS.glob("*.yaml")) == sorted(
-        BASE_CONFIGS + OVERLAYS + list(BASELINE_OVERLAYS) + ["synthetic_to_real.yaml"])
+        BASE_CONFIGS + OVERLAYS + list(BASELINE_OVERLAYS) + ["synthetic_to_real.yaml", "pretrained.yaml"])
+
+
+def test_the_pretrained_recipe_changes_the_image_encoder_world_and_schedule_only(capsys):
+    paper = print_config(capsys, "synthetic_paper.yaml")
+    recipe = print_config(capsys, "synthetic_paper.yaml", "pretrained.yaml")
+    encoder = recipe["model"]["init_args"].pop("image_encoder")
+    assert encoder["class_path"] == "deepi2p.models.EfficientNetLiteEncoder" and encoder["init_args"]["pretrained"]
+    paper["model"]["init_args"].pop("image_encoder")
+    assert recipe["model"]["init_args"].pop("lr_step_epochs") < paper["model"]["init_args"].pop("lr_step_epochs")
+    assert recipe["model"] == paper["model"]
+    data, base = recipe["data"]["init_args"], paper["data"]["init_args"]
+    assert data["realism"] is True and data["photometric"] is not None and data["root"] != base["root"]
+    changed = ("root", "realism", "clutter_density", "photometric")
+    assert {k: v for k, v in data.items() if k not in changed} == {k: v for k, v in base.items() if k not in changed}
+
+
+# every config's data module (overlays that change the data on their base), and the root it is tried on
+SPLIT_CONFIGS = {
+    ("kitti.yaml",): "world", ("synthetic.yaml",): "world", ("synthetic_paper.yaml",): "world",
+    ("synthetic.yaml", "synthetic_to_real.yaml"): "world", ("synthetic_paper.yaml", "pretrained.yaml"): "world",
+    ("kitti_sample_finetune.yaml",): "sample",
+}
+
+
+@pytest.fixture(scope="module")
+def wide_world(tmp_path_factory) -> Path:
+    """14 sequences of 2 frames: every sequence a config names (KITTI's 00-10, the paper world's 00-13)."""
+    from deepi2p.synth import generate
+
+    root = tmp_path_factory.mktemp("wide") / "world"
+    generate(root, sequences=14, frames=2, seed=5, progress=False)
+    return root
+
+
+@pytest.mark.parametrize("configs", list(SPLIT_CONFIGS), ids="+".join)
+def test_every_configs_validation_frames_are_apart_from_its_test_frames(configs, wide_world, kitti_sample, capsys):
+    from lightning.pytorch.cli import instantiate_class
+
+    data = print_config(capsys, *configs)["data"]
+    init = dict(data["init_args"], root=str(wide_world if SPLIT_CONFIGS[configs] == "world" else kitti_sample), num_workers=0)
+    if "realism" in init:  # the same splits on the one generated world
+        init.update(realism=False, clutter_density=0.0)
+    if SPLIT_CONFIGS[configs] == "world":
+        init["cameras"] = [2]  # the generated world renders camera 2 only
+    module = instantiate_class((), {"class_path": data["class_path"], "init_args": init})
+    module.setup("fit")
+    module.setup("test")
+
+    def frames(loader) -> set[tuple[str, int]]:
+        return {(sequence.name, int(frame)) for sequence in loader.dataset.sequences for frame in sequence.frames}
+
+    val, test = frames(module.val_dataloader()), frames(module.test_dataloader())
+    assert val and test and not val & test
+
+
+def test_fit_refuses_a_validation_split_that_shares_frames_with_test(tiny_world):
+    from deepi2p.datasets import DatasetError, KittiDataModule
+
+    module = KittiDataModule(str(tiny_world), pairing="same_frame", cameras=[2], train_sequences=["00"],
+                             val_sequences=["01:0-2"], test_sequences=["01:2-5"], num_workers=0)
+    with pytest.raises(DatasetError, match="shares 01:0-2 with the test split"):
+        module.setup("fit")
+    with pytest.warns(UserWarning, match="shares"):
+        module.setup("validate")
 
 
 def test_the_synthetic_to_real_overlay_changes_the_world_and_the_images_only(capsys):
@@ -341,11 +405,37 @@ def test_evaluate_without_checkpoint_or_oracle_is_a_usage_error(tmp_path, capsys
     code = main(["evaluate", "--config", str(CONFIGS / "synthetic.yaml"), "--output", str(tmp_path / "x")])
     assert code == 2
     assert "--ckpt_path" in capsys.readouterr().err
-    # a checkpoint outside a run folder and no --config: say which is missing
+    # a checkpoint outside a run folder and no --config: its own settings, or say what is missing
     (tmp_path / "loose.ckpt").write_bytes(b"")
     assert main(["evaluate", "--ckpt_path", str(tmp_path / "loose.ckpt"), "--output", str(tmp_path / "x")]) == 2
     err = capsys.readouterr().err
-    assert "give --config" in err and "loose.ckpt" in err
+    assert "not a readable checkpoint" in err and "loose.ckpt" in err
+    torch.save({"state_dict": {}}, tmp_path / "bare.ckpt")
+    assert main(["evaluate", "--ckpt_path", str(tmp_path / "bare.ckpt"), "--output", str(tmp_path / "x")]) == 2
+    assert "give --config" in capsys.readouterr().err
+
+
+def test_a_failed_solve_is_never_counted_as_a_success(kitti_sample, tmp_path, capsys):
+    # 8 points a scan: every solver fails, and with no perturbation the pose it
+    # falls back to (the identity) is the true one; still 0% success
+    out = tmp_path / "failed"
+    args = ["evaluate", "--config", str(CONFIGS / "kitti.yaml"), "--oracle", "true", "--output", str(out),
+            "--data.init_args.root", str(kitti_sample), "--data.init_args.pairing", "same_frame",
+            "--data.init_args.test_sequences", "[00]", "--data.init_args.cameras", "[2]",
+            "--data.init_args.num_workers", "0",
+            "--data.init_args.augmentation.rotation_range", "[0,0,0]",
+            "--data.init_args.augmentation.translation_range", "[0,0,0]",
+            "--data.init_args.preprocessing.num_points", "8",
+            "--data.init_args.preprocessing.num_nodes1", "4", "--data.init_args.preprocessing.num_nodes2", "2"]
+    assert main(args) == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert len(metrics["solvers"]) == 3
+    for name, entry in metrics["solvers"].items():
+        assert entry["rte_median"] < 1e-3, name  # the identity: the true pose
+        assert entry["success_rate"] == 0.0 and entry["failure_rate"] == 1.0, name
+    rows = list(csv.DictReader((out / "per_sample.csv").open()))
+    assert rows and not any(row["success"] == "True" and row["solver_success"] == "False" for row in rows)
+    assert "100.0%" in capsys.readouterr().out
 
 
 def test_evaluate_names_a_device_it_cannot_use(tmp_path, capsys):

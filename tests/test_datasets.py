@@ -209,7 +209,7 @@ def test_collate_and_datamodule_batches(world):
     assert batch["sequence"] == ["00", "00", "00"] and batch["cloud_frame"].tolist() == [0, 1, 2]
 
     module = KittiDataModule(
-        str(world), pairing="same_frame", train_sequences=["00"], val_sequences=["00"], test_sequences=["00"],
+        str(world), pairing="same_frame", train_sequences=["00"], val_sequences=["00:0-2"], test_sequences=["00:3-5"],
         cameras=[2], preprocessing=Preprocessing(num_points=128), batch_size=4, num_workers=0,
     )  # fmt: skip
     module.setup("fit")
@@ -237,11 +237,10 @@ def test_synthetic_datamodule_splits_and_cli_options(tmp_path):
         parser.parse_args(["--data.root", "DIR", "--data.pairing", "sideways"])
 
 
-def test_synthetic_datamodule_with_two_sequences_warns_that_val_is_test(caplog):
-    with caplog.at_level("WARNING", logger="deepi2p.datasets.datamodules"):
-        module = SyntheticDataModule("unused", num_sequences=2)
-    assert module.sequences == {"train": ["00"], "val": ["01"], "test": ["01"]}
-    assert "validation and test share sequences ['01']" in caplog.text
+def test_synthetic_datamodule_with_two_sequences_validates_and_tests_on_halves_of_the_last():
+    module = SyntheticDataModule("unused", num_sequences=2, frames=10)
+    assert module.sequences == {"train": ["00"], "val": ["01:0-4"], "test": ["01:5-9"]}
+    assert module.shared_frames() == []
 
 
 @pytest.mark.parametrize("config", ["synthetic.yaml", "synthetic_paper.yaml"])
@@ -494,10 +493,11 @@ def test_eval_draws_score_each_frame_under_several_fixed_perturbations(world):
     assert torch.equal(copies[0]["G_r"], once[1]["G_r"])  # the first copy is the one-draw split
     assert not torch.allclose(copies[1]["G_r"], copies[0]["G_r"]) and not torch.allclose(copies[2]["G_r"], copies[1]["G_r"])
     assert torch.equal(thrice[1 + n]["G_r"], copies[1]["G_r"])  # each copy's draw is fixed
-    data = KittiDataModule(str(world), pairing="same_frame", train_sequences=["00"], val_sequences=["00"],
-                           test_sequences=["00"], num_workers=0, eval_draws=2, **SMALL)  # fmt: skip
+    data = KittiDataModule(str(world), pairing="same_frame", train_sequences=["00"], val_sequences=["00:0-2"],
+                           test_sequences=["00:3-5"], num_workers=0, eval_draws=2, **SMALL)  # fmt: skip
     data.setup("fit")
     data.setup("test")
-    assert len(data.datasets["train"]) == n and len(data.datasets["val"]) == len(data.datasets["test"]) == 2 * n
+    # val and test hold half the frames each, twice
+    assert len(data.datasets["train"]) == n and len(data.datasets["val"]) == len(data.datasets["test"]) == 2 * (n // 2)
     with pytest.raises(ValueError, match="draws"):
         KittiOdometry(world, ["00"], split="test", draws=0, **SMALL)

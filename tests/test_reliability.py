@@ -39,7 +39,7 @@ def kitti_config(tmp_path: Path, root: Path, **data) -> Path:
     config["trainer"].update(max_steps=2, limit_val_batches=1, enable_progress_bar=False, logger=False,
                              callbacks=[], enable_checkpointing=False, default_root_dir=str(tmp_path / "runs"))
     init = {k: v for k, v in config["data"]["init_args"].items() if k not in ("num_sequences", "frames")}
-    init.update({"root": str(root), "train_sequences": ["00"], "val_sequences": ["01"], "test_sequences": ["01"],
+    init.update({"root": str(root), "train_sequences": ["00"], "val_sequences": ["01"], "test_sequences": ["02"],
                  "cameras": [2], "preprocessing": {**init["preprocessing"], "num_points": 1024}, "batch_size": 2, "num_workers": 0,
                  **data})  # fmt: skip
     config["data"] = {"class_path": "deepi2p.datasets.KittiDataModule", "init_args": init}

@@ -12,6 +12,8 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
+import yaml
+
 from jsonargparse import ActionConfigFile, ArgumentParser
 from lightning.pytorch import LightningDataModule, LightningModule
 
@@ -20,10 +22,13 @@ from ..solvers import OracleLabels
 from ..evaluate import (
     UserError,
     check_device,
+    checkpoint_config,
     evaluate,
     format_table,
     load_checkpoint,
+    read_checkpoint,
     run_config,
+    shipped_weights,
     write_outputs,
 )
 from .errors import Parser
@@ -73,14 +78,26 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     if not any(a.split("=")[0] in ("--config", "--model", "--data", "-h", "--help", "--print_config") for a in argv):
         ckpt_path = _flag(argv, "--ckpt_path")
-        saved = run_config(ckpt_path) if ckpt_path else None
-        if saved is None:
-            beside = f"; no config.yaml in the run folder of {ckpt_path}" if ckpt_path else ""
-            print(f"deepi2p evaluate: error: give --config CONFIG (the config of `deepi2p fit`){beside}", file=sys.stderr)
+        try:
+            if ckpt_path is None and _flag(argv, "--oracle") in (None, "false", "False"):
+                ckpt_path = shipped_weights()
+                print(f"deepi2p evaluate: no --ckpt_path: the shipped weights {ckpt_path}")
+                argv = ["--ckpt_path", ckpt_path, *argv]
+            saved = run_config(ckpt_path) if ckpt_path else None
+            if saved is not None:
+                print(f"deepi2p evaluate: using the run's config {saved}")
+                config = str(saved)
+            elif ckpt_path is not None:
+                # the settings the checkpoint carries; a real folder is read as KITTI
+                settings = checkpoint_config(read_checkpoint(ckpt_path), _flag(argv, "--data.init_args.root"))
+                config = yaml.safe_dump(settings)
+            else:
+                raise UserError("give --config CONFIG (the config of `deepi2p fit`) with --oracle true")
+        except UserError as error:
+            print(f"deepi2p evaluate: error: {error}", file=sys.stderr)
             return 2
-        # the run's own config first, so the command line still overrides it
-        print(f"deepi2p evaluate: using the run's config {saved}")
-        argv = ["--config", str(saved), *argv]
+        # the config first, so the command line still overrides it
+        argv = ["--config", config, *argv]
     cfg = parser.parse_args(argv)
     output = Path(cfg.output)
     if cfg.ckpt_path is not None or cfg.oracle:

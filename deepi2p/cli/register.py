@@ -12,7 +12,7 @@ from jsonargparse import ArgumentParser
 from jsonargparse.typing import NonNegativeInt, PositiveFloat
 
 from ..datasets.kitti_io import DatasetError
-from ..evaluate import UserError, check_device, read_checkpoint
+from ..evaluate import SHIPPED_WEIGHTS, UserError, check_device, read_checkpoint
 from ..register import (
     DEFAULT_SOLVER,
     PREPROCESSING,
@@ -55,7 +55,9 @@ def build_parser() -> ArgumentParser:
     parser.add_argument("--points", type=Optional[str], default=None, help="point cloud: .bin (KITTI), .npy (P x 3|4) or .ply (required unless every --pairs row names one)")
     parser.add_argument("--calib", type=str, required=True, help="KITTI calib.txt, or 9 numbers (K) / 12 numbers (P)")
     parser.add_argument("--camera", type=int, default=2, help="which P<camera> of a KITTI calib.txt")
-    parser.add_argument("--ckpt", type=str, required=True, help="DeepI2P checkpoint of `deepi2p fit`")
+    parser.add_argument("--ckpt", type=Optional[str], default=None,
+                        help="DeepI2P checkpoint of `deepi2p fit` (default: the shipped weights/deepi2p_synthetic.ckpt, "
+                        "trained on the synthetic world alone)")
     parser.add_subclass_arguments(
         PoseSolver, "solver", default=DEFAULT_SOLVER,
         help="the pose solver (default: the one the checkpoint validated best, else the KITTI / Oxford configs' "
@@ -134,6 +136,9 @@ def parse_arguments(argv: list[str]):
     later, where a bad path is reported), and why that solver (None: given)."""
     parser = build_parser()
     ckpt_path, checkpoint, solver_source = _argument(argv, "--ckpt"), None, None
+    if ckpt_path is None and SHIPPED_WEIGHTS.is_file():
+        ckpt_path = str(SHIPPED_WEIGHTS)
+        argv = [*argv, "--ckpt", ckpt_path]
     given_class = _argument(argv, "--solver")
     if given_class is not None:
         # a class named on the command line starts from its own defaults
@@ -185,6 +190,8 @@ def main(argv: list[str] | None = None) -> int:
             solver = solver.solver
         if cfg.reclassify:
             solver = Reclassified(solver, cfg.reclassify, None if cfg.reclassify_radius == "full" else cfg.reclassify_radius)
+        if cfg.ckpt is None:
+            raise UserError("give --ckpt CHECKPOINT (this install has no shipped weights)")
         if checkpoint is None:
             checkpoint = read_checkpoint(cfg.ckpt)
         try:

@@ -243,7 +243,8 @@ class SyntheticDataModule(KittiDataModule):
         test_sequences: defaults to the last generated sequence, used for
             nothing but the reported numbers. Each sequence is its own street
             grid, so the three splits share no street. With fewer than three
-            sequences, validation and test share the last one (a warning says so).
+            sequences, the last one's first half of frames validates and its
+            second half tests.
         cameras: camera 2 only by default: the world renders the left colour camera.
         realism: generate the world with KITTI's camera and lidar response
             (``deepi2p synth --realism``).
@@ -275,7 +276,9 @@ class SyntheticDataModule(KittiDataModule):
         if num_sequences >= 3:
             train, val, test = names[:-2], names[-2:-1], names[-1:]
         else:
-            train, val, test = names[:-1] or names, names[-1:], names[-1:]
+            # the last sequence's first half validates and its second half tests
+            half, last = frames // 2, names[-1]
+            train, val, test = names[:-1] or names, [f"{last}:0-{max(half - 1, 0)}"], [f"{last}:{half}-{frames - 1}"]
         super().__init__(
             root,
             train_sequences=train_sequences if train_sequences is not None else train,
@@ -286,9 +289,6 @@ class SyntheticDataModule(KittiDataModule):
             **kwargs,
         )
         self._save_settings()
-        if set(self.sequences["val"]) & set(self.sequences["test"]):
-            log.warning("validation and test share sequences %s: a choice made on validation is then "
-                        "made on the test split too", sorted(set(self.sequences["val"]) & set(self.sequences["test"])))
         self.num_sequences = num_sequences
         self.frames = frames
         self.world_seed = world_seed
