@@ -55,6 +55,7 @@ def no_network():
     socket.socket.connect, socket.socket.connect_ex, socket.getaddrinfo = connect, connect_ex, getaddrinfo
 
 KITTI_SAMPLE = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "kitti_real_sample"
+KITTI_DEV = KITTI_SAMPLE.with_name("kitti_real_dev")
 
 
 @pytest.fixture
@@ -77,6 +78,18 @@ def kitti_sample() -> Path:
             pytest.fail(f"{message}: CI runs every real-data test")
         pytest.skip(message)
     return KITTI_SAMPLE
+
+
+@pytest.fixture(scope="session")
+def kitti_dev() -> Path:
+    """The shared 21 real KITTI frames of 20 places (../shared/data/kitti_real_dev):
+    one sequence per place, no poses."""
+    if not (KITTI_DEV / "sequences" / "00" / "calib.txt").is_file():
+        message = f"real KITTI development frames not found at {KITTI_DEV} (they live in ../shared beside the checkout)"
+        if os.environ.get("CI"):
+            pytest.fail(f"{message}: CI runs every real-data test")
+        pytest.skip(message)
+    return KITTI_DEV
 
 
 @pytest.fixture(scope="session")

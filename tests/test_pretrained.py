@@ -2,11 +2,17 @@
 
 from __future__ import annotations
 
+import json
+import math
+import re
+from pathlib import Path
+
 import cv2
 import pytest
 import torch
 import torchvision
 
+from deepi2p.evaluate import SHIPPED_WEIGHTS, checkpoint_config, load_checkpoint, read_checkpoint
 from deepi2p.models import EfficientNetLiteEncoder
 from deepi2p.models.image_encoders import EfficientNetLite0, efficientnet_lite0_weights_path, without_pretrained_weights
 
@@ -64,3 +70,52 @@ def test_a_checkpoint_rebuild_does_not_read_the_imagenet_weights():
     with without_pretrained_weights():
         encoder = EfficientNetLiteEncoder()
     assert not torch.equal(encoder.net._conv_stem.weight, EfficientNetLiteEncoder().net._conv_stem.weight)
+
+
+def readme_sample_iou() -> float:
+    """The inside-class IoU that README's "Pretrained weights" section states for the shared sample."""
+    text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    found = re.search(r"shared sample \(8 frames, 32 pairs\) \| ([\d.]+)% \|", text)
+    assert found, "README states no shared-sample IoU for the shipped weights"
+    return float(found.group(1))
+
+
+def test_the_shipped_weights_label_the_shared_sample_at_the_readme_iou(kitti_sample, one_thread):
+    from lightning.pytorch.cli import instantiate_class
+
+    config = checkpoint_config(read_checkpoint(str(SHIPPED_WEIGHTS)), str(kitti_sample))
+    assert config["data"]["class_path"] == "deepi2p.datasets.KittiDataModule"  # a real folder is read as KITTI
+    config["data"]["init_args"].update(test_sequences=["00"], cameras=[2], eval_draws=4, num_workers=0)
+    config["model"]["init_args"]["solvers"] = []
+    with without_pretrained_weights():
+        model = instantiate_class((), config["model"])
+    load_checkpoint(model, str(SHIPPED_WEIGHTS))
+    data = instantiate_class((), config["data"])
+    data.setup("test")
+    intersection = union = 0
+    with torch.no_grad():
+        for batch in data.test_dataloader():
+            inside = model.eval()(batch)["frustum_logits"].argmax(1).bool()
+            truth = batch["frustum_label"].bool()
+            intersection += int((inside & truth).sum())
+            union += int((inside | truth).sum())
+    assert union and abs(100 * intersection / union - readme_sample_iou()) < 3.0
+
+
+@pytest.mark.slow
+def test_the_shipped_weights_score_real_places_without_poses_from_the_command_line(kitti_dev, tmp_path, capsys):
+    # the README's command as written, with no checkpoint (the shipped one) and
+    # no config (its settings), on five of the development places
+    from deepi2p.cli import main
+
+    out = tmp_path / "dev"
+    assert main(["evaluate", "--data.init_args.root", str(kitti_dev), "--data.init_args.pairing", "same_frame",
+                 "--data.init_args.cameras", "[2]", "--data.init_args.test_sequences", "[00,05,10,15,20]",
+                 "--data.init_args.eval_draws", "4",
+                 "--data.init_args.augmentation.rotation_range", f"[0,{math.pi},0]",
+                 "--data.init_args.augmentation.translation_range", "[10,0,10]",
+                 "--data.init_args.num_workers", "0", "--output", str(out)]) == 0
+    assert "the shipped weights" in capsys.readouterr().out
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["checkpoint"] == str(SHIPPED_WEIGHTS) and 0.5 < metrics["frustum_accuracy"] <= 1.0
+    assert [entry["n"] for entry in metrics["solvers"].values()] == [20] * len(metrics["solvers"])
