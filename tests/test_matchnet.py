@@ -165,6 +165,12 @@ def test_solve_gives_finite_poses_and_a_checkpoint_gives_the_same_descriptors(ti
     B = len(batch["image"])
     assert result.pose.shape == (B, 4, 4) and torch.isfinite(result.pose).all()
     assert result.success.shape == (B,) and result.success.dtype == torch.bool
+    # a failed solve says so and returns the identity; a solved one a rigid pose
+    eye = torch.eye(4, dtype=result.pose.dtype)
+    assert all(torch.equal(pose, eye) for pose in result.pose[~result.success])
+    R = result.pose[result.success, :3, :3].double()
+    torch.testing.assert_close(R.transpose(1, 2) @ R, torch.eye(3, dtype=torch.float64).expand_as(R), atol=1e-4, rtol=0)
+    assert (torch.linalg.det(R) > 0).all()
     assert all(len(k) > 0 for k in out["keypoints_3d"]) and all(len(k) > 0 for k in out["keypoints_2d"])
 
     path = tmp_path / "matchnet.ckpt"

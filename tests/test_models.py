@@ -610,5 +610,11 @@ def test_evaluate_runs_the_modules_own_test_loop(tiny_world):
         for key, logged_key in (("success_rate", "success"), ("rte_mean", "rte"), ("rre_mean", "rre")):
             assert entry[key] == pytest.approx(float(logged[f"test/{name}/{logged_key}"]), rel=1e-5), (name, key)
     assert len(rows) == pairs * len(model.solvers)
+    # the per-pair rows (scored apart from the metric) agree with the summary
+    for name, entry in summary["solvers"].items():
+        mine = [row for row in rows if row["solver"] == name]
+        assert entry["success_rate"] == pytest.approx(sum(row["success"] for row in mine) / pairs)
+        assert entry["failure_rate"] == pytest.approx(sum(not row["solver_success"] for row in mine) / pairs)
+        assert entry["rte_mean"] == pytest.approx(sum(row["rte"] for row in mine) / pairs)
     assert 0.9 < summary["frustum_accuracy"] < 1.0  # the oracle's labels after 5% flips
     assert first["frustum"].shape == first["batch"]["frustum_label"].shape

@@ -70,8 +70,8 @@ def test_clutter_stands_beside_the_drive_never_on_it(frames):
     for x, y, _ in path:
         inside = (lo[:, 0] < x + 1.0) & (hi[:, 0] > x - 1.0) & (lo[:, 1] < y + 1.0) & (hi[:, 1] > y - 1.0) & (hi[:, 2] > 0.2)
         assert not inside.any()
-    # Every pedestrian is seen by the lidar as something: ids of the scan include new objects.
-    assert len(real.scan) > 1000
+    # The lidar sees the clutter: some of the scan's points lie on pedestrians.
+    assert (materials[real.point_ids] == Material.PERSON).any()
 
 
 def test_photometric_augmentation_changes_training_images_only(tiny_world):
