@@ -95,7 +95,8 @@ data:
     train_sequences: ["00:0-3"]
     val_sequences: ["00:0-3"]
     test_sequences: ["00:4-7"]
-    eval_draws: 4
+    # 4 frames x 8 draws: the 32 pairs benchmarks/RESULTS.md scores
+    eval_draws: 8
     preprocessing:
       num_points: 4096
       image_size: [64, 256]

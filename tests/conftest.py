@@ -69,27 +69,28 @@ def one_thread():
     torch.set_num_threads(previous)
 
 
-@pytest.fixture(scope="session")
-def kitti_sample() -> Path:
-    """The shared eight real KITTI frames (../shared/data/kitti_real_sample)."""
-    if not (KITTI_SAMPLE / "sequences" / "00" / "calib.txt").is_file():
-        message = f"real KITTI sample not found at {KITTI_SAMPLE} (it lives in ../shared beside the checkout)"
+def shared_frames(root: Path, what: str) -> Path:
+    """``root``, a folder of real KITTI frames in ../shared beside the checkout;
+    skipped when it is missing, but a failure under CI, which runs every real-data test."""
+    if not (root / "sequences" / "00" / "calib.txt").is_file():
+        message = f"{what} not found at {root} (it lives in ../shared beside the checkout)"
         if os.environ.get("CI"):
             pytest.fail(f"{message}: CI runs every real-data test")
         pytest.skip(message)
-    return KITTI_SAMPLE
+    return root
+
+
+@pytest.fixture(scope="session")
+def kitti_sample() -> Path:
+    """The shared eight real KITTI frames (../shared/data/kitti_real_sample)."""
+    return shared_frames(KITTI_SAMPLE, "real KITTI sample")
 
 
 @pytest.fixture(scope="session")
 def kitti_dev() -> Path:
     """The shared 21 real KITTI frames of 20 places (../shared/data/kitti_real_dev):
     one sequence per place, no poses."""
-    if not (KITTI_DEV / "sequences" / "00" / "calib.txt").is_file():
-        message = f"real KITTI development frames not found at {KITTI_DEV} (they live in ../shared beside the checkout)"
-        if os.environ.get("CI"):
-            pytest.fail(f"{message}: CI runs every real-data test")
-        pytest.skip(message)
-    return KITTI_DEV
+    return shared_frames(KITTI_DEV, "real KITTI development frames")
 
 
 @pytest.fixture(scope="session")

@@ -34,27 +34,30 @@ def print_config(capsys, *configs: str, extra: tuple[str, ...] = ()) -> dict:
 
 def test_every_config_file_is_covered():
     assert sorted(p.name for p in CONFIGS.glob("*.yaml")) == sorted(
-        BASE_CONFIGS + OVERLAYS + list(BASELINE_OVERLAYS) + ["synthetic_to_real.yaml", "pretrained.yaml"])
+        BASE_CONFIGS + OVERLAYS + list(BASELINE_OVERLAYS) + ["synthetic_to_real.yaml", "synthetic_paper_to_real.yaml", "pretrained.yaml"])
 
 
-def test_the_pretrained_recipe_changes_the_image_encoder_world_and_schedule_only(capsys):
+def test_the_shipped_recipe_changes_the_world_and_schedule_and_pretrained_the_encoder_only(capsys):
     paper = print_config(capsys, "synthetic_paper.yaml")
-    recipe = print_config(capsys, "synthetic_paper.yaml", "pretrained.yaml")
-    encoder = recipe["model"]["init_args"].pop("image_encoder")
-    assert encoder["class_path"] == "deepi2p.models.EfficientNetLiteEncoder" and encoder["init_args"]["pretrained"]
-    paper["model"]["init_args"].pop("image_encoder")
+    recipe = print_config(capsys, "synthetic_paper.yaml", "synthetic_paper_to_real.yaml")
     assert recipe["model"]["init_args"].pop("lr_step_epochs") < paper["model"]["init_args"].pop("lr_step_epochs")
     assert recipe["model"] == paper["model"]
     data, base = recipe["data"]["init_args"], paper["data"]["init_args"]
     assert data["realism"] is True and data["photometric"] is not None and data["root"] != base["root"]
     changed = ("root", "realism", "clutter_density", "photometric")
     assert {k: v for k, v in data.items() if k not in changed} == {k: v for k, v in base.items() if k not in changed}
+    pretrained = print_config(capsys, "synthetic_paper.yaml", "synthetic_paper_to_real.yaml", "pretrained.yaml")
+    encoder = pretrained["model"]["init_args"].pop("image_encoder")
+    assert encoder["class_path"] == "deepi2p.models.EfficientNetLiteEncoder" and encoder["init_args"]["pretrained"]
+    recipe["model"]["init_args"].pop("image_encoder")
+    pretrained["model"]["init_args"].pop("lr_step_epochs")
+    assert pretrained["model"] == recipe["model"] and pretrained["data"] == recipe["data"]
 
 
 # every config's data module (overlays that change the data on their base), and the root it is tried on
 SPLIT_CONFIGS = {
     ("kitti.yaml",): "world", ("synthetic.yaml",): "world", ("synthetic_paper.yaml",): "world",
-    ("synthetic.yaml", "synthetic_to_real.yaml"): "world", ("synthetic_paper.yaml", "pretrained.yaml"): "world",
+    ("synthetic.yaml", "synthetic_to_real.yaml"): "world", ("synthetic_paper.yaml", "synthetic_paper_to_real.yaml"): "world",
     ("kitti_sample_finetune.yaml",): "sample",
 }
 
