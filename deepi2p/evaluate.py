@@ -114,7 +114,6 @@ def export_weights(ckpt_path: str, out: str, overwrite: bool = False) -> Path:
     kept = {key: checkpoint[key] for key in _WEIGHTS_KEYS if key in checkpoint}
     buffer = io.BytesIO()
     torch.save(kept, buffer)
-    target.parent.mkdir(parents=True, exist_ok=True)
     write_atomic(target, buffer.getvalue())
     return target
 

@@ -18,7 +18,7 @@ from torch import nn
 
 
 # torchvision's ImageNet statistics: the normalisation belongs to the encoder
-# (CONVENTIONS.md), since the loader hands over images in [0, 1].
+# (docs/conventions.md), since the loader hands over images in [0, 1].
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 
@@ -295,7 +295,6 @@ class EfficientNetLiteEncoder(ImageEncoder):
             self.frozen += [self.net._conv_head, self.net._bn1]
         for module in self.frozen:
             module.requires_grad_(False)
-        self.frozen_blocks = frozen_blocks
         c1, c2, c3 = channels
         self.project1 = nn.Conv2d(112, c1, 1)
         self.project2 = nn.Conv2d(1280, c2, 1)

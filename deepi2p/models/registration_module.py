@@ -112,8 +112,7 @@ class PairRecord:
         rows = []
         for name, pairs in self.pairs.items():
             error = errors[name]
-            solved = torch.tensor([pair["solver_success"] for pair in pairs], dtype=torch.bool)
-            success = registration_success(error["rte"], error["rre"], solved=solved)
+            success = registration_success(error["rte"], error["rre"], solved=error["solved"])
             for i, pair in enumerate(pairs):
                 rows.append({
                     **pair,
