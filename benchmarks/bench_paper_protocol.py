@@ -49,7 +49,7 @@ TABLE1_SOLVERS = (
     ("Grid cells + Inv.Proj. 3D", InverseProjectionSolver(dof="3d", grid_cells=True)),
 )  # fmt: skip
 
-# The paper's Table 1 (mean RTE m / RRE deg): Oxford, KITTI (CONVENTIONS.md)
+# The paper's Table 1 (mean RTE m / RRE deg): Oxford, KITTI (docs/conventions.md)
 PAPER = {
     "Direct Regression": ("5.02 / 10.45", "4.94 / 21.98"),
     "Grid Cls. + PnP": ("1.91 / 5.94", "3.22 / 10.15"),

@@ -1,5 +1,5 @@
 """KITTI Odometry image / point-cloud pairs, read from the layout as distributed
-(CONVENTIONS.md): ``sequences/XX/{velodyne,image_2,image_3,calib.txt}`` and
+(docs/conventions.md): ``sequences/XX/{velodyne,image_2,image_3,calib.txt}`` and
 ``poses/XX.txt``.
 """
 

@@ -1,4 +1,4 @@
-"""Readers for the files of the KITTI Odometry layout (see CONVENTIONS.md).
+"""Readers for the files of the KITTI Odometry layout (see docs/conventions.md).
 
 Each reader validates what it reads and raises :class:`DatasetError` naming the
 file, never returning a silently wrong array.

@@ -1,7 +1,7 @@
 """The geometry core: frames, projection, labels and registration errors.
 
 Pure, batched tensor functions that import nothing else of deepi2p. Conventions
-(frames, shapes, metric definitions) follow CONVENTIONS.md.
+(frames, shapes, metric definitions) follow docs/conventions.md.
 """
 
 from .camera import (

@@ -1,7 +1,7 @@
 """Rigid transforms on batched 4x4 matrices, se(3) exp/log through kornia.
 
 A pose ``G`` maps point-cloud coordinates to camera coordinates,
-``X_cam = G @ [X_pc, 1]`` (see CONVENTIONS.md). Every function broadcasts over
+``X_cam = G @ [X_pc, 1]`` (see docs/conventions.md). Every function broadcasts over
 leading batch dimensions and never loops over batch items or points.
 """
 

@@ -2,8 +2,8 @@
 the points labelled inside the frustum project into the image and the others
 do not, by Levenberg-Marquardt on every initialisation of every batch item at once.
 
-The pipeline follows what the solver prototype measured
-(``shared/notes/solver-prototype.md``):
+The pipeline follows what the solver measurements chose
+(``benchmarks/RESULTS.md``, "Solvers" and "Label noise"):
 
 1. a coarse global search: candidate camera centres on a grid (plus the paper's
    random ones), each with the yaw that looks along the mean direction of the

@@ -2,7 +2,7 @@
 
 Ground-truth frustum labels make a solver's failure the solver's fault; these
 corruptions put the network's typical errors back, one controlled kind at a
-time (``shared/notes/solver-prototype.md``, "Noise model"):
+time (``benchmarks/RESULTS.md``, "Label noise"):
 
 - :func:`flip_random`: each label flipped independently with probability ``p``;
 - :func:`flip_near_boundary`: with probability 0.5, each label of a point within

@@ -1,4 +1,4 @@
-"""Writing a synthetic world in the KITTI Odometry layout (CONVENTIONS.md).
+"""Writing a synthetic world in the KITTI Odometry layout (docs/conventions.md).
 
 Every file is written to a hidden temporary name in its own folder and moved
 into place with ``os.replace``, so an interrupted run leaves only complete
