@@ -1,15 +1,17 @@
-"""Mutation score of the geometric core: the share of mutants the fast tests kill.
+"""Mutation score of the geometric core and the solvers: the share of mutants the fast tests kill.
 
 Runs mutmut (``pip install mutmut``) over ``deepi2p/geometry/`` and the
-solver's residual core in ``deepi2p/solvers/core.py`` (the Cauchy kernel, the
-frustum residuals, their pose Jacobian, the cell bounds and
-``FrustumProblem``'s cost and normal equations; not the starts or the
-selection), each mutant tested by the fast tests that cover it (mutmut picks
-them from a first coverage run of ``--tests``). The repository is copied into
-``--workdir`` first, so the checkout gets no ``mutants/`` folder and no mutmut
-settings; ``--resume`` goes on with the mutants a stopped run left unchecked
-and checks again those that survived (against the tests as they are now).
-Prints the counts and the score and writes the surviving mutants' diffs to
+solvers the models register with: ``deepi2p/solvers/core.py`` (the residuals,
+their Jacobian, ``FrustumProblem``, the Levenberg-Marquardt loop, the starts
+and the selection), ``inverse_projection.py``, ``grid_pnp.py`` and
+``reclassify.py``; each mutant is tested by the fast tests that cover it
+(mutmut picks them from a first coverage run of ``--tests``). A mutant whose
+tests run past mutmut's time limit is counted apart ("timeout"), neither
+killed nor alive. The repository is copied into ``--workdir`` first, so the
+checkout gets no ``mutants/`` folder and no mutmut settings; ``--resume`` goes
+on with the mutants a stopped run left unchecked and checks again those that
+survived (against the tests as they are now). Prints the counts per file and
+the score and writes the surviving mutants' diffs to
 ``<workdir>/survivors.txt``.
 
     .venv/bin/python benchmarks/bench_mutation.py [--workdir /tmp/deepi2p-mutation] [--max_children 2] [--resume]
@@ -28,17 +30,15 @@ import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-MUTATED = ["deepi2p/geometry/*", "deepi2p/solvers/core.py"]
+SOLVERS = ("core", "inverse_projection", "grid_pnp", "reclassify")
+MUTATED = ["deepi2p/geometry/*", *(f"deepi2p/solvers/{name}.py" for name in SOLVERS)]
 # mutmut's names of the mutants scored (fnmatch patterns)
-MUTANTS = [
-    "deepi2p.geometry.*",
-    *(f"deepi2p.solvers.core.x_{name}__mutmut_*" for name in ("cauchy", "frustum_residuals", "pose_jacobian", "cell_bounds")),
-    "deepi2p.solvers.core.x\u01c1FrustumProblem\u01c1*",
-]
-KILLED = ("killed", "timeout")
+MUTANTS = ["deepi2p.geometry.*", *(f"deepi2p.solvers.{name}.*" for name in SOLVERS)]
+KILLED = ("killed", "segfault", "caught by type check")
+TIMED_OUT = ("timeout",)
 NOT_KILLED = ("survived", "no tests", "suspicious")
-# the tests of the geometry and the solvers, without the slow ones
-TESTS = ["tests/test_geometry.py", "tests/test_solvers.py", "tests/test_robust_solvers.py"]
+# the tests of the geometry, the solvers and the models that wrap them, without the slow ones
+TESTS = ["tests/test_geometry.py", "tests/test_solvers.py", "tests/test_robust_solvers.py", "tests/test_models.py"]
 
 
 def mutmut_settings(tests: list[str]) -> str:
@@ -108,12 +108,16 @@ def main() -> int:
             print(f"mutmut run failed ({run.returncode})", file=sys.stderr)
             return 1
     status = statuses(mutmut, args.workdir, env)
-    counts = {state: sum(1 for s in status.values() if s == state) for state in sorted(set(status.values()))}
-    killed = sum(counts.get(state, 0) for state in KILLED)
-    scored = killed + sum(counts.get(state, 0) for state in NOT_KILLED)
-    print(f"mutated: {', '.join(MUTANTS)}; tests: {' '.join(args.tests)} (not slow)")
-    print(f"mutants: {counts}")
-    print(f"killed {killed} of {scored} scored mutants: score {killed / max(scored, 1):.1%}"
+    print(f"mutated: {', '.join(MUTATED)}; tests: {' '.join(args.tests)} (not slow)")
+    print("| file | mutants | killed | timed out | not killed | score |\n|---|---|---|---|---|---|")
+    module = lambda name: name.rsplit(".", 1)[0]  # noqa: E731  (deepi2p.solvers.core.x_cauchy__mutmut_1)
+    modules = sorted({module(name) for name in status})
+    for label, names in [*((m, [n for n in status if module(n) == m]) for m in modules), ("all", list(status))]:
+        states = [status[n] for n in names]
+        killed, timed_out, alive = (sum(s in group for s in states) for group in (KILLED, TIMED_OUT, NOT_KILLED))
+        print(f"| {label} | {len(states)} | {killed} | {timed_out} | {alive} | {killed / max(killed + alive, 1):.1%} |")
+    left = sum(s not in (*KILLED, *TIMED_OUT, *NOT_KILLED) for s in status.values())
+    print(f"score: killed / (killed + not killed), timeouts apart; {left} not checked"
           f" ({(time.perf_counter() - start) / 60:.1f} min)")
     survivors = [name for name, state in status.items() if state in NOT_KILLED]
     diffs = [subprocess.run([mutmut, "show", name], cwd=args.workdir, env=env, capture_output=True, text=True).stdout for name in survivors]
