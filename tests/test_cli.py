@@ -34,7 +34,8 @@ def print_config(capsys, *configs: str, extra: tuple[str, ...] = ()) -> dict:
 
 def test_every_config_file_is_covered():
     assert sorted(p.name for p in CONFIGS.glob("*.yaml")) == sorted(
-        BASE_CONFIGS + OVERLAYS + list(BASELINE_OVERLAYS) + ["synthetic_to_real.yaml", "synthetic_paper_to_real.yaml", "pretrained.yaml"])
+        BASE_CONFIGS + OVERLAYS + list(BASELINE_OVERLAYS) + ["synthetic_to_real.yaml", "synthetic_paper_to_real.yaml", "pretrained.yaml",
+                       "shipped_finetune.yaml"])
 
 
 def test_the_shipped_recipe_changes_the_world_and_schedule_and_pretrained_the_encoder_only(capsys):
@@ -58,7 +59,7 @@ def test_the_shipped_recipe_changes_the_world_and_schedule_and_pretrained_the_en
 SPLIT_CONFIGS = {
     ("kitti.yaml",): "world", ("synthetic.yaml",): "world", ("synthetic_paper.yaml",): "world",
     ("synthetic.yaml", "synthetic_to_real.yaml"): "world", ("synthetic_paper.yaml", "synthetic_paper_to_real.yaml"): "world",
-    ("kitti_sample_finetune.yaml",): "sample",
+    ("kitti_sample_finetune.yaml",): "sample", ("synthetic_paper.yaml", "shipped_finetune.yaml"): "sample",
 }
 
 

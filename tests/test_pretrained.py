@@ -119,3 +119,26 @@ def test_the_shipped_weights_score_real_places_without_poses_from_the_command_li
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["checkpoint"] == str(SHIPPED_WEIGHTS) and 0.5 < metrics["frustum_accuracy"] <= 1.0
     assert [entry["n"] for entry in metrics["solvers"].values()] == [20] * len(metrics["solvers"])
+
+
+def test_the_finetuning_overlay_builds_the_network_the_shipped_weights_fit(capsys):
+    # configs/shipped_finetune.yaml starts from the shipped file (InitWeights):
+    # its model must be the one the file holds, key for key and shape for shape
+    import yaml
+    from lightning.pytorch.cli import instantiate_class
+
+    from deepi2p.cli import main
+    from deepi2p.evaluate import check_checkpoint_fits
+
+    configs = Path(__file__).resolve().parents[1] / "configs"
+    with pytest.raises(SystemExit):
+        main(["fit", "--config", str(configs / "synthetic_paper.yaml"), "--config", str(configs / "shipped_finetune.yaml"),
+              "--print_config"])
+    config = yaml.safe_load(capsys.readouterr().out)
+    init = [c["init_args"]["checkpoint"] for c in config["trainer"]["callbacks"] if c["class_path"].endswith("InitWeights")]
+    assert init == ["weights/deepi2p_synthetic.ckpt"] and config["data"]["class_path"].endswith("KittiDataModule")
+    with without_pretrained_weights():
+        model = instantiate_class((), config["model"])
+    check_checkpoint_fits(model, read_checkpoint(str(SHIPPED_WEIGHTS)), str(SHIPPED_WEIGHTS))
+    shipped = read_checkpoint(str(SHIPPED_WEIGHTS))["hyper_parameters"]
+    assert config["model"]["init_args"]["lr"] == pytest.approx(shipped["lr"] / 10)

@@ -1,0 +1,52 @@
+# Fine-tuning the shipped weights (weights/deepi2p_synthetic.ckpt) on real
+# KITTI frames, on configs/synthetic_paper.yaml (the same network and the
+# paper's protocol: yaw +-pi, +-10 m, same-frame pairs, as KITTI-layout folders
+# without poses have). InitWeights loads the shipped weights before the first
+# step; a tenth of their learning rate. Name the training and the validation
+# sequences of your folder; nothing is chosen on the validation run here (the
+# last checkpoint is kept), so it may be a training sequence.
+#   deepi2p fit --config configs/synthetic_paper.yaml --config configs/shipped_finetune.yaml \
+#     --data.init_args.root ROOT --data.init_args.train_sequences '[00,01]' \
+#     --data.init_args.val_sequences '[02]' --data.init_args.test_sequences '[03]'
+trainer:
+  max_epochs: 60
+  max_time: null
+  limit_val_batches: 1.0
+  check_val_every_n_epoch: 30
+  log_every_n_steps: 5
+  default_root_dir: runs/shipped_finetune
+  logger:
+    - class_path: lightning.pytorch.loggers.CSVLogger
+      init_args:
+        save_dir: runs/shipped_finetune
+        name: csv
+  callbacks:
+    - class_path: deepi2p.callbacks.ModelCheckpoint
+      init_args:
+        save_last: true
+        filename: step-{step}
+    - class_path: deepi2p.callbacks.RunProgressBar
+    # last, so that --trainer.callbacks.init_args.checkpoint names its weights
+    - class_path: deepi2p.callbacks.InitWeights
+      init_args:
+        checkpoint: weights/deepi2p_synthetic.ckpt
+model:
+  init_args:
+    lr: 0.0002
+    lr_step_epochs: 30
+    solve_every_n_epochs: 30
+    max_solve_batches: 1
+data:
+  class_path: deepi2p.datasets.KittiDataModule
+  # the synthetic config's preprocessing, augmentation and loading: the weights' own
+  prior_init_args: keep
+  init_args:
+    root: ../shared/data/kitti_real_sample
+    pairing: same_frame
+    cameras: [2]
+    train_sequences: ["00:0-3"]
+    val_sequences: ["00:0-3"]
+    test_sequences: ["00:4-7"]
+    eval_draws: 4
+    photometric:
+      class_path: deepi2p.datasets.PhotometricAugmentation
