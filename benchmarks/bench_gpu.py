@@ -26,7 +26,7 @@ from pathlib import Path
 import torch
 from lightning.pytorch import Callback, Trainer
 
-from deepi2p.cli.evaluate import build_parser
+from deepi2p.build import build
 from deepi2p.datasets import Augmentation, Preprocessing, SyntheticDataModule
 from deepi2p.evaluate import evaluate
 from deepi2p.models.deepi2p_module import predicted_labels
@@ -60,9 +60,7 @@ def sync() -> None:
 
 def kitti_model():
     """configs/kitti.yaml's DeepI2P without ImageNet weights (none can be fetched offline)."""
-    parser = build_parser()
-    cfg = parser.parse_args(["--config", str(CONFIG), "--model.init_args.image_encoder.init_args.pretrained", "false"])
-    return parser.instantiate(cfg).model
+    return build(CONFIG, pretrained=False).model
 
 
 @torch.no_grad()

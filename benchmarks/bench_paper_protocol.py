@@ -35,8 +35,8 @@ from pathlib import Path
 
 import torch
 
-from deepi2p.cli.evaluate import build_parser
-from deepi2p.evaluate import evaluate, load_checkpoint, run_config, trivial_baselines, write_outputs
+from deepi2p.build import build, run_config
+from deepi2p.evaluate import evaluate, trivial_baselines, write_outputs
 from deepi2p.solvers import GridPnPSolver, InverseProjectionSolver
 
 # (row name, solver): the paper's rows first, then this project's solvers
@@ -77,18 +77,15 @@ def load(ckpt: str, pairing: str | None = None, overrides: list[str] = ()):
     config = run_config(ckpt)
     if config is None:
         raise SystemExit(f"{ckpt}: no config.yaml in its run folder")
-    args = ["--config", str(config), "--ckpt_path", ckpt, *overrides]
+    args = list(overrides)
     if pairing == "nearby":
         # the paper's pairs: the frames' own offset (within 10 m) is the
         # translation, no random shift on top (the dataset's default for nearby)
         args += ["--data.init_args.pairing", pairing, "--data.init_args.augmentation.translation_range", "[0,0,0]"]
     elif pairing is not None:
         args += ["--data.init_args.pairing", pairing]
-    parser = build_parser()
-    cfg = parser.parse_args(args)
-    objects = parser.instantiate(cfg)
-    load_checkpoint(objects.model, ckpt)
-    return objects.model, objects.data
+    built = build(config, overrides=args, ckpt_path=ckpt)
+    return built.model, built.data
 
 
 def row(name: str, m: dict, paper: tuple[str, str] = ("", "")) -> str:

@@ -23,10 +23,10 @@ Prints a markdown table for benchmarks/RESULTS.md.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import csv
-import io
 import json
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -34,7 +34,6 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from deepi2p.cli import main as deepi2p
 from deepi2p.datasets.kitti_io import camera_from_calib, read_calib, read_poses, read_velodyne
 from deepi2p.geometry import registration_errors, registration_success
 
@@ -130,15 +129,15 @@ def main() -> None:
         )
         for name, table, folder, flags in runs:
             start = time.perf_counter()
-            printed = io.StringIO()
-            with contextlib.redirect_stdout(printed):
-                code = deepi2p(["register", "--pairs", str(out / table), "--calib", str(out / "K.txt"), "--ckpt", args.ckpt,
-                                "--cloud_axes", "camera", "--output", str(out / folder), *flags, *args.solver])  # fmt: skip
+            # the command as a user runs it (its start-up in the wall time)
+            run = subprocess.run([sys.executable, "-m", "deepi2p.cli", "register", "--pairs", str(out / table),
+                                  "--calib", str(out / "K.txt"), "--ckpt", args.ckpt, "--cloud_axes", "camera",
+                                  "--output", str(out / folder), *flags, *args.solver], capture_output=True, text=True)  # fmt: skip
             wall = (time.perf_counter() - start) / len(truth)
-            if code != 0:
-                raise SystemExit(f"deepi2p register failed on {table} (exit status {code})")
+            if run.returncode != 0:
+                raise SystemExit(f"deepi2p register failed on {table} (exit status {run.returncode}): {run.stderr.strip()}")
             r = score(out / folder, truth)
-            solvers.update(line for line in printed.getvalue().splitlines() if line.startswith("solver:"))
+            solvers.update(line for line in run.stdout.splitlines() if line.startswith("solver:"))
             print(f"| {name} | {r['n']} | {r['success']:.1%} | {r['rte'][0]:.2f} / {r['rte'][1]:.2f} | "
                   f"{r['rre'][0]:.2f} / {r['rre'][1]:.2f} | {r['solve_s']:.2f} | {wall:.2f} |", flush=True)  # fmt: skip
     print(f"\nregister's {' / '.join(sorted(solvers))}")

@@ -42,15 +42,14 @@ PARTS = ("point_encoder", "image_encoder", "fusion", "decoder", "frustum_head", 
 VARIANTS = ("eager", "channels_last", "compile")
 
 
-def build(config: str, batch_size: int | None):
-    from deepi2p.cli.evaluate import build_parser
+def model_and_data(config: str, batch_size: int | None):
+    from deepi2p.build import build
 
-    args = ["--config", config, "--oracle", "true", "--data.init_args.num_workers", "0"]
+    args = ["--data.init_args.num_workers", "0"]
     if batch_size is not None:
         args += ["--data.init_args.batch_size", str(batch_size)]
-    parser = build_parser()
-    objects = parser.instantiate(parser.parse_args(args))
-    return objects.model, objects.data
+    built = build(config, overrides=args, pretrained=False)
+    return built.model, built.data
 
 
 def main() -> None:
@@ -71,7 +70,7 @@ def main() -> None:
         return
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
-    model, data = build(args.config, args.batch_size)
+    model, data = model_and_data(args.config, args.batch_size)
     data.setup("fit")
     loader = iter(data.train_dataloader())
     batches = [next(loader) for _ in range(args.warmup + args.steps)]
@@ -169,7 +168,7 @@ def compare(args, timed, autocast) -> None:
     eager = None
     for variant in args.variants:
         torch.manual_seed(0)
-        model, _ = build(args.config, args.batch_size)
+        model, _ = model_and_data(args.config, args.batch_size)
         model.train()
         if variant == "channels_last":
             model.image_encoder.to(memory_format=torch.channels_last)
@@ -197,7 +196,8 @@ def fit_rates(args) -> None:
 
     from bench_gpu import StepTimer
 
-    from deepi2p.cli.lightning_cli import run_lightning_cli
+    from deepi2p.build import build
+    from deepi2p.trainer import DeepI2PTrainer
 
     precision = {"32": "32-true", "bf16": "bf16-mixed"}[args.precision]
     print(f"# {Path(args.config).name}: {platform.processor() or platform.machine()}, {args.threads} threads, "
@@ -205,16 +205,13 @@ def fit_rates(args) -> None:
     print(f"\n| loader workers | steps/s (steps {args.warmup + 1}-{args.warmup + args.steps}) |\n|---|---|")
     for workers in args.fit_workers:
         with tempfile.TemporaryDirectory() as root:
-            cli = run_lightning_cli([
-                "--config", args.config, "--trainer.max_steps", str(args.warmup + args.steps),
-                "--trainer.limit_val_batches", "0", "--trainer.logger", "false", "--trainer.enable_progress_bar", "false",
-                "--trainer.precision", precision, "--trainer.default_root_dir", root,
-                "--data.init_args.num_workers", str(workers),
-            ], run=False)  # fmt: skip
+            built = build(args.config, overrides=["--data.init_args.num_workers", str(workers)], pretrained=False)
             timer = StepTimer(args.warmup)
-            cli.trainer.callbacks.append(timer)
+            trainer = DeepI2PTrainer(accelerator="cpu", devices=1, max_steps=args.warmup + args.steps, limit_val_batches=0,
+                                     logger=False, enable_progress_bar=False, enable_checkpointing=False,
+                                     precision=precision, default_root_dir=root, callbacks=[timer])
             torch.set_num_threads(args.threads)
-            cli.trainer.fit(cli.model, cli.datamodule)
+            trainer.fit(built.model, built.data)
         print(f"| {workers} | {timer.steps_per_second():.2f} |")
 
 

@@ -33,8 +33,7 @@ import numpy as np
 import torch
 from bench_label_noise import GRID_VARIANTS, VARIANTS
 
-from deepi2p.cli.evaluate import build_parser
-from deepi2p.evaluate import load_checkpoint
+from deepi2p.build import build
 from deepi2p.geometry import registration_errors, registration_success
 from deepi2p.models.deepi2p_module import predicted_labels
 from deepi2p.solvers import InverseProjectionSolver, Reclassified
@@ -53,12 +52,9 @@ def model_labels(config: str, ckpt_path: str, seed: int | None = None, keep_inpu
     ``keep_inputs``: also keep the model's inputs (``MODEL_INPUTS``) and the model
     itself (key ``model``), for re-classification passes.
     """
-    parser = build_parser()
     overrides = [] if seed is None else ["--data.init_args.seed", str(seed)]
-    cfg = parser.parse_args(["--config", config, "--ckpt_path", ckpt_path, *overrides])
-    objects = parser.instantiate(cfg)
-    model, datamodule = objects.model, objects.data
-    load_checkpoint(model, ckpt_path)
+    built = build(config, overrides=overrides, ckpt_path=ckpt_path)
+    model, datamodule = built.model, built.data
     datamodule.setup("validate" if split == "val" else "test")
     loader = datamodule.val_dataloader() if split == "val" else datamodule.test_dataloader()
     model.eval()

@@ -2,9 +2,10 @@
 the model's own test loop (``Trainer.test``; the per-pair record is the
 module's :class:`~deepi2p.models.registration_module.PairRecord`).
 
-Takes the same config files as ``deepi2p fit`` (model, data, solvers) and a
-checkpoint, or ``--oracle true`` to give the solvers the ground-truth labels
-(optionally corrupted: ``--label_noise 0.05``). Writes into ``--output``:
+The model and data come from :func:`deepi2p.build.build` (a ``deepi2p fit``
+config and a checkpoint, or a checkpoint alone); ``labels``
+(:class:`~deepi2p.solvers.OracleLabels`) give the solvers the ground-truth
+labels instead of the network's, optionally corrupted. :func:`write_outputs` writes:
 
 - ``metrics.json``: per solver ``n``, ``rte_mean``, ``rte_std``, ``rte_median``,
   ``rre_mean``, ``rre_std``, ``rre_median``, ``rre_geodesic_mean``,
@@ -34,6 +35,7 @@ from pathlib import Path
 import torch
 from lightning.pytorch import LightningDataModule, LightningModule, Trainer
 
+from .build import UserError, check_device
 from .datasets.files import write_atomic
 from .geometry import random_yaw_pose, registration_errors, registration_success
 from .solvers import OracleLabels
@@ -51,137 +53,6 @@ SUMMARY_KEYS = (
     "success_rate",
     "failure_rate",
 )
-
-
-# The weights the repository ships (trained on the synthetic world alone):
-# what `deepi2p evaluate` and `deepi2p register` use when given no checkpoint.
-SHIPPED_WEIGHTS = Path(__file__).resolve().parent.parent / "weights" / "deepi2p_synthetic.ckpt"
-# SyntheticDataModule's settings of the world it generates, which KittiDataModule has not
-_WORLD_SETTINGS = ("num_sequences", "frames", "world_seed", "realism", "clutter_density")
-
-
-def shipped_weights() -> str:
-    """The path of the shipped weights, or a :class:`UserError` when this install has none."""
-    if not SHIPPED_WEIGHTS.is_file():
-        raise UserError(f"{SHIPPED_WEIGHTS}: the shipped weights are not in this install; give a checkpoint")
-    return str(SHIPPED_WEIGHTS)
-
-
-def checkpoint_config(checkpoint: dict, root: str | None = None) -> dict:
-    """The ``{"model", "data"}`` config that a ``deepi2p fit`` checkpoint was
-    trained with, from the settings it carries (its model's and data module's
-    hyperparameters), with the data's ``root`` replaced by ``root`` when given.
-    A synthetic-world data module whose ``root`` holds no generated world
-    (no ``synth.json``) becomes a :class:`~deepi2p.datasets.KittiDataModule`
-    with the same preprocessing and protocol: a real KITTI-layout folder is
-    read as KITTI, never generated into."""
-    from .synth.writer import read_manifest
-
-    def component(settings: dict | None, what: str) -> dict:
-        if not settings or "_class_path" not in settings:
-            raise UserError(f"the checkpoint holds no {what} settings (not saved by `deepi2p fit`): give --config")
-        init = {k: v for k, v in settings.items() if not k.startswith("_")}
-        return {"class_path": settings["_class_path"], "init_args": init}
-
-    model = component(checkpoint.get("hyper_parameters"), "model")
-    data = component(checkpoint.get("datamodule_hyper_parameters"), "data")
-    if root is not None:
-        data["init_args"]["root"] = root
-    if data["class_path"].endswith(".SyntheticDataModule") and read_manifest(data["init_args"]["root"]) is None:
-        data["class_path"] = "deepi2p.datasets.KittiDataModule"
-        for key in (*_WORLD_SETTINGS, "train_sequences", "val_sequences", "test_sequences"):
-            data["init_args"].pop(key, None)
-    return {"model": model, "data": data}
-
-
-class UserError(Exception):
-    """Bad input from the user: printed as one line, exit status 2."""
-
-
-# what a weights-only checkpoint keeps of a training checkpoint
-_WEIGHTS_KEYS = ("state_dict", "hyper_parameters", "hparams_name", "datamodule_hyper_parameters",
-                 "datamodule_hparams_name", "deepi2p_solvers", "epoch", "global_step", "pytorch-lightning_version")
-
-
-def export_weights(ckpt_path: str, out: str, overwrite: bool = False) -> Path:
-    """Write the weights and settings of a ``deepi2p fit`` checkpoint to
-    ``out`` (no optimiser state, loops or callbacks: a third of the size),
-    which ``deepi2p evaluate`` and ``register`` read with no config file."""
-    target = Path(out)
-    if target.exists() and not overwrite:
-        raise UserError(f"{target} exists: pass overwrite=True to replace it")
-    checkpoint = read_checkpoint(ckpt_path)
-    kept = {key: checkpoint[key] for key in _WEIGHTS_KEYS if key in checkpoint}
-    buffer = io.BytesIO()
-    torch.save(kept, buffer)
-    write_atomic(target, buffer.getvalue())
-    return target
-
-
-def check_device(name: str) -> torch.device:
-    """``name`` as a torch device this machine has, or a UserError saying why not."""
-    try:
-        device = torch.device(name)
-    except (RuntimeError, ValueError):
-        raise UserError(f"--device {name}: not a torch device (cpu, cuda, cuda:1, mps)") from None
-    if device.type == "cuda":
-        count = torch.cuda.device_count() if torch.cuda.is_available() else 0
-        if count == 0:
-            raise UserError(f"--device {name}: this machine has no usable CUDA GPU; use --device cpu")
-        if device.index is not None and device.index >= count:
-            raise UserError(f"--device {name}: this machine has {count} CUDA GPU(s) (cuda:0 to cuda:{count - 1})")
-    elif device.type == "mps" and not torch.backends.mps.is_available():
-        raise UserError(f"--device {name}: MPS is not available here; use --device cpu")
-    elif device.type not in ("cpu", "cuda", "mps"):
-        raise UserError(f"--device {name}: use cpu, cuda or mps")
-    return device
-
-
-def read_checkpoint(path: str) -> dict:
-    """The contents of a Lightning checkpoint file, or a :class:`UserError` naming it."""
-    if not Path(path).is_file():
-        raise UserError(f"{path}: checkpoint not found")
-    try:
-        checkpoint = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as error:  # a corrupt file raises anything from pickle / zip
-        raise UserError(f"{path}: not a readable checkpoint ({type(error).__name__}: {error})") from None
-    if not isinstance(checkpoint, dict) or "state_dict" not in checkpoint:
-        raise UserError(f"{path}: not a Lightning checkpoint (no state_dict)")
-    return checkpoint
-
-
-def check_checkpoint_fits(model: LightningModule, checkpoint: dict, path: str) -> None:
-    """Raise a :class:`UserError` naming ``path`` when ``checkpoint``'s weights
-    are not the ones ``model`` has (other keys or shapes: a checkpoint of
-    another config), before ``load_state_dict`` fails with its traceback."""
-    state = checkpoint["state_dict"]
-    own = model.state_dict()
-    missing = [key for key in own if key not in state]
-    unexpected = [key for key in state if key not in own]
-    reshaped = [
-        f"{key} {tuple(state[key].shape)} here {tuple(value.shape)}"
-        for key, value in own.items()
-        if key in state and hasattr(state[key], "shape") and tuple(state[key].shape) != tuple(value.shape)
-    ]
-    problems = [
-        f"{len(keys)} {what} ({', '.join(keys[:3])}{', ...' if len(keys) > 3 else ''})"
-        for what, keys in (("missing", missing), ("unexpected", unexpected), ("of another shape", reshaped))
-        if keys
-    ]
-    if problems:
-        config = Path(path).parent.parent / "config.yaml"
-        trained = f"; it was trained with {config}" if config.is_file() else ""
-        raise UserError(
-            f"{path}: checkpoint does not fit the configured {type(model).__name__}: weights {'; '.join(problems)}"
-            f"{trained}: give the config it was trained with, or another checkpoint"
-        )
-
-
-def load_checkpoint(model: LightningModule, path: str) -> None:
-    """Load the weights of a ``deepi2p fit`` checkpoint into ``model`` (built from the config)."""
-    checkpoint = read_checkpoint(path)
-    check_checkpoint_fits(model, checkpoint, path)
-    model.load_state_dict(checkpoint["state_dict"], strict=True)
 
 
 def evaluate(
@@ -345,13 +216,3 @@ def _finite(value):
     if isinstance(value, float) and not math.isfinite(value):
         return None
     return value
-
-
-def run_config(ckpt_path: str) -> Path | None:
-    """The ``config.yaml`` that ``deepi2p fit`` saved in the run folder of
-    ``ckpt_path`` (``<run>/checkpoints/x.ckpt`` -> ``<run>/config.yaml``), or None."""
-    for folder in (Path(ckpt_path).parent.parent, Path(ckpt_path).parent):
-        if (folder / "config.yaml").is_file():
-            return folder / "config.yaml"
-    return None
-

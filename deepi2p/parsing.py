@@ -1,10 +1,11 @@
-"""One line for a mistyped component name, instead of jsonargparse's report.
+"""One line for a config mistake, instead of jsonargparse's report.
 
 jsonargparse answers ``--model.init_args.fusion NoFusoin`` (or ``class_path:
 NoFusoin`` in YAML) with every type it tried; :func:`unknown_class` turns that
 report into ``model.init_args.fusion: no component 'NoFusoin'; choose one of
-AttentionFusion, NoFusion``. The parsers of every subcommand use
-:class:`OneLineErrors`.
+AttentionFusion, NoFusion``; :func:`rejected_value` finds the one line of a
+value a component's constructor rejected. The parsers of every subcommand use
+:class:`OneLineErrors`, :func:`deepi2p.build.build` the same messages.
 """
 
 from __future__ import annotations
@@ -14,7 +15,8 @@ import importlib
 import re
 import sys
 import typing
-from typing import NoReturn
+from pathlib import Path
+from typing import NoReturn, Sequence
 
 from jsonargparse import ArgumentParser
 from lightning.pytorch import LightningDataModule, LightningModule
@@ -48,7 +50,7 @@ def _base(owner: str | None, key: str) -> type | None:
     if owner is None:
         if key in TOP_LEVEL:
             return TOP_LEVEL[key]
-        from ..solvers import PoseSolver
+        from .solvers import PoseSolver
 
         return PoseSolver if key == "solver" else None
     hints = _init_hints(owner)
@@ -121,13 +123,68 @@ def unknown_option(message: str) -> str | None:
     return f"{where}: {name} takes no {option!r}" + (f"; it is {where}.{homes[0]}.{option}" if homes else "")
 
 
+def flag_value(argv: Sequence[str], name: str) -> str | None:
+    """The value of ``name`` in ``argv`` (``--name V`` or ``--name=V``; the last wins), before parsing."""
+    value = None
+    for i, arg in enumerate(argv):
+        if arg == name and i + 1 < len(argv):
+            value = argv[i + 1]
+        elif arg.startswith(name + "="):
+            value = arg.split("=", 1)[1]
+    return value
+
+
+def rejected_value(error: BaseException) -> str | None:
+    """The one line of a value a component's constructor rejected (a
+    ValueError or TypeError raised in this package, named with the class that
+    raised it), found in the chain of the error jsonargparse raised while
+    building it ("Does not validate against any of the Union subtypes" and the
+    whole config namespace); None for any other error, an error raised
+    outside jsonargparse's building included (training's own errors keep
+    their traceback)."""
+    package = str(Path(__file__).resolve().parent)
+    seen, found, built = set(), None, False
+    while error is not None and id(error) not in seen:
+        seen.add(id(error))
+        tb = error.__traceback__
+        while tb is not None and tb.tb_next is not None:
+            tb = tb.tb_next
+        where = tb.tb_frame.f_code.co_filename if tb is not None else ""
+        built |= f"{Path('jsonargparse')}" in Path(where).parts or "/jsonargparse/" in where
+        if isinstance(error, (ValueError, TypeError)) and where.startswith(package):
+            owner = tb.tb_frame.f_locals.get("self")
+            found = f"{type(owner).__name__}: {error}" if owner is not None else str(error)
+        error = error.__cause__ or error.__context__
+    return found if built else None
+
+
+def bad_value(message: str) -> str | None:
+    """The one-line form of a jsonargparse error ``message`` about a value of
+    the wrong type (``data.init_args.batch_size: Expected a <class 'int'>.
+    Got value: x``): the innermost key and its complaint; None without a key."""
+    keys = _KEY.findall(message)
+    if not keys:
+        return None
+    lines = message[message.rindex(f'Parser key "{keys[-1]}"'):].splitlines()[1:]
+    detail = next((line.strip(" -") for line in lines if line.strip() and "NoneType" not in line), None)
+    return f"{'.init_args.'.join(keys)}: {detail}" if detail else None
+
+
+def one_line(message: str) -> str:
+    """jsonargparse's error ``message`` in one line where it is about a class
+    name, an argument or a value (:func:`unknown_class`, :func:`unknown_option`,
+    :func:`bad_value`), else as it is."""
+    return unknown_class(message) or unknown_option(message) or bad_value(message) or message.strip()
+
+
 class OneLineErrors:
-    """Mixin for a jsonargparse parser: a mistyped class name or an argument a
-    class does not take exits 2 with one line (:func:`unknown_class`,
-    :func:`unknown_option`); every other error as jsonargparse reports it."""
+    """Mixin for a jsonargparse parser: a mistyped class name, an argument a
+    class does not take or a value of the wrong type exits 2 with one line
+    (:func:`unknown_class`, :func:`unknown_option`, :func:`bad_value`); every
+    other error as jsonargparse reports it."""
 
     def error(self, message: str, ex: Exception | None = None) -> NoReturn:
-        short = unknown_class(message) or unknown_option(message)
+        short = unknown_class(message) or unknown_option(message) or bad_value(message)
         if short is None or not self.exit_on_error:
             super().error(message, ex)
         sys.stderr.write(f"deepi2p: error: {short}\n")

@@ -1,11 +1,12 @@
 """The pose of one camera image in one point cloud (``deepi2p register``).
 
-Runs a trained DeepI2P checkpoint on the pair, solves the pose with the chosen
-solver, prints the 4 x 4 pose (point-cloud frame -> camera frame) and its cost,
-and writes ``registration.json`` and ``registration.png`` (the cloud projected
-into the image with the solved pose) into ``--output``. With ``--pairs`` it
-registers every row of a CSV (images of a drive against one lidar map, say),
-reading the model and each cloud once.
+Runs a trained DeepI2P checkpoint (:func:`load_model`) on the pair, solves the
+pose with the chosen solver (:func:`checkpoint_solver`,
+:func:`registration_solver`), and writes ``<stem>.json`` (the 4 x 4 pose,
+point-cloud frame -> camera frame, its cost, ...) and ``<stem>.png`` (the
+cloud projected into the image with the solved pose); returns the report.
+:func:`register_many` registers every row of a CSV (images of a drive against
+one lidar map, say), reading each cloud once.
 """
 
 from __future__ import annotations
@@ -13,10 +14,9 @@ from __future__ import annotations
 import csv
 import io
 import json
-import sys
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
-from typing import Optional
+from typing import Callable, Optional
 
 import numpy as np
 import torch
@@ -29,7 +29,7 @@ from .datasets.settings import (
     Preprocessing,
     as_dict,
 )
-from .evaluate import UserError
+from .build import UserError
 from .solvers import ROBUST_OPTIONS, PoseSolver, Reclassified
 
 
@@ -153,6 +153,45 @@ def read_pairs(path: str | Path, points: Optional[str], near: Optional[list[floa
     return jobs
 
 
+def scan_pattern(checkpoint: dict, virtual_scan: Optional[bool] = None, elevation: Optional[tuple[float, float]] = None,
+                 beams: int = 64, columns: int = 1024):
+    """The :class:`~deepi2p.datasets.single.VirtualScan` a map is re-sampled
+    with, or None: ``virtual_scan`` False, or None (the default) for a model
+    trained on Oxford's clouds (accumulated pushbroom scans, map-like already;
+    KITTI's and the synthetic world's are single scans). ``elevation``: the
+    highest and lowest beam (degrees) of ``beams`` evenly spaced ones (None: a
+    Velodyne HDL-64E's). A :class:`UserError` for a pattern that cannot be."""
+    from .datasets.single import VirtualScan
+
+    saved = checkpoint.get("datamodule_hyper_parameters") or {}
+    if virtual_scan is False or (virtual_scan is None and str(saved.get("_class_path", "")).endswith("OxfordDataModule")):
+        return None
+    try:
+        return VirtualScan(columns=columns) if elevation is None else VirtualScan.uniform(beams, *elevation, columns=columns)
+    except ValueError as error:
+        raise UserError(f"--scan_elevation / --scan_beams / --scan_columns: {error}") from None
+
+
+def load_model(ckpt_path: str, device="cpu"):
+    """The DeepI2P of a ``deepi2p fit`` checkpoint, on ``device``, in eval mode."""
+    from .models import DeepI2P
+
+    try:
+        model = DeepI2P.load_from_checkpoint(ckpt_path, map_location="cpu", weights_only=True)
+    except (KeyError, TypeError, ValueError, RuntimeError) as error:
+        raise UserError(f"{ckpt_path}: not a DeepI2P checkpoint ({type(error).__name__}: {error})") from None
+    return model.to(device).eval()
+
+
+def registration_solver(solver: PoseSolver, reclassify: int = 0, radius: Optional[float] = 2.0) -> PoseSolver:
+    """``solver`` (a validated one's re-classification passes dropped) with
+    ``reclassify`` passes searching ``radius`` m around each pose (None: the
+    solver's full search)."""
+    if isinstance(solver, Reclassified):
+        solver = solver.solver
+    return Reclassified(solver, reclassify, radius) if reclassify else solver
+
+
 def job_scan(job: Job, pattern, always: bool = False):
     """The virtual scan of one job: ``pattern`` for a cloud with a ``near`` (a
     map, not the car's own scan), or for every cloud when ``always``."""
@@ -173,7 +212,7 @@ def register_one(
     sources: Optional[dict] = None,
 ) -> dict:
     """Register one job with ``model`` (its solvers replaced by ``solver``);
-    print the pose, write ``stem``.json / .png; return the report.
+    write ``stem``.json / .png and return the report (what the JSON holds).
 
     ``preprocessing``: as in training (:func:`training_preprocessing`), the
     image size the model's; ``cloud_axes``: ``lidar`` or ``camera``;
@@ -188,9 +227,6 @@ def register_one(
     pair = SinglePair(job.image, job.points, K, cloud_axes, replace(preprocessing, image_size=tuple(model.image_size)),
                       near=job.near, heading=job.heading, cloud=cloud, virtual_scan=virtual_scan)  # fmt: skip
     sample = pair[0]
-    if virtual_scan is not None:
-        print(f"virtual scan at {'--near' if job.near is not None else 'the cloud origin'} ({virtual_scan}): {len(pair.local_cloud()):,} of "
-              f"{pair.cropped_points:,} points within max_range; --virtual_scan false uses them all")  # fmt: skip
     batch = {k: v[None].to(device) if torch.is_tensor(v) else [v] for k, v in sample.items()}
     with torch.no_grad():
         out = model(batch)
@@ -198,10 +234,6 @@ def register_one(
     result = results[solver.name]
     G_sample = result.pose[0].double().cpu().numpy()
     G = G_sample @ pair.to_sample
-    np.set_printoptions(precision=6, suppress=True)
-    print(f"{job.image}: pose (point-cloud frame -> camera frame), {solver.name}, cost {float(result.cost[0]):.4g}, "
-          f"{'solved' if bool(result.success[0]) else 'FLAGGED AS FAILED'}, {times[solver.name]:.2f} s:")
-    print(G)
     report = {
         "image": str(job.image), "points": str(job.points), **(sources or {}),
         "solver": solver.name, "pose": G.tolist(), "camera_in_cloud": np.linalg.inv(G).tolist(),
@@ -209,8 +241,10 @@ def register_one(
         "reclassify": solver.passes if isinstance(solver, Reclassified) else 0,
         "reclassify_radius": solver.radius if isinstance(solver, Reclassified) else None,
         "preprocessing": {name: getattr(preprocessing, name) for name in PREPROCESSING}, "near": pair.near.tolist(), "heading": job.heading,
-        "virtual_scan": None if virtual_scan is None else {"elevations": list(virtual_scan.elevations), "columns": virtual_scan.columns,
-                                                   "points": len(pair.local_cloud()), "of": pair.cropped_points},
+        "virtual_scan": None if virtual_scan is None else {"pattern": str(virtual_scan), "elevations": list(virtual_scan.elevations),
+                                                   "columns": virtual_scan.columns, "points": len(pair.local_cloud()),
+                                                   "of": pair.cropped_points},
+        "json": str(stem.with_name(stem.name + ".json")), "png": str(stem.with_name(stem.name + ".png")),
     }
     json_path, png_path = stem.with_name(stem.name + ".json"), stem.with_name(stem.name + ".png")
     write_atomic(json_path, (json.dumps(report, indent=2) + "\n").encode())
@@ -218,7 +252,6 @@ def register_one(
     # the points near the camera, centred on --near (a map's coordinates would lose precision)
     projection_figure(image, torch.from_numpy(pair.local_cloud()[:, :3]), torch.from_numpy(G_sample @ pair.rotation), torch.from_numpy(K),
                       png_path, title=f"{solver.name}: cost {float(result.cost[0]):.3g}")  # fmt: skip
-    print(f"wrote {json_path} and {png_path}")
     return report
 
 
@@ -237,12 +270,14 @@ def register_many(
     scan_always: bool = False,
     device="cpu",
     sources: Optional[dict] = None,
-) -> int:
+    on_row: Optional[Callable[[int, Job, Optional[dict], Optional[Exception]], None]] = None,
+) -> list[dict]:
     """Every job (``--pairs`` rows) as :func:`register_one`, each cloud read
     once (rows sharing a file in a run), virtually scanned with ``pattern`` as
-    :func:`job_scan` says; a row that fails is reported and skipped.
-    ``registrations.csv`` sums them up. Exit status 0 when every row was
-    registered (solved or flagged), 2 otherwise."""
+    :func:`job_scan` says; a row that fails to load is skipped with its
+    error. ``registrations.csv`` sums them up; returns its rows (``error``
+    empty where the row was registered, solved or flagged). ``on_row(index,
+    job, report, error)`` follows each row (the command line prints it)."""
     from .datasets.single import read_points
 
     rows, cloud_path, cloud = [], None, None
@@ -250,7 +285,7 @@ def register_many(
         stem = output / f"{index:05d}_{Path(job.image).stem}"
         row = dict.fromkeys(SUMMARY_COLUMNS, "")
         row.update(row=index, image=job.image, points=job.points)
-        print(f"[{index + 1}/{len(jobs)}] {job.image}")
+        report = failure = None
         try:
             if job.points != cloud_path:
                 cloud_path, cloud = job.points, None
@@ -262,16 +297,14 @@ def register_many(
                        camera_x=f"{centre[0]:.4f}", camera_y=f"{centre[1]:.4f}", camera_z=f"{centre[2]:.4f}",
                        json=stem.name + ".json")  # fmt: skip
         except (UserError, DatasetError, ValueError) as error:
-            print(f"deepi2p register: error (row {index}, skipped): {error}", file=sys.stderr)
-            row["error"] = str(error)
+            failure, row["error"] = error, str(error)
         rows.append(row)
+        if on_row is not None:
+            on_row(index, job, report, failure)
     lines = io.StringIO()
     writer = csv.DictWriter(lines, SUMMARY_COLUMNS)
     writer.writeheader()
     writer.writerows(rows)
     write_atomic(output / "registrations.csv", lines.getvalue().encode())
-    failed = sum(bool(row["error"]) for row in rows)
-    print(f"registered {len(rows) - failed} of {len(rows)} images"
-          f"{f' ({failed} failed to load: see the error column)' if failed else ''}; wrote {output / 'registrations.csv'}")
-    return 2 if failed else 0
+    return rows
 

@@ -271,6 +271,44 @@ def offline(monkeypatch, hub):
     monkeypatch.setattr(torch.hub, "urlopen", refuse)
 
 
+@pytest.mark.parametrize("command", ["fit", "evaluate"])
+def test_a_value_a_component_rejects_is_one_line_naming_it(command, tmp_path, capsys):
+    # the constructor's own error, not jsonargparse's dump of the whole config
+    args = [command, "--config", str(CONFIGS / "kitti.yaml"), "--data.init_args.root", str(tmp_path),
+            "--data.init_args.preprocessing.num_points", "6", "--model.init_args.image_encoder.init_args.pretrained", "false"]
+    code = main([*args, *(["--oracle", "true", "--output", str(tmp_path / "out")] if command == "evaluate" else [])])
+    # (the last line: before it Lightning may log "Seed set to 0", or an earlier test's closed stream a logging error)
+    err = capsys.readouterr().err
+    assert code == 2 and err.splitlines()[-1] == (f"deepi2p {command}: error: Preprocessing: num_points 6 / num_nodes1 128 / "
+                                                  "num_nodes2 64: 128 nodes requested from 6 points"), err
+    assert "Union subtypes" not in err and "Given value" not in err
+
+
+def test_a_value_of_the_wrong_type_is_one_line_naming_the_setting(capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main(["fit", "--config", str(CONFIGS / "synthetic.yaml"), "--data.init_args.batch_size", "eight"])
+    assert exit_info.value.code == 2
+    assert capsys.readouterr().err == "deepi2p: error: data.init_args.batch_size: Expected a <class 'int'>. Got value: eight\n"
+
+
+def test_build_makes_a_configs_model_and_data_and_raises_one_line(tmp_path):
+    from deepi2p.build import UserError, build
+    from deepi2p.datasets import SyntheticDataModule
+    from deepi2p.models import DeepI2P
+
+    # a fit config's trainer, optimiser and seed are not the model's: read and left
+    built = build(CONFIGS / "synthetic.yaml", overrides=["--data.init_args.batch_size", "3"], pretrained=False)
+    assert isinstance(built.model, DeepI2P) and isinstance(built.data, SyntheticDataModule)
+    assert built.data.batch_size == 3 and built.source == str(CONFIGS / "synthetic.yaml")
+    for overrides, line in [(["--data.init_args.preprocessing.num_points", "6"], "Preprocessing: num_points 6"),
+                            (["--model.init_args.fusion", "NoFusoin"], "model.init_args.fusion: no Fusion 'NoFusoin'")]:
+        with pytest.raises(UserError) as error:
+            build(CONFIGS / "synthetic.yaml", overrides=overrides, pretrained=False)
+        assert str(error.value).startswith(line) and "\n" not in str(error.value)
+    with pytest.raises(UserError, match="config file not found"):
+        build(tmp_path / "missing.yaml")
+
+
 def test_fit_offline_without_imagenet_weights_says_where_to_put_them(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)  # the config's loggers make runs/synthetic before the model fails
     offline(monkeypatch, tmp_path / "hub")
@@ -482,11 +520,11 @@ def test_demo_trains_evaluates_and_writes_metrics_into_the_run_folder(tiny_world
 def test_bf16_on_a_cpu_without_native_bf16_trains_in_float32(monkeypatch, caplog):
     # configs/synthetic.yaml trains in bf16-mixed; where the CPU lacks AVX512-BF16 / AMX, oneDNN
     # emulates it (the config's steps 10x slower), so the trainer falls back to 32-true and says so
-    from deepi2p.cli import lightning_cli
+    from deepi2p import trainer as lightning_cli
 
     quiet = dict(accelerator="cpu", logger=False, enable_checkpointing=False, enable_progress_bar=False)
     monkeypatch.setattr(lightning_cli, "cpu_has_bf16", lambda: False)
-    with caplog.at_level("WARNING", logger="deepi2p.cli.lightning_cli"):
+    with caplog.at_level("WARNING", logger="deepi2p.trainer"):
         trainer = lightning_cli.DeepI2PTrainer(precision="bf16-mixed", **quiet)
     assert trainer.precision == "32-true"
     assert "no native bf16" in caplog.text and "--trainer.bf16_fallback false" in caplog.text

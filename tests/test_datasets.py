@@ -400,12 +400,11 @@ def test_more_nodes_than_points_is_rejected(world):
 
 def test_sequences_written_as_yaml_numbers_are_folder_names(world):
     # unquoted YAML reads 00 and 07 as the integers 0 and 7, 08 as the string "08"
-    from deepi2p.cli.evaluate import build_parser
+    from deepi2p.build import build
 
-    parser = build_parser()
-    config = str(Path(__file__).parents[1] / "configs" / "synthetic.yaml")
-    cfg = parser.parse_args(["--config", config, "--oracle", "true", "--data.init_args.test_sequences", "[00, 07, 08, 10]"])
-    assert parser.instantiate(cfg).data.sequences["test"] == ["00", "07", "08", "10"]
+    config = Path(__file__).parents[1] / "configs" / "synthetic.yaml"
+    built = build(config, overrides=["--data.init_args.test_sequences", "[00, 07, 08, 10]"], pretrained=False)
+    assert built.data.sequences["test"] == ["00", "07", "08", "10"]
     from deepi2p.datasets.kitti import sequence_names
 
     with pytest.raises(ValueError, match="folder name"):
@@ -417,12 +416,10 @@ def test_sequences_written_as_yaml_numbers_are_folder_names(world):
 def test_the_documented_nearby_override_parses_into_the_paper_pairs():
     # configs/synthetic_paper.yaml's header: the nearby pairing with no shift
     # beyond the frames' own offset, given on the command line
-    from deepi2p.cli.evaluate import build_parser
+    from deepi2p.build import build
 
-    parser = build_parser()
-    cfg = parser.parse_args(["--config", str(REPO / "configs" / "synthetic_paper.yaml"), "--oracle", "true",
-                             "--data.init_args.pairing", "nearby", "--data.init_args.augmentation.translation_range", "[0,0,0]"])
-    data = parser.instantiate(cfg).data
+    data = build(REPO / "configs" / "synthetic_paper.yaml", overrides=[
+        "--data.init_args.pairing", "nearby", "--data.init_args.augmentation.translation_range", "[0,0,0]"], pretrained=False).data
     assert data.options["pairing"] == "nearby"
     assert data.options["augmentation"].translation_range == (0.0, 0.0, 0.0)
     assert data.options["augmentation"].rotation_range == (0.0, math.pi, 0.0)  # the rest of the config's augmentation kept

@@ -12,7 +12,7 @@ import pytest
 import torch
 import torchvision
 
-from deepi2p.evaluate import SHIPPED_WEIGHTS, checkpoint_config, load_checkpoint, read_checkpoint
+from deepi2p.build import SHIPPED_WEIGHTS, checkpoint_config, load_checkpoint, read_checkpoint
 from deepi2p.models import EfficientNetLiteEncoder
 from deepi2p.models.image_encoders import EfficientNetLite0, efficientnet_lite0_weights_path, without_pretrained_weights
 
@@ -128,7 +128,7 @@ def test_the_finetuning_overlay_builds_the_network_the_shipped_weights_fit(capsy
     from lightning.pytorch.cli import instantiate_class
 
     from deepi2p.cli import main
-    from deepi2p.evaluate import check_checkpoint_fits
+    from deepi2p.build import check_checkpoint_fits
 
     configs = Path(__file__).resolve().parents[1] / "configs"
     with pytest.raises(SystemExit):

@@ -540,7 +540,7 @@ def test_a_map_sample_takes_the_virtual_scan_in_either_cloud_axes(kitti_sample, 
 
 
 def test_register_virtually_scans_a_map_by_default(kitti_sample, tiny_checkpoint, tmp_path, capsys):
-    from deepi2p.cli.register import build_parser, scan_pattern
+    from deepi2p.register import scan_pattern
 
     M = write_map(kitti_sample, tmp_path / "map.npy", 30.0)
     near = ["--near", *map(str, M[:3, 3]), "--heading", "30"]
@@ -563,12 +563,10 @@ def test_register_virtually_scans_a_map_by_default(kitti_sample, tiny_checkpoint
     assert main(args + near + ["--scan_elevation", "2", "-24.8", "--scan_beams", "1", "--output", str(tmp_path / "d")]) == 2
     assert "--scan_elevation / --scan_beams / --scan_columns: a virtual scan needs beams >= 2" in capsys.readouterr().err
     # a model trained on Oxford's accumulated (map-like) clouds gets no virtual scan unless asked
-    cfg = build_parser().parse_args(["--calib", "x", "--ckpt", "x"])
     oxford = {"datamodule_hyper_parameters": {"_class_path": "deepi2p.datasets.OxfordDataModule"}}
     kitti = {"datamodule_hyper_parameters": {"_class_path": "deepi2p.datasets.KittiDataModule"}}
-    assert scan_pattern(cfg, oxford) is None and scan_pattern(cfg, kitti) is not None
-    cfg.virtual_scan = True
-    assert scan_pattern(cfg, oxford) is not None
+    assert scan_pattern(oxford) is None and scan_pattern(kitti) is not None
+    assert scan_pattern(oxford, virtual_scan=True) is not None
 
 
 def test_a_map_sample_is_the_scan_sample_and_poses_map_back(kitti_sample, tmp_path):

@@ -61,21 +61,18 @@ def main(argv: list[str] | None = None) -> int:
         module = importlib.import_module(SUBCOMMANDS[name][0])
         return int(module.main(rest) or 0)
     if name in LIGHTNING_SUBCOMMANDS:
-        from ..datasets import DatasetError
-        from ..datasets.kitti_io import error_message, find_cause
-        from ..evaluate import UserError
-        from ..models import WeightsUnavailableError
+        from ..build import user_error
         from .lightning_cli import run_lightning_cli
 
         try:
             run_lightning_cli(argv)
         except Exception as error:
-            # a user's data or set-up problem, named with its file: no traceback
-            # (also when jsonargparse wrapped it while building the model)
-            cause = find_cause(error, (DatasetError, FileNotFoundError, FileExistsError, WeightsUnavailableError, UserError))
-            if cause is None:
+            # a user's data, set-up or value problem, named with its file or
+            # setting: one line, no traceback
+            line = user_error(error)
+            if line is None:
                 raise
-            print(f"deepi2p {name}: error: {error_message(cause)}", file=sys.stderr)
+            print(f"deepi2p {name}: error: {line}", file=sys.stderr)
             return 2
         return 0
     print(_usage(), file=sys.stderr)

@@ -7,38 +7,32 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Literal, Optional, Union
 
+import numpy as np
 import yaml
 from jsonargparse import ArgumentParser
 from jsonargparse.typing import NonNegativeInt, PositiveFloat
 
 from ..datasets.kitti_io import DatasetError
-from ..evaluate import SHIPPED_WEIGHTS, UserError, check_device, read_checkpoint
+from ..build import SHIPPED_WEIGHTS, UserError, check_device, read_checkpoint
 from ..register import (
     DEFAULT_SOLVER,
     PREPROCESSING,
     Job,
     checkpoint_solver,
     job_scan,
+    load_model,
     read_intrinsics,
     read_pairs,
     register_many,
     register_one,
+    registration_solver,
+    scan_pattern,
     training_preprocessing,
 )
-from ..solvers import PoseSolver, Reclassified
-from .errors import Parser
+from ..solvers import PoseSolver
+from ..parsing import Parser, flag_value
 
 DESCRIPTION = "The pose of one camera image in one point cloud (or of each row of a CSV) with a trained DeepI2P checkpoint."
-
-
-def _argument(argv: list[str], flag: str) -> str | None:
-    """The value of ``flag`` in ``argv`` (``--flag V`` or ``--flag=V``), before parsing."""
-    for i, arg in enumerate(argv):
-        if arg == flag and i + 1 < len(argv):
-            return argv[i + 1]
-        if arg.startswith(flag + "="):
-            return arg[len(flag) + 1 :]
-    return None
 
 
 def build_parser() -> ArgumentParser:
@@ -112,34 +106,16 @@ def build_parser() -> ArgumentParser:
     return parser
 
 
-def scan_pattern(cfg, checkpoint: dict):
-    """The :class:`VirtualScan` of the flags, or None: ``--virtual_scan false``,
-    or left to the default for a model trained on Oxford's clouds (accumulated
-    pushbroom scans, map-like already; KITTI's and the synthetic world's are
-    single scans). A :class:`UserError` for a nonsensical pattern."""
-    from ..datasets.single import VirtualScan
-
-    saved = checkpoint.get("datamodule_hyper_parameters") or {}
-    if cfg.virtual_scan is False or (cfg.virtual_scan is None and str(saved.get("_class_path", "")).endswith("OxfordDataModule")):
-        return None
-    try:
-        if cfg.scan_elevation is None:
-            return VirtualScan(columns=cfg.scan_columns)
-        return VirtualScan.uniform(cfg.scan_beams, *cfg.scan_elevation, columns=cfg.scan_columns)
-    except ValueError as error:
-        raise UserError(f"--scan_elevation / --scan_beams / --scan_columns: {error}") from None
-
-
 def parse_arguments(argv: list[str]):
     """``(parser, cfg, checkpoint, solver_source)``: the parsed command line, the
     checkpoint when it was read to pick the default solver (else None: read it
     later, where a bad path is reported), and why that solver (None: given)."""
     parser = build_parser()
-    ckpt_path, checkpoint, solver_source = _argument(argv, "--ckpt"), None, None
+    ckpt_path, checkpoint, solver_source = flag_value(argv, "--ckpt"), None, None
     if ckpt_path is None and SHIPPED_WEIGHTS.is_file():
         ckpt_path = str(SHIPPED_WEIGHTS)
         argv = [*argv, "--ckpt", ckpt_path]
-    given_class = _argument(argv, "--solver")
+    given_class = flag_value(argv, "--solver")
     if given_class is not None:
         # a class named on the command line starts from its own defaults
         # (jsonargparse would carry the default solver's shared options over:
@@ -166,9 +142,18 @@ def parse_arguments(argv: list[str]):
     return parser, parser.parse_args(argv), checkpoint, solver_source
 
 
-def main(argv: list[str] | None = None) -> int:
-    from ..models import DeepI2P
+def print_report(report: dict, near_given: bool) -> None:
+    scan = report["virtual_scan"]
+    if scan is not None:
+        print(f"virtual scan at {'--near' if near_given else 'the cloud origin'} ({scan['pattern']}): {scan['points']:,} of "
+              f"{scan['of']:,} points within max_range; --virtual_scan false uses them all")
+    print(f"{report['image']}: pose (point-cloud frame -> camera frame), {report['solver']}, cost {report['cost']:.4g}, "
+          f"{'solved' if report['success'] else 'FLAGGED AS FAILED'}, {report['seconds']:.2f} s:")
+    print(np.array2string(np.array(report["pose"]), precision=6, suppress_small=True))
+    print(f"wrote {report['json']} and {report['png']}")
 
+
+def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     parser, cfg, checkpoint, solver_source = parse_arguments(argv)
     output = Path(cfg.output)
@@ -184,22 +169,15 @@ def main(argv: list[str] | None = None) -> int:
             raise UserError(f"{first} exists: choose another --output or pass --overwrite true")
         jobs = read_pairs(cfg.pairs, cfg.points, cfg.near, cfg.heading) if batch else [Job(cfg.image, cfg.points, cfg.near, cfg.heading)]
         device = check_device(cfg.device)
-        solver = parser.instantiate(cfg).solver
-        if isinstance(solver, Reclassified):
-            # the passes are --reclassify's, whatever the model was validated with
-            solver = solver.solver
-        if cfg.reclassify:
-            solver = Reclassified(solver, cfg.reclassify, None if cfg.reclassify_radius == "full" else cfg.reclassify_radius)
+        # the passes are --reclassify's, whatever the model was validated with
+        solver = registration_solver(parser.instantiate(cfg).solver, cfg.reclassify,
+                                     None if cfg.reclassify_radius == "full" else cfg.reclassify_radius)
         if cfg.ckpt is None:
             raise UserError("give --ckpt CHECKPOINT (this install has no shipped weights)")
-        if checkpoint is None:
-            checkpoint = read_checkpoint(cfg.ckpt)
-        try:
-            model = DeepI2P.load_from_checkpoint(cfg.ckpt, map_location="cpu", weights_only=True)
-        except (KeyError, TypeError, ValueError, RuntimeError) as error:
-            raise UserError(f"{cfg.ckpt}: not a DeepI2P checkpoint ({type(error).__name__}: {error})") from None
+        checkpoint = checkpoint or read_checkpoint(cfg.ckpt)
+        model = load_model(cfg.ckpt, device)
         K = read_intrinsics(cfg.calib, cfg.camera)
-        pattern = scan_pattern(cfg, checkpoint)
+        pattern = scan_pattern(checkpoint, cfg.virtual_scan, cfg.scan_elevation, cfg.scan_beams, cfg.scan_columns)
         settings, source = training_preprocessing(checkpoint)
         given = {name: cfg[name] for name in PREPROCESSING if cfg.get(name) is not None}
         settings = replace(settings, **given)
@@ -211,17 +189,29 @@ def main(argv: list[str] | None = None) -> int:
         print(f"solver: {solver.name} ({solver_source}{'; given: ' + ', '.join(options) if options else ''})")
         if pattern is None and cfg.virtual_scan is None and any(job.near is not None for job in jobs):
             print("virtual scan: off (the model was trained on Oxford's accumulated clouds; --virtual_scan true turns it on)")
-        model = model.to(device).eval()
         sources = {"calib": str(cfg.calib), "checkpoint": str(cfg.ckpt)}
         if not batch:
             scan = job_scan(jobs[0], pattern, bool(cfg.virtual_scan))
-            register_one(model, solver, jobs[0], K, settings, output / "registration", cfg.cloud_axes, scan, device=device, sources=sources)
+            print_report(register_one(model, solver, jobs[0], K, settings, output / "registration", cfg.cloud_axes, scan,
+                                      device=device, sources=sources), jobs[0].near is not None)
             return 0
     except (UserError, DatasetError, ValueError) as error:
         print(f"deepi2p register: error: {error}", file=sys.stderr)
         return 2
-    return register_many(model, solver, jobs, K, settings, output, cfg.cloud_axes, pattern, bool(cfg.virtual_scan), device, sources)
 
+    def on_row(index, job, report, error) -> None:
+        print(f"[{index + 1}/{len(jobs)}] {job.image}")
+        if error is not None:
+            print(f"deepi2p register: error (row {index}, skipped): {error}", file=sys.stderr)
+        else:
+            print_report(report, job.near is not None)
+
+    rows = register_many(model, solver, jobs, K, settings, output, cfg.cloud_axes, pattern, bool(cfg.virtual_scan), device,
+                         sources, on_row)
+    failed = sum(bool(row["error"]) for row in rows)
+    print(f"registered {len(rows) - failed} of {len(rows)} images"
+          f"{f' ({failed} failed to load: see the error column)' if failed else ''}; wrote {output / 'registrations.csv'}")
+    return 2 if failed else 0
 
 
 if __name__ == "__main__":
