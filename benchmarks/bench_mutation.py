@@ -6,8 +6,8 @@ their Jacobian, ``FrustumProblem``, the Levenberg-Marquardt loop, the starts
 and the selection), ``inverse_projection.py``, ``grid_pnp.py`` and
 ``reclassify.py``; each mutant is tested by the fast tests that cover it
 (mutmut picks them from a first coverage run of ``--tests``). A mutant whose
-tests run past mutmut's time limit is counted apart ("timeout"), neither
-killed nor alive. The repository is copied into ``--workdir`` first, so the
+tests run past 5 times their unmutated time is counted apart ("timeout"),
+neither killed nor alive. The repository is copied into ``--workdir`` first, so the
 checkout gets no ``mutants/`` folder and no mutmut settings; ``--resume`` goes
 on with the mutants a stopped run left unchecked and checks again those that
 survived (against the tests as they are now). Prints the counts per file and
@@ -37,8 +37,11 @@ MUTANTS = ["deepi2p.geometry.*", *(f"deepi2p.solvers.{name}.*" for name in SOLVE
 KILLED = ("killed", "segfault", "caught by type check")
 TIMED_OUT = ("timeout",)
 NOT_KILLED = ("survived", "no tests", "suspicious")
-# the tests of the geometry, the solvers and the models that wrap them, without the slow ones
-TESTS = ["tests/test_geometry.py", "tests/test_solvers.py", "tests/test_robust_solvers.py", "tests/test_models.py"]
+# the fast tests of the geometry and the solvers, and the model test of the re-classification passes
+TESTS = ["tests/test_geometry.py", "tests/test_solvers.py", "tests/test_robust_solvers.py",
+         "tests/test_models.py::test_reclassify_passes_undo_a_classifier_pulled_towards_the_identity"]
+# a mutant whose tests take 5 times their unmutated time (plus 1 s) is a timeout (mutmut's default: 15)
+TIMEOUT_MULTIPLIER = 5.0
 
 
 def mutmut_settings(tests: list[str]) -> str:
@@ -49,6 +52,7 @@ def mutmut_settings(tests: list[str]) -> str:
         f"only_mutate = {quoted(MUTATED)}\n"
         f"pytest_add_cli_args_test_selection = {quoted(tests)}\n"
         f'pytest_add_cli_args = {quoted(["-m", "not slow", "-p", "no:cacheprovider", "-q"])}\n'
+        f"timeout_multiplier = {TIMEOUT_MULTIPLIER}\n"
     )
 
 

@@ -29,7 +29,7 @@ import yaml
 from jsonargparse import ActionConfigFile, ArgumentParser
 from lightning.pytorch import LightningDataModule, LightningModule
 
-from .datasets.files import write_atomic
+from .atomic import write_atomic
 from .parsing import flag_value, one_line, rejected_value
 
 # the parts of a `deepi2p fit` config that build a model and its data

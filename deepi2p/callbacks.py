@@ -14,7 +14,7 @@ from lightning.pytorch import Callback, LightningModule, Trainer, callbacks
 from lightning.pytorch.callbacks import BasePredictionWriter, TQDMProgressBar
 from lightning.pytorch.loggers import WandbLogger
 
-from .datasets.files import write_atomic
+from .atomic import write_atomic
 from .figures import classification_figure, error_histograms, solver_iterations_figure
 
 

@@ -36,7 +36,7 @@ import torch
 from lightning.pytorch import LightningDataModule, LightningModule, Trainer
 
 from .build import UserError, check_device
-from .datasets.files import write_atomic
+from .atomic import write_atomic
 from .geometry import random_yaw_pose, registration_errors, registration_success
 from .solvers import OracleLabels
 

@@ -21,7 +21,7 @@ from typing import Callable, Optional
 import numpy as np
 import torch
 
-from .datasets.files import write_atomic
+from .atomic import write_atomic
 from .datasets.kitti_io import DatasetError, read_calib
 from .datasets.settings import (
     KITTI_PREPROCESSING,
@@ -65,7 +65,7 @@ def checkpoint_solver(checkpoint: dict) -> tuple[dict, str]:
     recorded ``val/<name>/success`` (the first configured on a tie, or when
     none was recorded); :data:`DEFAULT_SOLVER` for a checkpoint without
     solvers, or whose solver this installation cannot build."""
-    from .models import as_component
+    from .components import as_instance
     from .models.deepi2p_module import SOLVERS_KEY
 
     entries = [e for e in checkpoint.get(SOLVERS_KEY) or [] if isinstance(e, dict) and "config" in e]
@@ -75,7 +75,7 @@ def checkpoint_solver(checkpoint: dict) -> tuple[dict, str]:
     # max keeps the first of equals: the configured order breaks ties
     chosen = max(scored, key=lambda e: e["val_success"]) if scored else entries[0]
     try:
-        as_component(chosen["config"], PoseSolver)
+        as_instance(chosen["config"], PoseSolver)
     except Exception as error:  # a solver of another version or of the user's own module
         return DEFAULT_SOLVER, f"the configs' robust solver: the checkpoint's {chosen.get('name')} cannot be built here ({type(error).__name__}: {error})"
     config = chosen["config"]

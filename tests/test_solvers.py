@@ -16,7 +16,7 @@ from deepi2p.geometry import (
     registration_success,
     yaw_translation_pose,
 )
-from deepi2p.models import as_component
+from deepi2p.components import as_instance
 from deepi2p.solvers import (
     FrustumCost,
     GridPnPSolver,
@@ -199,7 +199,7 @@ def test_the_settings_are_recorded_as_mappings_and_rebuilt():
     # plain values, as a checkpoint keeps them and `deepi2p register` parses them
     assert init_args["schedule"] == asdict(SolverSchedule(iterations=7))
     assert init_args["frustum_cost"] == asdict(FrustumCost(loss_scale=2.0)) and init_args["grid_cells"] is True
-    rebuilt = as_component(solver.config, PoseSolver)
+    rebuilt = as_instance(solver.config, PoseSolver)
     assert (rebuilt.schedule, rebuilt.frustum_cost) == (SolverSchedule(iterations=7), FrustumCost(loss_scale=2.0))
     assert rebuilt.config == solver.config
     for option in ("boundary_top", "boundary_iterations", "boundary_weight"):

@@ -18,7 +18,7 @@ from deepi2p.callbacks import InitWeights
 from deepi2p.datasets import KittiOdometry, PhotometricAugmentation, SyntheticDataModule
 from deepi2p.datasets.kitti import split_sequence
 from deepi2p.datasets.kitti_io import DatasetError
-from deepi2p.datasets.photometric import as_photometric
+from deepi2p.components import as_instance
 from deepi2p.datasets.settings import Augmentation, Preprocessing
 from deepi2p.synth import Density, SynthConfig, build_world, render_frame
 from deepi2p.synth.camera import lidar_reflectance
@@ -88,7 +88,7 @@ def test_photometric_augmentation_changes_training_images_only(tiny_world):
     dm = SyntheticDataModule(root=str(tiny_world), num_sequences=3, frames=6, num_workers=0,
                              photometric=PhotometricAugmentation(noise=0.1))
     assert dm.hparams["photometric"] == augment.config() | {"init_args": augment.settings | {"noise": 0.1}}
-    assert as_photometric(dm.hparams["photometric"]).settings == dm.photometric.settings
+    assert as_instance(dm.hparams["photometric"], PhotometricAugmentation).settings == dm.photometric.settings
     # Lightning calls the hook with the trainer attached: training batches come
     # out changed, validation batches as they were.
     def first_images(photometric):

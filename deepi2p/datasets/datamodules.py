@@ -22,7 +22,8 @@ from torch.utils.data import DataLoader, Dataset
 from .kitti import KittiOdometry, Pairing, overlapping_sequences, sequence_names
 from .kitti_io import DatasetError
 from .oxford import Oxford, read_traversal_list
-from .photometric import PhotometricAugmentation, as_photometric
+from ..components import as_instance
+from .photometric import PhotometricAugmentation
 from .sample import OnError
 from .settings import (
     KITTI_PREPROCESSING,
@@ -31,7 +32,6 @@ from .settings import (
     Augmentation,
     Preprocessing,
     as_dict,
-    coerce,
 )
 
 log = logging.getLogger(__name__)
@@ -198,7 +198,7 @@ class KittiDataModule(_PairDataModule):
     ) -> None:
         super().__init__(batch_size, num_workers)
         self._save_settings()
-        self.photometric = as_photometric(photometric)
+        self.photometric = None if photometric is None else as_instance(photometric, PhotometricAugmentation)
         self.root = root
         self.eval_draws = eval_draws
         self.sequences = {
@@ -209,8 +209,8 @@ class KittiDataModule(_PairDataModule):
             cameras=list(cameras),
             max_translation=max_translation,
             accumulation_offsets=list(accumulation_offsets),
-            preprocessing=coerce(preprocessing, Preprocessing),
-            augmentation=coerce(augmentation, Augmentation),
+            preprocessing=as_instance(preprocessing, Preprocessing),
+            augmentation=as_instance(augmentation, Augmentation),
             cache_dir=cache_dir,
             seed=seed,
             on_error=on_error,
@@ -374,13 +374,13 @@ class OxfordDataModule(_PairDataModule):
     ) -> None:
         super().__init__(batch_size, num_workers)
         self._save_settings()
-        self.photometric = as_photometric(photometric)
+        self.photometric = None if photometric is None else as_instance(photometric, PhotometricAugmentation)
         self.root = root
         self.traversals = {"train": train_traversals, "val": val_traversals, "test": test_traversals}
         self.options = dict(
             max_translation=max_translation,
-            preprocessing=coerce(preprocessing, Preprocessing),
-            augmentation=coerce(augmentation, Augmentation),
+            preprocessing=as_instance(preprocessing, Preprocessing),
+            augmentation=as_instance(augmentation, Augmentation),
             seed=seed,
             on_error=on_error,
         )

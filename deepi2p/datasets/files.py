@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import io
-import os
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from ..atomic import write_atomic
 from .kitti_io import DatasetError
 
 
@@ -33,15 +33,6 @@ def read_depth(path: Path, scale: float = 256.0) -> np.ndarray:
     if depth.dtype != np.uint16 or depth.ndim != 2:
         raise DatasetError(f"{path}: a depth map is a one-channel uint16 PNG (metres x {scale:g}), not {depth.dtype} {depth.shape}")
     return depth.astype(np.float32) / np.float32(scale)
-
-
-def write_atomic(path: Path, data: bytes) -> None:
-    """Write ``data`` through a temporary file and ``os.replace``, so a reader (or
-    a resumed run) never sees half a file."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    temporary.write_bytes(data)
-    os.replace(temporary, path)
 
 
 def save_atomic(path: Path, array: np.ndarray) -> None:

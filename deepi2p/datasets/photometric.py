@@ -9,7 +9,6 @@ change, since nothing moves a pixel.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
 
 import kornia.augmentation as K
 import torch
@@ -77,13 +76,3 @@ class PhotometricAugmentation:
     def config(self) -> dict:
         """``class_path`` and ``init_args``, as YAML and a checkpoint's hyper-parameters keep it."""
         return {"class_path": f"{type(self).__module__}.{type(self).__name__}", "init_args": dict(self.settings)}
-
-
-def as_photometric(value) -> PhotometricAugmentation | None:
-    """``value`` as an augmentation: ``None``, an instance, or a mapping of
-    :meth:`PhotometricAugmentation.config`'s form (or of its ``init_args``)."""
-    if value is None or isinstance(value, PhotometricAugmentation):
-        return value
-    if isinstance(value, Mapping):
-        return PhotometricAugmentation(**value.get("init_args", {} if "class_path" in value else value))
-    raise TypeError(f"photometric must be a PhotometricAugmentation, a mapping or None, not {type(value).__name__}")

@@ -10,7 +10,6 @@ not given keeping the DataModule's default.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
 from dataclasses import dataclass, fields, replace
 from typing import Optional
 
@@ -112,12 +111,6 @@ def _floats(name: str, values, length: int) -> tuple[float, ...]:
     if len(values) != length or any(v < 0 or not math.isfinite(v) for v in values):
         raise ValueError(f"{name} must be {length} half-ranges >= 0, not {values}")
     return values
-
-
-def coerce(value, kind: type):
-    """``value`` as a ``kind`` (:class:`Preprocessing` or
-    :class:`Augmentation`): a mapping (YAML read in Python) is unpacked."""
-    return kind(**value) if isinstance(value, Mapping) else value
 
 
 def as_dict(settings: Preprocessing | Augmentation) -> dict:

@@ -26,7 +26,7 @@ from .losses import frustum_loss, grid_loss
 from .matchnet import ImagePatchNet, MatchNet2D3D, PointPatchNet, mutual_matches, triplet_loss
 from .point_encoders import PointEncoder, PointFeatures, SONetEncoder
 from .point_ops import farthest_point_sampling, gather_features, gather_points, interpolate, knn
-from .registration_module import RegistrationModule, as_component
+from .registration_module import RegistrationModule
 
 __all__ = [
     "AttentionFusion",
@@ -51,7 +51,6 @@ __all__ = [
     "RegistrationModule",
     "ResNetEncoder",
     "SONetEncoder",
-    "as_component",
     "farthest_point_sampling",
     "frustum_loss",
     "gather_features",

@@ -22,7 +22,8 @@ from .heads import FrustumHead, GridHead
 from .image_encoders import ImageEncoder
 from .losses import frustum_loss, grid_loss
 from .point_encoders import PointEncoder
-from .registration_module import RegistrationModule, as_component
+from ..components import as_instance
+from .registration_module import RegistrationModule
 
 COMPONENTS = ("point_encoder", "image_encoder", "fusion", "decoder")
 # The reference code multiplies its focal loss by 50 ("coarse_loss_alpha"): with
@@ -96,17 +97,17 @@ class DeepI2P(RegistrationModule):
         solve_every_n_epochs: int = 1,
         max_solve_batches: int | None = None,
     ) -> None:
-        solvers = [as_component(solver, PoseSolver) for solver in solvers or []]
+        solvers = [as_instance(solver, PoseSolver) for solver in solvers or []]
         names = [solver.name for solver in solvers]
         if len(set(names)) != len(names):
             raise ValueError(f"solver names must be unique (they name the log keys), got {names}")
         super().__init__(names, lr, lr_step_epochs, lr_decay, lr_min)
         self.solvers = solvers
         self._save_hyperparameters((*COMPONENTS, "solvers"))
-        self.point_encoder = as_component(point_encoder, PointEncoder)
-        self.image_encoder = as_component(image_encoder, ImageEncoder)
-        self.fusion = as_component(fusion, Fusion)
-        self.decoder = as_component(decoder, Decoder)
+        self.point_encoder = as_instance(point_encoder, PointEncoder)
+        self.image_encoder = as_instance(image_encoder, ImageEncoder)
+        self.fusion = as_instance(fusion, Fusion)
+        self.decoder = as_instance(decoder, Decoder)
         _check_widths("decoder.point_channels", self.decoder.point_channels, self.point_encoder.out_channels)
         _check_widths("decoder.image_channels", self.decoder.image_channels, self.image_encoder.out_channels)
         self.fusion.check(self.point_encoder.out_channels, self.image_encoder.out_channels, tuple(image_size))

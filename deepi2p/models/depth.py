@@ -20,7 +20,8 @@ from torchmetrics import MeanMetric
 from ..solvers.base import SolverResult
 from ..solvers.clouds import CloudRegistration, FeatureRANSAC, GroundTruthICP
 from .image_encoders import IMAGENET_MEAN, IMAGENET_STD, build_resnet
-from .registration_module import STAGES, RegistrationModule, as_component
+from ..components import as_instance
+from .registration_module import STAGES, RegistrationModule
 
 
 def _block(c_in: int, c_out: int) -> nn.Sequential:
@@ -213,14 +214,14 @@ class MonoDepthRegistration(RegistrationModule):
         lr_decay: float = 0.5,
         lr_min: float = 1e-5,
     ) -> None:
-        registrations = [as_component(r, CloudRegistration) for r in
+        registrations = [as_instance(r, CloudRegistration) for r in
                          (registrations if registrations is not None else [GroundTruthICP(), FeatureRANSAC()])]
         names = [r.name for r in registrations]
         if len(set(names)) != len(names):
             raise ValueError(f"registrations must have distinct names, got {names}")
         super().__init__(names, lr, lr_step_epochs, lr_decay, lr_min)
         self._save_hyperparameters(("depth_net", "registrations"))
-        self.depth_net = as_component(depth_net if depth_net is not None else DepthNet(), DepthNet)
+        self.depth_net = as_instance(depth_net if depth_net is not None else DepthNet(), DepthNet)
         self.registrations = registrations
         self.cloud_points = cloud_points
         self.cloud_max_depth = cloud_max_depth

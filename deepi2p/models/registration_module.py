@@ -11,12 +11,11 @@ import inspect
 import math
 import random
 import warnings
-from typing import Any, TypeVar
+from typing import Any
 
 import numpy as np
 import torch
 from lightning.pytorch import LightningModule
-from lightning.pytorch.cli import instantiate_class
 from torch import nn
 from torchmetrics import MeanMetric
 
@@ -27,20 +26,6 @@ from .image_encoders import without_pretrained_weights
 STAGES = ("val", "test")
 # The checkpoint key of the random states (see on_save_checkpoint).
 RNG_KEY = "deepi2p_rng_states"
-
-T = TypeVar("T")
-
-
-def as_component(value: T | dict[str, Any], base: type[T]) -> T:
-    """``value`` if it is a ``base``; a ``{"class_path", "init_args"}`` mapping
-    (how LightningCLI writes a component, and how checkpoints of deepi2p 0.x
-    store them) built with Lightning's :func:`instantiate_class`."""
-    if isinstance(value, dict):
-        value = instantiate_class((), value)
-    if not isinstance(value, base):
-        raise TypeError(f"expected a {base.__name__}, got {type(value).__name__}")
-    return value
-
 
 def _is_config(value: Any) -> bool:
     """Plain configuration (what a checkpoint can hold without pickling)."""

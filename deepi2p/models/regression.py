@@ -10,7 +10,8 @@ from ..geometry import make_pose
 from ..solvers.base import SolverResult
 from .image_encoders import ImageEncoder
 from .point_encoders import PointEncoder
-from .registration_module import RegistrationModule, as_component
+from ..components import as_instance
+from .registration_module import RegistrationModule
 
 COMPONENTS = ("point_encoder", "image_encoder")
 
@@ -47,8 +48,8 @@ class DirectRegression(RegistrationModule):
     ) -> None:
         super().__init__([self.method], lr, lr_step_epochs, lr_decay, lr_min)
         self._save_hyperparameters(COMPONENTS)
-        self.point_encoder = as_component(point_encoder, PointEncoder)
-        self.image_encoder = as_component(image_encoder, ImageEncoder)
+        self.point_encoder = as_instance(point_encoder, PointEncoder)
+        self.image_encoder = as_instance(image_encoder, ImageEncoder)
         self.rotation_weight = rotation_weight
         widths = [self.point_encoder.out_channels[2] + self.image_encoder.out_channels[2], *hidden]
         layers: list[nn.Module] = []

@@ -30,10 +30,10 @@ from __future__ import annotations
 import copy
 import math
 from dataclasses import dataclass, replace
-from typing import Any
 
 import torch
 
+from ..components import as_instance
 from ..geometry import GRID_CELL, Z_MIN
 from .base import PoseSolver, SolverResult
 from .core import (
@@ -115,12 +115,6 @@ class FrustumCost:
     loss_scale: float = 1.0
     z_min: float = Z_MIN
     cell: int = GRID_CELL
-
-
-def _settings(value: Any, kind: type) -> Any:
-    # a recorded config (a checkpoint's, `deepi2p register`'s default) holds
-    # the settings as a mapping of their fields
-    return value if isinstance(value, kind) else kind(**value)
 
 
 @dataclass
@@ -246,8 +240,8 @@ class InverseProjectionSolver(PoseSolver):
         self.label_kind = "grid" if grid_cells else "frustum"
         self.selection = selection
         self.seed = seed
-        self.schedule = _settings(schedule, SolverSchedule)
-        self.frustum_cost = _settings(frustum_cost, FrustumCost)
+        self.schedule = as_instance(schedule, SolverSchedule)
+        self.frustum_cost = as_instance(frustum_cost, FrustumCost)
 
     @property
     def name(self) -> str:

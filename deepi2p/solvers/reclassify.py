@@ -11,8 +11,7 @@ from __future__ import annotations
 from typing import Any, Callable, Optional
 
 import torch
-from lightning.pytorch.cli import instantiate_class
-
+from ..components import as_instance
 from ..geometry import invert, transform_points, upright_pose
 from .base import Labels, PoseSolver, SolverResult
 
@@ -40,8 +39,7 @@ class Reclassified(PoseSolver):
     """
 
     def __init__(self, solver: PoseSolver | dict[str, Any], passes: int = 1, radius: Optional[float] = 2.0) -> None:
-        if not isinstance(solver, PoseSolver):
-            solver = instantiate_class((), solver)
+        solver = as_instance(solver, PoseSolver)
         if isinstance(solver, Reclassified):
             raise ValueError("Reclassified wraps a solver, not another Reclassified: add passes instead")
         if passes < 1:

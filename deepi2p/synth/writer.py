@@ -12,7 +12,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
-import os
 import shutil
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from multiprocessing import get_context
@@ -22,6 +21,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from ..atomic import write_atomic
 from .render import Frame, SequenceWorld, SynthConfig, build_world, check_number, render_frame
 from .scene import Density
 
@@ -32,17 +32,6 @@ _CHUNK = 8  # frames per task handed to a worker process
 PREVIEW_DEPTH = 50.0  # metres that span the preview's colour map
 DEPTH_FOLDER = "depth_2"  # camera 2's depth maps, when asked for
 DEPTH_SCALE = 256.0  # KITTI's depth PNGs: uint16 metres x 256, 0 where nothing is hit (sky)
-
-
-def write_atomic(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` through a temporary file in the same folder, so
-    ``path`` is either absent, its old content, or all of ``data``."""
-    temp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(temp, "wb") as file:
-        file.write(data)
-        file.flush()
-        os.fsync(file.fileno())
-    os.replace(temp, path)
 
 
 def _matrix_line(name: str, matrix: np.ndarray) -> str:
