@@ -503,6 +503,23 @@ def _halfway(G: torch.Tensor) -> torch.Tensor:
     return pose_from_centre(yaw / 2, centre[:, [0, 2]] / 2)
 
 
+def test_every_registration_model_solves_the_batches_the_base_rule_names():
+    from deepi2p.models import DirectRegression, MatchNet2D3D
+    from deepi2p.solvers import GridPnPSolver, InverseProjectionSolver
+
+    model = tiny_model(solvers=[InverseProjectionSolver(), GridPnPSolver()], solve_every_n_epochs=2, max_solve_batches=1)
+    # epoch 0 of every 2nd: no validation solve; every test batch is solved
+    assert not model.should_solve("val", 0) and model.should_solve("test", 5)
+    model.solve_every_n_epochs = 1
+    assert model.should_solve("val", 0) and not model.should_solve("val", 1)
+    assert not tiny_model(solvers=[]).should_solve("test", 0)  # nothing to solve with
+    assert MatchNet2D3D(max_solve_batches=2).should_solve("val", 1) and not MatchNet2D3D(max_solve_batches=2).should_solve("val", 2)
+    parts = tiny_parts()
+    assert DirectRegression(parts["point_encoder"], parts["image_encoder"]).should_solve("val", 100)
+    with pytest.raises(ValueError, match="unique"):
+        tiny_model(solvers=[GridPnPSolver(), GridPnPSolver()])
+
+
 def test_reclassify_passes_undo_a_classifier_pulled_towards_the_identity(monkeypatch):
     from deepi2p.geometry import registration_errors
     from deepi2p.solvers import InverseProjectionSolver

@@ -98,10 +98,7 @@ class DeepI2P(RegistrationModule):
         max_solve_batches: int | None = None,
     ) -> None:
         solvers = [as_instance(solver, PoseSolver) for solver in solvers or []]
-        names = [solver.name for solver in solvers]
-        if len(set(names)) != len(names):
-            raise ValueError(f"solver names must be unique (they name the log keys), got {names}")
-        super().__init__(names, lr, lr_step_epochs, lr_decay, lr_min)
+        super().__init__([solver.name for solver in solvers], lr, lr_step_epochs, lr_decay, lr_min)
         self.solvers = solvers
         self._save_hyperparameters((*COMPONENTS, "solvers"))
         self.point_encoder = as_instance(point_encoder, PointEncoder)
@@ -180,12 +177,12 @@ class DeepI2P(RegistrationModule):
 
     def validation_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> None:
         out, _ = self._step(batch, "val")
-        if self._should_solve(batch_idx):
+        if self.should_solve("val", batch_idx):
             self.record_solve("val", batch, out, batch_idx)
 
     def test_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> None:
         out, _ = self._step(batch, "test")
-        if self.solvers:
+        if self.should_solve("test", batch_idx):
             self.record_solve("test", batch, out, batch_idx)
 
     def predict_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> dict[str, torch.Tensor]:
@@ -194,13 +191,6 @@ class DeepI2P(RegistrationModule):
         inside and -1 elsewhere (a grid label, as solvers take it)."""
         out = self(batch)
         return _predictions(out)
-
-    def _should_solve(self, batch_idx: int) -> bool:
-        if not self.solvers or self.trainer.sanity_checking:
-            return False
-        if self.max_solve_batches is not None and batch_idx >= self.max_solve_batches:
-            return False
-        return (self.current_epoch + 1) % self.solve_every_n_epochs == 0
 
     @torch.no_grad()
     def solve(

@@ -216,10 +216,7 @@ class MonoDepthRegistration(RegistrationModule):
     ) -> None:
         registrations = [as_instance(r, CloudRegistration) for r in
                          (registrations if registrations is not None else [GroundTruthICP(), FeatureRANSAC()])]
-        names = [r.name for r in registrations]
-        if len(set(names)) != len(names):
-            raise ValueError(f"registrations must have distinct names, got {names}")
-        super().__init__(names, lr, lr_step_epochs, lr_decay, lr_min)
+        super().__init__([r.name for r in registrations], lr, lr_step_epochs, lr_decay, lr_min)
         self._save_hyperparameters(("depth_net", "registrations"))
         self.depth_net = as_instance(depth_net if depth_net is not None else DepthNet(), DepthNet)
         self.registrations = registrations
@@ -287,7 +284,7 @@ class MonoDepthRegistration(RegistrationModule):
                 metric = self.depth_metrics[f"{stage}_{name}"]
                 metric.update(values)
                 self.log(f"{stage}/depth_{name}", metric, on_step=False, on_epoch=True, batch_size=len(values))
-        if stage == "test" or self.max_solve_batches is None or batch_idx < self.max_solve_batches:
+        if self.should_solve(stage, batch_idx):
             self.record_solve(stage, batch, depth.detach(), batch_idx)
 
     def validation_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> None:

@@ -482,7 +482,7 @@ class MatchNet2D3D(RegistrationModule):
         return terms["loss"]
 
     def _evaluate(self, stage: str, batch: dict[str, torch.Tensor], batch_idx: int) -> None:
-        solving = stage == "test" or self.max_solve_batches is None or batch_idx < self.max_solve_batches
+        solving = self.should_solve(stage, batch_idx)
         # a solved batch's ISS keypoints (the test pipeline's, timed there) serve the loss too
         out = self(batch) if solving else None
         terms = self.loss(batch, out["keypoints_3d"] if solving else None)

@@ -128,9 +128,14 @@ class RegistrationModule(LightningModule):
     """
 
     loss_names: tuple[str, ...] = ("loss",)
+    # which validation batches are solved (:meth:`should_solve`); a subclass's constructor may set them
+    solve_every_n_epochs: int = 1
+    max_solve_batches: int | None = None
 
     def __init__(self, methods: list[str], lr: float, lr_step_epochs: int, lr_decay: float, lr_min: float) -> None:
         super().__init__()
+        if len(set(methods)) != len(methods):
+            raise ValueError(f"solver names must be unique (they name the log keys), got {methods}")
         self.losses = nn.ModuleDict({f"{stage}_{name}": MeanMetric() for stage in STAGES for name in self.loss_names})
         self.lr = lr
         self.lr_step_epochs = lr_step_epochs
@@ -144,6 +149,32 @@ class RegistrationModule(LightningModule):
         self.records = {stage: PairRecord() for stage in STAGES}
         # the labels the hooks give the solvers; None: the network's own
         self.label_source: OracleLabels | None = None
+
+    def solve(self, batch: dict, out: Any, batch_idx: int, labels: OracleLabels | None = None,
+              ) -> tuple[Labels, dict[str, SolverResult], dict[str, float]]:
+        """The poses of one batch by every method: ``(labels, results,
+        seconds)``, the labels the methods were given (``{}`` for a method
+        that takes none), and per method name its
+        :class:`~deepi2p.solvers.SolverResult` and its seconds. ``out``: the
+        network's output on ``batch``; ``labels``: a label source that
+        replaces the network's (``deepi2p evaluate --oracle``), which a
+        method without labels refuses."""
+        raise NotImplementedError(f"{type(self).__name__} does not solve poses")
+
+    def should_solve(self, stage: str, batch_idx: int) -> bool:
+        """Whether the ``stage``'s batch ``batch_idx`` is solved: every test
+        batch; in validation (never its sanity check) the first
+        :attr:`max_solve_batches` (None: all) of every
+        :attr:`solve_every_n_epochs`-th epoch. Never without a method."""
+        if not self.registration[stage]:
+            return False
+        if stage == "test":
+            return True
+        if self._trainer is not None and self.trainer.sanity_checking:
+            return False
+        if self.max_solve_batches is not None and batch_idx >= self.max_solve_batches:
+            return False
+        return (self.current_epoch + 1) % self.solve_every_n_epochs == 0
 
     def record_solve(self, stage: str, batch: dict, out: Any, batch_idx: int) -> None:
         """Solve one batch with :meth:`solve` (the subclass's; the network's

@@ -82,7 +82,8 @@ class DirectRegression(RegistrationModule):
 
     def validation_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> None:
         G, _ = self._step(batch, "val")
-        self.record_solve("val", batch, G.detach(), batch_idx)
+        if self.should_solve("val", batch_idx):
+            self.record_solve("val", batch, G.detach(), batch_idx)
 
     def test_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> None:
         G, _ = self._step(batch, "test")
