@@ -55,8 +55,12 @@ model:
     margin: 0.5
     negative_temperature: 0.1
     random_negatives: 64
-    pnp_threshold: 3.0
-    pnp_iterations: 2000
+    # RANSAC EPnP on the matches (also what replaces the base config's solvers)
+    solvers:
+      - class_path: deepi2p.solvers.MatchPnPSolver
+        init_args:
+          threshold_px: 3.0
+          iterations: 2000
     # every validation pair solved (a pair's keypoints, descriptors and RANSAC take ~0.1 s)
     max_solve_batches: null
     lr: 0.001

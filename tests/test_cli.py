@@ -123,6 +123,8 @@ def test_baseline_overlays_compose_on_the_protocol(capsys, overlay):
     if overlay == "matchnet.yaml":
         assert model["class_path"] == "deepi2p.models.MatchNet2D3D"
         assert data["augmentation"]["rotation_range"] == [0.0, 0.0, 0.0]  # trained as the original, without rotation
+        # its solver seat holds RANSAC EPnP on the matches, not the base config's inverse projection
+        assert [s["class_path"] for s in model["init_args"]["solvers"]] == ["deepi2p.solvers.MatchPnPSolver"]
         return
     assert model["class_path"] == "deepi2p.models.MonoDepthRegistration" and data["depth"] is True
     assert [r["class_path"] for r in model["init_args"]["registrations"]] == [

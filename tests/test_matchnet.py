@@ -104,6 +104,15 @@ def test_pnp_ransac_recovers_the_pose_through_40_percent_wrong_matches():
     assert 0.55 <= inliers <= 0.65  # the 60 true matches (and a wrong one or two by chance)
     # three matches are not enough for EPnP: a clean failure
     assert pnp_ransac(cloud[:3], uv[:3], K, 3.0, 500, 0.99, 4, 0) == (None, None)
+    # the model's solver seat: the same solve from the matches as labels, its settings its own
+    from deepi2p.solvers import MatchPnPSolver
+
+    batch = {"points": torch.from_numpy(cloud).float()[None], "K": torch.from_numpy(K).float()[None]}
+    result = MatchPnPSolver().solve(batch, {"matches": [(cloud, pixels)]})
+    assert result.success.item() and torch.allclose(result.pose[0].double(), torch.from_numpy(pose), atol=1e-4)
+    assert not MatchPnPSolver(min_points=70).solve(batch, {"matches": [(cloud, pixels)]}).success.item()  # 60 inliers
+    built = MatchNet2D3D(solvers=[{"class_path": "deepi2p.solvers.MatchPnPSolver", "init_args": {"threshold_px": 2.0}}])
+    assert [(s.name, s.threshold_px) for s in built.solvers] == [("2D3D-MatchNet", 2.0)]
 
 
 def test_solve_fails_cleanly_with_fewer_than_four_matches():

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import time
 from typing import Literal
 
 import torch
@@ -209,11 +208,7 @@ class DeepI2P(RegistrationModule):
             relabel = lambda moved: predicted_labels(self(moved))  # noqa: E731
         else:
             given, relabel = labels(batch, batch_idx), None
-        results, seconds = {}, {}
-        for solver in self.solvers:
-            start = time.perf_counter()
-            results[solver.name] = solver.solve(batch, given, relabel)
-            seconds[solver.name] = time.perf_counter() - start
+        results, seconds = self.run_solvers(batch, given, relabel)
         return given, results, seconds
 
     def on_save_checkpoint(self, checkpoint: dict) -> None:

@@ -29,9 +29,10 @@ from torch import nn
 from torchmetrics import MeanMetric
 
 from ..geometry import project_points_masked, transform_points
-from ..solvers.base import SolverResult
+from ..components import as_instance
+from ..solvers.base import PoseSolver
 from ..solvers.clouds import iss_keypoints
-from ..solvers.grid_pnp import pnp_ransac
+from ..solvers.grid_pnp import MatchPnPSolver
 from .registration_module import STAGES, RegistrationModule
 
 Detector = Literal["gftt", "sift", "fast"]
@@ -290,19 +291,16 @@ class MatchNet2D3D(RegistrationModule):
             negatives' distances (:func:`triplet_loss`); ``None``: the hardest.
         random_negatives: extra random image patches per image as negatives.
         ratio: Lowe's ratio test on the matches (3D to 2D), ``None``: off.
-        pnp_threshold: RANSAC EPnP's inlier threshold (px).
-        pnp_iterations, pnp_confidence: RANSAC's.
-        pnp_min_points: fewest matches, and fewest inliers in front of the
-            camera, of a successful solve (at least 4).
         match_radius: a match is true within this many px of the truth (the
             logged ``match_precision``).
-        seed: OpenCV's RANSAC seed, set before each solve.
+        solvers: the poses from the matches (default: one
+            :class:`~deepi2p.solvers.MatchPnPSolver`, RANSAC EPnP, logged as
+            ``2D3D-MatchNet``).
         max_solve_batches: solve at most this many validation batches per
             epoch (all test batches are solved).
         lr, lr_step_epochs, lr_decay, lr_min: Adam and its step decay.
     """
 
-    method = "2D3D-MatchNet"
     loss_names = ("loss",)
     stat_names = ("correspondences", "triplet_accuracy", "matches", "match_precision")
 
@@ -327,20 +325,17 @@ class MatchNet2D3D(RegistrationModule):
         negative_temperature: float | None = 0.1,
         random_negatives: int = 64,
         ratio: float | None = None,
-        pnp_threshold: float = 3.0,
-        pnp_iterations: int = 2000,
-        pnp_confidence: float = 0.999,
-        pnp_min_points: int = 6,
         match_radius: float = 4.0,
-        seed: int = 0,
+        solvers: list[PoseSolver] | None = None,
         max_solve_batches: int | None = None,
         lr: float = 1e-3,
         lr_step_epochs: int = 5,
         lr_decay: float = 0.5,
         lr_min: float = 1e-5,
     ) -> None:
-        super().__init__([self.method], lr, lr_step_epochs, lr_decay, lr_min)
-        self._save_hyperparameters(())
+        self.solvers = [as_instance(solver, PoseSolver) for solver in (solvers if solvers is not None else [MatchPnPSolver()])]
+        super().__init__([solver.name for solver in self.solvers], lr, lr_step_epochs, lr_decay, lr_min)
+        self._save_hyperparameters(("solvers",))
         self.image_net = ImagePatchNet(patch_size, tuple(image_channels), descriptor_dim)
         self.point_net = PointPatchNet(4 if use_intensity else 3, tuple(point_channels), descriptor_dim)
         self.patch_size = patch_size
@@ -359,8 +354,6 @@ class MatchNet2D3D(RegistrationModule):
         self.negative_temperature = negative_temperature
         self.random_negatives = random_negatives
         self.ratio = ratio
-        self.pnp = dict(threshold_px=pnp_threshold, iterations=pnp_iterations, confidence=pnp_confidence,
-                        min_points=pnp_min_points, seed=seed)  # fmt: skip
         self.match_radius = match_radius
         self.max_solve_batches = max_solve_batches
         self.stats = nn.ModuleDict({f"{stage}_{name}": MeanMetric() for stage in STAGES for name in self.stat_names})
@@ -533,33 +526,27 @@ class MatchNet2D3D(RegistrationModule):
 
     @torch.no_grad()
     def solve(self, batch: dict[str, torch.Tensor], out: dict[str, list], batch_idx: int, labels=None):
-        """Match and solve each pair of ``out`` (:meth:`forward`'s):
-        ``({}, {"2D3D-MatchNet": result}, {"2D3D-MatchNet": seconds})``, the
-        interface of :meth:`DeepI2P.solve` for ``deepi2p evaluate``; the
-        seconds include :meth:`forward`'s keypoints and descriptors."""
+        """Match each pair of ``out`` (:meth:`forward`'s) and solve it with
+        every solver: ``({"matches": ...}, results, seconds)`` by solver name
+        (:meth:`RegistrationModule.solve`); the seconds include
+        :meth:`forward`'s keypoints and descriptors."""
         if labels is not None:
             raise ValueError("MatchNet2D3D matches keypoints: it has no labels for --oracle")
         start = time.perf_counter()
-        B = len(out["keypoints_3d"])
-        poses, costs = np.tile(np.eye(4), (B, 1, 1)), np.full(B, np.inf)
-        for b in range(B):
-            matches = self.match(out, b).cpu().numpy()
+        matches = []
+        for b in range(len(out["keypoints_3d"])):
+            pairs = self.match(out, b).cpu().numpy()
             cloud = batch["points"][b].detach().double().cpu().numpy()
-            object_points = cloud[out["keypoints_3d"][b].cpu().numpy()[matches[:, 0]]]
-            image_points = np.ascontiguousarray(out["keypoints_2d"][b][matches[:, 1]], dtype=np.float64)
-            K = batch["K"][b].detach().double().cpu().numpy()
-            pose, inliers = pnp_ransac(object_points, image_points, K, cloud=cloud, **self.pnp)
-            if pose is not None:
-                poses[b], costs[b] = pose, 1.0 - inliers
-        device = batch["points"].device
-        cost = torch.from_numpy(costs).float().to(device)
-        result = SolverResult(torch.from_numpy(poses).float().to(device), cost, torch.isfinite(cost))
-        seconds = time.perf_counter() - start + out.get("seconds", 0.0)
-        return {}, {self.method: result}, {self.method: seconds}
+            matches.append((cloud[out["keypoints_3d"][b].cpu().numpy()[pairs[:, 0]]],
+                            np.ascontiguousarray(out["keypoints_2d"][b][pairs[:, 1]], dtype=np.float64)))
+        given = {"matches": matches}
+        results, seconds = self.run_solvers(batch, given)
+        shared = time.perf_counter() - start - sum(seconds.values()) + out.get("seconds", 0.0)
+        return given, results, {name: value + shared for name, value in seconds.items()}
 
     def predict_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> dict[str, torch.Tensor]:
         """``{"pose": (B, 4, 4)}``, point-cloud frame -> camera frame, and
         ``success (B,)`` bool."""
         _, results, _ = self.solve(batch, self(batch), batch_idx)
-        result = results[self.method]
+        result = results[self.solvers[0].name]
         return {"pose": result.pose, "success": result.success}

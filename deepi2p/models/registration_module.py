@@ -10,6 +10,7 @@ from __future__ import annotations
 import inspect
 import math
 import random
+import time
 import warnings
 from typing import Any
 
@@ -160,6 +161,18 @@ class RegistrationModule(LightningModule):
         replaces the network's (``deepi2p evaluate --oracle``), which a
         method without labels refuses."""
         raise NotImplementedError(f"{type(self).__name__} does not solve poses")
+
+    def run_solvers(self, batch: dict, labels: Labels, relabel=None) -> tuple[dict[str, SolverResult], dict[str, float]]:
+        """Every solver of :attr:`solvers` on ``batch`` with ``labels`` (and
+        ``relabel``, see :meth:`~deepi2p.solvers.PoseSolver.solve`): their
+        results and seconds by name, for a :meth:`solve` that gives its labels
+        to pose solvers."""
+        results, seconds = {}, {}
+        for solver in self.solvers:
+            start = time.perf_counter()
+            results[solver.name] = solver.solve(batch, labels, relabel)
+            seconds[solver.name] = time.perf_counter() - start
+        return results, seconds
 
     def should_solve(self, stage: str, batch_idx: int) -> bool:
         """Whether the ``stage``'s batch ``batch_idx`` is solved: every test

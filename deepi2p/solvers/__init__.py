@@ -7,7 +7,7 @@ inverse-projection solver's functional core is :mod:`deepi2p.solvers.core`.
 
 from .base import Labels, PoseSolver, SolverResult
 from .clouds import CloudRegistration, FeatureRANSAC, FeatureSettings, GroundTruthICP, iss_keypoints
-from .grid_pnp import GridPnPSolver, pnp_ransac
+from .grid_pnp import GridPnPSolver, MatchPnPSolver, pnp_ransac
 from .inverse_projection import (
     ROBUST_OPTIONS,
     FrustumCost,
@@ -37,6 +37,7 @@ __all__ = [
     "ROBUST_OPTIONS",
     "FrustumCost",
     "GridPnPSolver",
+    "MatchPnPSolver",
     "InverseProjectionSolver",
     "Labels",
     "OracleLabels",

@@ -151,3 +151,46 @@ def pnp_ransac(
         return None, None
     pose = make_pose(torch.from_numpy(R), torch.from_numpy(tvec[:, 0])).numpy()
     return pose, len(inliers) / len(object_points)
+
+
+class MatchPnPSolver(PoseSolver):
+    """RANSAC EPnP (:func:`pnp_ransac`) on 2D-3D matches: the pose of
+    2D3D-MatchNet (:class:`~deepi2p.models.MatchNet2D3D`). Its labels
+    (``"matches"``) are, per pair, the matched cloud points ``(n, 3)`` and
+    their pixels ``(n, 2)`` (float64 arrays). Logged as ``2D3D-MatchNet``.
+
+    Args:
+        threshold_px: RANSAC inlier threshold (px).
+        iterations, confidence: RANSAC's.
+        min_points: fewest matches, and fewest inliers in front of the
+            camera, of a successful solve (at least 4).
+        seed: OpenCV's RANSAC seed, set before each solve.
+    """
+
+    label_kind = "matches"
+
+    def __init__(self, threshold_px: float = 3.0, iterations: int = 2000, confidence: float = 0.999, min_points: int = 6,
+                 seed: int = 0) -> None:
+        self.threshold_px = threshold_px
+        self.iterations = iterations
+        self.confidence = confidence
+        self.min_points = max(min_points, 4)
+        self.seed = seed
+
+    @property
+    def name(self) -> str:
+        return "2D3D-MatchNet"
+
+    def solve(self, batch: dict, labels: dict, relabel=None) -> SolverResult:
+        matches = labels[self.label_kind]
+        poses, costs = np.tile(np.eye(4), (len(matches), 1, 1)), np.full(len(matches), np.inf)
+        for b, (object_points, image_points) in enumerate(matches):
+            cloud = batch["points"][b].detach().double().cpu().numpy()
+            K = batch["K"][b].detach().double().cpu().numpy()
+            pose, inliers = pnp_ransac(object_points, image_points, K, self.threshold_px, self.iterations, self.confidence,
+                                       self.min_points, self.seed, cloud=cloud)  # fmt: skip
+            if pose is not None:
+                poses[b], costs[b] = pose, 1.0 - inliers
+        device = batch["points"].device
+        cost = torch.from_numpy(costs).float().to(device)
+        return SolverResult(torch.from_numpy(poses).float().to(device), cost, torch.isfinite(cost))
