@@ -130,7 +130,7 @@ def main() -> None:
         for name, table, folder, flags in runs:
             start = time.perf_counter()
             # the command as a user runs it (its start-up in the wall time)
-            run = subprocess.run([sys.executable, "-m", "deepi2p.cli", "register", "--pairs", str(out / table),
+            run = subprocess.run([str(Path(sys.executable).parent / "deepi2p"), "register", "--pairs", str(out / table),
                                   "--calib", str(out / "K.txt"), "--ckpt", args.ckpt, "--cloud_axes", "camera",
                                   "--output", str(out / folder), *flags, *args.solver], capture_output=True, text=True)  # fmt: skip
             wall = (time.perf_counter() - start) / len(truth)
