@@ -5,10 +5,10 @@
 #   deepi2p fit --config configs/synthetic_paper.yaml --config configs/matchnet.yaml
 # Trained and scored without the yaw perturbation, as the original (its
 # descriptors are not rotation invariant); same world, splits and translations
-# as DeepI2P. About 1.5 steps/s on a 2-core CPU shared with another training
-# run, with torch on one thread (OMP_NUM_THREADS=1; its default two threads
-# contend with the other run, 0.4 steps/s): 12 epochs of 225 steps, validated
-# every second epoch, in about 35 minutes:
+# as DeepI2P. 12 epochs of 225 steps, validated every second epoch; on a CPU
+# shared with another training run, torch on one thread (OMP_NUM_THREADS=1)
+# keeps its threads from contending with the other run (benchmarks/RESULTS.md,
+# "Table 1: the other families"):
 #   OMP_NUM_THREADS=1 deepi2p fit --config configs/synthetic_paper.yaml --config configs/matchnet.yaml
 trainer:
   max_epochs: 12
@@ -61,7 +61,7 @@ model:
         init_args:
           threshold_px: 3.0
           iterations: 2000
-    # every validation pair solved (a pair's keypoints, descriptors and RANSAC take ~0.1 s)
+    # every validation pair solved (a pair's keypoints, descriptors and RANSAC are cheap)
     max_solve_batches: null
     lr: 0.001
     lr_step_epochs: 4

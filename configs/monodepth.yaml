@@ -31,7 +31,7 @@ model:
     registrations:
       - class_path: deepi2p.solvers.GroundTruthICP
       - class_path: deepi2p.solvers.FeatureRANSAC
-    # the validation solves of 16 pairs every second epoch (FPFH RANSAC takes ~1 s a pair)
+    # the validation solves of 16 pairs every second epoch (FPFH RANSAC is slow)
     max_solve_batches: 2
     lr: 0.001
     lr_step_epochs: 6

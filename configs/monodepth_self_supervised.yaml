@@ -4,7 +4,7 @@
 # smoothness. Overlay after configs/monodepth.yaml:
 #   deepi2p fit --config configs/synthetic_paper.yaml --config configs/monodepth.yaml \
 #     --config configs/monodepth_self_supervised.yaml
-# The depth maps are still read, for the validation and test depth errors only.
+# The depth maps are read for the validation and test depth errors only.
 model:
   init_args:
     supervised_weight: 0.0

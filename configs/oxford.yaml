@@ -65,14 +65,12 @@ model:
       init_args:
         k_interp: 16
     solvers:
-      # the label-noise-robust variant (benchmarks/RESULTS.md, "The configs'
-      # default"):
-      # continuous outside residual (the paper's in the coarse search, which
-      # converges faster), inits chosen by the Eq. 8 label count,
-      # and a second hypothesis that ignores disagreements within 2 m of the
-      # frustum's side faces, chosen by a graded label count (real KITTI,
-      # oracle labels, 32 pairs: clean 100%, 5% random flips 97%, flips within
-      # 2 m of the boundary 94%; paper cost 100% / 88% / 12%)
+      # the label-noise-robust variant: continuous outside residual (the
+      # paper's in the coarse search, which converges faster), inits chosen
+      # by the Eq. 8 label count, and a second hypothesis that ignores
+      # disagreements within 2 m of the frustum's side faces, chosen by a
+      # graded label count; it tolerates random and boundary label flips that
+      # break the paper's cost (benchmarks/RESULTS.md, "The configs' default")
       - class_path: deepi2p.solvers.InverseProjectionSolver
         init_args:
           dof: 2d
@@ -81,11 +79,10 @@ model:
           selection: consensus
           boundary_margin: 2.0
       # the same options on the grid head's labels (each point labelled inside
-      # held to its 32 px cell), logged beside it: real KITTI, oracle labels,
-      # 32 pairs: random 5% / 10% flips 100% / 97%, flips within 2 m of the
-      # boundary 100%, still 100% with 40% of the cells moved to a neighbour;
-      # the synthetic demo's trained labels: 63% vs 46% with frustum labels
-      # (benchmarks/RESULTS.md, "Grid-cell variants under label noise")
+      # held to its 32 px cell), logged beside it: on trained labels it
+      # registers more pairs than the frustum labels, and it tolerates cells
+      # moved to a neighbour (benchmarks/RESULTS.md, "Grid-cell variants
+      # under label noise")
       - class_path: deepi2p.solvers.InverseProjectionSolver
         init_args:
           dof: 2d
@@ -95,9 +92,9 @@ model:
           boundary_margin: 2.0
           grid_cells: true
       - class_path: deepi2p.solvers.GridPnPSolver
-    # the paper's per-point heads; 64 puts a pair context in a head (the
-    # synthetic demo: frustum errors 2.8% -> 1.2% of the points, its solver
-    # 63% -> 89%; not measured on real data here; README "Swapping components")
+    # the paper's per-point heads; 64 puts a pair context in a head, which
+    # labels better on the synthetic demo, untried on real data
+    # (benchmarks/RESULTS.md, "Pair-context heads"; README "Swapping components")
     frustum_context: 0
     grid_context: 0
     frustum_loss: focal

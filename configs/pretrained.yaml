@@ -4,7 +4,7 @@
 # channels 64, 128, 128), e.g.
 #   deepi2p fit --config configs/synthetic_paper.yaml --config configs/synthetic_paper_to_real.yaml \
 #     --config configs/pretrained.yaml
-# On real KITTI frames it labelled no better than the from-scratch ResNet-10
+# On real KITTI frames it labels no better than the from-scratch ResNet-10
 # of the same recipe (benchmarks/RESULTS.md, "Pretrained weights on real KITTI").
 model:
   init_args:

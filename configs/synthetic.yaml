@@ -11,13 +11,13 @@ trainer:
   max_epochs: 44
   accelerator: cpu
   devices: 1
-  # bf16 autocast: 1.3x faster steps on a CPU with native bf16 (AVX512-BF16 /
-  # AMX); on a CPU without it (emulated bf16: 10x slower steps) `deepi2p fit`
-  # and `deepi2p demo` train in 32-true and say so (trainer.bf16_fallback)
+  # bf16 autocast: faster steps on a CPU with native bf16 (AVX512-BF16 /
+  # AMX); on a CPU without it (emulated bf16, far slower) `deepi2p fit` and
+  # `deepi2p demo` train in 32-true and say so (trainer.bf16_fallback)
   precision: bf16-mixed
   log_every_n_steps: 10
   limit_val_batches: 4
-  # validation (with the solvers) every 11th epoch keeps the demo within 15 minutes
+  # validation (with the solvers) every 11th epoch leaves the demo's time to training
   check_val_every_n_epoch: 11
   default_root_dir: runs/synthetic
   num_sanity_val_steps: 0
@@ -65,7 +65,7 @@ model:
     image_encoder:
       class_path: deepi2p.models.ResNetEncoder
       init_args:
-        # one block per stage: ~55% of ResNet-18's cost, so more steps fit
+        # one block per stage: cheaper than ResNet-18, so more steps fit
         # in the demo's minutes (the model is under-trained, not too small)
         arch: resnet10
         pretrained: false
@@ -85,27 +85,27 @@ model:
         channels: [128, 64, 64]
     # a pair context in both heads (each point's decoder features joined with
     # their max and mean over its cloud before the logits; the paper's heads
-    # see one point each): frustum accuracy 98.8% vs 97.2%, and with it the
-    # solvers below on 600 pairs (benchmarks/RESULTS.md, "Trained-model
-    # labels", "Pair-context heads")
+    # see one point each): more points labelled right, and with them more
+    # pairs registered by the solvers below (benchmarks/RESULTS.md,
+    # "Trained-model labels", "Pair-context heads")
     frustum_context: 64
     grid_context: 64
     solvers:
       # each solver followed by one pass of: move the cloud into the estimated
       # camera frame, classify it again, solve again (the classifier's errors
       # pull the pose towards the middle of its training perturbations; from
-      # nearer, less): 93.0% vs 89.7% for the grid-cell solver on 600 test
-      # pairs, two passes 94.0% (benchmarks/RESULTS.md, "Re-classification
-      # passes"); the pass's solve searches within 2 m of the first pose: as
-      # many pairs (93.3%) at 0.6x a full solve's time
+      # nearer, less), which registers more pairs than the solve alone
+      # (benchmarks/RESULTS.md, "Re-classification passes"); the pass's solve
+      # searches within 2 m of the first pose: as many pairs in less time than
+      # a full solve ("Local re-classification solves")
       - class_path: deepi2p.solvers.Reclassified
         init_args:
           # the label-noise-robust variant (benchmarks/RESULTS.md, "Label
           # noise"): continuous outside residual, inits chosen by the Eq. 8
           # label count, and each point labelled inside held to its predicted
-          # grid cell (the classifier's second head): 89.2% vs 74.0% with the
-          # paper's cost on this config's model, 600 test pairs (with the
-          # paper's per-point heads 63.3% vs 44.5%; "Trained-model labels")
+          # grid cell (the classifier's second head): more pairs registered
+          # than with the paper's cost, on this config's model and on the
+          # paper's per-point heads ("Trained-model labels")
           solver:
             class_path: deepi2p.solvers.InverseProjectionSolver
             init_args:
@@ -140,8 +140,8 @@ data:
       image_scale: 0.25
       num_nodes1: 64
       num_nodes2: 32
-      # each image decoded once per loader worker (the 300 training images take 23 MB; the PNG decode
-      # was half of a sample's time: benchmarks/RESULTS.md, "Datasets and loading")
+      # each image decoded once per loader worker (the 300 training images fit in the cache; the PNG
+      # decode is a large part of a sample's time: benchmarks/RESULTS.md, "Datasets and loading")
       image_cache_mb: 64
     augmentation:
       # a smaller perturbation than the paper's (yaw +-pi, +-10 m) so that a

@@ -1,12 +1,12 @@
 # The paper's protocol on the synthetic street world: yaw uniform in [-pi, pi]
 # and +-10 m along camera x and z (CorrI2P's same-frame pairing), on a world of
 # 14 independent street grids (12 train, 1 val, 1 test; generated on first use
-# into data/synthetic_paper, ~3 min), with the demo's small network. Trains in
-# about 90 minutes on a 2-core CPU (bf16); `deepi2p demo --config
-# configs/synthetic_paper.yaml` trains, saves final.ckpt and scores the test
-# sequence. The paper's nearby pairing (a scan within 10 m of the image's
-# frame, whose offset is then the translation) is scored on the same test
-# sequence with `--data.init_args.pairing nearby
+# into data/synthetic_paper), with the demo's small network, trained on a CPU
+# (benchmarks/RESULTS.md, "The paper's protocol on the synthetic world");
+# `deepi2p demo --config configs/synthetic_paper.yaml` trains, saves
+# final.ckpt and scores the test sequence. The paper's nearby pairing (a scan
+# within 10 m of the image's frame, whose offset is then the translation) is
+# scored on the same test sequence with `--data.init_args.pairing nearby
 # --data.init_args.augmentation.translation_range [0,0,0]`
 # (benchmarks/bench_paper_protocol.py scores both pairings).
 seed_everything: 0
@@ -104,8 +104,8 @@ data:
       image_scale: 0.25
       num_nodes1: 64
       num_nodes2: 32
-      # each image decoded once per loader worker (the 1800 training images take 137 MB; the PNG decode
-      # was half of a sample's time: benchmarks/RESULTS.md, "Datasets and loading")
+      # each image decoded once per loader worker (the 1800 training images fit in the cache; the PNG
+      # decode is a large part of a sample's time: benchmarks/RESULTS.md, "Datasets and loading")
       image_cache_mb: 256
     augmentation:
       rotation_range: [0.0, 3.141592653589793, 0.0]

@@ -2,10 +2,8 @@
 # with KITTI's camera and lidar response and with sidewalk clutter and
 # standing traffic (generated into data/synthetic_kitti on first use), and
 # photometric augmentation of the training images. On the shared real KITTI
-# sample, three runs: frustum accuracy 95.6-96.7%, inside-class IoU
-# 65.9-73.4%, success 18.8-50.0%, against the demo recipe's 94.0-94.9%,
-# 56.4-63.7%, 9.4-37.5%; on its own synthetic test sequence 47-83% against
-# the demo's 88% (benchmarks/RESULTS.md, "Synthetic to real").
+# sample it labels and registers better than the demo recipe, on its own
+# synthetic test sequence worse (benchmarks/RESULTS.md, "Synthetic to real").
 #   deepi2p fit --config configs/synthetic.yaml --config configs/synthetic_to_real.yaml
 trainer:
   default_root_dir: runs/synthetic_to_real

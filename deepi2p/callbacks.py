@@ -23,12 +23,12 @@ class ModelCheckpoint(callbacks.ModelCheckpoint):
     weights once training ends.
 
     Lightning writes ``last.ckpt`` only together with another checkpoint, so
-    with ``every_n_train_steps`` a finished run kept the weights of its last
+    with ``every_n_train_steps`` a finished run would keep the weights of its last
     multiple of that interval (configs/synthetic.yaml: step 1600 of 1628), and ``deepi2p
-    evaluate --ckpt_path .../last.ckpt`` evaluated stale weights. At the end
+    evaluate --ckpt_path .../last.ckpt`` would evaluate stale weights. At the end
     of training this one writes ``last.ckpt`` again when the final step has
     not been saved. Under ``fast_dev_run``, which promises no checkpoints, it
-    writes none: Lightning's own ``on_train_end`` still wrote a last
+    writes none: Lightning's own ``on_train_end`` would write a last
     checkpoint there (``last-v1.ckpt`` beside a real run's ``last.ckpt`` in
     the same folder), and ``--ckpt_path last`` resumes from the newest one.
     """

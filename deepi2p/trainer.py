@@ -37,13 +37,13 @@ class DeepI2PTrainer(Trainer):
     typed int before float, so that ``--trainer.limit_val_batches 1`` (or
     ``limit_val_batches: 1`` in YAML) means one batch, as ``Trainer(limit_val_batches=1)``
     does in Python. Lightning annotates them ``float | int``, and the parser,
-    taking the first type that fits, turned ``1`` into ``1.0``: every batch.
+    taking the first type that fits, turns ``1`` into ``1.0``: every batch.
     ``1.0`` still means all of them, ``0.25`` a quarter.
 
     A bf16 ``precision`` on a CPU without native bf16 (AVX512-BF16 or AMX)
     trains in ``32-true`` instead, with a warning: there oneDNN emulates bf16,
-    and the synthetic config's steps ran 10x slower than in float32 (0.14 vs
-    1.34 it/s on a 2-core AMD EPYC without AVX512-BF16). ``bf16_fallback: false`` keeps bf16.
+    far slower than float32 (benchmarks/RESULTS.md, "Training step of the demo
+    on a CPU"). ``bf16_fallback: false`` keeps bf16.
     ``enable_progress_bar: false`` also drops a config's progress-bar callback
     (:class:`~deepi2p.callbacks.RunProgressBar`).
 

@@ -34,8 +34,8 @@ class Preprocessing:
         image_cache_mb: keep up to this many MB of row-cropped, scaled images
             in memory, per process (each loader worker holds its own; workers
             persist over epochs), so that each stored image is decoded once
-            (0 disables). The demo's 300 training images take 23 MB, and their
-            PNG decode was half of a sample's time (benchmarks/RESULTS.md,
+            (0 disables). The demo config's 64 MB hold its training images, and the
+            PNG decode is a large part of a sample's time (benchmarks/RESULTS.md,
             "Datasets and loading").
     """
 

@@ -126,9 +126,8 @@ class GroundTruthICP(CloudRegistration):
         visible_only: register only the lidar points that the true pose puts
             in the camera's view, the part the depth map can explain. Without
             it, the points around the frustum pair with its edges and drag the
-            pose along the street (8.5 m mean RTE from the true pose on 24
-            validation pairs of the synthetic world, against 0.33 m with it:
-            benchmarks/RESULTS.md).
+            pose along the street, metres from the true one (benchmarks/RESULTS.md,
+            "Table 1: the other families").
     """
 
     def __init__(self, max_distances: tuple[float, ...] = (1.0, 0.5), iterations: int = 30, visible_only: bool = True) -> None:

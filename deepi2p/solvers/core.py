@@ -105,7 +105,7 @@ def frustum_residuals(
         mu = mv = torch.ones_like(z)
     # Eq. 11-12, label inside: distance of the projection outside the borders,
     # plus alpha * depth behind the camera. Behind the camera the pixel terms
-    # are dropped (they blow up as z -> 0-; the prototype's item 6), so only
+    # are dropped (they blow up as z -> 0-), so only
     # the depth term pulls the point forward.
     u0, u1, v0, v1 = bounds if bounds is not None else (0.0, W, 0.0, H)
     out_u = (torch.relu(u0 - u) + torch.relu(u - u1)) * mu
@@ -116,7 +116,7 @@ def frustum_residuals(
     # axis, summed (the paper), or the nearest of the two ("min": continuous
     # where a point leaves the image and as large as the inside residual of
     # a point just past the border, so flipped labels near the boundary
-    # pull both ways alike; the prototype's item 5).
+    # pull both ways alike).
     seen = front & (u >= 0) & (u < W) & (v >= 0) & (v < H)
     du, dv = u - W / 2, v - H / 2
     to_u, to_v = (W / 2 - du.abs()) * mu, (H / 2 - dv.abs()) * mv
@@ -343,8 +343,8 @@ def levenberg_marquardt(
         cost[rows, cols] = torch.where(accept, cost_try, cost_a)
         lam[rows, cols] = torch.where(accept, lam_a / 3, lam_a * 4).clamp(1e-9, 1e9)
         active[rows, cols] = ~(accept & (gain < 1e-4)) & (lam[rows, cols] < 1e8)
-        # Once one init of an item explains every label, the item is solved
-        # (prototype: no loss of success, 2.7x faster).
+        # Once one init of an item explains every label, the item is solved:
+        # no other init can do better, so their remaining iterations are skipped.
         active = active & ~(cost <= cost_tolerance).any(-1, keepdim=True)
         if history is not None:
             history.append((cost.clone(), G.clone()))

@@ -72,9 +72,9 @@ class SolverSchedule:
             ``boundary_margin`` hypothesis starts from.
         boundary_iterations: its LM iterations.
         boundary_weight: weight of a label reproduced within ``boundary_margin``
-            in the graded count (1.5: 1 let random flips pick the dead-zone pose
-            less often but lost boundary-band frames, 2-5 lost random-10%
-            frames; benchmarks/RESULTS.md).
+            in the graded count (1.5: a lower weight loses frames with flips
+            in the boundary band, a higher one frames with random flips;
+            benchmarks/RESULTS.md, "The configs' default").
         min_points: fewer points than this is a degenerate input.
     """
 

@@ -392,7 +392,7 @@ def build_scene(seed: int, sequence: int, streets: tuple[Streets, Streets], near
             parking = (sx.parking[i], sx.parking[i + 1], sy.parking[j], sy.parking[j + 1])
             _block(b, np.random.default_rng([seed, sequence, 13, i, j]), x0, x1, y0, y1, parking, density)
             if density.clutter:
-                # Its own stream: a world without clutter stays the world it always was.
+                # Its own stream: with or without clutter, the rest of the world is the same.
                 _clutter(b, np.random.default_rng([seed, sequence, 17, i, j]), x0, x1, y0, y1, density.clutter)
     if density.clutter:
         _traffic(b, np.random.default_rng([seed, sequence, 19]), sx, sy, 0, near, radius, density.clutter)

@@ -144,7 +144,8 @@ def has_depth(root: str | Path) -> bool:
 
 def sensor_settings(root: str | Path) -> tuple[bool, float] | None:
     """``(realism, clutter density)`` of the world in ``root`` (``None``: no
-    readable manifest); worlds written before those options have neither."""
+    readable manifest, or no config in it); a config without those options
+    reads as no realism and no clutter."""
     config = (read_manifest(root) or {}).get("config")
     if not isinstance(config, dict):
         return None
