@@ -10,11 +10,13 @@ tests run past 5 times their unmutated time is counted apart ("timeout"),
 neither killed nor alive. The repository is copied into ``--workdir`` first, so the
 checkout gets no ``mutants/`` folder and no mutmut settings; ``--resume`` goes
 on with the mutants a stopped run left unchecked and checks again those that
-survived (against the tests as they are now). Prints the counts per file and
+survived (against the tests as they are now). ``--sample N`` checks at most N
+mutants of each file, drawn at random (seed 0): the score is then that
+sample's, with its 95% (Wilson) interval. Prints the counts per file and
 the score and writes the surviving mutants' diffs to
 ``<workdir>/survivors.txt``.
 
-    .venv/bin/python benchmarks/bench_mutation.py [--workdir /tmp/deepi2p-mutation] [--max_children 2] [--resume]
+    .venv/bin/python benchmarks/bench_mutation.py [--workdir /tmp/deepi2p-mutation] [--max_children 2] [--sample 120] [--resume]
 """
 
 from __future__ import annotations
@@ -22,7 +24,9 @@ from __future__ import annotations
 import argparse
 import fnmatch
 import json
+import math
 import os
+import random
 import shutil
 import subprocess
 import sys
@@ -67,12 +71,36 @@ def statuses(mutmut: str, workdir: Path, env: dict) -> dict[str, str]:
     return status
 
 
+def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """The 95% Wilson interval of a proportion of ``k`` in ``n``."""
+    if n == 0:
+        return 0.0, 1.0
+    p, spread = k / n, z * math.sqrt(k * (n - k) / n + z * z / 4) / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    return centre - spread / (1 + z * z / n), centre + spread / (1 + z * z / n)
+
+
+def module(name: str) -> str:
+    """The file of a mutant: ``deepi2p.solvers.core.x_cauchy__mutmut_1`` -> ``deepi2p.solvers.core``."""
+    return name.rsplit(".", 1)[0]
+
+
+def sample(names: list[str], size: int) -> list[str]:
+    """At most ``size`` of each file's mutants, drawn at random (seed 0)."""
+    chosen = []
+    for file in sorted({module(n) for n in names}):
+        mine = sorted(n for n in names if module(n) == file)
+        chosen += random.Random(0).sample(mine, min(size, len(mine)))
+    return chosen
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--workdir", type=Path, default=Path("/tmp/deepi2p-mutation"))
     parser.add_argument("--max_children", type=int, default=os.cpu_count() or 1)
     parser.add_argument("--tests", nargs="*", default=TESTS)
     parser.add_argument("--resume", action="store_true", help="keep --workdir; check what it left unchecked or alive")
+    parser.add_argument("--sample", type=int, default=None, help="check at most this many mutants of each file, drawn at random")
     args = parser.parse_args()
     mutmut = shutil.which("mutmut", path=str(Path(sys.executable).parent)) or shutil.which("mutmut")
     if mutmut is None:
@@ -104,22 +132,32 @@ def main() -> int:
             shutil.rmtree(folder)
             shutil.copytree(REPO / "tests", folder, ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
         todo = [name for name, state in statuses(mutmut, args.workdir, env).items() if state in ("not checked", *NOT_KILLED)]
+    elif args.sample is not None:
+        # generate the mutants and the coverage only (a pattern nothing matches), then check the sample by name
+        subprocess.run([mutmut, "run", "--max-children", str(args.max_children), "deepi2p.no_such_module.*"], cwd=args.workdir, env=env)
+        todo = list(statuses(mutmut, args.workdir, env))
     else:
         todo = MUTANTS
+    if args.sample is not None:
+        chosen = set(sample(list(statuses(mutmut, args.workdir, env)), args.sample))
+        todo = [name for name in todo if name in chosen]
     if todo:
         run = subprocess.run([mutmut, "run", "--max-children", str(args.max_children), *todo], cwd=args.workdir, env=env)
         if run.returncode != 0:
             print(f"mutmut run failed ({run.returncode})", file=sys.stderr)
             return 1
-    status = statuses(mutmut, args.workdir, env)
+    every = statuses(mutmut, args.workdir, env)
+    status = {n: every[n] for n in (sample(list(every), args.sample) if args.sample is not None else every)}
     print(f"mutated: {', '.join(MUTATED)}; tests: {' '.join(args.tests)} (not slow)")
-    print("| file | mutants | killed | timed out | not killed | score |\n|---|---|---|---|---|---|")
-    module = lambda name: name.rsplit(".", 1)[0]  # noqa: E731  (deepi2p.solvers.core.x_cauchy__mutmut_1)
+    print("| file | mutants | checked | killed | timed out | not killed | score (95% interval) |\n|---|---|---|---|---|---|---|")
     modules = sorted({module(name) for name in status})
     for label, names in [*((m, [n for n in status if module(n) == m]) for m in modules), ("all", list(status))]:
         states = [status[n] for n in names]
         killed, timed_out, alive = (sum(s in group for s in states) for group in (KILLED, TIMED_OUT, NOT_KILLED))
-        print(f"| {label} | {len(states)} | {killed} | {timed_out} | {alive} | {killed / max(killed + alive, 1):.1%} |")
+        total = sum(module(n) == label or label == "all" for n in every)
+        low, high = wilson(killed, killed + alive)
+        print(f"| {label} | {total} | {len(states)} | {killed} | {timed_out} | {alive} | "
+              f"{killed / max(killed + alive, 1):.1%} ({low:.1%}-{high:.1%}) |")
     left = sum(s not in (*KILLED, *TIMED_OUT, *NOT_KILLED) for s in status.values())
     print(f"score: killed / (killed + not killed), timeouts apart; {left} not checked"
           f" ({(time.perf_counter() - start) / 60:.1f} min)")
