@@ -41,9 +41,10 @@ MUTANTS = ["deepi2p.geometry.*", *(f"deepi2p.solvers.{name}.*" for name in SOLVE
 KILLED = ("killed", "segfault", "caught by type check")
 TIMED_OUT = ("timeout",)
 NOT_KILLED = ("survived", "no tests", "suspicious")
-# the fast tests of the geometry and the solvers, and the model test of the re-classification passes
+# the fast tests of the geometry and the solvers, and the model tests of the re-classification passes and of RANSAC EPnP on matches
 TESTS = ["tests/test_geometry.py", "tests/test_solvers.py", "tests/test_robust_solvers.py",
-         "tests/test_models.py::test_reclassify_passes_undo_a_classifier_pulled_towards_the_identity"]
+         "tests/test_models.py::test_reclassify_passes_undo_a_classifier_pulled_towards_the_identity",
+         "tests/test_matchnet.py::test_pnp_ransac_recovers_the_pose_through_40_percent_wrong_matches"]
 # a mutant whose tests take 5 times their unmutated time (plus 1 s) is a timeout (mutmut's default: 15)
 TIMEOUT_MULTIPLIER = 5.0
 
