@@ -4,6 +4,7 @@ RANSAC (configs/monodepth.yaml)."""
 
 from __future__ import annotations
 
+import csv
 import json
 import math
 from pathlib import Path
@@ -210,7 +211,20 @@ def test_monodepth_config_trains_and_evaluate_scores_both_registrations(tiny_wor
     metrics = json.loads((out / "metrics.json").read_text())
     assert set(metrics["solvers"]) == {"GT-ICP", "ISS+FPFH-RANSAC"}
     assert metrics["solvers"]["GT-ICP"]["n"] == 6  # the test sequence's six frames
-    assert 0 < metrics["logged"]["test/depth_abs_rel"] < 10
+    # the logged depth error is the checkpoint's on the test split, image by image
+    from deepi2p.build import build
+
+    built = build(*configs[1::2], overrides=data, ckpt_path=str(ckpt))
+    built.data.setup("test")
+    with torch.no_grad():
+        per_image = torch.cat([depth_errors(built.model.eval()(batch), batch["depth"], built.model.eval_max_depth)["abs_rel"]
+                               for batch in built.data.test_dataloader()])
+    assert metrics["logged"]["test/depth_abs_rel"] == pytest.approx(float(per_image.mean()), rel=1e-4)
+    # and the per-pair rows are the summary's pairs
+    with (out / "per_sample.csv").open() as file:
+        rows = [row for row in csv.DictReader(file) if row["solver"] == "GT-ICP"]
+    assert len(rows) == 6
+    assert metrics["solvers"]["GT-ICP"]["rte_mean"] == pytest.approx(sum(float(r["rte"]) for r in rows) / 6, rel=1e-5)
 
 
 def test_the_photometric_loss_is_lowest_at_the_true_depth_and_poses(tiny_world):
