@@ -14,6 +14,7 @@ from deepi2p.geometry import (
     random_yaw_pose,
     registration_errors,
     registration_success,
+    transform_points,
     yaw_translation_pose,
 )
 from deepi2p.components import as_instance
@@ -22,6 +23,8 @@ from deepi2p.solvers import (
     GridPnPSolver,
     InverseProjectionSolver,
     PoseSolver,
+    Reclassified,
+    SolverResult,
     SolverSchedule,
     corrupt_labels,
     flip_far_edges,
@@ -260,6 +263,69 @@ def test_grid_pnp_flags_a_camera_outside_the_cloud():
     result = GridPnPSolver()(points, cells, K, SIZE)
     assert not result.success.any() and torch.isinf(result.cost).all()
     assert torch.equal(result.pose, torch.eye(4)[None])
+
+
+def test_grid_pnp_keeps_the_reference_settings_and_fails_on_non_finite_points():
+    # the reference code's RANSAC: 0.6 cells, 500 iterations, 0.99 confidence, at least 6 points, seed 0
+    assert GridPnPSolver().config["init_args"] == {
+        "reprojection_threshold": 0.6, "iterations": 500, "confidence": 0.99, "min_points": 6, "cell": 32, "seed": 0}
+    points, G_gt, K, _ = synthetic_scene(1, n=2048, seed=23)
+    cells = grid_labels(points, G_gt, K, SIZE)
+    inside = (cells[0] >= 0).nonzero()[:, 0]
+    broken = points.clone()
+    assert GridPnPSolver()(points, cells, K, SIZE).success.all()
+    broken[0, inside[:20]] = float("nan")  # labelled inside, but no position: a failed solve, not a guess
+    result = GridPnPSolver()(broken, cells, K, SIZE)
+    assert not result.success.any() and torch.isinf(result.cost).all() and torch.equal(result.pose, torch.eye(4)[None])
+
+
+class ScriptedSolver(PoseSolver):
+    """Returns the results it is given, one per call; records the batches and the radii of ``local``."""
+
+    def __init__(self, *results: SolverResult) -> None:
+        self.results, self.batches, self.radii = list(results), [], []
+
+    def solve(self, batch, labels, relabel=None) -> SolverResult:
+        self.batches.append(batch)
+        return self.results.pop(0)
+
+    def local(self, radius: float) -> PoseSolver:
+        self.radii.append(radius)
+        return self
+
+
+def test_a_reclassification_pass_composes_where_it_succeeds_and_keeps_the_pose_where_it_fails():
+    first_pose = yaw_translation_pose(torch.tensor([0.3, -0.2]), torch.tensor([[1.0, 0.0, 2.0], [-1.0, 0.0, 0.5]]))
+    second_pose = yaw_translation_pose(torch.tensor([0.05, 0.1]), torch.tensor([[0.2, 0.0, -0.1], [0.1, 0.0, 0.3]]))
+    first = SolverResult(first_pose, torch.tensor([1.0, 2.0]), torch.tensor([True, False]))
+    second = SolverResult(second_pose, torch.tensor([5.0, 6.0]), torch.tensor([False, True]))
+    inner = ScriptedSolver(first, second)
+    solver = Reclassified(inner)
+    assert (solver.passes, solver.radius) == (1, 2.0)  # one pass within 2 m: register's and the configs' default
+    points = torch.randn(2, 16, 3)
+    relabelled = []
+    result = solver.solve({"points": points, "K": K_SYNTH.expand(2, 3, 3)}, {}, lambda moved: relabelled.append(moved) or {})
+    assert inner.radii == [2.0]  # the pass searches near the first pose, not the whole range
+    # the pass saw the cloud moved by the first pose (upright already: a yaw and a ground shift)
+    assert torch.allclose(relabelled[0]["points"], transform_points(first_pose, points), atol=1e-5)
+    # pair 0: the pass failed, the first pose, cost and success stay; pair 1: composed, the pass's cost
+    assert torch.allclose(result.pose[0], first_pose[0], atol=1e-6)
+    assert torch.allclose(result.pose[1], second_pose[1] @ first_pose[1], atol=1e-5)
+    assert result.cost.tolist() == [1.0, 6.0] and result.success.tolist() == [True, True]
+    # a failed first solve and a failed pass: still failed
+    inner = ScriptedSolver(SolverResult(first_pose, torch.tensor([1.0, 2.0]), torch.tensor([False, False])),
+                           SolverResult(second_pose, torch.tensor([5.0, 6.0]), torch.tensor([False, False])))
+    assert not Reclassified(inner, 1, None).solve({"points": points}, {}, lambda moved: {}).success.any()
+    assert inner.radii == []  # radius None: the full search
+    for bad, message in (({"passes": 0}, "passes must be >= 1"), ({"radius": 0.0}, "radius must be > 0"),
+                         ({"radius": 0.5}, None)):
+        if message is None:
+            assert Reclassified(ScriptedSolver(), **bad).radius == 0.5
+            continue
+        with pytest.raises(ValueError, match=message):
+            Reclassified(ScriptedSolver(), **bad)
+    with pytest.raises(ValueError, match="wraps a solver, not another Reclassified"):
+        Reclassified(Reclassified(ScriptedSolver()))
 
 
 def test_nearest_grid_cells_match_grid_labels_inside_and_clamp_outside():
