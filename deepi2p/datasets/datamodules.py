@@ -48,12 +48,12 @@ class _PairDataModule(LightningDataModule):
     """Loaders shared by the KITTI and Oxford data modules: shuffled training
     batches, ordered validation / test batches."""
 
-    def __init__(self, batch_size: int, num_workers: int) -> None:
+    def __init__(self, batch_size: int, num_workers: int, photometric: PhotometricAugmentation | None = None) -> None:
         super().__init__()
         self.batch_size = batch_size
         self.num_workers = num_workers
         self.datasets: dict[str, Dataset] = {}
-        self.photometric: PhotometricAugmentation | None = None
+        self.photometric = None if photometric is None else as_instance(photometric, PhotometricAugmentation)
 
     def on_after_batch_transfer(self, batch: dict, dataloader_idx: int) -> dict:
         """The photometric augmentation of training images, on the batch's device."""
@@ -196,9 +196,8 @@ class KittiDataModule(_PairDataModule):
         context_offsets: list[int] = [],
         photometric: PhotometricAugmentation | None = None,
     ) -> None:
-        super().__init__(batch_size, num_workers)
+        super().__init__(batch_size, num_workers, photometric)
         self._save_settings()
-        self.photometric = None if photometric is None else as_instance(photometric, PhotometricAugmentation)
         self.root = root
         self.eval_draws = eval_draws
         self.sequences = {
@@ -372,9 +371,8 @@ class OxfordDataModule(_PairDataModule):
         num_workers: int = 4,
         photometric: PhotometricAugmentation | None = None,
     ) -> None:
-        super().__init__(batch_size, num_workers)
+        super().__init__(batch_size, num_workers, photometric)
         self._save_settings()
-        self.photometric = None if photometric is None else as_instance(photometric, PhotometricAugmentation)
         self.root = root
         self.traversals = {"train": train_traversals, "val": val_traversals, "test": test_traversals}
         self.options = dict(
