@@ -114,15 +114,15 @@ def main() -> int:
         ignore = shutil.ignore_patterns("__pycache__", "*.pyc")
         for name in ("deepi2p", "tests", "configs"):
             shutil.copytree(REPO / name, args.workdir / name, ignore=ignore)
-        pyproject = (REPO / "pyproject.toml").read_text()
-        # the copy's own settings: no doctest collection of the whole package
-        (args.workdir / "pyproject.toml").write_text(pyproject.replace('addopts = "-ra --doctest-modules"', 'addopts = "-ra"')
-                                                     + mutmut_settings(args.tests))
         # the real KITTI sample sits beside the checkout; the tests run in
         # <workdir>/mutants and look for it beside that folder
         shared = REPO.parent / "shared"
         if shared.is_dir():
             (args.workdir / "shared").symlink_to(shared)
+    pyproject = (REPO / "pyproject.toml").read_text()
+    # the copy's own settings (also on --resume: the tests as they are now): no doctest collection of the whole package
+    (args.workdir / "pyproject.toml").write_text(pyproject.replace('addopts = "-ra --doctest-modules"', 'addopts = "-ra"')
+                                                 + mutmut_settings(args.tests))
     env = {**os.environ, "WANDB_MODE": "disabled", "OMP_NUM_THREADS": "1", "CUDA_VISIBLE_DEVICES": ""}
     start = time.perf_counter()
     if args.resume:
