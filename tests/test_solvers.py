@@ -326,6 +326,12 @@ def test_a_reclassification_pass_composes_where_it_succeeds_and_keeps_the_pose_w
             Reclassified(ScriptedSolver(), **bad)
     with pytest.raises(ValueError, match="wraps a solver, not another Reclassified"):
         Reclassified(Reclassified(ScriptedSolver()))
+    # called on labels alone (no classifier to ask again) it is its inner solver, label kind and name included
+    points, G_gt, K, _ = synthetic_scene(1, n=1024, seed=24)
+    cells = grid_labels(points, G_gt, K, SIZE)
+    wrapped = Reclassified(GridPnPSolver())
+    assert (wrapped.label_kind, wrapped.name) == ("grid", "GridPnPSolver")
+    assert torch.equal(wrapped(points, cells, K, SIZE).pose, GridPnPSolver()(points, cells, K, SIZE).pose)
 
 
 def test_nearest_grid_cells_match_grid_labels_inside_and_clamp_outside():
