@@ -10,7 +10,9 @@ tests run past 5 times their unmutated time is counted apart ("timeout"),
 neither killed nor alive. The repository is copied into ``--workdir`` first, so the
 checkout gets no ``mutants/`` folder and no mutmut settings; ``--resume`` goes
 on with the mutants a stopped run left unchecked and checks again those that
-survived (against the tests as they are now). ``--sample N`` checks at most N
+survived (against the tests as they are now; mutmut forgets the results of
+the mutants whose tests changed, so after a test edit only a fresh run gives
+every mutant's state). ``--sample N`` checks at most N
 mutants of each file, drawn at random (seed 0): the score is then that
 sample's, with its 95% (Wilson) interval. Prints the counts per file and
 the score and writes the surviving mutants' diffs to
