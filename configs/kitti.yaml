@@ -73,7 +73,7 @@ model:
       # graded label count; it tolerates random and boundary label flips that
       # break the paper's cost (benchmarks/RESULTS.md, "The configs' default")
       - class_path: deepi2p.solvers.InverseProjectionSolver
-        init_args:
+        init_args: &robust
           dof: 2d
           outside_residual: min
           coarse_outside_residual: sum
@@ -86,11 +86,7 @@ model:
       # under label noise")
       - class_path: deepi2p.solvers.InverseProjectionSolver
         init_args:
-          dof: 2d
-          outside_residual: min
-          coarse_outside_residual: sum
-          selection: consensus
-          boundary_margin: 2.0
+          <<: *robust
           grid_cells: true
       - class_path: deepi2p.solvers.GridPnPSolver
     # the paper's per-point heads; 64 puts a pair context in a head, which
