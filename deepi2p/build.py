@@ -288,8 +288,9 @@ def build(*configs: str | Path | dict, overrides: Sequence[str] = (), ckpt_path:
     style), with ``ckpt_path``'s weights; with no config, the checkpoint's own
     (:func:`config_source`). ``pretrained``: see :func:`instantiate`."""
     if configs:
-        texts, source = [model_and_data_part(c) for c in configs], ", ".join(map(str, configs)) if all(
-            isinstance(c, (str, Path)) and "\n" not in str(c) for c in configs) else "the given config"
+        texts = [model_and_data_part(c) for c in configs]
+        files = all(isinstance(c, (str, Path)) and "\n" not in str(c) for c in configs)
+        source = ", ".join(map(str, configs)) if files else "the given config"
     else:
         text, source = config_source(ckpt_path, flag_value(overrides, "--data.init_args.root"))
         texts = [model_and_data_part(text)]

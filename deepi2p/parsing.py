@@ -150,7 +150,7 @@ def rejected_value(error: BaseException) -> str | None:
         while tb is not None and tb.tb_next is not None:
             tb = tb.tb_next
         where = tb.tb_frame.f_code.co_filename if tb is not None else ""
-        built |= f"{Path('jsonargparse')}" in Path(where).parts or "/jsonargparse/" in where
+        built |= "jsonargparse" in Path(where).parts
         if isinstance(error, (ValueError, TypeError)) and where.startswith(package):
             owner = tb.tb_frame.f_locals.get("self")
             found = f"{type(owner).__name__}: {error}" if owner is not None else str(error)
