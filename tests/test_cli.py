@@ -35,7 +35,7 @@ def print_config(capsys, *configs: str, extra: tuple[str, ...] = ()) -> dict:
 def test_every_config_file_is_covered():
     assert sorted(p.name for p in CONFIGS.glob("*.yaml")) == sorted(
         BASE_CONFIGS + OVERLAYS + list(BASELINE_OVERLAYS) + ["synthetic_to_real.yaml", "synthetic_paper_to_real.yaml", "pretrained.yaml",
-                       "shipped_finetune.yaml"])
+                       "shipped_finetune.yaml", "synthetic_paper_nearby.yaml"])
 
 
 def test_the_shipped_recipe_changes_the_world_and_schedule_and_pretrained_the_encoder_only(capsys):
@@ -60,6 +60,7 @@ SPLIT_CONFIGS = {
     ("kitti.yaml",): "world", ("synthetic.yaml",): "world", ("synthetic_paper.yaml",): "world",
     ("synthetic.yaml", "synthetic_to_real.yaml"): "world", ("synthetic_paper.yaml", "synthetic_paper_to_real.yaml"): "world",
     ("kitti_sample_finetune.yaml",): "sample", ("synthetic_paper.yaml", "shipped_finetune.yaml"): "sample",
+    ("synthetic_paper.yaml", "synthetic_paper_nearby.yaml"): "world",
 }
 
 
@@ -92,6 +93,30 @@ def test_every_configs_validation_frames_are_apart_from_its_test_frames(configs,
 
     val, test = frames(module.val_dataloader()), frames(module.test_dataloader())
     assert val and test and not val & test
+
+
+def test_the_nearby_overlay_changes_the_pairing_and_keeps_the_same_frame_models_steps(capsys):
+    paper = print_config(capsys, "synthetic_paper.yaml")
+    nearby = print_config(capsys, "synthetic_paper.yaml", "synthetic_paper_nearby.yaml")
+    data, base = nearby["data"]["init_args"], paper["data"]["init_args"]
+    assert (data["pairing"], data["cameras"], data["max_translation"], data["max_frame_gap"]) == ("nearby", [2, 3], 10.0, 40)
+    assert data["augmentation"].pop("translation_range") == [0.0, 0.0, 0.0]
+    base["augmentation"].pop("translation_range")
+    changed = ("pairing", "cameras")
+    assert {k: v for k, v in data.items() if k not in changed} == {k: v for k, v in base.items() if k not in changed}
+    # Two cameras double an epoch's pairs: the same steps in all and per rate step, the same network.
+    cameras = len(data["cameras"]) / len(base["cameras"])
+    assert nearby["trainer"]["max_epochs"] * cameras == paper["trainer"]["max_epochs"]
+    assert nearby["model"]["init_args"].pop("lr_step_epochs") * cameras == paper["model"]["init_args"].pop("lr_step_epochs")
+    assert nearby["model"] == paper["model"]
+
+
+def test_a_two_camera_config_on_a_world_of_camera_2_says_how_to_render_camera_3(wide_world):
+    from deepi2p.datasets import DatasetError, SyntheticDataModule
+
+    module = SyntheticDataModule(str(wide_world), num_sequences=14, frames=2, world_seed=5, cameras=[2, 3], num_workers=0)
+    with pytest.raises(DatasetError, match=r"no images of camera 3.*deepi2p synth --out .* --cameras 2 3 --sequences 14"):
+        module.setup("fit")
 
 
 def test_fit_refuses_a_validation_split_that_shares_frames_with_test(tiny_world):

@@ -82,7 +82,7 @@ def test_scan_points_project_onto_the_object_they_hit(kitti_world):
 
 def test_camera_and_lidar_heights_are_kittis():
     world = build_world(0, 0, 5)
-    T_world_cam2 = world.T_world_velo[0] @ np.linalg.inv(world.calibration.cam2_from_velo)
+    T_world_cam2 = world.T_world_velo[0] @ np.linalg.inv(world.calibration.cam_from_velo(2))
     assert abs(world.T_world_velo[0, 2, 3] - 1.73) < 0.05
     assert abs(T_world_cam2[2, 3] - 1.65) < 0.05
     # Camera 2 looks forward: its optical axis (z) is the vehicle's x axis.
@@ -180,11 +180,11 @@ def test_an_interrupted_run_resumes_keeping_complete_frames(tmp_path, monkeypatc
     out = tmp_path / "crashed"
     rendered = []
 
-    def crash_on_fourth(world, index):
+    def crash_on_fourth(world, index, right=False):
         if len(rendered) == 3:
             raise RuntimeError("simulated crash")
         rendered.append(index)
-        return render_frame(world, index)
+        return render_frame(world, index, right)
 
     monkeypatch.setattr(writer, "render_frame", crash_on_fourth)
     with pytest.raises(RuntimeError, match="simulated crash"):
@@ -263,3 +263,46 @@ def test_poses_carry_one_frames_scan_onto_the_surfaces_another_frame_sees(kitti_
 
         assert consistent(poses[2]) > 0.85
         assert consistent(poses[0]) < 0.75  # ignoring the 2 m drive puts the points elsewhere
+
+
+def test_the_right_camera_sees_the_scene_from_kittis_baseline(kitti_world):
+    world = build_world(7, 0, 3)
+    frame = render_frame(world, 1, right=True)
+    calib = read_calib(kitti_world / "sequences" / "00" / "calib.txt")
+    # Camera 3 sits 0.54 m right of camera 2 (along camera 2's x axis), looking the same way.
+    T_2, T_3 = (world.T_world_velo[1] @ np.linalg.inv(world.calibration.cam_from_velo(c)) for c in (2, 3))
+    offset = np.linalg.solve(T_2, T_3)
+    np.testing.assert_allclose(offset[:3, :3], np.eye(3), atol=1e-9)
+    assert 0.52 < offset[0, 3] < 0.56 and abs(offset[1, 3]) < 0.01 and abs(offset[2, 3]) < 0.01
+    agree = {}
+    for camera in (2, 3):
+        K, T_cam_velo = camera_from_calib(calib, camera)
+        cam = frame.scan[:, :3] @ T_cam_velo[:3, :3].T + T_cam_velo[:3, 3]
+        z = cam[:, 2]
+        u = np.round(K[0, 0] * cam[:, 0] / z + K[0, 2]).astype(int)
+        v = np.round(K[1, 1] * cam[:, 1] / z + K[1, 2]).astype(int)
+        inside = (z > 0.1) & (u >= 0) & (u < 1241) & (v >= 0) & (v < 376)
+        agree[camera] = (frame.right.pixel_ids[v[inside], u[inside]] == frame.point_ids[inside]).mean()
+    # The scan projects through P3 onto the objects camera 3 sees, and not as well through P2.
+    assert agree[3] >= 0.95 and agree[2] < agree[3] - 0.03, agree
+    assert frame.right.image.shape == frame.image.shape and not np.array_equal(frame.right.image, frame.image)
+
+
+def test_rendering_the_right_camera_leaves_the_scans_and_camera_2_the_same_bytes(tmp_path):
+    left = generate(tmp_path / "left", sequences=1, frames=2, seed=3, config=TINY, progress=False, depth=True)
+    both = generate(tmp_path / "both", sequences=1, frames=2, seed=3, config=TINY, progress=False, depth=True,
+                    cameras=(2, 3))
+    left_files, both_files = _files(left), _files(both)
+    assert {k: v for k, v in both_files.items() if k != "synth.json"}.items() >= \
+        {k: v for k, v in left_files.items() if k != "synth.json"}.items()
+    right = sorted(k for k in both_files if k not in left_files)
+    assert right == [f"sequences/00/{kind}_3/00000{i}.png" for kind in ("depth", "image") for i in (0, 1)]
+    assert writer.rendered_cameras(both) == [2, 3] and writer.rendered_cameras(left) == [2]
+    assert "cameras" not in writer.read_manifest(left)  # a camera-2 world keeps the manifest it always had
+    # An interrupted two-camera run resumes the frame whose right image is missing.
+    (both / "sequences/00/image_3/000001.png").unlink()
+    generate(both, sequences=1, frames=2, seed=3, config=TINY, progress=False, depth=True, cameras=(2, 3),
+             resume=True)
+    assert _files(both) == both_files
+    with pytest.raises(ValueError, match="--cameras"):
+        generate(tmp_path / "bad", sequences=1, frames=2, config=TINY, progress=False, cameras=(3,))

@@ -14,15 +14,16 @@ _DESCRIPTION = """\
 Write procedural street scenes as a KITTI Odometry dataset:
 
   OUT/sequences/XX/velodyne/NNNNNN.bin  float32 (N, 4) x, y, z, reflectance (velodyne frame)
-  OUT/sequences/XX/image_2/NNNNNN.png   camera 2 colour image
-  OUT/sequences/XX/depth_2/NNNNNN.png   with --depth: camera 2 depth, uint16 metres x 256 (0: sky)
+  OUT/sequences/XX/image_2/NNNNNN.png   camera 2 (left) colour image
+  OUT/sequences/XX/image_3/NNNNNN.png   with --cameras 2 3: camera 3 (right) colour image
+  OUT/sequences/XX/depth_C/NNNNNN.png   with --depth: camera C's depth, uint16 metres x 256 (0: sky)
   OUT/sequences/XX/calib.txt            P0..P3, Tr (velodyne -> rectified camera 0), KITTI's values
   OUT/poses/XX.txt                      camera 0 -> world per frame (world = first frame's camera 0)
 
 A vehicle drives a Manhattan grid of streets (buildings with windows, trees,
 poles, parked cars), a frame about every --frame-spacing metres, turning at
 intersections. An HDL-64E-like lidar (beams from +2 to -24.8 deg, 360 deg,
---columns shots per turn) and the camera ray-cast the same scene, so the
+--columns shots per turn) and the cameras ray-cast the same scene, so the
 points of a scan project onto the objects they hit. The output depends only on
 the options (not on --workers): the same seed gives the same bytes.
 """
@@ -72,9 +73,12 @@ def _parser() -> argparse.ArgumentParser:
                          help="KITTI's camera (auto exposure with a blown-out sky, tone curve, white balance, "
                               "vignetting, blur, noise, Bayer demosaicing) and lidar reflectance response "
                               "instead of ideal sensors (default %(default)s)")
+    sensors.add_argument("--cameras", type=int, nargs="+", choices=[2, 3], default=[2], metavar="C",
+                         help="colour cameras rendered: 2 (left), or 2 3 to add the right one at KITTI's baseline "
+                              "(camera 2's images stay the same bytes); default 2")
     run = parser.add_argument_group("run")
     run.add_argument("--depth", action="store_true",
-                     help="also write camera 2's depth maps (depth_2/, KITTI's uint16 PNG: metres x 256), "
+                     help="also write each camera's depth maps (depth_2/, KITTI's uint16 PNG: metres x 256), "
                           "what the monocular depth baseline trains on")
     run.add_argument("--preview", type=int, default=0, metavar="N",
                      help="also write N evenly spaced frames per sequence as scan-on-image overlays, "
@@ -100,7 +104,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         out = generate(args.out, args.sequences, args.frames, args.seed, config, overwrite=args.overwrite,
                        resume=args.resume, preview=args.preview, workers=args.workers, progress=not args.no_progress,
-                       depth=args.depth)
+                       depth=args.depth, cameras=tuple(args.cameras))
     except (ValueError, FileExistsError) as error:
         parser.error(str(error))
     except OSError as error:

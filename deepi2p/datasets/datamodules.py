@@ -152,6 +152,7 @@ class KittiDataModule(_PairDataModule):
         test_sequences: sequences of the test split.
         cameras: colour cameras paired with the clouds (2 and / or 3).
         max_translation: largest camera distance of a ``nearby`` pair (m).
+        max_frame_gap: largest frame distance of a ``nearby`` pair (the reference code's 40).
         accumulation_offsets: neighbouring scans merged into each cloud, e.g. ``[-18, -12, -6, 6, 12, 18]``.
         preprocessing: crop and scale, range, voxel grid, points, nodes (:class:`Preprocessing`;
             KITTI's by default: 160 x 512 from rows 50 on at scale 0.5, 20480 points within 80 m).
@@ -183,6 +184,7 @@ class KittiDataModule(_PairDataModule):
         test_sequences: list[str | int] = KITTI_TEST,
         cameras: list[int] = [2, 3],
         max_translation: float = 10.0,
+        max_frame_gap: int = 40,
         accumulation_offsets: list[int] = [],
         preprocessing: Preprocessing = KITTI_PREPROCESSING,
         augmentation: Augmentation = Augmentation(),
@@ -207,6 +209,7 @@ class KittiDataModule(_PairDataModule):
             pairing=pairing,
             cameras=list(cameras),
             max_translation=max_translation,
+            max_frame_gap=max_frame_gap,
             accumulation_offsets=list(accumulation_offsets),
             preprocessing=as_instance(preprocessing, Preprocessing),
             augmentation=as_instance(augmentation, Augmentation),
@@ -244,7 +247,8 @@ class SyntheticDataModule(KittiDataModule):
             grid, so the three splits share no street. With fewer than three
             sequences, the last one's first half of frames validates and its
             second half tests.
-        cameras: camera 2 only by default: the world renders the left colour camera.
+        cameras: camera 2 (left) by default; ``[2, 3]`` also renders and pairs
+            the right colour camera (``deepi2p synth --cameras 2 3``).
         realism: generate the world with KITTI's camera and lidar response
             (``deepi2p synth --realism``).
         clutter_density: sidewalk clutter and standing traffic of a generated
@@ -296,10 +300,13 @@ class SyntheticDataModule(KittiDataModule):
 
     def prepare_data(self) -> None:
         from ..synth import Density, SynthConfig, generate
-        from ..synth.writer import has_depth, sensor_settings
+        from ..synth.writer import has_depth, rendered_cameras, sensor_settings
 
         root = Path(self.root)
-        depth = self.options["depth"]
+        depth, cameras = self.options["depth"], tuple(sorted(set(self.options["cameras"]) | {2}))
+        regenerate = (f"`deepi2p synth --out {root} --overwrite{' --depth' if depth else ''} --cameras "
+                      f"{' '.join(map(str, cameras))} --sequences {self.num_sequences} --frames {self.frames} "
+                      f"--seed {self.world_seed}` (the scans and camera 2's images come out the same)")
         if (root / "sequences").is_dir():
             found = sensor_settings(root)
             if found is not None and found != (self.realism, self.clutter_density):
@@ -309,11 +316,12 @@ class SyntheticDataModule(KittiDataModule):
                     f"another folder (it is generated there), or delete this one"
                 )
             if depth and not has_depth(root):
-                raise DatasetError(
-                    f"{root}: this synthetic world has no depth maps, which depth=true needs; regenerate it with "
-                    f"`deepi2p synth --out {root} --overwrite --depth --sequences {self.num_sequences} --frames "
-                    f"{self.frames} --seed {self.world_seed}` (the images and scans come out the same), or delete it"
-                )
+                raise DatasetError(f"{root}: this synthetic world has no depth maps, which depth=true needs; "
+                                   f"regenerate it with {regenerate}, or delete it")
+            missing = sorted(set(cameras) - set(rendered_cameras(root)))
+            if missing:
+                raise DatasetError(f"{root}: this synthetic world has no images of camera {missing[0]}, which cameras "
+                                   f"{list(self.options['cameras'])} needs; regenerate it with {regenerate}, or delete it")
             return
 
         log.info("generating the synthetic world (%d sequences of %d frames) in %s", self.num_sequences, self.frames, root)
@@ -322,7 +330,7 @@ class SyntheticDataModule(KittiDataModule):
         partial = root.with_name(f".{root.name}.partial")
         generate(
             partial, sequences=self.num_sequences, frames=self.frames, seed=self.world_seed,
-            resume=partial.exists(), workers=min(4, os.cpu_count() or 1), depth=depth,
+            resume=partial.exists(), workers=min(4, os.cpu_count() or 1), depth=depth, cameras=cameras,
             config=SynthConfig(realism=self.realism, density=Density(clutter=self.clutter_density)),
         )  # fmt: skip
         root.parent.mkdir(parents=True, exist_ok=True)

@@ -1,5 +1,6 @@
 """One sequence's world (streets, scene, drive, calibration) and the rendering
-of its frames: a lidar scan and a camera-2 image cast at the same scene."""
+of its frames: a lidar scan and a camera-2 image (and, when asked for, a
+camera-3 image) cast at the same scene."""
 
 from __future__ import annotations
 
@@ -102,13 +103,25 @@ def build_world(seed: int, sequence: int, frames: int, config: SynthConfig = Syn
 
 
 @dataclass(frozen=True)
+class View:
+    """What one camera sees: ``image (H, W, 3)`` uint8 RGB, ``pixel_ids (H, W)``
+    int32 and ``pixel_depth (H, W)`` float32 (metres along the pixel's ray, inf
+    for sky), the object and distance each pixel sees."""
+
+    image: np.ndarray
+    pixel_ids: np.ndarray
+    pixel_depth: np.ndarray
+
+
+@dataclass(frozen=True)
 class Frame:
     """One rendered frame.
 
-    ``image (H, W, 3)`` uint8 RGB; ``scan (N, 4)`` float32 x, y, z, reflectance
-    in the velodyne frame; ``point_ids (N,)`` int32, the object each point lies
-    on; ``pixel_ids (H, W)`` int32 and ``pixel_depth (H, W)`` float32 (metres
-    along the pixel's ray, inf for sky), the object and distance each pixel sees.
+    ``image (H, W, 3)`` uint8 RGB of camera 2; ``scan (N, 4)`` float32 x, y, z,
+    reflectance in the velodyne frame; ``point_ids (N,)`` int32, the object each
+    point lies on; ``pixel_ids (H, W)`` int32 and ``pixel_depth (H, W)`` float32
+    (metres along the pixel's ray, inf for sky), the object and distance each
+    pixel of camera 2 sees; ``right``: camera 3's :class:`View` when rendered.
     """
 
     image: np.ndarray
@@ -116,6 +129,7 @@ class Frame:
     point_ids: np.ndarray
     pixel_ids: np.ndarray
     pixel_depth: np.ndarray
+    right: View | None = None
 
 
 def _scan(world: SequenceWorld, T_world_velo: np.ndarray, rng: np.random.Generator, near: np.ndarray):
@@ -147,10 +161,11 @@ def _scan(world: SequenceWorld, T_world_velo: np.ndarray, rng: np.random.Generat
     return scan, ids[keep]
 
 
-def _image(world: SequenceWorld, T_world_velo: np.ndarray, rng: np.random.Generator, near: np.ndarray):
-    """Image ``(H, W, 3)`` uint8 RGB of camera 2, and the object id and depth ``(H, W)`` of each pixel."""
+def _image(world: SequenceWorld, T_world_velo: np.ndarray, rng: np.random.Generator, near: np.ndarray,
+           camera: int = 2):
+    """Image ``(H, W, 3)`` uint8 RGB of camera ``camera``, and the object id and depth ``(H, W)`` of each pixel."""
     config, scene = world.config, world.scene
-    T_world_cam = T_world_velo @ np.linalg.inv(world.calibration.cam2_from_velo)
+    T_world_cam = T_world_velo @ np.linalg.inv(world.calibration.cam_from_velo(camera))
     R = T_world_cam[:3, :3].astype(np.float32)
     rays = Rays.from_directions(T_world_cam[:3, 3], np.einsum("ij,jhw->ihw", R, world.camera_rays))
     lo, hi = world.bounds
@@ -181,11 +196,16 @@ def _image(world: SequenceWorld, T_world_velo: np.ndarray, rng: np.random.Genera
     return np.clip(image * 255.0 + 0.5, 0, 255).astype(np.uint8), hit, depth
 
 
-def render_frame(world: SequenceWorld, index: int) -> Frame:
-    """Frame ``index`` of ``world``; deterministic in (seed, sequence, index)."""
+def render_frame(world: SequenceWorld, index: int, right: bool = False) -> Frame:
+    """Frame ``index`` of ``world``, with camera 3's view when ``right``;
+    deterministic in (seed, sequence, index). Camera 3 draws its noise from a
+    stream of its own, so the scan and camera 2's image do not depend on ``right``."""
     rng = np.random.default_rng([world.seed, world.sequence, 31, index])
     T_world_velo = world.T_world_velo[index]
     near = nearest_distance(T_world_velo[:3, 3], *world.bounds)
     scan, point_ids = _scan(world, T_world_velo, rng, near)
     image, pixel_ids, pixel_depth = _image(world, T_world_velo, rng, near)
-    return Frame(image, scan, point_ids, pixel_ids, pixel_depth)
+    view = None
+    if right:
+        view = View(*_image(world, T_world_velo, np.random.default_rng([world.seed, world.sequence, 37, index]), near, 3))
+    return Frame(image, scan, point_ids, pixel_ids, pixel_depth, view)

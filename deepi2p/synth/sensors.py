@@ -1,4 +1,4 @@
-"""The sensor rig: a KITTI-like colour camera (image_2) and an HDL-64E-like
+"""The sensor rig: KITTI-like colour cameras (image_2, image_3) and an HDL-64E-like
 spinning lidar, their calibration and ray grids, and the windows of those
 grids that a primitive's bounds can reach (for :func:`raycast.cast`)."""
 
@@ -39,11 +39,10 @@ class Calibration:
         """Intrinsics ``(3, 3)`` of camera 2 (all four share them)."""
         return self.P[2, :, :3]
 
-    @property
-    def cam2_from_velo(self) -> np.ndarray:
-        """``(4, 4)``: velodyne frame -> camera 2 frame, ``[I | inv(K) P2[:, 3]] @ Tr``."""
+    def cam_from_velo(self, camera: int = 2) -> np.ndarray:
+        """``(4, 4)``: velodyne frame -> camera ``camera``'s frame, ``[I | inv(K) P_c[:, 3]] @ Tr``."""
         T = np.eye(4)
-        T[:3, 3] = np.linalg.solve(self.K, self.P[2, :, 3])
+        T[:3, 3] = np.linalg.solve(self.K, self.P[camera, :, 3])
         return T @ np.vstack([self.Tr, [0.0, 0.0, 0.0, 1.0]])
 
 

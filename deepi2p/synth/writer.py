@@ -3,8 +3,8 @@
 Every file is written to a hidden temporary name in its own folder and moved
 into place with ``os.replace``, so an interrupted run leaves only complete
 files (and hidden ``.*.tmp`` leftovers that readers ignore and ``resume``
-deletes). A frame is complete when its scan and image (and preview, when
-asked for) exist; ``resume`` renders only the others.
+deletes). A frame is complete when its scan and images (and preview and
+depth maps, when asked for) exist; ``resume`` renders only the others.
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ MANIFEST = "synth.json"
 OWN_ENTRIES = ("sequences", "poses", "preview", MANIFEST)
 _CHUNK = 8  # frames per task handed to a worker process
 PREVIEW_DEPTH = 50.0  # metres that span the preview's colour map
-DEPTH_FOLDER = "depth_2"  # camera 2's depth maps, when asked for
+CAMERAS = (2, 3)  # the colour cameras a world can render: left (always) and right
 DEPTH_SCALE = 256.0  # KITTI's depth PNGs: uint16 metres x 256, 0 where nothing is hit (sky)
 
 
@@ -79,17 +79,25 @@ def _world(seed: int, sequence: int, frames: int, config: SynthConfig) -> Sequen
     return build_world(seed, sequence, frames, config)
 
 
-def _frame_paths(out: Path, sequence: int, index: int) -> tuple[Path, Path, Path, Path]:
+def _frame_paths(out: Path, sequence: int, index: int, cameras: tuple[int, ...], depth: bool,
+                 preview: bool) -> dict[str, Path]:
+    """The files frame ``index`` is written to, by name (``velodyne``, ``image_2``, ``depth_3``, ``preview``...)."""
     folder = out / "sequences" / f"{sequence:02d}"
-    return (folder / "velodyne" / f"{index:06d}.bin", folder / "image_2" / f"{index:06d}.png",
-            out / "preview" / f"{sequence:02d}_{index:06d}.png", folder / DEPTH_FOLDER / f"{index:06d}.png")
+    paths = {"velodyne": folder / "velodyne" / f"{index:06d}.bin"}
+    for camera in cameras:
+        paths[f"image_{camera}"] = folder / f"image_{camera}" / f"{index:06d}.png"
+        if depth:
+            paths[f"depth_{camera}"] = folder / f"depth_{camera}" / f"{index:06d}.png"
+    if preview:
+        paths["preview"] = out / "preview" / f"{sequence:02d}_{index:06d}.png"
+    return paths
 
 
-def depth_png(frame: Frame, world: SequenceWorld) -> bytes:
-    """Camera 2's depth map as KITTI stores depth: a uint16 PNG of the depth
+def depth_png(pixel_depth: np.ndarray, world: SequenceWorld) -> bytes:
+    """A camera's depth map as KITTI stores depth: a uint16 PNG of the depth
     along the optical axis (camera z, not the distance along the ray) in
     metres x :data:`DEPTH_SCALE`, 0 where the pixel sees the sky."""
-    z = frame.pixel_depth * world.camera_rays[2]
+    z = pixel_depth * world.camera_rays[2]
     z = np.where(np.isfinite(z), np.clip(z * DEPTH_SCALE + 0.5, 0, 65535), 0).astype(np.uint16)
     ok, data = cv2.imencode(".png", z)
     if not ok:
@@ -105,26 +113,34 @@ def _png(image_rgb: np.ndarray) -> bytes:
 
 
 def _write_frames(out: Path, seed: int, sequence: int, frames: int, config: SynthConfig,
-                  indices: list[int], previews: frozenset[int], depth: bool = False) -> int:
+                  indices: list[int], previews: frozenset[int], depth: bool = False,
+                  cameras: tuple[int, ...] = (2,)) -> int:
     """Render and write frames ``indices`` of one sequence; returns how many (a worker's task)."""
     world = _world(seed, sequence, frames, config)
     for index in indices:
-        frame = render_frame(world, index)
-        scan_path, image_path, preview_path, depth_path = _frame_paths(out, sequence, index)
-        write_atomic(scan_path, frame.scan.tobytes())
-        write_atomic(image_path, _png(frame.image))
-        if depth:
-            write_atomic(depth_path, depth_png(frame, world))
-        if index in previews:
-            write_atomic(preview_path, _png(preview_overlay(frame, world)))
+        frame = render_frame(world, index, right=3 in cameras)
+        views = {2: frame, 3: frame.right}
+        for name, path in _frame_paths(out, sequence, index, cameras, depth, index in previews).items():
+            if name == "velodyne":
+                data = frame.scan.tobytes()
+            elif name == "preview":
+                data = _png(preview_overlay(frame, world))
+            else:
+                view = views[int(name[-1])]
+                data = _png(view.image) if name.startswith("image") else depth_png(view.pixel_depth, world)
+            write_atomic(path, data)
     return len(indices)
 
 
-def _manifest(seed: int, sequences: int, frames: int, config: SynthConfig, depth: bool = False) -> dict:
+def _manifest(seed: int, sequences: int, frames: int, config: SynthConfig, depth: bool = False,
+              cameras: tuple[int, ...] = (2,)) -> dict:
     manifest = {"generator": "deepi2p.synth", "format": 1, "seed": seed, "sequences": sequences, "frames": frames,
                 "config": dataclasses.asdict(config)}
-    if depth:  # only when written: a world without depth maps keeps the manifest it always had
+    # Only when written: a world of camera 2 without depth maps keeps the manifest it always had.
+    if depth:
         manifest["depth"] = True
+    if tuple(cameras) != (2,):
+        manifest["cameras"] = list(cameras)
     return manifest
 
 
@@ -140,6 +156,11 @@ def read_manifest(root: str | Path) -> dict | None:
 def has_depth(root: str | Path) -> bool:
     """Whether the world in ``root`` was written with depth maps (``--depth``)."""
     return bool((read_manifest(root) or {}).get("depth"))
+
+
+def rendered_cameras(root: str | Path) -> list[int]:
+    """The colour cameras the world in ``root`` was rendered for (``--cameras``; 2 alone by default)."""
+    return list((read_manifest(root) or {}).get("cameras", [2]))
 
 
 def sensor_settings(root: str | Path) -> tuple[bool, float] | None:
@@ -170,7 +191,8 @@ def _prepare(out: Path, manifest: dict, overwrite: bool, resume: bool) -> None:
                              "rerun with the same options, or pass --overwrite instead")
         # Leftovers of interrupted writes, only in the folders this module writes to.
         folders = [out, out / "poses", out / "preview", *out.glob("sequences/*/"), *out.glob("sequences/*/velodyne"),
-                   *out.glob("sequences/*/image_2"), *out.glob(f"sequences/*/{DEPTH_FOLDER}")]
+                   *(path for camera in CAMERAS for kind in ("image", "depth")
+                     for path in out.glob(f"sequences/*/{kind}_{camera}"))]
         for stale in (path for folder in folders for path in folder.glob(".*.tmp")):
             if stale.is_file() and not stale.is_symlink():
                 stale.unlink()
@@ -189,7 +211,7 @@ def _prepare(out: Path, manifest: dict, overwrite: bool, resume: bool) -> None:
 
 def generate(out: str | Path, sequences: int = 2, frames: int = 200, seed: int = 0, config: SynthConfig = SynthConfig(),
              *, overwrite: bool = False, resume: bool = False, preview: int = 0, workers: int = 1,
-             progress: bool = True, depth: bool = False) -> Path:
+             progress: bool = True, depth: bool = False, cameras: tuple[int, ...] = (2,)) -> Path:
     """Write ``sequences`` sequences of ``frames`` frames of the world of ``seed``
     to ``out`` in the KITTI Odometry layout; returns ``out``.
 
@@ -198,8 +220,11 @@ def generate(out: str | Path, sequences: int = 2, frames: int = 200, seed: int =
     ``synth.json``, and nothing else) or ``resume`` (which continues a run of
     the same settings, keeping its complete frames). ``preview`` frames per
     sequence, evenly spaced, also get a scan-on-image overlay in
-    ``out/preview/XX_NNNNNN.png``. ``depth`` also writes camera 2's depth
-    maps to ``sequences/XX/depth_2/NNNNNN.png`` (:func:`depth_png`), what a
+    ``out/preview/XX_NNNNNN.png``. ``cameras`` ``(2, 3)`` also renders the
+    right colour camera to ``image_3/`` (KITTI's baseline, ``P3`` of
+    ``calib.txt``); camera 2's images and the scans are the same bytes either
+    way. ``depth`` also writes each camera's depth maps to
+    ``sequences/XX/depth_<camera>/NNNNNN.png`` (:func:`depth_png`), what a
     depth network trains on. ``workers`` processes render in parallel;
     the bytes written do not depend on it. Bad arguments raise ``ValueError``
     naming the CLI option; a refused output folder raises ``FileExistsError``.
@@ -212,16 +237,19 @@ def generate(out: str | Path, sequences: int = 2, frames: int = 200, seed: int =
     if not isinstance(config, SynthConfig) or not isinstance(config.density, Density):
         raise ValueError(f"config must be a SynthConfig with a Density, got {config!r}")
     config.validate()
+    cameras = tuple(sorted(set(cameras)))
+    if cameras not in ((2,), (2, 3)):
+        raise ValueError(f"--cameras must be 2 or 2 3 (the left colour camera, and the right one), got {list(cameras)}")
     if overwrite and resume:
         raise ValueError("--overwrite and --resume exclude each other")
     out = Path(out)
-    _prepare(out, _manifest(seed, sequences, frames, config, depth), overwrite, resume)
+    _prepare(out, _manifest(seed, sequences, frames, config, depth, cameras), overwrite, resume)
 
     previews = frozenset(np.unique(np.linspace(0, frames - 1, preview).round().astype(int)).tolist())
     tasks, done = [], 0
     for sequence in range(sequences):
         folder = out / "sequences" / f"{sequence:02d}"
-        for sub in ("velodyne", "image_2", *([DEPTH_FOLDER] if depth else [])):
+        for sub in ("velodyne", *(f"{kind}_{c}" for c in cameras for kind in ("image", *(["depth"] if depth else [])))):
             (folder / sub).mkdir(parents=True, exist_ok=True)
         (out / "poses").mkdir(exist_ok=True)
         if previews:
@@ -231,9 +259,7 @@ def generate(out: str | Path, sequences: int = 2, frames: int = 200, seed: int =
         write_atomic(out / "poses" / f"{sequence:02d}.txt", poses_text(world).encode())
         todo = []
         for i in range(frames):
-            scan, image, preview_image, depth_map = _frame_paths(out, sequence, i)
-            needed = [scan, image, *([preview_image] if i in previews else []), *([depth_map] if depth else [])]
-            if not all(path.is_file() for path in needed):
+            if not all(path.is_file() for path in _frame_paths(out, sequence, i, cameras, depth, i in previews).values()):
                 todo.append(i)
         done += frames - len(todo)
         tasks += [(sequence, todo[k:k + _CHUNK]) for k in range(0, len(todo), _CHUNK)]
@@ -241,11 +267,11 @@ def generate(out: str | Path, sequences: int = 2, frames: int = 200, seed: int =
     with tqdm(total=sequences * frames, initial=done, desc="deepi2p synth", unit="frame", disable=not progress) as bar:
         if workers == 1 or len(tasks) <= 1:
             for sequence, indices in tasks:
-                bar.update(_write_frames(out, seed, sequence, frames, config, indices, previews, depth))
+                bar.update(_write_frames(out, seed, sequence, frames, config, indices, previews, depth, cameras))
         else:
             # spawn, not fork: the parent may hold threads (torch, tqdm) that a fork would copy mid-lock.
             with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:
-                jobs = [pool.submit(_write_frames, out, seed, sequence, frames, config, indices, previews, depth)
+                jobs = [pool.submit(_write_frames, out, seed, sequence, frames, config, indices, previews, depth, cameras)
                         for sequence, indices in tasks]
                 try:
                     for job in as_completed(jobs):
