@@ -82,8 +82,9 @@ model:
           passes: 1
           radius: 2.0
     # a tenth of the demo's rate: the weights are trained, the frames few
-    lr: 0.0002
-    lr_step_epochs: 50
+    schedule:
+      lr: 0.0002
+      step_epochs: 50
     solve_every_n_epochs: 50
     max_solve_batches: 1
 data:

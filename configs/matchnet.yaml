@@ -41,20 +41,23 @@ trainer:
 model:
   class_path: deepi2p.models.MatchNet2D3D
   init_args:
-    descriptor_dim: 64
-    patch_size: 16
-    image_channels: [32, 64, 128]
-    point_channels: [64, 128, 256]
-    neighbors: 32
-    patch_radius: 2.0
-    salient_radius: 1.0
-    non_max_radius: 1.0
-    max_keypoints_3d: 256
-    detector: gftt
-    max_keypoints_2d: 512
-    margin: 0.5
-    negative_temperature: 0.1
-    random_negatives: 64
+    descriptors:
+      dim: 64
+      patch_size: 16
+      image_channels: [32, 64, 128]
+      point_channels: [64, 128, 256]
+      neighbors: 32
+      patch_radius: 2.0
+    keypoints:
+      salient_radius: 1.0
+      non_max_radius: 1.0
+      max_3d: 256
+      detector: gftt
+      max_2d: 512
+    triplets:
+      margin: 0.5
+      negative_temperature: 0.1
+      random_negatives: 64
     # RANSAC EPnP on the matches (also what replaces the base config's solvers)
     solvers:
       - class_path: deepi2p.solvers.MatchPnPSolver
@@ -63,8 +66,9 @@ model:
           iterations: 2000
     # every validation pair solved (a pair's keypoints, descriptors and RANSAC are cheap)
     max_solve_batches: null
-    lr: 0.001
-    lr_step_epochs: 4
+    schedule:
+      lr: 0.001
+      step_epochs: 4
 data:
   init_args:
     augmentation:

@@ -33,8 +33,9 @@ model:
       - class_path: deepi2p.solvers.FeatureRANSAC
     # the validation solves of 16 pairs every second epoch (FPFH RANSAC is slow)
     max_solve_batches: 2
-    lr: 0.001
-    lr_step_epochs: 6
+    schedule:
+      lr: 0.001
+      step_epochs: 6
 data:
   init_args:
     depth: true

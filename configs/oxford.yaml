@@ -93,11 +93,13 @@ model:
     # (benchmarks/RESULTS.md, "Pair-context heads"; README "Swapping components")
     frustum_context: 0
     grid_context: 0
-    frustum_loss: focal
-    lr: 0.001
-    lr_step_epochs: 10
-    lr_decay: 0.5
-    lr_min: 1.0e-05
+    loss:
+      frustum: focal
+    schedule:
+      lr: 0.001
+      step_epochs: 10
+      decay: 0.5
+      min_lr: 1.0e-05
     solve_every_n_epochs: 1
     max_solve_batches: 20
 data:

@@ -32,8 +32,9 @@ trainer:
         checkpoint: weights/deepi2p_synthetic.ckpt
 model:
   init_args:
-    lr: 0.0002
-    lr_step_epochs: 30
+    schedule:
+      lr: 0.0002
+      step_epochs: 30
     solve_every_n_epochs: 30
     max_solve_batches: 1
 data:

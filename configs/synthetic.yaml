@@ -121,8 +121,9 @@ model:
             class_path: deepi2p.solvers.GridPnPSolver
           passes: 1
           radius: 2.0
-    lr: 0.002
-    lr_step_epochs: 13
+    schedule:
+      lr: 0.002
+      step_epochs: 13
     solve_every_n_epochs: 1
     max_solve_batches: 2
 data:

@@ -85,8 +85,9 @@ model:
           outside_residual: min
           selection: consensus
           grid_cells: true
-    lr: 0.002
-    lr_step_epochs: 8
+    schedule:
+      lr: 0.002
+      step_epochs: 8
     solve_every_n_epochs: 1
     max_solve_batches: 4
 data:

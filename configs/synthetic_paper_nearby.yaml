@@ -38,7 +38,8 @@ trainer:
     - class_path: deepi2p.callbacks.RunProgressBar
 model:
   init_args:
-    lr_step_epochs: 4
+    schedule:
+      step_epochs: 4
 data:
   init_args:
     pairing: nearby

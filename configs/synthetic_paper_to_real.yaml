@@ -22,7 +22,8 @@ trainer:
         save_dir: runs/synthetic_paper_to_real
 model:
   init_args:
-    lr_step_epochs: 4
+    schedule:
+      step_epochs: 4
 data:
   init_args:
     root: data/synthetic_paper_kitti

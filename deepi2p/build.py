@@ -29,6 +29,7 @@ import yaml
 from jsonargparse import ActionConfigFile, ArgumentParser
 from lightning.pytorch import LightningDataModule, LightningModule
 
+from . import upgrade
 from .atomic import write_atomic
 from .parsing import flag_value, one_line, rejected_value
 
@@ -78,7 +79,7 @@ def checkpoint_config(checkpoint: dict, root: str | None = None) -> dict:
         data["class_path"] = "deepi2p.datasets.KittiDataModule"
         for key in (*_WORLD_SETTINGS, "train_sequences", "val_sequences", "test_sequences"):
             data["init_args"].pop(key, None)
-    return {"model": model, "data": data}
+    return upgrade.config({"model": model, "data": data})
 
 
 # what a weights-only checkpoint keeps of a training checkpoint
@@ -195,6 +196,7 @@ def model_and_data_part(config: str | Path | dict) -> str:
             raise UserError(f"{config}: not a YAML config ({error})") from None
     if not isinstance(content, dict):
         raise UserError(f"{config}: not a config (a mapping with model and data)")
+    content = upgrade.config(content)  # a run's config.yaml or a checkpoint's settings from before the groups
     return yaml.safe_dump({key: content[key] for key in BUILT_KEYS if key in content})
 
 

@@ -31,13 +31,14 @@ TOP_LEVEL = {"model": LightningModule, "data": LightningDataModule}
 def _init_hints(owner: str) -> dict | None:
     """The annotations of the constructor arguments of class ``owner`` (a
     class path), its parents' included (a subclass's ``**kwargs`` go to
-    them), or None for an owner that cannot be inspected."""
+    them) and those of the class its ``**kwargs`` are passed on to (its
+    ``settings_of``), or None for an owner that cannot be inspected."""
     module, _, name = owner.rpartition(".")
     try:
         cls = getattr(importlib.import_module(module), name)
         hints = {}
-        for base in reversed(cls.__mro__):
-            if "__init__" in vars(base):
+        for base in (*reversed(cls.__mro__), getattr(cls, "settings_of", None)):
+            if base is not None and "__init__" in vars(base):
                 hints.update(typing.get_type_hints(base.__init__))
     except Exception:
         return None

@@ -41,7 +41,7 @@ def test_every_config_file_is_covered():
 def test_the_shipped_recipe_changes_the_world_and_schedule_and_pretrained_the_encoder_only(capsys):
     paper = print_config(capsys, "synthetic_paper.yaml")
     recipe = print_config(capsys, "synthetic_paper.yaml", "synthetic_paper_to_real.yaml")
-    assert recipe["model"]["init_args"].pop("lr_step_epochs") < paper["model"]["init_args"].pop("lr_step_epochs")
+    assert recipe["model"]["init_args"]["schedule"].pop("step_epochs") < paper["model"]["init_args"]["schedule"].pop("step_epochs")
     assert recipe["model"] == paper["model"]
     data, base = recipe["data"]["init_args"], paper["data"]["init_args"]
     assert data["realism"] is True and data["photometric"] is not None and data["root"] != base["root"]
@@ -51,7 +51,7 @@ def test_the_shipped_recipe_changes_the_world_and_schedule_and_pretrained_the_en
     encoder = pretrained["model"]["init_args"].pop("image_encoder")
     assert encoder["class_path"] == "deepi2p.models.EfficientNetLiteEncoder" and encoder["init_args"]["pretrained"]
     recipe["model"]["init_args"].pop("image_encoder")
-    pretrained["model"]["init_args"].pop("lr_step_epochs")
+    pretrained["model"]["init_args"]["schedule"].pop("step_epochs")
     assert pretrained["model"] == recipe["model"] and pretrained["data"] == recipe["data"]
 
 
@@ -107,7 +107,8 @@ def test_the_nearby_overlay_changes_the_pairing_and_keeps_the_same_frame_models_
     # Two cameras double an epoch's pairs: the same steps in all and per rate step, the same network.
     cameras = len(data["cameras"]) / len(base["cameras"])
     assert nearby["trainer"]["max_epochs"] * cameras == paper["trainer"]["max_epochs"]
-    assert nearby["model"]["init_args"].pop("lr_step_epochs") * cameras == paper["model"]["init_args"].pop("lr_step_epochs")
+    steps = [config["model"]["init_args"]["schedule"].pop("step_epochs") for config in (nearby, paper)]
+    assert steps[0] * cameras == steps[1]
     assert nearby["model"] == paper["model"]
 
 
@@ -181,7 +182,7 @@ def test_base_configs_parse(capsys, config):
 
 def test_the_fine_tuning_config_takes_the_demos_network_and_holds_frames_out(capsys):
     demo, tune = print_config(capsys, "synthetic.yaml"), print_config(capsys, "kitti_sample_finetune.yaml")
-    schedule = ("lr", "lr_step_epochs", "solve_every_n_epochs", "max_solve_batches")
+    schedule = ("schedule", "solve_every_n_epochs", "max_solve_batches")
     drop = lambda model: {k: v for k, v in model["init_args"].items() if k not in schedule}  # noqa: E731
     assert drop(tune["model"]) == drop(demo["model"])  # the demo's weights fit it
     data = tune["data"]["init_args"]

@@ -9,7 +9,7 @@ import torch
 from lightning.pytorch import Trainer, seed_everything
 
 from deepi2p.geometry import make_pose, registration_errors
-from deepi2p.models import MatchNet2D3D, mutual_matches
+from deepi2p.models import Descriptors, Keypoints, MatchNet2D3D, Triplets, mutual_matches
 from deepi2p.solvers import pnp_ransac
 
 QUIET = dict(accelerator="cpu", logger=False, enable_checkpointing=False, enable_progress_bar=False, enable_model_summary=False)
@@ -61,7 +61,7 @@ def test_triplet_loss_falls_and_the_descriptors_learn_their_pairs(tiny_world, on
     # own (a loss with the wrong sign or no gradient fails the second part).
     seed_everything(0)
     batch = first_batch(tiny_data(tiny_world))
-    model = MatchNet2D3D(random_negatives=16)
+    model = MatchNet2D3D(triplets=Triplets(random_negatives=16))
     assert sum(len(index) for index, _ in model.correspondences(batch)) >= 20  # enough anchors to learn from
     optimiser = torch.optim.Adam(model.parameters(), lr=3e-3)
     before = top1(model, batch)
@@ -119,7 +119,7 @@ def test_solve_fails_cleanly_with_fewer_than_four_matches():
     # three planted matches: identity, success False, an infinite cost
     generator = np.random.default_rng(1)
     X_cam, uv, K = camera_points(3, generator)
-    model = MatchNet2D3D(descriptor_dim=8)
+    model = MatchNet2D3D(descriptors=Descriptors(dim=8))
     descriptors = torch.eye(8)[:3]
     out = {
         "keypoints_3d": [torch.arange(3)], "descriptors_3d": [descriptors],
@@ -158,7 +158,8 @@ def test_mutual_matches_return_exactly_the_planted_pairs():
 def test_solve_gives_finite_poses_and_a_checkpoint_gives_the_same_descriptors(tiny_world, tmp_path, one_thread):
     seed_everything(0)
     data = tiny_data(tiny_world, batch_size=2)
-    model = MatchNet2D3D(descriptor_dim=32, image_channels=[16, 32], point_channels=[32, 64], max_keypoints_2d=128)
+    model = MatchNet2D3D(descriptors=Descriptors(dim=32, image_channels=(16, 32), point_channels=(32, 64)),
+                         keypoints=Keypoints(max_2d=128))
     trainer = Trainer(max_epochs=1, limit_train_batches=2, limit_val_batches=1, **QUIET)
     trainer.fit(model, datamodule=data)
     logged = trainer.callback_metrics
@@ -186,7 +187,7 @@ def test_solve_gives_finite_poses_and_a_checkpoint_gives_the_same_descriptors(ti
     trainer.save_checkpoint(path)
     loaded = MatchNet2D3D.load_from_checkpoint(path)
     loaded.eval()
-    assert loaded.hparams.descriptor_dim == 32
+    assert loaded.descriptors.dim == 32 and loaded.keypoints.max_2d == 128
     with torch.no_grad():
         again = loaded(batch)
     for key in ("descriptors_3d", "descriptors_2d"):

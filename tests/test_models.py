@@ -21,6 +21,7 @@ from deepi2p.geometry import (
 )
 from deepi2p.models import (
     AttentionFusion,
+    ClassifierLoss,
     Decoder,
     DeepI2P,
     DirectRegression,
@@ -30,6 +31,7 @@ from deepi2p.models import (
     PairContext,
     ResNetEncoder,
     SONetEncoder,
+    Schedule,
     farthest_point_sampling,
     frustum_loss,
     gather_points,
@@ -310,7 +312,7 @@ def test_tiny_model_overfits_one_batch():
     optimizer = torch.optim.Adam(model.parameters(), lr=1e-2)
     for _ in range(30):
         out = model(batch)
-        loss = model.frustum_weight * frustum_loss(out["frustum_logits"], batch["frustum_label"]) + grid_loss(
+        loss = model.loss.frustum_scale * frustum_loss(out["frustum_logits"], batch["frustum_label"]) + grid_loss(
             out["grid_logits"], batch["grid_label"]
         )
         optimizer.zero_grad()
@@ -393,7 +395,7 @@ def test_predict_step():
 
 def test_checkpoint_round_trip(tmp_path):
     batch = make_batch(N=256)
-    model = tiny_model(fusion="none", frustum_loss="ce", lr=5e-4, grid_context=8)
+    model = tiny_model(fusion="none", loss=ClassifierLoss(frustum="ce"), schedule=Schedule(lr=5e-4), grid_context=8)
     trainer = Trainer(max_steps=2, logger=False, enable_checkpointing=False, enable_progress_bar=False,
                       enable_model_summary=False, accelerator="cpu")
     trainer.fit(model, _loader(batch))
@@ -402,7 +404,7 @@ def test_checkpoint_round_trip(tmp_path):
     # built in Python, the checkpoint holds no module (weights_only): the parts are given again
     parts = tiny_parts("none")
     loaded = DeepI2P.load_from_checkpoint(path, weights_only=True, **parts)
-    assert isinstance(loaded.fusion, NoFusion) and loaded.lr == 5e-4 and loaded.frustum_loss_kind == "ce"
+    assert isinstance(loaded.fusion, NoFusion) and loaded.schedule.lr == 5e-4 and loaded.loss.frustum == "ce"
     assert isinstance(loaded.grid_head.context, PairContext) and not isinstance(loaded.frustum_head.context, PairContext)
     model.eval(), loaded.eval()
     with torch.no_grad():
@@ -447,7 +449,7 @@ def test_a_cli_built_model_is_rebuilt_from_its_checkpoint_alone(tmp_path):
 
 
 def test_learning_rate_schedule():
-    model = tiny_model(lr=1e-3, lr_step_epochs=2, lr_min=2e-4)
+    model = tiny_model(schedule=Schedule(lr=1e-3, step_epochs=2, min_lr=2e-4))
     config = model.configure_optimizers()
     scheduler = config["lr_scheduler"]["scheduler"]
     rates = []
@@ -587,7 +589,7 @@ def test_fit_learns_the_frustum_through_the_modules_own_step_and_optimiser(tiny_
         ResNetEncoder("resnet10", channels=(32, 64, 64)),
         AttentionFusion((64, 256), node_channels=(16, 32), global_channels=64, hidden=32),
         Decoder(point_channels=(16, 32, 64), image_channels=(32, 64, 64), channels=(64, 32, 32)),
-        image_size=(64, 256), lr=3e-3,
+        image_size=(64, 256), schedule=Schedule(lr=3e-3),
     )  # fmt: skip
     quiet = dict(accelerator="cpu", logger=False, enable_checkpointing=False, enable_progress_bar=False, enable_model_summary=False)
     before = Trainer(**quiet).validate(model, datamodule=data, verbose=False)[0]
@@ -635,3 +637,25 @@ def test_evaluate_runs_the_modules_own_test_loop(tiny_world):
         assert entry["rte_mean"] == pytest.approx(sum(row["rte"] for row in mine) / pairs)
     assert 0.9 < summary["frustum_accuracy"] < 1.0  # the oracle's labels after 5% flips
     assert first["frustum"].shape == first["batch"]["frustum_label"].shape
+
+
+def test_settings_written_before_the_groups_are_read_into_them():
+    # a model's lr / loss / MatchNet branch settings became groups; old checkpoints and run configs read into them
+    from deepi2p import upgrade
+    from deepi2p.build import SHIPPED_WEIGHTS
+    from deepi2p.models import Descriptors, Keypoints, MatchNet2D3D, Triplets
+
+    old = {"image_size": [32, 64], "lr": 5e-4, "lr_step_epochs": 3, "frustum_loss": "ce", "grid_weight": 2.0}
+    new = upgrade.model_settings(old)
+    assert new == {"image_size": [32, 64], "schedule": {"lr": 5e-4, "step_epochs": 3},
+                   "loss": {"frustum": "ce", "grid_weight": 2.0}}
+    assert upgrade.model_settings(new) is new and "lr" in old  # today's settings untouched, the old mapping kept
+    matchnet = MatchNet2D3D(**upgrade.model_settings({"descriptor_dim": 8, "max_keypoints_2d": 10, "margin": 0.3, "ratio": 0.9}))
+    assert (matchnet.descriptors, matchnet.keypoints, matchnet.triplets, matchnet.ratio) == (
+        Descriptors(dim=8), Keypoints(max_2d=10), Triplets(margin=0.3), 0.9)
+    config = {"model": {"class_path": "deepi2p.models.DeepI2P", "init_args": {"lr": 0.002, "lr_step_epochs": 4}}}
+    assert upgrade.config(config)["model"]["init_args"] == {"schedule": {"lr": 0.002, "step_epochs": 4}}
+    # the shipped weights were written before the groups
+    assert "lr_step_epochs" in torch.load(SHIPPED_WEIGHTS, map_location="cpu", weights_only=True)["hyper_parameters"]
+    shipped = DeepI2P.load_from_checkpoint(SHIPPED_WEIGHTS, map_location="cpu", weights_only=True)
+    assert shipped.schedule == Schedule(lr=0.002, step_epochs=4) and shipped.loss == ClassifierLoss()

@@ -127,6 +127,7 @@ def test_the_finetuning_overlay_builds_the_network_the_shipped_weights_fit(capsy
     import yaml
     from lightning.pytorch.cli import instantiate_class
 
+    from deepi2p import upgrade
     from deepi2p.cli import main
     from deepi2p.build import check_checkpoint_fits
 
@@ -140,5 +141,5 @@ def test_the_finetuning_overlay_builds_the_network_the_shipped_weights_fit(capsy
     with without_pretrained_weights():
         model = instantiate_class((), config["model"])
     check_checkpoint_fits(model, read_checkpoint(str(SHIPPED_WEIGHTS)), str(SHIPPED_WEIGHTS))
-    shipped = read_checkpoint(str(SHIPPED_WEIGHTS))["hyper_parameters"]
-    assert config["model"]["init_args"]["lr"] == pytest.approx(shipped["lr"] / 10)
+    shipped = upgrade.checkpoint(read_checkpoint(str(SHIPPED_WEIGHTS)))["hyper_parameters"]
+    assert config["model"]["init_args"]["schedule"]["lr"] == pytest.approx(shipped["schedule"]["lr"] / 10)

@@ -889,7 +889,7 @@ def test_two_process_ddp_validation_equals_one_process(tmp_path):
     # the command line (LightningCLI): solving every batch is set at training
     process = run_cli(["fit", "--config", str(fit_config(train, world, every_n_steps=1000, max_steps=80)),
                        "--trainer.limit_val_batches", "0", "--model.init_args.max_solve_batches", "null",
-                       "--model.init_args.lr", "0.005", "--trainer.precision", "32-true"], train)  # fmt: skip
+                       "--model.init_args.schedule.lr", "0.005", "--trainer.precision", "32-true"], train)  # fmt: skip
     output, _ = process.communicate(timeout=300)
     assert process.returncode == 0, output
     (checkpoint,) = (train / "runs").rglob("last.ckpt")

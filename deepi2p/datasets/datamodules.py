@@ -19,14 +19,13 @@ from lightning.pytorch import LightningDataModule
 from lightning.pytorch.overrides.distributed import UnrepeatedDistributedSampler
 from torch.utils.data import DataLoader, Dataset
 
-from .kitti import KittiOdometry, Pairing, overlapping_sequences, sequence_names
+from .kitti import KittiOdometry, overlapping_sequences, sequence_names
 from .kitti_io import DatasetError
 from .oxford import Oxford, read_traversal_list
 from ..components import as_instance
 from .photometric import PhotometricAugmentation
 from .sample import OnError
 from .settings import (
-    KITTI_PREPROCESSING,
     OXFORD_AUGMENTATION,
     OXFORD_PREPROCESSING,
     Augmentation,
@@ -42,6 +41,12 @@ log = logging.getLogger(__name__)
 KITTI_TRAIN = ["00", "01", "02", "03", "04", "05", "06", "07"]
 KITTI_VAL = ["08"]
 KITTI_TEST = ["09", "10"]
+
+
+# what KittiDataModule gives its datasets itself (the split, its sequences, its draws)
+_SET_BY_THE_MODULE = ("root", "sequences", "split", "draws")
+_DATASET_DEFAULTS = {name: parameter.default for name, parameter in inspect.signature(KittiOdometry).parameters.items()
+                     if name not in _SET_BY_THE_MODULE}
 
 
 class _PairDataModule(LightningDataModule):
@@ -144,59 +149,41 @@ class KittiDataModule(_PairDataModule):
 
     Args:
         root: folder holding ``sequences/`` and ``poses/`` (the KITTI layout).
-        pairing: ``nearby`` (the paper's, needs poses) or ``same_frame`` (CorrI2P's).
         train_sequences: sequences of the training split (folder names; a number
             is a two-digit name, so YAML's ``[00, 01]``, read as ``[0, 1]``, works;
             ``"00:0-3"`` is frames 0 to 3 of 00: fine-tuning on a few frames).
         val_sequences: sequences of the validation split.
         test_sequences: sequences of the test split.
-        cameras: colour cameras paired with the clouds (2 and / or 3).
-        max_translation: largest camera distance of a ``nearby`` pair (m).
-        max_frame_gap: largest frame distance of a ``nearby`` pair (the reference code's 40).
-        accumulation_offsets: neighbouring scans merged into each cloud, e.g. ``[-18, -12, -6, 6, 12, 18]``.
-        preprocessing: crop and scale, range, voxel grid, points, nodes (:class:`Preprocessing`;
-            KITTI's by default: 160 x 512 from rows 50 on at scale 0.5, 20480 points within 80 m).
-        augmentation: ``G_r``'s ranges and the training noise (:class:`Augmentation`;
-            yaw +-pi, the translation by pairing).
-        cache_dir: folder for decoded images and clouds, ``None`` disables.
-        seed: seed of the fixed validation / test draws.
-        on_error: ``raise`` on a bad file, or ``skip`` it with a warning.
         batch_size: samples per batch.
         num_workers: loader processes (0: in the main process).
         eval_draws: the validation and test splits list every pair this many
             times, each with its own fixed perturbation (``KittiOdometry``'s
             ``draws``): e.g. 4 for the 8 frames of the shared real sample.
-        depth: also serve each image's depth map, ``depth (B, 1, H, W)``
-            (``KittiOdometry``'s ``depth``): for the monocular depth baselines.
-        context_offsets: also serve neighbouring frames' images and poses
-            (``KittiOdometry``'s ``context_offsets``): a self-supervised depth
-            network's views.
         photometric: exposure, white balance, blur, noise, JPEG and cut-out of
             training images (:class:`PhotometricAugmentation`), ``None``: none.
+        dataset: every split's :class:`~deepi2p.datasets.kitti.KittiOdometry`
+            settings, by name, with its defaults: ``pairing`` (``nearby``, the
+            paper's, or ``same_frame``), ``cameras``, ``max_translation``,
+            ``max_frame_gap``, ``preprocessing`` (KITTI's: 160 x 512 from rows
+            50 on at scale 0.5, 20480 points within 80 m), ``augmentation``
+            (yaw +-pi, the translation by pairing), ``cache_dir``, ``seed``,
+            ``on_error``, ``depth``, ``accumulation_offsets``, ``context_offsets``.
     """
+
+    # the class its other settings are passed on to (and documented in)
+    settings_of = KittiOdometry
 
     def __init__(
         self,
         root: str,
-        pairing: Pairing = "nearby",
         train_sequences: list[str | int] = KITTI_TRAIN,
         val_sequences: list[str | int] = KITTI_VAL,
         test_sequences: list[str | int] = KITTI_TEST,
-        cameras: list[int] = [2, 3],
-        max_translation: float = 10.0,
-        max_frame_gap: int = 40,
-        accumulation_offsets: list[int] = [],
-        preprocessing: Preprocessing = KITTI_PREPROCESSING,
-        augmentation: Augmentation = Augmentation(),
-        cache_dir: str | None = None,
-        seed: int = 0,
-        on_error: OnError = "raise",
         batch_size: int = 8,
         num_workers: int = 4,
         eval_draws: int = 1,
-        depth: bool = False,
-        context_offsets: list[int] = [],
         photometric: PhotometricAugmentation | None = None,
+        **dataset,
     ) -> None:
         super().__init__(batch_size, num_workers, photometric)
         self._save_settings()
@@ -205,27 +192,23 @@ class KittiDataModule(_PairDataModule):
         self.sequences = {
             "train": sequence_names(train_sequences), "val": sequence_names(val_sequences), "test": sequence_names(test_sequences),
         }  # fmt: skip
-        self.options = dict(
-            pairing=pairing,
-            cameras=list(cameras),
-            max_translation=max_translation,
-            max_frame_gap=max_frame_gap,
-            accumulation_offsets=list(accumulation_offsets),
-            preprocessing=as_instance(preprocessing, Preprocessing),
-            augmentation=as_instance(augmentation, Augmentation),
-            cache_dir=cache_dir,
-            seed=seed,
-            on_error=on_error,
-            depth=depth,
-            context_offsets=list(context_offsets),
-        )
+        for name in dataset:
+            if name in _SET_BY_THE_MODULE or name not in _DATASET_DEFAULTS:
+                raise TypeError(f"{type(self).__name__}: unknown setting {name!r} (KittiOdometry's settings: "
+                                f"{', '.join(_DATASET_DEFAULTS)})")
+        self.dataset = dataset
+
+    @property
+    def options(self) -> dict:
+        """The datasets' settings in effect: the given ones over KittiOdometry's defaults."""
+        return {**_DATASET_DEFAULTS, **self.dataset}
 
     def shared_frames(self) -> list[str]:
         return overlapping_sequences(self.sequences["val"], self.sequences["test"])
 
     def _make(self, split: str) -> KittiOdometry:
         draws = 1 if split == "train" else self.eval_draws
-        return KittiOdometry(self.root, self.sequences[split], split=split, draws=draws, **self.options)
+        return KittiOdometry(self.root, self.sequences[split], split=split, draws=draws, **self.dataset)
 
 
 class SyntheticDataModule(KittiDataModule):

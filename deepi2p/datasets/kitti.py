@@ -14,6 +14,7 @@ from typing import Literal
 
 import numpy as np
 
+from ..components import as_instance
 from .files import read_depth, read_image, save_atomic
 from .kitti_io import (
     DatasetError,
@@ -175,7 +176,8 @@ class KittiOdometry(PairDataset):
             raise ValueError(f"draws must be >= 1, not {draws}")
         if pairing not in ("nearby", "same_frame"):
             raise ValueError(f"pairing must be 'nearby' or 'same_frame', not {pairing!r}")
-        super().__init__(split, preprocessing, augmentation.for_pairing(pairing), seed, on_error)
+        augmentation = as_instance(augmentation, Augmentation).for_pairing(pairing)
+        super().__init__(split, as_instance(preprocessing, Preprocessing), augmentation, seed, on_error)
         self.root = Path(root)
         self.pairing = pairing
         self.cameras = list(cameras)

@@ -22,16 +22,18 @@ from .image_encoders import (
     without_pretrained_weights,
 )
 from .layers import shared_mlp
-from .losses import frustum_loss, grid_loss
-from .matchnet import ImagePatchNet, MatchNet2D3D, PointPatchNet, mutual_matches, triplet_loss
+from .losses import ClassifierLoss, frustum_loss, grid_loss
+from .matchnet import Descriptors, ImagePatchNet, Keypoints, MatchNet2D3D, PointPatchNet, Triplets, mutual_matches, triplet_loss
 from .point_encoders import PointEncoder, PointFeatures, SONetEncoder
 from .point_ops import farthest_point_sampling, gather_features, gather_points, interpolate, knn
-from .registration_module import RegistrationModule
+from .registration_module import RegistrationModule, Schedule
 
 __all__ = [
     "AttentionFusion",
+    "ClassifierLoss",
     "Decoder",
     "DeepI2P",
+    "Descriptors",
     "DepthNet",
     "MonoDepthRegistration",
     "DirectRegression",
@@ -42,6 +44,7 @@ __all__ = [
     "ImageEncoder",
     "ImageFeatures",
     "ImagePatchNet",
+    "Keypoints",
     "MatchNet2D3D",
     "NoFusion",
     "PairContext",
@@ -51,6 +54,8 @@ __all__ = [
     "RegistrationModule",
     "ResNetEncoder",
     "SONetEncoder",
+    "Schedule",
+    "Triplets",
     "farthest_point_sampling",
     "frustum_loss",
     "gather_features",

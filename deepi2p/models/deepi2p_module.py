@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from typing import Literal
-
 import torch
 from torchmetrics import MetricCollection
 from torchmetrics.classification import (
@@ -19,17 +17,12 @@ from .decoder import Decoder
 from .fusion import Fusion
 from .heads import FrustumHead, GridHead
 from .image_encoders import ImageEncoder
-from .losses import frustum_loss, grid_loss
+from .losses import ClassifierLoss
 from .point_encoders import PointEncoder
 from ..components import as_instance
-from .registration_module import RegistrationModule
+from .registration_module import RegistrationModule, Schedule
 
 COMPONENTS = ("point_encoder", "image_encoder", "fusion", "decoder")
-# The reference code multiplies its focal loss by 50 ("coarse_loss_alpha"): with
-# alpha = 0.5 and gamma = 2 a point at p = 0.5 costs 0.5 * 0.25 * log 2 = 0.087,
-# so x50 matches the grid cross-entropy at the start (log 80 = 4.4 for 160 x 512)
-# and keeps the frustum head from being drowned once easy points dominate.
-FOCAL_WEIGHT = 50.0
 # The checkpoint key of the solvers a model was validated with (see on_save_checkpoint).
 SOLVERS_KEY = "deepi2p_solvers"
 
@@ -55,18 +48,16 @@ class DeepI2P(RegistrationModule):
             checkpoint rebuilds them with the model, and records their configs
             and latest validation success under ``SOLVERS_KEY`` (``deepi2p
             register``'s default solver).
-        frustum_loss: ``"focal"`` (reference code) or ``"ce"``.
-        focal_alpha, focal_gamma: focal-loss parameters (reference: 0.5, 2).
-        frustum_weight: weight of the frustum loss against the grid loss;
-            ``None`` is 50 for focal (see ``FOCAL_WEIGHT``), 1 for ``"ce"``.
-        grid_weight: weight of the grid cross-entropy (inside points only).
+        loss: the frustum loss (focal, the reference code's, or
+            cross-entropy) and its weight against the grid cross-entropy's
+            (:class:`~deepi2p.models.losses.ClassifierLoss`).
         frustum_context, grid_context: width of a pair context in that head
             (:class:`~deepi2p.models.heads.PairContext`: each point's decoder
             features joined with their max and mean over the pair's cloud
             before the logits); 0, the paper: each point classified from its
             own features alone.
-        lr, lr_step_epochs, lr_decay, lr_min: Adam, x``lr_decay`` every
-            ``lr_step_epochs`` (20 KITTI, 10 Oxford), floored at ``lr_min``.
+        schedule: Adam's rate and its step decay (:class:`~deepi2p.models.Schedule`;
+            the paper's: x0.5 every 20 epochs on KITTI, 10 on Oxford).
         solve_every_n_epochs: run the solvers in validation every n-th epoch.
         max_solve_batches: solve at most this many validation batches per
             epoch (``None``: all). Test always solves every batch.
@@ -82,22 +73,15 @@ class DeepI2P(RegistrationModule):
         decoder: Decoder,
         image_size: tuple[int, int] = (160, 512),
         solvers: list[PoseSolver] | None = None,
-        frustum_loss: Literal["focal", "ce"] = "focal",
-        focal_alpha: float = 0.5,
-        focal_gamma: float = 2.0,
-        frustum_weight: float | None = None,
-        grid_weight: float = 1.0,
+        loss: ClassifierLoss = ClassifierLoss(),
         frustum_context: int = 0,
         grid_context: int = 0,
-        lr: float = 1e-3,
-        lr_step_epochs: int = 20,
-        lr_decay: float = 0.5,
-        lr_min: float = 1e-5,
+        schedule: Schedule = Schedule(),
         solve_every_n_epochs: int = 1,
         max_solve_batches: int | None = None,
     ) -> None:
         solvers = [as_instance(solver, PoseSolver) for solver in solvers or []]
-        super().__init__([solver.name for solver in solvers], lr, lr_step_epochs, lr_decay, lr_min)
+        super().__init__([solver.name for solver in solvers], schedule)
         self.solvers = solvers
         self._save_hyperparameters((*COMPONENTS, "solvers"))
         self.point_encoder = as_instance(point_encoder, PointEncoder)
@@ -111,13 +95,7 @@ class DeepI2P(RegistrationModule):
         self.image_size = tuple(image_size)
         self.frustum_head = FrustumHead(self.decoder.out_channels, frustum_context)
         self.grid_head = GridHead(self.decoder.out_channels, self.image_size, context=grid_context)
-        self.frustum_loss_kind = frustum_loss
-        self.focal_alpha = focal_alpha
-        self.focal_gamma = focal_gamma
-        if frustum_weight is None:
-            frustum_weight = FOCAL_WEIGHT if frustum_loss == "focal" else 1.0
-        self.frustum_weight = frustum_weight
-        self.grid_weight = grid_weight
+        self.loss = as_instance(loss, ClassifierLoss)
         self.solve_every_n_epochs = solve_every_n_epochs
         self.max_solve_batches = max_solve_batches
 
@@ -150,12 +128,8 @@ class DeepI2P(RegistrationModule):
 
     def training_losses(self, out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """The training objective of ``forward``'s ``out`` on ``batch``: ``loss``,
-        the configured weighted sum of ``frustum_loss`` and ``grid_loss``."""
-        frustum = frustum_loss(
-            out["frustum_logits"], batch["frustum_label"], self.frustum_loss_kind, self.focal_alpha, self.focal_gamma
-        )
-        grid = grid_loss(out["grid_logits"], batch["grid_label"])
-        return {"loss": self.frustum_weight * frustum + self.grid_weight * grid, "frustum_loss": frustum, "grid_loss": grid}
+        the configured weighted sum of ``frustum_loss`` and ``grid_loss`` (:attr:`loss`)."""
+        return self.loss(out, batch)
 
     def _step(self, batch: dict[str, torch.Tensor], stage: str) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
         out = self(batch)

@@ -21,7 +21,7 @@ from ..solvers.base import SolverResult
 from ..solvers.clouds import CloudRegistration, FeatureRANSAC, GroundTruthICP
 from .image_encoders import IMAGENET_MEAN, IMAGENET_STD, build_resnet
 from ..components import as_instance
-from .registration_module import STAGES, RegistrationModule
+from .registration_module import STAGES, RegistrationModule, Schedule
 
 
 def _block(c_in: int, c_out: int) -> nn.Sequential:
@@ -193,7 +193,7 @@ class MonoDepthRegistration(RegistrationModule):
         photometric_weight: weight of the self-supervised photometric loss
             (0: none; otherwise the batches need ``context_images`` and ``context_poses``).
         smoothness_weight: weight of the disparity smoothness, with the photometric loss.
-        lr, lr_step_epochs, lr_decay, lr_min: Adam and its step decay.
+        schedule: Adam's rate and its step decay (:class:`~deepi2p.models.Schedule`).
     """
 
     loss_names = ("loss", "depth_loss", "photometric_loss")
@@ -209,14 +209,11 @@ class MonoDepthRegistration(RegistrationModule):
         supervised_weight: float = 1.0,
         photometric_weight: float = 0.0,
         smoothness_weight: float = 1e-3,
-        lr: float = 1e-3,
-        lr_step_epochs: int = 4,
-        lr_decay: float = 0.5,
-        lr_min: float = 1e-5,
+        schedule: Schedule = Schedule(step_epochs=4),
     ) -> None:
         registrations = [as_instance(r, CloudRegistration) for r in
                          (registrations if registrations is not None else [GroundTruthICP(), FeatureRANSAC()])]
-        super().__init__([r.name for r in registrations], lr, lr_step_epochs, lr_decay, lr_min)
+        super().__init__([r.name for r in registrations], schedule)
         self._save_hyperparameters(("depth_net", "registrations"))
         self.depth_net = as_instance(depth_net if depth_net is not None else DepthNet(), DepthNet)
         self.registrations = registrations

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 import time
+from dataclasses import dataclass
 from typing import Literal
 
 import cv2
@@ -33,9 +34,74 @@ from ..components import as_instance
 from ..solvers.base import PoseSolver
 from ..solvers.clouds import iss_keypoints
 from ..solvers.grid_pnp import MatchPnPSolver
-from .registration_module import STAGES, RegistrationModule
+from .registration_module import STAGES, RegistrationModule, Schedule
 
 Detector = Literal["gftt", "sift", "fast"]
+
+
+@dataclass(frozen=True)
+class Descriptors:
+    """The two branches and their patches.
+
+    Args:
+        dim: descriptor width ``D`` of both branches.
+        patch_size: image patch side (px of the batch's image), a multiple
+            of ``2 ** len(image_channels)``.
+        image_channels: the image branch's conv widths (:class:`ImagePatchNet`).
+        point_channels: the point branch's shared MLP widths (:class:`PointPatchNet`).
+        neighbors: points per point patch (a 3D keypoint's nearest, itself included).
+        patch_radius: the point patches' scale (m): offsets are divided by it.
+        use_intensity: feed the points' ``features`` (lidar intensity) to the point branch.
+    """
+
+    dim: int = 64
+    patch_size: int = 16
+    image_channels: tuple[int, ...] = (32, 64, 128)
+    point_channels: tuple[int, ...] = (64, 128, 256)
+    neighbors: int = 32
+    patch_radius: float = 2.0
+    use_intensity: bool = True
+
+
+@dataclass(frozen=True)
+class Keypoints:
+    """Where the descriptors are computed.
+
+    Args:
+        salient_radius, non_max_radius: ISS radii (m) of the 3D keypoints.
+        max_3d: most ISS keypoints per cloud (the most salient).
+        detector: the 2D keypoints' OpenCV detector (:func:`detect_keypoints`).
+        max_2d: most 2D keypoints per image.
+        border: no anchor and no 2D keypoint within this many px of the image's edge.
+        min_depth: a training anchor's least depth in the camera (m).
+    """
+
+    salient_radius: float = 1.0
+    non_max_radius: float = 1.0
+    max_3d: int = 256
+    detector: Detector = "gftt"
+    max_2d: int = 512
+    border: int = 4
+    min_depth: float = 0.5
+
+
+@dataclass(frozen=True)
+class Triplets:
+    """The training loss (:func:`triplet_loss`).
+
+    Args:
+        margin: the triplet loss's margin (descriptor distance, in [0, 2]).
+        negative_radius: candidates within this many px of the positive
+            (same image) are not negatives (px).
+        negative_temperature: the smooth minimum's temperature of the
+            negatives' distances; ``None``: the hardest.
+        random_negatives: extra random image patches per image as negatives.
+    """
+
+    margin: float = 0.5
+    negative_radius: float = 4.0
+    negative_temperature: float | None = 0.1
+    random_negatives: int = 64
 
 
 class ImagePatchNet(nn.Module):
@@ -258,10 +324,10 @@ class MatchNet2D3D(RegistrationModule):
     ``<stage>/2D3D-MatchNet/rte`` etc.
 
     Training: the ISS keypoints of each cloud that project (true pose, ``K``)
-    into the image at depth above ``min_depth`` and ``border`` px inside its
-    edges are anchors, the image patch at their projection the positive,
-    :func:`triplet_loss` with ``random_negatives`` extra random patches per
-    image. Logged: ``train/loss``, ``<stage>/loss`` (the same loss on the
+    into the image at depth above ``keypoints.min_depth`` and
+    ``keypoints.border`` px inside its edges are anchors, the image patch at
+    their projection the positive, :func:`triplet_loss` with
+    ``triplets.random_negatives`` extra random patches per image. Logged: ``train/loss``, ``<stage>/loss`` (the same loss on the
     validation / test pairs), ``<stage>/correspondences`` (anchors per pair)
     and ``<stage>/triplet_accuracy`` (share of anchors nearer their positive
     than every negative); validation and test also log
@@ -270,26 +336,9 @@ class MatchNet2D3D(RegistrationModule):
     within ``match_radius`` px of its 2D keypoint under the true pose).
 
     Args:
-        descriptor_dim: descriptor width ``D`` of both branches.
-        patch_size: image patch side (px of the batch's image), a multiple
-            of ``2 ** len(image_channels)``.
-        image_channels: the image branch's conv widths (:class:`ImagePatchNet`).
-        point_channels: the point branch's shared MLP widths (:class:`PointPatchNet`).
-        neighbors: points per point patch (a 3D keypoint's nearest, itself included).
-        patch_radius: the point patches' scale (m): offsets are divided by it.
-        use_intensity: feed the points' ``features`` (lidar intensity) to the point branch.
-        salient_radius, non_max_radius: ISS radii (m) of the 3D keypoints.
-        max_keypoints_3d: most ISS keypoints per cloud (the most salient).
-        detector: the 2D keypoints' OpenCV detector (:func:`detect_keypoints`).
-        max_keypoints_2d: most 2D keypoints per image.
-        border: no anchor and no 2D keypoint within this many px of the image's edge.
-        min_depth: a training anchor's least depth in the camera (m).
-        margin: the triplet loss's margin (descriptor distance, in [0, 2]).
-        negative_radius: candidates within this many px of the positive
-            (same image) are not negatives (px).
-        negative_temperature: the smooth minimum's temperature of the
-            negatives' distances (:func:`triplet_loss`); ``None``: the hardest.
-        random_negatives: extra random image patches per image as negatives.
+        descriptors: the branches and their patches (:class:`Descriptors`).
+        keypoints: the 3D and 2D keypoints (:class:`Keypoints`).
+        triplets: the training loss (:class:`Triplets`).
         ratio: Lowe's ratio test on the matches (3D to 2D), ``None``: off.
         match_radius: a match is true within this many px of the truth (the
             logged ``match_precision``).
@@ -298,7 +347,7 @@ class MatchNet2D3D(RegistrationModule):
             ``2D3D-MatchNet``).
         max_solve_batches: solve at most this many validation batches per
             epoch (all test batches are solved).
-        lr, lr_step_epochs, lr_decay, lr_min: Adam and its step decay.
+        schedule: Adam's rate and its step decay (:class:`~deepi2p.models.Schedule`).
     """
 
     loss_names = ("loss",)
@@ -306,53 +355,23 @@ class MatchNet2D3D(RegistrationModule):
 
     def __init__(
         self,
-        descriptor_dim: int = 64,
-        patch_size: int = 16,
-        image_channels: list[int] = [32, 64, 128],
-        point_channels: list[int] = [64, 128, 256],
-        neighbors: int = 32,
-        patch_radius: float = 2.0,
-        use_intensity: bool = True,
-        salient_radius: float = 1.0,
-        non_max_radius: float = 1.0,
-        max_keypoints_3d: int = 256,
-        detector: Detector = "gftt",
-        max_keypoints_2d: int = 512,
-        border: int = 4,
-        min_depth: float = 0.5,
-        margin: float = 0.5,
-        negative_radius: float = 4.0,
-        negative_temperature: float | None = 0.1,
-        random_negatives: int = 64,
+        descriptors: Descriptors = Descriptors(),
+        keypoints: Keypoints = Keypoints(),
+        triplets: Triplets = Triplets(),
         ratio: float | None = None,
         match_radius: float = 4.0,
         solvers: list[PoseSolver] | None = None,
         max_solve_batches: int | None = None,
-        lr: float = 1e-3,
-        lr_step_epochs: int = 5,
-        lr_decay: float = 0.5,
-        lr_min: float = 1e-5,
+        schedule: Schedule = Schedule(step_epochs=5),
     ) -> None:
         self.solvers = [as_instance(solver, PoseSolver) for solver in (solvers if solvers is not None else [MatchPnPSolver()])]
-        super().__init__([solver.name for solver in self.solvers], lr, lr_step_epochs, lr_decay, lr_min)
+        super().__init__([solver.name for solver in self.solvers], schedule)
         self._save_hyperparameters(("solvers",))
-        self.image_net = ImagePatchNet(patch_size, tuple(image_channels), descriptor_dim)
-        self.point_net = PointPatchNet(4 if use_intensity else 3, tuple(point_channels), descriptor_dim)
-        self.patch_size = patch_size
-        self.neighbors = neighbors
-        self.patch_radius = patch_radius
-        self.use_intensity = use_intensity
-        self.salient_radius = salient_radius
-        self.non_max_radius = non_max_radius
-        self.max_keypoints_3d = max_keypoints_3d
-        self.detector = detector
-        self.max_keypoints_2d = max_keypoints_2d
-        self.border = border
-        self.min_depth = min_depth
-        self.margin = margin
-        self.negative_radius = negative_radius
-        self.negative_temperature = negative_temperature
-        self.random_negatives = random_negatives
+        self.descriptors = d = as_instance(descriptors, Descriptors)
+        self.keypoints = as_instance(keypoints, Keypoints)
+        self.triplets = as_instance(triplets, Triplets)
+        self.image_net = ImagePatchNet(d.patch_size, tuple(d.image_channels), d.dim)
+        self.point_net = PointPatchNet(4 if d.use_intensity else 3, tuple(d.point_channels), d.dim)
         self.ratio = ratio
         self.match_radius = match_radius
         self.max_solve_batches = max_solve_batches
@@ -362,17 +381,19 @@ class MatchNet2D3D(RegistrationModule):
 
     def keypoints_3d(self, points: torch.Tensor) -> torch.Tensor:
         """ISS keypoint indices ``(n,)`` long of one cloud ``points (N, 3)``."""
-        index = iss_keypoints(points.detach().double().cpu().numpy(), self.salient_radius, self.non_max_radius,
-                              max_keypoints=self.max_keypoints_3d)  # fmt: skip
+        k = self.keypoints
+        index = iss_keypoints(points.detach().double().cpu().numpy(), k.salient_radius, k.non_max_radius,
+                              max_keypoints=k.max_3d)  # fmt: skip
         return torch.from_numpy(index).to(points.device)
 
     def _point_patches(self, points: torch.Tensor, features: torch.Tensor | None, index: torch.Tensor) -> torch.Tensor:
         with torch.autocast(points.device.type, enabled=False):
-            return point_patches(points, features if self.use_intensity else None, index, self.neighbors, self.patch_radius)
+            d = self.descriptors
+            return point_patches(points, features if d.use_intensity else None, index, d.neighbors, d.patch_radius)
 
     def _image_patches(self, image: torch.Tensor, pixels: torch.Tensor) -> torch.Tensor:
         with torch.autocast(image.device.type, enabled=False):
-            return image_patches(image, pixels.to(image.device), self.patch_size)
+            return image_patches(image, pixels.to(image.device), self.descriptors.patch_size)
 
     def describe_points(self, points: torch.Tensor, features: torch.Tensor | None, index: torch.Tensor) -> torch.Tensor:
         """Descriptors ``(n, D)`` of the keypoints ``index (n,)`` of one cloud
@@ -396,7 +417,8 @@ class MatchNet2D3D(RegistrationModule):
             index = self.keypoints_3d(batch["points"][b])
             out["keypoints_3d"].append(index)
             out["descriptors_3d"].append(self.describe_points(batch["points"][b], None if features is None else features[b], index))
-            pixels = detect_keypoints(batch["image"][b], self.detector, self.max_keypoints_2d, self.border)
+            k = self.keypoints
+            pixels = detect_keypoints(batch["image"][b], k.detector, k.max_2d, k.border)
             out["keypoints_2d"].append(pixels)
             out["descriptors_2d"].append(self.describe_pixels(batch["image"][b], torch.from_numpy(pixels)))
         out["seconds"] = time.perf_counter() - start
@@ -408,15 +430,17 @@ class MatchNet2D3D(RegistrationModule):
                         ) -> list[tuple[torch.Tensor, torch.Tensor]]:
         """Per pair, the ISS keypoints ``(n_b,)`` (``keypoints``, else found
         here) that project under the true pose into the image (depth above
-        ``min_depth``, ``border`` px inside), and their pixels ``(n_b, 2)``."""
+        ``keypoints.min_depth``, ``keypoints.border`` px inside), and their pixels ``(n_b, 2)``."""
         H, W = batch["image"].shape[-2:]
+        border = self.keypoints.border
         pairs = []
         for b in range(len(batch["points"])):
             index = self.keypoints_3d(batch["points"][b]) if keypoints is None else keypoints[b]
             G, K = batch["G_gt"][b].double(), batch["K"][b].double()
-            uv, front = project_points_masked(transform_points(G, batch["points"][b][index].double()), K, self.min_depth)
-            inside = front & (uv[:, 0] >= self.border) & (uv[:, 0] <= W - 1 - self.border)
-            inside &= (uv[:, 1] >= self.border) & (uv[:, 1] <= H - 1 - self.border)
+            uv, front = project_points_masked(transform_points(G, batch["points"][b][index].double()), K,
+                                              self.keypoints.min_depth)
+            inside = front & (uv[:, 0] >= border) & (uv[:, 0] <= W - 1 - border)
+            inside &= (uv[:, 1] >= border) & (uv[:, 1] <= H - 1 - border)
             pairs.append((index[inside], uv[inside].float()))
         return pairs
 
@@ -428,11 +452,12 @@ class MatchNet2D3D(RegistrationModule):
         B = len(batch["points"])
         device = batch["image"].device
         features = batch.get("features")
-        lo = torch.tensor([self.border, self.border], dtype=torch.float32, device=device)
-        span = torch.tensor([W - 1 - 2 * self.border, H - 1 - 2 * self.border], dtype=torch.float32, device=device)
+        border, t = self.keypoints.border, self.triplets
+        lo = torch.tensor([border, border], dtype=torch.float32, device=device)
+        span = torch.tensor([W - 1 - 2 * border, H - 1 - 2 * border], dtype=torch.float32, device=device)
         point_patches_, image_patches_, pixels, ids, pool_pixels, pool_ids = [], [], [], [], [], []
         for b, (index, uv) in enumerate(self.correspondences(batch, keypoints)):
-            random = lo + torch.rand(self.random_negatives, 2, device=device) * span
+            random = lo + torch.rand(t.random_negatives, 2, device=device) * span
             point_patches_.append(self._point_patches(batch["points"][b], None if features is None else features[b], index))
             image_patches_.append(self._image_patches(batch["image"][b], torch.cat([uv.to(device), random])))
             pixels.append(uv.to(device))
@@ -447,11 +472,11 @@ class MatchNet2D3D(RegistrationModule):
         point_descriptors = self.point_net(torch.cat(point_patches_))
         described = self.image_net(torch.cat(image_patches_))
         # each image's patches: its positives, then its random negatives
-        is_positive = torch.cat([torch.arange(len(u) + self.random_negatives, device=device) < len(u) for u in pixels])
+        is_positive = torch.cat([torch.arange(len(u) + t.random_negatives, device=device) < len(u) for u in pixels])
         loss, correct = triplet_loss(
             point_descriptors, described[is_positive], torch.cat(pixels), torch.cat(ids),
-            described[~is_positive], torch.cat(pool_pixels), torch.cat(pool_ids), self.margin, self.negative_radius,
-            self.negative_temperature,
+            described[~is_positive], torch.cat(pool_pixels), torch.cat(pool_ids), t.margin, t.negative_radius,
+            t.negative_temperature,
         )  # fmt: skip
         return {"loss": loss, "correspondences": torch.tensor(n / B, device=device), "triplet_accuracy": correct.float().mean()}
 

@@ -12,6 +12,7 @@ import math
 import random
 import time
 import warnings
+from dataclasses import dataclass, is_dataclass
 from typing import Any
 
 import numpy as np
@@ -22,6 +23,8 @@ from torchmetrics import MeanMetric
 
 from ..geometry import RegistrationMetrics, invert, pose_yaw, registration_success
 from ..solvers import Labels, OracleLabels, SolverResult
+from ..components import as_instance
+from ..datasets.settings import as_dict
 from .image_encoders import without_pretrained_weights
 
 STAGES = ("val", "test")
@@ -110,11 +113,30 @@ class PairRecord:
         return rows
 
 
+@dataclass(frozen=True)
+class Schedule:
+    """Adam at ``lr``, the rate multiplied by ``decay`` every ``step_epochs``
+    epochs and floored at ``min_lr`` (paper: x0.5 every 20 epochs on KITTI, 10
+    on Oxford, floored at 1e-5): every registration model's ``schedule``."""
+
+    lr: float = 1e-3
+    step_epochs: int = 20
+    decay: float = 0.5
+    min_lr: float = 1e-5
+
+    def __post_init__(self) -> None:
+        if not (self.lr > 0 and self.step_epochs >= 1 and 0 < self.decay <= 1 and 0 <= self.min_lr):
+            raise ValueError(f"schedule: lr > 0, step_epochs >= 1, 0 < decay <= 1 and min_lr >= 0, got {self}")
+
+    def factor(self, epoch: int) -> float:
+        """The rate of ``epoch`` (0-based) as a multiple of ``lr``."""
+        return max(self.decay ** (epoch // self.step_epochs), self.min_lr / self.lr)
+
+
 class RegistrationModule(LightningModule):
     """Base of the LightningModules that output poses.
 
-    Adam with a step decay (paper: x0.5 every 20 epochs on KITTI, 10 on Oxford,
-    floored at 1e-5). One :class:`~deepi2p.geometry.RegistrationMetrics` per
+    Adam with a step decay (:class:`Schedule`). One :class:`~deepi2p.geometry.RegistrationMetrics` per
     method (solver) per stage, logged at epoch end as ``<stage>/<method>/rte``,
     ``rre``, ``rre_geodesic`` and ``success``, and ``<stage>/success``, the best
     method's success rate (what checkpoints monitor); the summaries and the
@@ -133,15 +155,12 @@ class RegistrationModule(LightningModule):
     solve_every_n_epochs: int = 1
     max_solve_batches: int | None = None
 
-    def __init__(self, methods: list[str], lr: float, lr_step_epochs: int, lr_decay: float, lr_min: float) -> None:
+    def __init__(self, methods: list[str], schedule: Schedule) -> None:
         super().__init__()
         if len(set(methods)) != len(methods):
             raise ValueError(f"solver names must be unique (they name the log keys), got {methods}")
         self.losses = nn.ModuleDict({f"{stage}_{name}": MeanMetric() for stage in STAGES for name in self.loss_names})
-        self.lr = lr
-        self.lr_step_epochs = lr_step_epochs
-        self.lr_decay = lr_decay
-        self.lr_min = lr_min
+        self.schedule = as_instance(schedule, Schedule)
         self.registration = nn.ModuleDict(
             {stage: nn.ModuleDict({name: RegistrationMetrics() for name in methods}) for stage in STAGES}
         )
@@ -228,14 +247,22 @@ class RegistrationModule(LightningModule):
             if not _is_config(self.hparams.get(name)):
                 self.hparams.pop(name, None)
                 self._hparams_initial.pop(name, None)
+        # settings groups as plain mappings: a checkpoint keeps them without pickling a class
+        for name, value in list(self.hparams.items()):
+            if is_dataclass(value):
+                self.hparams[name] = self._hparams_initial[name] = as_dict(value)
 
     @classmethod
     def load_from_checkpoint(cls, checkpoint_path, map_location=None, hparams_file=None, strict=None, weights_only=None, **kwargs):
         """Lightning's, with the image encoder's ImageNet weights not fetched
         (the checkpoint's replace them; a model trained with ``pretrained:
-        true`` loads offline)."""
+        true`` loads offline), and the settings of a checkpoint written before
+        the settings groups read into them (:func:`deepi2p.upgrade.model_settings`)."""
+        from ..upgrade import upgraded_checkpoint
+
         with without_pretrained_weights():
-            return super().load_from_checkpoint(checkpoint_path, map_location, hparams_file, strict, weights_only, **kwargs)
+            return super().load_from_checkpoint(upgraded_checkpoint(checkpoint_path, weights_only), map_location,
+                                                hparams_file, strict, weights_only, **kwargs)
 
     def on_save_checkpoint(self, checkpoint: dict) -> None:
         """Store the process's random states: training draws its augmentation
@@ -256,13 +283,8 @@ class RegistrationModule(LightningModule):
         random.setstate(states["python"])
 
     def configure_optimizers(self):
-        optimizer = torch.optim.Adam(self.parameters(), lr=self.lr)
-        floor = self.lr_min / self.lr
-
-        def factor(epoch: int) -> float:
-            return max(self.lr_decay ** (epoch // self.lr_step_epochs), floor)
-
-        scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
+        optimizer = torch.optim.Adam(self.parameters(), lr=self.schedule.lr)
+        scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda epoch: self.schedule.factor(epoch))
         return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "epoch"}}
 
     def _log_registration(self, stage: str) -> None:

@@ -11,7 +11,7 @@ from ..solvers.base import SolverResult
 from .image_encoders import ImageEncoder
 from .point_encoders import PointEncoder
 from ..components import as_instance
-from .registration_module import RegistrationModule
+from .registration_module import RegistrationModule, Schedule
 
 COMPONENTS = ("point_encoder", "image_encoder")
 
@@ -29,7 +29,7 @@ class DirectRegression(RegistrationModule):
         point_encoder, image_encoder: as in :class:`DeepI2P`.
         hidden: widths of the MLP's hidden layers.
         rotation_weight: weight of the rotation term.
-        lr, lr_step_epochs, lr_decay, lr_min: as in :class:`DeepI2P`.
+        schedule: Adam's rate and its step decay (:class:`~deepi2p.models.Schedule`).
     """
 
     method = "regression"
@@ -41,12 +41,9 @@ class DirectRegression(RegistrationModule):
         image_encoder: ImageEncoder,
         hidden: tuple[int, ...] = (512, 256),
         rotation_weight: float = 1.0,
-        lr: float = 1e-3,
-        lr_step_epochs: int = 20,
-        lr_decay: float = 0.5,
-        lr_min: float = 1e-5,
+        schedule: Schedule = Schedule(),
     ) -> None:
-        super().__init__([self.method], lr, lr_step_epochs, lr_decay, lr_min)
+        super().__init__([self.method], schedule)
         self._save_hyperparameters(COMPONENTS)
         self.point_encoder = as_instance(point_encoder, PointEncoder)
         self.image_encoder = as_instance(image_encoder, ImageEncoder)

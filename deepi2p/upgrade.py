@@ -1,0 +1,77 @@
+"""Settings of configs and checkpoints written before the settings groups:
+read into the groups of today's constructors, so that every checkpoint a
+``deepi2p fit`` ever wrote (the shipped weights among them) and the
+``config.yaml`` of its run still build their model.
+
+A model's ``lr``, ``lr_step_epochs``, ``lr_decay`` and ``lr_min`` became its
+``schedule`` (:class:`~deepi2p.models.Schedule`); DeepI2P's ``frustum_loss``,
+``focal_alpha``, ``focal_gamma``, ``frustum_weight`` and ``grid_weight`` its
+``loss`` (:class:`~deepi2p.models.ClassifierLoss`); MatchNet2D3D's branch,
+keypoint and loss settings its ``descriptors``, ``keypoints`` and ``triplets``.
+"""
+
+from __future__ import annotations
+
+import io
+from typing import Any
+
+import torch
+
+# former setting -> its name in the group; no model has another setting of these names
+SCHEDULE = {"lr": "lr", "lr_step_epochs": "step_epochs", "lr_decay": "decay", "lr_min": "min_lr"}
+CLASSIFIER_LOSS = {"frustum_loss": "frustum", "focal_alpha": "focal_alpha", "focal_gamma": "focal_gamma",
+                   "frustum_weight": "frustum_weight", "grid_weight": "grid_weight"}
+MATCHNET_DESCRIPTORS = {"descriptor_dim": "dim", "patch_size": "patch_size", "image_channels": "image_channels",
+                        "point_channels": "point_channels", "neighbors": "neighbors", "patch_radius": "patch_radius",
+                        "use_intensity": "use_intensity"}
+MATCHNET_KEYPOINTS = {"salient_radius": "salient_radius", "non_max_radius": "non_max_radius", "max_keypoints_3d": "max_3d",
+                      "detector": "detector", "max_keypoints_2d": "max_2d", "border": "border", "min_depth": "min_depth"}
+MATCHNET_TRIPLETS = {"margin": "margin", "negative_radius": "negative_radius",
+                     "negative_temperature": "negative_temperature", "random_negatives": "random_negatives"}
+GROUPS = {"schedule": SCHEDULE, "loss": CLASSIFIER_LOSS, "descriptors": MATCHNET_DESCRIPTORS,
+          "keypoints": MATCHNET_KEYPOINTS, "triplets": MATCHNET_TRIPLETS}
+
+
+def model_settings(settings: dict[str, Any]) -> dict[str, Any]:
+    """``settings`` (a model's constructor arguments by name) with the former
+    settings moved into their groups; the same mapping when there are none."""
+    if not any(old in settings for renames in GROUPS.values() for old in renames):
+        return settings
+    settings = dict(settings)
+    for group, renames in GROUPS.items():
+        moved = {new: settings.pop(old) for old, new in renames.items() if old in settings}
+        if moved:
+            settings[group] = {**moved, **(settings.get(group) or {})}
+    return settings
+
+
+def config(content: dict[str, Any]) -> dict[str, Any]:
+    """A ``deepi2p fit`` config (``{"model": {"class_path", "init_args"}, ...}``)
+    with its model's former settings in their groups."""
+    model = content.get("model")
+    if not (isinstance(model, dict) and isinstance(model.get("init_args"), dict)):
+        return content
+    init = model_settings(model["init_args"])
+    return content if init is model["init_args"] else {**content, "model": {**model, "init_args": init}}
+
+
+def checkpoint(content: dict[str, Any]) -> dict[str, Any]:
+    """A checkpoint's contents with its model's former settings in their groups."""
+    hparams = content.get("hyper_parameters")
+    if not isinstance(hparams, dict):
+        return content
+    upgraded = model_settings(hparams)
+    return content if upgraded is hparams else {**content, "hyper_parameters": upgraded}
+
+
+def upgraded_checkpoint(path, weights_only: bool | None = None):
+    """``path``, or an in-memory copy of its checkpoint with the model's former
+    settings in their groups (what Lightning's ``load_from_checkpoint`` reads)."""
+    content = torch.load(path, map_location="cpu", weights_only=bool(weights_only))
+    upgraded = checkpoint(content)
+    if upgraded is content:
+        return path
+    buffer = io.BytesIO()
+    torch.save(upgraded, buffer)
+    buffer.seek(0)
+    return buffer
