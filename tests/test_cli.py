@@ -560,3 +560,18 @@ def test_bf16_on_a_cpu_without_native_bf16_trains_in_float32(monkeypatch, caplog
     assert lightning_cli.DeepI2PTrainer(precision="64-true", **quiet).precision == "64-true"
     monkeypatch.setattr(lightning_cli, "cpu_has_bf16", lambda: True)
     assert lightning_cli.DeepI2PTrainer(precision="bf16-mixed", **quiet).precision == "bf16-mixed"
+
+
+def test_every_model_and_data_module_takes_at_most_12_settings():
+    # groups (schedule, loss, preprocessing, ...) count as one; a data module's **dataset goes to its dataset
+    import inspect
+
+    from deepi2p.datasets import KittiDataModule, OxfordDataModule, SyntheticDataModule
+    from deepi2p.models import DeepI2P, DirectRegression, MatchNet2D3D, MonoDepthRegistration
+
+    counts = {}
+    for cls in (DeepI2P, MatchNet2D3D, DirectRegression, MonoDepthRegistration, KittiDataModule, SyntheticDataModule,
+                OxfordDataModule):
+        parameters = inspect.signature(cls).parameters.values()
+        counts[cls.__name__] = sum(p.kind is not inspect.Parameter.VAR_KEYWORD for p in parameters)
+    assert max(counts.values()) <= 12, counts
