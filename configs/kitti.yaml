@@ -45,12 +45,13 @@ trainer:
 model:
   class_path: deepi2p.models.DeepI2P
   init_args:
-    image_size: [160, 512]
+    # stated once: the fusion and the data reuse the image size and node counts (YAML anchors)
+    image_size: &image_size [160, 512]
     point_encoder:
       class_path: deepi2p.models.SONetEncoder
       init_args:
         in_features: 1
-        num_nodes: [128, 64]
+        num_nodes: [&nodes1 128, &nodes2 64]
         k: 16
     image_encoder:
       class_path: deepi2p.models.ResNetEncoder
@@ -60,7 +61,7 @@ model:
     fusion:
       class_path: deepi2p.models.AttentionFusion
       init_args:
-        image_size: [160, 512]
+        image_size: *image_size
     decoder:
       class_path: deepi2p.models.Decoder
       init_args:
@@ -111,11 +112,11 @@ data:
     max_translation: 10.0
     preprocessing:
       num_points: 20480
-      image_size: [160, 512]
+      image_size: *image_size
       crop_top: 50
       image_scale: 0.5
-      num_nodes1: 128
-      num_nodes2: 64
+      num_nodes1: *nodes1
+      num_nodes2: *nodes2
     augmentation:
       # the paper's: yaw uniform in [-pi, pi]; the translation by pairing
       # (translation_range null): a nearby pair's own offset, none added;

@@ -36,11 +36,12 @@ trainer:
 model:
   class_path: deepi2p.models.DeepI2P
   init_args:
-    image_size: [64, 256]
+    # stated once: the fusion and the data reuse the image size and node counts (YAML anchors)
+    image_size: &image_size [64, 256]
     point_encoder:
       class_path: deepi2p.models.SONetEncoder
       init_args:
-        num_nodes: [64, 32]
+        num_nodes: [&nodes1 64, &nodes2 32]
         channels: [32, 64, 128]
     image_encoder:
       class_path: deepi2p.models.ResNetEncoder
@@ -51,7 +52,7 @@ model:
     fusion:
       class_path: deepi2p.models.AttentionFusion
       init_args:
-        image_size: [64, 256]
+        image_size: *image_size
         node_channels: [32, 64]
         global_channels: 128
         hidden: 64
@@ -100,11 +101,11 @@ data:
     eval_draws: 8
     preprocessing:
       num_points: 4096
-      image_size: [64, 256]
+      image_size: *image_size
       crop_top: 50
       image_scale: 0.25
-      num_nodes1: 64
-      num_nodes2: 32
+      num_nodes1: *nodes1
+      num_nodes2: *nodes2
     augmentation:
       rotation_range: [0.0, 0.5, 0.0]
       translation_range: [3.0, 0.0, 3.0]

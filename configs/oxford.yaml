@@ -44,12 +44,13 @@ trainer:
 model:
   class_path: deepi2p.models.DeepI2P
   init_args:
-    image_size: [384, 640]
+    # stated once: the fusion and the data reuse the image size and node counts (YAML anchors)
+    image_size: &image_size [384, 640]
     point_encoder:
       class_path: deepi2p.models.SONetEncoder
       init_args:
         in_features: 1
-        num_nodes: [128, 64]
+        num_nodes: [&nodes1 128, &nodes2 64]
         k: 16
     image_encoder:
       class_path: deepi2p.models.ResNetEncoder
@@ -59,7 +60,7 @@ model:
     fusion:
       class_path: deepi2p.models.AttentionFusion
       init_args:
-        image_size: [384, 640]
+        image_size: *image_size
     decoder:
       class_path: deepi2p.models.Decoder
       init_args:
@@ -109,13 +110,13 @@ data:
     max_translation: 10.0
     preprocessing:
       num_points: 20480
-      image_size: [384, 640]
+      image_size: *image_size
       crop_bottom: 160
       image_scale: 0.5
       max_range: 50.0
       voxel_size: 0.2
-      num_nodes1: 128
-      num_nodes2: 64
+      num_nodes1: *nodes1
+      num_nodes2: *nodes2
     augmentation:
       # the paper's: yaw uniform in [-pi, pi], +-10 m along camera x and z
       rotation_range: [0.0, 3.141592653589793, 0.0]

@@ -56,11 +56,12 @@ trainer:
 model:
   class_path: deepi2p.models.DeepI2P
   init_args:
-    image_size: [64, 256]
+    # stated once: the fusion and the data reuse the image size and node counts (YAML anchors)
+    image_size: &image_size [64, 256]
     point_encoder:
       class_path: deepi2p.models.SONetEncoder
       init_args:
-        num_nodes: [64, 32]
+        num_nodes: [&nodes1 64, &nodes2 32]
         channels: [32, 64, 128]
     image_encoder:
       class_path: deepi2p.models.ResNetEncoder
@@ -73,7 +74,7 @@ model:
     fusion:
       class_path: deepi2p.models.AttentionFusion
       init_args:
-        image_size: [64, 256]
+        image_size: *image_size
         node_channels: [32, 64]
         global_channels: 128
         hidden: 64
@@ -136,11 +137,11 @@ data:
     pairing: same_frame
     preprocessing:
       num_points: 4096
-      image_size: [64, 256]
+      image_size: *image_size
       crop_top: 50
       image_scale: 0.25
-      num_nodes1: 64
-      num_nodes2: 32
+      num_nodes1: *nodes1
+      num_nodes2: *nodes2
       # each image decoded once per loader worker (the 300 training images fit in the cache; the PNG
       # decode is a large part of a sample's time: benchmarks/RESULTS.md, "Datasets and loading")
       image_cache_mb: 64

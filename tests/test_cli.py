@@ -1,6 +1,7 @@
 import csv
 import json
 import math
+import re
 from pathlib import Path
 
 import pytest
@@ -575,3 +576,14 @@ def test_every_model_and_data_module_takes_at_most_12_settings():
         parameters = inspect.signature(cls).parameters.values()
         counts[cls.__name__] = sum(p.kind is not inspect.Parameter.VAR_KEYWORD for p in parameters)
     assert max(counts.values()) <= 12, counts
+
+
+@pytest.mark.parametrize("config", ["kitti.yaml", "oxford.yaml", "synthetic.yaml", "synthetic_paper.yaml", "kitti_sample_finetune.yaml"])
+def test_a_config_states_its_image_size_and_node_counts_once(capsys, config):
+    text = (CONFIGS / config).read_text()
+    assert len(re.findall(r"image_size: &image_size \[", text)) == 1 and "image_size: [" not in text
+    assert "num_nodes: [&nodes1" in text and not re.search(r"num_nodes[12]: \d", text)
+    resolved = print_config(capsys, config)
+    model, data = resolved["model"]["init_args"], resolved["data"]["init_args"]["preprocessing"]
+    assert model["image_size"] == model["fusion"]["init_args"]["image_size"] == data["image_size"]
+    assert model["point_encoder"]["init_args"]["num_nodes"] == [data["num_nodes1"], data["num_nodes2"]]
