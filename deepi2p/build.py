@@ -122,7 +122,8 @@ def check_device(name: str) -> torch.device:
 
 
 def read_checkpoint(path: str) -> dict:
-    """The contents of a Lightning checkpoint file, or a :class:`UserError` naming it."""
+    """The contents of a Lightning checkpoint file (its settings as today's
+    constructors take them: :mod:`deepi2p.upgrade`), or a :class:`UserError` naming it."""
     if not Path(path).is_file():
         raise UserError(f"{path}: checkpoint not found")
     try:
@@ -131,7 +132,7 @@ def read_checkpoint(path: str) -> dict:
         raise UserError(f"{path}: not a readable checkpoint ({type(error).__name__}: {error})") from None
     if not isinstance(checkpoint, dict) or "state_dict" not in checkpoint:
         raise UserError(f"{path}: not a Lightning checkpoint (no state_dict)")
-    return checkpoint
+    return upgrade.checkpoint(checkpoint)  # the settings of a checkpoint of before, read as today's
 
 
 def check_checkpoint_fits(model: LightningModule, checkpoint: dict, path: str) -> None:

@@ -8,6 +8,8 @@ A model's ``lr``, ``lr_step_epochs``, ``lr_decay`` and ``lr_min`` became its
 ``focal_alpha``, ``focal_gamma``, ``frustum_weight`` and ``grid_weight`` its
 ``loss`` (:class:`~deepi2p.models.ClassifierLoss`); MatchNet2D3D's branch,
 keypoint and loss settings its ``descriptors``, ``keypoints`` and ``triplets``.
+A solver's grid cell size (``GridPnPSolver``'s ``cell``, ``FrustumCost``'s)
+became the one :data:`~deepi2p.geometry.GRID_CELL` of the labels.
 """
 
 from __future__ import annotations
@@ -16,6 +18,8 @@ import io
 from typing import Any
 
 import torch
+
+from .geometry import GRID_CELL
 
 # former setting -> its name in the group; no model has another setting of these names
 SCHEDULE = {"lr": "lr", "lr_step_epochs": "step_epochs", "lr_decay": "decay", "lr_min": "min_lr"}
@@ -32,9 +36,29 @@ GROUPS = {"schedule": SCHEDULE, "loss": CLASSIFIER_LOSS, "descriptors": MATCHNET
           "keypoints": MATCHNET_KEYPOINTS, "triplets": MATCHNET_TRIPLETS}
 
 
+def solver_settings(config: Any) -> Any:
+    """A solver's ``{"class_path", "init_args"}`` without a grid cell size of
+    :data:`GRID_CELL` (another size stays, for the solver to refuse); the same
+    object when it has none."""
+    init = config.get("init_args") if isinstance(config, dict) else None
+    if not isinstance(init, dict):
+        return config
+    cost = init.get("frustum_cost")
+    if init.get("cell") == GRID_CELL:
+        init = {k: v for k, v in init.items() if k != "cell"}
+    if isinstance(cost, dict) and cost.get("cell") == GRID_CELL:
+        init = {**init, "frustum_cost": {k: v for k, v in cost.items() if k != "cell"}}
+    return config if init is config["init_args"] else {**config, "init_args": init}
+
+
 def model_settings(settings: dict[str, Any]) -> dict[str, Any]:
     """``settings`` (a model's constructor arguments by name) with the former
     settings moved into their groups; the same mapping when there are none."""
+    solvers = settings.get("solvers")
+    if isinstance(solvers, list):
+        upgraded = [solver_settings(solver) for solver in solvers]
+        if any(new is not old for new, old in zip(upgraded, solvers)):
+            settings = {**settings, "solvers": upgraded}
     if not any(old in settings for renames in GROUPS.values() for old in renames):
         return settings
     settings = dict(settings)
@@ -56,12 +80,18 @@ def config(content: dict[str, Any]) -> dict[str, Any]:
 
 
 def checkpoint(content: dict[str, Any]) -> dict[str, Any]:
-    """A checkpoint's contents with its model's former settings in their groups."""
-    hparams = content.get("hyper_parameters")
-    if not isinstance(hparams, dict):
+    """A checkpoint's contents with its model's former settings in their
+    groups, and the solvers it records (``deepi2p_solvers``) as today's; the
+    same mapping when nothing changed."""
+    parts = {}
+    if isinstance(content.get("hyper_parameters"), dict):
+        parts["hyper_parameters"] = model_settings(content["hyper_parameters"])
+    if isinstance(content.get("deepi2p_solvers"), list):
+        parts["deepi2p_solvers"] = [{**r, "config": solver_settings(r["config"])} if isinstance(r, dict) and "config" in r
+                                    else r for r in content["deepi2p_solvers"]]
+    if all(value == content[key] for key, value in parts.items()):
         return content
-    upgraded = model_settings(hparams)
-    return content if upgraded is hparams else {**content, "hyper_parameters": upgraded}
+    return {**content, **parts}
 
 
 def upgraded_checkpoint(path, weights_only: bool | None = None):

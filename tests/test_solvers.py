@@ -268,7 +268,7 @@ def test_grid_pnp_flags_a_camera_outside_the_cloud():
 def test_grid_pnp_keeps_the_reference_settings_and_fails_on_non_finite_points():
     # the reference code's RANSAC: 0.6 cells, 500 iterations, 0.99 confidence, at least 6 points, seed 0
     assert GridPnPSolver().config["init_args"] == {
-        "reprojection_threshold": 0.6, "iterations": 500, "confidence": 0.99, "min_points": 6, "cell": 32, "seed": 0}
+        "reprojection_threshold": 0.6, "iterations": 500, "confidence": 0.99, "min_points": 6, "seed": 0}
     points, G_gt, K, _ = synthetic_scene(1, n=2048, seed=23)
     cells = grid_labels(points, G_gt, K, SIZE)
     inside = (cells[0] >= 0).nonzero()[:, 0]

@@ -5,6 +5,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from ..geometry import GRID_CELL
 from .layers import shared_mlp
 
 
@@ -69,23 +70,23 @@ class FrustumHead(nn.Module):
 
 class GridHead(nn.Module):
     """Grid classification: ``(B, C, N)`` -> ``(B, (H/32)(W/32), N)`` logits of
-    the 32x32-pixel cell each point projects into (the label of
+    the 32x32-pixel cell (:data:`~deepi2p.geometry.GRID_CELL`, the one cell
+    size of the labels and the solvers) each point projects into (the label of
     :func:`deepi2p.geometry.grid_labels`).
 
     Args:
         in_channels: ``C``.
-        image_size: ``(H, W)``, multiples of ``cell``.
-        cell: the cell's side in pixels.
+        image_size: ``(H, W)``, multiples of the cell.
         context: width of a :class:`PairContext` before the logits; 0 (the
             paper): one 1x1 convolution of each point's own features.
     """
 
-    def __init__(self, in_channels: int, image_size: tuple[int, int], cell: int = 32, context: int = 0) -> None:
+    def __init__(self, in_channels: int, image_size: tuple[int, int], context: int = 0) -> None:
         super().__init__()
         H, W = image_size
-        if H % cell or W % cell:
-            raise ValueError(f"image size {H}x{W} is not a multiple of the grid cell {cell}")
-        self.num_cells = (H // cell) * (W // cell)
+        if H % GRID_CELL or W % GRID_CELL:
+            raise ValueError(f"image size {H}x{W} is not a multiple of the grid cell {GRID_CELL}")
+        self.num_cells = (H // GRID_CELL) * (W // GRID_CELL)
         self.context, channels = _context(in_channels, context)
         self.classify = nn.Conv1d(channels, self.num_cells, 1)
 

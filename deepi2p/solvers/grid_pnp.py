@@ -25,7 +25,6 @@ class GridPnPSolver(PoseSolver):
         confidence: RANSAC confidence.
         min_points: fewer points labelled inside than this is a failed solve
             (EPnP needs at least 4).
-        cell: grid cell size (px).
         seed: seed of OpenCV's random generator, set before each solve.
 
     Call with ``points (B, N, 3)``, ``labels (B, N)`` long grid cells (-1: outside),
@@ -46,14 +45,12 @@ class GridPnPSolver(PoseSolver):
         iterations: int = 500,
         confidence: float = 0.99,
         min_points: int = 6,
-        cell: int = GRID_CELL,
         seed: int = 0,
     ) -> None:
         self.reprojection_threshold = reprojection_threshold
         self.iterations = iterations
         self.confidence = confidence
         self.min_points = max(min_points, 4)
-        self.cell = cell
         self.seed = seed
 
     def __call__(
@@ -66,8 +63,8 @@ class GridPnPSolver(PoseSolver):
         B = points.shape[0]
         # Pixels -> cells: u_cell = u / cell, so the centre of cell (c, r) is (c + 0.5, r + 0.5).
         K_cell = K.detach().double().cpu().clone()
-        K_cell[:, :2] /= self.cell
-        centres = grid_cell_centres(labels.clamp_min(0), image_size, self.cell).double().cpu() / self.cell
+        K_cell[:, :2] /= GRID_CELL
+        centres = grid_cell_centres(labels.clamp_min(0), image_size).double().cpu() / GRID_CELL
         points_np = points.detach().double().cpu().numpy()
         poses, costs = np.tile(np.eye(4), (B, 1, 1)), np.full(B, np.inf)
         inside = (labels >= 0).cpu().numpy()

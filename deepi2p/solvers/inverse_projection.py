@@ -108,13 +108,11 @@ class FrustumCost:
         loss_scale: scale (px) of the Cauchy loss on each point's residual (the
             reference's Ceres ``CauchyLoss(1)``).
         z_min: depth (m) in front of the camera below which a point is behind it.
-        cell: grid cell size (px) of grid labels (``grid_cells``).
     """
 
     alpha: float = 10.0
     loss_scale: float = 1.0
     z_min: float = Z_MIN
-    cell: int = GRID_CELL
 
 
 @dataclass
@@ -275,7 +273,7 @@ class InverseProjectionSolver(PoseSolver):
         ``cells (B, N)`` (None: frustum labels) in pixels, with ``outside``
         residual (None: ``outside_residual``)."""
         cost = self.frustum_cost
-        bounds = None if cells is None else cell_bounds(cells, image_size, cost.cell)
+        bounds = None if cells is None else cell_bounds(cells, image_size, GRID_CELL)
         return FrustumProblem(points, inside, K, image_size, cost.alpha, cost.z_min, cost.loss_scale, outside or self.outside_residual, bounds)
 
     def _loose_problem(self, points, inside, K, image_size) -> FrustumProblem:
