@@ -288,9 +288,11 @@ def test_the_right_camera_sees_the_scene_from_kittis_baseline(kitti_world):
     assert frame.right.image.shape == frame.image.shape and not np.array_equal(frame.right.image, frame.image)
 
 
-def test_rendering_the_right_camera_leaves_the_scans_and_camera_2_the_same_bytes(tmp_path):
-    left = generate(tmp_path / "left", sequences=1, frames=2, seed=3, config=TINY, progress=False, depth=True)
-    both = generate(tmp_path / "both", sequences=1, frames=2, seed=3, config=TINY, progress=False, depth=True,
+@pytest.mark.parametrize("realism", [False, True])
+def test_rendering_the_right_camera_leaves_the_scans_and_camera_2_the_same_bytes(tmp_path, realism):
+    config = SynthConfig(width=160, height=48, beams=16, columns=128, realism=realism)
+    left = generate(tmp_path / "left", sequences=1, frames=2, seed=3, config=config, progress=False, depth=True)
+    both = generate(tmp_path / "both", sequences=1, frames=2, seed=3, config=config, progress=False, depth=True,
                     cameras=(2, 3))
     left_files, both_files = _files(left), _files(both)
     assert {k: v for k, v in both_files.items() if k != "synth.json"}.items() >= \
@@ -301,7 +303,7 @@ def test_rendering_the_right_camera_leaves_the_scans_and_camera_2_the_same_bytes
     assert "cameras" not in writer.read_manifest(left)  # a camera-2 world keeps the manifest it always had
     # An interrupted two-camera run resumes the frame whose right image is missing.
     (both / "sequences/00/image_3/000001.png").unlink()
-    generate(both, sequences=1, frames=2, seed=3, config=TINY, progress=False, depth=True, cameras=(2, 3),
+    generate(both, sequences=1, frames=2, seed=3, config=config, progress=False, depth=True, cameras=(2, 3),
              resume=True)
     assert _files(both) == both_files
     with pytest.raises(ValueError, match="--cameras"):

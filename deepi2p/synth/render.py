@@ -162,10 +162,10 @@ def _scan(world: SequenceWorld, T_world_velo: np.ndarray, rng: np.random.Generat
 
 
 def _image(world: SequenceWorld, T_world_velo: np.ndarray, rng: np.random.Generator, near: np.ndarray,
-           camera: int = 2):
-    """Image ``(H, W, 3)`` uint8 RGB of camera ``camera``, and the object id and depth ``(H, W)`` of each pixel."""
+           which: int = 2):
+    """Image ``(H, W, 3)`` uint8 RGB of camera ``which`` (2 or 3), and the object id and depth ``(H, W)`` of each pixel."""
     config, scene = world.config, world.scene
-    T_world_cam = T_world_velo @ np.linalg.inv(world.calibration.cam_from_velo(camera))
+    T_world_cam = T_world_velo @ np.linalg.inv(world.calibration.cam_from_velo(which))
     R = T_world_cam[:3, :3].astype(np.float32)
     rays = Rays.from_directions(T_world_cam[:3, 3], np.einsum("ij,jhw->ihw", R, world.camera_rays))
     lo, hi = world.bounds
