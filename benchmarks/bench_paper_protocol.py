@@ -106,7 +106,7 @@ def table1(args, out: Path) -> tuple[list[str], dict]:
     lines, results = [], {}
     for pairing in args.pairings:
         model, data = load(args.ckpt, pairing)
-        model.solvers = [solver for _, solver in TABLE1_SOLVERS]
+        model.replace_solvers([solver for _, solver in TABLE1_SOLVERS])
         start = time.time()
         summary, rows, first = evaluate(model, data, "test", args.max_batches)
         write_outputs(out / pairing, summary, rows, first)
@@ -172,7 +172,7 @@ def table2(args) -> tuple[list[str], dict]:
         if not ckpt:
             continue
         model, data = load(ckpt, pairing)
-        model.solvers = [InverseProjectionSolver(dof="2d")]
+        model.replace_solvers([InverseProjectionSolver(dof="2d")])
         summary, rows, _ = evaluate(model, data, "test", args.max_batches)
         grid = grid_accuracy(model, data, args.max_batches)
         step = torch.load(ckpt, map_location="cpu", weights_only=False).get("global_step")
@@ -182,7 +182,7 @@ def table2(args) -> tuple[list[str], dict]:
     lines += ["\n| random inits (Inv.Proj. 2D, paper cost) | success | median RTE / RRE | s / frame |", "|---|---|---|---|"]
     model, data = load(args.ckpt, pairing)
     for inits in args.inits:
-        model.solvers = [InverseProjectionSolver(dof="2d", num_inits=inits)]
+        model.replace_solvers([InverseProjectionSolver(dof="2d", num_inits=inits)])
         summary, _, _ = evaluate(model, data, "test", args.max_batches)
         m = summary["solvers"]["InverseProjection2D"]
         results[f"inits_{inits}"] = m

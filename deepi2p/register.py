@@ -223,7 +223,7 @@ def register_one(
     from .datasets.single import SinglePair
     from .figures import projection_figure
 
-    model.solvers = [solver]  # this registration's, not those the model was validated with
+    model.replace_solvers([solver])  # this registration's, not those the model was validated with
     pair = SinglePair(job.image, job.points, K, cloud_axes, replace(preprocessing, image_size=tuple(model.image_size)),
                       near=job.near, heading=job.heading, cloud=cloud, virtual_scan=virtual_scan)  # fmt: skip
     sample = pair[0]

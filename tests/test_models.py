@@ -670,3 +670,20 @@ def test_settings_written_before_the_groups_are_read_into_them():
     with pytest.raises(TypeError, match="cell"):  # another cell size is refused, not ignored
         as_instance(upgrade.solver_settings({"class_path": "deepi2p.solvers.GridPnPSolver", "init_args": {"cell": 16}}),
                     PoseSolver)
+
+
+def test_a_model_scored_with_other_solvers_logs_theirs():
+    from deepi2p.solvers import GridPnPSolver, InverseProjectionSolver
+
+    # bench_paper_protocol scores one checkpoint with Table 1's solvers; register with the one it is given
+    model = tiny_model(solvers=[InverseProjectionSolver(num_inits=2)])
+    model.replace_solvers([GridPnPSolver(), InverseProjectionSolver(dof="3d", num_inits=2)])
+    quiet = dict(accelerator="cpu", logger=False, enable_checkpointing=False, enable_progress_bar=False, enable_model_summary=False)
+    logged = Trainer(**quiet).test(model, _loader(make_batch(N=256)), verbose=False)[0]
+    assert {key for key in logged if key.endswith("/success")} == {
+        "test/success", "test/GridPnPSolver/success", "test/InverseProjection3D/success"}
+    with pytest.raises(ValueError, match="unique"):
+        model.replace_solvers([GridPnPSolver(), GridPnPSolver()])
+    parts = tiny_parts("none")
+    with pytest.raises(TypeError, match="takes no solvers"):
+        DirectRegression(parts["point_encoder"], parts["image_encoder"]).replace_solvers([])

@@ -157,18 +157,32 @@ class RegistrationModule(LightningModule):
 
     def __init__(self, methods: list[str], schedule: Schedule) -> None:
         super().__init__()
-        if len(set(methods)) != len(methods):
-            raise ValueError(f"solver names must be unique (they name the log keys), got {methods}")
         self.losses = nn.ModuleDict({f"{stage}_{name}": MeanMetric() for stage in STAGES for name in self.loss_names})
         self.schedule = as_instance(schedule, Schedule)
-        self.registration = nn.ModuleDict(
-            {stage: nn.ModuleDict({name: RegistrationMetrics() for name in methods}) for stage in STAGES}
-        )
+        self._track(methods)
         self.registration_errors: dict[str, dict[str, dict[str, torch.Tensor]]] = {stage: {} for stage in STAGES}
         self.registration_results: dict[str, dict[str, dict[str, float]]] = {stage: {} for stage in STAGES}
         self.records = {stage: PairRecord() for stage in STAGES}
         # the labels the hooks give the solvers; None: the network's own
         self.label_source: OracleLabels | None = None
+
+    def _track(self, methods: list[str]) -> None:
+        """One :class:`RegistrationMetrics` per method per stage (the methods' names are log keys)."""
+        if len(set(methods)) != len(methods):
+            raise ValueError(f"solver names must be unique (they name the log keys), got {methods}")
+        self.registration = nn.ModuleDict(
+            {stage: nn.ModuleDict({name: RegistrationMetrics() for name in methods}) for stage in STAGES}
+        )
+
+    def replace_solvers(self, solvers: list) -> None:
+        """Solve with ``solvers`` from now on, their metrics in place of the
+        configured solvers': one checkpoint scored by other solvers (Table 1's
+        rows, ``deepi2p register``'s solver). For the models that take
+        ``solvers``."""
+        if not hasattr(self, "solvers"):
+            raise TypeError(f"{type(self).__name__} takes no solvers")
+        self._track([solver.name for solver in solvers])
+        self.solvers = list(solvers)
 
     def solve(self, batch: dict, out: Any, batch_idx: int, labels: OracleLabels | None = None,
               ) -> tuple[Labels, dict[str, SolverResult], dict[str, float]]:
