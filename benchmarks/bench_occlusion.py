@@ -75,13 +75,18 @@ def main() -> None:
     print("\n| pairing | pairs | frustum points the camera does not see: mean / median / 90th pct | "
           "image cells with a surface and no point: mean / median / 90th pct | camera offset (m): mean / max |")
     print("|---|---|---|---|---|")
-    shares = {}
+    shares, frames = {}, {}
     for pairing, overrides in PAIRINGS.items():
         data = build(*CONFIGS, overrides=["--data.init_args.depth", "true", "--data.init_args.num_workers", "0", *overrides]).data
         data.setup("test")
         dataset = data.datasets["test"]
         count = len(dataset) if args.max_pairs is None else min(args.max_pairs, len(dataset))
-        measured = np.array([occlusion(dataset[i]) for i in range(count)])
+        samples = (dataset[i] for i in range(count))
+        measured, frames[pairing] = [], []
+        for sample in samples:
+            measured.append(occlusion(sample))
+            frames[pairing].append((int(sample["image_frame"]), int(sample["cloud_frame"])))
+        measured = np.array(measured)
         shares[pairing] = measured[:, 0]
         spread = [f"{np.nanmean(s):.1%} / {np.nanmedian(s):.1%} / {np.nanpercentile(s, 90):.1%}" for s in measured[:, :2].T]
         print(f"| {pairing} | {count} | {spread[0]} | {spread[1]} | {measured[:, 2].mean():.2f} / {measured[:, 2].max():.2f} |")
@@ -94,7 +99,10 @@ def main() -> None:
     print(f"\nSuccess on the nearby pairs by occlusion (median {median:.1%}), `{args.per_sample}`:\n")
     print("| solver | occlusion below the median | above |\n|---|---|---|")
     for solver in dict.fromkeys(row["solver"] for row in rows):
-        success = np.array([row["success"] == "True" for row in rows if row["solver"] == solver][: len(share)])
+        own = [row for row in rows if row["solver"] == solver][: len(share)]
+        if [(int(r["image_frame"]), int(r["cloud_frame"])) for r in own] != frames["nearby"][: len(own)]:
+            raise SystemExit(f"{args.per_sample}: its {solver} rows are not the pairs measured here (other data settings?)")
+        success = np.array([row["success"] == "True" for row in own])
         low = share[: len(success)] <= median
         print(f"| {solver} | {success[low].mean():.1%} | {success[~low].mean():.1%} |")
 
