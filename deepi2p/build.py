@@ -56,8 +56,9 @@ def shipped_weights() -> str:
 
 
 def checkpoint_config(checkpoint: dict, root: str | None = None) -> dict:
-    """The ``{"model", "data"}`` config that a ``deepi2p fit`` checkpoint was
-    trained with, from the settings it carries (its model's and data module's
+    """The ``{"model", "data"}`` config that a ``deepi2p fit`` checkpoint
+    (as :func:`read_checkpoint` returns it: today's settings) was trained
+    with, from the settings it carries (its model's and data module's
     hyperparameters), with the data's ``root`` replaced by ``root`` when given.
     A synthetic-world data module whose ``root`` holds no generated world
     (no ``synth.json``) becomes a :class:`~deepi2p.datasets.KittiDataModule`
@@ -79,7 +80,7 @@ def checkpoint_config(checkpoint: dict, root: str | None = None) -> dict:
         data["class_path"] = "deepi2p.datasets.KittiDataModule"
         for key in (*_WORLD_SETTINGS, "train_sequences", "val_sequences", "test_sequences"):
             data["init_args"].pop(key, None)
-    return upgrade.config({"model": model, "data": data})
+    return {"model": model, "data": data}
 
 
 # what a weights-only checkpoint keeps of a training checkpoint

@@ -249,8 +249,8 @@ def generate(out: str | Path, sequences: int = 2, frames: int = 200, seed: int =
     tasks, done = [], 0
     for sequence in range(sequences):
         folder = out / "sequences" / f"{sequence:02d}"
-        for sub in ("velodyne", *(f"{kind}_{c}" for c in cameras for kind in ("image", *(["depth"] if depth else [])))):
-            (folder / sub).mkdir(parents=True, exist_ok=True)
+        for path in _frame_paths(out, sequence, 0, cameras, depth, preview=False).values():
+            path.parent.mkdir(parents=True, exist_ok=True)
         (out / "poses").mkdir(exist_ok=True)
         if previews:
             (out / "preview").mkdir(exist_ok=True)
