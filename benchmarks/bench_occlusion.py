@@ -28,6 +28,7 @@ import numpy as np
 import torch
 
 from deepi2p.build import build
+from deepi2p.geometry import invert, project_points_masked, transform_points
 
 CELL = 8  # px of the network's image
 CONFIGS = ("configs/synthetic_paper.yaml", "configs/synthetic_paper_nearby.yaml")
@@ -41,13 +42,12 @@ def occlusion(sample: dict) -> tuple[float, float, float]:
     """``(hidden, unseen, offset)``: the share of the frustum's points the
     camera does not see, the share of the image's cells with a surface that
     hold no point, and the camera's distance (m) from the scan's frame."""
-    points, G = sample["points"].double(), sample["G_gt"].double()
-    cam = points @ G[:3, :3].T + G[:3, 3]
-    K, depth = sample["K"].double(), sample["depth"][0].double()
-    inside = sample["frustum_label"]
-    z = cam[inside, 2]
-    u = (K[0, 0] * cam[inside, 0] / z + K[0, 2]).floor().long().clamp(0, depth.shape[1] - 1)
-    v = (K[1, 1] * cam[inside, 1] / z + K[1, 2]).floor().long().clamp(0, depth.shape[0] - 1)
+    G, depth = sample["G_gt"].double(), sample["depth"][0].double()
+    cam = transform_points(G, sample["points"].double())[sample["frustum_label"]]
+    uv, _ = project_points_masked(cam, sample["K"].double())
+    z = cam[:, 2]
+    u = uv[:, 0].floor().long().clamp(0, depth.shape[1] - 1)
+    v = uv[:, 1].floor().long().clamp(0, depth.shape[0] - 1)
     seen = depth[v, u]
     hidden = (seen <= 0) | (z > seen * 1.05 + 0.5)
     H, W = depth.shape
@@ -58,12 +58,7 @@ def occlusion(sample: dict) -> tuple[float, float, float]:
     # G_gt = G_pc_cam inv(G_r): the camera centre in the raw scan's frame is the offset of the pair
     G_pc_cam = G @ sample["G_r"].double()
     hidden_share = float(hidden.float().mean()) if len(z) else float("nan")
-    return hidden_share, unseen, float(torch.linalg.norm(invert_translation(G_pc_cam)))
-
-
-def invert_translation(G: torch.Tensor) -> torch.Tensor:
-    """The translation of ``inv(G)``: the camera's centre in the cloud's frame."""
-    return -G[:3, :3].T @ G[:3, 3]
+    return hidden_share, unseen, float(torch.linalg.norm(invert(G_pc_cam)[:3, 3]))
 
 
 def main() -> None:

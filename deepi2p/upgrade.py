@@ -53,7 +53,8 @@ def solver_settings(config: Any) -> Any:
 
 def model_settings(settings: dict[str, Any]) -> dict[str, Any]:
     """``settings`` (a model's constructor arguments by name) with the former
-    settings moved into their groups; the same mapping when there are none."""
+    settings moved into their groups and its solvers' cell sizes dropped
+    (:func:`solver_settings`); the same mapping when there are none."""
     solvers = settings.get("solvers")
     if isinstance(solvers, list):
         upgraded = [solver_settings(solver) for solver in solvers]
