@@ -30,11 +30,12 @@ import numpy as np
 import torch
 from bench_solvers import ROOT, kitti_problems, run_solver
 
-from deepi2p.solvers import ROBUST_OPTIONS, FrustumCost, InverseProjectionSolver, corrupt_labels, grid_from_frustum, shift_cells
+from deepi2p.solvers import PAPER_COST, ROBUST_OPTIONS, FrustumCost, InverseProjectionSolver, corrupt_labels, grid_from_frustum, shift_cells
 from deepi2p.synth.writer import generate
 
 SIZE = (160, 512)
 
+# Each variant: what it changes in the paper's cost (deepi2p.solvers.PAPER_COST).
 VARIANTS = {
     "paper (cauchy 1 px, min cost)": {},
     "consensus": {"selection": "consensus"},
@@ -103,7 +104,8 @@ def table(name: str, problems: list[dict], device: torch.device, variants: dict,
     print(f"\n### {name}: {len(problems)} pairs, dof=2d; success / median RTE (m) / median RRE (deg) / s per frame\n")
     print("| noise | flipped | " + " | ".join(variants) + " | time vs the first |")
     print("|---|---|" + "---|" * (len(variants) + 1))
-    solvers = [InverseProjectionSolver(**args) for args in variants.values()]
+    # each variant's options over the paper's cost
+    solvers = [InverseProjectionSolver(**{**PAPER_COST, **args}) for args in variants.values()]
     done: dict[tuple, tuple[dict, str]] = {}  # a frustum-label variant's runs (and row) by its labels' noise
     for noise_name, noise in noises.items():
         frustum, grid = corrupted(problems, noise)

@@ -37,16 +37,17 @@ import torch
 
 from deepi2p.build import build, run_config
 from deepi2p.evaluate import evaluate, trivial_baselines, write_outputs
-from deepi2p.solvers import GridPnPSolver, InverseProjectionSolver
+from deepi2p.solvers import PAPER_COST, GridPnPSolver, InverseProjectionSolver
 
 # (row name, solver): the paper's rows first, then this project's solvers
 TABLE1_SOLVERS = (
     ("Grid Cls. + PnP", GridPnPSolver()),
-    ("Frus. Cls. + Inv.Proj. 3D", InverseProjectionSolver(dof="3d")),
-    ("Frus. Cls. + Inv.Proj. 2D", InverseProjectionSolver(dof="2d")),
+    ("Frus. Cls. + Inv.Proj. 3D", InverseProjectionSolver(dof="3d", **PAPER_COST)),
+    ("Frus. Cls. + Inv.Proj. 2D", InverseProjectionSolver(dof="2d", **PAPER_COST)),
     ("Grid cells + Inv.Proj. 2D, min outside + consensus (configured)",
-     InverseProjectionSolver(dof="2d", outside_residual="min", selection="consensus", grid_cells=True)),
-    ("Grid cells + Inv.Proj. 3D", InverseProjectionSolver(dof="3d", grid_cells=True)),
+     InverseProjectionSolver(dof="2d", outside_residual="min", coarse_outside_residual=None, selection="consensus",
+                             boundary_margin=0.0, grid_cells=True)),
+    ("Grid cells + Inv.Proj. 3D", InverseProjectionSolver(dof="3d", grid_cells=True, **PAPER_COST)),
 )  # fmt: skip
 
 # The paper's Table 1 (mean RTE m / RRE deg): Oxford, KITTI (docs/conventions.md)
@@ -172,7 +173,7 @@ def table2(args) -> tuple[list[str], dict]:
         if not ckpt:
             continue
         model, data = load(ckpt, pairing)
-        model.replace_solvers([InverseProjectionSolver(dof="2d")])
+        model.replace_solvers([InverseProjectionSolver(dof="2d", **PAPER_COST)])
         summary, rows, _ = evaluate(model, data, "test", args.max_batches)
         grid = grid_accuracy(model, data, args.max_batches)
         step = torch.load(ckpt, map_location="cpu", weights_only=False).get("global_step")
@@ -182,7 +183,7 @@ def table2(args) -> tuple[list[str], dict]:
     lines += ["\n| random inits (Inv.Proj. 2D, paper cost) | success | median RTE / RRE | s / frame |", "|---|---|---|---|"]
     model, data = load(args.ckpt, pairing)
     for inits in args.inits:
-        model.replace_solvers([InverseProjectionSolver(dof="2d", num_inits=inits)])
+        model.replace_solvers([InverseProjectionSolver(dof="2d", num_inits=inits, **PAPER_COST)])
         summary, _, _ = evaluate(model, data, "test", args.max_batches)
         m = summary["solvers"]["InverseProjection2D"]
         results[f"inits_{inits}"] = m

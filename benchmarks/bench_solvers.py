@@ -33,7 +33,7 @@ from scipy.optimize import least_squares
 
 from deepi2p.datasets import KittiOdometry, Preprocessing
 from deepi2p.geometry import pose_from_centre, registration_errors, registration_success, rotation_about_y
-from deepi2p.solvers import ROBUST_OPTIONS, GridPnPSolver, InverseProjectionSolver, SolverSchedule, flip_random
+from deepi2p.solvers import PAPER_COST, GridPnPSolver, InverseProjectionSolver, SolverSchedule, flip_random
 from deepi2p.solvers.core import FrustumProblem
 
 ROOT = Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti_real_sample"
@@ -208,7 +208,7 @@ def main() -> None:
           f"device {device}, torch {torch.__version__}; {len(problems)} problems")  # fmt: skip
 
     # Warm-up (allocator, kernels) so the first timing is not an outlier.
-    run_solver(InverseProjectionSolver(), problems[:1], device)
+    run_solver(InverseProjectionSolver(**PAPER_COST), problems[:1], device)
 
     if args.scipy_frames:
         try:
@@ -223,7 +223,7 @@ def main() -> None:
         print("| frame | batched s | " + " | ".join(f"{e} s | speed-up vs {e}" for e in names)
               + " | batched cost | " + " | ".join(f"{e} best cost" for e in names) + " | success batched / " + " / ".join(names) + " |")
         print("|---" * (3 + 3 * len(names)) + "|")
-        solver = InverseProjectionSolver()
+        solver = InverseProjectionSolver(**PAPER_COST)
         ratios: dict[str, list[float]] = {e: [] for e in names}
         successes = {e: [] for e in ("batched", *names)}
         for i, p in enumerate(problems[: args.scipy_frames]):
@@ -253,10 +253,10 @@ def main() -> None:
     print("| solver | pairs | success | median RTE (m) | median RRE (deg) | s / frame |")
     print("|---|---|---|---|---|---|")
     for dof in ("2d", "4dof", "3d"):
-        print(summary(f"InverseProjection dof={dof}", run_solver(InverseProjectionSolver(dof=dof), problems, device)))
-    # the KITTI and Oxford configs' solver
+        print(summary(f"InverseProjection dof={dof}", run_solver(InverseProjectionSolver(dof=dof, **PAPER_COST), problems, device)))
+    # the solver's defaults, the KITTI and Oxford configs' solver
     print(summary("InverseProjection dof=2d, robust options (configs/kitti.yaml)",
-                  run_solver(InverseProjectionSolver(**ROBUST_OPTIONS), problems, device)))
+                  run_solver(InverseProjectionSolver(), problems, device)))
     pnp = run_solver(GridPnPSolver(), problems, torch.device("cpu"), labels_key="grid_label")
     print(summary("GridPnP (RANSAC EPnP, grid labels)", pnp))
     for rate in (0.02, 0.05, 0.10):
@@ -266,10 +266,10 @@ def main() -> None:
             return flip_random(p["frustum_label"][None], rate, generator)[0]
 
         name = f"InverseProjection dof=2d, {100 * rate:.0f}% random flips"
-        print(summary(name, run_solver(InverseProjectionSolver(), problems, device, noise=noise)))
+        print(summary(name, run_solver(InverseProjectionSolver(**PAPER_COST), problems, device, noise=noise)))
         generator.manual_seed(0)  # the same flips for the robust options
         name = f"InverseProjection dof=2d, robust options, {100 * rate:.0f}% random flips"
-        print(summary(name, run_solver(InverseProjectionSolver(**ROBUST_OPTIONS), problems, device, noise=noise)))
+        print(summary(name, run_solver(InverseProjectionSolver(), problems, device, noise=noise)))
 
     sweep = problems[: args.sweep_frames]
     if not sweep:
@@ -279,7 +279,7 @@ def main() -> None:
     print("|---|---|---|---|---|---|---|")
     for grid in (21, 0):
         for inits in (1, 10, 30, 60):
-            r = run_solver(InverseProjectionSolver(num_inits=inits, schedule=SolverSchedule(grid_size=grid)), sweep, device)
+            r = run_solver(InverseProjectionSolver(num_inits=inits, schedule=SolverSchedule(grid_size=grid), **PAPER_COST), sweep, device)
             print(summary(f"{inits} | {'21x21' if grid else 'none (paper)'}", r))
 
     print(f"\n### Number of points, dof=2d, 60 inits, {len(sweep)} pairs\n")
@@ -287,7 +287,7 @@ def main() -> None:
     print("|---|---|---|---|---|---|")
     for n in (5120, 10240, 20480):
         subset = [dict(p, points=p["points"][:n], frustum_label=p["frustum_label"][:n]) for p in sweep]
-        print(summary(str(n), run_solver(InverseProjectionSolver(), subset, device)))
+        print(summary(str(n), run_solver(InverseProjectionSolver(**PAPER_COST), subset, device)))
 
 
 if __name__ == "__main__":

@@ -36,7 +36,7 @@ from bench_label_noise import GRID_VARIANTS, VARIANTS
 from deepi2p.build import build
 from deepi2p.geometry import registration_errors, registration_success
 from deepi2p.models.deepi2p_module import predicted_labels
-from deepi2p.solvers import InverseProjectionSolver, Reclassified
+from deepi2p.solvers import PAPER_COST, InverseProjectionSolver, Reclassified
 from deepi2p.solvers.core import Dof
 
 # what a re-classification pass needs of each pair besides the labels
@@ -149,7 +149,8 @@ def main() -> None:
     print(f"| InverseProjectionSolver (dof {args.dof}) | success | RTE mean / median (m) | RRE mean / median (deg) | s / frame |")
     print("|---|---|---|---|---|")
     for name in args.variants:
-        solver = InverseProjectionSolver(**{**every[name], "dof": args.dof})
+        # the variant's options over the paper's cost
+        solver = InverseProjectionSolver(**{**PAPER_COST, **every[name], "dof": args.dof})
         labels = data["grid"] if solver.grid_cells else data["prob"]
         wrapped = Reclassified(solver, args.reclassify, args.reclassify_radius) if keep_inputs else None
         poses, start = [], time.perf_counter()

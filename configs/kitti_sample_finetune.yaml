@@ -72,7 +72,10 @@ model:
             init_args:
               dof: 2d
               outside_residual: min
+              # the min throughout and no dead-zone hypothesis (not the defaults)
+              coarse_outside_residual: null
               selection: consensus
+              boundary_margin: 0.0
               grid_cells: true
           passes: 1
           radius: 2.0

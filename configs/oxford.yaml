@@ -66,27 +66,22 @@ model:
       init_args:
         k_interp: 16
     solvers:
-      # the label-noise-robust variant: continuous outside residual (the
-      # paper's in the coarse search, which converges faster), inits chosen
-      # by the Eq. 8 label count, and a second hypothesis that ignores
-      # disagreements within 2 m of the frustum's side faces, chosen by a
-      # graded label count; it tolerates random and boundary label flips that
-      # break the paper's cost (benchmarks/RESULTS.md, "The configs' default")
-      - class_path: deepi2p.solvers.InverseProjectionSolver
-        init_args: &robust
-          dof: 2d
-          outside_residual: min
-          coarse_outside_residual: sum
-          selection: consensus
-          boundary_margin: 2.0
-      # the same options on the grid head's labels (each point labelled inside
-      # held to its 32 px cell), logged beside it: on trained labels it
-      # registers more pairs than the frustum labels, and it tolerates cells
-      # moved to a neighbour (benchmarks/RESULTS.md, "Grid-cell variants
-      # under label noise")
+      # the solver's defaults, the label-noise-robust variant: continuous
+      # outside residual (the paper's in the coarse search, which converges
+      # faster), inits chosen by the Eq. 8 label count, and a second
+      # hypothesis that ignores disagreements within 2 m of the frustum's side
+      # faces, chosen by a graded label count; it tolerates random and
+      # boundary label flips that break the paper's cost (benchmarks/RESULTS.md,
+      # "The configs' default")
       - class_path: deepi2p.solvers.InverseProjectionSolver
         init_args:
-          <<: *robust
+          dof: 2d
+      # the same on the grid head's labels (each point labelled inside held to
+      # its 32 px cell), logged beside it: on trained labels it registers more
+      # pairs than the frustum labels, and it tolerates cells moved to a
+      # neighbour (benchmarks/RESULTS.md, "Grid-cell variants under label noise")
+      - class_path: deepi2p.solvers.InverseProjectionSolver
+        init_args:
           grid_cells: true
       - class_path: deepi2p.solvers.GridPnPSolver
     # the paper's per-point heads; 64 puts a pair context in a head, which

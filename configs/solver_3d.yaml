@@ -15,9 +15,17 @@ model:
         init_args:
           dof: 2d
           outside_residual: min
+          # the min throughout and no dead-zone hypothesis (not the defaults)
+          coarse_outside_residual: null
           selection: consensus
+          boundary_margin: 0.0
           grid_cells: true
       - class_path: deepi2p.solvers.InverseProjectionSolver
         init_args:
           dof: 3d
           grid_cells: true
+          # the paper's cost (deepi2p.solvers.PAPER_COST)
+          outside_residual: sum
+          coarse_outside_residual: null
+          selection: cost
+          boundary_margin: 0.0

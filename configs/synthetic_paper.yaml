@@ -84,7 +84,10 @@ model:
         init_args:
           dof: 2d
           outside_residual: min
+          # the min throughout and no dead-zone hypothesis (not the defaults)
+          coarse_outside_residual: null
           selection: consensus
+          boundary_margin: 0.0
           grid_cells: true
     schedule:
       lr: 0.002

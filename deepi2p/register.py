@@ -30,7 +30,7 @@ from .datasets.settings import (
     as_dict,
 )
 from .build import UserError
-from .solvers import ROBUST_OPTIONS, PoseSolver, Reclassified
+from .solvers import PoseSolver, Reclassified
 
 
 def read_intrinsics(path: str | Path, camera: int = 2) -> np.ndarray:
@@ -54,9 +54,9 @@ def read_intrinsics(path: str | Path, camera: int = 2) -> np.ndarray:
     return numbers.reshape(3, -1)[:, :3].copy()
 
 
-# The solver of configs/kitti.yaml and configs/oxford.yaml: for a checkpoint
-# that names no validated solver.
-DEFAULT_SOLVER = {"class_path": "deepi2p.solvers.InverseProjectionSolver", "init_args": dict(ROBUST_OPTIONS)}
+# For a checkpoint that names no validated solver: the inverse projection with
+# its label-noise-robust defaults (the solver of configs/kitti.yaml and oxford.yaml).
+DEFAULT_SOLVER = {"class_path": "deepi2p.solvers.InverseProjectionSolver"}
 
 
 def checkpoint_solver(checkpoint: dict) -> tuple[dict, str]:

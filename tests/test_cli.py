@@ -196,15 +196,16 @@ def test_the_fine_tuning_config_takes_the_demos_network_and_holds_frames_out(cap
 
 
 @pytest.mark.parametrize("config", ["kitti.yaml", "oxford.yaml"])
-def test_real_data_configs_use_the_robust_solver_options(config):
-    # `deepi2p register` and the benchmarks take ROBUST_OPTIONS for the configs' solver
+def test_real_data_configs_use_the_robust_solver_options(capsys, config):
+    # the solver's defaults, what `deepi2p register` takes for a checkpoint without a validated solver
     from deepi2p.solvers import ROBUST_OPTIONS
 
-    solvers = yaml.safe_load((CONFIGS / config).read_text())["model"]["init_args"]["solvers"]
+    solvers = print_config(capsys, config)["model"]["init_args"]["solvers"]
     assert [s["class_path"].rsplit(".", 1)[1] for s in solvers] == ["InverseProjectionSolver"] * 2 + ["GridPnPSolver"]
-    assert {k: v for k, v in solvers[0]["init_args"].items() if k != "dof"} == ROBUST_OPTIONS
     # the same options on grid labels, logged beside it
-    assert {k: v for k, v in solvers[1]["init_args"].items() if k != "dof"} == {**ROBUST_OPTIONS, "grid_cells": True}
+    for solver, grid in zip(solvers, (False, True)):
+        assert {k: solver["init_args"][k] for k in ROBUST_OPTIONS} == ROBUST_OPTIONS
+        assert solver["init_args"]["grid_cells"] is grid and solver["init_args"]["dof"] == "2d"
 
 
 @pytest.mark.parametrize("overlay", OVERLAYS)

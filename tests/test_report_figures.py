@@ -8,7 +8,7 @@ import torch
 from deepi2p.cli import report
 from deepi2p.figures import classification_figure, error_histograms, iterations_figure, projection_figure
 from deepi2p.geometry import frustum_labels, yaw_translation_pose
-from deepi2p.solvers import InverseProjectionSolver, SolverSchedule
+from deepi2p.solvers import PAPER_COST, InverseProjectionSolver, SolverSchedule
 
 
 def _write_run(folder, success_curve):
@@ -81,7 +81,8 @@ def test_iterations_figure_is_written(tmp_path):
     K = torch.tensor([[200.0, 0.0, 128.0], [0.0, 200.0, 32.0], [0.0, 0.0, 1.0]])
     G = yaw_translation_pose(torch.tensor(0.3), torch.tensor([1.0, 0.0, -2.0]))
     label = frustum_labels(points, G, K, (64, 256))
-    trace = InverseProjectionSolver(num_inits=8, schedule=SolverSchedule(coarse_iterations=5, iterations=5)).trace(points, label, K, (64, 256))
+    paper = InverseProjectionSolver(num_inits=8, schedule=SolverSchedule(coarse_iterations=5, iterations=5), **PAPER_COST)
+    trace = paper.trace(points, label, K, (64, 256))
     with_truth = iterations_figure(trace, points, label, G, tmp_path / "it.png")
     without = iterations_figure(trace, points, label, None, tmp_path / "it_nogt.png")
     assert with_truth.stat().st_size > 1000 and without.stat().st_size > 1000

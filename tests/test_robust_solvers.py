@@ -15,6 +15,8 @@ from deepi2p.geometry import (
     yaw_translation_pose,
 )
 from deepi2p.solvers import (
+    PAPER_COST,
+    ROBUST_OPTIONS,
     FrustumCost,
     InverseProjectionSolver,
     SolverSchedule,
@@ -52,18 +54,25 @@ def test_agreement_counts_the_labels_a_pose_reproduces():
     assert count[0, 0] == 2048 and count[0, 1] < 2048
 
 
+
+def paper_with(**options) -> InverseProjectionSolver:
+    """The paper's solver (:data:`PAPER_COST`) with ``options`` changed."""
+    return InverseProjectionSolver(**{**PAPER_COST, **options})
+
+
 NOISE = {
     "random 5%": lambda labels, *geometry, g: flip_random(labels, 0.05, g),
     "network-like": lambda labels, *geometry, g: flip_far_edges(labels, *geometry, SIZE, 0.5, generator=g),
 }
 
+# each variant: what it changes in the paper's cost
 VARIANTS = {
     "paper": {},
     "consensus": {"selection": "consensus"},
     "cauchy 5 px": {"frustum_cost": FrustumCost(loss_scale=5.0), "selection": "consensus"},
     "min outside + consensus": {"outside_residual": "min", "selection": "consensus"},
     "boundary 2 m": {"outside_residual": "min", "selection": "consensus", "boundary_margin": 2.0},
-    "robust default": {"outside_residual": "min", "coarse_outside_residual": "sum", "selection": "consensus", "boundary_margin": 2.0},
+    "robust default": ROBUST_OPTIONS,
 }
 
 
@@ -72,7 +81,7 @@ VARIANTS = {
 def test_variant_recovers_the_pose_under_fixed_noise(variant, noise):
     points, G_gt, K, labels = synthetic_scene(2, seed=9)
     noisy = NOISE[noise](labels, points, G_gt, K, g=torch.Generator().manual_seed(0))
-    result = InverseProjectionSolver(**VARIANTS[variant])(points, noisy, K, SIZE)
+    result = paper_with(**VARIANTS[variant])(points, noisy, K, SIZE)
     assert success(result, G_gt).all()
 
 
@@ -83,7 +92,7 @@ def test_consensus_beats_the_truth_under_boundary_flips():
     # truth's count, which is all a label-driven solver can promise.
     points, G_gt, K, labels = synthetic_scene(2, seed=9)
     noisy = flip_near_boundary(labels, points, G_gt, K, SIZE, 2.0, generator=torch.Generator().manual_seed(0))
-    solver = InverseProjectionSolver(outside_residual="min", selection="consensus")
+    solver = paper_with(outside_residual="min", selection="consensus")
     result = solver(points, noisy, K, SIZE)
     problem = solver._problem(points, noisy, K, SIZE)
     count = problem.agreement(torch.stack([G_gt.double(), result.pose.double()], 1))
@@ -159,8 +168,8 @@ def test_boundary_margin_recovers_the_pose_under_boundary_flips_and_keeps_clean_
     # off (the default without the margin fails), the dead-zone one wins.
     points, G_gt, K, labels = synthetic_scene(2, seed=9)
     noisy = flip_near_boundary(labels, points, G_gt, K, SIZE, 2.0, generator=torch.Generator().manual_seed(0))
-    exact = InverseProjectionSolver(outside_residual="min", selection="consensus")
-    robust = InverseProjectionSolver(outside_residual="min", selection="consensus", boundary_margin=2.0)
+    exact = paper_with(outside_residual="min", selection="consensus")
+    robust = paper_with(outside_residual="min", selection="consensus", boundary_margin=2.0)
     assert not success(exact(points, noisy, K, SIZE), G_gt).any()
     assert success(robust(points, noisy, K, SIZE), G_gt).all()
     # Clean labels: the exact solution reproduces every label at both
@@ -173,7 +182,7 @@ def test_boundary_margin_recovers_the_pose_under_boundary_flips_and_keeps_clean_
 def test_boundary_margin_trace_has_the_dead_zone_stage():
     points, G_gt, K, labels = synthetic_scene(1, seed=9)
     noisy = flip_near_boundary(labels, points, G_gt, K, SIZE, 2.0, generator=torch.Generator().manual_seed(0))
-    solver = InverseProjectionSolver(outside_residual="min", selection="consensus", boundary_margin=2.0)
+    solver = paper_with(outside_residual="min", selection="consensus", boundary_margin=2.0)
     trace = solver.trace(points[0], noisy[0], K[0], SIZE)
     refined, dead_zone = trace.stages[-2:]
     assert dead_zone.name == "2D, 2 m dead zone"
@@ -190,18 +199,34 @@ def test_boundary_margin_trace_has_the_dead_zone_stage():
 
 def test_coarse_outside_residual_is_the_subsample_problems():
     points, G_gt, K, labels = synthetic_scene(1, seed=9)
-    solver = InverseProjectionSolver(outside_residual="min", coarse_outside_residual="sum")
+    solver = paper_with(outside_residual="min", coarse_outside_residual="sum")
     sub, _ = solver.starts(points, labels, K, SIZE, torch.Generator().manual_seed(0))
     full = solver._problem(points, labels, K, SIZE)
     assert sub.outside == "sum" and full.outside == "min"
-    assert InverseProjectionSolver(outside_residual="min").starts(points, labels, K, SIZE, torch.Generator())[0].outside == "min"
+    assert InverseProjectionSolver(outside_residual="min", coarse_outside_residual=None).starts(points, labels, K, SIZE, torch.Generator())[0].outside == "min"
     with pytest.raises(ValueError, match="coarse_outside_residual"):
         InverseProjectionSolver(coarse_outside_residual="max")
 
 
+def test_the_solvers_defaults_are_the_robust_options_and_paper_cost_the_papers():
+    # a config naming the class alone gets the label-noise-robust solver;
+    # PAPER_COST is the paper's (Eq. 13-14, lowest cost, no dead zone)
+    robust, paper = InverseProjectionSolver(), InverseProjectionSolver(**PAPER_COST)
+    assert {name: getattr(robust, name) for name in ROBUST_OPTIONS} == ROBUST_OPTIONS
+    assert ROBUST_OPTIONS == {"outside_residual": "min", "coarse_outside_residual": "sum", "selection": "consensus", "boundary_margin": 2.0}
+    assert (paper.outside_residual, paper.coarse_outside_residual, paper.selection, paper.boundary_margin) == ("sum", None, "cost", 0.0)
+    assert robust.name == paper.name == "InverseProjection2D"
+    # the defaults add the dead-zone stage; the paper's solve has none
+    points, _, K, labels = synthetic_scene(1, n=1024, seed=9)
+    quick = SolverSchedule(coarse_iterations=2, iterations=2, boundary_iterations=2)
+    stages = [len(InverseProjectionSolver(num_inits=4, schedule=quick, **options).trace(points[0], labels[0], K[0], SIZE).stages)
+              for options in ({}, PAPER_COST)]
+    assert stages[0] == stages[1] + 1
+
+
 def test_boundary_margin_is_validated():
     with pytest.raises(ValueError, match="consensus"):
-        InverseProjectionSolver(boundary_margin=2.0)
+        InverseProjectionSolver(boundary_margin=2.0, selection="cost")
     with pytest.raises(ValueError, match="boundary_margin"):
         InverseProjectionSolver(boundary_margin=-1.0, selection="consensus")
     for option in ("boundary_top", "boundary_iterations"):
@@ -223,8 +248,8 @@ def test_grid_cells_constrain_the_pose_more_than_the_frustum():
     # 3 deg of yaw keeps most points in the image but moves many across cells
     turned = yaw_translation_pose(torch.tensor(0.05), torch.zeros(3)) @ G_gt[0]
     poses = torch.stack([G_gt[0], turned])[None].double()
-    plain = InverseProjectionSolver()
-    gridded = InverseProjectionSolver(grid_cells=True)
+    plain = InverseProjectionSolver(**PAPER_COST)
+    gridded = InverseProjectionSolver(grid_cells=True, **PAPER_COST)
     frustum_cost = plain._problem(points, labels, K, SIZE).cost(poses)
     cell_cost = gridded._problem(points, labels, K, SIZE, cells).cost(poses)
     assert frustum_cost[0, 0] == 0 and cell_cost[0, 0] == 0
@@ -239,7 +264,7 @@ def test_grid_cells_recover_the_pose_under_noisy_cells():
     # a classifier that gets the frustum right but a third of the cells wrong (a neighbour)
     wrong = (torch.rand(cells.shape, generator=g) < 0.33) & (cells >= 0)
     noisy = torch.where(wrong, (cells + torch.where(torch.rand(cells.shape, generator=g) < 0.5, 1, -1)).clamp(0, 79), cells)
-    result = InverseProjectionSolver(grid_cells=True, outside_residual="min", selection="consensus")(points, noisy, K, SIZE)
+    result = paper_with(grid_cells=True, outside_residual="min", selection="consensus")(points, noisy, K, SIZE)
     assert success(result, G_gt).all()
 
 
@@ -280,7 +305,7 @@ def test_grid_cells_recover_the_pose_under_flips_and_shifted_cells():
     g = torch.Generator().manual_seed(3)
     noisy = flip_random(labels, 0.05, g)
     cells = shift_cells(grid_from_frustum(noisy, grid_labels(points, G_gt, K, SIZE), points, G_gt, K, SIZE), SIZE, 0.4, generator=g)
-    result = InverseProjectionSolver(grid_cells=True, outside_residual="min", selection="consensus")(points, cells, K, SIZE)
+    result = paper_with(grid_cells=True, outside_residual="min", selection="consensus")(points, cells, K, SIZE)
     assert success(result, G_gt).all()
 
 
@@ -295,7 +320,7 @@ def test_coherent_shift_moves_every_cell_of_an_item_the_same_way():
     assert len(set(directions)) > 1  # drawn per item
 
 
-@pytest.mark.parametrize("options", [{}, {"outside_residual": "min", "selection": "consensus"}])
+@pytest.mark.parametrize("options", [PAPER_COST, {**PAPER_COST, "outside_residual": "min", "selection": "consensus"}], ids=["paper", "min-consensus"])
 def test_grid_cells_in_3d_recover_a_tilted_camera_under_flips_and_shifted_cells(options):
     # the camera pitched 3 deg and rolled 2 deg: outside the 2D family, which
     # the 3D stage's six degrees of freedom must leave; {}: the paper's cost on
@@ -322,10 +347,10 @@ def test_the_robust_default_keeps_its_published_real_kitti_numbers(kitti_sample)
     # 5% random flips or with flips within 2 m of the frustum's sides
     from test_solvers import kitti_batch
 
-    from deepi2p.solvers import ROBUST_OPTIONS, corrupt_labels
+    from deepi2p.solvers import corrupt_labels
 
     batches = [kitti_batch(kitti_sample, 8, seed=seed) for seed in range(4)]
-    solver = InverseProjectionSolver(**ROBUST_OPTIONS)
+    solver = InverseProjectionSolver()  # its defaults
     rates = {}
     for name, noise in {"clean": {}, "random 5%": {"flip_rate": 0.05}, "boundary 2 m": {"boundary_distance": 2.0}}.items():
         generator = torch.Generator().manual_seed(0)

@@ -19,6 +19,8 @@ from deepi2p.geometry import (
 )
 from deepi2p.components import as_instance
 from deepi2p.solvers import (
+    PAPER_COST,
+    ROBUST_OPTIONS,
     FrustumCost,
     GridPnPSolver,
     InverseProjectionSolver,
@@ -69,6 +71,11 @@ def kitti_batch(root, count: int, seed: int = 0) -> dict:
     return {key: torch.stack([s[key] for s in samples]) for key in keys}
 
 
+
+def paper_solver(**options) -> InverseProjectionSolver:
+    """The paper's solver (its cost, lowest cost wins, no dead zone) with ``options``."""
+    return InverseProjectionSolver(**{**PAPER_COST, **options})
+
 def success(result, G_gt) -> torch.Tensor:
     errors = registration_errors(result.pose, G_gt)
     return registration_success(errors["rte"], errors["rre"])
@@ -77,7 +84,7 @@ def success(result, G_gt) -> torch.Tensor:
 @pytest.mark.parametrize("dof", ["2d", "4dof", "3d"])
 def test_inverse_projection_recovers_synthetic_pose(dof):
     points, G_gt, K, labels = synthetic_scene(2)
-    result = InverseProjectionSolver(dof=dof)(points, labels, K, SIZE)
+    result = paper_solver(dof=dof)(points, labels, K, SIZE)
     errors = registration_errors(result.pose, G_gt)
     assert result.success.all()
     assert result.pose.shape == (2, 4, 4) and result.cost.shape == (2,)
@@ -86,7 +93,7 @@ def test_inverse_projection_recovers_synthetic_pose(dof):
 
 def test_inverse_projection_2d_keeps_the_2d_family():
     points, G_gt, K, labels = synthetic_scene(2)
-    pose = InverseProjectionSolver(dof="2d")(points, labels, K, SIZE).pose
+    pose = paper_solver(dof="2d")(points, labels, K, SIZE).pose
     assert torch.allclose(pose[:, 1, 3], torch.zeros(2), atol=1e-5)
     assert torch.allclose(pose[:, 1, :3], torch.tensor([0.0, 1.0, 0.0]).expand(2, 3), atol=1e-5)
 
@@ -95,7 +102,7 @@ def test_inverse_projection_on_real_kitti(kitti_sample):
     batch = kitti_batch(kitti_sample, 2)
     args = (batch["points"], batch["frustum_label"], batch["K"], SIZE)
     for dof in ("2d", "3d"):
-        result = InverseProjectionSolver(dof=dof)(*args)
+        result = paper_solver(dof=dof)(*args)
         assert success(result, batch["G_gt"]).all(), dof
         assert registration_errors(result.pose, batch["G_gt"])["rte"].median() < 0.3
 
@@ -103,7 +110,7 @@ def test_inverse_projection_on_real_kitti(kitti_sample):
 def test_probabilities_are_thresholded_at_one_half():
     points, G_gt, K, labels = synthetic_scene(2, seed=1)
     probability = torch.where(labels, 0.8, 0.3)
-    solver = InverseProjectionSolver(num_inits=10, schedule=SolverSchedule(coarse_iterations=10, iterations=10))
+    solver = paper_solver(num_inits=10, schedule=SolverSchedule(coarse_iterations=10, iterations=10))
     result = solver(points, probability, K, SIZE)
     assert torch.equal(result.pose, solver(points, labels, K, SIZE).pose) and success(result, G_gt).all()
 
@@ -111,13 +118,13 @@ def test_probabilities_are_thresholded_at_one_half():
 def test_init_pose_is_used_as_a_start():
     points, G_gt, K, labels = synthetic_scene(2, seed=2)
     # One random start and no grid rarely finds the basin; the given pose does.
-    solver = InverseProjectionSolver(num_inits=1, schedule=SolverSchedule(grid_size=0, refine_top=1))
+    solver = paper_solver(num_inits=1, schedule=SolverSchedule(grid_size=0, refine_top=1))
     near_truth = yaw_translation_pose(torch.full((2,), 0.05), torch.zeros(2, 3)) @ G_gt
     assert success(solver(points, labels, K, SIZE, init_pose=near_truth), G_gt).all()
 
 
 def test_a_local_solver_searches_only_near_the_identity():
-    full = InverseProjectionSolver()
+    full = paper_solver()
     local = full.local(2.0)
     # the coarse grid's 1 m spacing and the starts' density per metre kept
     assert (local.translation_range, local.schedule.grid_size, local.num_inits) == ((2.0, 0.0, 2.0), 5, 12)
@@ -143,7 +150,7 @@ def test_a_local_solver_searches_only_near_the_identity():
 def test_trace_keeps_every_iteration_and_matches_the_batch_solve():
     points, G_gt, K, labels = synthetic_scene(1, n=2048, seed=5)
     noisy = flip_random(labels, 0.03, torch.Generator().manual_seed(0))
-    solver = InverseProjectionSolver(dof="3d", num_inits=12, schedule=SolverSchedule(coarse_iterations=8, iterations=6))
+    solver = paper_solver(dof="3d", num_inits=12, schedule=SolverSchedule(coarse_iterations=8, iterations=6))
     batch = solver(points, noisy, K, SIZE)
     trace = solver.trace(points[0], noisy[0], K[0], SIZE)
     # the same solve: the traced result is the batch-of-one result
@@ -172,12 +179,12 @@ def test_solver_is_deterministic_given_its_seed():
     points, _, K, labels = synthetic_scene(1, n=2048, seed=3)
     noisy = flip_random(labels, 0.05, torch.Generator().manual_seed(0))
     solver = dict(seed=7, num_inits=10, schedule=SolverSchedule(coarse_iterations=10, iterations=10))
-    first = InverseProjectionSolver(**solver)(points, noisy, K, SIZE)
-    second = InverseProjectionSolver(**solver)(points, noisy, K, SIZE)
+    first = paper_solver(**solver)(points, noisy, K, SIZE)
+    second = paper_solver(**solver)(points, noisy, K, SIZE)
     assert torch.equal(first.pose, second.pose) and torch.equal(first.cost, second.cost)
 
 
-@pytest.mark.parametrize("options", [{}, dict(outside_residual="min", coarse_outside_residual="sum", selection="consensus", boundary_margin=2.0)])
+@pytest.mark.parametrize("options", [PAPER_COST, ROBUST_OPTIONS], ids=["paper", "robust"])
 def test_an_items_pose_does_not_depend_on_its_batch(options):
     # every item is solved as it would be alone, whatever else shares its batch
     points, _, K, labels = synthetic_scene(3, n=2048, seed=4)
@@ -197,7 +204,7 @@ def test_an_items_pose_does_not_depend_on_its_batch(options):
 
 
 def test_the_settings_are_recorded_as_mappings_and_rebuilt():
-    solver = InverseProjectionSolver(grid_cells=True, schedule=SolverSchedule(iterations=7), frustum_cost=FrustumCost(loss_scale=2.0))
+    solver = paper_solver(grid_cells=True, schedule=SolverSchedule(iterations=7), frustum_cost=FrustumCost(loss_scale=2.0))
     init_args = solver.config["init_args"]
     # plain values, as a checkpoint keeps them and `deepi2p register` parses them
     assert init_args["schedule"] == asdict(SolverSchedule(iterations=7))
@@ -217,14 +224,14 @@ def test_degenerate_inputs_are_flagged_failures():
     labels[1] = True  # every point inside
     points = points.clone()
     points[2, 7] = float("nan")
-    result = InverseProjectionSolver()(points, labels, K, SIZE)
+    result = paper_solver()(points, labels, K, SIZE)
     assert result.success.tolist() == [False, False, False, True, True]
     assert torch.isfinite(result.pose).all()
     assert torch.equal(result.pose[:3], torch.eye(4).expand(3, 4, 4))
     assert torch.isinf(result.cost[:3]).all() and torch.isfinite(result.cost[3:]).all()
     assert success(result, G_gt)[3:].all()
 
-    few = InverseProjectionSolver()(points[3:, :9], labels[3:, :9], K[3:], SIZE)
+    few = paper_solver()(points[3:, :9], labels[3:, :9], K[3:], SIZE)
     assert not few.success.any() and torch.isfinite(few.pose).all()
 
 
@@ -417,6 +424,6 @@ def test_oracle_success_on_the_whole_real_sample(kitti_sample):
     # 8 frames x 2 perturbations; the issue's targets: 2d >= 98%, 3d >= 95%.
     batches = [kitti_batch(kitti_sample, 8, seed=seed) for seed in (10, 11)]
     for dof, target in (("2d", 0.98), ("3d", 0.95)):
-        solver = InverseProjectionSolver(dof=dof)
+        solver = paper_solver(dof=dof)
         ok = torch.cat([success(solver(b["points"], b["frustum_label"], b["K"], SIZE), b["G_gt"]) for b in batches])
         assert ok.double().mean() >= target, (dof, ok)

@@ -9,6 +9,7 @@ from .base import Labels, PoseSolver, SolverResult
 from .clouds import CloudRegistration, FeatureRANSAC, FeatureSettings, GroundTruthICP, iss_keypoints
 from .grid_pnp import GridPnPSolver, MatchPnPSolver, pnp_ransac
 from .inverse_projection import (
+    PAPER_COST,
     ROBUST_OPTIONS,
     FrustumCost,
     InverseProjectionSolver,
@@ -34,6 +35,7 @@ __all__ = [
     "FeatureSettings",
     "GroundTruthICP",
     "iss_keypoints",
+    "PAPER_COST",
     "ROBUST_OPTIONS",
     "FrustumCost",
     "GridPnPSolver",

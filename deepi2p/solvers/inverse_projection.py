@@ -137,14 +137,21 @@ class SolverTrace:
     result: SolverResult
 
 
-# The label-noise-robust options of configs/kitti.yaml and configs/oxford.yaml
-# (benchmarks/RESULTS.md, "The configs' default"; tests/test_cli.py checks the
-# configs agree).
+# The solver's defaults: the cost and selection that tolerate label noise
+# (benchmarks/RESULTS.md, "The configs' default"), declared here once.
 ROBUST_OPTIONS = {"outside_residual": "min", "coarse_outside_residual": "sum", "selection": "consensus", "boundary_margin": 2.0}
+# The paper's cost (Eq. 13-14, the sum residual, the lowest cost wins, no dead
+# zone): ``InverseProjectionSolver(**PAPER_COST)``, the "Inv.Proj." rows of
+# Tables 1 and 2; in a config, these four init_args.
+PAPER_COST = {"outside_residual": "sum", "coarse_outside_residual": None, "selection": "cost", "boundary_margin": 0.0}
 
 
 class InverseProjectionSolver(PoseSolver):
     """Pose from frustum labels by inverse camera projection (paper Sec. 5).
+
+    The defaults of the cost and the selection are the label-noise-robust
+    :data:`ROBUST_OPTIONS` (min outside residual after a coarse sum, consensus,
+    a 2 m dead-zone hypothesis); ``**PAPER_COST`` gives the paper's solver.
 
     Args:
         dof: ``"2d"`` yaw about the camera's y axis + x, z translation (the paper's
@@ -157,9 +164,9 @@ class InverseProjectionSolver(PoseSolver):
         outside_residual: residual of a point labelled outside that projects
             inside: ``"sum"`` of its distances to the nearest u and v borders (the
             paper, Eq. 13-14) or the ``"min"`` of the two (continuous, and
-            unbiased by label flips at the boundary).
+            unbiased by label flips at the boundary; the default).
         coarse_outside_residual: ``outside_residual`` of the global search and the
-            LM on the subsample (None: the same). ``"sum"`` with ``"min"``
+            LM on the subsample (None: the same). ``"sum"`` (the default) with ``"min"``
             after it: the sum pulls along both axes and converges in fewer
             iterations, the min then refines (real KITTI, 5% flips: same
             success, 1.33x instead of 1.52x the paper solver's time).
@@ -174,7 +181,7 @@ class InverseProjectionSolver(PoseSolver):
             labels keep the exact solution (it reproduces every label at both
             tolerances); a band of flipped labels at the boundary, which pulls
             the exact solution off by metres, loses to the dead-zone solution.
-            Needs ``selection="consensus"``.
+            Needs ``selection="consensus"``. Default 2 m.
         grid_cells: take grid labels (``(B, N)`` long, the cell of a point labelled
             inside, -1 outside: the classifier's second head) instead of frustum
             labels, and require each point labelled inside to project into its
@@ -182,8 +189,8 @@ class InverseProjectionSolver(PoseSolver):
             solver's name becomes ``InverseProjectionCells2D`` etc.).
         selection: how the winning init is picked, at the subsample-to-full
             hand-over and at the end: ``"cost"`` (the paper: lowest relaxed cost)
-            or ``"consensus"`` (most labels reproduced, the count of Eq. 8; ties
-            go to the lower cost).
+            or ``"consensus"`` (the default: most labels reproduced, the count of
+            Eq. 8; ties go to the lower cost).
         seed: seed of the random starts and the subsample (one ``torch.Generator``
             per call, so a call is deterministic; every item of a batch gets the
             same draws, so an item's pose does not depend on its batch).
@@ -205,11 +212,11 @@ class InverseProjectionSolver(PoseSolver):
         dof: Dof = "2d",
         num_inits: int = 60,
         translation_range: tuple[float, float, float] = (10.0, 0.0, 10.0),
-        outside_residual: Outside = "sum",
-        coarse_outside_residual: Outside | None = None,
-        boundary_margin: float = 0.0,
+        outside_residual: Outside = ROBUST_OPTIONS["outside_residual"],
+        coarse_outside_residual: Outside | None = ROBUST_OPTIONS["coarse_outside_residual"],
+        boundary_margin: float = ROBUST_OPTIONS["boundary_margin"],
         grid_cells: bool = False,
-        selection: Selection = "cost",
+        selection: Selection = ROBUST_OPTIONS["selection"],
         seed: int = 0,
         schedule: SolverSchedule = SolverSchedule(),
         frustum_cost: FrustumCost = FrustumCost(),
