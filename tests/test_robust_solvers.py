@@ -3,7 +3,7 @@ import math
 import pytest
 import torch
 from scipy.spatial.transform import Rotation
-from test_solvers import SIZE, success, synthetic_scene
+from test_solvers import SIZE, paper_solver, success, synthetic_scene
 
 from deepi2p.geometry import (
     frustum_labels,
@@ -54,12 +54,6 @@ def test_agreement_counts_the_labels_a_pose_reproduces():
     assert count[0, 0] == 2048 and count[0, 1] < 2048
 
 
-
-def paper_with(**options) -> InverseProjectionSolver:
-    """The paper's solver (:data:`PAPER_COST`) with ``options`` changed."""
-    return InverseProjectionSolver(**{**PAPER_COST, **options})
-
-
 NOISE = {
     "random 5%": lambda labels, *geometry, g: flip_random(labels, 0.05, g),
     "network-like": lambda labels, *geometry, g: flip_far_edges(labels, *geometry, SIZE, 0.5, generator=g),
@@ -81,7 +75,7 @@ VARIANTS = {
 def test_variant_recovers_the_pose_under_fixed_noise(variant, noise):
     points, G_gt, K, labels = synthetic_scene(2, seed=9)
     noisy = NOISE[noise](labels, points, G_gt, K, g=torch.Generator().manual_seed(0))
-    result = paper_with(**VARIANTS[variant])(points, noisy, K, SIZE)
+    result = paper_solver(**VARIANTS[variant])(points, noisy, K, SIZE)
     assert success(result, G_gt).all()
 
 
@@ -92,7 +86,7 @@ def test_consensus_beats_the_truth_under_boundary_flips():
     # truth's count, which is all a label-driven solver can promise.
     points, G_gt, K, labels = synthetic_scene(2, seed=9)
     noisy = flip_near_boundary(labels, points, G_gt, K, SIZE, 2.0, generator=torch.Generator().manual_seed(0))
-    solver = paper_with(outside_residual="min", selection="consensus")
+    solver = paper_solver(outside_residual="min", selection="consensus")
     result = solver(points, noisy, K, SIZE)
     problem = solver._problem(points, noisy, K, SIZE)
     count = problem.agreement(torch.stack([G_gt.double(), result.pose.double()], 1))
@@ -168,8 +162,8 @@ def test_boundary_margin_recovers_the_pose_under_boundary_flips_and_keeps_clean_
     # off (the default without the margin fails), the dead-zone one wins.
     points, G_gt, K, labels = synthetic_scene(2, seed=9)
     noisy = flip_near_boundary(labels, points, G_gt, K, SIZE, 2.0, generator=torch.Generator().manual_seed(0))
-    exact = paper_with(outside_residual="min", selection="consensus")
-    robust = paper_with(outside_residual="min", selection="consensus", boundary_margin=2.0)
+    exact = paper_solver(outside_residual="min", selection="consensus")
+    robust = paper_solver(outside_residual="min", selection="consensus", boundary_margin=2.0)
     assert not success(exact(points, noisy, K, SIZE), G_gt).any()
     assert success(robust(points, noisy, K, SIZE), G_gt).all()
     # Clean labels: the exact solution reproduces every label at both
@@ -182,7 +176,7 @@ def test_boundary_margin_recovers_the_pose_under_boundary_flips_and_keeps_clean_
 def test_boundary_margin_trace_has_the_dead_zone_stage():
     points, G_gt, K, labels = synthetic_scene(1, seed=9)
     noisy = flip_near_boundary(labels, points, G_gt, K, SIZE, 2.0, generator=torch.Generator().manual_seed(0))
-    solver = paper_with(outside_residual="min", selection="consensus", boundary_margin=2.0)
+    solver = paper_solver(outside_residual="min", selection="consensus", boundary_margin=2.0)
     trace = solver.trace(points[0], noisy[0], K[0], SIZE)
     refined, dead_zone = trace.stages[-2:]
     assert dead_zone.name == "2D, 2 m dead zone"
@@ -199,7 +193,7 @@ def test_boundary_margin_trace_has_the_dead_zone_stage():
 
 def test_coarse_outside_residual_is_the_subsample_problems():
     points, G_gt, K, labels = synthetic_scene(1, seed=9)
-    solver = paper_with(outside_residual="min", coarse_outside_residual="sum")
+    solver = paper_solver(outside_residual="min", coarse_outside_residual="sum")
     sub, _ = solver.starts(points, labels, K, SIZE, torch.Generator().manual_seed(0))
     full = solver._problem(points, labels, K, SIZE)
     assert sub.outside == "sum" and full.outside == "min"
@@ -264,7 +258,7 @@ def test_grid_cells_recover_the_pose_under_noisy_cells():
     # a classifier that gets the frustum right but a third of the cells wrong (a neighbour)
     wrong = (torch.rand(cells.shape, generator=g) < 0.33) & (cells >= 0)
     noisy = torch.where(wrong, (cells + torch.where(torch.rand(cells.shape, generator=g) < 0.5, 1, -1)).clamp(0, 79), cells)
-    result = paper_with(grid_cells=True, outside_residual="min", selection="consensus")(points, noisy, K, SIZE)
+    result = paper_solver(grid_cells=True, outside_residual="min", selection="consensus")(points, noisy, K, SIZE)
     assert success(result, G_gt).all()
 
 
@@ -305,7 +299,7 @@ def test_grid_cells_recover_the_pose_under_flips_and_shifted_cells():
     g = torch.Generator().manual_seed(3)
     noisy = flip_random(labels, 0.05, g)
     cells = shift_cells(grid_from_frustum(noisy, grid_labels(points, G_gt, K, SIZE), points, G_gt, K, SIZE), SIZE, 0.4, generator=g)
-    result = paper_with(grid_cells=True, outside_residual="min", selection="consensus")(points, cells, K, SIZE)
+    result = paper_solver(grid_cells=True, outside_residual="min", selection="consensus")(points, cells, K, SIZE)
     assert success(result, G_gt).all()
 
 
@@ -323,7 +317,7 @@ def test_coherent_shift_moves_every_cell_of_an_item_the_same_way():
 @pytest.mark.parametrize("options", [PAPER_COST, {**PAPER_COST, "outside_residual": "min", "selection": "consensus"}], ids=["paper", "min-consensus"])
 def test_grid_cells_in_3d_recover_a_tilted_camera_under_flips_and_shifted_cells(options):
     # the camera pitched 3 deg and rolled 2 deg: outside the 2D family, which
-    # the 3D stage's six degrees of freedom must leave; {}: the paper's cost on
+    # the 3D stage's six degrees of freedom must leave; "paper": the paper's cost on
     # the cells, configs/solver_3d.yaml's 3D solver
     points, G_gt, K, _ = synthetic_scene(2, seed=15)
     tilt = torch.tensor(Rotation.from_euler("xz", [3.0, -2.0], degrees=True).as_matrix(), dtype=torch.float32)

@@ -71,10 +71,10 @@ def kitti_batch(root, count: int, seed: int = 0) -> dict:
     return {key: torch.stack([s[key] for s in samples]) for key in keys}
 
 
-
 def paper_solver(**options) -> InverseProjectionSolver:
-    """The paper's solver (its cost, lowest cost wins, no dead zone) with ``options``."""
+    """The paper's solver (:data:`PAPER_COST`: its cost, lowest cost wins, no dead zone) with ``options``."""
     return InverseProjectionSolver(**{**PAPER_COST, **options})
+
 
 def success(result, G_gt) -> torch.Tensor:
     errors = registration_errors(result.pose, G_gt)
