@@ -14,7 +14,9 @@ labels instead of the network's, optionally corrupted. :func:`write_outputs` wri
   ``frustum_iou`` (inside class) of the frustum labels the solvers were given
   (the model's predictions at 0.5, or the oracle labels after corruption);
 - ``per_sample.csv``: one row per pair and solver, with its identifiers, the
-  true heading, the signed heading error and the pair's frustum accuracy;
+  true heading, the signed heading error, the pair's frustum accuracy and its
+  predicted and true pose (``G_pred_00`` .. ``G_pred_33``, ``G_gt_00`` ..
+  ``G_gt_33``: a failed solve's pose is the identity it is scored at);
 - ``histograms.png`` (Fig. 4), ``classification.png`` (Fig. 5, first pair),
   ``iterations.png`` (Fig. 3, the first inverse-projection solver on that pair),
   ``yaw_errors.png`` (the signed heading errors) and ``accuracy_by_yaw.png``

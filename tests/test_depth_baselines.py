@@ -176,6 +176,43 @@ def test_gt_icp_registers_only_what_the_true_pose_puts_in_view(tiny_world):
     assert _pose_error(pose, truth)[0] > 0.3
 
 
+def test_gt_icp_that_finds_nothing_fails_at_the_identity_not_at_its_true_start(tiny_world):
+    # Open3D's ICP returns its start when nothing corresponds, and GT-ICP starts at the truth
+    scan = _scan(tiny_world)
+    truth = _pose(0.4, [2.0, 0.3, -1.0])
+    K, size = np.array([[60.0, 0, 64], [0, 60, 32], [0, 0, 1]]), (64, 128)
+    camera = scan @ truth[:3, :3].T + truth[:3, 3]
+    pose, fitness = GroundTruthICP()(scan, camera + [100.0, 0, 0], truth, K, size)
+    assert fitness == 0.0 and np.array_equal(pose, np.eye(4))
+    # the same registration solved, then refused below a minimum fitness
+    pose, fitness = GroundTruthICP()(scan, camera, truth, K, size)
+    assert fitness > 0.9 and _pose_error(pose, truth)[0] < 0.05
+    pose, refused = GroundTruthICP(min_fitness=0.999)(scan, camera + np.random.default_rng(0).normal(0, 0.3, camera.shape), truth, K, size)
+    assert refused < 0.999 and np.array_equal(pose, np.eye(4))
+    with pytest.raises(ValueError, match="min_fitness"):
+        GroundTruthICP(min_fitness=1.5)
+
+
+def test_an_unsolved_gt_icp_pair_enters_the_row_and_the_summary_at_the_identity(tiny_world):
+    dataset = KittiOdometry(tiny_world, ["00"], split="test", pairing="same_frame", cameras=[2], preprocessing=SMALL)
+    batch = torch.utils.data.default_collate([dataset[i] for i in (1, 3)])
+    model = MonoDepthRegistration(DepthNet(), registrations=[GroundTruthICP()], cloud_points=512)
+    depth = torch.full((2, 1, *SMALL.image_size), 60.0)
+    depth[1] = 0.0  # nothing back-projected: a failure before ICP runs
+    far = batch | {"points": batch["points"] * 0.1}  # the lidar cloud within 8 m, its view 50 m from the depth
+    model.record_solve("test", far, depth, 0)
+    model._log_registration("test")
+    rows = model.records["test"].rows(model.registration_errors["test"])
+    truth_offset = [float(np.linalg.norm(G[:3, 3])) for G in batch["G_gt"].double().numpy()]
+    assert [r["solver_success"] for r in rows] == [False, False] and not any(r["success"] for r in rows)
+    # scored at the identity: the true pose's own offset, never 0 m
+    assert [r["rte"] for r in rows] == pytest.approx(truth_offset) and min(truth_offset) > 0.5
+    assert all(r[f"G_pred_{i}{j}"] == float(i == j) for r in rows for i in range(4) for j in range(4))
+    summary = model.registration_results["test"]["GT-ICP"]
+    assert summary["rte_mean"] == pytest.approx(sum(truth_offset) / 2) and summary["success_rate"] == 0.0
+    assert summary["failure_rate"] == 1.0
+
+
 def test_feature_ransac_finds_the_pose_through_outliers_from_any_start(tiny_world):
     rng = np.random.default_rng(1)
     scan = _scan(tiny_world)

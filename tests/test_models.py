@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 import torch
 from jsonargparse import ArgumentParser
@@ -633,13 +634,36 @@ def test_evaluate_runs_the_modules_own_test_loop(tiny_world):
         for key, logged_key in (("success_rate", "success"), ("rte_mean", "rte"), ("rre_mean", "rre")):
             assert entry[key] == pytest.approx(float(logged[f"test/{name}/{logged_key}"]), rel=1e-5), (name, key)
     assert len(rows) == pairs * len(model.solvers)
-    # the per-pair rows (scored apart from the metric) agree with the summary
+    # each pair's errors recomputed here from its two poses, apart from deepi2p.geometry:
+    # the rows and the summary agree with them (a wrong error formula fails here)
     for name, entry in summary["solvers"].items():
         mine = [row for row in rows if row["solver"] == name]
-        assert entry["success_rate"] == pytest.approx(sum(row["success"] for row in mine) / pairs)
+        own = np.array([_errors_from_poses(row) for row in mine])  # rte, rre, rre_geodesic
+        assert own[:, 0].max() > 0.01 and own[:, 1].max() > 0.1, "nothing to tell a formula by"
+        assert np.allclose([[row["rte"], row["rre"], row["rre_geodesic"]] for row in mine], own, rtol=1e-6, atol=1e-6)
+        success = (own[:, 0] < 2.0) & (own[:, 1] < 5.0) & np.array([row["solver_success"] for row in mine])
+        assert [row["success"] for row in mine] == success.tolist()
+        assert entry["success_rate"] == pytest.approx(success.mean())
         assert entry["failure_rate"] == pytest.approx(sum(not row["solver_success"] for row in mine) / pairs)
-        assert entry["rte_mean"] == pytest.approx(sum(row["rte"] for row in mine) / pairs)
+        for column, key in enumerate(("rte", "rre", "rre_geodesic")):
+            assert entry[f"{key}_mean"] == pytest.approx(own[:, column].mean(), rel=1e-6)
+            assert entry[f"{key}_median"] == pytest.approx(np.sort(own[:, column])[(pairs - 1) // 2], rel=1e-6)
+        assert entry["rte_std"] == pytest.approx(own[:, 0].std(), rel=1e-6)
     assert 0.9 < summary["frustum_accuracy"] < 1.0  # the oracle's labels after 5% flips
+
+
+def _errors_from_poses(row: dict) -> tuple[float, float, float]:
+    """RTE, RRE (Euler-sum 'xzy') and the geodesic RRE of a per-pair row's
+    ``G_pred_ij`` / ``G_gt_ij``, by the published definitions, in numpy."""
+    from scipy.spatial.transform import Rotation
+
+    pred, truth = (np.array([[row[f"{p}_{i}{j}"] for j in range(4)] for i in range(4)]) for p in ("G_pred", "G_gt"))
+    # inv(G_pred) @ G_gt, with the rigid inverse written out
+    rotation = pred[:3, :3].T @ truth[:3, :3]
+    translation = pred[:3, :3].T @ (truth[:3, 3] - pred[:3, 3])
+    euler = Rotation.from_matrix(rotation).as_euler("xzy", degrees=True)
+    geodesic = math.degrees(math.acos(np.clip((np.trace(rotation) - 1) / 2, -1, 1)))
+    return float(np.linalg.norm(translation)), float(np.abs(euler).sum()), geodesic
     assert first["frustum"].shape == first["batch"]["frustum_label"].shape
 
 

@@ -315,7 +315,8 @@ class MonoDepthRegistration(RegistrationModule):
             seconds[registration.name] = time.perf_counter() - start
             pose = torch.from_numpy(np.stack(poses)).float().to(out.device)
             fitness = torch.tensor(fitness, dtype=torch.float32, device=out.device)
-            results[registration.name] = SolverResult(pose, 1.0 - fitness, fitness > 0)
+            solved = torch.tensor([registration.accepts(f) for f in fitness.tolist()], device=out.device)
+            results[registration.name] = SolverResult(pose, 1.0 - fitness, solved)
         return {}, results, seconds
 
     def predict_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> dict[str, torch.Tensor]:

@@ -40,12 +40,20 @@ def _is_config(value: Any) -> bool:
     return value is None or isinstance(value, (str, int, float, bool))
 
 
+def _pose_columns(prefix: str, pose: torch.Tensor) -> dict[str, float]:
+    """A ``(4, 4)`` pose as 16 row-major columns ``<prefix>_<row><col>``."""
+    return {f"{prefix}_{r}{c}": float(pose[r, c]) for r in range(4) for c in range(4)}
+
+
 class PairRecord:
     """One stage's solves over a split, pair by pair, beside the metrics that
     :class:`RegistrationModule` logs: each pair's identifiers, true heading,
     signed heading error and the accuracy of the frustum labels the solvers
     were given; each solver's total time; those labels' accuracy and
-    inside-class IoU over the split; the first batch for the figures. What
+    inside-class IoU over the split; the first batch for the figures; each
+    pair's predicted and true pose, ``G_pred_<row><col>`` and
+    ``G_gt_<row><col>`` (16 values each, the pose a failed solve is scored at),
+    from which its errors can be recomputed apart from the metrics. What
     ``deepi2p evaluate`` writes. Per process: under DDP each rank holds its
     own pairs (the logged metrics are synchronised)."""
 
@@ -78,8 +86,9 @@ class PairRecord:
         true_yaw = pose_yaw(G_gt)
         for name, result in results.items():
             self.seconds[name] = self.seconds.get(name, 0.0) + seconds[name]
+            G_pred = result.pose.detach().cpu().double()
             # signed heading error in (-pi, pi]: inv(G_pred) @ G_gt's yaw
-            yaw_error = pose_yaw(invert(result.pose.detach().cpu().double()) @ G_gt)
+            yaw_error = pose_yaw(invert(G_pred) @ G_gt)
             for i in range(len(G_gt)):
                 self.pairs.setdefault(name, []).append({
                     "solver": name,
@@ -91,6 +100,8 @@ class PairRecord:
                     "true_yaw_deg": math.degrees(float(true_yaw[i])),
                     "yaw_error_deg": math.degrees(float(yaw_error[i])),
                     "frustum_accuracy": float(pair_accuracy[i]),
+                    **_pose_columns("G_pred", G_pred[i]),
+                    **_pose_columns("G_gt", G_gt[i]),
                 })
 
     def rows(self, errors: dict[str, dict[str, torch.Tensor]]) -> list[dict]:
@@ -227,6 +238,7 @@ class RegistrationModule(LightningModule):
         output ``out``, the labels of :attr:`label_source` if set) and add it
         to the stage's metrics and :attr:`records`."""
         labels, results, seconds = self.solve(batch, out, batch_idx, labels=self.label_source)
+        results = {name: result.scored() for name, result in results.items()}
         for name, result in results.items():
             self.registration[stage][name].update(result.pose, batch["G_gt"], result.success)
         self.records[stage].update(batch, labels, results, seconds, getattr(self, "solvers", []))

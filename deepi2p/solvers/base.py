@@ -32,6 +32,14 @@ class SolverResult:
     cost: torch.Tensor
     success: torch.Tensor
 
+    def scored(self) -> "SolverResult":
+        """The result as the metrics score it: every failed pair at the
+        identity, whatever pose the solver returned (a solver started at the
+        truth, such as GT-ICP, would otherwise score a failure at 0 m / 0 deg)."""
+        eye = torch.eye(4, dtype=self.pose.dtype, device=self.pose.device)
+        success = self.success.to(self.pose.device).bool()
+        return SolverResult(torch.where(success[:, None, None], self.pose, eye), self.cost, self.success)
+
 
 class PoseSolver:
     """Base class (and registry, for LightningCLI) of pose solvers.

@@ -97,8 +97,18 @@ class CloudRegistration:
     cloud seen from the camera, in the camera frame), and the share of source
     points with a target point within the final inlier distance. ``init`` is
     the true pose; only methods that say so (:class:`GroundTruthICP`) use it,
-    and the camera's ``K`` and ``image_size``.
+    and the camera's ``K`` and ``image_size``. A registration that finds no
+    correspondence, or one below :attr:`min_fitness`, has failed
+    (:meth:`accepts`): its pose is the identity, never the start it was given.
     """
+
+    # the least fitness of a registration that counts as solved (0: any correspondence)
+    min_fitness: float = 0.0
+
+    def accepts(self, fitness: float) -> bool:
+        """Whether a registration of ``fitness`` counts as solved: some
+        correspondence, and at least :attr:`min_fitness`."""
+        return fitness > 0.0 and fitness >= self.min_fitness
 
     @property
     def name(self) -> str:
@@ -116,8 +126,9 @@ class GroundTruthICP(CloudRegistration):
     "GT-ICP", an oracle bound for the depth-then-register family (a real
     registration would not know where to start). It uses the true pose twice:
     as the start, and (``visible_only``) to choose the lidar points in view.
-    Too few points to register, or no correspondence (fitness 0), is a failed
-    solve: the identity if nothing was registered, never a success.
+    Too few points to register, no correspondence (fitness 0) or a fitness
+    below ``min_fitness`` is a failed solve, and its pose is the identity:
+    never the true start, which would score 0 m / 0 deg.
 
     Args:
         max_distances: correspondence distances (m) of the coarse-to-fine ICP
@@ -128,12 +139,19 @@ class GroundTruthICP(CloudRegistration):
             it, the points around the frustum pair with its edges and drag the
             pose along the street, metres from the true one (benchmarks/RESULTS.md,
             "Table 1: the other families").
+        min_fitness: the least share of the source points with a target
+            point within the last stage's distance for a solved registration
+            (benchmarks/RESULTS.md, "GT-ICP's minimum fitness").
     """
 
-    def __init__(self, max_distances: tuple[float, ...] = (1.0, 0.5), iterations: int = 30, visible_only: bool = True) -> None:
+    def __init__(self, max_distances: tuple[float, ...] = (1.0, 0.5), iterations: int = 30, visible_only: bool = True,
+                 min_fitness: float = 0.0) -> None:
+        if not 0.0 <= min_fitness <= 1.0:
+            raise ValueError(f"min_fitness is a share of points in [0, 1], got {min_fitness}")
         self.max_distances = tuple(max_distances)
         self.iterations = iterations
         self.visible_only = visible_only
+        self.min_fitness = min_fitness
 
     @property
     def name(self) -> str:
@@ -157,7 +175,8 @@ class GroundTruthICP(CloudRegistration):
                 registration.ICPConvergenceCriteria(max_iteration=self.iterations),
             )  # fmt: skip
             pose, fitness = np.asarray(result.transformation), float(result.fitness)
-        return pose, fitness
+        # Open3D returns its start when nothing corresponds: here that start is the truth
+        return (pose if self.accepts(fitness) else np.eye(4)), fitness
 
 
 @dataclass(frozen=True)
@@ -232,4 +251,5 @@ class FeatureRANSAC(CloudRegistration):
              registration.CorrespondenceCheckerBasedOnDistance(self.max_distance)],
             registration.RANSACConvergenceCriteria(self.iterations, self.confidence),
         )  # fmt: skip
-        return np.asarray(result.transformation), float(result.fitness)
+        fitness = float(result.fitness)
+        return (np.asarray(result.transformation) if self.accepts(fitness) else np.eye(4)), fitness
