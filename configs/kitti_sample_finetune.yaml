@@ -1,11 +1,14 @@
 # Fine-tuning the demo's synthetic-world weights on a few real KITTI frames:
-# the shared real sample's frames 0-3 train, its frames 4-7 (never trained
-# on) test, same-frame pairs (the sample has no poses) and the demo's
-# protocol (yaw +-0.5 rad, +-3 m). The network is configs/synthetic.yaml's,
-# so the weights fit; InitWeights loads them before the first step.
+# the shared real sample's eight frames (one street) train, same-frame pairs
+# (the sample has no poses) and the demo's protocol (yaw +-0.5 rad, +-3 m).
+# Nothing validates or tests here: every other frame of that street is the
+# same place, so score the weights on frames of other places. The network is
+# configs/synthetic.yaml's, so the weights fit; InitWeights loads them before
+# the first step.
 #   deepi2p fit --config configs/kitti_sample_finetune.yaml \
 #     --trainer.callbacks.init_args.checkpoint runs/synthetic/csv/version_0/checkpoints/final.ckpt
-#   deepi2p evaluate --ckpt_path runs/kitti_sample_finetune/csv/version_0/checkpoints/last.ckpt
+#   deepi2p evaluate --ckpt_path runs/kitti_sample_finetune/csv/version_0/checkpoints/last.ckpt \
+#     --data.init_args.root ../shared/data/kitti_real_dev --data.init_args.test_sequences '[14,15,16,17,18,19,20]'
 # (benchmarks/RESULTS.md, "Synthetic to real")
 seed_everything: 0
 trainer:
@@ -97,10 +100,10 @@ data:
     root: ../shared/data/kitti_real_sample
     pairing: same_frame
     cameras: [2]
-    train_sequences: ["00:0-3"]
-    val_sequences: ["00:0-3"]
-    test_sequences: ["00:4-7"]
-    # 4 frames x 8 draws: the 32 pairs benchmarks/RESULTS.md scores
+    train_sequences: ["00"]
+    val_sequences: []
+    test_sequences: []
+    # each scored frame under 8 perturbations (deepi2p evaluate on other places)
     eval_draws: 8
     preprocessing:
       num_points: 4096

@@ -2,12 +2,12 @@
 # KITTI frames, on configs/synthetic_paper.yaml (the same network and the
 # paper's protocol: yaw +-pi, +-10 m, same-frame pairs, as KITTI-layout folders
 # without poses have). InitWeights loads the shipped weights before the first
-# step; a tenth of their learning rate. Name the training and the validation
-# sequences of your folder; nothing is chosen on the validation run here (the
-# last checkpoint is kept), so it may be a training sequence.
+# step; a tenth of their learning rate. Name the training sequences of your
+# folder; nothing is chosen here (the last checkpoint is kept), so nothing
+# validates by default, and a validation or test sequence must be a place of
+# its own (`places` declares sequences that show one place).
 #   deepi2p fit --config configs/synthetic_paper.yaml --config configs/shipped_finetune.yaml \
-#     --data.init_args.root ROOT --data.init_args.train_sequences '[00,01]' \
-#     --data.init_args.val_sequences '[02]' --data.init_args.test_sequences '[03]'
+#     --data.init_args.root ROOT --data.init_args.train_sequences '[00,01]'
 trainer:
   max_epochs: 60
   max_time: null
@@ -45,9 +45,9 @@ data:
     root: ../shared/data/kitti_real_sample
     pairing: same_frame
     cameras: [2]
-    train_sequences: ["00:0-3"]
-    val_sequences: ["00:0-3"]
-    test_sequences: ["00:4-7"]
+    train_sequences: ["00"]
+    val_sequences: []
+    test_sequences: []
     eval_draws: 4
     photometric:
       class_path: deepi2p.datasets.PhotometricAugmentation

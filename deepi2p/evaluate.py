@@ -38,6 +38,7 @@ import torch
 from lightning.pytorch import LightningDataModule, LightningModule, Trainer
 
 from .build import UserError, check_device
+from .datasets.datamodules import training_places
 from .atomic import write_atomic
 from .geometry import random_yaw_pose, registration_errors, registration_success
 from .solvers import OracleLabels
@@ -122,6 +123,17 @@ def _quiet_lightning():
             yield
     finally:
         logger.setLevel(level)
+
+
+def place_record(datamodule, split: str, checkpoint: dict | None) -> dict:
+    """The places of the scored ``split`` (``<root folder>/<place>``), those
+    the ``checkpoint``'s model trained on (None: not recorded, or no
+    checkpoint) and the places they share: what metrics.json says of whether
+    a number comes from places the weights have seen."""
+    scored = datamodule.places(split) if hasattr(datamodule, "places") else []
+    trained = training_places(checkpoint) if checkpoint is not None else None
+    shared = sorted(set(scored) & set(trained)) if trained is not None else None
+    return {"scored": scored, "trained": trained, "shared_with_training": shared}
 
 
 def trivial_baselines(datamodule, split: str = "test", seed: int = 0) -> dict:

@@ -36,7 +36,21 @@ def print_config(capsys, *configs: str, extra: tuple[str, ...] = ()) -> dict:
 def test_every_config_file_is_covered():
     assert sorted(p.name for p in CONFIGS.glob("*.yaml")) == sorted(
         BASE_CONFIGS + OVERLAYS + list(BASELINE_OVERLAYS) + ["synthetic_to_real.yaml", "synthetic_paper_to_real.yaml", "pretrained.yaml",
-                       "shipped_finetune.yaml", "synthetic_paper_nearby.yaml"])
+                       "shipped_finetune.yaml", "synthetic_paper_nearby.yaml", "kitti_real_dev.yaml"])
+
+
+def test_the_dev_set_overlay_declares_its_one_intersection_a_place(capsys, kitti_dev):
+    from lightning.pytorch.cli import instantiate_class
+
+    from deepi2p.datasets import DatasetError
+
+    data = print_config(capsys, "synthetic_paper.yaml", "shipped_finetune.yaml", "kitti_real_dev.yaml")["data"]
+    assert data["init_args"]["root"] == "../shared/data/kitti_real_dev"
+    init = dict(data["init_args"], root=str(kitti_dev), train_sequences=["00", "01"], val_sequences=["06"], test_sequences=["07"])
+    module = instantiate_class((), {"class_path": data["class_path"], "init_args": init})
+    with pytest.raises(DatasetError, match="train and val share the place of 01"):
+        module.check_splits("fit")
+    assert module.places("val") == module.places("train")[1:] == ["kitti_real_dev/01"]
 
 
 def test_the_shipped_recipe_changes_the_world_and_schedule_and_pretrained_the_encoder_only(capsys):
@@ -76,7 +90,7 @@ def wide_world(tmp_path_factory) -> Path:
 
 
 @pytest.mark.parametrize("configs", list(SPLIT_CONFIGS), ids="+".join)
-def test_every_configs_validation_frames_are_apart_from_its_test_frames(configs, wide_world, kitti_sample, capsys):
+def test_every_configs_splits_share_no_frame_and_no_place(configs, wide_world, kitti_sample, capsys):
     from lightning.pytorch.cli import instantiate_class
 
     data = print_config(capsys, *configs)["data"]
@@ -86,14 +100,17 @@ def test_every_configs_validation_frames_are_apart_from_its_test_frames(configs,
     if SPLIT_CONFIGS[configs] == "world":
         init["cameras"] = [2]  # the generated world renders camera 2 only
     module = instantiate_class((), {"class_path": data["class_path"], "init_args": init})
-    module.setup("fit")
+    module.setup("fit")  # refuses splits that share a frame or a place
     module.setup("test")
 
-    def frames(loader) -> set[tuple[str, int]]:
-        return {(sequence.name, int(frame)) for sequence in loader.dataset.sequences for frame in sequence.frames}
+    def frames(loader) -> set[tuple[str, int]]:  # a split of none is no loader
+        sequences = loader.dataset.sequences if loader != [] else []
+        return {(sequence.name, int(frame)) for sequence in sequences for frame in sequence.frames}
 
-    val, test = frames(module.val_dataloader()), frames(module.test_dataloader())
-    assert val and test and not val & test
+    train, val, test = frames(module.train_dataloader()), frames(module.val_dataloader()), frames(module.test_dataloader())
+    assert train and not (train & val or train & test or val & test)
+    # the sample is one street: its fine-tuning configs validate and test on none of it
+    assert (val and test) if SPLIT_CONFIGS[configs] == "world" else not (val or test)
 
 
 def test_the_nearby_overlay_changes_the_pairing_and_keeps_the_same_frame_models_steps(capsys):
@@ -126,10 +143,31 @@ def test_fit_refuses_a_validation_split_that_shares_frames_with_test(tiny_world)
 
     module = KittiDataModule(str(tiny_world), pairing="same_frame", cameras=[2], train_sequences=["00"],
                              val_sequences=["01:0-2"], test_sequences=["01:2-5"], num_workers=0)
-    with pytest.raises(DatasetError, match="shares 01:0-2 with the test split"):
+    with pytest.raises(DatasetError, match="val and test share frames of 01:0-2"):
         module.setup("fit")
-    with pytest.warns(UserWarning, match="shares"):
+    with pytest.warns(UserWarning, match="share"):
         module.setup("validate")
+
+
+@pytest.mark.parametrize(("splits", "shared"), [
+    ((["00", "09"], ["01"], ["09", "10"]), "train and test share frames of 09"),
+    ((["00:0-2"], ["01"], ["00:3-5"]), "train and test share the place of 00"),
+    ((["00"], ["00:3-5"], ["02"]), "train and val share frames of 00"),
+    ((["00"], ["01"], ["06"]), "val and test share the place of 01"),  # 06 declared the place of 01
+])  # fmt: skip
+def test_fit_refuses_any_two_splits_that_share_a_frame_or_a_declared_place(tiny_world, splits, shared):
+    from deepi2p.datasets import DatasetError, KittiDataModule
+
+    train, val, test = splits
+    module = KittiDataModule(str(tiny_world), train_sequences=train, val_sequences=val, test_sequences=test,
+                             places={"06": "01"}, num_workers=0)
+    with pytest.raises(DatasetError, match=shared):
+        module.check_splits("fit")
+    with pytest.warns(UserWarning, match=shared):
+        module.check_splits("test")
+    apart = KittiDataModule(str(tiny_world), train_sequences=["00"], val_sequences=["01"], test_sequences=["02:0-2"], places={"06": "01"})
+    apart.check_splits("fit")
+    assert apart.places("test") == [f"{tiny_world.name}/02"] and apart.places("val") == [f"{tiny_world.name}/01"]
 
 
 def test_the_synthetic_to_real_overlay_changes_the_world_and_the_images_only(capsys):
@@ -181,14 +219,14 @@ def test_base_configs_parse(capsys, config):
     assert resolved["data"]["class_path"].startswith("deepi2p.datasets.")
 
 
-def test_the_fine_tuning_config_takes_the_demos_network_and_holds_frames_out(capsys):
+def test_the_fine_tuning_config_takes_the_demos_network_and_scores_nothing_of_its_street(capsys):
     demo, tune = print_config(capsys, "synthetic.yaml"), print_config(capsys, "kitti_sample_finetune.yaml")
     schedule = ("schedule", "solve_every_n_epochs", "max_solve_batches")
     drop = lambda model: {k: v for k, v in model["init_args"].items() if k not in schedule}  # noqa: E731
     assert drop(tune["model"]) == drop(demo["model"])  # the demo's weights fit it
     data = tune["data"]["init_args"]
     assert data["preprocessing"] == demo["data"]["init_args"]["preprocessing"] | {"image_cache_mb": data["preprocessing"]["image_cache_mb"]}
-    assert data["train_sequences"] == ["00:0-3"] and data["test_sequences"] == ["00:4-7"]
+    assert data["train_sequences"] == ["00"] and data["val_sequences"] == data["test_sequences"] == []
     # InitWeights last: the command line's `--trainer.callbacks.init_args.checkpoint` reaches it
     tune = print_config(capsys, "kitti_sample_finetune.yaml", extra=("--trainer.callbacks.init_args.checkpoint", "other.ckpt"))
     callbacks = {c["class_path"]: c.get("init_args", {}) for c in tune["trainer"]["callbacks"]}
@@ -425,6 +463,19 @@ def test_fit_writes_logs_config_checkpoints_figures_then_evaluate(tiny_world, tm
     assert main(["evaluate", "--config", str(run / "config.yaml"), "--ckpt_path", str(run / "checkpoints" / "last.ckpt"),
                  "--model.init_args.image_encoder.init_args.pretrained", "true", "--max_batches", "1",
                  "--output", str(tmp_path / "eval_offline")]) == 0
+    capsys.readouterr()
+
+    # metrics.json says whether the scored places are ones the weights trained on
+    world = tiny_world.name
+    assert metrics["places"] == {"scored": [f"{world}/02"], "trained": [f"{world}/00"], "shared_with_training": []}
+    assert main(["evaluate", "--config", str(run / "config.yaml"), "--ckpt_path", str(run / "checkpoints" / "last.ckpt"),
+                 "--data.init_args.test_sequences", "[00]", "--max_batches", "1", "--output", str(tmp_path / "eval_seen")]) == 0
+    assert f"was trained on {world}/00, which the test split scores" in capsys.readouterr().err
+    assert json.loads((tmp_path / "eval_seen" / "metrics.json").read_text())["places"]["shared_with_training"] == [f"{world}/00"]
+    with pytest.warns(UserWarning, match=f"trained on {world}/00, which the test split scores"):
+        assert main(["test", "--config", str(run / "config.yaml"), "--ckpt_path", str(run / "checkpoints" / "last.ckpt"),
+                     "--data.init_args.test_sequences", "[00]", "--trainer.limit_test_batches", "1", "--trainer.logger", "false",
+                     "--trainer.default_root_dir", str(tmp_path / "test_seen")]) == 0  # fmt: skip
     capsys.readouterr()
 
     # predict keeps its labels: one file per batch, with the points they label

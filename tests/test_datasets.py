@@ -212,8 +212,9 @@ def test_collate_and_datamodule_batches(world):
         str(world), pairing="same_frame", train_sequences=["00"], val_sequences=["00:0-2"], test_sequences=["00:3-5"],
         cameras=[2], preprocessing=Preprocessing(num_points=128), batch_size=4, num_workers=0,
     )  # fmt: skip
-    module.setup("fit")
-    assert set(module.datasets) == {"train", "val"}
+    with pytest.warns(UserWarning, match="share frames of 00"):  # one folder's frames: fit would refuse
+        module.setup("validate")
+    assert set(module.datasets) == {"val"}
     # the module keeps KITTI's image defaults, too large for this world's 140-row images
     with pytest.raises(DatasetError, match="smaller than the 160x512 crop"):
         next(iter(module.train_dataloader()))
@@ -240,7 +241,10 @@ def test_synthetic_datamodule_splits_and_cli_options(tmp_path):
 def test_synthetic_datamodule_with_two_sequences_validates_and_tests_on_halves_of_the_last():
     module = SyntheticDataModule("unused", num_sequences=2, frames=10)
     assert module.sequences == {"train": ["00"], "val": ["01:0-4"], "test": ["01:5-9"]}
-    assert module.shared_frames() == []
+    # no frame twice, but one street: evaluation is warned, fit refused
+    assert module.split_overlaps() == ["val and test share the place of 01"]
+    with pytest.raises(DatasetError, match="val and test share the place of 01"):
+        module.check_splits("fit")
 
 
 @pytest.mark.parametrize("config", ["synthetic.yaml", "synthetic_paper.yaml"])
@@ -281,7 +285,7 @@ def test_synthetic_world_is_generated_on_first_use(tmp_path):
     synth = pytest.importorskip("deepi2p.synth")
     if not hasattr(synth, "generate"):
         pytest.skip("deepi2p.synth.generate not available yet")
-    module = SyntheticDataModule(str(tmp_path / "world"), num_sequences=2, frames=4, batch_size=2, num_workers=0)
+    module = SyntheticDataModule(str(tmp_path / "world"), num_sequences=3, frames=4, batch_size=2, num_workers=0)
     module.prepare_data()
     module.setup("fit")
     batch = next(iter(module.train_dataloader()))
@@ -492,8 +496,8 @@ def test_eval_draws_score_each_frame_under_several_fixed_perturbations(world):
     assert torch.equal(thrice[1 + n]["G_r"], copies[1]["G_r"])  # each copy's draw is fixed
     data = KittiDataModule(str(world), pairing="same_frame", train_sequences=["00"], val_sequences=["00:0-2"],
                            test_sequences=["00:3-5"], num_workers=0, eval_draws=2, **SMALL)  # fmt: skip
-    data.setup("fit")
-    data.setup("test")
+    with pytest.warns(UserWarning, match="share"):
+        data.setup()
     # val and test hold half the frames each, twice
     assert len(data.datasets["train"]) == n and len(data.datasets["val"]) == len(data.datasets["test"]) == 2 * (n // 2)
     with pytest.raises(ValueError, match="draws"):

@@ -66,8 +66,21 @@ class DeepI2PCLI(LightningCLI):
         if ckpt_path not in (None, "last", "best", "hpc") and Path(ckpt_path).is_file():
             from ..build import check_checkpoint_fits, read_checkpoint
 
-            check_checkpoint_fits(self.model, read_checkpoint(str(ckpt_path)), str(ckpt_path))
+            checkpoint = read_checkpoint(str(ckpt_path))
+            check_checkpoint_fits(self.model, checkpoint, str(ckpt_path))
+            if subcommand in ("validate", "test"):
+                _warn_on_trained_places(self.datamodule, "val" if subcommand == "validate" else "test", checkpoint, ckpt_path)
         return kwargs
+
+
+def _warn_on_trained_places(datamodule, split: str, checkpoint: dict, ckpt_path: str) -> None:
+    """A warning when the scored ``split`` holds places the checkpoint's model trained on."""
+    from ..evaluate import place_record
+
+    shared = place_record(datamodule, split, checkpoint)["shared_with_training"]
+    if shared:
+        warnings.warn(f"{ckpt_path} was trained on {', '.join(shared)}, which the {split} split scores: "
+                      "its numbers are not for unseen places", stacklevel=2)
 
 
 def run_lightning_cli(argv: list[str], run: bool = True) -> DeepI2PCLI:

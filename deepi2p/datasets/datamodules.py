@@ -9,7 +9,9 @@ the default collate.
 
 from __future__ import annotations
 
+import importlib
 import inspect
+import itertools
 import logging
 import os
 import warnings
@@ -19,7 +21,7 @@ from lightning.pytorch import LightningDataModule
 from lightning.pytorch.overrides.distributed import UnrepeatedDistributedSampler
 from torch.utils.data import DataLoader, Dataset
 
-from .kitti import KittiOdometry, overlapping_sequences, sequence_names
+from .kitti import KittiOdometry, overlapping_sequences, sequence_names, split_sequence
 from .kitti_io import DatasetError
 from .oxford import Oxford, read_traversal_list
 from ..components import as_instance
@@ -41,6 +43,7 @@ log = logging.getLogger(__name__)
 KITTI_TRAIN = ["00", "01", "02", "03", "04", "05", "06", "07"]
 KITTI_VAL = ["08"]
 KITTI_TEST = ["09", "10"]
+SPLITS = ("train", "val", "test")
 
 
 # what KittiDataModule gives its datasets itself (the split, its sequences, its draws)
@@ -78,37 +81,70 @@ class _PairDataModule(LightningDataModule):
         if isinstance(self.hparams.get("photometric"), PhotometricAugmentation):
             self.hparams["photometric"] = self._hparams_initial["photometric"] = self.hparams["photometric"].config()
 
+    # sequence (or traversal) -> place, for those that show the place of another; see `place`
+    place_map: dict[str, str] = {}
+
     def _make(self, split: str) -> Dataset:
         raise NotImplementedError
 
-    def shared_frames(self) -> list[str]:
-        """What the validation split shares with the test split (sequences or
-        traversals, by name): empty when they are apart."""
+    def split_names(self, split: str) -> list[str]:
+        """The sequences (or traversals) of ``split``, by name (a KITTI name
+        may select frames: ``"00:4-7"``); empty for a split of none."""
         raise NotImplementedError
 
+    def place(self, name: str) -> str:
+        """The place a split's sequence (or traversal) shows: its folder's
+        own, unless :attr:`place_map` declares it the place of another."""
+        folder = split_sequence(name)[0]
+        return self.place_map.get(folder, folder)
+
+    def places(self, split: str) -> list[str]:
+        """The places of ``split`` as ``<root folder>/<place>``: what a
+        checkpoint's training split and a scored split are compared by
+        (:func:`training_places`)."""
+        return sorted({f"{Path(self.root).resolve().name}/{self.place(name)}" for name in self.split_names(split)})
+
+    def split_overlaps(self) -> list[str]:
+        """What the train / val / test splits share, one phrase per pair of
+        splits that share a frame or a place: empty when all three are apart."""
+        names = {split: self.split_names(split) for split in SPLITS}
+        found = []
+        for a, b in itertools.combinations(SPLITS, 2):
+            frames = overlapping_sequences(names[a], names[b])
+            places = sorted({self.place(n) for n in names[a]} & {self.place(n) for n in names[b]})
+            if frames:
+                found.append(f"{a} and {b} share frames of {', '.join(frames)}")
+            elif places:
+                found.append(f"{a} and {b} share the place of {', '.join(places)}")
+        return found
+
     def check_splits(self, stage: str | None) -> None:
-        """Validation and test must not share frames: choosing checkpoints on
-        the test split would report a chosen number as a test. An error when
-        fitting (validation then chooses), a warning otherwise (scoring a
-        checkpoint on any folder stays allowed)."""
-        shared = self.shared_frames()
+        """Training, validation and test must not share a frame or a place: a
+        checkpoint chosen on a place it trained on, or a test of a place it
+        trained or was chosen on, reports a number for places it has seen. An
+        error when fitting, a warning otherwise (scoring a checkpoint on any
+        folder stays allowed)."""
+        shared = self.split_overlaps()
         if not shared:
             return
-        message = (f"{self.root}: the validation split shares {', '.join(shared)} with the test split; "
-                   "validate on frames held back from both training and test")
+        message = (f"{self.root}: the {'; the '.join(shared)}; keep training, validation and test on "
+                   "places of their own (a data module's `places` declares sequences that show one place)")
         if stage == "fit":
             raise DatasetError(message)
         warnings.warn(message, stacklevel=2)
 
     def setup(self, stage: str | None = None) -> None:
-        if stage in ("fit", "validate"):
-            self.check_splits(stage)
+        self.check_splits(stage)
         splits = {"fit": ["train", "val"], "validate": ["val"], "test": ["test"], "predict": ["test"]}
         for split in splits.get(stage, ["train", "val", "test"]):
-            if split not in self.datasets:
+            if split not in self.datasets and self.split_names(split):
                 self.datasets[split] = self._make(split)
 
-    def _loader(self, split: str, shuffle: bool) -> DataLoader:
+    def _loader(self, split: str, shuffle: bool) -> DataLoader | list:
+        if not self.split_names(split):
+            if split == "train":
+                raise DatasetError(f"{self.root}: no training sequences given")
+            return []  # a split of none: Lightning runs no loop over it
         if split not in self.datasets:
             self.datasets[split] = self._make(split)
         dataset = self.datasets[split]
@@ -161,6 +197,9 @@ class KittiDataModule(_PairDataModule):
             ``draws``): e.g. 4 for the 8 frames of the shared real sample.
         photometric: exposure, white balance, blur, noise, JPEG and cut-out of
             training images (:class:`PhotometricAugmentation`), ``None``: none.
+        places: sequences that show the place of another, by folder name
+            (``{"06": "01"}``: 06 is where 01 is); every other sequence is a
+            place of its own. No two splits may share a place.
         dataset: every split's :class:`~deepi2p.datasets.kitti.KittiOdometry`
             settings, by name, with its defaults: ``pairing`` (``nearby``, the
             paper's, or ``same_frame``), ``cameras``, ``max_translation``,
@@ -183,12 +222,14 @@ class KittiDataModule(_PairDataModule):
         num_workers: int = 4,
         eval_draws: int = 1,
         photometric: PhotometricAugmentation | None = None,
+        places: dict[str, str] | None = None,
         **dataset,
     ) -> None:
         super().__init__(batch_size, num_workers, photometric)
         self._save_settings()
         self.root = root
         self.eval_draws = eval_draws
+        self.place_map = dict(zip(sequence_names(list(places)), sequence_names(list(places.values())))) if places else {}
         self.sequences = {
             "train": sequence_names(train_sequences), "val": sequence_names(val_sequences), "test": sequence_names(test_sequences),
         }  # fmt: skip
@@ -203,8 +244,8 @@ class KittiDataModule(_PairDataModule):
         """The datasets' settings in effect: the given ones over KittiOdometry's defaults."""
         return {**_DATASET_DEFAULTS, **self.dataset}
 
-    def shared_frames(self) -> list[str]:
-        return overlapping_sequences(self.sequences["val"], self.sequences["test"])
+    def split_names(self, split: str) -> list[str]:
+        return self.sequences[split]
 
     def _make(self, split: str) -> KittiOdometry:
         draws = 1 if split == "train" else self.eval_draws
@@ -229,7 +270,8 @@ class SyntheticDataModule(KittiDataModule):
             nothing but the reported numbers. Each sequence is its own street
             grid, so the three splits share no street. With fewer than three
             sequences, the last one's first half of frames validates and its
-            second half tests.
+            second half tests: one street, which evaluation allows and
+            ``fit`` refuses.
         cameras: camera 2 (left) by default; ``[2, 3]`` also renders and pairs
             the right colour camera (``deepi2p synth --cameras 2 3``).
         realism: generate the world with KITTI's camera and lidar response
@@ -244,7 +286,7 @@ class SyntheticDataModule(KittiDataModule):
     def __init__(
         self,
         root: str = "data/synthetic",
-        num_sequences: int = 2,
+        num_sequences: int = 3,
         frames: int = 100,
         world_seed: int = 0,
         train_sequences: list[str | int] | None = None,
@@ -374,13 +416,24 @@ class OxfordDataModule(_PairDataModule):
             on_error=on_error,
         )
 
-    def shared_frames(self) -> list[str]:
-        def names(split: str) -> list[str]:
-            given = self.traversals[split]
-            path = Path(self.root) / f"{split}.txt"
-            return given if given is not None else read_traversal_list(path) if path.is_file() else []
-
-        return sorted(set(names("val")) & set(names("test")))
+    def split_names(self, split: str) -> list[str]:
+        given = self.traversals[split]
+        path = Path(self.root) / f"{split}.txt"
+        return given if given is not None else read_traversal_list(path) if path.is_file() else []
 
     def _make(self, split: str) -> Oxford:
         return Oxford(self.root, split=split, traversals=self.traversals[split], **self.options)
+
+
+def training_places(checkpoint: dict) -> list[str] | None:
+    """The places a ``deepi2p fit`` checkpoint's last training split covered
+    (:meth:`_PairDataModule.places` of the data module its settings rebuild),
+    or None when the checkpoint records no data module. Weights it started
+    from (``InitWeights``) trained elsewhere too, which this does not follow."""
+    settings = checkpoint.get("datamodule_hyper_parameters") or {}
+    module_name, _, class_name = str(settings.get("_class_path", "")).rpartition(".")
+    if not module_name:
+        return None
+    data_class = getattr(importlib.import_module(module_name), class_name)
+    module = data_class(**{key: value for key, value in settings.items() if not key.startswith("_")})
+    return module.places("train")
