@@ -172,8 +172,8 @@ def test_gt_icp_registers_only_what_the_true_pose_puts_in_view(tiny_world):
     pose, _ = GroundTruthICP()(scan, target, truth, K, size)
     assert _pose_error(pose, truth)[0] < 0.1
     # all of the scan against the view alone: the surroundings pull the pose away
-    pose, _ = GroundTruthICP(max_distances=(5.0, 2.0, 1.0), visible_only=False)(scan, target, truth, K, size)
-    assert _pose_error(pose, truth)[0] > 0.3
+    pose, _ = GroundTruthICP(max_distances=(5.0, 2.0, 1.0), visible_only=False, min_fitness=0.0)(scan, target, truth, K, size)
+    assert _pose_error(pose, truth)[0] > 0.3 and not np.array_equal(pose, np.eye(4))
 
 
 def test_gt_icp_that_finds_nothing_fails_at_the_identity_not_at_its_true_start(tiny_world):
@@ -184,11 +184,15 @@ def test_gt_icp_that_finds_nothing_fails_at_the_identity_not_at_its_true_start(t
     camera = scan @ truth[:3, :3].T + truth[:3, 3]
     pose, fitness = GroundTruthICP()(scan, camera + [100.0, 0, 0], truth, K, size)
     assert fitness == 0.0 and np.array_equal(pose, np.eye(4))
-    # the same registration solved, then refused below a minimum fitness
+    # the same registration solved, then refused below a minimum fitness (the default's 0.45)
     pose, fitness = GroundTruthICP()(scan, camera, truth, K, size)
     assert fitness > 0.9 and _pose_error(pose, truth)[0] < 0.05
-    pose, refused = GroundTruthICP(min_fitness=0.999)(scan, camera + np.random.default_rng(0).normal(0, 0.3, camera.shape), truth, K, size)
-    assert refused < 0.999 and np.array_equal(pose, np.eye(4))
+    visible = frustum_labels(torch.from_numpy(scan), torch.from_numpy(truth), torch.from_numpy(K), size).numpy()
+    part = camera[visible][camera[visible][:, 0] > np.quantile(camera[visible][:, 0], 0.75)]  # a quarter of the view
+    pose, low = GroundTruthICP(min_fitness=0.0)(scan, part, truth, K, size)
+    assert 0.0 < low < 0.45 and not np.array_equal(pose, np.eye(4))
+    pose, refused = GroundTruthICP()(scan, part, truth, K, size)
+    assert refused == low and np.array_equal(pose, np.eye(4))
     with pytest.raises(ValueError, match="min_fitness"):
         GroundTruthICP(min_fitness=1.5)
 

@@ -140,12 +140,13 @@ class GroundTruthICP(CloudRegistration):
             pose along the street, metres from the true one (benchmarks/RESULTS.md,
             "Table 1: the other families").
         min_fitness: the least share of the source points with a target
-            point within the last stage's distance for a solved registration
-            (benchmarks/RESULTS.md, "GT-ICP's minimum fitness").
+            point within the last stage's distance for a solved registration:
+            0.45 classifies the most validation registrations rightly as
+            solved or not (benchmarks/RESULTS.md, "GT-ICP's minimum fitness").
     """
 
     def __init__(self, max_distances: tuple[float, ...] = (1.0, 0.5), iterations: int = 30, visible_only: bool = True,
-                 min_fitness: float = 0.0) -> None:
+                 min_fitness: float = 0.45) -> None:
         if not 0.0 <= min_fitness <= 1.0:
             raise ValueError(f"min_fitness is a share of points in [0, 1], got {min_fitness}")
         self.max_distances = tuple(max_distances)
