@@ -4,7 +4,8 @@ Runs mutmut (``pip install mutmut``) over ``deepi2p/geometry/`` and the
 solvers the models register with: ``deepi2p/solvers/core.py`` (the residuals,
 their Jacobian, ``FrustumProblem``, the Levenberg-Marquardt loop, the starts
 and the selection), ``inverse_projection.py``, ``grid_pnp.py`` and
-``reclassify.py``; each mutant is tested by the fast tests that cover it
+``reclassify.py``, and the cloud registrations of the depth baselines
+(``clouds.py``: GT-ICP, ISS + FPFH RANSAC); each mutant is tested by the fast tests that cover it
 (mutmut picks them from a first coverage run of ``--tests``). A mutant whose
 tests run past 5 times their unmutated time is counted apart ("timeout"),
 neither killed nor alive. The repository is copied into ``--workdir`` first, so the
@@ -36,17 +37,24 @@ import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-SOLVERS = ("core", "inverse_projection", "grid_pnp", "reclassify")
+SOLVERS = ("core", "inverse_projection", "grid_pnp", "reclassify", "clouds")
 MUTATED = ["deepi2p/geometry/*", *(f"deepi2p/solvers/{name}.py" for name in SOLVERS)]
 # mutmut's names of the mutants scored (fnmatch patterns)
 MUTANTS = ["deepi2p.geometry.*", *(f"deepi2p.solvers.{name}.*" for name in SOLVERS)]
 KILLED = ("killed", "segfault", "caught by type check")
 TIMED_OUT = ("timeout",)
 NOT_KILLED = ("survived", "no tests", "suspicious")
-# the fast tests of the geometry and the solvers, and the model tests of the re-classification passes and of RANSAC EPnP on matches
+# the fast tests of the geometry and the solvers, the model tests of the re-classification passes, of RANSAC
+# EPnP on matches and of the per-pair errors recomputed from the poses, and the cloud registrations' tests
+DEPTH_TESTS = ("test_icp_started_at_the_true_pose_stays_there", "test_gt_icp_registers_only_what_the_true_pose_puts_in_view",
+               "test_gt_icp_that_finds_nothing_fails_at_the_identity_not_at_its_true_start",
+               "test_an_unsolved_gt_icp_pair_enters_the_row_and_the_summary_at_the_identity",
+               "test_feature_ransac_finds_the_pose_through_outliers_from_any_start")
 TESTS = ["tests/test_geometry.py", "tests/test_solvers.py", "tests/test_robust_solvers.py",
          "tests/test_models.py::test_reclassify_passes_undo_a_classifier_pulled_towards_the_identity",
-         "tests/test_matchnet.py::test_pnp_ransac_recovers_the_pose_through_40_percent_wrong_matches"]
+         "tests/test_models.py::test_the_per_pair_rows_and_the_summary_recompute_from_the_pairs_poses",
+         "tests/test_matchnet.py::test_pnp_ransac_recovers_the_pose_through_40_percent_wrong_matches",
+         *(f"tests/test_depth_baselines.py::{name}" for name in DEPTH_TESTS)]
 # a mutant whose tests take 5 times their unmutated time (plus 1 s) is a timeout (mutmut's default: 15)
 TIMEOUT_MULTIPLIER = 5.0
 
@@ -154,13 +162,17 @@ def main() -> int:
     print(f"mutated: {', '.join(MUTATED)}; tests: {' '.join(args.tests)} (not slow)")
     print("| file | mutants | checked | killed | timed out | not killed | score (95% interval) |\n|---|---|---|---|---|---|---|")
     modules = sorted({module(name) for name in status})
+    weighted = 0.0
     for label, names in [*((m, [n for n in status if module(n) == m]) for m in modules), ("all", list(status))]:
         states = [status[n] for n in names]
         killed, timed_out, alive = (sum(s in group for s in states) for group in (KILLED, TIMED_OUT, NOT_KILLED))
         total = sum(module(n) == label or label == "all" for n in every)
         low, high = wilson(killed, killed + alive)
+        if label != "all":
+            weighted += total / len(every) * killed / max(killed + alive, 1)
         print(f"| {label} | {total} | {len(states)} | {killed} | {timed_out} | {alive} | "
               f"{killed / max(killed + alive, 1):.1%} ({low:.1%}-{high:.1%}) |")
+    print(f"weighted by the files' mutant counts: {weighted:.1%} (the 'all' row pools the samples, each file alike)")
     left = sum(s not in (*KILLED, *TIMED_OUT, *NOT_KILLED) for s in status.values())
     print(f"score: killed / (killed + not killed), timeouts apart; {left} not checked"
           f" ({(time.perf_counter() - start) / 60:.1f} min)")
