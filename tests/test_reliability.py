@@ -744,7 +744,7 @@ def fit_config(tmp_path: Path, world: Path, every_n_steps: int, max_steps: int, 
     config["trainer"]["callbacks"] = [{"class_path": "deepi2p.callbacks.ModelCheckpoint",
                                        "init_args": {"every_n_train_steps": every_n_steps, "save_last": True,
                                                      "filename": "step-{step}"}}]
-    config["data"]["init_args"].update(root=str(world), num_sequences=2, batch_size=batch_size, num_workers=0)
+    config["data"]["init_args"].update(root=str(world), num_sequences=3, batch_size=batch_size, num_workers=0)
     config["data"]["init_args"]["preprocessing"]["num_points"] = 1024
     path = tmp_path / "fit.yaml"
     path.write_text(yaml.safe_dump(config))
@@ -879,7 +879,7 @@ def test_two_process_ddp_validation_equals_one_process(tmp_path):
     # in both runs (batched float sums differ in the last bits with the batch)
     from deepi2p.synth import generate
 
-    world = generate(tmp_path / "world", sequences=2, frames=5, seed=3, progress=False)
+    world = generate(tmp_path / "world", sequences=3, frames=5, seed=3, progress=False)
     train = tmp_path / "train"
     train.mkdir()
     # float32 throughout: CPU bf16 kernels round differently with the thread
