@@ -1,10 +1,11 @@
-# Fine-tuning the shipped weights (weights/deepi2p_synthetic.ckpt) on real
+# Fine-tuning the shipped weights (deepi2p/weights/deepi2p_synthetic.ckpt) on real
 # KITTI frames, on configs/synthetic_paper.yaml (the same network and the
 # paper's protocol: yaw +-pi, +-10 m, same-frame pairs, as KITTI-layout folders
-# without poses have). InitWeights loads the shipped weights before the first
-# step; a tenth of their learning rate. Name the training and the validation
-# sequences of your folder; nothing is chosen on the validation run here (the
-# last checkpoint is kept), so it may be a training sequence.
+# without poses have). InitWeights loads the shipped weights (`shipped`: the
+# installed package's file, from any directory) before the first step; a
+# tenth of their learning rate. Name the training and the validation sequences
+# of your folder; nothing is chosen on the validation run here (the last
+# checkpoint is kept), so it may be a training sequence.
 #   deepi2p fit --config configs/synthetic_paper.yaml --config configs/shipped_finetune.yaml \
 #     --data.init_args.root ROOT --data.init_args.train_sequences '[00,01]' \
 #     --data.init_args.val_sequences '[02]' --data.init_args.test_sequences '[03]'
@@ -29,7 +30,7 @@ trainer:
     # last, so that --trainer.callbacks.init_args.checkpoint names its weights
     - class_path: deepi2p.callbacks.InitWeights
       init_args:
-        checkpoint: weights/deepi2p_synthetic.ckpt
+        checkpoint: shipped
 model:
   init_args:
     schedule:

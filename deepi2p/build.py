@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import io
 from dataclasses import dataclass
+from importlib import resources
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -41,9 +42,10 @@ class UserError(Exception):
     """Bad input from the user: printed as one line, exit status 2."""
 
 
-# The weights the repository ships (trained on the synthetic world alone):
-# what `deepi2p evaluate` and `deepi2p register` use when given no checkpoint.
-SHIPPED_WEIGHTS = Path(__file__).resolve().parent.parent / "weights" / "deepi2p_synthetic.ckpt"
+# The weights installed with the package (trained on the synthetic world alone):
+# what `deepi2p evaluate` and `deepi2p register` use when given no checkpoint,
+# and InitWeights' checkpoint "shipped". Package data, so a wheel has them too.
+SHIPPED_WEIGHTS = Path(resources.files(__package__) / "weights" / "deepi2p_synthetic.ckpt")
 # SyntheticDataModule's settings of the world it generates, which KittiDataModule has not
 _WORLD_SETTINGS = ("num_sequences", "frames", "world_seed", "realism", "clutter_density")
 

@@ -15,6 +15,7 @@ from lightning.pytorch.callbacks import BasePredictionWriter, TQDMProgressBar
 from lightning.pytorch.loggers import WandbLogger
 
 from .atomic import write_atomic
+from .build import SHIPPED_WEIGHTS
 from .figures import classification_figure, error_histograms, solver_iterations_figure
 
 
@@ -201,7 +202,9 @@ class InitWeights(Callback):
     fit starts from scratch; a run resumed with ``--ckpt_path`` keeps its own.
 
     Args:
-        checkpoint: a ``.ckpt`` of the same model class and configuration.
+        checkpoint: a ``.ckpt`` of the same model class and configuration, or
+            ``shipped``: the weights installed with the package
+            (:data:`deepi2p.build.SHIPPED_WEIGHTS`), found from any directory.
     """
 
     def __init__(self, checkpoint: str) -> None:
@@ -210,7 +213,7 @@ class InitWeights(Callback):
     def on_fit_start(self, trainer: Trainer, pl_module: LightningModule) -> None:
         if trainer.ckpt_path is not None or trainer.global_step > 0:
             return
-        path = Path(self.checkpoint)
+        path = SHIPPED_WEIGHTS if self.checkpoint == "shipped" else Path(self.checkpoint)
         if not path.is_file():
             raise FileNotFoundError(f"InitWeights: {path}: checkpoint not found")
         state = torch.load(path, map_location=pl_module.device, weights_only=False).get("state_dict")

@@ -137,7 +137,7 @@ def test_the_finetuning_overlay_builds_the_network_the_shipped_weights_fit(capsy
               "--print_config"])
     config = yaml.safe_load(capsys.readouterr().out)
     init = [c["init_args"]["checkpoint"] for c in config["trainer"]["callbacks"] if c["class_path"].endswith("InitWeights")]
-    assert init == ["weights/deepi2p_synthetic.ckpt"] and config["data"]["class_path"].endswith("KittiDataModule")
+    assert init == ["shipped"] and config["data"]["class_path"].endswith("KittiDataModule")
     with without_pretrained_weights():
         model = instantiate_class((), config["model"])
     check_checkpoint_fits(model, read_checkpoint(str(SHIPPED_WEIGHTS)), str(SHIPPED_WEIGHTS))

@@ -171,6 +171,19 @@ def test_init_weights_loads_another_runs_network_once(tmp_path):
         InitWeights(str(tmp_path / "missing.ckpt")).on_fit_start(fresh, target)
 
 
+def test_init_weights_shipped_names_the_installed_weights_from_any_directory(tmp_path, monkeypatch):
+    from deepi2p import callbacks
+
+    source, target = _Net(), _Net()
+    torch.save({"state_dict": source.state_dict()}, tmp_path / "installed.ckpt")
+    monkeypatch.setattr(callbacks, "SHIPPED_WEIGHTS", tmp_path / "installed.ckpt")
+    (tmp_path / "elsewhere").mkdir()
+    monkeypatch.chdir(tmp_path / "elsewhere")
+    target.device = torch.device("cpu")
+    InitWeights("shipped").on_fit_start(SimpleNamespace(ckpt_path=None, global_step=0), target)
+    torch.testing.assert_close(target.layer.weight, source.layer.weight)
+
+
 def test_domain_statistics_find_the_rings_of_a_scan(kitti_sample, tiny_world, tmp_path):
     spec = importlib.util.spec_from_file_location("domain_stats", Path(__file__).parents[1] / "benchmarks" / "domain_stats.py")
     stats = importlib.util.module_from_spec(spec)

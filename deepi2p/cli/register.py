@@ -50,8 +50,8 @@ def build_parser() -> ArgumentParser:
     parser.add_argument("--calib", type=str, required=True, help="KITTI calib.txt, or 9 numbers (K) / 12 numbers (P)")
     parser.add_argument("--camera", type=int, default=2, help="which P<camera> of a KITTI calib.txt")
     parser.add_argument("--ckpt", type=Optional[str], default=None,
-                        help="DeepI2P checkpoint of `deepi2p fit` (default: the shipped weights/deepi2p_synthetic.ckpt, "
-                        "trained on the synthetic world alone)")
+                        help="DeepI2P checkpoint of `deepi2p fit` (default: the shipped weights, installed with the package "
+                        "as deepi2p/weights/deepi2p_synthetic.ckpt, trained on the synthetic world alone)")
     parser.add_subclass_arguments(
         PoseSolver, "solver", default=DEFAULT_SOLVER,
         help="the pose solver (default: the one the checkpoint validated best, else the KITTI / Oxford configs' "
