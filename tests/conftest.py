@@ -1,6 +1,7 @@
 import ipaddress
 import os
 import socket
+from collections import Counter
 from pathlib import Path
 
 import pytest
@@ -80,13 +81,44 @@ def shared_frames(root: Path, what: str) -> Path:
     return root
 
 
-@pytest.fixture(scope="session")
+# Fixtures of real data in ../shared: every test that uses one, directly or
+# through another fixture, is marked `real_data` (pytest -m real_data).
+REAL_DATA_FIXTURES: set[str] = set()
+
+
+def real_data_fixture(function):
+    """A session fixture that returns real data from ../shared (by
+    :func:`shared_frames`, so CI fails where it is missing): the tests that use
+    it are marked ``real_data`` and counted in the run's summary. A test that
+    reads ../shared without such a fixture takes ``@pytest.mark.real_data``."""
+    REAL_DATA_FIXTURES.add(function.__name__)
+    return pytest.fixture(scope="session")(function)
+
+
+def pytest_collection_modifyitems(items):
+    for item in items:
+        if REAL_DATA_FIXTURES.intersection(item.fixturenames):
+            item.add_marker(pytest.mark.real_data)
+
+
+def pytest_terminal_summary(terminalreporter, config):
+    # Before pytest's own last line (CI reads that one): how many real-data
+    # tests ran, so a run that skipped them all says so.
+    if config.option.collectonly:
+        return
+    counts = {"passed": 0, "skipped": 0} | Counter(
+        category for category, reports in terminalreporter.stats.items() if category
+        for report in reports if "real_data" in getattr(report, "keywords", {}))
+    terminalreporter.write_line("real-data tests: " + ", ".join(f"{n} {category}" for category, n in counts.items()))
+
+
+@real_data_fixture
 def kitti_sample() -> Path:
     """The shared eight real KITTI frames (../shared/data/kitti_real_sample)."""
     return shared_frames(KITTI_SAMPLE, "real KITTI sample")
 
 
-@pytest.fixture(scope="session")
+@real_data_fixture
 def kitti_dev() -> Path:
     """The shared 21 real KITTI frames of 20 places (../shared/data/kitti_real_dev):
     one sequence per place, no poses."""
