@@ -1,11 +1,12 @@
-# Fine-tuning the shipped weights (weights/deepi2p_synthetic.ckpt) on real
+# Fine-tuning the shipped weights (deepi2p/weights/deepi2p_synthetic.ckpt) on real
 # KITTI frames, on configs/synthetic_paper.yaml (the same network and the
 # paper's protocol: yaw +-pi, +-10 m, same-frame pairs, as KITTI-layout folders
-# without poses have). InitWeights loads the shipped weights before the first
-# step; a tenth of their learning rate. Name the training sequences of your
-# folder; nothing is chosen here (the last checkpoint is kept), so nothing
-# validates by default, and a validation or test sequence must be a place of
-# its own (`places` declares sequences that show one place).
+# without poses have). InitWeights loads the shipped weights (`shipped`: the
+# installed package's file, from any directory) before the first step; a
+# tenth of their learning rate. Name the training sequences of your folder;
+# nothing is chosen here (the last checkpoint is kept), so nothing validates
+# by default, and a validation or test sequence must be a place of its own
+# (`places` declares sequences that show one place).
 #   deepi2p fit --config configs/synthetic_paper.yaml --config configs/shipped_finetune.yaml \
 #     --data.init_args.root ROOT --data.init_args.train_sequences '[00,01]'
 trainer:
@@ -29,7 +30,7 @@ trainer:
     # last, so that --trainer.callbacks.init_args.checkpoint names its weights
     - class_path: deepi2p.callbacks.InitWeights
       init_args:
-        checkpoint: weights/deepi2p_synthetic.ckpt
+        checkpoint: shipped
 model:
   init_args:
     schedule:
