@@ -84,8 +84,7 @@ ROWS: dict[str, Rerun | Trained] = {
     "oracle-sample": Rerun(("--data.init_args.root", SAMPLE, "--data.init_args.test_sequences", "[00]"), oracle=True),
     "finetuned-A-14-20": Rerun(
         ("--data.init_args.root", DEV, "--data.init_args.test_sequences", PLACES_14_20),
-        fine_tune=("--data.init_args.train_sequences", FOLD_A, "--data.init_args.val_sequences", "[21]",
-                   "--data.init_args.test_sequences", "[07,08,09,10,11,12,13]", "--trainer.limit_val_batches", "0"),
+        fine_tune=("--data.init_args.train_sequences", FOLD_A),
     ),
     "nearby-invproj2d": Trained(
         "705b01a", "deepi2p fit --config configs/synthetic_paper.yaml --config configs/synthetic_paper_nearby.yaml"),
