@@ -77,9 +77,10 @@ def build(world: Path, sequence: str, out: Path, args) -> np.ndarray:
 def score(folder: Path, truth: np.ndarray) -> dict:
     with (folder / "registrations.csv").open() as file:
         rows = list(csv.DictReader(file))
-    predicted, true = [], []
+    predicted, true, solved = [], [], []
     for row, G in zip(rows, truth):
         report = json.loads((folder / row["json"]).read_text())
+        solved.append(report["success"])
         at_near = np.eye(4)
         at_near[:3, 3] = report["near"]
         predicted.append(np.array(report["pose"]) @ at_near)
@@ -87,7 +88,8 @@ def score(folder: Path, truth: np.ndarray) -> dict:
     errors = registration_errors(torch.from_numpy(np.stack(predicted)), torch.from_numpy(np.stack(true)))
     rte, rre = errors["rte"].numpy(), errors["rre"].numpy()
     seconds = np.mean([float(row["seconds"]) for row in rows])
-    return {"n": len(rows), "success": registration_success(errors["rte"], errors["rre"]).float().mean().item(),
+    success = registration_success(errors["rte"], errors["rre"], solved=torch.tensor(solved))
+    return {"n": len(rows), "success": success.float().mean().item(),
             "rte": (rte.mean(), np.median(rte)), "rre": (rre.mean(), np.median(rre)), "solve_s": seconds}  # fmt: skip
 
 

@@ -73,7 +73,7 @@ def run_solver(solver, problems: list[dict], device: torch.device, labels_key: s
         errors = registration_errors(result.pose.cpu(), p["G_gt"][None])
         rte.append(errors["rte"].item())
         rre.append(errors["rre"].item())
-        ok.append(bool(registration_success(errors["rte"], errors["rre"]).item()))
+        ok.append(bool(registration_success(errors["rte"], errors["rre"], solved=result.success.cpu()).item()))
         costs.append(result.cost.item())
     return {"rte": rte, "rre": rre, "ok": ok, "seconds": seconds, "cost": costs}
 

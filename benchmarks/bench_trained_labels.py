@@ -153,7 +153,7 @@ def main() -> None:
         solver = InverseProjectionSolver(**{**PAPER_COST, **every[name], "dof": args.dof})
         labels = data["grid"] if solver.grid_cells else data["prob"]
         wrapped = Reclassified(solver, args.reclassify, args.reclassify_radius) if keep_inputs else None
-        poses, start = [], time.perf_counter()
+        poses, solved, start = [], [], time.perf_counter()
         for i in range(0, n, args.batch_size):
             items = slice(i, i + args.batch_size)
             if keep_inputs:
@@ -163,10 +163,11 @@ def main() -> None:
             else:
                 result = solver(data["points"][items], labels[items], data["K"][items], data["image_size"])
             poses.append(result.pose)
+            solved.append(result.success.cpu())
         seconds = (time.perf_counter() - start) / n
         errors = registration_errors(torch.cat(poses), data["G_gt"])
         rte, rre = errors["rte"].numpy(), errors["rre"].numpy()
-        success = registration_success(errors["rte"], errors["rre"]).float().mean().item()
+        success = registration_success(errors["rte"], errors["rre"], solved=torch.cat(solved)).float().mean().item()
         print(f"| {name} | {success:.1%} | {rte.mean():.2f} / {np.median(rte):.2f} | {rre.mean():.2f} / {np.median(rre):.2f} | {seconds:.2f} |", flush=True)
 
 
