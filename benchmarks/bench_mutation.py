@@ -49,7 +49,9 @@ NOT_KILLED = ("survived", "no tests", "suspicious")
 DEPTH_TESTS = ("test_icp_started_at_the_true_pose_stays_there", "test_gt_icp_registers_only_what_the_true_pose_puts_in_view",
                "test_gt_icp_that_finds_nothing_fails_at_the_identity_not_at_its_true_start",
                "test_an_unsolved_gt_icp_pair_enters_the_row_and_the_summary_at_the_identity",
-               "test_feature_ransac_finds_the_pose_through_outliers_from_any_start")
+               "test_feature_ransac_finds_the_pose_through_outliers_from_any_start",
+               "test_iss_keypoints_are_open3ds_by_index_and_the_most_salient_first",
+               "test_cloud_registrations_fail_at_the_identity_on_clouds_too_small_to_register")
 TESTS = ["tests/test_geometry.py", "tests/test_solvers.py", "tests/test_robust_solvers.py",
          "tests/test_models.py::test_reclassify_passes_undo_a_classifier_pulled_towards_the_identity",
          "tests/test_models.py::test_the_per_pair_rows_and_the_summary_recompute_from_the_pairs_poses",

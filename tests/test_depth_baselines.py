@@ -18,7 +18,7 @@ from deepi2p.datasets.files import read_depth
 from deepi2p.geometry import frustum_labels
 from deepi2p.models import DepthNet, MonoDepthRegistration
 from deepi2p.models.depth import back_project, depth_errors, photometric_loss
-from deepi2p.solvers import FeatureRANSAC, FeatureSettings, GroundTruthICP
+from deepi2p.solvers import FeatureRANSAC, FeatureSettings, GroundTruthICP, iss_keypoints
 from deepi2p.synth import generate
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
@@ -215,6 +215,47 @@ def test_an_unsolved_gt_icp_pair_enters_the_row_and_the_summary_at_the_identity(
     summary = model.registration_results["test"]["GT-ICP"]
     assert summary["rte_mean"] == pytest.approx(sum(truth_offset) / 2) and summary["success_rate"] == 0.0
     assert summary["failure_rate"] == 1.0
+
+
+def test_iss_keypoints_are_open3ds_by_index_and_the_most_salient_first(tiny_world):
+    from scipy.spatial import cKDTree
+
+    from deepi2p.solvers.clouds import open3d, point_cloud
+
+    scan = _scan(tiny_world)
+    points = np.asarray(point_cloud(scan).voxel_down_sample(0.5).points)
+    index = iss_keypoints(points, 1.5, 1.5)
+    found = np.asarray(open3d().geometry.keypoint.compute_iss_keypoints(
+        point_cloud(points), salient_radius=1.5, non_max_radius=1.5, min_neighbors=5).points)
+    assert index.dtype == np.int64 and len(index) == len(found) > 20
+    assert np.array_equal(points[index], found)  # indices into the cloud, in Open3D's order
+    # at most k: the k of smallest-eigenvalue saliency over each keypoint's 1.5 m neighbourhood, most salient first
+    tree = cKDTree(points)
+    saliency = np.array([np.linalg.eigvalsh(np.cov(points[tree.query_ball_point(points[i], 1.5)].T))[0] for i in index])
+    top = iss_keypoints(points, 1.5, 1.5, max_keypoints=10)
+    assert np.array_equal(top, index[np.argsort(-saliency, kind="stable")[:10]])
+    assert np.array_equal(iss_keypoints(points, 1.5, 1.5, max_keypoints=len(index)), index)  # nothing to drop: as found
+    # min_neighbors reaches Open3D: more neighbours asked, fewer keypoints
+    assert 0 < len(iss_keypoints(points, 1.5, 1.5, min_neighbors=40)) < len(index)
+    # too few points for a neighbourhood: none
+    empty = iss_keypoints(points[:5], 1.5, 1.5)
+    assert empty.shape == (0,) and empty.dtype == np.int64
+
+
+def test_cloud_registrations_fail_at_the_identity_on_clouds_too_small_to_register(tiny_world):
+    scan = _scan(tiny_world)
+    truth = _pose(0.3, [1.0, 0.0, 2.0])
+    K, size = np.array([[60.0, 0, 64], [0, 60, 32], [0, 0, 1]]), (64, 128)
+    for source, target in ((scan, scan[:2]), (scan[:2], scan)):
+        pose, fitness = GroundTruthICP(visible_only=False)(source, target, truth, K, size)
+        assert fitness == 0.0 and np.array_equal(pose, np.eye(4))
+        pose, fitness = FeatureRANSAC()(source, target, truth, K, size)
+        assert fitness == 0.0 and np.array_equal(pose, np.eye(4))
+    # no correspondence is no solve, whatever the minimum
+    assert not GroundTruthICP(min_fitness=0.0).accepts(0.0) and GroundTruthICP(min_fitness=0.0).accepts(1e-6)
+    assert not GroundTruthICP().accepts(0.44) and GroundTruthICP().accepts(0.45)
+    # settings read from a config's mapping
+    assert FeatureRANSAC({"voxel_size": 0.3}).features == FeatureSettings(voxel_size=0.3)
 
 
 def test_feature_ransac_finds_the_pose_through_outliers_from_any_start(tiny_world):
