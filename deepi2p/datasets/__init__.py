@@ -6,8 +6,9 @@ the data settings (:class:`Preprocessing`, :class:`Augmentation`) once, in
 to these.
 """
 
-from .datamodules import KittiDataModule, OxfordDataModule, SyntheticDataModule
+from .datamodules import KittiDataModule, KittiRawDataModule, OxfordDataModule, SyntheticDataModule
 from .kitti import KittiOdometry
+from .kitti_raw import KittiRaw
 from .kitti_io import (
     DatasetError,
     camera_from_calib,
@@ -27,6 +28,8 @@ __all__ = [
     "DatasetError",
     "KittiDataModule",
     "KittiOdometry",
+    "KittiRaw",
+    "KittiRawDataModule",
     "Oxford",
     "OxfordDataModule",
     "Preprocessing",

@@ -21,6 +21,7 @@ from torch.utils.data import DataLoader, Dataset
 
 from .kitti import KittiOdometry, overlapping_sequences, sequence_names
 from .kitti_io import DatasetError
+from .kitti_raw import KittiRaw
 from .oxford import Oxford, read_traversal_list
 from ..components import as_instance
 from .photometric import PhotometricAugmentation
@@ -208,7 +209,30 @@ class KittiDataModule(_PairDataModule):
 
     def _make(self, split: str) -> KittiOdometry:
         draws = 1 if split == "train" else self.eval_draws
-        return KittiOdometry(self.root, self.sequences[split], split=split, draws=draws, **self.dataset)
+        return self.settings_of(self.root, self.sequences[split], split=split, draws=draws, **self.dataset)
+
+
+class KittiRawDataModule(KittiDataModule):
+    """KITTI raw drives read in place (:class:`~deepi2p.datasets.kitti_raw.KittiRaw`):
+    each split is a list of drive names, e.g. ``["2011_09_26_drive_0009_sync"]``
+    (``"2011_09_26_drive_0009_sync:0-20"``: frames 0 to 20 of it). Samples and
+    every other argument are :class:`KittiDataModule`'s; ``configs/kitti_raw.yaml``
+    names the drives of each split.
+
+    Args:
+        root: the folder of the date folders (``ROOT/2011_09_26/2011_09_26_drive_0009_sync/``).
+        train_sequences: drives of the training split.
+        val_sequences: drives of the validation split.
+        test_sequences: drives of the test split.
+        kwargs: every other argument of :class:`KittiDataModule` (``pairing``,
+            ``cameras``, ``preprocessing``, ...), by name.
+    """
+
+    settings_of = KittiRaw
+
+    def __init__(self, root: str, train_sequences: list[str], val_sequences: list[str], test_sequences: list[str], **kwargs) -> None:
+        super().__init__(root, train_sequences, val_sequences, test_sequences, **kwargs)
+        self._save_settings()
 
 
 class SyntheticDataModule(KittiDataModule):

@@ -203,7 +203,7 @@ class KittiOdometry(PairDataset):
         self.items = [
             (s, camera, position)
             for s, sequence in enumerate(self.sequences)
-            for camera in self.cameras
+            for camera in sequence.cameras
             for position in range(len(sequence.frames))
         ] * draws
 
@@ -287,15 +287,15 @@ class KittiOdometry(PairDataset):
             G_pc_cam = np.eye(4)
         cloud_frame = int(sequence.frames[position])
         image_frame = int(sequence.frames[image_position])
-        image_path = sequence.folder / f"image_{camera}" / f"{image_frame:06d}.png"
-        cloud_path = sequence.folder / "velodyne" / f"{cloud_frame:06d}.bin"
+        image_path = self.image_path(sequence, camera, image_frame)
+        cloud_path = self.scan_path(sequence, cloud_frame)
         depth_path = sequence.folder / f"depth_{camera}" / f"{image_frame:06d}.png"
         context, context_poses = self._context(sequence, camera, image_position)
         return RawPair(
-            image=lambda: self._cached(image_path, f"image_{camera}", image_frame, lambda: read_image(image_path)),
+            image=lambda: self._cached(sequence, f"image_{camera}", image_frame, lambda: read_image(image_path)),
             image_path=image_path,
             K=cam.K,
-            cloud=self._cached(cloud_path, f"cloud_{self._cloud_key()}", cloud_frame, lambda: self._cloud(sequence, position)),
+            cloud=self._cached(sequence, f"cloud_{self._cloud_key()}", cloud_frame, lambda: self._cloud(sequence, position)),
             cloud_to_camera=cam.velo_to_cam,
             cloud_path=cloud_path,
             G_pc_cam=G_pc_cam,
@@ -317,7 +317,7 @@ class KittiOdometry(PairDataset):
         for offset in self.context_offsets:
             other = position + offset if 0 <= position + offset < count else position - offset
             other = min(max(other, 0), count - 1)
-            path = sequence.folder / f"image_{camera}" / f"{int(sequence.frames[other]):06d}.png"
+            path = self.image_path(sequence, camera, int(sequence.frames[other]))
             readers.append((functools.partial(read_image, path), path))
             poses.append(np.linalg.inv(cam.poses[other]) @ cam.poses[position])
         return tuple(readers), np.stack(poses)
@@ -326,7 +326,7 @@ class KittiOdometry(PairDataset):
         """The scan of ``position`` with its accumulated neighbours, in the velodyne
         frame of that frame: ``(P, 4)`` float32."""
         frame = sequence.frames[position]
-        parts = [read_velodyne(sequence.folder / "velodyne" / f"{frame:06d}.bin")]
+        parts = [read_velodyne(self.scan_path(sequence, frame))]
         for offset in self.accumulation_offsets:
             other = np.searchsorted(sequence.frames, frame + offset)
             if other >= len(sequence.frames) or sequence.frames[other] != frame + offset:
@@ -334,23 +334,31 @@ class KittiOdometry(PairDataset):
             # velodyne_j -> cam0_j -> world -> cam0_i -> velodyne_i
             cam0_j_to_i = np.linalg.inv(sequence.cam0_poses[position]) @ sequence.cam0_poses[other]
             velo_j_to_i = np.linalg.inv(sequence.velo_to_cam0) @ cam0_j_to_i @ sequence.velo_to_cam0
-            scan = read_velodyne(sequence.folder / "velodyne" / f"{frame + offset:06d}.bin")
+            scan = read_velodyne(self.scan_path(sequence, frame + offset))
             parts.append(transform_cloud(velo_j_to_i, scan))
         return parts[0] if len(parts) == 1 else np.concatenate(parts)
 
     def _cloud_key(self) -> str:
         return hashlib.sha1(repr(self.accumulation_offsets).encode()).hexdigest()[:8]
 
-    def _cached(self, source: Path, kind: str, frame: int, load) -> np.ndarray:
+    def image_path(self, sequence: _Sequence, camera: int, frame: int) -> Path:
+        """The image of ``frame`` from colour camera ``camera`` (2 or 3)."""
+        return sequence.folder / f"image_{camera}" / f"{frame:06d}.png"
+
+    def scan_path(self, sequence: _Sequence, frame: int) -> Path:
+        """The velodyne scan of ``frame``."""
+        return sequence.folder / "velodyne" / f"{frame:06d}.bin"
+
+    def _cached(self, sequence: _Sequence, kind: str, frame: int, load) -> np.ndarray:
         if self.cache_dir is None:
             return load()
         root_key = hashlib.sha1(str(self.root.resolve()).encode()).hexdigest()[:8]
-        path = self.cache_dir / f"kitti_{root_key}" / source.parent.parent.name / kind / f"{frame:06d}.npy"
+        path = self.cache_dir / f"kitti_{root_key}" / sequence.name / kind / f"{frame:06d}.npy"
         if path.is_file():
             try:
                 return np.load(path)
             except (ValueError, OSError) as error:
-                log.warning("%s: unreadable cache entry (%s); reading %s again", path, error, source)
+                log.warning("%s: unreadable cache entry (%s); reading it again", path, error)
         array = load()
         save_atomic(path, array)
         return array

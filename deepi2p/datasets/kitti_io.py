@@ -46,9 +46,10 @@ def find_cause(error: BaseException, kinds: tuple[type[BaseException], ...]) -> 
     return None
 
 
-def read_velodyne(path: str | Path) -> np.ndarray:
-    """A scan ``(N, 4)`` float32 (x, y, z, reflectance, velodyne frame) from a ``.bin``."""
-    path = Path(path)
+def check_scan_size(path: Path) -> None:
+    """A :class:`DatasetError` unless ``path`` is a file of whole points (16
+    bytes each), without reading it: a reader checks every scan this way
+    before it serves one."""
     if not path.is_file():
         raise DatasetError(f"{path}: scan file not found")
     size = path.stat().st_size
@@ -58,6 +59,12 @@ def read_velodyne(path: str | Path) -> np.ndarray:
         raise DatasetError(
             f"{path}: {size} bytes is not a multiple of 16 (4 float32 per point): truncated or not a KITTI .bin"
         )
+
+
+def read_velodyne(path: str | Path) -> np.ndarray:
+    """A scan ``(N, 4)`` float32 (x, y, z, reflectance, velodyne frame) from a ``.bin``."""
+    path = Path(path)
+    check_scan_size(path)
     scan = np.fromfile(path, dtype=np.float32).reshape(-1, 4)
     # the low words of float64 values read as float32 are mostly denormal-sized
     # noise; real float32 lidar values are 0 or far above 1e-20
@@ -110,12 +117,17 @@ def camera_from_calib(calib: dict[str, np.ndarray], camera: int = 2, path: str |
     for needed in (key, "Tr"):
         if needed not in calib:
             raise DatasetError(f"{path}: no {needed} line (found {', '.join(sorted(calib)) or 'nothing'})")
-    P = calib[key]
+    return camera_from_projection(calib[key], np.vstack([calib["Tr"], [0.0, 0.0, 0.0, 1.0]]))
+
+
+def camera_from_projection(P: np.ndarray, velo_to_cam0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Intrinsics ``K (3, 3)`` of a rectified camera of projection ``P (3, 4)``
+    and the velodyne -> camera transform ``(4, 4)``, such that
+    ``K @ (T @ X)[:3] = P @ velo_to_cam0 @ X``."""
     K = P[:, :3].copy()
     T = np.eye(4)
     T[:3, 3] = np.linalg.solve(K, P[:, 3])
-    Tr = np.vstack([calib["Tr"], [0.0, 0.0, 0.0, 1.0]])
-    return K, T @ Tr
+    return K, T @ velo_to_cam0
 
 
 def read_poses(path: str | Path) -> np.ndarray:
