@@ -209,7 +209,7 @@ class KittiDataModule(_PairDataModule):
 
     def _make(self, split: str) -> KittiOdometry:
         draws = 1 if split == "train" else self.eval_draws
-        return self.settings_of(self.root, self.sequences[split], split=split, draws=draws, **self.dataset)
+        return KittiOdometry(self.root, self.sequences[split], split=split, draws=draws, **self.dataset)
 
 
 class KittiRawDataModule(KittiDataModule):
@@ -233,6 +233,10 @@ class KittiRawDataModule(KittiDataModule):
     def __init__(self, root: str, train_sequences: list[str], val_sequences: list[str], test_sequences: list[str], **kwargs) -> None:
         super().__init__(root, train_sequences, val_sequences, test_sequences, **kwargs)
         self._save_settings()
+
+    def _make(self, split: str) -> KittiRaw:
+        draws = 1 if split == "train" else self.eval_draws
+        return KittiRaw(self.root, self.sequences[split], split=split, draws=draws, **self.dataset)
 
 
 class SyntheticDataModule(KittiDataModule):

@@ -135,11 +135,6 @@ class KittiRaw(KittiOdometry):
     scan's size checked, so a bad drive fails before the first sample.
     """
 
-    def __init__(self, root: str | Path, sequences: list[str | int], **kwargs) -> None:
-        if kwargs.get("depth"):
-            raise ValueError("depth: KITTI raw drives have no depth maps in their layout")
-        super().__init__(root, sequences, **kwargs)
-
     def image_path(self, sequence: _Sequence, camera: int, frame: int) -> Path:
         return sequence.folder / f"image_0{camera}" / "data" / f"{frame:010d}.png"
 
@@ -147,6 +142,8 @@ class KittiRaw(KittiOdometry):
         return sequence.folder / "velodyne_points" / "data" / f"{frame:010d}.bin"
 
     def _open_sequence(self, spec: str) -> _Sequence:
+        if self.depth:
+            raise ValueError("depth: KITTI raw drives have no depth maps in their layout")
         name, frame_range = split_sequence(spec)
         match = DRIVE_NAME.fullmatch(name)
         if match is None:
