@@ -56,6 +56,7 @@ def no_network():
 
 KITTI_SAMPLE = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "kitti_real_sample"
 KITTI_DEV = KITTI_SAMPLE.with_name("kitti_real_dev")
+KITTI_RAW = KITTI_SAMPLE.with_name("kitti_raw_drive")
 
 
 @pytest.fixture
@@ -69,10 +70,11 @@ def one_thread():
     torch.set_num_threads(previous)
 
 
-def shared_frames(root: Path, what: str) -> Path:
-    """``root``, a folder of real KITTI frames in ../shared beside the checkout;
-    skipped when it is missing, but a failure under CI, which runs every real-data test."""
-    if not (root / "sequences" / "00" / "calib.txt").is_file():
+def shared_frames(root: Path, what: str, marker: str = "sequences/00/calib.txt") -> Path:
+    """``root``, a folder of real KITTI frames in ../shared beside the checkout
+    (holding the file ``marker``); skipped when it is missing, but a failure
+    under CI, which runs every real-data test."""
+    if not (root / marker).is_file():
         message = f"{what} not found at {root} (it lives in ../shared beside the checkout)"
         if os.environ.get("CI"):
             pytest.fail(f"{message}: CI runs every real-data test")
@@ -91,6 +93,13 @@ def kitti_dev() -> Path:
     """The shared 21 real KITTI frames of 20 places (../shared/data/kitti_real_dev):
     one sequence per place, no poses."""
     return shared_frames(KITTI_DEV, "real KITTI development frames")
+
+
+@pytest.fixture(scope="session")
+def kitti_raw_drive() -> Path:
+    """The shared 51 real frames of KITTI raw drive 2011_09_26_drive_0009_sync
+    in the raw release's layout, with oxts poses (../shared/data/kitti_raw_drive)."""
+    return shared_frames(KITTI_RAW, "real KITTI raw drive", "2011_09_26/calib_cam_to_cam.txt")
 
 
 @pytest.fixture(scope="session")
