@@ -23,6 +23,7 @@ import torch
 
 from .atomic import write_atomic
 from .datasets.kitti_io import DatasetError, read_calib
+from .datasets.kitti_raw import read_raw_calib
 from .datasets.settings import (
     KITTI_PREPROCESSING,
     OXFORD_PREPROCESSING,
@@ -34,12 +35,19 @@ from .solvers import PoseSolver, Reclassified
 
 
 def read_intrinsics(path: str | Path, camera: int = 2) -> np.ndarray:
-    """``K (3, 3)`` from a KITTI ``calib.txt`` (its ``P<camera>``) or a text file of
-    9 numbers (K) or 12 numbers (a 3 x 4 projection matrix), row-major."""
+    """``K (3, 3)`` from a KITTI odometry ``calib.txt`` (its ``P<camera>``), a
+    raw release's ``calib_cam_to_cam.txt`` (its ``P_rect_0<camera>``) or a text
+    file of 9 numbers (K) or 12 numbers (a 3 x 4 projection matrix), row-major."""
     path = Path(path)
     if not path.is_file():
         raise DatasetError(f"{path}: calibration file not found")
     text = path.read_text()
+    if "P_rect_0" in text:
+        calib = read_raw_calib(path)
+        key = f"P_rect_0{camera}"
+        if key not in calib or calib[key].size != 12:
+            raise DatasetError(f"{path}: no {key} line of 12 numbers (found {', '.join(sorted(calib))})")
+        return calib[key].reshape(3, 4)[:, :3].copy()
     if ":" in text:
         calib = read_calib(path)
         if f"P{camera}" not in calib:

@@ -47,8 +47,8 @@ def build_parser() -> ArgumentParser:
         "relative paths are relative to the CSV. Writes NNNNN_<image>.json / .png per row and registrations.csv",
     )  # fmt: skip
     parser.add_argument("--points", type=Optional[str], default=None, help="point cloud: .bin (KITTI), .npy (P x 3|4) or .ply (required unless every --pairs row names one)")
-    parser.add_argument("--calib", type=str, required=True, help="KITTI calib.txt, or 9 numbers (K) / 12 numbers (P)")
-    parser.add_argument("--camera", type=int, default=2, help="which P<camera> of a KITTI calib.txt")
+    parser.add_argument("--calib", type=str, required=True, help="KITTI calib.txt, a raw drive's calib_cam_to_cam.txt, or 9 numbers (K) / 12 numbers (P)")
+    parser.add_argument("--camera", type=int, default=2, help="which P<camera> of a KITTI calib.txt (P_rect_0<camera> of a calib_cam_to_cam.txt)")
     parser.add_argument("--ckpt", type=Optional[str], default=None,
                         help="DeepI2P checkpoint of `deepi2p fit` (default: the shipped weights/deepi2p_synthetic.ckpt, "
                         "trained on the synthetic world alone)")
