@@ -269,3 +269,14 @@ def test_a_frame_span_keeps_the_drives_origin_and_a_drive_name_is_checked(kitti_
     np.testing.assert_allclose(span.sequences[0].cam0_poses, drive.sequences[0].cam0_poses[10:20])
     with pytest.raises(DatasetError, match="not a raw drive name"):
         KittiRaw(kitti_raw_drive, ["00"], split="test")
+
+
+def test_register_reads_the_intrinsics_of_a_raw_calibration_file(kitti_raw_drive, drive, tmp_path):
+    from deepi2p.register import read_intrinsics
+
+    calib = kitti_raw_drive / DATE / "calib_cam_to_cam.txt"
+    np.testing.assert_array_equal(read_intrinsics(calib, 2), drive.sequences[0].cameras[2].K)
+    assert read_intrinsics(calib, 3)[0, 0] == pytest.approx(721.5377)
+    broken = _no_p_rect_02(broken_copy(kitti_raw_drive, tmp_path))
+    with pytest.raises(DatasetError, match=f"{broken}: no P_rect_02 line"):
+        read_intrinsics(broken, 2)
