@@ -2,9 +2,9 @@
 # them (docs/data.md, "KITTI raw drives"): ROOT holds the date folders
 # (ROOT/2011_09_26/calib_*.txt, ROOT/2011_09_26/2011_09_26_drive_0009_sync/).
 # The network is the shipped weights' (configs/synthetic_paper.yaml's small
-# CPU network), so they score here as they are:
-#   deepi2p evaluate --config configs/kitti_raw.yaml --data.init_args.root ROOT \
-#     --ckpt_path weights/deepi2p_synthetic.ckpt --data.init_args.pairing nearby
+# CPU network), so they score here as they are (SHIPPED: their file,
+# deepi2p.build.SHIPPED_WEIGHTS):
+#   deepi2p evaluate --config configs/kitti_raw.yaml --data.init_args.root ROOT --ckpt_path SHIPPED
 # The splits name drives: the raw drives of odometry sequences 00-07 train,
 # 08's validates and chooses checkpoints, and the test split is
 # 2011_09_26_drive_0009_sync (a city drive in no odometry sequence, the
