@@ -228,8 +228,6 @@ class KittiRawDataModule(KittiDataModule):
             ``cameras``, ``preprocessing``, ...), by name.
     """
 
-    settings_of = KittiRaw
-
     def __init__(self, root: str, train_sequences: list[str], val_sequences: list[str], test_sequences: list[str], **kwargs) -> None:
         super().__init__(root, train_sequences, val_sequences, test_sequences, **kwargs)
         self._save_settings()
