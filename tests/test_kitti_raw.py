@@ -4,8 +4,6 @@ the scans, pykitti, depth agreement between frames) and its answers to bad
 input."""
 
 import logging
-import os
-import shutil
 from pathlib import Path
 
 import numpy as np
