@@ -33,6 +33,7 @@ RESULTS = REPO / "benchmarks" / "RESULTS.md"
 HEADLINE = "## Headline numbers"
 SAMPLE = "../shared/data/kitti_real_sample"
 DEV = "../shared/data/kitti_real_dev"
+RAW = "../shared/data/kitti_raw_drive"
 # the paper's protocol on KITTI-layout folders without poses (README, "Pretrained weights")
 PAPER_PROTOCOL = [
     "--data.init_args.pairing", "same_frame", "--data.init_args.cameras", "[2]",
@@ -60,6 +61,7 @@ class Rerun:
 
     args: tuple[str, ...]
     oracle: bool = False
+    protocol: tuple[str, ...] = tuple(PAPER_PROTOCOL)  # for a row whose args name no config of their own
     fine_tune: tuple[str, ...] | None = None  # `deepi2p fit` arguments of a fine-tuning first
 
 
@@ -82,6 +84,8 @@ ROWS: dict[str, Rerun | Trained] = {
                                 "[00,01,02,03,04,05,06,07,08,09,10,11,12,13]")),
     "shipped-sample": Rerun(("--data.init_args.root", SAMPLE, "--data.init_args.test_sequences", "[00]")),
     "oracle-sample": Rerun(("--data.init_args.root", SAMPLE, "--data.init_args.test_sequences", "[00]"), oracle=True),
+    "shipped-raw-nearby": Rerun(("--config", "configs/kitti_raw.yaml", "--data.init_args.root", RAW,
+                                 "--data.init_args.pairing", "nearby"), protocol=()),
     "finetuned-A-14-20": Rerun(
         ("--data.init_args.root", DEV, "--data.init_args.test_sequences", PLACES_14_20),
         fine_tune=("--data.init_args.train_sequences", FOLD_A),
@@ -157,7 +161,7 @@ def rerun(key: str, row: Rerun, folder: Path) -> dict:
         weights = max(REPO.glob("runs/shipped_finetune/csv/version_*/checkpoints/last.ckpt"), key=lambda p: p.stat().st_mtime)
     output = folder / key
     run(cli("evaluate", "--ckpt_path", str(weights), *(["--oracle", "true"] if row.oracle else []),
-            *PAPER_PROTOCOL, *row.args, "--output", str(output)), folder / f"{key}.log")  # fmt: skip
+            *row.protocol, *row.args, "--output", str(output)), folder / f"{key}.log")  # fmt: skip
     return json.loads((output / "metrics.json").read_text())
 
 
