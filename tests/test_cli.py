@@ -36,7 +36,7 @@ def print_config(capsys, *configs: str, extra: tuple[str, ...] = ()) -> dict:
 def test_every_config_file_is_covered():
     assert sorted(p.name for p in CONFIGS.glob("*.yaml")) == sorted(
         BASE_CONFIGS + OVERLAYS + list(BASELINE_OVERLAYS) + ["synthetic_to_real.yaml", "synthetic_paper_to_real.yaml", "pretrained.yaml",
-                       "shipped_finetune.yaml", "synthetic_paper_nearby.yaml", "kitti_real_dev.yaml"])
+                       "shipped_finetune.yaml", "synthetic_paper_nearby.yaml", "kitti_real_dev.yaml", "kitti_raw.yaml"])
 
 
 def test_the_dev_set_overlay_declares_its_one_intersection_a_place(capsys, kitti_dev):
