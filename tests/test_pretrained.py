@@ -75,7 +75,7 @@ def test_a_checkpoint_rebuild_does_not_read_the_imagenet_weights():
 def readme_sample_iou() -> float:
     """The inside-class IoU that README's "Pretrained weights" section states for the shared sample."""
     text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
-    found = re.search(r"shared sample \(8 frames, 32 pairs\) \| ([\d.]+)% \|", text)
+    found = re.search(r"shared sample: one street, 8 frames, 32 pairs \| ([\d.]+)% \|", text)
     assert found, "README states no shared-sample IoU for the shipped weights"
     return float(found.group(1))
 
