@@ -39,6 +39,17 @@ def test_every_config_file_is_covered():
                        "shipped_finetune.yaml", "synthetic_paper_nearby.yaml", "kitti_real_dev.yaml", "kitti_raw.yaml"])
 
 
+def test_a_checkpoints_training_places_come_from_its_recorded_data_module():
+    from deepi2p.datasets.datamodules import training_places
+
+    recorded = {"_class_path": "deepi2p.datasets.KittiDataModule", "root": "/data/odometry",
+                "train_sequences": ["00", "06"], "places": {"06": "01"}}
+    assert training_places({"datamodule_hyper_parameters": recorded}) == ["odometry/00", "odometry/01"]
+    assert training_places({}) is None  # not recorded: unknown
+    assert training_places({"datamodule_hyper_parameters": {**recorded, "no_such_setting": 1}}) is None
+    assert training_places({"datamodule_hyper_parameters": {**recorded, "_class_path": "deepi2p.datasets.NoSuchModule"}}) is None
+
+
 def test_the_dev_set_overlay_declares_its_one_intersection_a_place(capsys, kitti_dev):
     from lightning.pytorch.cli import instantiate_class
 

@@ -454,12 +454,14 @@ class OxfordDataModule(_PairDataModule):
 def training_places(checkpoint: dict) -> list[str] | None:
     """The places a ``deepi2p fit`` checkpoint's last training split covered
     (:meth:`_PairDataModule.places` of the data module its settings rebuild),
-    or None when the checkpoint records no data module. Weights it started
-    from (``InitWeights``) trained elsewhere too, which this does not follow."""
+    or None when the checkpoint records no data module that today's classes
+    rebuild. Weights it started from (``InitWeights``) trained elsewhere too,
+    which this does not follow."""
     settings = checkpoint.get("datamodule_hyper_parameters") or {}
     module_name, _, class_name = str(settings.get("_class_path", "")).rpartition(".")
-    if not module_name:
-        return None
-    data_class = getattr(importlib.import_module(module_name), class_name)
-    module = data_class(**{key: value for key, value in settings.items() if not key.startswith("_")})
+    try:
+        data_class = getattr(importlib.import_module(module_name), class_name)
+        module = data_class(**{key: value for key, value in settings.items() if not key.startswith("_")})
+    except (ImportError, AttributeError, TypeError, ValueError):
+        return None  # not recorded, or settings no class of today takes: the places are unknown, not none
     return module.places("train")
