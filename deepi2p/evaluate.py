@@ -136,6 +136,14 @@ def place_record(datamodule, split: str, checkpoint: dict | None) -> dict:
     return {"scored": scored, "trained": trained, "shared_with_training": shared}
 
 
+def trained_places_warning(record: dict, ckpt_path: str, split: str) -> str | None:
+    """What to warn of a :func:`place_record` whose scored places the weights trained on (None: nothing)."""
+    shared = record["shared_with_training"]
+    if not shared:
+        return None
+    return f"{ckpt_path} was trained on {', '.join(shared)}, which the {split} split scores: its numbers are not for unseen places"
+
+
 def trivial_baselines(datamodule, split: str = "test", seed: int = 0) -> dict:
     """What a model that learned nothing scores on ``split``: the accuracy of
     labelling every point outside, and the success rates of two guessed poses:

@@ -23,7 +23,7 @@ import torch
 
 from .atomic import write_atomic
 from .datasets.kitti_io import DatasetError, read_calib
-from .datasets.kitti_raw import read_raw_calib
+from .datasets.kitti_raw import raw_projection, read_raw_calib
 from .datasets.settings import (
     KITTI_PREPROCESSING,
     OXFORD_PREPROCESSING,
@@ -43,11 +43,7 @@ def read_intrinsics(path: str | Path, camera: int = 2) -> np.ndarray:
         raise DatasetError(f"{path}: calibration file not found")
     text = path.read_text()
     if "P_rect_0" in text:
-        calib = read_raw_calib(path)
-        key = f"P_rect_0{camera}"
-        if key not in calib or calib[key].size != 12:
-            raise DatasetError(f"{path}: no {key} line of 12 numbers (found {', '.join(sorted(calib))})")
-        return calib[key].reshape(3, 4)[:, :3].copy()
+        return raw_projection(read_raw_calib(path), camera, path)[:, :3].copy()
     if ":" in text:
         calib = read_calib(path)
         if f"P{camera}" not in calib:

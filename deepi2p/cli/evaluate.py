@@ -27,7 +27,7 @@ from ..build import (
     user_error,
     with_model_and_data_configs,
 )
-from ..evaluate import evaluate, format_table, place_record, write_outputs
+from ..evaluate import evaluate, format_table, place_record, trained_places_warning, write_outputs
 from ..parsing import Parser, flag_value
 from ..solvers import OracleLabels
 
@@ -82,9 +82,9 @@ def main(argv: list[str] | None = None) -> int:
         summary, rows, first = evaluate(model, datamodule, cfg.split, cfg.max_batches, cfg.device, labels)
         summary.update(checkpoint=cfg.ckpt_path, oracle=cfg.oracle, label_noise=cfg.label_noise, boundary_noise=cfg.boundary_noise)
         summary["places"] = place_record(datamodule, cfg.split, read_checkpoint(cfg.ckpt_path) if cfg.ckpt_path else None)
-        if summary["places"]["shared_with_training"]:
-            print(f"deepi2p evaluate: warning: {cfg.ckpt_path} was trained on {', '.join(summary['places']['shared_with_training'])}, "
-                  f"which the {cfg.split} split scores: these are not numbers for unseen places", file=sys.stderr)
+        warning = trained_places_warning(summary["places"], cfg.ckpt_path, cfg.split)
+        if warning:
+            print(f"deepi2p evaluate: warning: {warning}", file=sys.stderr)
         write_outputs(output, summary, rows, first)
     except Exception as error:
         line = user_error(error)

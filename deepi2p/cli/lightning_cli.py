@@ -75,12 +75,11 @@ class DeepI2PCLI(LightningCLI):
 
 def _warn_on_trained_places(datamodule, split: str, checkpoint: dict, ckpt_path: str) -> None:
     """A warning when the scored ``split`` holds places the checkpoint's model trained on."""
-    from ..evaluate import place_record
+    from ..evaluate import place_record, trained_places_warning
 
-    shared = place_record(datamodule, split, checkpoint)["shared_with_training"]
-    if shared:
-        warnings.warn(f"{ckpt_path} was trained on {', '.join(shared)}, which the {split} split scores: "
-                      "its numbers are not for unseen places", stacklevel=2)
+    warning = trained_places_warning(place_record(datamodule, split, checkpoint), ckpt_path, split)
+    if warning:
+        warnings.warn(warning, stacklevel=2)
 
 
 def run_lightning_cli(argv: list[str], run: bool = True) -> DeepI2PCLI:

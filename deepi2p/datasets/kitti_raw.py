@@ -73,6 +73,12 @@ def _rigid(calib: dict[str, np.ndarray], path: Path) -> np.ndarray:
     return G
 
 
+def raw_projection(calib: dict[str, np.ndarray], camera: int, path: Path) -> np.ndarray:
+    """``P_rect_0<camera> (3, 4)`` of a ``calib_cam_to_cam.txt`` read by
+    :func:`read_raw_calib` from ``path`` (named in the error when it lacks one)."""
+    return _entry(calib, f"P_rect_0{camera}", 12, path).reshape(3, 4)
+
+
 def raw_calibration(date_folder: str | Path, cameras: list[int]) -> tuple[dict[int, np.ndarray], np.ndarray, np.ndarray]:
     """A day's calibration: ``P_rect_0c (3, 4)`` per camera, the velodyne ->
     rectified camera 0 transform ``R_rect_00 @ [R|T]_velo_to_cam (4, 4)``
@@ -82,7 +88,7 @@ def raw_calibration(date_folder: str | Path, cameras: list[int]) -> tuple[dict[i
     cam = read_raw_calib(cam_path)
     R_rect = np.eye(4)
     R_rect[:3, :3] = _entry(cam, "R_rect_00", 9, cam_path).reshape(3, 3)
-    P = {c: _entry(cam, f"P_rect_0{c}", 12, cam_path).reshape(3, 4) for c in cameras}
+    P = {c: raw_projection(cam, c, cam_path) for c in cameras}
     velo_to_cam0 = R_rect @ _rigid(read_raw_calib(velo_path), velo_path)
     imu_to_velo = _rigid(read_raw_calib(imu_path), imu_path)
     return P, velo_to_cam0, imu_to_velo
