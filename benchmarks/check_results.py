@@ -28,6 +28,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from deepi2p.build import SHIPPED_WEIGHTS
+
 REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "benchmarks" / "RESULTS.md"
 HEADLINE = "## Headline numbers"
@@ -44,14 +46,6 @@ PAPER_PROTOCOL = [
 PLACES_14_20 = "[14,15,16,17,18,19,20]"
 # fold A of "Fine-tuning the shipped weights on real places": the sample (as 21) and places 00-06
 FOLD_A = "[21,00,01,02,03,04,05,06]"
-
-
-def shipped_weights() -> Path:
-    """The shipped checkpoint, wherever this checkout keeps it."""
-    for path in (REPO / "weights" / "deepi2p_synthetic.ckpt", REPO / "deepi2p" / "weights" / "deepi2p_synthetic.ckpt"):
-        if path.exists():
-            return path
-    raise SystemExit("check_results: no shipped weights (weights/ or deepi2p/weights/deepi2p_synthetic.ckpt)")
 
 
 @dataclass(frozen=True)
@@ -153,7 +147,7 @@ def real_places(folder: Path) -> Path:
 
 def rerun(key: str, row: Rerun, folder: Path) -> dict:
     """The row's ``deepi2p evaluate`` summary (metrics.json)."""
-    weights = shipped_weights()
+    weights = SHIPPED_WEIGHTS
     if row.fine_tune is not None:
         run(cli("fit", "--config", "configs/synthetic_paper.yaml", "--config", "configs/shipped_finetune.yaml",
                 "--data.init_args.root", str(real_places(folder)), *row.fine_tune,
