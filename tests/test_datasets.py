@@ -191,17 +191,6 @@ def test_accumulation_merges_neighbour_scans_in_the_frame_of_the_cloud(tmp_path)
     assert len(from_2) > 0 and nearest.max() < 1e-4
 
 
-def test_train_points_sets_the_training_samples_points_and_evaluation_keeps_num_points(tmp_path):
-    root = make_world(tmp_path / "tp", frames=2)
-    pre = dict(num_points=300, train_points=120)
-    train = KittiOdometry(root, ["00"], split="train", pairing="same_frame", **small(**pre))
-    test = KittiOdometry(root, ["00"], split="test", pairing="same_frame", **small(**pre))
-    assert train[0]["points"].shape == (120, 3) and train[0]["frustum_label"].shape == (120,)
-    assert test[0]["points"].shape == (300, 3) and test[0]["features"].shape == (300, 1)
-    with pytest.raises(ValueError, match="train_points 12 / num_nodes1 16 / num_nodes2 8: 16 nodes requested from 12 points"):
-        replace(PRE, train_points=12)
-
-
 def test_short_clouds_repeat_points_and_voxels_average(tmp_path):
     root = make_world(tmp_path / "short", frames=2)
     dataset = KittiOdometry(root, ["00"], split="test", pairing="same_frame", **small(num_points=1000))

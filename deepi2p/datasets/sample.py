@@ -322,7 +322,6 @@ class PairDataset(Dataset):
         """Range filter (in the camera frame), optional voxel grid, ``N`` points,
         jitter in train: ``(N, 4)`` float32, still in the sensor frame."""
         p, jitter = self.preprocessing, self.augmentation.point_jitter
-        count = p.train_points if self.train and p.train_points else p.num_points
         R = to_camera[:3, :3].astype(np.float32)
         t = to_camera[:3, 3].astype(np.float32)
         # Only camera x and z are needed for the range: no full transform of P points.
@@ -331,10 +330,10 @@ class PairDataset(Dataset):
         candidates = np.flatnonzero(x * x + z * z < p.max_range**2)
         if len(candidates) == 0:
             raise DatasetError(f"{path}: no points within {p.max_range} m")
-        if p.voxel_size > 0 and len(candidates) > 2 * count:
+        if p.voxel_size > 0 and len(candidates) > 2 * p.num_points:
             cloud = voxel_downsample(cloud[candidates], p.voxel_size)
             candidates = np.arange(len(cloud))
-        cloud = cloud[candidates[sample_indices(len(candidates), count, rng)]]
+        cloud = cloud[candidates[sample_indices(len(candidates), p.num_points, rng)]]
         if self.train and jitter > 0:
             noise = rng.normal(0.0, jitter, (len(cloud), 3)).astype(np.float32)
             cloud[:, :3] += np.clip(noise, -5 * jitter, 5 * jitter)

@@ -21,11 +21,6 @@ class Preprocessing:
     Args:
         num_points: ``N``, points per sample (random sampling, repeated when short;
             the paper: 20480).
-        train_points: points per training sample when set (validation, test and
-            ``deepi2p register`` keep ``num_points``): the network is the same
-            for any number of points, and its point-wise layers cost in
-            proportion to it (configs/synthetic.yaml trains on 2048 of the 4096:
-            benchmarks/RESULTS.md, "Training step of the demo on a CPU").
         image_size: ``(H, W)`` of the final crop, multiples of 32 (the grid cell).
         crop_top: rows dropped from the top of the stored image before scaling
             (KITTI: 50 rows of sky, where no lidar point lands).
@@ -45,7 +40,6 @@ class Preprocessing:
     """
 
     num_points: int = 20480
-    train_points: Optional[int] = None
     image_size: tuple[int, int] = (160, 512)
     crop_top: int = 50
     crop_bottom: int = 0
@@ -60,13 +54,11 @@ class Preprocessing:
         object.__setattr__(self, "image_size", tuple(int(v) for v in self.image_size))
         if len(self.image_size) != 2 or self.image_size[0] % 32 or self.image_size[1] % 32 or min(self.image_size) < 32:
             raise ValueError(f"image_size {self.image_size} must be two multiples of 32 (the grid cell)")
-        if self.num_points < 1 or (self.train_points is not None and self.train_points < 1):
-            raise ValueError(f"num_points and train_points must be positive, not {self.num_points} / {self.train_points}")
-        fewest = min(self.num_points, self.train_points or self.num_points)
-        if min(self.num_nodes1, self.num_nodes2) < 0 or max(self.num_nodes1, self.num_nodes2) > fewest:
-            train = "" if self.train_points is None else f"train_points {self.train_points} / "
-            raise ValueError(f"num_points {self.num_points} / {train}num_nodes1 {self.num_nodes1} / num_nodes2 {self.num_nodes2}: "
-                             f"{max(self.num_nodes1, self.num_nodes2)} nodes requested from {fewest} points")
+        if self.num_points < 1:
+            raise ValueError(f"num_points must be positive, not {self.num_points}")
+        if min(self.num_nodes1, self.num_nodes2) < 0 or max(self.num_nodes1, self.num_nodes2) > self.num_points:
+            raise ValueError(f"num_points {self.num_points} / num_nodes1 {self.num_nodes1} / num_nodes2 {self.num_nodes2}: "
+                             f"{max(self.num_nodes1, self.num_nodes2)} nodes requested from {self.num_points} points")
         if min(self.crop_top, self.crop_bottom) < 0 or not self.image_scale > 0:
             raise ValueError(f"crops must be >= 0 rows and image_scale > 0, not {self.crop_top} / {self.crop_bottom} / {self.image_scale}")
         if not self.image_cache_mb >= 0:
