@@ -26,6 +26,11 @@ key                 shape             dtype    meaning
 in the camera frame of its own frame (so the '2D' yaw-about-y family is the
 right augmentation), into the camera of the image. With ``M1 = 0`` (``M2 = 0``)
 ``nodes1`` (``nodes2``) is ``(0, 3)``: the model then samples its own nodes.
+
+A mirrored training sample (``Augmentation.mirror``) is its pair seen in a mirror
+on the image camera's y-z plane: the image (depth map, neighbouring views)
+flipped left-right with ``K``'s principal point, the cloud mirrored in its own
+camera frame and ``S G_pc_cam S`` (``S = diag(-1, 1, 1, 1)``) in place of ``G_pc_cam``.
 """
 
 from __future__ import annotations
@@ -44,6 +49,7 @@ from torch.utils.data import Dataset
 
 from ..geometry import (
     crop_intrinsics,
+    flip_intrinsics,
     grid_labels,
     invert,
     random_se3,
@@ -78,6 +84,9 @@ log = logging.getLogger(__name__)
 # A run of this many unreadable samples in a row means the dataset, not a
 # file, is broken: stop skipping and say so.
 MAX_CONSECUTIVE_SKIPS = 100
+
+# S = diag(-1, 1, 1, 1): the mirror about a camera's vertical (y-z) plane, x -> -x
+MIRROR_X = torch.diag(torch.tensor([-1.0, 1.0, 1.0, 1.0], dtype=torch.float64))
 
 
 @dataclass
@@ -177,6 +186,8 @@ class PairDataset(Dataset):
         raise DatasetError(f"{MAX_CONSECUTIVE_SKIPS} consecutive samples from index {index} failed to load")
 
     def _build(self, raw: RawPair, rng: np.random.Generator) -> dict:
+        # the coin is drawn only where mirroring is on: without it a sample draws what it always did
+        mirror = self.train and self.augmentation.mirror > 0 and rng.random() < self.augmentation.mirror
         # the neighbouring views get the image's crop and colour jitter (one seed, drawn only then)
         jitter_seed = int(rng.integers(2**63)) if raw.context else None
         image, K, window = self._prepare_image(raw.image, torch.as_tensor(raw.K, dtype=torch.float64), raw.image_path, rng,
@@ -193,17 +204,29 @@ class PairDataset(Dataset):
         else:
             # detach: random_se3 goes through kornia's Se3, whose result requires grad.
             G_r = random_se3(1, rotation, translation, generator, torch.float64)[0].detach()
-        G_gt = torch.as_tensor(raw.G_pc_cam, dtype=torch.float64) @ invert(G_r)
-        to_points = G_r @ torch.as_tensor(raw.cloud_to_camera, dtype=torch.float64)
+        G_pc_cam = torch.as_tensor(raw.G_pc_cam, dtype=torch.float64)
+        to_camera = torch.as_tensor(raw.cloud_to_camera, dtype=torch.float64)
+        extra = {} if raw.depth is None else {"depth": self._prepare_depth(raw.depth, raw.depth_path, window)}
+        if raw.context:
+            extra["context_images"] = torch.stack([self._context_image(read, path, window, jitter_seed) for read, path in raw.context])
+            extra["context_poses"] = torch.as_tensor(raw.context_poses, dtype=torch.float32)
+        if mirror:
+            # The world mirrored about the image camera's y-z plane, the cloud's
+            # own camera frame with it (S G_pc_cam S, a rigid pose again), so
+            # that G_r stays a perturbation about that frame's axes.
+            image, K = image.flip(-1), flip_intrinsics(K, image.shape[-1])
+            to_camera = MIRROR_X @ to_camera
+            G_pc_cam = MIRROR_X @ G_pc_cam @ MIRROR_X
+            extra.update({key: extra[key].flip(-1) for key in ("depth", "context_images") if key in extra})
+            if raw.context:
+                extra["context_poses"] = MIRROR_X.float() @ extra["context_poses"] @ MIRROR_X.float()
+        G_gt = G_pc_cam @ invert(G_r)
+        to_points = G_r @ to_camera
         points = transform_points(to_points.float(), torch.from_numpy(np.ascontiguousarray(cloud[:, :3])))
         K = K.float()
         G_gt = G_gt.float()
         grid = grid_labels(points, G_gt, K, self.preprocessing.image_size)
         nodes1, nodes2 = self._nodes(points.numpy(), rng)
-        extra = {} if raw.depth is None else {"depth": self._prepare_depth(raw.depth, raw.depth_path, window)}
-        if raw.context:
-            extra["context_images"] = torch.stack([self._context_image(read, path, window, jitter_seed) for read, path in raw.context])
-            extra["context_poses"] = torch.as_tensor(raw.context_poses, dtype=torch.float32)
         return {
             **extra,
             "image": image,

@@ -77,8 +77,8 @@ class Preprocessing:
 
 @dataclass(frozen=True)
 class Augmentation:
-    """The training perturbation ``G_r`` and noise. Validation and test draw
-    ``G_r`` from the same ranges with fixed seeds and add no noise.
+    """The training perturbation ``G_r``, noise and mirroring. Validation and test
+    draw ``G_r`` from the same ranges with fixed seeds, add no noise and mirror nothing.
 
     Args:
         rotation_range: half-ranges of ``G_r``'s angles about camera x, y, z
@@ -91,12 +91,17 @@ class Augmentation:
             (m), clipped at 5 sigma.
         color_jitter: brightness, contrast, saturation, hue jitter in training
             (0 disables each).
+        mirror: probability that a training sample is mirrored about the camera's
+            vertical (y-z) plane: the image flipped left-right, its principal point
+            with it, and the cloud's camera-frame x negated, labels and pose to match
+            (0 draws no coin: every sample as without the option).
     """
 
     rotation_range: tuple[float, float, float] = (0.0, math.pi, 0.0)
     translation_range: Optional[tuple[float, float, float]] = None
     point_jitter: float = 0.01
     color_jitter: tuple[float, float, float, float] = (0.2, 0.2, 0.2, 0.1)
+    mirror: float = 0.0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "rotation_range", _floats("rotation_range", self.rotation_range, 3))
@@ -105,6 +110,8 @@ class Augmentation:
         object.__setattr__(self, "color_jitter", _floats("color_jitter", self.color_jitter, 4))
         if self.point_jitter < 0:
             raise ValueError(f"point_jitter must be >= 0 m, not {self.point_jitter}")
+        if not 0 <= self.mirror <= 1:
+            raise ValueError(f"mirror is a probability in [0, 1], not {self.mirror}")
 
     def for_pairing(self, pairing: str) -> "Augmentation":
         """This augmentation with ``translation_range`` set for ``pairing``

@@ -114,6 +114,23 @@ def crop_intrinsics(K: torch.Tensor, top: float | torch.Tensor, left: float | to
     return K
 
 
+def flip_intrinsics(K: torch.Tensor, width: int) -> torch.Tensor:
+    """Intrinsics ``(*, 3, 3)`` of the image flipped left-right, for points mirrored
+    with it (camera-frame ``x -> -x``): ``cx' = (width - 1) - cx`` and the skew negated.
+
+    Pixel ``u`` has its centre at ``u`` (the convention of :func:`scale_intrinsics`),
+    so column ``u`` of the flipped image is column ``width - 1 - u`` of the image.
+
+    >>> K = torch.tensor([[100., 0., 30.], [0., 100., 25.], [0., 0., 1.]])
+    >>> flip_intrinsics(K, 128)[0, 2]
+    tensor(97.)
+    """
+    K = K.clone()
+    K[..., 0, 1] = -K[..., 0, 1]
+    K[..., 0, 2] = (width - 1) - K[..., 0, 2]
+    return K
+
+
 def scale_intrinsics(K: torch.Tensor, scale_x: float, scale_y: float | None = None) -> torch.Tensor:
     """Intrinsics ``(*, 3, 3)`` of the image resized by ``scale_x`` (and ``scale_y``).
 
