@@ -1,7 +1,10 @@
-"""The synthetic world: KITTI layout, camera/lidar agreement, determinism, bad input, resume."""
+"""The synthetic world: KITTI layout, camera/lidar agreement, determinism, bad input, resume, layouts."""
 
 from __future__ import annotations
 
+import dataclasses
+import hashlib
+import io
 import os
 from pathlib import Path
 
@@ -12,8 +15,9 @@ import pytest
 from deepi2p.datasets.kitti_io import camera_from_calib, read_calib, read_poses, read_velodyne
 from deepi2p.synth import Density, SynthConfig, build_world, generate, render_frame, writer
 from deepi2p.cli.synth import main
+from deepi2p.synth.raycast import Rays, cast, surface
 from deepi2p.synth.route import drive
-from deepi2p.synth.scene import street_grid
+from deepi2p.synth.scene import Material, Road, _Builder, street_grid
 from deepi2p.synth.sensors import KITTI_TR
 
 TINY = SynthConfig(width=160, height=48, beams=16, columns=128)
@@ -123,6 +127,7 @@ def test_sequences_of_one_seed_differ():
     ({"config": SynthConfig(beams=0)}, "--beams"), ({"config": SynthConfig(columns=-1)}, "--columns"),
     ({"config": SynthConfig(max_range=0.0)}, "--max-range"),
     ({"config": SynthConfig(density=Density(cars=1.5))}, "--car-density"),
+    ({"config": SynthConfig(layout="spiral")}, "--layout"),
 ])
 def test_bad_arguments_name_the_option_and_write_nothing(tmp_path, kwargs, option):
     arguments = {"sequences": 1, "frames": 2, "seed": 0, **kwargs}
@@ -134,6 +139,7 @@ def test_bad_arguments_name_the_option_and_write_nothing(tmp_path, kwargs, optio
 @pytest.mark.parametrize(("argv", "option"), [
     (["--frames", "0"], "--frames"), (["--frames", "-1"], "--frames"), (["--width", "0"], "--width"),
     (["--sequences", "0"], "--sequences"), (["--frames", "two"], "--frames"), (["--tree-density", "-0.1"], "--tree-density"),
+    (["--layout", "spiral"], "--layout"),
 ])
 def test_cli_usage_errors_exit_2_with_a_message(tmp_path, capsys, argv, option):
     with pytest.raises(SystemExit) as exit_info:
@@ -148,7 +154,8 @@ def test_cli_help_and_preview(tmp_path, capsys):
     with pytest.raises(SystemExit) as exit_info:
         main(["--help"])
     assert exit_info.value.code == 0
-    assert "--columns" in capsys.readouterr().out
+    help_text = capsys.readouterr().out
+    assert "--columns" in help_text and "--layout {grid,winding}" in help_text
     out = tmp_path / "out"
     assert main(["--out", str(out), "--sequences", "1", "--frames", "2", "--width", "160", "--height", "48",
                  "--beams", "16", "--columns", "128", "--preview", "2", "--workers", "1", "--no-progress"]) == 0
@@ -218,12 +225,14 @@ def test_write_atomic_leaves_no_partial_file(tmp_path, monkeypatch):
     assert all(p.name.startswith(".") and p.name.endswith(".tmp") for p in tmp_path.iterdir())
 
 
-def test_ray_windows_lose_no_hit(monkeypatch):
+@pytest.mark.parametrize("layout", ["grid", "winding"])
+def test_ray_windows_lose_no_hit(monkeypatch, layout):
     """Casting every primitive against every ray gives the same frame as casting
-    it against its window only: the windows are conservative."""
+    it against its window only: the windows are conservative (the winding
+    street's turned boxes too)."""
     from deepi2p.synth import render
 
-    config = SynthConfig(width=96, height=32, beams=16, columns=96)
+    config = SynthConfig(width=96, height=32, beams=16, columns=96, layout=layout)
     world = build_world(5, 0, 40, config)
     windowed = [render_frame(world, i) for i in (0, 39)]
 
@@ -308,3 +317,142 @@ def test_rendering_the_right_camera_leaves_the_scans_and_camera_2_the_same_bytes
     assert _files(both) == both_files
     with pytest.raises(ValueError, match="--cameras"):
         generate(tmp_path / "bad", sequences=1, frames=2, config=TINY, progress=False, cameras=(3,))
+
+
+def _digest(root: Path) -> str:
+    digest = hashlib.sha256()
+    for name, data in _files(root).items():
+        digest.update(name.encode())
+        digest.update(data)
+    return digest.hexdigest()
+
+
+# SHA-256 of every file's name and bytes, recorded before the winding layout
+# existed, with numpy 2.4.6 and OpenCV 5.1.0 on x86-64: other builds may round
+# a float differently (numpy's SIMD paths differ between CPUs and versions).
+_GRID_DIGESTS = {
+    "tiny": "799b692729a2935032312c1078102db2d293a81449bdfce3743a7f26576e8ec2",
+    "clutter, realism, depth, cameras 2 3": "7a69b0b70570fa67371f54cd17fba2e4686c4f0379adf67508796ace4b8a18ff",
+}
+
+
+@pytest.mark.skipif((np.__version__, cv2.__version__) != ("2.4.6", "5.1.0"),
+                    reason="the digests hold for the numpy and OpenCV they were recorded with")
+@pytest.mark.parametrize(("case", "kwargs"), [
+    ("tiny", {"sequences": 2, "frames": 3, "seed": 3, "config": TINY}),
+    ("clutter, realism, depth, cameras 2 3",
+     {"sequences": 1, "frames": 4, "seed": 5, "depth": True, "cameras": (2, 3),
+      "config": SynthConfig(width=200, height=64, beams=24, columns=256, realism=True, density=Density(clutter=0.6))}),
+])
+def test_the_default_layout_writes_the_bytes_it_always_wrote(tmp_path, case, kwargs):
+    root = generate(tmp_path / "world", progress=False, **kwargs)
+    assert "layout" not in writer.read_manifest(root)["config"]
+    assert _digest(root) == _GRID_DIGESTS[case]
+
+
+def _headings(world) -> np.ndarray:
+    """Degrees ``(frames,)`` of camera 0's heading in the ground plane of the
+    first frame's camera 0, from the poses :func:`generate` writes."""
+    poses = np.loadtxt(io.StringIO(writer.poses_text(world))).reshape(-1, 3, 4)
+    return np.degrees(np.arctan2(poses[:, 0, 2], poses[:, 2, 2]))
+
+
+def _left_offsets(world) -> np.ndarray:
+    """The vehicle's offset (m) from the centre line of the street it drives,
+    + to the left of its heading (in the grid, on the frames that head within
+    5 degrees of an axis)."""
+    xy = world.T_world_velo[:, :2, 3]
+    if isinstance(world.scene.streets, Road):
+        return world.scene.streets.nearest(xy)[0]
+    heading = np.arctan2(world.T_world_velo[:, 1, 0], world.T_world_velo[:, 0, 0])
+    cos, sin = np.cos(heading), np.sin(heading)
+    across_y, across_x = np.abs(cos) > np.cos(np.radians(5)), np.abs(sin) > np.cos(np.radians(5))
+    streets_x, streets_y = world.scene.streets
+    return np.concatenate([streets_y.nearest(xy[across_y, 1])[0] * np.sign(cos[across_y]),
+                           -streets_x.nearest(xy[across_x, 0])[0] * np.sign(sin[across_x])])
+
+
+def test_the_winding_layout_turns_to_any_heading_in_either_lane_with_both_sides_alike():
+    """Grid streets put nine frames in ten within 5 degrees of an axis of the
+    first frame and every frame in the right-hand lane; the winding street
+    turns the drive to any heading and drives it in both lanes, with as much
+    built on either side."""
+    stats = {}
+    for layout in ("grid", "winding"):
+        worlds = [build_world(seed, seed, 300, dataclasses.replace(TINY, layout=layout)) for seed in range(6)]
+        off_axis = np.concatenate([np.abs((_headings(world) + 45.0) % 90.0 - 45.0) for world in worlds])
+        left = np.concatenate([_left_offsets(world) for world in worlds])
+        stats[layout] = (off_axis < 5.0).mean(), (left > 0).mean(), left
+    (grid_axis, grid_left, grid), (winding_axis, winding_left, winding) = stats["grid"], stats["winding"]
+    assert grid_axis > 0.85 and winding_axis < 0.25, (grid_axis, winding_axis)
+    assert grid_left == 0.0 and (grid < -1.0).all()
+    assert 0.2 < winding_left < 0.8 and winding.min() < -1.4 and winding.max() > 1.4, (winding_left, winding)
+    # Both sides of the winding street: as many buildings, and as much facade frontage, on the left as on the right.
+    sides = []
+    for seed in range(6):
+        scene = build_world(seed, seed, 300, dataclasses.replace(TINY, layout="winding")).scene
+        building = np.flatnonzero(scene.material[2:2 + len(scene.box_lo)] == Material.BUILDING)
+        centre = (scene.box_lo[building, :2] + scene.box_hi[building, :2]) / 2
+        offset = scene.streets.nearest(centre.astype(np.float64))[0]
+        frontage = scene.box_hi[building, 0] - scene.box_lo[building, 0]
+        left = offset > 0
+        sides.append([[left.sum(), (~left).sum()], [frontage[left].sum(), frontage[~left].sum()]])
+    count, frontage = np.array(sides, float).sum(0)
+    assert 0.85 < count[0] / count[1] < 1.18 and 0.85 < frontage[0] / frontage[1] < 1.18, (count, frontage)
+
+
+def test_a_winding_world_is_the_same_bytes_for_the_same_seed(tmp_path):
+    config = dataclasses.replace(TINY, layout="winding", density=Density(clutter=0.5))
+    first = generate(tmp_path / "a", sequences=2, frames=3, seed=3, config=config, progress=False)
+    second = generate(tmp_path / "b", sequences=2, frames=3, seed=3, config=config, progress=False, workers=2)
+    other = generate(tmp_path / "c", sequences=2, frames=3, seed=4, config=config, progress=False)
+    assert _files(first) == _files(second)
+    assert _files(first)["sequences/00/velodyne/000001.bin"] != _files(other)["sequences/00/velodyne/000001.bin"]
+    assert writer.read_manifest(first)["config"]["layout"] == "winding"
+    grid = generate(tmp_path / "grid", sequences=2, frames=3, seed=3, config=TINY, progress=False)
+    assert _files(grid)["poses/00.txt"] != _files(first)["poses/00.txt"]
+
+
+def test_a_winding_worlds_scan_projects_onto_the_objects_it_hit():
+    config = SynthConfig(width=620, height=188, beams=32, columns=512, layout="winding", density=Density(clutter=0.5))
+    world = build_world(2, 0, 2, config)
+    assert world.scene.box_yaw.all()  # every box faces the street
+    frame = render_frame(world, 1)
+    T_cam_velo, K = world.calibration.cam_from_velo(2), world.calibration.K
+    cam = frame.scan[:, :3] @ T_cam_velo[:3, :3].T + T_cam_velo[:3, 3]
+    z = cam[:, 2]
+    u = np.round(K[0, 0] * cam[:, 0] / z + K[0, 2]).astype(int)
+    v = np.round(K[1, 1] * cam[:, 1] / z + K[1, 2]).astype(int)
+    inside = (z > 0.1) & (u >= 0) & (u < config.width) & (v >= 0) & (v < config.height)
+    assert (frame.pixel_ids[v[inside], u[inside]] == frame.point_ids[inside]).mean() >= 0.95
+    assert len(np.unique(frame.point_ids[inside])) > 20
+
+
+def test_a_turned_box_is_hit_on_its_faces():
+    """Rays at a box turned by 30 degrees enter it where dense sampling along
+    them first finds its inside, through the face whose normal they report."""
+    yaw, centre, half = np.radians(30.0), np.array([10.0, 1.0, 1.5]), np.array([2.0, 1.0, 1.5])
+    builder = _Builder()
+    builder.box(tuple(centre - half), tuple(centre + half), Material.BUILDING, (0.5, 0.5, 0.5), yaw=yaw)
+    scene = builder.freeze(street_grid(0, 0, 10.0))
+    azimuth, elevation = np.meshgrid(np.radians(np.linspace(-25, 35, 61)), np.radians(np.linspace(-20, 20, 5)))
+    direction = np.stack([np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth), np.sin(elevation)])
+    rays = Rays.from_directions(np.array([0.0, 0.0, 1.2]), direction.astype(np.float32))
+    depth, hit, face = cast(rays, scene, np.array([2]), np.array([[0, 5, 0, 61]]), np.array([0.0]))
+    points, normals = surface(rays, scene, depth, hit, face)
+    turn_back = np.array([[np.cos(yaw), np.sin(yaw), 0.0], [-np.sin(yaw), np.cos(yaw), 0.0], [0.0, 0.0, 1.0]])
+
+    t = np.arange(0.0, 20.0, 1e-3)
+    inside = np.all(np.abs(np.einsum("ij,jn,t->tin", turn_back, direction.reshape(3, -1), t)
+                           + (turn_back @ (rays.origin - centre))[None, :, None]) <= half[None, :, None], axis=1)
+    box = hit.ravel() == 2
+    assert box.any() and (~box).any()
+    assert np.array_equal(box, inside.any(0))
+    np.testing.assert_allclose(depth.ravel()[box], t[inside.argmax(0)][box], atol=2e-3)
+    local_point = turn_back @ (points[:, box] - centre[:, None])
+    local_normal = turn_back @ normals[:, box]
+    axis = np.abs(local_normal).argmax(0)
+    np.testing.assert_allclose(np.abs(local_normal).max(0), 1.0, atol=1e-5)
+    # Each hit lies on the face its normal points out of.
+    on_face = local_point[axis, np.arange(box.sum())] * np.sign(local_normal[axis, np.arange(box.sum())])
+    np.testing.assert_allclose(on_face, half[axis], atol=1e-4)

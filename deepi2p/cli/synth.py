@@ -6,7 +6,7 @@ import argparse
 import os
 import sys
 
-from ..synth.render import SynthConfig
+from ..synth.render import LAYOUTS, SynthConfig
 from ..synth.scene import Density
 from ..synth.writer import generate
 
@@ -22,9 +22,10 @@ Write procedural street scenes as a KITTI Odometry dataset:
 
 A vehicle drives a Manhattan grid of streets (buildings with windows, trees,
 poles, parked cars), a frame about every --frame-spacing metres, turning at
-intersections. An HDL-64E-like lidar (beams from +2 to -24.8 deg, 360 deg,
---columns shots per turn) and the cameras ray-cast the same scene, so the
-points of a scan project onto the objects they hit. The output depends only on
+intersections (or, with --layout winding, one street of gentle arcs). An
+HDL-64E-like lidar (beams from +2 to -24.8 deg, 360 deg, --columns shots per
+turn) and the cameras ray-cast the same scene, so the points of a scan
+project onto the objects they hit. The output depends only on
 the options (not on --workers): the same seed gives the same bytes.
 """
 
@@ -56,6 +57,12 @@ def _parser() -> argparse.ArgumentParser:
     sensors.add_argument("--max-range", type=float, default=defaults.max_range,
                          help="lidar range in metres (default %(default)s)")
     world = parser.add_argument_group("scene")
+    world.add_argument("--layout", choices=LAYOUTS, default=defaults.layout,
+                       help="grid: a Manhattan grid driven in the right-hand lane, whose axis-aligned streets and "
+                            "lane give the camera's heading away to the cloud alone; winding: one street of gentle "
+                            "arcs at any heading, driven in either lane (kept for 100-400 m at a time) and lined "
+                            "alike on both sides, so the cloud shows the street's direction but not which way along "
+                            "it the camera looks (default %(default)s)")
     world.add_argument("--frame-spacing", type=float, default=defaults.frame_spacing,
                        help="metres driven between frames, +-10%% (default %(default)s)")
     world.add_argument("--building-density", type=float, default=density.buildings,
@@ -97,7 +104,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     config = SynthConfig(
         width=args.width, height=args.height, beams=args.beams, columns=args.columns, max_range=args.max_range,
-        frame_spacing=args.frame_spacing, realism=args.realism,
+        frame_spacing=args.frame_spacing, realism=args.realism, layout=args.layout,
         density=Density(buildings=args.building_density, cars=args.car_density, trees=args.tree_density,
                         poles=args.pole_density, clutter=args.clutter_density),
     )

@@ -13,6 +13,7 @@ times rays.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -47,23 +48,24 @@ def nearest_distance(origin: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.n
     return np.sqrt((gap**2).sum(1))
 
 
-# Face codes of a hit: 0..5 the faces -x, +x, -y, +y, -z, +z of a box (and
-# +z for the road and cylinder caps); CURVED: the normal is radial.
+# Face codes of a hit: 0..5 the faces -x, +x, -y, +y, -z, +z of a box, in its
+# own axes (and +z for the road and cylinder caps); CURVED: the normal is radial.
 CURVED = 6
 # (3, 7): the normal of each face code, one column per code (CURVED's is a placeholder).
 _FACE_NORMALS = np.ascontiguousarray(np.array(
     [[-1, 0, 0], [1, 0, 0], [0, -1, 0], [0, 1, 0], [0, 0, -1], [0, 0, 1], [0, 0, 1]], np.float32).T)
 
 
-def _box(rays: Rays, window, lo, hi):
-    """Slab test over the window's rays of the box ``lo, hi`` (3 floats each,
-    relative to the origin): entry distance, hit mask and face code (an int
-    when every hit enters through the same face), or None when the origin is
-    inside the box."""
+def _box(inverses, lo, hi):
+    """Slab test of the box ``lo, hi`` (3 floats each, relative to the origin)
+    against rays of ``inverses``, their three inverse components (arrays of
+    one shape, in the box's axes): entry distance, hit mask and face code (an
+    int when every hit enters through the same face), or None when the origin
+    is inside the box."""
     t_near = t_far = face = None
     for axis in range(3):
         a, b = lo[axis], hi[axis]
-        inverse = rays.inverse[axis][window]
+        inverse = inverses[axis]
         if a > 0.0 or b < 0.0:
             # Origin outside this slab: its near face is the one facing the origin.
             near, far = (a * inverse, b * inverse) if a > 0.0 else (b * inverse, a * inverse)
@@ -81,6 +83,19 @@ def _box(rays: Rays, window, lo, hi):
         return None
     # A ray pointing away from an outside slab gets t_far < t_near, so no t > 0 test is needed.
     return t_near, t_near <= t_far, face
+
+
+def _turned_box(rays: Rays, window, centre, half, yaw: float):
+    """:func:`_box` of the window's rays against the box of ``centre`` (relative
+    to the origin) and ``half`` extents (3 floats each) turned by ``yaw`` about
+    its vertical axis: the rays and the centre turned back into the box's axes."""
+    cos, sin = math.cos(yaw), math.sin(yaw)
+    dx, dy = rays.direction[0][window], rays.direction[1][window]
+    inverses = [1.0 / np.where(np.abs(d) < _TINY, _TINY, d) for d in (cos * dx + sin * dy, cos * dy - sin * dx)]
+    x, y = cos * centre[0] + sin * centre[1], cos * centre[1] - sin * centre[0]
+    lo = (x - half[0], y - half[1], centre[2] - half[2])
+    hi = (x + half[0], y + half[1], centre[2] + half[2])
+    return _box((*inverses, rays.inverse[2][window]), lo, hi)
 
 
 def _cylinder(rays: Rays, window, cx, cy, radius, z0, z1):
@@ -134,16 +149,23 @@ def cast(rays: Rays, scene: Scene, object_ids: np.ndarray, rects: np.ndarray, ne
     order = np.argsort(nearest, kind="stable")
     ids = object_ids[order]
     lo, hi = (bound[ids - 2] - rays.origin for bound in scene.bounds())
-    entries = zip(ids.tolist(), rects[order].tolist(), nearest[order].tolist(), lo.tolist(), hi.tolist(),
-                  ((lo + hi) / 2).tolist())
     first_cylinder, first_sphere = scene.first_cylinder_id, scene.first_sphere_id
-    for oid, (r0, r1, c0, c1), distance, low, high, centre in entries:
+    yaw = np.zeros(len(ids))
+    if scene.box_yaw.any():
+        box = ids < first_cylinder
+        yaw[box] = scene.box_yaw[ids[box] - 2]
+    entries = zip(ids.tolist(), rects[order].tolist(), nearest[order].tolist(), lo.tolist(), hi.tolist(),
+                  ((lo + hi) / 2).tolist(), yaw.tolist())
+    for oid, (r0, r1, c0, c1), distance, low, high, centre, turn in entries:
         window = (slice(r0, r1), slice(c0, c1))
         depth_window = depth[window]
         if depth_window.max() < distance:
             continue  # everything this primitive could cover is already nearer
-        if oid < first_cylinder:
-            result = _box(rays, window, low, high)
+        if turn:
+            half = (scene.box_hi[oid - 2].astype(np.float64) - scene.box_lo[oid - 2]) / 2
+            result = _turned_box(rays, window, centre, half.tolist(), turn)
+        elif oid < first_cylinder:
+            result = _box([inverse[window] for inverse in rays.inverse], low, high)
         elif oid < first_sphere:
             radius, z0, z1 = scene.cylinders[oid - first_cylinder, 2:].tolist()
             result = _cylinder(rays, window, centre[0], centre[1], radius, z0, z1)
@@ -169,6 +191,14 @@ def surface(rays: Rays, scene: Scene, depth: np.ndarray, object_id: np.ndarray, 
     points = rays.origin.astype(np.float32)[:, None] + t * d
     face = face.ravel()
     normals = np.take(_FACE_NORMALS, face, axis=1)
+    if scene.box_yaw.any():
+        # A turned box's face codes are in its own axes: turn their normals with it.
+        ids = object_id.ravel()
+        box = np.flatnonzero((ids >= 2) & (ids < scene.first_cylinder_id))
+        yaw = scene.box_yaw[ids[box] - 2]
+        cos, sin = np.cos(yaw), np.sin(yaw)
+        nx, ny = normals[0, box], normals[1, box]
+        normals[0, box], normals[1, box] = cos * nx - sin * ny, sin * nx + cos * ny
     curved = np.flatnonzero(face == CURVED)
     if len(curved):
         ids, p = object_id.ravel()[curved], points[:, curved]

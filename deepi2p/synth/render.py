@@ -12,7 +12,7 @@ import numpy as np
 from . import camera, shading
 from .raycast import Rays, cast, nearest_distance, surface
 from .route import drive, route_length
-from .scene import Density, Scene, build_scene, street_grid
+from .scene import Density, Scene, build_scene, street_grid, winding_road
 from .sensors import (Calibration, beam_elevations, camera_directions, camera_windows, column_azimuths,
                       kitti_calibration, lidar_directions, lidar_windows)
 
@@ -22,6 +22,8 @@ CAMERA_RANGE = 160.0
 MIN_RANGE = 1.0  # the HDL-64E's closest return
 RANGE_NOISE = 0.015  # metres, 1 sigma
 REFLECTANCE_NOISE = 0.03
+# The street layouts (:mod:`deepi2p.synth.scene`): a Manhattan grid, or one winding street.
+LAYOUTS = ("grid", "winding")
 
 
 @dataclass(frozen=True)
@@ -37,6 +39,10 @@ class SynthConfig:
     density: Density = field(default_factory=Density)
     # KITTI's camera and lidar response (:mod:`deepi2p.synth.camera`) instead of ideal sensors
     realism: bool = False
+    # One of LAYOUTS. "grid": axis-aligned streets driven in the right-hand lane, so the cloud alone shows which way
+    # the camera looks; "winding": gentle arcs at any heading, driven in either lane and lined alike on both sides,
+    # so the cloud shows the street's direction but not which way along it the camera looks.
+    layout: str = "grid"
 
     def validate(self) -> None:
         """Raise ``ValueError`` naming the CLI option of the first nonsensical setting."""
@@ -55,6 +61,8 @@ class SynthConfig:
         ]
         for option, value, low, high, kind in checks:
             check_number(option, value, low, high, kind)
+        if self.layout not in LAYOUTS:
+            raise ValueError(f"--layout must be one of {', '.join(LAYOUTS)}, got {self.layout!r}")
 
 
 def check_number(option: str, value, low, high, kind: type) -> None:
@@ -89,8 +97,12 @@ class SequenceWorld:
 
 def build_world(seed: int, sequence: int, frames: int, config: SynthConfig = SynthConfig()) -> SequenceWorld:
     """The world of sequence ``sequence`` of seed ``seed``, ``frames`` frames long."""
-    # The drive stays within its planned length (plus the one block it may overshoot) of the origin.
-    streets = street_grid(seed, sequence, route_length(frames, config.frame_spacing) + 120.0 + CAMERA_RANGE)
+    planned = route_length(frames, config.frame_spacing)
+    if config.layout == "winding":
+        streets = winding_road(seed, sequence, CAMERA_RANGE, planned + CAMERA_RANGE)
+    else:
+        # The drive stays within its planned length (plus the one block it may overshoot) of the origin.
+        streets = street_grid(seed, sequence, planned + 120.0 + CAMERA_RANGE)
     T_world_velo = drive(streets, seed, sequence, frames, config.frame_spacing)
     scene = build_scene(seed, sequence, streets, T_world_velo[:, :2, 3], CAMERA_RANGE, config.density)
     rng = np.random.default_rng([seed, sequence, 41])

@@ -1,14 +1,16 @@
-"""The vehicle's drive through the street grid: right-hand lanes, 90 degree
-turns at intersections on circular arcs, a frame about every metre."""
+"""The vehicle's drive: through the street grid in right-hand lanes, with 90
+degree turns at intersections on circular arcs, or along the winding street in
+either lane; a frame about every metre."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from .scene import Streets
+from .scene import Road, Streets, sample_path
 
 # Mounting height of the HDL-64E on the KITTI car (the camera sits ~8 cm lower).
 LIDAR_HEIGHT = 1.73
+LANE_CHANGE = 30.0  # metres over which the vehicle moves to the other lane of the winding street
 
 _DIRECTIONS = np.array([[1, 0], [0, 1], [-1, 0], [0, -1]])  # E, N, W, S; +1 = a left turn
 
@@ -69,24 +71,26 @@ def _lane_path(streets: tuple[Streets, Streets], nodes: list[tuple[int, int]], r
     return pieces
 
 
-def _sample(pieces, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Positions ``(n, 2)`` and headings ``(n,)`` at arc lengths ``s (n,)``."""
-    ends = np.cumsum([p[-1] for p in pieces])
-    which = np.minimum(np.searchsorted(ends, s, side="right"), len(pieces) - 1)
-    u = s - (ends[which] - np.array([p[-1] for p in pieces])[which])
-    xy, heading = np.zeros((len(s), 2)), np.zeros(len(s))
-    for k, piece in enumerate(pieces):
-        m = which == k
-        if piece[0] == "line":
-            _, start, direction, _ = piece
-            xy[m] = start + u[m, None] * direction
-            heading[m] = np.arctan2(direction[1], direction[0])
-        else:
-            _, centre, radius, a0, sweep, _ = piece
-            angle = a0 + sweep * u[m] / radius
-            xy[m] = centre + radius * np.stack([np.cos(angle), np.sin(angle)], 1)
-            heading[m] = angle + sweep * np.pi / 2
-    return xy, heading
+def _lanes(road: Road, s: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Positions ``(n, 2)`` and headings ``(n,)`` at arc lengths ``s (n,)`` of
+    the winding street, in either lane: the vehicle keeps to the left or the
+    right of the centre line (even odds) for 100-400 m at a time, changing
+    lanes over :data:`LANE_CHANGE` metres."""
+    ends, sides = [s[0]], [1.0 if rng.random() < 0.5 else -1.0]
+    while ends[-1] <= s[-1]:
+        ends.append(ends[-1] + rng.uniform(100.0, 400.0))
+        sides.append(1.0 if rng.random() < 0.5 else -1.0)
+    stretch = np.searchsorted(ends, s, side="right") - 1
+    sides = np.array(sides)
+    before = sides[np.maximum(stretch - 1, 0)]
+    u = np.clip((s - np.array(ends)[stretch]) / LANE_CHANGE, 0.0, 1.0)
+    # A smoothstep from the previous stretch's side to this one's, and its slope.
+    half_lane = road.street.lane_width[0] / 2
+    offset = half_lane * (before + (sides[stretch] - before) * u * u * (3 - 2 * u))
+    slope = half_lane * (sides[stretch] - before) * 6 * u * (1 - u) / LANE_CHANGE
+    xy, heading, _ = road.at(s)
+    xy = xy + offset[:, None] * np.stack([-np.sin(heading), np.cos(heading)], 1)
+    return xy, heading + np.arctan(slope)
 
 
 def _rotation(roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray) -> np.ndarray:
@@ -106,8 +110,10 @@ def route_length(frames: int, spacing: float) -> float:
     return 1.15 * (30.0 + 1.1 * spacing * frames) + 60.0
 
 
-def drive(streets: tuple[Streets, Streets], seed: int, sequence: int, frames: int, spacing: float) -> np.ndarray:
-    """Velodyne poses ``T_world_velo (frames, 4, 4)`` float64 along a random drive.
+def drive(streets: tuple[Streets, Streets] | Road, seed: int, sequence: int, frames: int, spacing: float) -> np.ndarray:
+    """Velodyne poses ``T_world_velo (frames, 4, 4)`` float64 along a random
+    drive through the grid ``streets``, or along a winding :class:`Road` from
+    its arc length 10-30 m.
 
     Frames are ``spacing`` metres apart (+-10%); the vehicle weaves gently in
     its lane (+-0.2 m) and rolls and pitches by a fraction of a degree, so
@@ -117,8 +123,11 @@ def drive(streets: tuple[Streets, Streets], seed: int, sequence: int, frames: in
     start = rng.uniform(10.0, 30.0)
     steps = spacing * rng.uniform(0.9, 1.1, frames)
     s = start + np.concatenate([[0.0], np.cumsum(steps[:-1])])
-    pieces = _lane_path(streets, _intersections(streets, rng, route_length(frames, spacing)), rng)
-    xy, heading = _sample(pieces, s)
+    if isinstance(streets, Road):
+        xy, heading = _lanes(streets, s, rng)
+    else:
+        pieces = _lane_path(streets, _intersections(streets, rng, route_length(frames, spacing)), rng)
+        xy, heading, _ = sample_path(pieces, s)
     wave, phase = rng.uniform(60, 120, 4), rng.uniform(0, 2 * np.pi, 4)
     weave = 0.2 * np.sin(2 * np.pi * s / wave[0] + phase[0])
     # The weave's slope turns the vehicle a little, as steering would.

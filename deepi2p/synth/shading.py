@@ -12,7 +12,7 @@ from enum import IntEnum
 
 import numpy as np
 
-from .scene import Material, Scene, Streets
+from .scene import Material, Road, Scene, Streets
 
 
 class Finish(IntEnum):
@@ -78,23 +78,43 @@ def hash01(*cells: np.ndarray) -> np.ndarray:
     return (h >> np.uint32(8)).astype(np.float32) * np.float32(1.0 / (1 << 24))
 
 
-def _markings(offset: np.ndarray, index: np.ndarray, along: np.ndarray, streets: Streets,
-              cross_offset: np.ndarray, cross_index: np.ndarray, cross: Streets) -> np.ndarray:
+def _markings(offset: np.ndarray, index: np.ndarray, along: np.ndarray, streets: Streets, beyond) -> np.ndarray:
     """Paint on the streets of one family: a dashed centre line, the line between
     driving and parking lanes, and zebra crossings before intersections.
 
     ``offset, index``: offset from the nearest centre line of ``streets`` and
     that street (:meth:`Streets.nearest`), ``along``: the coordinate along it;
-    ``cross_offset, cross_index``: the same for the ``cross`` family.
+    ``beyond``: the distance past the kerb of the nearest cross street
+    (negative inside it; ``inf`` where no street crosses).
     """
     inside = np.abs(offset) < streets.half_width[index]
-    beyond = np.abs(cross_offset) - cross.half_width[cross_index]
     distance = np.abs(offset)
     dash = along * np.float32(1 / 6.0)  # 3 m dashes every 6 m; frac() by floor, as np.mod is ~20x slower
     centre = (distance < 0.08) & (dash - np.floor(dash) < 0.5) & (beyond > 4.5)
     parking = streets.parking[index] & (np.abs(distance - streets.lane_width[index]) < 0.08) & (beyond > 0.0)
     zebra = (beyond > 1.0) & (beyond < 4.0) & (offset - np.floor(offset) < 0.5)
     return inside & (centre | parking | zebra)
+
+
+def _box_axes(scene: Scene, k: np.ndarray, x: np.ndarray, y: np.ndarray, points: bool = True
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """``x, y (n,)`` of points on the boxes ``k (n,)`` (rows of the box tables)
+    in each box's own axes: turned back about its centre, which leaves an
+    axis-aligned box's points as they are. With ``points`` false, ``x, y`` are
+    directions (normals), turned back alone."""
+    yaw = scene.box_yaw[k]
+    turned = np.flatnonzero(yaw)
+    if not len(turned):
+        return x, y
+    cos, sin = np.cos(yaw[turned]), np.sin(yaw[turned])
+    cx = cy = np.float32(0.0)
+    if points:
+        box = k[turned]
+        cx, cy = ((scene.box_lo[box, axis] + scene.box_hi[box, axis]) / 2 for axis in (0, 1))
+    dx, dy = x[turned] - cx, y[turned] - cy
+    x, y = x.copy(), y.copy()
+    x[turned], y[turned] = cx + cos * dx + sin * dy, cy + cos * dy - sin * dx
+    return x, y
 
 
 def finish(scene: Scene, points: np.ndarray, normals: np.ndarray, object_id: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -108,16 +128,22 @@ def finish(scene: Scene, points: np.ndarray, normals: np.ndarray, object_id: np.
 
     road = np.flatnonzero(material == Material.ROAD)
     rx, ry = x[road], y[road]
-    (ox, ix), (oy, iy) = scene.streets_x.nearest(rx), scene.streets_y.nearest(ry)
-    painted = _markings(ox, ix, ry, scene.streets_x, oy, iy, scene.streets_y)
-    painted |= _markings(oy, iy, rx, scene.streets_y, ox, ix, scene.streets_x)
+    if isinstance(scene.streets, Road):
+        offset, along = scene.streets.nearest(np.stack([rx, ry], 1))
+        painted = _markings(offset, np.zeros(len(road), int), along, scene.streets.street, np.inf)
+    else:
+        sx, sy = scene.streets
+        (ox, ix), (oy, iy) = sx.nearest(rx), sy.nearest(ry)
+        painted = _markings(ox, ix, ry, sx, np.abs(oy) - sy.half_width[iy])
+        painted |= _markings(oy, iy, rx, sy, np.abs(ox) - sx.half_width[ix])
     out[road[painted]] = Finish.PAINT
     # Patches of older and newer asphalt, a few metres across.
     grain[road] = 0.6 * grain[road] + 0.4 * hash01(np.floor(rx / 3), np.floor(ry / 3))
 
     walk = np.flatnonzero(material == Material.SIDEWALK)
-    wx, wy, k = x[walk], y[walk], object_id[walk] - 2
+    k = object_id[walk] - 2
     lo, hi = np.take(scene.box_lo, k, axis=0), np.take(scene.box_hi, k, axis=0)
+    wx, wy = _box_axes(scene, k, x[walk], y[walk])
     edge = np.minimum(np.minimum(wx - lo[:, 0], hi[:, 0] - wx), np.minimum(wy - lo[:, 1], hi[:, 1] - wy))
     paving = top[walk] & (edge < scene.style[object_id[walk], 0])
     out[walk] = np.where(~top[walk], Finish.KERB, np.where(paving, Finish.PAVING, Finish.GRASS))
@@ -128,7 +154,9 @@ def finish(scene: Scene, points: np.ndarray, normals: np.ndarray, object_id: np.
     building = np.flatnonzero(material == Material.BUILDING)
     bid = object_id[building]
     floor_height, pitch, window_w, window_h, style, phase = np.take(scene.style, bid, axis=0).T
-    along = np.where(np.abs(normals[0, building]) > 0.5, y[building], x[building])
+    bx, by = _box_axes(scene, bid - 2, x[building], y[building])
+    nx, _ = _box_axes(scene, bid - 2, normals[0, building], normals[1, building], points=False)
+    along = np.where(np.abs(nx) > 0.5, by, bx)
     level = z[building] / floor_height
     floor_index = np.floor(level)
     fv = level - floor_index

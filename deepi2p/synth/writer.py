@@ -136,7 +136,9 @@ def _manifest(seed: int, sequences: int, frames: int, config: SynthConfig, depth
               cameras: tuple[int, ...] = (2,)) -> dict:
     manifest = {"generator": "deepi2p.synth", "format": 1, "seed": seed, "sequences": sequences, "frames": frames,
                 "config": dataclasses.asdict(config)}
-    # Only when written: a world of camera 2 without depth maps keeps the manifest it always had.
+    # Only when not the default: a grid world of camera 2 without depth maps keeps the manifest it always had.
+    if config.layout == "grid":
+        del manifest["config"]["layout"]
     if depth:
         manifest["depth"] = True
     if tuple(cameras) != (2,):
