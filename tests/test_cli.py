@@ -108,6 +108,8 @@ def test_every_configs_splits_share_no_frame_and_no_place(configs, wide_world, k
     init = dict(data["init_args"], root=str(wide_world if SPLIT_CONFIGS[configs] == "world" else kitti_sample), num_workers=0)
     if "realism" in init:  # the same splits on the one generated world
         init.update(realism=False, clutter_density=0.0)
+    if "layout" in init:
+        init["layout"] = "grid"
     if SPLIT_CONFIGS[configs] == "world":
         init["cameras"] = [2]  # the generated world renders camera 2 only
     module = instantiate_class((), {"class_path": data["class_path"], "init_args": init})

@@ -177,6 +177,22 @@ def test_model_outputs_and_width_checks():
         DeepI2P(**tiny_parts(), image_size=(64, 64))
 
 
+def test_a_cloud_only_model_gives_the_same_labels_whatever_the_image():
+    torch.manual_seed(0)
+    batch, other = make_batch(), make_batch(seed=1)
+    moved = batch | {"image": other["image"]}
+    blind = tiny_model(blank_images=True).eval()
+    with torch.no_grad():
+        torch.testing.assert_close(blind(moved)["frustum_logits"], blind(batch)["frustum_logits"])
+        torch.testing.assert_close(blind(moved)["grid_logits"], blind(batch)["grid_logits"])
+        # the same weights reading the images tell the two apart
+        seeing = tiny_model().eval()
+        seeing.load_state_dict(blind.state_dict())
+        assert not torch.allclose(seeing(moved)["frustum_logits"], seeing(batch)["frustum_logits"])
+        blank = batch | {"image": torch.zeros_like(batch["image"])}
+        torch.testing.assert_close(seeing(blank)["frustum_logits"], blind(batch)["frustum_logits"])
+
+
 def test_pair_context_heads_see_the_whole_cloud_and_keep_point_order():
     torch.manual_seed(0)
     features = torch.randn(2, 8, 50)

@@ -209,9 +209,16 @@ def test_the_data_module_generates_the_world_it_is_configured_for(tmp_path, tiny
     root = tmp_path / "kitti_like"
     data = SyntheticDataModule(root=str(root), num_sequences=1, frames=2, realism=True, clutter_density=0.5, num_workers=0)
     data.prepare_data()
-    assert sensor_settings(root) == (True, 0.5)
+    assert sensor_settings(root) == (True, 0.5, "grid")
     # A world made with other settings is refused rather than read as this one.
     copy = tmp_path / "ideal"
     shutil.copytree(tiny_world, copy)
-    with pytest.raises(DatasetError, match="realism=False, clutter_density=0.0, not the configured realism=True"):
+    with pytest.raises(DatasetError, match="realism=False, clutter_density=0.0, layout=grid, not the configured realism=True"):
         SyntheticDataModule(root=str(copy), num_sequences=3, frames=6, realism=True, clutter_density=0.5).prepare_data()
+    with pytest.raises(DatasetError, match="layout=grid, not the configured .* layout=winding"):
+        SyntheticDataModule(root=str(copy), num_sequences=3, frames=6, layout="winding").prepare_data()
+    winding = tmp_path / "winding"
+    SyntheticDataModule(root=str(winding), num_sequences=1, frames=2, layout="winding", num_workers=0).prepare_data()
+    assert sensor_settings(winding) == (False, 0.0, "winding")
+    with pytest.raises(ValueError, match="layout must be one of grid, winding, not 'curvy'"):
+        SyntheticDataModule(root=str(winding), layout="curvy")

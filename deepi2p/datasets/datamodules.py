@@ -304,6 +304,10 @@ class SyntheticDataModule(KittiDataModule):
             (``deepi2p synth --realism``).
         clutter_density: sidewalk clutter and standing traffic of a generated
             world (``deepi2p synth --clutter-density``).
+        layout: the streets of a generated world: ``grid`` (the demo's Manhattan
+            grid) or ``winding`` (one street of gentle arcs of every heading,
+            driven in either lane: its cloud does not tell which way along the
+            street the camera looks; ``deepi2p synth --layout``).
         num_workers: loader processes.
         kwargs: every other argument of :class:`KittiDataModule` (``pairing``,
             ``preprocessing``, ``augmentation``, ...), by name.
@@ -321,9 +325,14 @@ class SyntheticDataModule(KittiDataModule):
         cameras: list[int] = [2],
         realism: bool = False,
         clutter_density: float = 0.0,
+        layout: str = "grid",
         num_workers: int = 2,
         **kwargs,
     ) -> None:
+        from ..synth.render import LAYOUTS
+
+        if layout not in LAYOUTS:
+            raise ValueError(f"layout must be one of {', '.join(LAYOUTS)}, not {layout!r}")
         if num_sequences < 1:
             raise ValueError(f"num_sequences must be at least 1, not {num_sequences}")
         names = [f"{i:02d}" for i in range(num_sequences)]
@@ -348,6 +357,7 @@ class SyntheticDataModule(KittiDataModule):
         self.world_seed = world_seed
         self.realism = realism
         self.clutter_density = clutter_density
+        self.layout = layout
 
     def prepare_data(self) -> None:
         from ..synth import Density, SynthConfig, generate
@@ -357,14 +367,15 @@ class SyntheticDataModule(KittiDataModule):
         depth, cameras = self.options["depth"], tuple(sorted(set(self.options["cameras"]) | {2}))
         regenerate = (f"`deepi2p synth --out {root} --overwrite{' --depth' if depth else ''} --cameras "
                       f"{' '.join(map(str, cameras))} --sequences {self.num_sequences} --frames {self.frames} "
-                      f"--seed {self.world_seed}` (the scans and camera 2's images come out the same)")
+                      f"--seed {self.world_seed} --layout {self.layout}` (the scans and camera 2's images come out the same)")
         if (root / "sequences").is_dir():
             found = sensor_settings(root)
-            if found is not None and found != (self.realism, self.clutter_density):
+            wanted = (self.realism, self.clutter_density, self.layout)
+            if found is not None and found != wanted:
                 raise DatasetError(
                     f"{root}: this synthetic world was generated with realism={found[0]}, clutter_density={found[1]}, "
-                    f"not the configured realism={self.realism}, clutter_density={self.clutter_density}; point root at "
-                    f"another folder (it is generated there), or delete this one"
+                    f"layout={found[2]}, not the configured realism={wanted[0]}, clutter_density={wanted[1]}, "
+                    f"layout={wanted[2]}; point root at another folder (it is generated there), or delete this one"
                 )
             if depth and not has_depth(root):
                 raise DatasetError(f"{root}: this synthetic world has no depth maps, which depth=true needs; "
@@ -382,7 +393,7 @@ class SyntheticDataModule(KittiDataModule):
         generate(
             partial, sequences=self.num_sequences, frames=self.frames, seed=self.world_seed,
             resume=partial.exists(), workers=min(4, os.cpu_count() or 1), depth=depth, cameras=cameras,
-            config=SynthConfig(realism=self.realism, density=Density(clutter=self.clutter_density)),
+            config=SynthConfig(realism=self.realism, density=Density(clutter=self.clutter_density), layout=self.layout),
         )  # fmt: skip
         root.parent.mkdir(parents=True, exist_ok=True)
         os.replace(partial, root)

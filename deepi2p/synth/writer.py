@@ -165,14 +165,15 @@ def rendered_cameras(root: str | Path) -> list[int]:
     return list((read_manifest(root) or {}).get("cameras", [2]))
 
 
-def sensor_settings(root: str | Path) -> tuple[bool, float] | None:
-    """``(realism, clutter density)`` of the world in ``root`` (``None``: no
-    readable manifest, or no config in it); a config without those options
-    reads as no realism and no clutter."""
+def sensor_settings(root: str | Path) -> tuple[bool, float, str] | None:
+    """``(realism, clutter density, layout)`` of the world in ``root`` (``None``:
+    no readable manifest, or no config in it); a config without those options
+    reads as no realism, no clutter and the street grid."""
     config = (read_manifest(root) or {}).get("config")
     if not isinstance(config, dict):
         return None
-    return bool(config.get("realism", False)), float(config.get("density", {}).get("clutter", 0.0))
+    return (bool(config.get("realism", False)), float(config.get("density", {}).get("clutter", 0.0)),
+            str(config.get("layout", "grid")))
 
 
 def _prepare(out: Path, manifest: dict, overwrite: bool, resume: bool) -> None:
