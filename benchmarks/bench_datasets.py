@@ -38,7 +38,9 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(1)
     cv2.setNumThreads(1)
-    settings = dict(pairing="same_frame", cameras=[2], preprocessing=Preprocessing(num_points=20480, num_nodes1=128, num_nodes2=64))
+    settings = dict(
+        pairing="same_frame", cameras=[2], preprocessing=Preprocessing(num_points=20480, num_nodes1=128, num_nodes2=64)
+    )
     runs = {"train": dict(split="train"), "test": dict(split="test")}
     if args.cache_dir is not None:
         runs["train, cached"] = dict(split="train", cache_dir=args.cache_dir)

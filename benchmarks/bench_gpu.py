@@ -79,7 +79,9 @@ def timed(fn, repeats: int) -> float:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--world", default="data/synthetic_paper", help="the synthetic world (14 sequences: 12 train, 1 val, 1 test)")
+    parser.add_argument(
+        "--world", default="data/synthetic_paper", help="the synthetic world (14 sequences: 12 train, 1 val, 1 test)"
+    )
     parser.add_argument("--num_sequences", type=int, default=14)
     parser.add_argument("--minutes", type=float, default=5.0, help="training time")
     parser.add_argument("--batch_size", type=int, default=8)
@@ -91,18 +93,29 @@ def main() -> None:
     args = parser.parse_args()
     gpu = args.device.startswith("cuda")
     data = SyntheticDataModule(
-        args.world, num_sequences=args.num_sequences, world_seed=1, pairing="same_frame",
+        args.world,
+        num_sequences=args.num_sequences,
+        world_seed=1,
+        pairing="same_frame",
         preprocessing=Preprocessing(num_points=20480, image_size=(160, 512)),
         augmentation=Augmentation(rotation_range=(0.0, torch.pi, 0.0), translation_range=(10.0, 0.0, 10.0)),
-        batch_size=args.batch_size, num_workers=args.num_workers,
-    )  # fmt: skip
+        batch_size=args.batch_size,
+        num_workers=args.num_workers,
+    )
     model = kitti_model()
     timer = StepTimer(args.warmup)
     trainer = Trainer(
-        accelerator="gpu" if gpu else "cpu", devices=1, precision=args.precision or ("bf16-mixed" if gpu else "32-true"),
-        max_time={"seconds": int(args.minutes * 60)}, max_epochs=-1, limit_val_batches=0, logger=False,
-        enable_checkpointing=False, enable_progress_bar=False, callbacks=[timer],
-    )  # fmt: skip
+        accelerator="gpu" if gpu else "cpu",
+        devices=1,
+        precision=args.precision or ("bf16-mixed" if gpu else "32-true"),
+        max_time={"seconds": int(args.minutes * 60)},
+        max_epochs=-1,
+        limit_val_batches=0,
+        logger=False,
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        callbacks=[timer],
+    )
     if gpu:
         torch.cuda.reset_peak_memory_stats()
     start = time.time()

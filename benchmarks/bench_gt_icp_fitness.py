@@ -49,14 +49,27 @@ def variants(depth: torch.Tensor, generator: torch.Generator) -> dict[str, torch
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--world", type=Path, default=Path("data/gt_icp_fitness"),
-                        help="synthetic world with depth maps (generated there when absent)")
+    parser.add_argument(
+        "--world",
+        type=Path,
+        default=Path("data/gt_icp_fitness"),
+        help="synthetic world with depth maps (generated there when absent)",
+    )
     parser.add_argument("--frames", type=int, default=40, help="frames per sequence of a generated world")
     args = parser.parse_args()
 
-    overrides = ["--data.init_args.root", str(args.world), "--data.init_args.num_sequences", "3",
-                 "--data.init_args.frames", str(args.frames), "--data.init_args.batch_size", "4",
-                 "--data.init_args.num_workers", "0"]  # fmt: skip
+    overrides = [
+        "--data.init_args.root",
+        str(args.world),
+        "--data.init_args.num_sequences",
+        "3",
+        "--data.init_args.frames",
+        str(args.frames),
+        "--data.init_args.batch_size",
+        "4",
+        "--data.init_args.num_workers",
+        "0",
+    ]
     built = build(*CONFIGS, overrides=overrides, pretrained=False)
     model, data = built.model, built.data
     model.registrations = [GroundTruthICP()]  # every registration kept: min_fitness 0
@@ -72,14 +85,18 @@ def main() -> None:
             entry = found.setdefault(name, {"fitness": [], "success": []})
             entry["fitness"] += (1.0 - result.cost).tolist()
             entry["success"] += registration_success(errors["rte"], errors["rre"], solved=result.success).tolist()
-    print(f"machine: {platform.processor() or platform.machine()}, {torch.get_num_threads()} torch threads; "
-          f"world {args.world}, validation sequence {data.sequences['val']}\n")
+    print(
+        f"machine: {platform.processor() or platform.machine()}, {torch.get_num_threads()} torch threads; "
+        f"world {args.world}, validation sequence {data.sequences['val']}\n"
+    )
     print("| depth | pairs | success | fitness median | fitness min / max |")
     print("|---|---|---|---|---|")
     for name, entry in found.items():
         fitness = np.array(entry["fitness"])
-        print(f"| {name} | {len(fitness)} | {np.mean(entry['success']):.1%} | {np.median(fitness):.3f} | "
-              f"{fitness.min():.3f} / {fitness.max():.3f} |")
+        print(
+            f"| {name} | {len(fitness)} | {np.mean(entry['success']):.1%} | {np.median(fitness):.3f} | "
+            f"{fitness.min():.3f} / {fitness.max():.3f} |"
+        )
     fitness = np.concatenate([entry["fitness"] for entry in found.values()])
     success = np.concatenate([entry["success"] for entry in found.values()])
     right = [int(((fitness > 0) & (fitness >= t) == success).sum()) for t in CANDIDATES]

@@ -32,8 +32,9 @@ def variants(shift: int) -> dict:
         "as given": lambda b: b,
         "images blanked (0)": lambda b: b | {"image": torch.zeros_like(b["image"])},
         f"images of the pair {shift} on": lambda b: b | {"image": b["image"].roll(shift, 0)},
-        "intensities shuffled": lambda b: b | {"features": b["features"].flatten()[
-            torch.randperm(b["features"].numel())].view_as(b["features"])},
+        "intensities shuffled": lambda b: (
+            b | {"features": b["features"].flatten()[torch.randperm(b["features"].numel())].view_as(b["features"])}
+        ),
     }
 
 
@@ -50,10 +51,18 @@ def main() -> None:
     settings = checkpoint["datamodule_hyper_parameters"]
     model = DeepI2P.load_from_checkpoint(args.ckpt, map_location="cpu").eval()
     sequences = [int(s) if s.isdigit() else s for s in args.sequences]
-    data = KittiDataModule(root=args.root, pairing="same_frame", cameras=[2], train_sequences=sequences,
-                           val_sequences=sequences, test_sequences=sequences, eval_draws=args.draws, num_workers=0,
-                           preprocessing=Preprocessing(**settings["preprocessing"]),
-                           augmentation=Augmentation(**settings["augmentation"]))
+    data = KittiDataModule(
+        root=args.root,
+        pairing="same_frame",
+        cameras=[2],
+        train_sequences=sequences,
+        val_sequences=sequences,
+        test_sequences=sequences,
+        eval_draws=args.draws,
+        num_workers=0,
+        preprocessing=Preprocessing(**settings["preprocessing"]),
+        augmentation=Augmentation(**settings["augmentation"]),
+    )
     batches = list(data.test_dataloader())[: args.max_batches]
     split = {k: torch.cat([b[k] for b in batches]) for k, v in batches[0].items() if torch.is_tensor(v)}
     pairs = len(split["points"])

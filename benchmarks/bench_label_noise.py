@@ -30,7 +30,15 @@ import numpy as np
 import torch
 from bench_solvers import ROOT, kitti_problems, run_solver
 
-from deepi2p.solvers import PAPER_COST, ROBUST_OPTIONS, FrustumCost, InverseProjectionSolver, corrupt_labels, grid_from_frustum, shift_cells
+from deepi2p.solvers import (
+    PAPER_COST,
+    ROBUST_OPTIONS,
+    FrustumCost,
+    InverseProjectionSolver,
+    corrupt_labels,
+    grid_from_frustum,
+    shift_cells,
+)
 from deepi2p.synth.writer import generate
 
 SIZE = (160, 512)
@@ -42,8 +50,10 @@ VARIANTS = {
     "min outside + consensus": {"outside_residual": "min", "selection": "consensus"},
     "cauchy 5 px + consensus": {"frustum_cost": FrustumCost(loss_scale=5.0), "selection": "consensus"},
     "min outside + consensus + 2 m boundary hypothesis": {
-        "outside_residual": "min", "selection": "consensus", "boundary_margin": 2.0,
-    },  # fmt: skip
+        "outside_residual": "min",
+        "selection": "consensus",
+        "boundary_margin": 2.0,
+    },
     # the configs' default: the same with the paper's sum residual in the coarse search
     "robust default (coarse sum, min outside, consensus, 2 m boundary)": ROBUST_OPTIONS,
     # the dead zone's width against the band of boundary errors
@@ -58,7 +68,10 @@ GRID_VARIANTS = {
     "grid cells + min outside": {"grid_cells": True, "outside_residual": "min"},
     "grid cells, paper cost": {"grid_cells": True},
     "grid cells + consensus": {"grid_cells": True, "selection": "consensus"},
-    "grid cells + robust default (coarse sum, min outside, consensus, 2 m boundary)": {"grid_cells": True, **ROBUST_OPTIONS},
+    "grid cells + robust default (coarse sum, min outside, consensus, 2 m boundary)": {
+        "grid_cells": True,
+        **ROBUST_OPTIONS,
+    },
 }
 
 # `cell_shift`: the probability that a cell is moved to a neighbour, `coherent`:
@@ -89,14 +102,27 @@ def corrupted(problems: list[dict], noise: dict, seed: int = 0) -> tuple[list[to
     coherent = noise.pop("coherent", False)
     generator = torch.Generator().manual_seed(seed)
     frustum = [
-        corrupt_labels(p["frustum_label"][None], p["points"][None], p["G_gt"][None], p["K"][None], SIZE,
-                       generator=generator, **noise)[0]  # fmt: skip
+        corrupt_labels(
+            p["frustum_label"][None],
+            p["points"][None],
+            p["G_gt"][None],
+            p["K"][None],
+            SIZE,
+            generator=generator,
+            **noise,
+        )[0]
         for p in problems
     ]
     grid = []
     for p, lab in zip(problems, frustum):
-        cells = grid_from_frustum(lab[None], p["grid_label"][None], p["points"][None], p["G_gt"][None], p["K"][None], SIZE)
-        grid.append(shift_cells(cells, SIZE, cell_shift, generator=generator, coherent=coherent)[0] if cell_shift > 0 else cells[0])
+        cells = grid_from_frustum(
+            lab[None], p["grid_label"][None], p["points"][None], p["G_gt"][None], p["K"][None], SIZE
+        )
+        grid.append(
+            shift_cells(cells, SIZE, cell_shift, generator=generator, coherent=coherent)[0]
+            if cell_shift > 0
+            else cells[0]
+        )
     return frustum, grid
 
 
@@ -144,7 +170,9 @@ def main() -> None:
     parser.add_argument("--device", default="cpu")
     # Under a shared, loaded CPU 2 threads ran 3x slower than 1 (OpenMP spin-waits).
     parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--perturbations", type=int, default=1, help="random G_r per real frame (0 skips the real frames)")
+    parser.add_argument(
+        "--perturbations", type=int, default=1, help="random G_r per real frame (0 skips the real frames)"
+    )
     parser.add_argument("--synthetic_frames", type=int, default=8, help="0 skips the synthetic world")
     every = {**VARIANTS, **GRID_VARIANTS}
     parser.add_argument("--variants", nargs="*", default=list(every), choices=list(every))
@@ -154,8 +182,10 @@ def main() -> None:
     device = torch.device(args.device)
     variants = {name: every[name] for name in args.variants}
     noises = {name: NOISES[name] for name in args.noises}
-    print(f"machine: {platform.processor() or platform.machine()}, {torch.get_num_threads()} threads, "
-          f"device {device}, torch {torch.__version__}")  # fmt: skip
+    print(
+        f"machine: {platform.processor() or platform.machine()}, {torch.get_num_threads()} threads, "
+        f"device {device}, torch {torch.__version__}"
+    )
     if args.perturbations:
         table("Real KITTI (shared sample)", kitti_problems(args.root, args.perturbations), device, variants, noises)
     if args.synthetic_frames:

@@ -97,8 +97,12 @@ def bench(name: str, device: str, steps: int, warmup: int) -> dict[str, float]:
     else:
         peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     median = sorted(times)[len(times) // 2]
-    return {"step_s": median, "steps_per_s": 1 / median, "peak_mib": peak,
-            "params_m": sum(p.numel() for p in model.parameters()) / 1e6}
+    return {
+        "step_s": median,
+        "steps_per_s": 1 / median,
+        "peak_mib": peak,
+        "params_m": sum(p.numel() for p in model.parameters()) / 1e6,
+    }
 
 
 def main() -> None:
@@ -116,16 +120,36 @@ def main() -> None:
         cfg = CONFIGS[name]
         r = bench(name, args.device, args.steps, args.warmup)
         H, W = cfg["image_size"]
-        print(f"| {name} | {cfg['points']} | {H}x{W} | {cfg['batch']} | {r['params_m']:.1f} | "
-              f"{r['step_s']:.2f} | {r['steps_per_s']:.2f} | {r['peak_mib']:.0f} |", flush=True)
+        print(
+            f"| {name} | {cfg['points']} | {H}x{W} | {cfg['batch']} | {r['params_m']:.1f} | "
+            f"{r['step_s']:.2f} | {r['steps_per_s']:.2f} | {r['peak_mib']:.0f} |",
+            flush=True,
+        )
         return
-    machine = torch.cuda.get_device_name() if args.device == "cuda" else f"{platform.processor() or platform.machine()}, {args.threads} threads"
+    machine = (
+        torch.cuda.get_device_name()
+        if args.device == "cuda"
+        else f"{platform.processor() or platform.machine()}, {args.threads} threads"
+    )
     print(f"# torch {torch.__version__}, {args.device}: {machine}")
     print("| config | points | image | batch | params (M) | step (s) | steps/s | peak memory (MiB) |")
     print("|---|---|---|---|---|---|---|---|")
     for name in args.configs:
-        command = [sys.executable, __file__, "--row", "--configs", name, "--device", args.device,
-                   "--steps", str(args.steps), "--warmup", str(args.warmup), "--threads", str(args.threads)]
+        command = [
+            sys.executable,
+            __file__,
+            "--row",
+            "--configs",
+            name,
+            "--device",
+            args.device,
+            "--steps",
+            str(args.steps),
+            "--warmup",
+            str(args.warmup),
+            "--threads",
+            str(args.threads),
+        ]
         subprocess.run(command, check=True)
 
 

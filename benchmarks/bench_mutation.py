@@ -46,17 +46,24 @@ TIMED_OUT = ("timeout",)
 NOT_KILLED = ("survived", "no tests", "suspicious")
 # the fast tests of the geometry and the solvers, the model tests of the re-classification passes, of RANSAC
 # EPnP on matches and of the per-pair errors recomputed from the poses, and the cloud registrations' tests
-DEPTH_TESTS = ("test_icp_started_at_the_true_pose_stays_there", "test_gt_icp_registers_only_what_the_true_pose_puts_in_view",
-               "test_gt_icp_that_finds_nothing_fails_at_the_identity_not_at_its_true_start",
-               "test_an_unsolved_gt_icp_pair_enters_the_row_and_the_summary_at_the_identity",
-               "test_feature_ransac_finds_the_pose_through_outliers_from_any_start",
-               "test_iss_keypoints_are_open3ds_by_index_and_the_most_salient_first",
-               "test_cloud_registrations_fail_at_the_identity_on_clouds_too_small_to_register")
-TESTS = ["tests/test_geometry.py", "tests/test_solvers.py", "tests/test_robust_solvers.py",
-         "tests/test_models.py::test_reclassify_passes_undo_a_classifier_pulled_towards_the_identity",
-         "tests/test_models.py::test_the_per_pair_rows_and_the_summary_recompute_from_the_pairs_poses",
-         "tests/test_matchnet.py::test_pnp_ransac_recovers_the_pose_through_40_percent_wrong_matches",
-         *(f"tests/test_depth_baselines.py::{name}" for name in DEPTH_TESTS)]
+DEPTH_TESTS = (
+    "test_icp_started_at_the_true_pose_stays_there",
+    "test_gt_icp_registers_only_what_the_true_pose_puts_in_view",
+    "test_gt_icp_that_finds_nothing_fails_at_the_identity_not_at_its_true_start",
+    "test_an_unsolved_gt_icp_pair_enters_the_row_and_the_summary_at_the_identity",
+    "test_feature_ransac_finds_the_pose_through_outliers_from_any_start",
+    "test_iss_keypoints_are_open3ds_by_index_and_the_most_salient_first",
+    "test_cloud_registrations_fail_at_the_identity_on_clouds_too_small_to_register",
+)
+TESTS = [
+    "tests/test_geometry.py",
+    "tests/test_solvers.py",
+    "tests/test_robust_solvers.py",
+    "tests/test_models.py::test_reclassify_passes_undo_a_classifier_pulled_towards_the_identity",
+    "tests/test_models.py::test_the_per_pair_rows_and_the_summary_recompute_from_the_pairs_poses",
+    "tests/test_matchnet.py::test_pnp_ransac_recovers_the_pose_through_40_percent_wrong_matches",
+    *(f"tests/test_depth_baselines.py::{name}" for name in DEPTH_TESTS),
+]
 # a mutant whose tests take 5 times their unmutated time (plus 1 s) is a timeout (mutmut's default: 15)
 TIMEOUT_MULTIPLIER = 5.0
 
@@ -68,14 +75,16 @@ def mutmut_settings(tests: list[str]) -> str:
         'source_paths = ["deepi2p"]\n'
         f"only_mutate = {quoted(MUTATED)}\n"
         f"pytest_add_cli_args_test_selection = {quoted(tests)}\n"
-        f'pytest_add_cli_args = {quoted(["-m", "not slow", "-p", "no:cacheprovider", "-q"])}\n'
+        f"pytest_add_cli_args = {quoted(['-m', 'not slow', '-p', 'no:cacheprovider', '-q'])}\n"
         f"timeout_multiplier = {TIMEOUT_MULTIPLIER}\n"
     )
 
 
 def statuses(mutmut: str, workdir: Path, env: dict) -> dict[str, str]:
     """mutmut's state of each scored mutant (``killed``, ``survived``, ``not checked``, ...)."""
-    listing = subprocess.run([mutmut, "results", "--all", "true"], cwd=workdir, env=env, capture_output=True, text=True).stdout
+    listing = subprocess.run(
+        [mutmut, "results", "--all", "true"], cwd=workdir, env=env, capture_output=True, text=True
+    ).stdout
     status = {}
     for line in listing.splitlines():
         name, _, state = line.strip().rpartition(": ")
@@ -113,7 +122,9 @@ def main() -> int:
     parser.add_argument("--max_children", type=int, default=os.cpu_count() or 1)
     parser.add_argument("--tests", nargs="*", default=TESTS)
     parser.add_argument("--resume", action="store_true", help="keep --workdir; check what it left unchecked or alive")
-    parser.add_argument("--sample", type=int, default=None, help="check at most this many mutants of each file, drawn at random")
+    parser.add_argument(
+        "--sample", type=int, default=None, help="check at most this many mutants of each file, drawn at random"
+    )
     args = parser.parse_args()
     mutmut = shutil.which("mutmut", path=str(Path(sys.executable).parent)) or shutil.which("mutmut")
     if mutmut is None:
@@ -133,8 +144,9 @@ def main() -> int:
             (args.workdir / "shared").symlink_to(shared)
     pyproject = (REPO / "pyproject.toml").read_text()
     # the copy's own settings (also on --resume: the tests as they are now): no doctest collection of the whole package
-    (args.workdir / "pyproject.toml").write_text(pyproject.replace('addopts = "-ra --doctest-modules"', 'addopts = "-ra"')
-                                                 + mutmut_settings(args.tests))
+    (args.workdir / "pyproject.toml").write_text(
+        pyproject.replace('addopts = "-ra --doctest-modules"', 'addopts = "-ra"') + mutmut_settings(args.tests)
+    )
     env = {**os.environ, "WANDB_MODE": "disabled", "OMP_NUM_THREADS": "1", "CUDA_VISIBLE_DEVICES": ""}
     start = time.perf_counter()
     if args.resume:
@@ -144,10 +156,16 @@ def main() -> int:
         for folder in (args.workdir / "tests", args.workdir / "mutants" / "tests"):
             shutil.rmtree(folder)
             shutil.copytree(REPO / "tests", folder, ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
-        todo = [name for name, state in statuses(mutmut, args.workdir, env).items() if state in ("not checked", *NOT_KILLED)]
+        todo = [
+            name for name, state in statuses(mutmut, args.workdir, env).items() if state in ("not checked", *NOT_KILLED)
+        ]
     elif args.sample is not None:
         # generate the mutants and the coverage only (a pattern nothing matches), then check the sample by name
-        subprocess.run([mutmut, "run", "--max-children", str(args.max_children), "deepi2p.no_such_module.*"], cwd=args.workdir, env=env)
+        subprocess.run(
+            [mutmut, "run", "--max-children", str(args.max_children), "deepi2p.no_such_module.*"],
+            cwd=args.workdir,
+            env=env,
+        )
         todo = list(statuses(mutmut, args.workdir, env))
     else:
         todo = MUTANTS
@@ -155,14 +173,18 @@ def main() -> int:
         chosen = set(sample(list(statuses(mutmut, args.workdir, env)), args.sample))
         todo = [name for name in todo if name in chosen]
     if todo:
-        run = subprocess.run([mutmut, "run", "--max-children", str(args.max_children), *todo], cwd=args.workdir, env=env)
+        run = subprocess.run(
+            [mutmut, "run", "--max-children", str(args.max_children), *todo], cwd=args.workdir, env=env
+        )
         if run.returncode != 0:
             print(f"mutmut run failed ({run.returncode})", file=sys.stderr)
             return 1
     every = statuses(mutmut, args.workdir, env)
     status = {n: every[n] for n in (sample(list(every), args.sample) if args.sample is not None else every)}
     print(f"mutated: {', '.join(MUTATED)}; tests: {' '.join(args.tests)} (not slow)")
-    print("| file | mutants | checked | killed | timed out | not killed | score (95% interval) |\n|---|---|---|---|---|---|---|")
+    print(
+        "| file | mutants | checked | killed | timed out | not killed | score (95% interval) |\n|---|---|---|---|---|---|---|"
+    )
     modules = sorted({module(name) for name in status})
     weighted = 0.0
     for label, names in [*((m, [n for n in status if module(n) == m]) for m in modules), ("all", list(status))]:
@@ -172,14 +194,21 @@ def main() -> int:
         low, high = wilson(killed, killed + alive)
         if label != "all":
             weighted += total / len(every) * killed / max(killed + alive, 1)
-        print(f"| {label} | {total} | {len(states)} | {killed} | {timed_out} | {alive} | "
-              f"{killed / max(killed + alive, 1):.1%} ({low:.1%}-{high:.1%}) |")
+        print(
+            f"| {label} | {total} | {len(states)} | {killed} | {timed_out} | {alive} | "
+            f"{killed / max(killed + alive, 1):.1%} ({low:.1%}-{high:.1%}) |"
+        )
     print(f"weighted by the files' mutant counts: {weighted:.1%} (the 'all' row pools the samples, each file alike)")
     left = sum(s not in (*KILLED, *TIMED_OUT, *NOT_KILLED) for s in status.values())
-    print(f"score: killed / (killed + not killed), timeouts apart; {left} not checked"
-          f" ({(time.perf_counter() - start) / 60:.1f} min)")
+    print(
+        f"score: killed / (killed + not killed), timeouts apart; {left} not checked"
+        f" ({(time.perf_counter() - start) / 60:.1f} min)"
+    )
     survivors = [name for name, state in status.items() if state in NOT_KILLED]
-    diffs = [subprocess.run([mutmut, "show", name], cwd=args.workdir, env=env, capture_output=True, text=True).stdout for name in survivors]
+    diffs = [
+        subprocess.run([mutmut, "show", name], cwd=args.workdir, env=env, capture_output=True, text=True).stdout
+        for name in survivors
+    ]
     (args.workdir / "survivors.txt").write_text("\n".join(diffs))
     print(f"{len(survivors)} not killed: {args.workdir / 'survivors.txt'}")
     return 0

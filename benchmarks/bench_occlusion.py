@@ -33,7 +33,12 @@ from deepi2p.geometry import invert, project_points_masked, transform_points
 CELL = 8  # px of the network's image
 CONFIGS = ("configs/synthetic_paper.yaml", "configs/synthetic_paper_nearby.yaml")
 PAIRINGS = {
-    "same_frame": ["--data.init_args.pairing", "same_frame", "--data.init_args.augmentation.translation_range", "[10,0,10]"],
+    "same_frame": [
+        "--data.init_args.pairing",
+        "same_frame",
+        "--data.init_args.augmentation.translation_range",
+        "[10,0,10]",
+    ],
     "nearby": [],
 }
 
@@ -64,15 +69,21 @@ def occlusion(sample: dict) -> tuple[float, float, float]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--max_pairs", type=int, help="only the first pairs of the test split")
-    parser.add_argument("--per_sample", type=Path, help="per_sample.csv of a nearby evaluation (its rows in the split's order)")
+    parser.add_argument(
+        "--per_sample", type=Path, help="per_sample.csv of a nearby evaluation (its rows in the split's order)"
+    )
     args = parser.parse_args()
     print(f"Machine: {platform.processor() or platform.machine()}, torch {torch.__version__}")
-    print("\n| pairing | pairs | frustum points the camera does not see: mean / median / 90th pct | "
-          "image cells with a surface and no point: mean / median / 90th pct | camera offset (m): mean / max |")
+    print(
+        "\n| pairing | pairs | frustum points the camera does not see: mean / median / 90th pct | "
+        "image cells with a surface and no point: mean / median / 90th pct | camera offset (m): mean / max |"
+    )
     print("|---|---|---|---|---|")
     shares, frames = {}, {}
     for pairing, overrides in PAIRINGS.items():
-        data = build(*CONFIGS, overrides=["--data.init_args.depth", "true", "--data.init_args.num_workers", "0", *overrides]).data
+        data = build(
+            *CONFIGS, overrides=["--data.init_args.depth", "true", "--data.init_args.num_workers", "0", *overrides]
+        ).data
         data.setup("test")
         dataset = data.datasets["test"]
         count = len(dataset) if args.max_pairs is None else min(args.max_pairs, len(dataset))
@@ -83,8 +94,12 @@ def main() -> None:
             frames[pairing].append((int(sample["image_frame"]), int(sample["cloud_frame"])))
         measured = np.array(measured)
         shares[pairing] = measured[:, 0]
-        spread = [f"{np.nanmean(s):.1%} / {np.nanmedian(s):.1%} / {np.nanpercentile(s, 90):.1%}" for s in measured[:, :2].T]
-        print(f"| {pairing} | {count} | {spread[0]} | {spread[1]} | {measured[:, 2].mean():.2f} / {measured[:, 2].max():.2f} |")
+        spread = [
+            f"{np.nanmean(s):.1%} / {np.nanmedian(s):.1%} / {np.nanpercentile(s, 90):.1%}" for s in measured[:, :2].T
+        ]
+        print(
+            f"| {pairing} | {count} | {spread[0]} | {spread[1]} | {measured[:, 2].mean():.2f} / {measured[:, 2].max():.2f} |"
+        )
     if args.per_sample is None:
         return
     with args.per_sample.open() as f:
@@ -96,7 +111,9 @@ def main() -> None:
     for solver in dict.fromkeys(row["solver"] for row in rows):
         own = [row for row in rows if row["solver"] == solver][: len(share)]
         if [(int(r["image_frame"]), int(r["cloud_frame"])) for r in own] != frames["nearby"][: len(own)]:
-            raise SystemExit(f"{args.per_sample}: its {solver} rows are not the pairs measured here (other data settings?)")
+            raise SystemExit(
+                f"{args.per_sample}: its {solver} rows are not the pairs measured here (other data settings?)"
+            )
         success = np.array([row["success"] == "True" for row in own])
         low = share[: len(success)] <= median
         print(f"| {solver} | {success[low].mean():.1%} | {success[~low].mean():.1%} |")

@@ -44,11 +44,19 @@ TABLE1_SOLVERS = (
     ("Grid Cls. + PnP", GridPnPSolver()),
     ("Frus. Cls. + Inv.Proj. 3D", InverseProjectionSolver(dof="3d", **PAPER_COST)),
     ("Frus. Cls. + Inv.Proj. 2D", InverseProjectionSolver(dof="2d", **PAPER_COST)),
-    ("Grid cells + Inv.Proj. 2D, min outside + consensus (configured)",
-     InverseProjectionSolver(dof="2d", outside_residual="min", coarse_outside_residual=None, selection="consensus",
-                             boundary_margin=0.0, grid_cells=True)),
+    (
+        "Grid cells + Inv.Proj. 2D, min outside + consensus (configured)",
+        InverseProjectionSolver(
+            dof="2d",
+            outside_residual="min",
+            coarse_outside_residual=None,
+            selection="consensus",
+            boundary_margin=0.0,
+            grid_cells=True,
+        ),
+    ),
     ("Grid cells + Inv.Proj. 3D", InverseProjectionSolver(dof="3d", grid_cells=True, **PAPER_COST)),
-)  # fmt: skip
+)
 
 # The paper's Table 1 (mean RTE m / RRE deg): Oxford, KITTI (docs/conventions.md)
 PAPER = {
@@ -138,7 +146,9 @@ def regression_row(args) -> tuple[list[str], dict]:
         model, data = load(args.regression_ckpt, pairing)
         summary, _, _ = evaluate(model, data, "test", args.max_batches)
         results[pairing] = summary
-        lines.append(row(f"Direct Regression ({pairing})", summary["solvers"]["regression"], PAPER["Direct Regression"]))
+        lines.append(
+            row(f"Direct Regression ({pairing})", summary["solvers"]["regression"], PAPER["Direct Regression"])
+        )
     return lines, results
 
 
@@ -160,16 +170,27 @@ def baseline_rows(args) -> tuple[list[str], dict]:
                     lines.append(row(label, m, PAPER.get(name, ("", ""))))
                 logged = {k: v for k, v in summary["logged"].items() if "depth_" in k or k.endswith("match_precision")}
                 if logged:
-                    notes.append(f"`{ckpt}` ({pairing}, {rotation}): " + ", ".join(f"{k} {v:.3f}" for k, v in sorted(logged.items())))
+                    notes.append(
+                        f"`{ckpt}` ({pairing}, {rotation}): "
+                        + ", ".join(f"{k} {v:.3f}" for k, v in sorted(logged.items()))
+                    )
                 notes.append(f"`{ckpt}` ({pairing}, {rotation}): {(time.time() - start) / 60:.1f} min")
     return lines + [""] + [f"- {note}" for note in notes], results
 
 
 def table2(args) -> tuple[list[str], dict]:
     pairing = args.pairings[0]
-    lines = [f"\n**Table 2, {pairing} pairing** (test sequence)\n", "| model | frustum accuracy | inside IoU | grid accuracy | Inv.Proj. 2D success |", "|---|---|---|---|---|"]
+    lines = [
+        f"\n**Table 2, {pairing} pairing** (test sequence)\n",
+        "| model | frustum accuracy | inside IoU | grid accuracy | Inv.Proj. 2D success |",
+        "|---|---|---|---|---|",
+    ]
     results = {}
-    for name, ckpt in (("attention", args.ckpt), ("attention, matched steps", args.matched_ckpt), ("no attention", args.no_attention_ckpt)):
+    for name, ckpt in (
+        ("attention", args.ckpt),
+        ("attention, matched steps", args.matched_ckpt),
+        ("no attention", args.no_attention_ckpt),
+    ):
         if not ckpt:
             continue
         model, data = load(ckpt, pairing)
@@ -179,15 +200,22 @@ def table2(args) -> tuple[list[str], dict]:
         step = torch.load(ckpt, map_location="cpu", weights_only=False).get("global_step")
         results[name] = {"summary": summary, "grid_accuracy": grid, "step": step}
         m = summary["solvers"]["InverseProjection2D"]
-        lines.append(f"| {name} (`{Path(ckpt).name}`, step {step}) | {summary['frustum_accuracy']:.2%} | {summary['frustum_iou']:.2%} | {grid:.2%} | {m['success_rate']:.1%} |")
-    lines += ["\n| random inits (Inv.Proj. 2D, paper cost) | success | median RTE / RRE | s / frame |", "|---|---|---|---|"]
+        lines.append(
+            f"| {name} (`{Path(ckpt).name}`, step {step}) | {summary['frustum_accuracy']:.2%} | {summary['frustum_iou']:.2%} | {grid:.2%} | {m['success_rate']:.1%} |"
+        )
+    lines += [
+        "\n| random inits (Inv.Proj. 2D, paper cost) | success | median RTE / RRE | s / frame |",
+        "|---|---|---|---|",
+    ]
     model, data = load(args.ckpt, pairing)
     for inits in args.inits:
         model.replace_solvers([InverseProjectionSolver(dof="2d", num_inits=inits, **PAPER_COST)])
         summary, _, _ = evaluate(model, data, "test", args.max_batches)
         m = summary["solvers"]["InverseProjection2D"]
         results[f"inits_{inits}"] = m
-        lines.append(f"| {inits} | {m['success_rate']:.1%} | {m['rte_median']:.2f} m / {m['rre_median']:.2f} deg | {m['time_per_frame']:.2f} |")
+        lines.append(
+            f"| {inits} | {m['success_rate']:.1%} | {m['rte_median']:.2f} m / {m['rre_median']:.2f} deg | {m['time_per_frame']:.2f} |"
+        )
     return lines, results
 
 
@@ -210,25 +238,44 @@ def main() -> None:
     parser.add_argument("--ckpt", help="the DeepI2P checkpoint of configs/synthetic_paper.yaml (Tables 1 and 2)")
     parser.add_argument("--regression_ckpt", help="a DirectRegression checkpoint trained the same way")
     parser.add_argument("--no_attention_ckpt", help="a checkpoint trained with configs/no_attention.yaml")
-    parser.add_argument("--baselines", nargs="*", default=[],
-                        help="checkpoints of the other families (configs/monodepth.yaml, configs/matchnet.yaml): Table 1 rows")
-    parser.add_argument("--without_rotation", nargs="*", default=[],
-                        help="those of --baselines also scored without the random yaw (2D3D-MatchNet's published setting)")
+    parser.add_argument(
+        "--baselines",
+        nargs="*",
+        default=[],
+        help="checkpoints of the other families (configs/monodepth.yaml, configs/matchnet.yaml): Table 1 rows",
+    )
+    parser.add_argument(
+        "--without_rotation",
+        nargs="*",
+        default=[],
+        help="those of --baselines also scored without the random yaw (2D3D-MatchNet's published setting)",
+    )
     parser.add_argument("--matched_ckpt", help="--ckpt's run at the ablation's step count")
     parser.add_argument("--pairings", nargs="+", default=["same_frame", "nearby"], choices=["same_frame", "nearby"])
-    parser.add_argument("--inits", nargs="+", type=int, default=[1, 10, 30, 60], help="Table 2's numbers of random inits")
+    parser.add_argument(
+        "--inits", nargs="+", type=int, default=[1, 10, 30, 60], help="Table 2's numbers of random inits"
+    )
     parser.add_argument("--max_batches", type=int, help="score only this many test batches")
     parser.add_argument("--output", type=Path, default=Path("runs/paper_tables"))
-    parser.add_argument("--tables", nargs="*", default=["1", "2"], choices=["1", "2"],
-                        help="which tables (the Direct Regression row comes with --regression_ckpt)")
+    parser.add_argument(
+        "--tables",
+        nargs="*",
+        default=["1", "2"],
+        choices=["1", "2"],
+        help="which tables (the Direct Regression row comes with --regression_ckpt)",
+    )
     args = parser.parse_args()
     if args.output.exists() and any(args.output.iterdir()):
         raise SystemExit(f"{args.output} is not empty: choose another --output")
     torch.manual_seed(0)
-    lines = [f"Machine: {platform.processor() or platform.machine()}, {torch.get_num_threads()} threads, torch {torch.__version__}"]
+    lines = [
+        f"Machine: {platform.processor() or platform.machine()}, {torch.get_num_threads()} threads, torch {torch.__version__}"
+    ]
     results: dict = {}
     if ("1" in args.tables or "2" in args.tables) and not args.ckpt:
-        raise SystemExit("--tables 1 and 2 score --ckpt: give it, or --tables with none and --baselines / --regression_ckpt")
+        raise SystemExit(
+            "--tables 1 and 2 score --ckpt: give it, or --tables with none and --baselines / --regression_ckpt"
+        )
     if "1" in args.tables:
         more, results["table1"] = table1(args, args.output)
         lines += more

@@ -59,11 +59,15 @@ def main() -> None:
     parser.add_argument("--drive", default="2011_09_26_drive_0009_sync")
     parser.add_argument("--ckpt", default=str(SHIPPED_WEIGHTS), help="checkpoint (default: the shipped weights)")
     parser.add_argument("--radii", type=float, nargs="+", default=[0.0, 2.0, 5.0, 10.0], help="m of the --near prior")
-    parser.add_argument("--exclude", type=int, default=5, help="scans within this many frames of the image stay out of its map")
+    parser.add_argument(
+        "--exclude", type=int, default=5, help="scans within this many frames of the image stay out of its map"
+    )
     parser.add_argument("--voxel", type=float, default=0.1, help="m, of the map's voxel grid")
     parser.add_argument("--every", type=int, default=1, help="every n-th image is registered")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--keep", type=Path, default=None, help="write the maps and registrations here (default: a temporary folder)")
+    parser.add_argument(
+        "--keep", type=Path, default=None, help="write the maps and registrations here (default: a temporary folder)"
+    )
     args = parser.parse_args()
 
     dataset = KittiRaw(args.root, [args.drive], split="test", pairing="same_frame", cameras=[2])
@@ -71,8 +75,12 @@ def main() -> None:
     camera = sequence.cameras[2]
     scans = world_scans(dataset, args.voxel)
     calib = args.root / args.drive[:10] / "calib_cam_to_cam.txt"
-    print(f"{args.drive}: {len(scans)} frames, maps of {np.mean([sum(map(len, scans)) - sum(len(s) for s in scans[max(0, i - args.exclude):i + args.exclude + 1]) for i in range(len(scans))]):,.0f} points on average ({args.voxel} m voxels)")
-    print("| prior radius (m) | images | success | RTE mean / median (m) | RRE mean / median (deg) | solve s / image | wall s / image |")
+    print(
+        f"{args.drive}: {len(scans)} frames, maps of {np.mean([sum(map(len, scans)) - sum(len(s) for s in scans[max(0, i - args.exclude) : i + args.exclude + 1]) for i in range(len(scans))]):,.0f} points on average ({args.voxel} m voxels)"
+    )
+    print(
+        "| prior radius (m) | images | success | RTE mean / median (m) | RRE mean / median (deg) | solve s / image | wall s / image |"
+    )
     print("|---|---|---|---|---|---|---|")
     with tempfile.TemporaryDirectory() as tmp:
         out = (args.keep or Path(tmp)).resolve()
@@ -95,15 +103,37 @@ def main() -> None:
             table.write_text("\n".join(rows) + "\n")
             start = time.perf_counter()
             # the command as a user runs it (its start-up in the wall time)
-            run = subprocess.run([str(Path(sys.executable).parent / "deepi2p"), "register", "--pairs", str(table),
-                                  "--calib", str(calib.resolve()), "--ckpt", args.ckpt, "--cloud_axes", "lidar",
-                                  "--output", str(out / f"r{radius:g}"), "--overwrite", "true"], capture_output=True, text=True)  # fmt: skip
+            run = subprocess.run(
+                [
+                    str(Path(sys.executable).parent / "deepi2p"),
+                    "register",
+                    "--pairs",
+                    str(table),
+                    "--calib",
+                    str(calib.resolve()),
+                    "--ckpt",
+                    args.ckpt,
+                    "--cloud_axes",
+                    "lidar",
+                    "--output",
+                    str(out / f"r{radius:g}"),
+                    "--overwrite",
+                    "true",
+                ],
+                capture_output=True,
+                text=True,
+            )
             wall = (time.perf_counter() - start) / len(positions)
             if run.returncode != 0:
-                raise SystemExit(f"deepi2p register failed on {table} (exit status {run.returncode}): {run.stderr.strip()}")
+                raise SystemExit(
+                    f"deepi2p register failed on {table} (exit status {run.returncode}): {run.stderr.strip()}"
+                )
             r = score(out / f"r{radius:g}", truth)
-            print(f"| {radius:g} | {r['n']} | {r['success']:.1%} | {r['rte'][0]:.2f} / {r['rte'][1]:.2f} | "
-                  f"{r['rre'][0]:.2f} / {r['rre'][1]:.2f} | {r['solve_s']:.2f} | {wall:.2f} |", flush=True)  # fmt: skip
+            print(
+                f"| {radius:g} | {r['n']} | {r['success']:.1%} | {r['rte'][0]:.2f} / {r['rte'][1]:.2f} | "
+                f"{r['rre'][0]:.2f} / {r['rre'][1]:.2f} | {r['solve_s']:.2f} | {wall:.2f} |",
+                flush=True,
+            )
         solver = next((line for line in run.stdout.splitlines() if line.startswith("solver:")), "")
         print(f"\nregister's {solver}; checkpoint {args.ckpt}")
 

@@ -89,15 +89,22 @@ def score(folder: Path, truth: np.ndarray) -> dict:
     rte, rre = errors["rte"].numpy(), errors["rre"].numpy()
     seconds = np.mean([float(row["seconds"]) for row in rows])
     success = registration_success(errors["rte"], errors["rre"], solved=torch.tensor(solved))
-    return {"n": len(rows), "success": success.float().mean().item(),
-            "rte": (rte.mean(), np.median(rte)), "rre": (rre.mean(), np.median(rre)), "solve_s": seconds}  # fmt: skip
+    return {
+        "n": len(rows),
+        "success": success.float().mean().item(),
+        "rte": (rte.mean(), np.median(rte)),
+        "rre": (rre.mean(), np.median(rre)),
+        "solve_s": seconds,
+    }
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--world", type=Path, default=Path("data/synthetic"))
     # configs/synthetic.yaml's test sequence: nothing was chosen on it
-    parser.add_argument("--sequence", default="03", help="the world's sequence to map (default: the demo's test sequence)")
+    parser.add_argument(
+        "--sequence", default="03", help="the world's sequence to map (default: the demo's test sequence)"
+    )
     parser.add_argument("--ckpt", required=True)
     parser.add_argument("--map_step", type=int, default=3, help="every n-th scan goes into the map")
     parser.add_argument("--every", type=int, default=5, help="every n-th image is registered")
@@ -105,18 +112,24 @@ def main() -> None:
     parser.add_argument("--heading_error", type=float, default=10.0, help="+- deg of the --heading prior")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument(
-        "--solver", nargs="*", default=[],
+        "--solver",
+        nargs="*",
+        default=[],
         help="register's solver flags, e.g. --solver GridPnPSolver (default: none, so register uses the solver "
-             "the checkpoint validated best, as it does for a user)",
-    )  # fmt: skip
+        "the checkpoint validated best, as it does for a user)",
+    )
     parser.add_argument(
-        "--reclassify", type=int, default=None,
+        "--reclassify",
+        type=int,
+        default=None,
         help="register's --reclassify: re-classification passes (default: register's, none)",
-    )  # fmt: skip
+    )
     args = parser.parse_args()
     if args.reclassify is not None:
         args.solver = [*args.solver, "--reclassify", str(args.reclassify)]
-    print("| cloud | pairs | success | RTE mean / median (m) | RRE mean / median (deg) | solve s / image | wall s / image |")
+    print(
+        "| cloud | pairs | success | RTE mean / median (m) | RRE mean / median (deg) | solve s / image | wall s / image |"
+    )
     print("|---|---|---|---|---|---|---|")
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp)
@@ -124,7 +137,12 @@ def main() -> None:
         points = len(np.load(out / "map.npy", mmap_mode="r"))
         solvers: set[str] = set()
         runs = (
-            (f"map ({points} points, 1 scan in {args.map_step}), virtual scan at --near (the default)", "map.csv", "map_vscan", []),
+            (
+                f"map ({points} points, 1 scan in {args.map_step}), virtual scan at --near (the default)",
+                "map.csv",
+                "map_vscan",
+                [],
+            ),
             ("map, as it is (--virtual_scan false)", "map.csv", "map", ["--virtual_scan", "false"]),
             ("the image's own scan, as it is (--virtual_scan false)", "scans.csv", "scan", ["--virtual_scan", "false"]),
             ("the image's own scan, virtual scan at --near", "scans.csv", "scan_vscan", []),
@@ -132,16 +150,38 @@ def main() -> None:
         for name, table, folder, flags in runs:
             start = time.perf_counter()
             # the command as a user runs it (its start-up in the wall time)
-            run = subprocess.run([str(Path(sys.executable).parent / "deepi2p"), "register", "--pairs", str(out / table),
-                                  "--calib", str(out / "K.txt"), "--ckpt", args.ckpt, "--cloud_axes", "camera",
-                                  "--output", str(out / folder), *flags, *args.solver], capture_output=True, text=True)  # fmt: skip
+            run = subprocess.run(
+                [
+                    str(Path(sys.executable).parent / "deepi2p"),
+                    "register",
+                    "--pairs",
+                    str(out / table),
+                    "--calib",
+                    str(out / "K.txt"),
+                    "--ckpt",
+                    args.ckpt,
+                    "--cloud_axes",
+                    "camera",
+                    "--output",
+                    str(out / folder),
+                    *flags,
+                    *args.solver,
+                ],
+                capture_output=True,
+                text=True,
+            )
             wall = (time.perf_counter() - start) / len(truth)
             if run.returncode != 0:
-                raise SystemExit(f"deepi2p register failed on {table} (exit status {run.returncode}): {run.stderr.strip()}")
+                raise SystemExit(
+                    f"deepi2p register failed on {table} (exit status {run.returncode}): {run.stderr.strip()}"
+                )
             r = score(out / folder, truth)
             solvers.update(line for line in run.stdout.splitlines() if line.startswith("solver:"))
-            print(f"| {name} | {r['n']} | {r['success']:.1%} | {r['rte'][0]:.2f} / {r['rte'][1]:.2f} | "
-                  f"{r['rre'][0]:.2f} / {r['rre'][1]:.2f} | {r['solve_s']:.2f} | {wall:.2f} |", flush=True)  # fmt: skip
+            print(
+                f"| {name} | {r['n']} | {r['success']:.1%} | {r['rte'][0]:.2f} / {r['rte'][1]:.2f} | "
+                f"{r['rre'][0]:.2f} / {r['rre'][1]:.2f} | {r['solve_s']:.2f} | {wall:.2f} |",
+                flush=True,
+            )
     print(f"\nregister's {' / '.join(sorted(solvers))}")
 
 

@@ -46,9 +46,14 @@ def kitti_problems(root: Path, perturbations: int, num_points: int = 20480) -> l
     problems = []
     for seed in range(perturbations):
         dataset = KittiOdometry(
-            root, ["00"], split="test", pairing="same_frame", cameras=[2],
-            preprocessing=Preprocessing(num_points=num_points, num_nodes1=0, num_nodes2=0), seed=seed,
-        )  # fmt: skip
+            root,
+            ["00"],
+            split="test",
+            pairing="same_frame",
+            cameras=[2],
+            preprocessing=Preprocessing(num_points=num_points, num_nodes1=0, num_nodes2=0),
+            seed=seed,
+        )
         problems += [dataset[i] for i in range(len(dataset))]
     return problems
 
@@ -92,7 +97,9 @@ def yaw_centre_problem(solver: InverseProjectionSolver, p: dict, starts: torch.T
     (centres clipped into the bound) and ``pose(theta) (4, 4)``."""
     points = p["points"][None].double()
     cost = solver.frustum_cost
-    problem = FrustumProblem(points, p["frustum_label"][None].bool(), p["K"][None].double(), SIZE, cost.alpha, cost.z_min, cost.loss_scale)
+    problem = FrustumProblem(
+        points, p["frustum_label"][None].bool(), p["K"][None].double(), SIZE, cost.alpha, cost.z_min, cost.loss_scale
+    )
 
     def pose(theta: np.ndarray) -> torch.Tensor:
         yaw = torch.tensor([theta[0]], dtype=torch.float64)
@@ -140,9 +147,13 @@ def scipy_solve(solver: InverseProjectionSolver, p: dict, starts: torch.Tensor) 
     best, best_theta = math.inf, theta0s[0]
     for theta0 in theta0s:
         fit = least_squares(
-            lambda x: evaluate(x)[0], theta0, jac=lambda x: evaluate(x)[1], bounds=(-bound, bound),
-            loss="cauchy", f_scale=solver.frustum_cost.loss_scale,
-        )  # fmt: skip
+            lambda x: evaluate(x)[0],
+            theta0,
+            jac=lambda x: evaluate(x)[1],
+            bounds=(-bound, bound),
+            loss="cauchy",
+            f_scale=solver.frustum_cost.loss_scale,
+        )
         if fit.cost < best:
             best, best_theta = float(fit.cost), fit.x
     return best, time.perf_counter() - start, pose(best_theta)
@@ -198,14 +209,20 @@ def main() -> None:
     # Under a shared, loaded CPU 2 threads ran 3x slower than 1 (OpenMP spin-waits).
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--perturbations", type=int, default=2, help="random G_r per frame")
-    parser.add_argument("--scipy_frames", type=int, default=1, help="frames of the scipy comparison (~3 min each; 0 skips it)")
-    parser.add_argument("--sweep_frames", type=int, default=8, help="problems of the init / point sweeps (0 skips them)")
+    parser.add_argument(
+        "--scipy_frames", type=int, default=1, help="frames of the scipy comparison (~3 min each; 0 skips it)"
+    )
+    parser.add_argument(
+        "--sweep_frames", type=int, default=8, help="problems of the init / point sweeps (0 skips them)"
+    )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     device = torch.device(args.device)
     problems = kitti_problems(args.root, args.perturbations)
-    print(f"machine: {platform.processor() or platform.machine()}, {torch.get_num_threads()} threads, "
-          f"device {device}, torch {torch.__version__}; {len(problems)} problems")  # fmt: skip
+    print(
+        f"machine: {platform.processor() or platform.machine()}, {torch.get_num_threads()} threads, "
+        f"device {device}, torch {torch.__version__}; {len(problems)} problems"
+    )
 
     # Warm-up (allocator, kernels) so the first timing is not an outlier.
     run_solver(InverseProjectionSolver(**PAPER_COST), problems[:1], device)
@@ -220,8 +237,15 @@ def main() -> None:
             engines = {"scipy": scipy_solve}
         print("\n### Batched LM vs the same cost init by init, same starts (2d, 60 inits, 20480 points)\n")
         names = list(engines)
-        print("| frame | batched s | " + " | ".join(f"{e} s | speed-up vs {e}" for e in names)
-              + " | batched cost | " + " | ".join(f"{e} best cost" for e in names) + " | success batched / " + " / ".join(names) + " |")
+        print(
+            "| frame | batched s | "
+            + " | ".join(f"{e} s | speed-up vs {e}" for e in names)
+            + " | batched cost | "
+            + " | ".join(f"{e} best cost" for e in names)
+            + " | success batched / "
+            + " / ".join(names)
+            + " |"
+        )
         print("|---" * (3 + 3 * len(names)) + "|")
         solver = InverseProjectionSolver(**PAPER_COST)
         ratios: dict[str, list[float]] = {e: [] for e in names}
@@ -229,8 +253,13 @@ def main() -> None:
         for i, p in enumerate(problems[: args.scipy_frames]):
             # The batched time is the median of 3 runs: the CPU is shared and noisy.
             batched = run_solver(solver, [p] * 3, device)
-            starts = solver.starts(p["points"][None], p["frustum_label"][None].bool(), p["K"][None], SIZE,
-                                   torch.Generator().manual_seed(solver.seed))[1][0]  # fmt: skip
+            starts = solver.starts(
+                p["points"][None],
+                p["frustum_label"][None].bool(),
+                p["K"][None],
+                SIZE,
+                torch.Generator().manual_seed(solver.seed),
+            )[1][0]
             batched_s = statistics.median(batched["seconds"])
             successes["batched"].append(batched["ok"][0])
             cells, costs, oks = [], [], []
@@ -243,8 +272,15 @@ def main() -> None:
                 cells.append(f"{seconds:.2f} | {ratios[name][-1]:.0f}x")
                 costs.append(f"{cost:.3f}")
                 oks.append("yes" if ok else "no")
-            print(f"| {i} | {batched_s:.3f} | " + " | ".join(cells) + f" | {batched['cost'][0]:.3f} | " + " | ".join(costs)
-                  + f" | {'yes' if batched['ok'][0] else 'no'} / " + " / ".join(oks) + " |")
+            print(
+                f"| {i} | {batched_s:.3f} | "
+                + " | ".join(cells)
+                + f" | {batched['cost'][0]:.3f} | "
+                + " | ".join(costs)
+                + f" | {'yes' if batched['ok'][0] else 'no'} / "
+                + " / ".join(oks)
+                + " |"
+            )
         for name in names:
             print(f"\nmedian speed-up vs {name}: {statistics.median(ratios[name]):.0f}x")
         print("success over these frames: " + ", ".join(f"{k} {100 * np.mean(v):.0f}%" for k, v in successes.items()))
@@ -253,10 +289,19 @@ def main() -> None:
     print("| solver | pairs | success | median RTE (m) | median RRE (deg) | s / frame |")
     print("|---|---|---|---|---|---|")
     for dof in ("2d", "4dof", "3d"):
-        print(summary(f"InverseProjection dof={dof}", run_solver(InverseProjectionSolver(dof=dof, **PAPER_COST), problems, device)))
+        print(
+            summary(
+                f"InverseProjection dof={dof}",
+                run_solver(InverseProjectionSolver(dof=dof, **PAPER_COST), problems, device),
+            )
+        )
     # the solver's defaults, the KITTI and Oxford configs' solver
-    print(summary("InverseProjection dof=2d, robust options (configs/kitti.yaml)",
-                  run_solver(InverseProjectionSolver(), problems, device)))
+    print(
+        summary(
+            "InverseProjection dof=2d, robust options (configs/kitti.yaml)",
+            run_solver(InverseProjectionSolver(), problems, device),
+        )
+    )
     pnp = run_solver(GridPnPSolver(), problems, torch.device("cpu"), labels_key="grid_label")
     print(summary("GridPnP (RANSAC EPnP, grid labels)", pnp))
     for rate in (0.02, 0.05, 0.10):
@@ -279,7 +324,11 @@ def main() -> None:
     print("|---|---|---|---|---|---|---|")
     for grid in (21, 0):
         for inits in (1, 10, 30, 60):
-            r = run_solver(InverseProjectionSolver(num_inits=inits, schedule=SolverSchedule(grid_size=grid), **PAPER_COST), sweep, device)
+            r = run_solver(
+                InverseProjectionSolver(num_inits=inits, schedule=SolverSchedule(grid_size=grid), **PAPER_COST),
+                sweep,
+                device,
+            )
             print(summary(f"{inits} | {'21x21' if grid else 'none (paper)'}", r))
 
     print(f"\n### Number of points, dof=2d, 60 inits, {len(sweep)} pairs\n")

@@ -49,14 +49,19 @@ def main() -> None:
         write_fps = args.frames / (time.perf_counter() - start)
 
         start = time.perf_counter()
-        generate(Path(tmp) / "parallel", sequences=1, frames=args.frames, config=config, workers=args.workers,
-                 progress=False)
+        generate(
+            Path(tmp) / "parallel", sequences=1, frames=args.frames, config=config, workers=args.workers, progress=False
+        )
         generate_fps = args.frames / (time.perf_counter() - start)
 
-    print(f"machine: {platform.processor() or platform.machine()}, {len(os.sched_getaffinity(0))} CPU cores, "
-          f"load average {load:.1f} before, {os.getloadavg()[0]:.1f} after")
-    print(f"sensors: {config.beams} x {config.columns} scan, {config.width} x {config.height} image; "
-          f"{points / args.frames:.0f} points per scan")
+    print(
+        f"machine: {platform.processor() or platform.machine()}, {len(os.sched_getaffinity(0))} CPU cores, "
+        f"load average {load:.1f} before, {os.getloadavg()[0]:.1f} after"
+    )
+    print(
+        f"sensors: {config.beams} x {config.columns} scan, {config.width} x {config.height} image; "
+        f"{points / args.frames:.0f} points per scan"
+    )
     print(f"| measurement ({args.frames} frames) | frames/s |")
     print("|---|---|")
     print(f"| build_world (scene + drive), once per sequence | {world_s:.2f} s |")

@@ -63,7 +63,9 @@ def main() -> None:
     parser.add_argument("--profile", action="store_true")
     parser.add_argument("--top", type=int, default=20, help="operators listed by self time")
     parser.add_argument("--variants", nargs="*", choices=VARIANTS, help="compare these ways of running the step")
-    parser.add_argument("--fit_workers", nargs="*", type=int, help="steps/s inside Trainer.fit with these loader workers")
+    parser.add_argument(
+        "--fit_workers", nargs="*", type=int, help="steps/s inside Trainer.fit with these loader workers"
+    )
     args = parser.parse_args()
     if args.fit_workers:
         fit_rates(args)
@@ -76,7 +78,9 @@ def main() -> None:
     batches = [next(loader) for _ in range(args.warmup + args.steps)]
     model.train()
     optimizer = model.configure_optimizers()["optimizer"]
-    autocast = (lambda: torch.autocast("cpu", dtype=torch.bfloat16)) if args.precision == "bf16" else contextlib.nullcontext
+    autocast = (
+        (lambda: torch.autocast("cpu", dtype=torch.bfloat16)) if args.precision == "bf16" else contextlib.nullcontext
+    )
 
     def step(batch) -> None:
         with autocast():
@@ -99,8 +103,10 @@ def main() -> None:
         return warmup, statistics.median(times)
 
     B = len(batches[0]["points"])
-    print(f"# {Path(args.config).name}: {platform.processor() or platform.machine()}, {args.threads} threads, "
-          f"torch {torch.__version__}, precision {args.precision}, batch {B}")
+    print(
+        f"# {Path(args.config).name}: {platform.processor() or platform.machine()}, {args.threads} threads, "
+        f"torch {torch.__version__}, precision {args.precision}, batch {B}"
+    )
     if args.variants:
         compare(args, timed, autocast)
         return
@@ -114,7 +120,9 @@ def main() -> None:
     for i in range(count):
         dataset[i]
     rate = count / (time.perf_counter() - start)
-    print(f"data: {rate:.1f} samples/s in one process ({rate / B:.2f} batches/s per worker; the step needs {1 / median:.2f})")
+    print(
+        f"data: {rate:.1f} samples/s in one process ({rate / B:.2f} batches/s per worker; the step needs {1 / median:.2f})"
+    )
 
     if not args.profile:
         return
@@ -126,11 +134,13 @@ def main() -> None:
         def hook(module, inputs):
             scopes[name] = record_function(f"forward: {name}")
             scopes[name].__enter__()
+
         return hook
 
     def leave(name):
         def hook(module, inputs, output):
             scopes.pop(name).__exit__(None, None, None)
+
         return hook
 
     handles = []
@@ -156,15 +166,20 @@ def main() -> None:
             ms = events[key].cpu_time_total / 1e3
             print(f"| {key} | {ms:.0f} | {events[key].cpu_time_total / total:.0%} |")
     print("\n| operator (self time) | ms | share | calls |\n|---|---|---|---|")
-    ops = sorted((e for e in prof.key_averages() if not e.key.startswith(("forward", "backward", "optimizer"))),
-                 key=lambda e: e.self_cpu_time_total, reverse=True)
+    ops = sorted(
+        (e for e in prof.key_averages() if not e.key.startswith(("forward", "backward", "optimizer"))),
+        key=lambda e: e.self_cpu_time_total,
+        reverse=True,
+    )
     for e in ops[: args.top]:
         print(f"| {e.key} | {e.self_cpu_time_total / 1e3:.0f} | {e.self_cpu_time_total / total:.0%} | {e.count} |")
 
 
 def compare(args, timed, autocast) -> None:
     """Each of ``args.variants`` on a fresh model of the same seed, the same batches."""
-    print(f"\n| variant | step s (median of {args.steps}) | steps/s | vs eager | first {args.warmup} steps s |\n|---|---|---|---|---|")
+    print(
+        f"\n| variant | step s (median of {args.steps}) | steps/s | vs eager | first {args.warmup} steps s |\n|---|---|---|---|---|"
+    )
     eager = None
     for variant in args.variants:
         torch.manual_seed(0)
@@ -200,16 +215,27 @@ def fit_rates(args) -> None:
     from deepi2p.trainer import DeepI2PTrainer
 
     precision = {"32": "32-true", "bf16": "bf16-mixed"}[args.precision]
-    print(f"# {Path(args.config).name}: {platform.processor() or platform.machine()}, {args.threads} threads, "
-          f"torch {torch.__version__}, precision {precision}, inside Trainer.fit")
+    print(
+        f"# {Path(args.config).name}: {platform.processor() or platform.machine()}, {args.threads} threads, "
+        f"torch {torch.__version__}, precision {precision}, inside Trainer.fit"
+    )
     print(f"\n| loader workers | steps/s (steps {args.warmup + 1}-{args.warmup + args.steps}) |\n|---|---|")
     for workers in args.fit_workers:
         with tempfile.TemporaryDirectory() as root:
             built = build(args.config, overrides=["--data.init_args.num_workers", str(workers)], pretrained=False)
             timer = StepTimer(args.warmup)
-            trainer = DeepI2PTrainer(accelerator="cpu", devices=1, max_steps=args.warmup + args.steps, limit_val_batches=0,
-                                     logger=False, enable_progress_bar=False, enable_checkpointing=False,
-                                     precision=precision, default_root_dir=root, callbacks=[timer])
+            trainer = DeepI2PTrainer(
+                accelerator="cpu",
+                devices=1,
+                max_steps=args.warmup + args.steps,
+                limit_val_batches=0,
+                logger=False,
+                enable_progress_bar=False,
+                enable_checkpointing=False,
+                precision=precision,
+                default_root_dir=root,
+                callbacks=[timer],
+            )
             torch.set_num_threads(args.threads)
             trainer.fit(built.model, built.data)
         print(f"| {workers} | {timer.steps_per_second():.2f} |")

@@ -43,8 +43,9 @@ from deepi2p.solvers.core import Dof
 MODEL_INPUTS = ("image", "points", "features", "nodes1", "nodes2", "K", "G_gt")
 
 
-def model_labels(config: str, ckpt_path: str, seed: int | None = None, keep_inputs: bool = False,
-                 split: str = "val") -> dict:
+def model_labels(
+    config: str, ckpt_path: str, seed: int | None = None, keep_inputs: bool = False, split: str = "val"
+) -> dict:
     """The ``split``'s (``val`` or ``test``) points, K, G_gt, true labels and the model's probabilities.
 
     ``seed``: the data module's seed of the test draws (each frame's ``G_r`` and
@@ -64,9 +65,15 @@ def model_labels(config: str, ckpt_path: str, seed: int | None = None, keep_inpu
     with torch.no_grad():
         for batch_idx, batch in enumerate(loader):
             labels = predicted_labels(model(batch))
-            for key, value in (("points", batch["points"]), ("prob", labels["frustum"].float()), ("grid", labels["grid"]),
-                               ("truth", batch["frustum_label"].bool()), ("true_grid", batch["grid_label"]),
-                               ("K", batch["K"]), ("G_gt", batch["G_gt"])):  # fmt: skip
+            for key, value in (
+                ("points", batch["points"]),
+                ("prob", labels["frustum"].float()),
+                ("grid", labels["grid"]),
+                ("truth", batch["frustum_label"].bool()),
+                ("true_grid", batch["grid_label"]),
+                ("K", batch["K"]),
+                ("G_gt", batch["G_gt"]),
+            ):
                 keep[key].append(value)
             for key in inputs:
                 keep[key].append(batch[key])
@@ -98,31 +105,49 @@ def main() -> None:
     parser.add_argument("--config", default="configs/synthetic.yaml")
     parser.add_argument("--ckpt_path", required=True)
     parser.add_argument("--batch_size", type=int, default=8)
-    parser.add_argument("--split", choices=("val", "test"), default="val",
-                        help="the split solved (default val: comparing variants chooses one)")
     parser.add_argument(
-        "--seeds", type=int, nargs="*", default=None,
+        "--split",
+        choices=("val", "test"),
+        default="val",
+        help="the split solved (default val: comparing variants chooses one)",
+    )
+    parser.add_argument(
+        "--seeds",
+        type=int,
+        nargs="*",
+        default=None,
         help="seeds of the test draws (G_r, point sample), one test split each, all pooled: "
         "4 seeds = 4 x 150 pairs, for a rate with half the binomial error (default: the config's seed)",
-    )  # fmt: skip
+    )
     parser.add_argument(
-        "--true_cells", type=float, default=0.0, metavar="FRACTION",
+        "--true_cells",
+        type=float,
+        default=0.0,
+        metavar="FRACTION",
         help="an upper bound for better grid heads: give this fraction (drawn at random, seed 0) of the points the "
         "model labels inside correctly their true cell before the grid variants solve (default 0: the model's cells)",
-    )  # fmt: skip
+    )
     parser.add_argument(
-        "--reclassify", type=int, default=0, metavar="PASSES",
+        "--reclassify",
+        type=int,
+        default=0,
+        metavar="PASSES",
         help="re-classification passes after each solve, as Reclassified(solver, PASSES) (default 0: labels of one pass)",
-    )  # fmt: skip
+    )
     parser.add_argument(
-        "--reclassify_radius", type=radius, default=2.0, metavar="M",
+        "--reclassify_radius",
+        type=radius,
+        default=2.0,
+        metavar="M",
         help="how far (m) each pass's solve searches around the pose before it, as Reclassified(radius=M); "
         "'none': the solver's full search every pass (default 2, as configs/synthetic.yaml)",
-    )  # fmt: skip
+    )
     parser.add_argument(
-        "--dof", choices=get_args(Dof), default="2d",
+        "--dof",
+        choices=get_args(Dof),
+        default="2d",
         help="every variant's degrees of freedom (default 2d, the configs'; 3d: the paper's Inv.Proj. 3D)",
-    )  # fmt: skip
+    )
     every = {**VARIANTS, **GRID_VARIANTS}
     parser.add_argument("--variants", nargs="*", default=list(every), choices=list(every))
     args = parser.parse_args()
@@ -131,7 +156,9 @@ def main() -> None:
     if args.reclassify < 0:
         parser.error(f"--reclassify must be >= 0, got {args.reclassify}")
     keep_inputs = args.reclassify > 0
-    splits = [model_labels(args.config, args.ckpt_path, seed, keep_inputs, args.split) for seed in (args.seeds or [None])]
+    splits = [
+        model_labels(args.config, args.ckpt_path, seed, keep_inputs, args.split) for seed in (args.seeds or [None])
+    ]
     data = {key: torch.cat([split[key] for split in splits]) for key in splits[0] if key not in ("image_size", "model")}
     data["image_size"] = splits[0]["image_size"]
     model = splits[0].get("model")
@@ -143,10 +170,16 @@ def main() -> None:
         draw = torch.rand(data["grid"].shape, generator=torch.Generator().manual_seed(0)) < args.true_cells
         data["grid"] = torch.where(both & draw, data["true_grid"], data["grid"])
         cells += f" ({cells_right(data['grid'], data['true_grid'], both):.2%} with --true_cells {args.true_cells:g})"
-    print(f"machine: {platform.processor() or platform.machine()}, {torch.get_num_threads()} threads, torch {torch.__version__}")
-    print(f"{n} test pairs (test-draw seeds: {args.seeds or 'the config'}), {args.reclassify} re-classification passes{f' (radius {args.reclassify_radius} m)' if args.reclassify else ''}; model labels: frustum accuracy {(predicted == truth).float().mean():.2%}, "
-          f"inside IoU {both.sum() / (predicted | truth).sum():.2%}, {cells}\n")  # fmt: skip
-    print(f"| InverseProjectionSolver (dof {args.dof}) | success | RTE mean / median (m) | RRE mean / median (deg) | s / frame |")
+    print(
+        f"machine: {platform.processor() or platform.machine()}, {torch.get_num_threads()} threads, torch {torch.__version__}"
+    )
+    print(
+        f"{n} test pairs (test-draw seeds: {args.seeds or 'the config'}), {args.reclassify} re-classification passes{f' (radius {args.reclassify_radius} m)' if args.reclassify else ''}; model labels: frustum accuracy {(predicted == truth).float().mean():.2%}, "
+        f"inside IoU {both.sum() / (predicted | truth).sum():.2%}, {cells}\n"
+    )
+    print(
+        f"| InverseProjectionSolver (dof {args.dof}) | success | RTE mean / median (m) | RRE mean / median (deg) | s / frame |"
+    )
     print("|---|---|---|---|---|")
     for name in args.variants:
         # the variant's options over the paper's cost
@@ -159,7 +192,9 @@ def main() -> None:
             if keep_inputs:
                 batch = {key: data[key][items] for key in MODEL_INPUTS}
                 with torch.no_grad():
-                    result = wrapped.solve(batch, {solver.label_kind: labels[items]}, lambda moved: predicted_labels(model(moved)))
+                    result = wrapped.solve(
+                        batch, {solver.label_kind: labels[items]}, lambda moved: predicted_labels(model(moved))
+                    )
             else:
                 result = solver(data["points"][items], labels[items], data["K"][items], data["image_size"])
             poses.append(result.pose)
@@ -168,7 +203,10 @@ def main() -> None:
         errors = registration_errors(torch.cat(poses), data["G_gt"])
         rte, rre = errors["rte"].numpy(), errors["rre"].numpy()
         success = registration_success(errors["rte"], errors["rre"], solved=torch.cat(solved)).float().mean().item()
-        print(f"| {name} | {success:.1%} | {rte.mean():.2f} / {np.median(rte):.2f} | {rre.mean():.2f} / {np.median(rre):.2f} | {seconds:.2f} |", flush=True)
+        print(
+            f"| {name} | {success:.1%} | {rte.mean():.2f} / {np.median(rte):.2f} | {rre.mean():.2f} / {np.median(rre):.2f} | {seconds:.2f} |",
+            flush=True,
+        )
 
 
 if __name__ == "__main__":

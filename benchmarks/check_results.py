@@ -38,11 +38,17 @@ DEV = "../shared/data/kitti_real_dev"
 RAW = "../shared/data/kitti_raw_drive"
 # the paper's protocol on KITTI-layout folders without poses (README, "Pretrained weights")
 PAPER_PROTOCOL = [
-    "--data.init_args.pairing", "same_frame", "--data.init_args.cameras", "[2]",
-    "--data.init_args.eval_draws", "4",
-    "--data.init_args.augmentation.rotation_range", "[0,3.141592653589793,0]",
-    "--data.init_args.augmentation.translation_range", "[10,0,10]",
-]  # fmt: skip
+    "--data.init_args.pairing",
+    "same_frame",
+    "--data.init_args.cameras",
+    "[2]",
+    "--data.init_args.eval_draws",
+    "4",
+    "--data.init_args.augmentation.rotation_range",
+    "[0,3.141592653589793,0]",
+    "--data.init_args.augmentation.translation_range",
+    "[10,0,10]",
+]
 PLACES_14_20 = "[14,15,16,17,18,19,20]"
 # fold A of "Fine-tuning the shipped weights on real places": the sample (as 21) and places 00-06
 FOLD_A = "[21,00,01,02,03,04,05,06]"
@@ -72,24 +78,31 @@ ROWS: dict[str, Rerun | Trained] = {
     "paper-configured": Trained("efee34b", "deepi2p demo --config configs/synthetic_paper.yaml"),
     "paper-invproj2d": Trained("efee34b", "deepi2p demo --config configs/synthetic_paper.yaml"),
     "paper-regression": Trained(
-        "dfb78c4", "deepi2p fit --config configs/synthetic_paper.yaml --config configs/regression.yaml"),
+        "dfb78c4", "deepi2p fit --config configs/synthetic_paper.yaml --config configs/regression.yaml"
+    ),
     "shipped-dev-14-20": Rerun(("--data.init_args.root", DEV, "--data.init_args.test_sequences", PLACES_14_20)),
-    "shipped-dev-00-13": Rerun(("--data.init_args.root", DEV, "--data.init_args.test_sequences",
-                                "[00,01,02,03,04,05,06,07,08,09,10,11,12,13]")),
+    "shipped-dev-00-13": Rerun(
+        ("--data.init_args.root", DEV, "--data.init_args.test_sequences", "[00,01,02,03,04,05,06,07,08,09,10,11,12,13]")
+    ),
     "shipped-sample": Rerun(("--data.init_args.root", SAMPLE, "--data.init_args.test_sequences", "[00]")),
     "oracle-sample": Rerun(("--data.init_args.root", SAMPLE, "--data.init_args.test_sequences", "[00]"), oracle=True),
-    "shipped-raw-nearby": Rerun(("--config", "configs/kitti_raw.yaml", "--data.init_args.root", RAW,
-                                 "--data.init_args.pairing", "nearby"), protocol=()),
+    "shipped-raw-nearby": Rerun(
+        ("--config", "configs/kitti_raw.yaml", "--data.init_args.root", RAW, "--data.init_args.pairing", "nearby"),
+        protocol=(),
+    ),
     "finetuned-A-14-20": Rerun(
         ("--data.init_args.root", DEV, "--data.init_args.test_sequences", PLACES_14_20),
         fine_tune=("--data.init_args.train_sequences", FOLD_A),
     ),
     "nearby-invproj2d": Trained(
-        "705b01a", "deepi2p fit --config configs/synthetic_paper.yaml --config configs/synthetic_paper_nearby.yaml"),
+        "705b01a", "deepi2p fit --config configs/synthetic_paper.yaml --config configs/synthetic_paper_nearby.yaml"
+    ),
     "nearby-regression": Trained(
-        "a219b83", "OMP_NUM_THREADS=1 deepi2p fit --config configs/synthetic_paper.yaml "
-        "--config configs/synthetic_paper_nearby.yaml --config configs/regression.yaml"),
-}  # fmt: skip
+        "a219b83",
+        "OMP_NUM_THREADS=1 deepi2p fit --config configs/synthetic_paper.yaml "
+        "--config configs/synthetic_paper_nearby.yaml --config configs/regression.yaml",
+    ),
+}
 
 # headline columns -> how a re-run gives them (metrics.json of deepi2p evaluate)
 COLUMNS = {
@@ -149,13 +162,38 @@ def rerun(key: str, row: Rerun, folder: Path) -> dict:
     """The row's ``deepi2p evaluate`` summary (metrics.json)."""
     weights = SHIPPED_WEIGHTS
     if row.fine_tune is not None:
-        run(cli("fit", "--config", "configs/synthetic_paper.yaml", "--config", "configs/shipped_finetune.yaml",
-                "--data.init_args.root", str(real_places(folder)), *row.fine_tune,
-                "--trainer.callbacks.init_args.checkpoint", str(weights)), folder / f"{key}.fit.log")  # fmt: skip
-        weights = max(REPO.glob("runs/shipped_finetune/csv/version_*/checkpoints/last.ckpt"), key=lambda p: p.stat().st_mtime)
+        run(
+            cli(
+                "fit",
+                "--config",
+                "configs/synthetic_paper.yaml",
+                "--config",
+                "configs/shipped_finetune.yaml",
+                "--data.init_args.root",
+                str(real_places(folder)),
+                *row.fine_tune,
+                "--trainer.callbacks.init_args.checkpoint",
+                str(weights),
+            ),
+            folder / f"{key}.fit.log",
+        )
+        weights = max(
+            REPO.glob("runs/shipped_finetune/csv/version_*/checkpoints/last.ckpt"), key=lambda p: p.stat().st_mtime
+        )
     output = folder / key
-    run(cli("evaluate", "--ckpt_path", str(weights), *(["--oracle", "true"] if row.oracle else []),
-            *row.protocol, *row.args, "--output", str(output)), folder / f"{key}.log")  # fmt: skip
+    run(
+        cli(
+            "evaluate",
+            "--ckpt_path",
+            str(weights),
+            *(["--oracle", "true"] if row.oracle else []),
+            *row.protocol,
+            *row.args,
+            "--output",
+            str(output),
+        ),
+        folder / f"{key}.log",
+    )
     return json.loads((output / "metrics.json").read_text())
 
 
@@ -175,15 +213,21 @@ def compare(cells: dict[str, str], metrics: dict) -> list[tuple[str, str, str]]:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], epilog="Keys: " + ", ".join(ROWS))
-    parser.add_argument("--rows", nargs="+", default=["*"], help="keys (or shell patterns) of the rows to check (default: all)")
+    parser.add_argument(
+        "--rows", nargs="+", default=["*"], help="keys (or shell patterns) of the rows to check (default: all)"
+    )
     parser.add_argument("--list", action="store_true", help="list the rows and how each is checked, run nothing")
-    parser.add_argument("--output", type=Path, default=None, help="folder for the re-runs' logs and metrics (default: a temporary one)")
+    parser.add_argument(
+        "--output", type=Path, default=None, help="folder for the re-runs' logs and metrics (default: a temporary one)"
+    )
     args = parser.parse_args(argv)
 
     table = headline(RESULTS.read_text())
     unknown, missing = sorted(set(table) - set(ROWS)), sorted(set(ROWS) - set(table))
     if unknown or missing:
-        print(f"check_results: RESULTS.md's headline keys and this script's differ: unknown {unknown}, missing {missing}")
+        print(
+            f"check_results: RESULTS.md's headline keys and this script's differ: unknown {unknown}, missing {missing}"
+        )
         return 2
     keys = [key for key in table if any(fnmatch.fnmatch(key, pattern) for pattern in args.rows)]
     if not keys:
@@ -197,11 +241,17 @@ def main(argv: list[str] | None = None) -> int:
         row, cells = ROWS[key], table[key]
         label = f"[{i}/{len(keys)}] {key}: {cells.get('result', '')}"
         if isinstance(row, Trained):
-            print(f"{label}\n    needs a training run's checkpoint: scored by {row.commit}, trained by `{row.command}`", flush=True)
+            print(
+                f"{label}\n    needs a training run's checkpoint: scored by {row.commit}, trained by `{row.command}`",
+                flush=True,
+            )
             continue
         if args.list:
-            print(f"{label}\n    re-run: {'a fine-tuning, then ' if row.fine_tune else ''}deepi2p evaluate"
-                  f"{' --oracle true' if row.oracle else ''}", flush=True)  # fmt: skip
+            print(
+                f"{label}\n    re-run: {'a fine-tuning, then ' if row.fine_tune else ''}deepi2p evaluate"
+                f"{' --oracle true' if row.oracle else ''}",
+                flush=True,
+            )
             continue
         print(f"{label}\n    re-running ...", end="", flush=True)
         row_start = time.monotonic()
@@ -211,15 +261,19 @@ def main(argv: list[str] | None = None) -> int:
             print(f" FAILED: {error}")
             failed.append(key)
             continue
-        print(f" {time.monotonic() - row_start:.0f} s: {'DIFFERS' if differ else 'every digit as published'}", flush=True)
+        print(
+            f" {time.monotonic() - row_start:.0f} s: {'DIFFERS' if differ else 'every digit as published'}", flush=True
+        )
         for column, published, new in differ:
             print(f"    {column}: published {published}, now {new}")
         if differ:
             failed.append(key)
     if args.list:
         return 0
-    print(f"check_results: {len(keys)} rows, {len(failed)} differ or failed ({', '.join(failed) or 'none'}), "
-          f"{(time.monotonic() - start) / 60:.1f} min; logs and metrics in {folder}")
+    print(
+        f"check_results: {len(keys)} rows, {len(failed)} differ or failed ({', '.join(failed) or 'none'}), "
+        f"{(time.monotonic() - start) / 60:.1f} min; logs and metrics in {folder}"
+    )
     return 1 if failed else 0
 
 

@@ -48,8 +48,22 @@ def rings(scan: np.ndarray) -> np.ndarray:
 
 def statistics(pairs: list[tuple[Path, Path]]) -> dict[str, np.ndarray]:
     """Pooled samples of each statistic over ``pairs``."""
-    out: dict[str, list] = {k: [] for k in ("luma", "rgb_mean", "gradient", "reflectance", "ring_counts",
-                                            "rings", "range", "height", "points", "zero_reflectance", "saturated")}
+    out: dict[str, list] = {
+        k: []
+        for k in (
+            "luma",
+            "rgb_mean",
+            "gradient",
+            "reflectance",
+            "ring_counts",
+            "rings",
+            "range",
+            "height",
+            "points",
+            "zero_reflectance",
+            "saturated",
+        )
+    }
     for image_path, scan_path in pairs:
         image = cv2.cvtColor(cv2.imread(str(image_path), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
         # Both at KITTI's image size, so that gradients compare per pixel of the same field of view.
@@ -70,23 +84,28 @@ def statistics(pairs: list[tuple[Path, Path]]) -> dict[str, np.ndarray]:
         out["range"].append(np.linalg.norm(scan[:, :3], axis=1))
         out["height"].append(scan[:, 2])
         out["points"].append(len(scan))
-    stacked = {k: np.concatenate(v) if k in ("luma", "gradient", "reflectance", "range", "height") else v
-               for k, v in out.items()}
+    stacked = {
+        k: np.concatenate(v) if k in ("luma", "gradient", "reflectance", "range", "height") else v
+        for k, v in out.items()
+    }
     width = max(len(c) for c in stacked["ring_counts"])
-    stacked["ring_counts"] = np.nanmean([np.pad(c.astype(float), (0, width - len(c)), constant_values=np.nan)
-                                         for c in stacked["ring_counts"]], 0)
+    stacked["ring_counts"] = np.nanmean(
+        [np.pad(c.astype(float), (0, width - len(c)), constant_values=np.nan) for c in stacked["ring_counts"]], 0
+    )
     return stacked
 
 
 def summary(name: str, s: dict[str, np.ndarray]) -> str:
     q = lambda x, p: float(np.percentile(x, p))  # noqa: E731
     rgb = np.mean(s["rgb_mean"], 0)
-    return (f"| {name} | {np.mean(s['points']):.0f} | {np.mean(s['rings']):.1f} | {q(s['range'], 50):.1f} / "
-            f"{q(s['range'], 90):.1f} | {q(s['height'], 50):.2f} | {q(s['reflectance'], 50):.2f} / "
-            f"{q(s['reflectance'], 90):.2f} | {100 * np.mean(s['zero_reflectance']):.1f}% | "
-            f"{q(s['luma'], 50):.0f} / {q(s['luma'], 10):.0f}-{q(s['luma'], 90):.0f} | "
-            f"{rgb[0]:.0f} {rgb[1]:.0f} {rgb[2]:.0f} | {100 * np.mean(s['saturated']):.1f}% | "
-            f"{q(s['gradient'], 50):.1f} / {q(s['gradient'], 90):.1f} |")
+    return (
+        f"| {name} | {np.mean(s['points']):.0f} | {np.mean(s['rings']):.1f} | {q(s['range'], 50):.1f} / "
+        f"{q(s['range'], 90):.1f} | {q(s['height'], 50):.2f} | {q(s['reflectance'], 50):.2f} / "
+        f"{q(s['reflectance'], 90):.2f} | {100 * np.mean(s['zero_reflectance']):.1f}% | "
+        f"{q(s['luma'], 50):.0f} / {q(s['luma'], 10):.0f}-{q(s['luma'], 90):.0f} | "
+        f"{rgb[0]:.0f} {rgb[1]:.0f} {rgb[2]:.0f} | {100 * np.mean(s['saturated']):.1f}% | "
+        f"{q(s['gradient'], 50):.1f} / {q(s['gradient'], 90):.1f} |"
+    )
 
 
 def figure(stats: dict[str, dict[str, np.ndarray]], out: Path) -> None:
@@ -96,14 +115,18 @@ def figure(stats: dict[str, dict[str, np.ndarray]], out: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(2, 3, figsize=(13, 7))
-    panels = [("luma", "image luma (0-255)", np.linspace(0, 255, 52)),
-              ("gradient", "image gradient magnitude (grey levels / px)", np.linspace(0, 40, 41)),
-              ("reflectance", "lidar reflectance", np.linspace(0, 1, 51)),
-              ("range", "lidar range (m)", np.linspace(0, 80, 41)),
-              ("height", "lidar point height z (m, velodyne frame)", np.linspace(-3, 6, 46))]
+    panels = [
+        ("luma", "image luma (0-255)", np.linspace(0, 255, 52)),
+        ("gradient", "image gradient magnitude (grey levels / px)", np.linspace(0, 40, 41)),
+        ("reflectance", "lidar reflectance", np.linspace(0, 1, 51)),
+        ("range", "lidar range (m)", np.linspace(0, 80, 41)),
+        ("height", "lidar point height z (m, velodyne frame)", np.linspace(-3, 6, 46)),
+    ]
     for ax, (key, title, bins) in zip(axes.ravel(), panels):
         for name, s in stats.items():
-            ax.hist(np.clip(s[key], bins[0], bins[-1]), bins=bins, density=True, histtype="step", linewidth=1.5, label=name)
+            ax.hist(
+                np.clip(s[key], bins[0], bins[-1]), bins=bins, density=True, histtype="step", linewidth=1.5, label=name
+            )
         ax.set_title(title, fontsize=10)
         ax.set_yticks([])
     ax = axes.ravel()[5]
@@ -120,9 +143,16 @@ def figure(stats: dict[str, dict[str, np.ndarray]], out: Path) -> None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--root", action="append", required=True, metavar="NAME=PATH",
-                        help="a KITTI-layout root and its label in the figure (repeat)")
-    parser.add_argument("--frames", type=int, default=24, help="frames per root, spread over its sequences (default 24)")
+    parser.add_argument(
+        "--root",
+        action="append",
+        required=True,
+        metavar="NAME=PATH",
+        help="a KITTI-layout root and its label in the figure (repeat)",
+    )
+    parser.add_argument(
+        "--frames", type=int, default=24, help="frames per root, spread over its sequences (default 24)"
+    )
     parser.add_argument("--out", type=Path, default=None, help="figure path (PNG); none: table only")
     args = parser.parse_args()
     stats = {}
@@ -131,8 +161,10 @@ def main() -> None:
         if not path:
             raise SystemExit(f"--root {spec!r}: expected NAME=PATH")
         stats[name] = statistics(frames(Path(path), args.frames))
-    print("| data | points / scan | rings | range median / p90 (m) | height median (m) | reflectance median / p90 | "
-          "reflectance 0 | luma median / p10-p90 | mean RGB | luma >= 250 | gradient median / p90 |")
+    print(
+        "| data | points / scan | rings | range median / p90 (m) | height median (m) | reflectance median / p90 | "
+        "reflectance 0 | luma median / p10-p90 | mean RGB | luma >= 250 | gradient median / p90 |"
+    )
     print("|---|---|---|---|---|---|---|---|---|---|---|")
     for name, s in stats.items():
         print(summary(name, s))

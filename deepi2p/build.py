@@ -86,8 +86,17 @@ def checkpoint_config(checkpoint: dict, root: str | None = None) -> dict:
 
 
 # what a weights-only checkpoint keeps of a training checkpoint
-_WEIGHTS_KEYS = ("state_dict", "hyper_parameters", "hparams_name", "datamodule_hyper_parameters",
-                 "datamodule_hparams_name", "deepi2p_solvers", "epoch", "global_step", "pytorch-lightning_version")
+_WEIGHTS_KEYS = (
+    "state_dict",
+    "hyper_parameters",
+    "hparams_name",
+    "datamodule_hyper_parameters",
+    "datamodule_hparams_name",
+    "deepi2p_solvers",
+    "epoch",
+    "global_step",
+    "pytorch-lightning_version",
+)
 
 
 def export_weights(ckpt_path: str, out: str, overwrite: bool = False) -> Path:
@@ -225,7 +234,9 @@ def model_data_parser(parser_class: type[ArgumentParser] = ArgumentParser, **kwa
     from . import datasets, models, solvers  # noqa: F401  (short class names in configs)
 
     parser = parser_class(**kwargs)
-    parser.add_argument("--config", action=ActionConfigFile, help="config file(s) of `deepi2p fit` (their model and data)")
+    parser.add_argument(
+        "--config", action=ActionConfigFile, help="config file(s) of `deepi2p fit` (their model and data)"
+    )
     parser.add_subclass_arguments(LightningModule, "model", required=True, help="the model (and its solvers)")
     parser.add_subclass_arguments(LightningDataModule, "data", required=True, help="the data module")
     return parser
@@ -287,8 +298,12 @@ class Built:
     source: str
 
 
-def build(*configs: str | Path | dict, overrides: Sequence[str] = (), ckpt_path: str | None = None,
-          pretrained: bool | None = None) -> Built:
+def build(
+    *configs: str | Path | dict,
+    overrides: Sequence[str] = (),
+    ckpt_path: str | None = None,
+    pretrained: bool | None = None,
+) -> Built:
     """The model and data of ``configs`` (``deepi2p fit``'s files, YAML text
     or dicts, later ones over earlier ones) and ``overrides`` (command-line
     style), with ``ckpt_path``'s weights; with no config, the checkpoint's own

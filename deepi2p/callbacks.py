@@ -98,7 +98,11 @@ class FigureCallback(Callback):
         self._first_batch: dict | None = None
 
     def _due(self, trainer: Trainer) -> bool:
-        return not trainer.sanity_checking and (trainer.current_epoch + 1) % self.every_n_epochs == 0 and trainer.is_global_zero
+        return (
+            not trainer.sanity_checking
+            and (trainer.current_epoch + 1) % self.every_n_epochs == 0
+            and trainer.is_global_zero
+        )
 
     def on_validation_batch_end(self, trainer, pl_module, outputs, batch, batch_idx, dataloader_idx=0) -> None:
         if batch_idx == 0 and self._due(trainer):
@@ -119,8 +123,13 @@ class FigureCallback(Callback):
             if isinstance(out, dict) and "frustum_logits" in out:
                 pred = out["frustum_logits"][0].argmax(0).bool()
                 written["classification"] = classification_figure(
-                    batch["image"][0], batch["points"][0], batch["G_gt"][0], batch["K"][0],
-                    batch["frustum_label"][0], pred, folder / f"{epoch}_classification.png",
+                    batch["image"][0],
+                    batch["points"][0],
+                    batch["G_gt"][0],
+                    batch["K"][0],
+                    batch["frustum_label"][0],
+                    pred,
+                    folder / f"{epoch}_classification.png",
                     title=f"epoch {trainer.current_epoch}: frustum classification",
                 )
                 solvers = getattr(pl_module, "solvers", [])
@@ -170,7 +179,11 @@ class PredictionWriter(BasePredictionWriter):
         return f"_rank_{trainer.global_rank}" if trainer.world_size > 1 else ""
 
     def folder(self, trainer: Trainer) -> Path:
-        return Path(self.output_dir) if self.output_dir else Path(trainer.log_dir or trainer.default_root_dir) / "predictions"
+        return (
+            Path(self.output_dir)
+            if self.output_dir
+            else Path(trainer.log_dir or trainer.default_root_dir) / "predictions"
+        )
 
     def on_predict_start(self, trainer: Trainer, pl_module: LightningModule) -> None:
         self.written = 0
@@ -182,9 +195,17 @@ class PredictionWriter(BasePredictionWriter):
                 "write elsewhere (--trainer.default_root_dir, or the loggers' save_dir) or remove them"
             )
 
-    def write_on_batch_end(self, trainer, pl_module, prediction: Any, batch_indices, batch, batch_idx: int, dataloader_idx: int = 0) -> None:
+    def write_on_batch_end(
+        self, trainer, pl_module, prediction: Any, batch_indices, batch, batch_idx: int, dataloader_idx: int = 0
+    ) -> None:
         record = {k: v.detach().cpu() if torch.is_tensor(v) else v for k, v in dict(prediction).items()}
-        record.update({k: batch[k].detach().cpu() if torch.is_tensor(batch[k]) else batch[k] for k in PREDICTION_CONTEXT if k in batch})
+        record.update(
+            {
+                k: batch[k].detach().cpu() if torch.is_tensor(batch[k]) else batch[k]
+                for k in PREDICTION_CONTEXT
+                if k in batch
+            }
+        )
         buffer = io.BytesIO()
         torch.save(record, buffer)
         write_atomic(self.folder(trainer) / f"batch_{batch_idx:05d}{self._rank(trainer)}.pt", buffer.getvalue())
@@ -222,5 +243,7 @@ class InitWeights(Callback):
         # A checkpoint's state_dict holds the network alone (the metrics' states are not persistent).
         missing, unexpected = pl_module.load_state_dict(state, strict=False)
         if missing or unexpected:
-            raise ValueError(f"InitWeights: {path} does not fit this model: missing {missing[:5]}, "
-                             f"unexpected {unexpected[:5]} (of {len(missing)} / {len(unexpected)})")
+            raise ValueError(
+                f"InitWeights: {path} does not fit this model: missing {missing[:5]}, "
+                f"unexpected {unexpected[:5]} (of {len(missing)} / {len(unexpected)})"
+            )

@@ -176,11 +176,12 @@ def trivial_baselines(datamodule, split: str = "test", seed: int = 0) -> dict:
     }
 
 
-
 def format_table(summary: dict) -> str:
     """The metrics as a fixed-width table for the terminal."""
-    header = (f"{'solver':<28} {'n':>5} {'RTE mean':>9} {'RTE med':>8} {'RRE mean':>9} {'RRE med':>8} {'success':>8} "
-              f"{'failed':>7} {'s/frame':>8}")
+    header = (
+        f"{'solver':<28} {'n':>5} {'RTE mean':>9} {'RTE med':>8} {'RRE mean':>9} {'RRE med':>8} {'success':>8} "
+        f"{'failed':>7} {'s/frame':>8}"
+    )
     lines = [header, "-" * len(header)]
     for name, m in summary["solvers"].items():
         lines.append(
@@ -197,7 +198,13 @@ def format_table(summary: dict) -> str:
 
 def write_outputs(output: Path, summary: dict, rows: list[dict], first: dict) -> None:
     """metrics.json (atomically), per_sample.csv and the figures into ``output``."""
-    from .figures import accuracy_by_yaw, classification_figure, error_histograms, solver_iterations_figure, yaw_error_histogram
+    from .figures import (
+        accuracy_by_yaw,
+        classification_figure,
+        error_histograms,
+        solver_iterations_figure,
+        yaw_error_histogram,
+    )
 
     table = io.StringIO(newline="")
     writer = csv.DictWriter(table, fieldnames=list(rows[0]) if rows else ["solver"])
@@ -217,14 +224,21 @@ def write_outputs(output: Path, summary: dict, rows: list[dict], first: dict) ->
         # the pairs of one solver: each solver sees the same pairs and labels
         pairs = [row for row in rows if row["solver"] == rows[0]["solver"]]
         accuracy_by_yaw(
-            [row["true_yaw_deg"] for row in pairs], [row["frustum_accuracy"] for row in pairs],
-            {name: e["success"] for name, e in errors.items()}, output / "accuracy_by_yaw.png",
+            [row["true_yaw_deg"] for row in pairs],
+            [row["frustum_accuracy"] for row in pairs],
+            {name: e["success"] for name, e in errors.items()},
+            output / "accuracy_by_yaw.png",
         )
     if first:
         batch = first["batch"]
         classification_figure(
-            batch["image"][0], batch["points"][0], batch["G_gt"][0], batch["K"][0],
-            batch["frustum_label"][0], first["frustum"][0], output / "classification.png",
+            batch["image"][0],
+            batch["points"][0],
+            batch["G_gt"][0],
+            batch["K"][0],
+            batch["frustum_label"][0],
+            first["frustum"][0],
+            output / "classification.png",
         )
         solver_iterations_figure(first.get("solvers", []), batch, first["labels"], output / "iterations.png")
     # metrics.json last: its presence says the evaluation finished.

@@ -78,7 +78,9 @@ def classification_figure(
     ax_img.set_title(title or "frustum classification")
     for name, mask in classes.items():
         mask = mask.numpy()
-        ax_bev.scatter(cam[mask, 0], cam[mask, 2], s=0.5, c=[FIG5_COLOURS[name]], label=f"{name.replace('_', ' ')} ({mask.sum()})")
+        ax_bev.scatter(
+            cam[mask, 0], cam[mask, 2], s=0.5, c=[FIG5_COLOURS[name]], label=f"{name.replace('_', ' ')} ({mask.sum()})"
+        )
     ax_bev.set_aspect("equal")
     ax_bev.set_xlabel("camera x (m)")
     ax_bev.set_ylabel("camera z (m)")
@@ -102,7 +104,9 @@ def error_histograms(errors: dict[str, dict[str, np.ndarray]], path: str | Path,
     return _save(fig, path)
 
 
-def iterations_figure(trace, points: torch.Tensor, labels: torch.Tensor, G_gt: torch.Tensor | None, path: str | Path, title: str = "") -> Path:
+def iterations_figure(
+    trace, points: torch.Tensor, labels: torch.Tensor, G_gt: torch.Tensor | None, path: str | Path, title: str = ""
+) -> Path:
     """Fig. 3 for one pair: ``trace`` from :meth:`InverseProjectionSolver.trace`,
     ``points (N, 3)`` in the cloud frame, the ``labels (N,)`` the solver was given
     (bool, probability of inside, or grid cells with -1 outside) and, if known,
@@ -181,7 +185,9 @@ def iterations_figure(trace, points: torch.Tensor, labels: torch.Tensor, G_gt: t
     return _save(fig, path)
 
 
-def solver_iterations_figure(solvers, batch: dict, labels: dict[str, torch.Tensor], path: str | Path, title: str = "") -> Path | None:
+def solver_iterations_figure(
+    solvers, batch: dict, labels: dict[str, torch.Tensor], path: str | Path, title: str = ""
+) -> Path | None:
     """:func:`iterations_figure` of the first item of ``batch`` with the first of
     ``solvers`` that can trace its iterations (``None`` if none can); ``labels``
     are the ``(B, N)`` labels the solvers were given, by label kind."""
@@ -201,7 +207,9 @@ def solver_iterations_figure(solvers, batch: dict, labels: dict[str, torch.Tenso
 MAX_DRAWN_POINTS = 100_000
 
 
-def projection_figure(image: torch.Tensor, points: torch.Tensor, G: torch.Tensor, K: torch.Tensor, path: str | Path, title: str = "") -> Path:
+def projection_figure(
+    image: torch.Tensor, points: torch.Tensor, G: torch.Tensor, K: torch.Tensor, path: str | Path, title: str = ""
+) -> Path:
     """``points (N, 3)`` seen through pose ``G (4, 4)`` and ``K (3, 3)`` on ``image (3, H, W)``, coloured by depth
     (at most :data:`MAX_DRAWN_POINTS` of those in view drawn)."""
     plt = _pyplot()
@@ -217,7 +225,9 @@ def projection_figure(image: torch.Tensor, points: torch.Tensor, G: torch.Tensor
         uv, depth = uv[drawn], depth[drawn]
     fig, ax = plt.subplots(figsize=(12, 12 * H / W + 0.6))
     ax.imshow(_image_hwc(image))
-    scatter = ax.scatter(uv[:, 0], uv[:, 1], s=1.5, c=depth, cmap="jet", vmin=0, vmax=float(np.percentile(depth, 95)) if in_view else 1)
+    scatter = ax.scatter(
+        uv[:, 0], uv[:, 1], s=1.5, c=depth, cmap="jet", vmin=0, vmax=float(np.percentile(depth, 95)) if in_view else 1
+    )
     fig.colorbar(scatter, ax=ax, fraction=0.02, label="depth (m)")
     ax.set_axis_off()
     ax.set_title(title or f"{in_view} points in the image")
@@ -232,7 +242,14 @@ def yaw_error_histogram(yaw_errors: dict[str, np.ndarray], path: str | Path, bin
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(8, 3.5))
     for solver, values in yaw_errors.items():
-        ax.hist(np.asarray(values, dtype=np.float64), bins=bins, range=(-180, 180), histtype="step", linewidth=1.5, label=solver)
+        ax.hist(
+            np.asarray(values, dtype=np.float64),
+            bins=bins,
+            range=(-180, 180),
+            histtype="step",
+            linewidth=1.5,
+            label=solver,
+        )
     ax.set_yscale("log")
     ax.set_xticks(np.arange(-180, 181, 45))
     ax.set_xlabel("heading error (deg, signed)")
@@ -241,7 +258,9 @@ def yaw_error_histogram(yaw_errors: dict[str, np.ndarray], path: str | Path, bin
     return _save(fig, path)
 
 
-def accuracy_by_yaw(true_yaw: np.ndarray, accuracy: np.ndarray, success: dict[str, np.ndarray], path: str | Path, bins: int = 12) -> Path:
+def accuracy_by_yaw(
+    true_yaw: np.ndarray, accuracy: np.ndarray, success: dict[str, np.ndarray], path: str | Path, bins: int = 12
+) -> Path:
     """Frustum accuracy (mean per pair) and each solver's success rate binned
     by the true heading ``true_yaw (n,)`` (deg, (-180, 180]); ``accuracy (n,)``
     per pair, ``success[solver] = (n,)`` bool. Each bin's pair count is printed

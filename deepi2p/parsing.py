@@ -98,7 +98,9 @@ def unknown_class(message: str) -> str | None:
     return f"{where}: no {base.__name__} {name.group(1)!r}; choose one of {', '.join(choices)}"
 
 
-_OPTION = re.compile(r"Problem with given class_path '([^']+)':\s+(?:Option '([^']+)' is not accepted|unrecognized arguments: --([^=\s]+))")
+_OPTION = re.compile(
+    r"Problem with given class_path '([^']+)':\s+(?:Option '([^']+)' is not accepted|unrecognized arguments: --([^=\s]+))"
+)
 
 
 def unknown_option(message: str) -> str | None:
@@ -120,7 +122,11 @@ def unknown_option(message: str) -> str | None:
     if dataclasses.is_dataclass(hints.get(group)):
         names = [f.name for f in dataclasses.fields(hints[group])]
         return f"{where}.{group}: {hints[group].__name__} has no {field!r}; choose from {', '.join(names)}"
-    homes = [key for key, hint in hints.items() if dataclasses.is_dataclass(hint) and option in {f.name for f in dataclasses.fields(hint)}]
+    homes = [
+        key
+        for key, hint in hints.items()
+        if dataclasses.is_dataclass(hint) and option in {f.name for f in dataclasses.fields(hint)}
+    ]
     return f"{where}: {name} takes no {option!r}" + (f"; it is {where}.{homes[0]}.{option}" if homes else "")
 
 
@@ -166,7 +172,7 @@ def bad_value(message: str) -> str | None:
     keys = _KEY.findall(message)
     if not keys:
         return None
-    lines = message[message.rindex(f'Parser key "{keys[-1]}"'):].splitlines()[1:]
+    lines = message[message.rindex(f'Parser key "{keys[-1]}"') :].splitlines()[1:]
     detail = next((line.strip(" -") for line in lines if line.strip() and "NoneType" not in line), None)
     return f"{'.init_args.'.join(keys)}: {detail}" if detail else None
 

@@ -74,23 +74,40 @@ def checkpoint_solver(checkpoint: dict) -> tuple[dict, str]:
 
     entries = [e for e in checkpoint.get(SOLVERS_KEY) or [] if isinstance(e, dict) and "config" in e]
     if not entries:
-        return DEFAULT_SOLVER, "the KITTI / Oxford configs' label-noise-robust solver; the checkpoint names no validated solver"
+        return (
+            DEFAULT_SOLVER,
+            "the KITTI / Oxford configs' label-noise-robust solver; the checkpoint names no validated solver",
+        )
     scored = [e for e in entries if e.get("val_success") is not None]
     # max keeps the first of equals: the configured order breaks ties
     chosen = max(scored, key=lambda e: e["val_success"]) if scored else entries[0]
     try:
         as_instance(chosen["config"], PoseSolver)
     except Exception as error:  # a solver of another version or of the user's own module
-        return DEFAULT_SOLVER, f"the configs' robust solver: the checkpoint's {chosen.get('name')} cannot be built here ({type(error).__name__}: {error})"
+        return (
+            DEFAULT_SOLVER,
+            f"the configs' robust solver: the checkpoint's {chosen.get('name')} cannot be built here ({type(error).__name__}: {error})",
+        )
     config = chosen["config"]
     if not scored:
         return config, "the checkpoint's first solver; no validation success recorded"
     others = ", ".join(f"{e['name']} {e['val_success']:.1%}" for e in scored if e is not chosen)
-    return config, f"the checkpoint's best validated solver, val success {chosen['val_success']:.1%}" + (f" (vs {others})" if others else "")
+    return config, f"the checkpoint's best validated solver, val success {chosen['val_success']:.1%}" + (
+        f" (vs {others})" if others else ""
+    )
 
 
 # the settings register takes from training, each also a flag (the image size is the model's)
-PREPROCESSING = ("crop_top", "crop_bottom", "image_scale", "num_points", "max_range", "num_nodes1", "num_nodes2", "voxel_size")
+PREPROCESSING = (
+    "crop_top",
+    "crop_bottom",
+    "image_scale",
+    "num_points",
+    "max_range",
+    "num_nodes1",
+    "num_nodes2",
+    "voxel_size",
+)
 
 
 def training_preprocessing(checkpoint: dict) -> tuple[Preprocessing, str]:
@@ -109,7 +126,11 @@ def training_preprocessing(checkpoint: dict) -> tuple[Preprocessing, str]:
         given = saved  # a checkpoint whose DataModule took each setting as its own argument
     names = {f.name for f in fields(Preprocessing)}
     settings = replace(default, **{name: value for name, value in given.items() if name in names})
-    source = f"the checkpoint's {path.rsplit('.', 1)[-1]} settings" if saved else "KITTI's defaults (the checkpoint saved no data settings)"
+    source = (
+        f"the checkpoint's {path.rsplit('.', 1)[-1]} settings"
+        if saved
+        else "KITTI's defaults (the checkpoint saved no data settings)"
+    )
     return settings, source
 
 
@@ -132,7 +153,9 @@ def read_pairs(path: str | Path, points: Optional[str], near: Optional[list[floa
     with path.open(newline="") as file:
         rows = list(csv.DictReader(file))
     if not rows or "image" not in rows[0]:
-        raise UserError(f"{path}: expected a CSV with a header naming an 'image' column (and optionally points, near_x, near_y, near_z, heading)")
+        raise UserError(
+            f"{path}: expected a CSV with a header naming an 'image' column (and optionally points, near_x, near_y, near_z, heading)"
+        )
 
     def resolve(name: str) -> str:
         return str(Path(name) if Path(name).is_absolute() else path.parent / name)
@@ -147,18 +170,26 @@ def read_pairs(path: str | Path, points: Optional[str], near: Optional[list[floa
             given = [(row.get(f"near_{axis}") or "").strip() for axis in "xyz"]
             if any(given) and not all(given):
                 raise ValueError("near_x, near_y and near_z go together")
-            jobs.append(Job(
-                resolve(image), resolve(cloud) if cloud else points,
-                [float(v) for v in given] if all(given) else near,
-                float(row["heading"]) if (row.get("heading") or "").strip() else heading,
-            ))  # fmt: skip
+            jobs.append(
+                Job(
+                    resolve(image),
+                    resolve(cloud) if cloud else points,
+                    [float(v) for v in given] if all(given) else near,
+                    float(row["heading"]) if (row.get("heading") or "").strip() else heading,
+                )
+            )
         except ValueError as error:
             raise UserError(f"{path}, line {line}: {error}") from None
     return jobs
 
 
-def scan_pattern(checkpoint: dict, virtual_scan: Optional[bool] = None, elevation: Optional[tuple[float, float]] = None,
-                 beams: int = 64, columns: int = 1024):
+def scan_pattern(
+    checkpoint: dict,
+    virtual_scan: Optional[bool] = None,
+    elevation: Optional[tuple[float, float]] = None,
+    beams: int = 64,
+    columns: int = 1024,
+):
     """The :class:`~deepi2p.datasets.single.VirtualScan` a map is re-sampled
     with, or None: ``virtual_scan`` False, or None (the default) for a model
     trained on Oxford's clouds (accumulated pushbroom scans, map-like already;
@@ -168,10 +199,16 @@ def scan_pattern(checkpoint: dict, virtual_scan: Optional[bool] = None, elevatio
     from .datasets.single import VirtualScan
 
     saved = checkpoint.get("datamodule_hyper_parameters") or {}
-    if virtual_scan is False or (virtual_scan is None and str(saved.get("_class_path", "")).endswith("OxfordDataModule")):
+    if virtual_scan is False or (
+        virtual_scan is None and str(saved.get("_class_path", "")).endswith("OxfordDataModule")
+    ):
         return None
     try:
-        return VirtualScan(columns=columns) if elevation is None else VirtualScan.uniform(beams, *elevation, columns=columns)
+        return (
+            VirtualScan(columns=columns)
+            if elevation is None
+            else VirtualScan.uniform(beams, *elevation, columns=columns)
+        )
     except ValueError as error:
         raise UserError(f"--scan_elevation / --scan_beams / --scan_columns: {error}") from None
 
@@ -228,8 +265,17 @@ def register_one(
     from .figures import projection_figure
 
     model.replace_solvers([solver])  # this registration's, not those the model was validated with
-    pair = SinglePair(job.image, job.points, K, cloud_axes, replace(preprocessing, image_size=tuple(model.image_size)),
-                      near=job.near, heading=job.heading, cloud=cloud, virtual_scan=virtual_scan)  # fmt: skip
+    pair = SinglePair(
+        job.image,
+        job.points,
+        K,
+        cloud_axes,
+        replace(preprocessing, image_size=tuple(model.image_size)),
+        near=job.near,
+        heading=job.heading,
+        cloud=cloud,
+        virtual_scan=virtual_scan,
+    )
     sample = pair[0]
     batch = {k: v[None].to(device) if torch.is_tensor(v) else [v] for k, v in sample.items()}
     with torch.no_grad():
@@ -239,27 +285,60 @@ def register_one(
     G_sample = result.pose[0].double().cpu().numpy()
     G = G_sample @ pair.to_sample
     report = {
-        "image": str(job.image), "points": str(job.points), **(sources or {}),
-        "solver": solver.name, "pose": G.tolist(), "camera_in_cloud": np.linalg.inv(G).tolist(),
-        "cost": float(result.cost[0]), "success": bool(result.success[0]), "seconds": times[solver.name],
+        "image": str(job.image),
+        "points": str(job.points),
+        **(sources or {}),
+        "solver": solver.name,
+        "pose": G.tolist(),
+        "camera_in_cloud": np.linalg.inv(G).tolist(),
+        "cost": float(result.cost[0]),
+        "success": bool(result.success[0]),
+        "seconds": times[solver.name],
         "reclassify": solver.passes if isinstance(solver, Reclassified) else 0,
         "reclassify_radius": solver.radius if isinstance(solver, Reclassified) else None,
-        "preprocessing": {name: getattr(preprocessing, name) for name in PREPROCESSING}, "near": pair.near.tolist(), "heading": job.heading,
-        "virtual_scan": None if virtual_scan is None else {"pattern": str(virtual_scan), "elevations": list(virtual_scan.elevations),
-                                                   "columns": virtual_scan.columns, "points": len(pair.local_cloud()),
-                                                   "of": pair.cropped_points},
-        "json": str(stem.with_name(stem.name + ".json")), "png": str(stem.with_name(stem.name + ".png")),
+        "preprocessing": {name: getattr(preprocessing, name) for name in PREPROCESSING},
+        "near": pair.near.tolist(),
+        "heading": job.heading,
+        "virtual_scan": None
+        if virtual_scan is None
+        else {
+            "pattern": str(virtual_scan),
+            "elevations": list(virtual_scan.elevations),
+            "columns": virtual_scan.columns,
+            "points": len(pair.local_cloud()),
+            "of": pair.cropped_points,
+        },
+        "json": str(stem.with_name(stem.name + ".json")),
+        "png": str(stem.with_name(stem.name + ".png")),
     }
     json_path, png_path = stem.with_name(stem.name + ".json"), stem.with_name(stem.name + ".png")
     write_atomic(json_path, (json.dumps(report, indent=2) + "\n").encode())
     image = torch.from_numpy(pair.image).permute(2, 0, 1).float() / 255.0
     # the points near the camera, centred on --near (a map's coordinates would lose precision)
-    projection_figure(image, torch.from_numpy(pair.local_cloud()[:, :3]), torch.from_numpy(G_sample @ pair.rotation), torch.from_numpy(K),
-                      png_path, title=f"{solver.name}: cost {float(result.cost[0]):.3g}")  # fmt: skip
+    projection_figure(
+        image,
+        torch.from_numpy(pair.local_cloud()[:, :3]),
+        torch.from_numpy(G_sample @ pair.rotation),
+        torch.from_numpy(K),
+        png_path,
+        title=f"{solver.name}: cost {float(result.cost[0]):.3g}",
+    )
     return report
 
 
-SUMMARY_COLUMNS = ("row", "image", "points", "success", "cost", "camera_x", "camera_y", "camera_z", "seconds", "json", "error")
+SUMMARY_COLUMNS = (
+    "row",
+    "image",
+    "points",
+    "success",
+    "cost",
+    "camera_x",
+    "camera_y",
+    "camera_z",
+    "seconds",
+    "json",
+    "error",
+)
 
 
 def register_many(
@@ -294,12 +373,29 @@ def register_many(
             if job.points != cloud_path:
                 cloud_path, cloud = job.points, None
                 cloud = read_points(job.points)
-            report = register_one(model, solver, job, K, preprocessing, stem, cloud_axes, job_scan(job, pattern, scan_always),
-                                  cloud, device, sources)  # fmt: skip
+            report = register_one(
+                model,
+                solver,
+                job,
+                K,
+                preprocessing,
+                stem,
+                cloud_axes,
+                job_scan(job, pattern, scan_always),
+                cloud,
+                device,
+                sources,
+            )
             centre = np.array(report["camera_in_cloud"])[:3, 3]
-            row.update(success=report["success"], cost=f"{report['cost']:.6g}", seconds=f"{report['seconds']:.3f}",
-                       camera_x=f"{centre[0]:.4f}", camera_y=f"{centre[1]:.4f}", camera_z=f"{centre[2]:.4f}",
-                       json=stem.name + ".json")  # fmt: skip
+            row.update(
+                success=report["success"],
+                cost=f"{report['cost']:.6g}",
+                seconds=f"{report['seconds']:.3f}",
+                camera_x=f"{centre[0]:.4f}",
+                camera_y=f"{centre[1]:.4f}",
+                camera_z=f"{centre[2]:.4f}",
+                json=stem.name + ".json",
+            )
         except (UserError, DatasetError, ValueError) as error:
             failure, row["error"] = error, str(error)
         rows.append(row)
@@ -311,4 +407,3 @@ def register_many(
     writer.writerows(rows)
     write_atomic(output / "registrations.csv", lines.getvalue().encode())
     return rows
-

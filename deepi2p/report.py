@@ -76,7 +76,9 @@ def html_table(runs: list[dict]) -> str:
     columns = _columns(runs)
     head = "".join(f"<th>{html.escape(run['name'])}</th>" for run in runs)
     body = "".join(
-        f"<tr><td>{html.escape(key)}</td>" + "".join(f"<td>{_fmt(run['final'].get(key))}</td>" for run in runs) + "</tr>"
+        f"<tr><td>{html.escape(key)}</td>"
+        + "".join(f"<td>{_fmt(run['final'].get(key))}</td>" for run in runs)
+        + "</tr>"
         for key in columns
     )
     return (
@@ -107,10 +109,9 @@ def plot_curves(runs: list[dict], path: Path, patterns=DEFAULT_CURVES) -> list[s
         ax.set_title(key)
         ax.set_xlabel("step")
         ax.legend(fontsize=7)
-    for ax in list(axes.flat)[len(keys):]:
+    for ax in list(axes.flat)[len(keys) :]:
         ax.axis("off")
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
     return keys
-

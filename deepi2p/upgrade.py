@@ -23,17 +23,44 @@ from .geometry import GRID_CELL
 
 # former setting -> its name in the group; no model has another setting of these names
 SCHEDULE = {"lr": "lr", "lr_step_epochs": "step_epochs", "lr_decay": "decay", "lr_min": "min_lr"}
-CLASSIFIER_LOSS = {"frustum_loss": "frustum", "focal_alpha": "focal_alpha", "focal_gamma": "focal_gamma",
-                   "frustum_weight": "frustum_weight", "grid_weight": "grid_weight"}
-MATCHNET_DESCRIPTORS = {"descriptor_dim": "dim", "patch_size": "patch_size", "image_channels": "image_channels",
-                        "point_channels": "point_channels", "neighbors": "neighbors", "patch_radius": "patch_radius",
-                        "use_intensity": "use_intensity"}
-MATCHNET_KEYPOINTS = {"salient_radius": "salient_radius", "non_max_radius": "non_max_radius", "max_keypoints_3d": "max_3d",
-                      "detector": "detector", "max_keypoints_2d": "max_2d", "border": "border", "min_depth": "min_depth"}
-MATCHNET_TRIPLETS = {"margin": "margin", "negative_radius": "negative_radius",
-                     "negative_temperature": "negative_temperature", "random_negatives": "random_negatives"}
-GROUPS = {"schedule": SCHEDULE, "loss": CLASSIFIER_LOSS, "descriptors": MATCHNET_DESCRIPTORS,
-          "keypoints": MATCHNET_KEYPOINTS, "triplets": MATCHNET_TRIPLETS}
+CLASSIFIER_LOSS = {
+    "frustum_loss": "frustum",
+    "focal_alpha": "focal_alpha",
+    "focal_gamma": "focal_gamma",
+    "frustum_weight": "frustum_weight",
+    "grid_weight": "grid_weight",
+}
+MATCHNET_DESCRIPTORS = {
+    "descriptor_dim": "dim",
+    "patch_size": "patch_size",
+    "image_channels": "image_channels",
+    "point_channels": "point_channels",
+    "neighbors": "neighbors",
+    "patch_radius": "patch_radius",
+    "use_intensity": "use_intensity",
+}
+MATCHNET_KEYPOINTS = {
+    "salient_radius": "salient_radius",
+    "non_max_radius": "non_max_radius",
+    "max_keypoints_3d": "max_3d",
+    "detector": "detector",
+    "max_keypoints_2d": "max_2d",
+    "border": "border",
+    "min_depth": "min_depth",
+}
+MATCHNET_TRIPLETS = {
+    "margin": "margin",
+    "negative_radius": "negative_radius",
+    "negative_temperature": "negative_temperature",
+    "random_negatives": "random_negatives",
+}
+GROUPS = {
+    "schedule": SCHEDULE,
+    "loss": CLASSIFIER_LOSS,
+    "descriptors": MATCHNET_DESCRIPTORS,
+    "keypoints": MATCHNET_KEYPOINTS,
+    "triplets": MATCHNET_TRIPLETS,
+}
 
 
 def solver_settings(config: Any) -> Any:
@@ -88,8 +115,10 @@ def checkpoint(content: dict[str, Any]) -> dict[str, Any]:
     if isinstance(content.get("hyper_parameters"), dict):
         parts["hyper_parameters"] = model_settings(content["hyper_parameters"])
     if isinstance(content.get("deepi2p_solvers"), list):
-        parts["deepi2p_solvers"] = [{**r, "config": solver_settings(r["config"])} if isinstance(r, dict) and "config" in r
-                                    else r for r in content["deepi2p_solvers"]]
+        parts["deepi2p_solvers"] = [
+            {**r, "config": solver_settings(r["config"])} if isinstance(r, dict) and "config" in r else r
+            for r in content["deepi2p_solvers"]
+        ]
     if all(value == content[key] for key, value in parts.items()):
         return content
     return {**content, **parts}

@@ -51,9 +51,14 @@ def no_network():
             raise NetworkRefused(f"tests may not reach the network (name look-up of {host!r})")
         return getaddrinfo(host, *args, **kwargs)
 
-    socket.socket.connect, socket.socket.connect_ex, socket.getaddrinfo = guarded_connect, guarded_connect_ex, guarded_getaddrinfo
+    socket.socket.connect, socket.socket.connect_ex, socket.getaddrinfo = (
+        guarded_connect,
+        guarded_connect_ex,
+        guarded_getaddrinfo,
+    )
     yield
     socket.socket.connect, socket.socket.connect_ex, socket.getaddrinfo = connect, connect_ex, getaddrinfo
+
 
 KITTI_SAMPLE = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "kitti_real_sample"
 KITTI_DEV = KITTI_SAMPLE.with_name("kitti_real_dev")
@@ -109,8 +114,12 @@ def pytest_terminal_summary(terminalreporter, config):
     if config.option.collectonly:
         return
     counts = {"passed": 0, "skipped": 0} | Counter(
-        category for category, reports in terminalreporter.stats.items() if category
-        for report in reports if "real_data" in getattr(report, "keywords", {}))
+        category
+        for category, reports in terminalreporter.stats.items()
+        if category
+        for report in reports
+        if "real_data" in getattr(report, "keywords", {})
+    )
     terminalreporter.write_line("real-data tests: " + ", ".join(f"{n} {category}" for category, n in counts.items()))
 
 
@@ -149,17 +158,30 @@ def tiny_world(tmp_path_factory) -> Path:
 def tiny_fit_args(world: Path, run_dir: Path) -> list[str]:
     """`deepi2p fit` overrides that train configs/synthetic.yaml for a few steps on ``world``."""
     return [
-        "--data.init_args.root", str(world),
-        "--data.init_args.num_sequences", "3",
-        "--data.init_args.preprocessing.num_points", "1024",
-        "--data.init_args.batch_size", "2",
-        "--data.init_args.num_workers", "0",
-        "--trainer.max_epochs", "1",
-        "--trainer.max_steps", "3",
-        "--trainer.limit_val_batches", "1",
-        "--trainer.check_val_every_n_epoch", "1",
-        "--trainer.log_every_n_steps", "1",
-        "--trainer.enable_progress_bar", "false",
-        "--trainer.default_root_dir", str(run_dir),
-        "--model.init_args.solve_every_n_epochs", "1",
+        "--data.init_args.root",
+        str(world),
+        "--data.init_args.num_sequences",
+        "3",
+        "--data.init_args.preprocessing.num_points",
+        "1024",
+        "--data.init_args.batch_size",
+        "2",
+        "--data.init_args.num_workers",
+        "0",
+        "--trainer.max_epochs",
+        "1",
+        "--trainer.max_steps",
+        "3",
+        "--trainer.limit_val_batches",
+        "1",
+        "--trainer.check_val_every_n_epoch",
+        "1",
+        "--trainer.log_every_n_steps",
+        "1",
+        "--trainer.enable_progress_bar",
+        "false",
+        "--trainer.default_root_dir",
+        str(run_dir),
+        "--model.init_args.solve_every_n_epochs",
+        "1",
     ]

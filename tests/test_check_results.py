@@ -5,7 +5,9 @@ import importlib.util
 import sys
 from pathlib import Path
 
-spec = importlib.util.spec_from_file_location("check_results", Path(__file__).parents[1] / "benchmarks" / "check_results.py")
+spec = importlib.util.spec_from_file_location(
+    "check_results", Path(__file__).parents[1] / "benchmarks" / "check_results.py"
+)
 check_results = sys.modules["check_results"] = importlib.util.module_from_spec(spec)
 spec.loader.exec_module(check_results)
 
@@ -37,7 +39,9 @@ def test_a_rerun_is_compared_at_the_published_places():
     rows = check_results.headline(TABLE)
     assert check_results.compare(rows["a"], metrics()) == []
     assert check_results.compare(rows["a"], metrics(success=0.125, rre=13.04)) == [
-        ("success", "9.4", "12.5"), ("median RTE / RRE", "4.11 / 13.1", "4.11 / 13.0")]
+        ("success", "9.4", "12.5"),
+        ("median RTE / RRE", "4.11 / 13.1", "4.11 / 13.0"),
+    ]
     # an empty cell is not compared
     assert check_results.compare(rows["b"], metrics(success=0.0467, rte=2.94, rre=12.04)) == []
 

@@ -38,6 +38,8 @@ SMALL = dict(preprocessing=PRE, cameras=[2])
 def small(**changes) -> dict:
     """SMALL with some of its preprocessing changed."""
     return {**SMALL, "preprocessing": replace(PRE, **changes)}
+
+
 K_SMALL = np.array([[150.0, 0.0, 140.0], [0.0, 150.0, 70.0], [0.0, 0.0, 1.0]])
 # KITTI's velodyne -> camera 0 axes (x forward, y left, z up -> x right, y down, z forward), shifted.
 TR = np.array([[0.0, -1.0, 0.0, 0.01], [0.0, 0.0, -1.0, -0.08], [1.0, 0.0, 0.0, -0.27]])
@@ -103,7 +105,11 @@ def test_real_sample_same_frame_matches_calib_projection(kitti_sample):
     K2, velo_to_cam = camera_from_calib(calib, 2)
     sx, sy = 621 / 1242, 162 / 325
     expected_K = np.array(
-        [[K2[0, 0] * sx, 0, (K2[0, 2] + 0.5) * sx - 0.5 - 54], [0, K2[1, 1] * sy, (K2[1, 2] - 50 + 0.5) * sy - 0.5 - 1], [0, 0, 1]]
+        [
+            [K2[0, 0] * sx, 0, (K2[0, 2] + 0.5) * sx - 0.5 - 54],
+            [0, K2[1, 1] * sy, (K2[1, 2] - 50 + 0.5) * sy - 0.5 - 1],
+            [0, 0, 1],
+        ]
     )
     np.testing.assert_allclose(sample["K"].numpy(), expected_K, atol=1e-3)
 
@@ -117,7 +123,7 @@ def test_real_sample_same_frame_matches_calib_projection(kitti_sample):
     scan_cam = scan[:, :3] @ velo_to_cam[:3, :3].T + velo_to_cam[:3, 3]
     raw = (sample["points"].double() - G_r[:3, 3]) @ G_r[:3, :3]
     raw = raw.numpy()
-    probe = raw[:: 2048]
+    probe = raw[::2048]
     nearest = np.min(np.linalg.norm(scan_cam[None, :, :] - probe[:, None, :], axis=-1), axis=1)
     assert nearest.max() < 1e-3
     assert np.all(np.hypot(raw[:, 0], raw[:, 2]) < 80.0)
@@ -134,8 +140,14 @@ def test_real_sample_same_frame_matches_calib_projection(kitti_sample):
 
 
 def test_real_sample_translation_stays_in_the_ground_plane(kitti_sample):
-    dataset = KittiOdometry(kitti_sample, ["00"], split="train", pairing="same_frame", cameras=[2],
-                            preprocessing=Preprocessing(num_nodes1=0, num_nodes2=0))
+    dataset = KittiOdometry(
+        kitti_sample,
+        ["00"],
+        split="train",
+        pairing="same_frame",
+        cameras=[2],
+        preprocessing=Preprocessing(num_nodes1=0, num_nodes2=0),
+    )
     for index in range(3):
         G_r = dataset[index]["G_r"]
         torch.testing.assert_close(G_r[1, :3], torch.tensor([0.0, 1.0, 0.0], dtype=torch.float32))
@@ -171,7 +183,9 @@ def test_nearby_pairs_follow_the_poses(world):
             expected = np.linalg.inv(cam(j)) @ cam(i)
             got = (s["G_gt"].double() @ s["G_r"].double()).numpy()
             np.testing.assert_allclose(got, expected, atol=1e-5)
-            torch.testing.assert_close(s["G_r"][:3, 3], torch.zeros(3, dtype=torch.float32))  # nearby: rotation only by default
+            torch.testing.assert_close(
+                s["G_r"][:3, 3], torch.zeros(3, dtype=torch.float32)
+            )  # nearby: rotation only by default
     assert pairs <= {-2, -1, 0, 1, 2} and len(pairs) > 1
 
 
@@ -212,9 +226,16 @@ def test_collate_and_datamodule_batches(world):
     assert batch["sequence"] == ["00", "00", "00"] and batch["cloud_frame"].tolist() == [0, 1, 2]
 
     module = KittiDataModule(
-        str(world), pairing="same_frame", train_sequences=["00"], val_sequences=["00:0-2"], test_sequences=["00:3-5"],
-        cameras=[2], preprocessing=Preprocessing(num_points=128), batch_size=4, num_workers=0,
-    )  # fmt: skip
+        str(world),
+        pairing="same_frame",
+        train_sequences=["00"],
+        val_sequences=["00:0-2"],
+        test_sequences=["00:3-5"],
+        cameras=[2],
+        preprocessing=Preprocessing(num_points=128),
+        batch_size=4,
+        num_workers=0,
+    )
     with pytest.warns(UserWarning, match="share frames of 00"):  # one folder's frames: fit would refuse
         module.setup("validate")
     assert set(module.datasets) == {"val"}
@@ -364,7 +385,9 @@ def test_bad_images_raise_naming_the_file(world):
     dataset = KittiOdometry(world, ["00"], split="val", pairing="same_frame", **SMALL)
     with pytest.raises(DatasetError, match=r"000003.png: unreadable image"):
         dataset[3]
-    with pytest.raises(DatasetError, match=r"000004.png: image 100x280 .* gives 50x140 .* smaller than the 64x128 crop"):
+    with pytest.raises(
+        DatasetError, match=r"000004.png: image 100x280 .* gives 50x140 .* smaller than the 64x128 crop"
+    ):
         dataset[4]
 
 
@@ -388,7 +411,12 @@ def test_invalid_options_are_rejected(world):
 
 def test_full_3d_augmentation_tilts_the_cloud(world):
     dataset = KittiOdometry(
-        world, ["00"], split="train", pairing="same_frame", augmentation=Augmentation(rotation_range=(0.3, math.pi, 0.3)), **SMALL
+        world,
+        ["00"],
+        split="train",
+        pairing="same_frame",
+        augmentation=Augmentation(rotation_range=(0.3, math.pi, 0.3)),
+        **SMALL,
     )
     assert not torch.allclose(dataset[0]["G_r"][1, :3], torch.tensor([0.0, 1.0, 0.0], dtype=torch.float32))
 
@@ -417,7 +445,11 @@ def test_sequences_written_as_yaml_numbers_are_folder_names(world):
     with pytest.raises(ValueError, match="folder name"):
         sequence_names([True])
     # the dataset itself takes numbers too: the same frames as its folder name
-    assert len(KittiOdometry(world, [0], split="val", **SMALL)) == len(KittiOdometry(world, ["00"], split="val", **SMALL)) > 0
+    assert (
+        len(KittiOdometry(world, [0], split="val", **SMALL))
+        == len(KittiOdometry(world, ["00"], split="val", **SMALL))
+        > 0
+    )
 
 
 def test_the_documented_nearby_override_parses_into_the_paper_pairs():
@@ -425,11 +457,18 @@ def test_the_documented_nearby_override_parses_into_the_paper_pairs():
     # beyond the frames' own offset, given on the command line
     from deepi2p.build import build
 
-    data = build(REPO / "configs" / "synthetic_paper.yaml", overrides=[
-        "--data.init_args.pairing", "nearby", "--data.init_args.augmentation.translation_range", "[0,0,0]"], pretrained=False).data
+    data = build(
+        REPO / "configs" / "synthetic_paper.yaml",
+        overrides=["--data.init_args.pairing", "nearby", "--data.init_args.augmentation.translation_range", "[0,0,0]"],
+        pretrained=False,
+    ).data
     assert data.options["pairing"] == "nearby"
     assert data.options["augmentation"].translation_range == (0.0, 0.0, 0.0)
-    assert data.options["augmentation"].rotation_range == (0.0, math.pi, 0.0)  # the rest of the config's augmentation kept
+    assert data.options["augmentation"].rotation_range == (
+        0.0,
+        math.pi,
+        0.0,
+    )  # the rest of the config's augmentation kept
 
 
 @pytest.mark.parametrize("yaw_range", [math.pi, 0.5])
@@ -440,8 +479,14 @@ def test_training_yaws_cover_their_range_uniformly(world, yaw_range):
 
     from deepi2p.geometry import pose_yaw
 
-    dataset = KittiOdometry(world, ["00"], split="train", pairing="same_frame", **SMALL,
-                            augmentation=Augmentation(rotation_range=(0.0, yaw_range, 0.0), translation_range=(10.0, 0.0, 10.0)))  # fmt: skip
+    dataset = KittiOdometry(
+        world,
+        ["00"],
+        split="train",
+        pairing="same_frame",
+        **SMALL,
+        augmentation=Augmentation(rotation_range=(0.0, yaw_range, 0.0), translation_range=(10.0, 0.0, 10.0)),
+    )
     torch.manual_seed(0)
     samples = [dataset[i % len(dataset)] for i in range(300)]
     yaws = torch.stack([pose_yaw(s["G_r"].double()) for s in samples]).numpy()
@@ -495,10 +540,20 @@ def test_eval_draws_score_each_frame_under_several_fixed_perturbations(world):
     copies = [thrice[i] for i in (1, 1 + n, 1 + 2 * n)]
     assert {c["cloud_frame"] for c in copies} == {once[1]["cloud_frame"]}
     assert torch.equal(copies[0]["G_r"], once[1]["G_r"])  # the first copy is the one-draw split
-    assert not torch.allclose(copies[1]["G_r"], copies[0]["G_r"]) and not torch.allclose(copies[2]["G_r"], copies[1]["G_r"])
+    assert not torch.allclose(copies[1]["G_r"], copies[0]["G_r"]) and not torch.allclose(
+        copies[2]["G_r"], copies[1]["G_r"]
+    )
     assert torch.equal(thrice[1 + n]["G_r"], copies[1]["G_r"])  # each copy's draw is fixed
-    data = KittiDataModule(str(world), pairing="same_frame", train_sequences=["00"], val_sequences=["00:0-2"],
-                           test_sequences=["00:3-5"], num_workers=0, eval_draws=2, **SMALL)  # fmt: skip
+    data = KittiDataModule(
+        str(world),
+        pairing="same_frame",
+        train_sequences=["00"],
+        val_sequences=["00:0-2"],
+        test_sequences=["00:3-5"],
+        num_workers=0,
+        eval_draws=2,
+        **SMALL,
+    )
     with pytest.warns(UserWarning, match="share"):
         data.setup()
     # val and test hold half the frames each, twice
@@ -535,8 +590,14 @@ def test_a_mirrored_sample_shows_each_point_where_it_projects(tmp_path):
     # unmirrored, the same check holds: pixel u's centre at u is the convention of K (scale_intrinsics)
     for mirror in (1.0, 0.0):
         exact = Augmentation(point_jitter=0.0, color_jitter=(0.0, 0.0, 0.0, 0.0), mirror=mirror)
-        dataset = KittiOdometry(root, ["00"], split="train", pairing="same_frame", augmentation=exact,
-                                **small(image_scale=1.0, num_points=400))  # fmt: skip
+        dataset = KittiOdometry(
+            root,
+            ["00"],
+            split="train",
+            pairing="same_frame",
+            augmentation=exact,
+            **small(image_scale=1.0, num_points=400),
+        )
         torch.manual_seed(0)
         for index in range(len(dataset)):
             s = dataset[index]
@@ -544,7 +605,10 @@ def test_a_mirrored_sample_shows_each_point_where_it_projects(tmp_path):
             assert torch.equal(s["grid_label"], grid_labels(s["points"], s["G_gt"], s["K"], PRE.image_size))
             # where each point truly is in the stored image, from its scan and the calibration
             scan = read_velodyne(root / f"sequences/00/velodyne/{s['cloud_frame']:06d}.bin")
-            xyz = scan[np.round(s["features"].numpy()[:, 0] * 1000).astype(int), :3] @ velo_to_cam[:3, :3].T + velo_to_cam[:3, 3]
+            xyz = (
+                scan[np.round(s["features"].numpy()[:, 0] * 1000).astype(int), :3] @ velo_to_cam[:3, :3].T
+                + velo_to_cam[:3, 3]
+            )
             truth = xyz[:, :2] / xyz[:, 2:] * np.diag(K)[:2] + K[:2, 2]
             pixel = uv.round().long()
             shown = front & (pixel[:, 0] >= 0) & (pixel[:, 0] < W) & (pixel[:, 1] >= 0) & (pixel[:, 1] < H)
@@ -561,11 +625,15 @@ def test_a_mirrored_sample_is_its_unmirrored_draw_seen_in_a_mirror(tmp_path):
     root = make_world(tmp_path / "turning", frames=4)
     # a drive that turns and drifts sideways: the pose between two frames does not commute with the mirror
     turns = rotation_about_y(torch.arange(4, dtype=torch.float64) * 0.1).numpy()
-    np.savetxt(root / "poses/00.txt", np.array([np.column_stack([turns[f], [0.4 * f, 0.0, f]]).ravel() for f in range(4)]))
+    np.savetxt(
+        root / "poses/00.txt", np.array([np.column_stack([turns[f], [0.4 * f, 0.0, f]]).ravel() for f in range(4)])
+    )
     (root / "sequences/00/depth_2").mkdir()
     rng = np.random.default_rng(1)
     for f in range(4):
-        cv2.imwrite(str(root / f"sequences/00/depth_2/{f:06d}.png"), rng.integers(1, 20000, (140, 280), dtype=np.uint16))
+        cv2.imwrite(
+            str(root / f"sequences/00/depth_2/{f:06d}.png"), rng.integers(1, 20000, (140, 280), dtype=np.uint16)
+        )
     options = dict(split="train", pairing="nearby", depth=True, context_offsets=[1], **SMALL)
     mirrored = KittiOdometry(root, ["00"], augmentation=Augmentation(mirror=1.0), **options)
     plain = KittiOdometry(root, ["00"], augmentation=Augmentation(mirror=NEVER), **options)
@@ -607,8 +675,12 @@ def test_a_mirrored_sample_is_its_unmirrored_draw_seen_in_a_mirror(tmp_path):
 def test_the_mirror_coin_is_the_only_draw_it_adds(world, monkeypatch):
     # mirror=0 draws no coin: one draw ahead (the same-frame pairing draws no pair
     # before the coin), it is a dataset whose coin never comes up
-    plain = KittiOdometry(world, ["00"], split="train", pairing="same_frame", augmentation=Augmentation(mirror=0.0), **SMALL)
-    never = KittiOdometry(world, ["00"], split="train", pairing="same_frame", augmentation=Augmentation(mirror=NEVER), **SMALL)
+    plain = KittiOdometry(
+        world, ["00"], split="train", pairing="same_frame", augmentation=Augmentation(mirror=0.0), **SMALL
+    )
+    never = KittiOdometry(
+        world, ["00"], split="train", pairing="same_frame", augmentation=Augmentation(mirror=NEVER), **SMALL
+    )
     generator = plain._generator
 
     def one_ahead(index: int) -> np.random.Generator:

@@ -51,7 +51,7 @@ def _projected_depth_error(points: torch.Tensor, G: torch.Tensor, K: torch.Tenso
     visible = (X[:, 2] > 1.0) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
     z = depth.reshape(H, W)[v[visible].long(), u[visible].long()]
     known = z > 0
-    return ((z[known] - X[visible, 2][known]).abs() / X[visible, 2][known])
+    return (z[known] - X[visible, 2][known]).abs() / X[visible, 2][known]
 
 
 def test_synth_writes_depth_maps_that_agree_with_the_scan(tmp_path):
@@ -60,7 +60,10 @@ def test_synth_writes_depth_maps_that_agree_with_the_scan(tmp_path):
     folder = root / "sequences" / "00"
     depth = read_depth(folder / "depth_2" / "000001.png")
     assert depth.shape == (376, 1241) and (depth == 0).any() and (depth > 0).mean() > 0.5  # sky is unknown
-    calib = {line.split(":")[0]: np.array(line.split()[1:], float) for line in (folder / "calib.txt").read_text().splitlines()}
+    calib = {
+        line.split(":")[0]: np.array(line.split()[1:], float)
+        for line in (folder / "calib.txt").read_text().splitlines()
+    }
     P2 = calib["P2"].reshape(3, 4) @ np.vstack([calib["Tr"].reshape(3, 4), [0, 0, 0, 1]])
     scan = np.fromfile(folder / "velodyne" / "000001.bin", np.float32).reshape(-1, 4)[:, :3]
     uvw = np.column_stack([scan, np.ones(len(scan))]) @ P2.T
@@ -78,14 +81,18 @@ def test_synth_writes_depth_maps_that_agree_with_the_scan(tmp_path):
 
 
 def test_the_datasets_depth_follows_the_images_random_crop_and_scale(tiny_world):
-    dataset = KittiOdometry(tiny_world, ["00"], split="train", pairing="same_frame", cameras=[2],
-                            preprocessing=SMALL, depth=True)  # fmt: skip
+    dataset = KittiOdometry(
+        tiny_world, ["00"], split="train", pairing="same_frame", cameras=[2], preprocessing=SMALL, depth=True
+    )
     torch.manual_seed(0)
-    errors = torch.cat([_projected_depth_error(s["points"], s["G_gt"], s["K"], s["depth"])
-                        for s in (dataset[i] for i in range(4))])  # fmt: skip
+    errors = torch.cat(
+        [_projected_depth_error(s["points"], s["G_gt"], s["K"], s["depth"]) for s in (dataset[i] for i in range(4))]
+    )
     assert dataset[0]["depth"].shape == (1, 64, 256)
     assert len(errors) > 200 and errors.median() < 0.05
-    missing = KittiOdometry(tiny_world, ["00"], split="val", cameras=[2], preprocessing=SMALL, depth=True, pairing="same_frame")
+    missing = KittiOdometry(
+        tiny_world, ["00"], split="val", cameras=[2], preprocessing=SMALL, depth=True, pairing="same_frame"
+    )
     (tiny_world / "sequences" / "00" / "depth_2" / "000003.png").rename(tiny_world / "hidden.png")
     try:
         with pytest.raises(Exception, match="depth map not found"):
@@ -118,8 +125,12 @@ def test_depth_errors_are_the_standard_ones():
 def test_the_depth_network_learns_the_ray_cast_depth(tiny_world, one_thread):
     # 60 steps: at 30 the error sits at 0.24-0.26 depending on the CPU's
     # kernels (AVX2 or AVX-512) and the thread count; at 60 it is 0.10-0.14 on both
-    tiny = Preprocessing(num_points=256, image_size=(32, 128), crop_top=50, image_scale=0.125, num_nodes1=0, num_nodes2=0)
-    dataset = KittiOdometry(tiny_world, ["00"], split="val", pairing="same_frame", cameras=[2], preprocessing=tiny, depth=True)
+    tiny = Preprocessing(
+        num_points=256, image_size=(32, 128), crop_top=50, image_scale=0.125, num_nodes1=0, num_nodes2=0
+    )
+    dataset = KittiOdometry(
+        tiny_world, ["00"], split="val", pairing="same_frame", cameras=[2], preprocessing=tiny, depth=True
+    )
     batch = torch.utils.data.default_collate([dataset[i] for i in range(4)])
     torch.manual_seed(0)
     model = MonoDepthRegistration(DepthNet(decoder_channels=(8, 16, 32, 64, 128)), registrations=[])
@@ -172,7 +183,9 @@ def test_gt_icp_registers_only_what_the_true_pose_puts_in_view(tiny_world):
     pose, _ = GroundTruthICP()(scan, target, truth, K, size)
     assert _pose_error(pose, truth)[0] < 0.1
     # all of the scan against the view alone: the surroundings pull the pose away
-    pose, _ = GroundTruthICP(max_distances=(5.0, 2.0, 1.0), visible_only=False, min_fitness=0.0)(scan, target, truth, K, size)
+    pose, _ = GroundTruthICP(max_distances=(5.0, 2.0, 1.0), visible_only=False, min_fitness=0.0)(
+        scan, target, truth, K, size
+    )
     assert _pose_error(pose, truth)[0] > 0.3 and not np.array_equal(pose, np.eye(4))
 
 
@@ -225,8 +238,13 @@ def test_iss_keypoints_are_open3ds_by_index_and_the_most_salient_first(tiny_worl
     scan = _scan(tiny_world)
     points = np.asarray(point_cloud(scan).voxel_down_sample(0.5).points)
     index = iss_keypoints(points, 1.5, 1.5)
-    found = np.asarray(open3d().geometry.keypoint.compute_iss_keypoints(
-        point_cloud(points), salient_radius=1.5, non_max_radius=1.5, min_neighbors=5).points)
+    found = np.asarray(
+        open3d()
+        .geometry.keypoint.compute_iss_keypoints(
+            point_cloud(points), salient_radius=1.5, non_max_radius=1.5, min_neighbors=5
+        )
+        .points
+    )
     assert index.dtype == np.int64 and len(index) == len(found) > 20
     assert np.array_equal(points[index], found)  # indices into the cloud, in Open3D's order
     # at most k: the k of smallest-eigenvalue saliency over each keypoint's 1.5 m neighbourhood, most salient first
@@ -280,13 +298,36 @@ def test_monodepth_config_trains_and_evaluate_scores_both_registrations(tiny_wor
     runs = tmp_path / "runs"
     configs = ["--config", str(CONFIGS / "synthetic_paper.yaml"), "--config", str(CONFIGS / "monodepth.yaml")]
     data = [
-        "--data.init_args.root", str(tiny_world), "--data.init_args.num_sequences", "3",
-        "--data.init_args.preprocessing.num_points", "1024", "--data.init_args.batch_size", "2",
-        "--data.init_args.num_workers", "0",
-    ]  # fmt: skip
-    main(["fit", *configs, *data, "--trainer.max_steps", "3", "--trainer.limit_val_batches", "1",
-          "--trainer.check_val_every_n_epoch", "1", "--trainer.enable_progress_bar", "false",
-          "--trainer.default_root_dir", str(runs), "--trainer.logger", "false"])  # fmt: skip
+        "--data.init_args.root",
+        str(tiny_world),
+        "--data.init_args.num_sequences",
+        "3",
+        "--data.init_args.preprocessing.num_points",
+        "1024",
+        "--data.init_args.batch_size",
+        "2",
+        "--data.init_args.num_workers",
+        "0",
+    ]
+    main(
+        [
+            "fit",
+            *configs,
+            *data,
+            "--trainer.max_steps",
+            "3",
+            "--trainer.limit_val_batches",
+            "1",
+            "--trainer.check_val_every_n_epoch",
+            "1",
+            "--trainer.enable_progress_bar",
+            "false",
+            "--trainer.default_root_dir",
+            str(runs),
+            "--trainer.logger",
+            "false",
+        ]
+    )
     ckpt = next(runs.rglob("last.ckpt"))
     out = tmp_path / "eval"
     assert main(["evaluate", *configs, *data, "--ckpt_path", str(ckpt), "--output", str(out)]) == 0
@@ -299,8 +340,12 @@ def test_monodepth_config_trains_and_evaluate_scores_both_registrations(tiny_wor
     built = build(*configs[1::2], overrides=data, ckpt_path=str(ckpt))
     built.data.setup("test")
     with torch.no_grad():
-        per_image = torch.cat([depth_errors(built.model.eval()(batch), batch["depth"], built.model.eval_max_depth)["abs_rel"]
-                               for batch in built.data.test_dataloader()])
+        per_image = torch.cat(
+            [
+                depth_errors(built.model.eval()(batch), batch["depth"], built.model.eval_max_depth)["abs_rel"]
+                for batch in built.data.test_dataloader()
+            ]
+        )
     assert metrics["logged"]["test/depth_abs_rel"] == pytest.approx(float(per_image.mean()), rel=1e-4)
     # and the per-pair rows are the summary's pairs
     with (out / "per_sample.csv").open() as file:
@@ -310,16 +355,28 @@ def test_monodepth_config_trains_and_evaluate_scores_both_registrations(tiny_wor
 
 
 def test_the_photometric_loss_is_lowest_at_the_true_depth_and_poses(tiny_world):
-    dataset = KittiOdometry(tiny_world, ["00"], split="train", pairing="same_frame", cameras=[2], preprocessing=SMALL,
-                            depth=True, context_offsets=[-1, 1])  # fmt: skip
+    dataset = KittiOdometry(
+        tiny_world,
+        ["00"],
+        split="train",
+        pairing="same_frame",
+        cameras=[2],
+        preprocessing=SMALL,
+        depth=True,
+        context_offsets=[-1, 1],
+    )
     torch.manual_seed(0)
     batch = torch.utils.data.default_collate([dataset[i] for i in (0, 2, 5)])  # frames 0 and 5 mirror an offset
     assert batch["context_images"].shape == (3, 2, 3, 64, 256) and batch["context_poses"].shape == (3, 2, 4, 4)
     # the drive moves ~1 m a frame, mostly along the camera's z
     assert (batch["context_poses"][:, :, :3, 3].norm(dim=-1) - 1.0).abs().max() < 0.3
     truth = torch.where(batch["depth"] > 0, batch["depth"], torch.tensor(1000.0))  # the sky: far away
-    loss = {scale: photometric_loss(truth * scale, batch["image"], batch["context_images"], batch["context_poses"], batch["K"])
-            for scale in (0.6, 1.0, 1.6)}  # fmt: skip
+    loss = {
+        scale: photometric_loss(
+            truth * scale, batch["image"], batch["context_images"], batch["context_poses"], batch["K"]
+        )
+        for scale in (0.6, 1.0, 1.6)
+    }
     assert loss[1.0] < 0.8 * loss[0.6] and loss[1.0] < 0.8 * loss[1.6]
     backwards = batch["context_poses"].clone()
     backwards[..., :3, 3] *= -1  # each neighbour placed on the other side

@@ -69,7 +69,9 @@ def test_frustum_and_grid_labels_of_hand_placed_points():
     grid = grid_labels(points, G, K, (H, W))
     assert frustum.tolist() == [True, True, True, False, False]
     assert grid.tolist() == [6, 0, 7, -1, -1]
-    assert torch.allclose(grid_cell_centres(torch.tensor([6, 0]), (H, W)).double(), torch.tensor([[80.0, 48.0], [16.0, 16.0]]))
+    assert torch.allclose(
+        grid_cell_centres(torch.tensor([6, 0]), (H, W)).double(), torch.tensor([[80.0, 48.0], [16.0, 16.0]])
+    )
 
 
 def test_grid_labels_reject_size_not_multiple_of_cell():
@@ -122,8 +124,10 @@ def test_metric_reports_std_median_every_error_and_its_own_thresholds():
     metric = RegistrationMetrics(max_rte=3.0, max_rre=7.0)
     moves = [(1.0, 1.0), (2.0, 2.0), (4.0, 6.0)]
     for t, deg in moves:
-        G = make_pose(rotation_about_y(torch.tensor([math.radians(deg)], dtype=torch.float64)),
-                      torch.tensor([[0.0, 0.0, t]], dtype=torch.float64))
+        G = make_pose(
+            rotation_about_y(torch.tensor([math.radians(deg)], dtype=torch.float64)),
+            torch.tensor([[0.0, 0.0, t]], dtype=torch.float64),
+        )
         metric.update(G, torch.eye(4, dtype=torch.float64)[None])
     result = metric.compute()
     rte = torch.tensor([t for t, _ in moves], dtype=torch.float64)
@@ -149,7 +153,9 @@ def test_rre_is_the_papers_extrinsic_xzy_euler_sum_of_the_nearest_rotation():
     assert errors["rre"].item() == pytest.approx(65.0, abs=1e-6)  # intrinsic "XZY" angles sum to another value
     assert errors["rre_geodesic"].item() == pytest.approx(math.degrees(Rotation.from_matrix(R).magnitude()), abs=1e-6)
     # an improper, unequally scaled matrix gets the Euler sum of its nearest rotation: the identity here
-    improper = make_pose(torch.diag(torch.tensor([1.0, 0.9, -0.8], dtype=torch.float64))[None], torch.zeros(1, 3, dtype=torch.float64))
+    improper = make_pose(
+        torch.diag(torch.tensor([1.0, 0.9, -0.8], dtype=torch.float64))[None], torch.zeros(1, 3, dtype=torch.float64)
+    )
     assert registration_errors(eye, improper)["rre"].item() == pytest.approx(0.0, abs=1e-6)
 
 
@@ -287,7 +293,9 @@ def test_pose_error_with_itself_is_zero_and_euler_sum_bounds_geodesic(seed):
 
 
 def test_random_yaw_pose_stays_in_range_and_is_seeded():
-    G = random_yaw_pose(256, yaw_range=math.pi, translation_range=(10.0, 0.0, 10.0), generator=torch.Generator().manual_seed(0))
+    G = random_yaw_pose(
+        256, yaw_range=math.pi, translation_range=(10.0, 0.0, 10.0), generator=torch.Generator().manual_seed(0)
+    )
     assert G[:, :3, 3].abs().max() <= 10.0 and G[:, 1, 3].abs().max() == 0
     assert torch.allclose(G[:, 1, :3], torch.tensor([0.0, 1.0, 0.0]).expand(256, 3).to(G.dtype))
     again = random_yaw_pose(256, generator=torch.Generator().manual_seed(0))

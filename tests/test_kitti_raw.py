@@ -34,8 +34,16 @@ def velodyne_poses(dataset: KittiRaw) -> np.ndarray:
 
 @pytest.mark.parametrize("pairing", ["same_frame", "nearby"])
 def test_oracle_labels_through_the_loader_register_the_drives_pairs(kitti_raw_drive, pairing, one_thread):
-    module = KittiRawDataModule(str(kitti_raw_drive), [], [], [DRIVE], pairing=pairing, batch_size=6, num_workers=0,
-                                preprocessing=Preprocessing(num_points=4096, num_nodes1=0, num_nodes2=0))
+    module = KittiRawDataModule(
+        str(kitti_raw_drive),
+        [],
+        [],
+        [DRIVE],
+        pairing=pairing,
+        batch_size=6,
+        num_workers=0,
+        preprocessing=Preprocessing(num_points=4096, num_nodes1=0, num_nodes2=0),
+    )
     module.setup("test")
     # every fourth frame: 13 pairs over the drive's 51 frames
     loader = DataLoader(Subset(module.datasets["test"], range(0, 51, 4)), batch_size=7)
@@ -83,14 +91,20 @@ def icp_relative_poses(dataset: KittiRaw, steps: range, starts: range) -> tuple[
             if k > 3:
                 axis = rng.normal(size=3)
                 start = truth.copy()
-                start[:3, :3] = Rotation.from_rotvec(np.radians(3.0) * axis / np.linalg.norm(axis)).as_matrix() @ truth[:3, :3]
+                start[:3, :3] = (
+                    Rotation.from_rotvec(np.radians(3.0) * axis / np.linalg.norm(axis)).as_matrix() @ truth[:3, :3]
+                )
                 direction = rng.normal(size=3)
                 start[:3, 3] += direction / np.linalg.norm(direction)
             # coarse to fine: from 3 m a street's long walls pull a start
             # several metres short to the right place
             for distance in (3.0, 1.0, 0.3):
                 start = o3d.pipelines.registration.registration_icp(
-                    clouds[j], clouds[i], distance, start, o3d.pipelines.registration.TransformationEstimationPointToPlane(),
+                    clouds[j],
+                    clouds[i],
+                    distance,
+                    start,
+                    o3d.pipelines.registration.TransformationEstimationPointToPlane(),
                     o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=40),
                 ).transformation
             oxts.append(truth)
@@ -112,7 +126,10 @@ def test_oxts_relative_poses_agree_with_icp_of_the_scans(drive):
     # the distance driven (0.3-0.4 m over 10 frames, benchmarks/RESULTS.md,
     # "KITTI raw drive"), so the whole offset is held to 0.2 m / 0.5 m
     for axis in (0, 2):
-        assert np.median(offset[:, axis]) < 0.1 and np.percentile(offset[:, axis], 95) < 0.3, (axis, np.sort(offset[:, axis]))
+        assert np.median(offset[:, axis]) < 0.1 and np.percentile(offset[:, axis], 95) < 0.3, (
+            axis,
+            np.sort(offset[:, axis]),
+        )
     assert np.median(translation) < 0.2 and np.percentile(translation, 95) < 0.5, np.sort(translation)
 
 
@@ -231,8 +248,22 @@ def test_a_broken_drive_is_one_line_naming_the_file_and_exit_2(kitti_raw_drive, 
     root = broken_copy(kitti_raw_drive, tmp_path)
     breaker, problem = BROKEN[case]
     path = breaker(root)
-    assert main(["evaluate", "--config", str(CONFIG), "--data.init_args.root", str(root), "--oracle", "true",
-                 "--output", str(tmp_path / "out")]) == 2
+    assert (
+        main(
+            [
+                "evaluate",
+                "--config",
+                str(CONFIG),
+                "--data.init_args.root",
+                str(root),
+                "--oracle",
+                "true",
+                "--output",
+                str(tmp_path / "out"),
+            ]
+        )
+        == 2
+    )
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and str(path) in err and problem in err, err
     assert not (tmp_path / "out").exists()
@@ -244,8 +275,24 @@ def test_an_extract_drive_is_refused_as_unrectified(kitti_raw_drive, tmp_path, c
     root = broken_copy(kitti_raw_drive, tmp_path)
     extract = DRIVE.replace("_sync", "_extract")
     (root / DATE / DRIVE).rename(root / DATE / extract)
-    assert main(["evaluate", "--config", str(CONFIG), "--data.init_args.root", str(root), "--oracle", "true",
-                 "--data.init_args.test_sequences", f"[{extract}]", "--output", str(tmp_path / "out")]) == 2
+    assert (
+        main(
+            [
+                "evaluate",
+                "--config",
+                str(CONFIG),
+                "--data.init_args.root",
+                str(root),
+                "--oracle",
+                "true",
+                "--data.init_args.test_sequences",
+                f"[{extract}]",
+                "--output",
+                str(tmp_path / "out"),
+            ]
+        )
+        == 2
+    )
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and str(root / DATE / extract) in err and "unrectified" in err, err
 

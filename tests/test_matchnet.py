@@ -12,7 +12,9 @@ from deepi2p.geometry import make_pose, registration_errors
 from deepi2p.models import Descriptors, Keypoints, MatchNet2D3D, Triplets, mutual_matches
 from deepi2p.solvers import pnp_ransac
 
-QUIET = dict(accelerator="cpu", logger=False, enable_checkpointing=False, enable_progress_bar=False, enable_model_summary=False)
+QUIET = dict(
+    accelerator="cpu", logger=False, enable_checkpointing=False, enable_progress_bar=False, enable_model_summary=False
+)
 
 
 @pytest.fixture
@@ -29,10 +31,16 @@ def tiny_data(world, batch_size=4):
     from deepi2p.datasets import SyntheticDataModule
 
     return SyntheticDataModule(
-        str(world), num_sequences=3, num_workers=0, batch_size=batch_size, pairing="same_frame",
-        preprocessing=dict(num_points=4096, image_size=[64, 256], crop_top=50, image_scale=0.25, num_nodes1=64, num_nodes2=32),
+        str(world),
+        num_sequences=3,
+        num_workers=0,
+        batch_size=batch_size,
+        pairing="same_frame",
+        preprocessing=dict(
+            num_points=4096, image_size=[64, 256], crop_top=50, image_scale=0.25, num_nodes1=64, num_nodes2=32
+        ),
         augmentation=dict(rotation_range=[0.0, 0.0, 0.0], translation_range=[5.0, 0.0, 5.0]),
-    )  # fmt: skip
+    )
 
 
 def first_batch(data, split="train"):
@@ -97,7 +105,9 @@ def test_pnp_ransac_recovers_the_pose_through_40_percent_wrong_matches():
     pixels = uv + generator.normal(0, 0.3, uv.shape)
     wrong = generator.choice(100, 40, replace=False)
     pixels[wrong] = np.stack([generator.uniform(0, 255, 40), generator.uniform(0, 63, 40)], 1)
-    pose, inliers = pnp_ransac(cloud, pixels, K, threshold_px=3.0, iterations=2000, confidence=0.999, min_points=6, seed=0)
+    pose, inliers = pnp_ransac(
+        cloud, pixels, K, threshold_px=3.0, iterations=2000, confidence=0.999, min_points=6, seed=0
+    )
     assert pose is not None
     errors = registration_errors(torch.from_numpy(pose)[None], torch.from_numpy(G)[None])
     assert errors["rte"].item() < 0.1 and errors["rre"].item() < 1.0, errors
@@ -122,9 +132,12 @@ def test_solve_fails_cleanly_with_fewer_than_four_matches():
     model = MatchNet2D3D(descriptors=Descriptors(dim=8))
     descriptors = torch.eye(8)[:3]
     out = {
-        "keypoints_3d": [torch.arange(3)], "descriptors_3d": [descriptors],
-        "keypoints_2d": [uv], "descriptors_2d": [descriptors], "seconds": 0.0,
-    }  # fmt: skip
+        "keypoints_3d": [torch.arange(3)],
+        "descriptors_3d": [descriptors],
+        "keypoints_2d": [uv],
+        "descriptors_2d": [descriptors],
+        "seconds": 0.0,
+    }
     batch = {"points": torch.from_numpy(X_cam).float()[None], "K": torch.from_numpy(K).float()[None]}
     assert len(model.match(out, 0)) == 3
     _, results, seconds = model.solve(batch, out, 0)
@@ -158,8 +171,10 @@ def test_mutual_matches_return_exactly_the_planted_pairs():
 def test_solve_gives_finite_poses_and_a_checkpoint_gives_the_same_descriptors(tiny_world, tmp_path, one_thread):
     seed_everything(0)
     data = tiny_data(tiny_world, batch_size=2)
-    model = MatchNet2D3D(descriptors=Descriptors(dim=32, image_channels=(16, 32), point_channels=(32, 64)),
-                         keypoints=Keypoints(max_2d=128))
+    model = MatchNet2D3D(
+        descriptors=Descriptors(dim=32, image_channels=(16, 32), point_channels=(32, 64)),
+        keypoints=Keypoints(max_2d=128),
+    )
     trainer = Trainer(max_epochs=1, limit_train_batches=2, limit_val_batches=1, **QUIET)
     trainer.fit(model, datamodule=data)
     logged = trainer.callback_metrics

@@ -54,8 +54,14 @@ def make_batch(B: int = 2, N: int = 1024, seed: int = 0, image_size=IMAGE_SIZE) 
     H, W = image_size
     K = torch.tensor([[W / 2, 0.0, W / 2], [0.0, W / 2, H / 2], [0.0, 0.0, 1.0]]).expand(B, 3, 3).clone()
     G = random_yaw_pose(B, translation_range=(5.0, 0.0, 5.0), generator=g)
-    cam = torch.stack([torch.rand(B, N, generator=g) * 40 - 20, torch.rand(B, N, generator=g) * 4 - 2,
-                       torch.rand(B, N, generator=g) * 40 - 20], -1)
+    cam = torch.stack(
+        [
+            torch.rand(B, N, generator=g) * 40 - 20,
+            torch.rand(B, N, generator=g) * 4 - 2,
+            torch.rand(B, N, generator=g) * 40 - 20,
+        ],
+        -1,
+    )
     points = transform_points(invert(G), cam)
     return {
         "image": torch.rand(B, 3, H, W, generator=g),
@@ -110,11 +116,16 @@ def test_image_encoder_strides_channels_and_normalisation():
     assert out.I1.shape == (2, 32, 4, 8) and out.I2.shape == (2, 64, 2, 4) and out.I3.shape == (2, 48)
     assert ResNetEncoder("resnet18").out_channels == (256, 512, 512)
     # ImageNet normalisation is inside: a mid-grey image is near zero input.
-    assert torch.allclose(((torch.full((1, 3, 1, 1), 0.45) - encoder.mean) / encoder.std).abs().max(), torch.tensor(0.2), atol=0.1)
+    assert torch.allclose(
+        ((torch.full((1, 3, 1, 1), 0.45) - encoder.mean) / encoder.std).abs().max(), torch.tensor(0.2), atol=0.1
+    )
 
 
 def test_resnet10_has_one_block_per_stage():
-    small, reference = ResNetEncoder("resnet10", channels=(32, 64, 48)), ResNetEncoder("resnet18", channels=(32, 64, 48))
+    small, reference = (
+        ResNetEncoder("resnet10", channels=(32, 64, 48)),
+        ResNetEncoder("resnet18", channels=(32, 64, 48)),
+    )
     out = small(torch.rand(2, 3, 64, 128))
     assert out.I1.shape == (2, 32, 4, 8) and out.I2.shape == (2, 64, 2, 4) and out.I3.shape == (2, 48)
     assert len(small.layer3) == len(small.layer4) == 1 and len(reference.layer3) == 2
@@ -242,12 +253,20 @@ def test_decoder_is_its_mlps_on_interpolated_features():
     decoder = Decoder((16, 32, 64), (32, 64, 64), channels=(64, 32, 32), k_interp=3)
     B, N, M1, M2 = 2, 300, 32, 16
     points = torch.randn(B, N, 3) * 10
-    point = PointFeatures(torch.rand(B, 16, N), torch.rand(B, 16, M1), torch.rand(B, 32, M2), torch.rand(B, 64),
-                          points[:, :M1], points[:, :M2])
+    point = PointFeatures(
+        torch.rand(B, 16, N),
+        torch.rand(B, 16, M1),
+        torch.rand(B, 32, M2),
+        torch.rand(B, 64),
+        points[:, :M1],
+        points[:, :M2],
+    )
     image = ImageFeatures(torch.rand(B, 32, 2, 4), torch.rand(B, 64, 1, 2), torch.rand(B, 64))
     fused = (torch.rand(B, 32, M1, requires_grad=True), torch.rand(B, 64, M2))
     out = decoder(points, point, image, fused)
-    x = torch.cat([image.I3[..., None].expand(-1, -1, M2), fused[1], point.P3[..., None].expand(-1, -1, M2), point.P2], 1)
+    x = torch.cat(
+        [image.I3[..., None].expand(-1, -1, M2), fused[1], point.P3[..., None].expand(-1, -1, M2), point.P2], 1
+    )
     x = interpolate(decoder.node2_net(x), point.nodes2, point.nodes1, 3)
     x = interpolate(decoder.node1_net(torch.cat([x, fused[0], point.P1], 1)), point.nodes1, points, 3)
     reference = decoder.point_net(torch.cat([x, point.point_features], 1))
@@ -281,6 +300,7 @@ def test_pair_context_learns_a_label_only_the_cloud_defines():
         with torch.no_grad():
             accuracy[context] = (head(features).argmax(1) == labels).float().mean().item()
     assert accuracy[8] > 0.9 and accuracy[0] < 0.8, accuracy
+
 
 def test_losses():
     logits = torch.tensor([[[4.0, -4.0], [-4.0, 4.0]]])  # (1, 2, 2): point 0 outside, point 1 inside
@@ -363,8 +383,10 @@ def _loader(batch, repeat=1):
 def ground_truth_forward(batch):
     """A network whose 'predictions' are the batch's ground-truth labels."""
     inside = batch["frustum_label"].float()
-    return {"frustum_logits": torch.stack([1 - inside, inside], 1) * 8 - 4,
-            "grid_logits": torch.zeros(len(inside), 2, inside.shape[1])}
+    return {
+        "frustum_logits": torch.stack([1 - inside, inside], 1) * 8 - 4,
+        "grid_logits": torch.zeros(len(inside), 2, inside.shape[1]),
+    }
 
 
 def test_validation_logs_classification_and_solver_metrics():
@@ -372,11 +394,24 @@ def test_validation_logs_classification_and_solver_metrics():
     solver = OracleSolver(batch)
     model = tiny_model(solvers=[solver])
     model.forward = ground_truth_forward
-    trainer = Trainer(max_epochs=1, logger=False, enable_checkpointing=False, enable_progress_bar=False,
-                      enable_model_summary=False, num_sanity_val_steps=0, accelerator="cpu")
+    trainer = Trainer(
+        max_epochs=1,
+        logger=False,
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        num_sanity_val_steps=0,
+        accelerator="cpu",
+    )
     metrics = trainer.validate(model, _loader(batch, 2), verbose=False)[0]
-    for key in ("val/loss", "val/frustum_acc", "val/frustum_precision", "val/frustum_recall", "val/frustum_iou",
-                "val/grid_acc"):
+    for key in (
+        "val/loss",
+        "val/frustum_acc",
+        "val/frustum_precision",
+        "val/frustum_recall",
+        "val/frustum_iou",
+        "val/grid_acc",
+    ):
         assert key in metrics
     assert metrics["val/OracleSolver/rte"] == pytest.approx(0.0, abs=1e-4)
     assert metrics["val/OracleSolver/success"] == 1.0
@@ -413,8 +448,14 @@ def test_predict_step():
 def test_checkpoint_round_trip(tmp_path):
     batch = make_batch(N=256)
     model = tiny_model(fusion="none", loss=ClassifierLoss(frustum="ce"), schedule=Schedule(lr=5e-4), grid_context=8)
-    trainer = Trainer(max_steps=2, logger=False, enable_checkpointing=False, enable_progress_bar=False,
-                      enable_model_summary=False, accelerator="cpu")
+    trainer = Trainer(
+        max_steps=2,
+        logger=False,
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        accelerator="cpu",
+    )
     trainer.fit(model, _loader(batch))
     path = tmp_path / "model.ckpt"
     trainer.save_checkpoint(path)
@@ -422,7 +463,9 @@ def test_checkpoint_round_trip(tmp_path):
     parts = tiny_parts("none")
     loaded = DeepI2P.load_from_checkpoint(path, weights_only=True, **parts)
     assert isinstance(loaded.fusion, NoFusion) and loaded.schedule.lr == 5e-4 and loaded.loss.frustum == "ce"
-    assert isinstance(loaded.grid_head.context, PairContext) and not isinstance(loaded.frustum_head.context, PairContext)
+    assert isinstance(loaded.grid_head.context, PairContext) and not isinstance(
+        loaded.frustum_head.context, PairContext
+    )
     model.eval(), loaded.eval()
     with torch.no_grad():
         a, b = model(batch), loaded(batch)
@@ -439,19 +482,43 @@ def test_a_cli_built_model_is_rebuilt_from_its_checkpoint_alone(tmp_path):
     weights = tmp_path / "resnet18.pth"
     torch.save(torchvision.models.resnet18().state_dict(), weights)
     model_args = {
-        "point_encoder": {"class_path": "deepi2p.models.SONetEncoder", "init_args": {"num_nodes": [32, 16], "k": 8, "channels": [16, 32, 64]}},
-        "image_encoder": {"class_path": "deepi2p.models.ResNetEncoder",
-                          "init_args": {"arch": "resnet18", "weights_path": str(weights), "channels": [32, 64, 64]}},
+        "point_encoder": {
+            "class_path": "deepi2p.models.SONetEncoder",
+            "init_args": {"num_nodes": [32, 16], "k": 8, "channels": [16, 32, 64]},
+        },
+        "image_encoder": {
+            "class_path": "deepi2p.models.ResNetEncoder",
+            "init_args": {"arch": "resnet18", "weights_path": str(weights), "channels": [32, 64, 64]},
+        },
         "fusion": {"class_path": "deepi2p.models.NoFusion"},
-        "decoder": {"class_path": "deepi2p.models.Decoder",
-                    "init_args": {"point_channels": [16, 32, 64], "image_channels": [32, 64, 64], "channels": [64, 32, 32], "k_interp": 3}},
+        "decoder": {
+            "class_path": "deepi2p.models.Decoder",
+            "init_args": {
+                "point_channels": [16, 32, 64],
+                "image_channels": [32, 64, 64],
+                "channels": [64, 32, 32],
+                "k_interp": 3,
+            },
+        },
         "image_size": list(IMAGE_SIZE),
         "solvers": [{"class_path": "deepi2p.solvers.GridPnPSolver", "init_args": {"iterations": 50}}],
         "grid_context": 8,
     }
-    cli = LightningCLI(DeepI2P, run=False, save_config_callback=None,
-                       args={"model": model_args, "trainer": {"max_steps": 1, "logger": False, "enable_checkpointing": False,
-                                                              "enable_progress_bar": False, "accelerator": "cpu"}})  # fmt: skip
+    cli = LightningCLI(
+        DeepI2P,
+        run=False,
+        save_config_callback=None,
+        args={
+            "model": model_args,
+            "trainer": {
+                "max_steps": 1,
+                "logger": False,
+                "enable_checkpointing": False,
+                "enable_progress_bar": False,
+                "accelerator": "cpu",
+            },
+        },
+    )
     batch = make_batch(N=256)
     cli.trainer.fit(cli.model, _loader(batch))
     path = tmp_path / "model.ckpt"
@@ -481,7 +548,8 @@ def test_direct_regression_learns_a_fixed_batch(tmp_path):
     seed_everything(0)
     batch = make_batch(B=4, N=256)
     model = DirectRegression(
-        SONetEncoder(num_nodes=(16, 8), k=4, channels=(16, 32, 64)), ResNetEncoder("resnet18", channels=(32, 64, 64)),
+        SONetEncoder(num_nodes=(16, 8), k=4, channels=(16, 32, 64)),
+        ResNetEncoder("resnet18", channels=(32, 64, 64)),
         hidden=(64,),
     )
     optimizer = torch.optim.Adam(model.parameters(), lr=3e-3)
@@ -493,10 +561,18 @@ def test_direct_regression_learns_a_fixed_batch(tmp_path):
         optimizer.step()
         losses.append(loss.item())
     assert losses[-1] < 0.5 * losses[0]
-    trainer = Trainer(max_epochs=1, logger=False, enable_checkpointing=False, enable_progress_bar=False,
-                      enable_model_summary=False, accelerator="cpu")
+    trainer = Trainer(
+        max_epochs=1,
+        logger=False,
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        accelerator="cpu",
+    )
     metrics = trainer.validate(model, _loader(batch), verbose=False)[0]
-    assert {"val/regression/rte", "val/regression/rre", "val/regression/rre_geodesic", "val/regression/success"} <= set(metrics)
+    assert {"val/regression/rte", "val/regression/rre", "val/regression/rre_geodesic", "val/regression/success"} <= set(
+        metrics
+    )
     assert model.registration_errors["val"]["regression"]["rte"].shape == (4,)
 
 
@@ -526,13 +602,17 @@ def test_every_registration_model_solves_the_batches_the_base_rule_names():
     from deepi2p.models import DirectRegression, MatchNet2D3D
     from deepi2p.solvers import GridPnPSolver, InverseProjectionSolver
 
-    model = tiny_model(solvers=[InverseProjectionSolver(), GridPnPSolver()], solve_every_n_epochs=2, max_solve_batches=1)
+    model = tiny_model(
+        solvers=[InverseProjectionSolver(), GridPnPSolver()], solve_every_n_epochs=2, max_solve_batches=1
+    )
     # epoch 0 of every 2nd: no validation solve; every test batch is solved
     assert not model.should_solve("val", 0) and model.should_solve("test", 5)
     model.solve_every_n_epochs = 1
     assert model.should_solve("val", 0) and not model.should_solve("val", 1)
     assert not tiny_model(solvers=[]).should_solve("test", 0)  # nothing to solve with
-    assert MatchNet2D3D(max_solve_batches=2).should_solve("val", 1) and not MatchNet2D3D(max_solve_batches=2).should_solve("val", 2)
+    assert MatchNet2D3D(max_solve_batches=2).should_solve("val", 1) and not MatchNet2D3D(
+        max_solve_batches=2
+    ).should_solve("val", 2)
     parts = tiny_parts()
     assert DirectRegression(parts["point_encoder"], parts["image_encoder"]).should_solve("val", 100)
     with pytest.raises(ValueError, match="unique"):
@@ -600,10 +680,14 @@ def test_fit_learns_the_frustum_through_the_modules_own_step_and_optimiser(tiny_
 
     seed_everything(0)
     settings = dict(
-        pairing="same_frame", batch_size=3, num_workers=0,
-        preprocessing=Preprocessing(num_points=1024, num_nodes1=32, num_nodes2=16, image_size=(64, 256), image_scale=0.25),
+        pairing="same_frame",
+        batch_size=3,
+        num_workers=0,
+        preprocessing=Preprocessing(
+            num_points=1024, num_nodes1=32, num_nodes2=16, image_size=(64, 256), image_scale=0.25
+        ),
         augmentation=Augmentation(rotation_range=(0.0, 0.3, 0.0), translation_range=(1.0, 0.0, 1.0)),
-    )  # fmt: skip
+    )
     # trained on sequence 00 and scored on it: fit takes its own splits (no two share a place)
     train = SyntheticDataModule(str(tiny_world), num_sequences=3, **settings)
     data = SyntheticDataModule(str(tiny_world), num_sequences=3, val_sequences=["00"], **settings)
@@ -612,9 +696,16 @@ def test_fit_learns_the_frustum_through_the_modules_own_step_and_optimiser(tiny_
         ResNetEncoder("resnet10", channels=(32, 64, 64)),
         AttentionFusion((64, 256), node_channels=(16, 32), global_channels=64, hidden=32),
         Decoder(point_channels=(16, 32, 64), image_channels=(32, 64, 64), channels=(64, 32, 32)),
-        image_size=(64, 256), schedule=Schedule(lr=2e-3),
-    )  # fmt: skip
-    quiet = dict(accelerator="cpu", logger=False, enable_checkpointing=False, enable_progress_bar=False, enable_model_summary=False)
+        image_size=(64, 256),
+        schedule=Schedule(lr=2e-3),
+    )
+    quiet = dict(
+        accelerator="cpu",
+        logger=False,
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+    )
     before = Trainer(**quiet).validate(model, datamodule=data, verbose=False)[0]
     Trainer(max_steps=60, limit_val_batches=0, **quiet).fit(model, datamodule=train)
     after = Trainer(**quiet).validate(model, datamodule=data, verbose=False)[0]
@@ -622,7 +713,10 @@ def test_fit_learns_the_frustum_through_the_modules_own_step_and_optimiser(tiny_
     inside = torch.cat([b["frustum_label"].float() for b in data.val_dataloader()]).mean().item()
     # measured: 0.51-0.53 x the start, accuracy 94.4-95.9%, IoU 0.57-0.64
     assert after["val/loss"] < 0.7 * before["val/loss"], (before, after)
-    assert after["val/frustum_acc"] > (1 - inside) + 0.25 * inside, (after, inside)  # a quarter of the inside points won back
+    assert after["val/frustum_acc"] > (1 - inside) + 0.25 * inside, (
+        after,
+        inside,
+    )  # a quarter of the inside points won back
     assert after["val/frustum_iou"] > 0.3
 
 
@@ -635,16 +729,30 @@ def test_evaluate_runs_the_modules_own_test_loop(tiny_world):
     from deepi2p.solvers import GridPnPSolver, InverseProjectionSolver, OracleLabels, SolverSchedule
 
     data = SyntheticDataModule(
-        str(tiny_world), num_sequences=3, val_sequences=["01"], test_sequences=["02"], pairing="same_frame",
-        preprocessing=Preprocessing(num_points=1024, num_nodes1=32, num_nodes2=16, image_size=(32, 64), image_scale=0.125),
-        augmentation=Augmentation(rotation_range=(0.0, 0.3, 0.0), translation_range=(1.0, 0.0, 1.0)), batch_size=4, num_workers=0,
-    )  # fmt: skip
+        str(tiny_world),
+        num_sequences=3,
+        val_sequences=["01"],
+        test_sequences=["02"],
+        pairing="same_frame",
+        preprocessing=Preprocessing(
+            num_points=1024, num_nodes1=32, num_nodes2=16, image_size=(32, 64), image_scale=0.125
+        ),
+        augmentation=Augmentation(rotation_range=(0.0, 0.3, 0.0), translation_range=(1.0, 0.0, 1.0)),
+        batch_size=4,
+        num_workers=0,
+    )
     schedule = SolverSchedule(grid_size=5, subsample=512, coarse_iterations=5, refine_top=2, iterations=5)
     model = tiny_model(solvers=[InverseProjectionSolver(num_inits=4, schedule=schedule), GridPnPSolver()])
     labels = OracleLabels(flip_rate=0.05)
     summary, rows, first = evaluate(model, data, "test", labels=labels)
     model.label_source = labels
-    quiet = dict(accelerator="cpu", logger=False, enable_checkpointing=False, enable_progress_bar=False, enable_model_summary=False)
+    quiet = dict(
+        accelerator="cpu",
+        logger=False,
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+    )
     logged = Trainer(**quiet).test(model, datamodule=data, verbose=False)[0]
     pairs = len(data.test_dataloader().dataset)
     assert set(summary["solvers"]) == {solver.name for solver in model.solvers}
@@ -701,7 +809,9 @@ def test_the_per_pair_rows_and_the_summary_recompute_from_the_pairs_poses():
     model._log_registration("test")
     rows = model.records["test"].rows(model.registration_errors["test"])
     own = np.array([_errors_from_poses(row) for row in rows])
-    assert [row[f"G_gt_{i}{j}"] for row in rows for i in range(4) for j in range(4)] == pytest.approx(truth.float().flatten().tolist())
+    assert [row[f"G_gt_{i}{j}"] for row in rows for i in range(4) for j in range(4)] == pytest.approx(
+        truth.float().flatten().tolist()
+    )
     # a failed solve is scored at the identity: the truth's own offset
     assert own[10:, 0] == pytest.approx(truth[10:, :3, 3].norm(dim=-1).numpy(), rel=1e-6)
     assert np.allclose([[row["rte"], row["rre"], row["rre_geodesic"]] for row in rows], own, rtol=1e-5, atol=1e-4)
@@ -740,12 +850,21 @@ def test_settings_written_before_the_groups_are_read_into_them():
 
     old = {"image_size": [32, 64], "lr": 5e-4, "lr_step_epochs": 3, "frustum_loss": "ce", "grid_weight": 2.0}
     new = upgrade.model_settings(old)
-    assert new == {"image_size": [32, 64], "schedule": {"lr": 5e-4, "step_epochs": 3},
-                   "loss": {"frustum": "ce", "grid_weight": 2.0}}
+    assert new == {
+        "image_size": [32, 64],
+        "schedule": {"lr": 5e-4, "step_epochs": 3},
+        "loss": {"frustum": "ce", "grid_weight": 2.0},
+    }
     assert upgrade.model_settings(new) is new and "lr" in old  # today's settings untouched, the old mapping kept
-    matchnet = MatchNet2D3D(**upgrade.model_settings({"descriptor_dim": 8, "max_keypoints_2d": 10, "margin": 0.3, "ratio": 0.9}))
+    matchnet = MatchNet2D3D(
+        **upgrade.model_settings({"descriptor_dim": 8, "max_keypoints_2d": 10, "margin": 0.3, "ratio": 0.9})
+    )
     assert (matchnet.descriptors, matchnet.keypoints, matchnet.triplets, matchnet.ratio) == (
-        Descriptors(dim=8), Keypoints(max_2d=10), Triplets(margin=0.3), 0.9)
+        Descriptors(dim=8),
+        Keypoints(max_2d=10),
+        Triplets(margin=0.3),
+        0.9,
+    )
     config = {"model": {"class_path": "deepi2p.models.DeepI2P", "init_args": {"lr": 0.002, "lr_step_epochs": 4}}}
     assert upgrade.config(config)["model"]["init_args"] == {"schedule": {"lr": 0.002, "step_epochs": 4}}
     # the shipped weights were written before the groups
@@ -757,11 +876,15 @@ def test_settings_written_before_the_groups_are_read_into_them():
     from deepi2p.register import checkpoint_solver
 
     config, why = checkpoint_solver(read_checkpoint(str(SHIPPED_WEIGHTS)))
-    assert why.startswith("the checkpoint's best validated solver") and "cell" not in config["init_args"]["frustum_cost"]
+    assert (
+        why.startswith("the checkpoint's best validated solver") and "cell" not in config["init_args"]["frustum_cost"]
+    )
     assert shipped.solvers[0].name == "InverseProjectionCells2D"
     with pytest.raises(TypeError, match="cell"):  # another cell size is refused, not ignored
-        as_instance(upgrade.solver_settings({"class_path": "deepi2p.solvers.GridPnPSolver", "init_args": {"cell": 16}}),
-                    PoseSolver)
+        as_instance(
+            upgrade.solver_settings({"class_path": "deepi2p.solvers.GridPnPSolver", "init_args": {"cell": 16}}),
+            PoseSolver,
+        )
 
 
 def test_a_model_scored_with_other_solvers_logs_theirs():
@@ -770,10 +893,19 @@ def test_a_model_scored_with_other_solvers_logs_theirs():
     # bench_paper_protocol scores one checkpoint with Table 1's solvers; register with the one it is given
     model = tiny_model(solvers=[InverseProjectionSolver(num_inits=2)])
     model.replace_solvers([GridPnPSolver(), InverseProjectionSolver(dof="3d", num_inits=2)])
-    quiet = dict(accelerator="cpu", logger=False, enable_checkpointing=False, enable_progress_bar=False, enable_model_summary=False)
+    quiet = dict(
+        accelerator="cpu",
+        logger=False,
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+    )
     logged = Trainer(**quiet).test(model, _loader(make_batch(N=256)), verbose=False)[0]
     assert {key for key in logged if key.endswith("/success")} == {
-        "test/success", "test/GridPnPSolver/success", "test/InverseProjection3D/success"}
+        "test/success",
+        "test/GridPnPSolver/success",
+        "test/InverseProjection3D/success",
+    }
     with pytest.raises(ValueError, match="unique"):
         model.replace_solvers([GridPnPSolver(), GridPnPSolver()])
     parts = tiny_parts("none")

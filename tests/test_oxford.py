@@ -20,8 +20,17 @@ T0 = 1_400_000_000_000_000  # us
 SPEED = 5.0  # m/s along the vehicle's x (forward)
 LASER = (1.7, 0.1, -1.2, -0.1, 0.2, 1.5)  # x y z roll pitch yaw of lms_front in the vehicle frame
 CAMERA = (0.3, 0.0, -0.5, 0.0, 0.0, 0.05)  # of the stereo camera
-SMALL = dict(preprocessing=replace(OXFORD_PREPROCESSING, image_size=(32, 64), crop_bottom=16, image_scale=1.0, num_points=256,
-                                   num_nodes1=16, num_nodes2=8))  # fmt: skip
+SMALL = dict(
+    preprocessing=replace(
+        OXFORD_PREPROCESSING,
+        image_size=(32, 64),
+        crop_bottom=16,
+        image_scale=1.0,
+        num_points=256,
+        num_nodes1=16,
+        num_nodes2=8,
+    )
+)
 ARGS = ["--accumulation", "8", "--cloud-interval", "2", "--skip-seconds", "1", "--voxel", "0", "--quiet"]
 
 
@@ -156,7 +165,9 @@ def test_prepare_user_errors_exit_2_without_traceback(prepared, tmp_path, capsys
     assert "--raw" in capsys.readouterr().err
     assert main(["--raw", str(tmp_path / "none"), "--out", str(tmp_path)]) == 2
     err = capsys.readouterr().err
-    assert err.startswith("deepi2p prepare-oxford: error: ") and "raw folder not found" in err and "Traceback" not in err
+    assert (
+        err.startswith("deepi2p prepare-oxford: error: ") and "raw folder not found" in err and "Traceback" not in err
+    )
     assert main(["--help"]) == 0
     assert "prepare-oxford" in capsys.readouterr().out
 
@@ -194,7 +205,9 @@ def test_oxford_pairs_are_within_range_and_match_the_poses(prepared):
     torch.testing.assert_close(test[4]["points"], test[4]["points"])
     assert test[4]["image_frame"] == test[4]["image_frame"]
 
-    module = OxfordDataModule(str(out), batch_size=4, num_workers=0, preprocessing=replace(OXFORD_PREPROCESSING, num_points=128))
+    module = OxfordDataModule(
+        str(out), batch_size=4, num_workers=0, preprocessing=replace(OXFORD_PREPROCESSING, num_points=128)
+    )
     module.datasets["train"] = Oxford(out, split="train", preprocessing=replace(SMALL["preprocessing"], num_points=128))
     batch = next(iter(module.train_dataloader()))
     assert batch["points"].shape == (4, 128, 3) and batch["K"].shape == (4, 3, 3)
@@ -225,7 +238,9 @@ def test_oxford_default_image_pipeline_and_intrinsics(tmp_path):
     assert s["image"].shape == (3, 384, 640)
     # 960 x 1280 -> drop the bottom 160 rows -> x0.5 = 400 x 640 -> centred crop from row 8.
     fx = OXFORD_K[0, 0] * 0.5
-    expected = np.array([[fx, 0, (OXFORD_K[0, 2] + 0.5) * 0.5 - 0.5], [0, fx, (OXFORD_K[1, 2] + 0.5) * 0.5 - 0.5 - 8], [0, 0, 1]])
+    expected = np.array(
+        [[fx, 0, (OXFORD_K[0, 2] + 0.5) * 0.5 - 0.5], [0, fx, (OXFORD_K[1, 2] + 0.5) * 0.5 - 0.5 - 8], [0, 0, 1]]
+    )
     np.testing.assert_allclose(s["K"].numpy(), expected, atol=1e-4)
     assert s["nodes1"].shape == (128, 3) and s["nodes2"].shape == (64, 3)
 
@@ -287,4 +302,6 @@ def test_ins_poses_give_the_clouds_of_vo(prepared, tmp_path):
     ins_clouds = sorted((tmp_path / "out" / name / "lms_front").iterdir())
     assert [p.name for p in ins_clouds] == [p.name for p in vo_clouds]
     np.testing.assert_allclose(np.load(ins_clouds[5]), np.load(vo_clouds[5]), atol=1e-3)
-    np.testing.assert_allclose(np.load(tmp_path / "out" / name / "pc_poses.npy"), np.load(out / name / "pc_poses.npy"), atol=1e-6)
+    np.testing.assert_allclose(
+        np.load(tmp_path / "out" / name / "pc_poses.npy"), np.load(out / name / "pc_poses.npy"), atol=1e-6
+    )

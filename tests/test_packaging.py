@@ -21,8 +21,22 @@ def test_the_wheel_holds_the_shipped_weights(tmp_path):
     for name in ("pyproject.toml", "README.md"):
         shutil.copy(REPO / name, source)
     shutil.copytree(REPO / "deepi2p", source / "deepi2p", ignore=shutil.ignore_patterns("__pycache__"))
-    subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "--no-index", "-q",
-                    "-w", str(tmp_path / "dist"), str(source)], check=True)
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "wheel",
+            "--no-deps",
+            "--no-build-isolation",
+            "--no-index",
+            "-q",
+            "-w",
+            str(tmp_path / "dist"),
+            str(source),
+        ],
+        check=True,
+    )
     (wheel,) = (tmp_path / "dist").glob("deepi2p-*.whl")
     # the name SHIPPED_WEIGHTS reads, relative to the folder the package is installed in
     member = SHIPPED_WEIGHTS.relative_to(Path(deepi2p.__file__).resolve().parents[1]).as_posix()

@@ -18,10 +18,37 @@ from deepi2p.models.image_encoders import EfficientNetLite0, efficientnet_lite0_
 
 # ImageNet classes a street scene is made of
 STREET = {
-    "cab", "minivan", "police van", "limousine", "sports car", "convertible", "jeep", "beach wagon", "car wheel",
-    "pickup", "moving van", "garbage truck", "tow truck", "trailer truck", "traffic light", "street sign",
-    "parking meter", "streetcar", "trolleybus", "school bus", "minibus", "ambulance", "fire engine", "racer",
-    "recreational vehicle", "snowplow", "passenger car", "grille", "moped", "motor scooter", "mountain bike",
+    "cab",
+    "minivan",
+    "police van",
+    "limousine",
+    "sports car",
+    "convertible",
+    "jeep",
+    "beach wagon",
+    "car wheel",
+    "pickup",
+    "moving van",
+    "garbage truck",
+    "tow truck",
+    "trailer truck",
+    "traffic light",
+    "street sign",
+    "parking meter",
+    "streetcar",
+    "trolleybus",
+    "school bus",
+    "minibus",
+    "ambulance",
+    "fire engine",
+    "racer",
+    "recreational vehicle",
+    "snowplow",
+    "passenger car",
+    "grille",
+    "moped",
+    "motor scooter",
+    "mountain bike",
 }
 CATEGORIES = torchvision.models.ResNet18_Weights.IMAGENET1K_V1.meta["categories"]
 
@@ -60,7 +87,11 @@ def test_the_encoder_gives_the_fusions_maps_and_keeps_frozen_blocks_frozen(image
     # the stem and the first five blocks neither learn nor move their batch-norm statistics
     assert not any(p.requires_grad for p in encoder.net._blocks[:5].parameters())
     assert all(p.requires_grad for p in encoder.net._blocks[5:].parameters())
-    assert not encoder.net._bn0.training and not encoder.net._blocks[4]._bn1.training and encoder.net._blocks[5]._bn1.training
+    assert (
+        not encoder.net._bn0.training
+        and not encoder.net._blocks[4]._bn1.training
+        and encoder.net._blocks[5]._bn1.training
+    )
     torch.testing.assert_close(encoder.net._bn0.running_mean, reference["_bn0.running_mean"], rtol=0, atol=0)
     with pytest.raises(ValueError, match="frozen_blocks"):
         EfficientNetLiteEncoder(frozen_blocks=17)
@@ -109,12 +140,32 @@ def test_the_shipped_weights_score_real_places_without_poses_from_the_command_li
     from deepi2p.cli import main
 
     out = tmp_path / "dev"
-    assert main(["evaluate", "--data.init_args.root", str(kitti_dev), "--data.init_args.pairing", "same_frame",
-                 "--data.init_args.cameras", "[2]", "--data.init_args.test_sequences", "[00,05,10,15,20]",
-                 "--data.init_args.eval_draws", "4",
-                 "--data.init_args.augmentation.rotation_range", f"[0,{math.pi},0]",
-                 "--data.init_args.augmentation.translation_range", "[10,0,10]",
-                 "--data.init_args.num_workers", "0", "--output", str(out)]) == 0
+    assert (
+        main(
+            [
+                "evaluate",
+                "--data.init_args.root",
+                str(kitti_dev),
+                "--data.init_args.pairing",
+                "same_frame",
+                "--data.init_args.cameras",
+                "[2]",
+                "--data.init_args.test_sequences",
+                "[00,05,10,15,20]",
+                "--data.init_args.eval_draws",
+                "4",
+                "--data.init_args.augmentation.rotation_range",
+                f"[0,{math.pi},0]",
+                "--data.init_args.augmentation.translation_range",
+                "[10,0,10]",
+                "--data.init_args.num_workers",
+                "0",
+                "--output",
+                str(out),
+            ]
+        )
+        == 0
+    )
     assert "the shipped weights" in capsys.readouterr().out
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["checkpoint"] == str(SHIPPED_WEIGHTS) and 0.5 < metrics["frustum_accuracy"] <= 1.0
@@ -133,10 +184,20 @@ def test_the_finetuning_overlay_builds_the_network_the_shipped_weights_fit(capsy
 
     configs = Path(__file__).resolve().parents[1] / "configs"
     with pytest.raises(SystemExit):
-        main(["fit", "--config", str(configs / "synthetic_paper.yaml"), "--config", str(configs / "shipped_finetune.yaml"),
-              "--print_config"])
+        main(
+            [
+                "fit",
+                "--config",
+                str(configs / "synthetic_paper.yaml"),
+                "--config",
+                str(configs / "shipped_finetune.yaml"),
+                "--print_config",
+            ]
+        )
     config = yaml.safe_load(capsys.readouterr().out)
-    init = [c["init_args"]["checkpoint"] for c in config["trainer"]["callbacks"] if c["class_path"].endswith("InitWeights")]
+    init = [
+        c["init_args"]["checkpoint"] for c in config["trainer"]["callbacks"] if c["class_path"].endswith("InitWeights")
+    ]
     assert init == ["shipped"] and config["data"]["class_path"].endswith("KittiDataModule")
     with without_pretrained_weights():
         model = instantiate_class((), config["model"])

@@ -36,12 +36,29 @@ def kitti_config(tmp_path: Path, root: Path, **data) -> Path:
     """configs/synthetic.yaml read through KittiDataModule (no generation on first
     use), small and quick, written to ``tmp_path``."""
     config = yaml.safe_load(yaml.safe_dump(SYNTHETIC))
-    config["trainer"].update(max_steps=2, limit_val_batches=1, enable_progress_bar=False, logger=False,
-                             callbacks=[], enable_checkpointing=False, default_root_dir=str(tmp_path / "runs"))
+    config["trainer"].update(
+        max_steps=2,
+        limit_val_batches=1,
+        enable_progress_bar=False,
+        logger=False,
+        callbacks=[],
+        enable_checkpointing=False,
+        default_root_dir=str(tmp_path / "runs"),
+    )
     init = {k: v for k, v in config["data"]["init_args"].items() if k not in ("num_sequences", "frames")}
-    init.update({"root": str(root), "train_sequences": ["00"], "val_sequences": ["01"], "test_sequences": ["02"],
-                 "cameras": [2], "preprocessing": {**init["preprocessing"], "num_points": 1024}, "batch_size": 2, "num_workers": 0,
-                 **data})  # fmt: skip
+    init.update(
+        {
+            "root": str(root),
+            "train_sequences": ["00"],
+            "val_sequences": ["01"],
+            "test_sequences": ["02"],
+            "cameras": [2],
+            "preprocessing": {**init["preprocessing"], "num_points": 1024},
+            "batch_size": 2,
+            "num_workers": 0,
+            **data,
+        }
+    )
     config["data"] = {"class_path": "deepi2p.datasets.KittiDataModule", "init_args": init}
     path = tmp_path / "config.yaml"
     path.write_text(yaml.safe_dump(config))
@@ -57,6 +74,7 @@ def world(tiny_world, tmp_path) -> Path:
 
 
 # --- bad input, each entry point ---------------------------------------------
+
 
 def damage_truncate(world):
     path = world / "sequences/00/velodyne/000000.bin"
@@ -133,7 +151,9 @@ def test_dataset_names_the_bad_file(world, case):
     assert str(path) in str(error.value) or path.name in str(error.value)
 
 
-@pytest.mark.parametrize("case", ["truncated bin", "corrupt png", "calib without P2", "truncated bin, in a loader worker"])
+@pytest.mark.parametrize(
+    "case", ["truncated bin", "corrupt png", "calib without P2", "truncated bin, in a loader worker"]
+)
 def test_fit_reports_bad_data_without_traceback(world, tmp_path, capsys, case):
     damage, message = DAMAGES[case.split(",")[0]]
     path = damage(world)
@@ -148,9 +168,11 @@ def test_fit_reports_bad_data_without_traceback(world, tmp_path, capsys, case):
 def test_error_message_unwraps_a_loader_workers_error():
     from deepi2p.datasets.kitti_io import error_message
 
-    wrapped = DatasetError("Caught DatasetError in DataLoader worker process 0.\nOriginal Traceback (most recent call last):\n"
-                           '  File "x.py", line 1, in f\n    raise DatasetError(...)\n'
-                           "deepi2p.datasets.kitti_io.DatasetError: /data/00/velodyne/000000.bin: truncated\n")  # fmt: skip
+    wrapped = DatasetError(
+        "Caught DatasetError in DataLoader worker process 0.\nOriginal Traceback (most recent call last):\n"
+        '  File "x.py", line 1, in f\n    raise DatasetError(...)\n'
+        "deepi2p.datasets.kitti_io.DatasetError: /data/00/velodyne/000000.bin: truncated\n"
+    )
     assert error_message(wrapped) == "/data/00/velodyne/000000.bin: truncated"
     assert error_message(DatasetError("/a.png: unreadable image")) == "/a.png: unreadable image"
 
@@ -179,11 +201,22 @@ def test_fit_reports_a_missing_sequence(world, tmp_path, capsys):
 def test_evaluate_rejects_a_checkpoint_of_another_model(tmp_path, tiny_world, capsys):
     from deepi2p.models import DirectRegression, ResNetEncoder, SONetEncoder
 
-    other = DirectRegression(SONetEncoder(num_nodes=(16, 8), channels=(8, 16, 32)), ResNetEncoder("resnet18", channels=(8, 16, 32)))
+    other = DirectRegression(
+        SONetEncoder(num_nodes=(16, 8), channels=(8, 16, 32)), ResNetEncoder("resnet18", channels=(8, 16, 32))
+    )
     ckpt = tmp_path / "other.ckpt"
     torch.save({"state_dict": other.state_dict()}, ckpt)
-    args = ["evaluate", "--config", str(REPO / "configs" / "synthetic.yaml"), "--ckpt_path", str(ckpt),
-            "--data.init_args.root", str(tiny_world), "--output", str(tmp_path / "out")]
+    args = [
+        "evaluate",
+        "--config",
+        str(REPO / "configs" / "synthetic.yaml"),
+        "--ckpt_path",
+        str(ckpt),
+        "--data.init_args.root",
+        str(tiny_world),
+        "--output",
+        str(tmp_path / "out"),
+    ]
     assert main(args) == 2
     err = capsys.readouterr().err
     assert "does not fit the configured DeepI2P" in err and "Traceback" not in err
@@ -201,8 +234,21 @@ def test_a_checkpoint_of_another_config_is_named_before_loading(tmp_path, tiny_w
     monkeypatch.chdir(tmp_path)
     # run folders relative to tmp_path, as the config's CSV save_dir is, so the file is named one way
     base = ["--config", str(REPO / "configs" / "synthetic.yaml"), *tiny_fit_args(tiny_world, Path("runs"))]
-    assert main(["fit", *base, "--model.init_args.fusion", "NoFusion", "--trainer.max_steps", "1",
-                 "--trainer.limit_val_batches", "0"]) == 0
+    assert (
+        main(
+            [
+                "fit",
+                *base,
+                "--model.init_args.fusion",
+                "NoFusion",
+                "--trainer.max_steps",
+                "1",
+                "--trainer.limit_val_batches",
+                "0",
+            ]
+        )
+        == 0
+    )
     run = Path("runs", "synthetic", "csv", "version_0")
     ckpt = run / "checkpoints" / "last.ckpt"
     capsys.readouterr()
@@ -233,8 +279,10 @@ def save_tiny_checkpoint(path: Path, solvers: tuple = (), metrics: dict | None =
     model = DeepI2P(
         part("SONetEncoder", num_nodes=[16, 8], channels=[8, 16, 32]),
         part("ResNetEncoder", arch="resnet18", channels=[8, 16, 32]),
-        part("NoFusion"), part("Decoder", point_channels=[8, 16, 32], image_channels=[8, 16, 32], channels=[32, 16, 16], k_interp=3),
-        image_size=(64, 256), solvers=list(solvers),
+        part("NoFusion"),
+        part("Decoder", point_channels=[8, 16, 32], image_channels=[8, 16, 32], channels=[32, 16, 16], k_interp=3),
+        image_size=(64, 256),
+        solvers=list(solvers),
     )
     trainer = Trainer(logger=False, enable_checkpointing=False, enable_progress_bar=False, max_steps=0)
     trainer.strategy.connect(model)
@@ -246,10 +294,17 @@ def save_tiny_checkpoint(path: Path, solvers: tuple = (), metrics: dict | None =
 
 def register_args(sample: Path, ckpt: Path, tmp_path: Path, **override) -> list[str]:
     sequence = sample / "sequences" / "00"
-    args = {"--image": sequence / "image_2" / "000000.png", "--points": sequence / "velodyne" / "000000.bin",
-            "--calib": sequence / "calib.txt", "--ckpt": ckpt, "--output": tmp_path / "reg",
-            "--crop_top": 50, "--image_scale": 0.25, "--num_points": 2048,
-            "--solver.init_args.num_inits": 4}
+    args = {
+        "--image": sequence / "image_2" / "000000.png",
+        "--points": sequence / "velodyne" / "000000.bin",
+        "--calib": sequence / "calib.txt",
+        "--ckpt": ckpt,
+        "--output": tmp_path / "reg",
+        "--crop_top": 50,
+        "--image_scale": 0.25,
+        "--num_points": 2048,
+        "--solver.init_args.num_inits": 4,
+    }
     args.update(override)
     return ["register", *[str(x) for kv in args.items() for x in kv]]
 
@@ -264,14 +319,21 @@ def test_register_writes_pose_json_and_png(kitti_sample, tiny_checkpoint, tmp_pa
     assert "pose (point-cloud frame -> camera frame)" in capsys.readouterr().out
     assert report["reclassify"] == 0  # register's default: one solve
     # --reclassify: the cloud moved into the estimated camera frame, classified and solved again
-    again = register_args(kitti_sample, tiny_checkpoint, tmp_path, **{"--output": tmp_path / "again", "--reclassify": 1})
+    again = register_args(
+        kitti_sample, tiny_checkpoint, tmp_path, **{"--output": tmp_path / "again", "--reclassify": 1}
+    )
     assert main(again) == 0
     second = json.loads((tmp_path / "again" / "registration.json").read_text())
-    assert second["reclassify"] == 1 and second["reclassify_radius"] == 2.0  # (what the passes do: tests/test_models.py)
+    assert (
+        second["reclassify"] == 1 and second["reclassify_radius"] == 2.0
+    )  # (what the passes do: tests/test_models.py)
     for radius, recorded in (("0.5", 0.5), ("full", None)):  # the default 2 m radius, overridden
         other = {"--output": tmp_path / f"radius_{radius}", "--reclassify": 1, "--reclassify_radius": radius}
         assert main(register_args(kitti_sample, tiny_checkpoint, tmp_path, **other)) == 0
-        assert json.loads((tmp_path / f"radius_{radius}" / "registration.json").read_text())["reclassify_radius"] == recorded
+        assert (
+            json.loads((tmp_path / f"radius_{radius}" / "registration.json").read_text())["reclassify_radius"]
+            == recorded
+        )
     with pytest.raises(SystemExit):  # a radius must be > 0 m
         main(register_args(kitti_sample, tiny_checkpoint, tmp_path, **{"--reclassify": 1, "--reclassify_radius": "0"}))
 
@@ -287,14 +349,20 @@ def test_register_keeps_an_earlier_registration(kitti_sample, tiny_checkpoint, t
     err = capsys.readouterr().err
     assert "registration.json exists" in err and "--overwrite true" in err and "pose (" not in err
     assert first.read_text() == "earlier"
-    assert main(register_args(kitti_sample, tiny_checkpoint, tmp_path, **{"--image": other, "--overwrite": "true"})) == 0
+    assert (
+        main(register_args(kitti_sample, tiny_checkpoint, tmp_path, **{"--image": other, "--overwrite": "true"})) == 0
+    )
     assert json.loads(first.read_text())["image"] == str(other)
 
 
 def test_register_defaults_to_the_solver_the_checkpoint_validated_best(kitti_sample, tmp_path, capsys):
     cells = InverseProjectionSolver(dof="2d", num_inits=4, grid_cells=True, outside_residual="min")
     solvers = (InverseProjectionSolver(dof="2d", num_inits=4), cells, GridPnPSolver(iterations=50))
-    metrics = {"val/InverseProjection2D/success": 0.25, "val/InverseProjectionCells2D/success": 0.5, "val/GridPnPSolver/success": 0.125}
+    metrics = {
+        "val/InverseProjection2D/success": 0.25,
+        "val/InverseProjectionCells2D/success": 0.5,
+        "val/GridPnPSolver/success": 0.125,
+    }
     ckpt = save_tiny_checkpoint(tmp_path / "validated.ckpt", solvers, metrics)
     saved = torch.load(ckpt, weights_only=False)["deepi2p_solvers"]
     assert [e["name"] for e in saved] == ["InverseProjection2D", "InverseProjectionCells2D", "GridPnPSolver"]
@@ -325,7 +393,9 @@ def test_register_solver_named_on_the_command_line_gets_its_own_defaults(tiny_ch
     _, cfg, _, source = parse_arguments([*base, "--solver", "GridPnPSolver"])
     assert cfg.solver.class_path.endswith("GridPnPSolver") and source is None
     assert (cfg.solver.init_args.iterations, cfg.solver.init_args.min_points) == (500, 6)
-    _, cfg, _, _ = parse_arguments([*base, "--solver", '{"class_path": "GridPnPSolver", "init_args": {"iterations": 100}}'])
+    _, cfg, _, _ = parse_arguments(
+        [*base, "--solver", '{"class_path": "GridPnPSolver", "init_args": {"iterations": 100}}']
+    )
     assert (cfg.solver.init_args.iterations, cfg.solver.init_args.min_points) == (100, 6)
     # no class given: the checkpoint's (this one names none: the configs' robust solver), options on top
     _, cfg, checkpoint, source = parse_arguments([*base, "--solver.init_args.num_inits", "4"])
@@ -391,7 +461,9 @@ def test_register_in_a_lidar_map_with_near_and_heading(kitti_sample, tiny_checkp
     assert "no points within" in capsys.readouterr().err
 
 
-def test_register_pairs_reads_the_map_once_and_keeps_going(kitti_sample, tiny_checkpoint, tmp_path, capsys, monkeypatch):
+def test_register_pairs_reads_the_map_once_and_keeps_going(
+    kitti_sample, tiny_checkpoint, tmp_path, capsys, monkeypatch
+):
     import deepi2p.datasets.single as single
 
     M = write_map(kitti_sample, tmp_path / "map.npy", 30.0)
@@ -430,10 +502,16 @@ def test_register_pairs_reads_the_map_once_and_keeps_going(kitti_sample, tiny_ch
     assert "registrations.csv exists" in capsys.readouterr().err
     (tmp_path / "bad.csv").write_text("image,points,near_x\nx.png,map.npy,3\n")
     (tmp_path / "nohead.csv").write_text("x.png,map.npy\n")
-    for name, message in (("bad.csv", "bad.csv, line 2: near_x, near_y and near_z go together"), ("nohead.csv", "'image' column")):
+    for name, message in (
+        ("bad.csv", "bad.csv, line 2: near_x, near_y and near_z go together"),
+        ("nohead.csv", "'image' column"),
+    ):
         assert main(args + ["--pairs", str(tmp_path / name), "--output", str(tmp_path / name)]) == 2
         assert message in capsys.readouterr().err
-    assert main(args + ["--pairs", str(tmp_path / "pairs.csv"), "--image", "x.png", "--output", str(tmp_path / "both")]) == 2
+    assert (
+        main(args + ["--pairs", str(tmp_path / "pairs.csv"), "--image", "x.png", "--output", str(tmp_path / "both")])
+        == 2
+    )
     assert "not both or neither" in capsys.readouterr().err
 
 
@@ -505,7 +583,9 @@ def test_the_default_virtual_scan_is_the_hdl64e_of_kitti(kitti_sample):
     # columns become 1024); evenly spaced rows over the same span would merge the upper block's beams
     # and lose the far points they see (its 90th percentile of range: 30.1 m -> 24.2 m for frame 4)
     for frame in (2, 4, 6):
-        points = read_velodyne(kitti_sample / "sequences" / "00" / "velodyne" / f"{frame:06d}.bin")[:, :3].astype(np.float64)
+        points = read_velodyne(kitti_sample / "sequences" / "00" / "velodyne" / f"{frame:06d}.bin")[:, :3].astype(
+            np.float64
+        )
         horizontal = np.hypot(points[:, 0], points[:, 1])
         for pattern, tolerance in ((scan, 0.12), (VirtualScan.uniform(64, 2.0, -24.8), None)):
             kept = horizontal[pattern.select(points @ LIDAR_TO_CAMERA_AXES.T)]
@@ -522,15 +602,20 @@ def test_a_map_sample_takes_the_virtual_scan_in_either_cloud_axes(kitti_sample, 
 
     K = np.array([[100.0, 0, 128], [0, 100.0, 32], [0, 0, 1]])
     image = kitti_sample / "sequences" / "00" / "image_2" / "000000.png"
-    settings = dict(preprocessing=Preprocessing(num_points=2048, image_size=(64, 256), image_scale=0.25, num_nodes1=16, num_nodes2=8,
-                                                max_range=60.0))  # fmt: skip
+    settings = dict(
+        preprocessing=Preprocessing(
+            num_points=2048, image_size=(64, 256), image_scale=0.25, num_nodes1=16, num_nodes2=8, max_range=60.0
+        )
+    )
     near = np.array([1000.0, 2000.0, 30.0])  # the sensor in a map's frame (lidar axes: z up)
     kept = {}
     for axes in ("camera", "lidar"):
         cloud = ground_and_walls(camera_axes=axes == "camera")
         shift = near if axes == "lidar" else near[[1, 2, 0]] * [1, -1, 1]
         cloud[:, :3] += shift
-        pair = SinglePair(image, tmp_path / "map.npy", K, axes, near=shift, cloud=cloud, virtual_scan=VirtualScan(), **settings)
+        pair = SinglePair(
+            image, tmp_path / "map.npy", K, axes, near=shift, cloud=cloud, virtual_scan=VirtualScan(), **settings
+        )
         kept[axes] = np.sort(pair.local_cloud()[:, 3])
         assert len(pair.local_cloud()) < pair.cropped_points / 20
         plain = SinglePair(image, tmp_path / "map.npy", K, axes, near=shift, cloud=cloud, **settings)
@@ -553,15 +638,26 @@ def test_register_virtually_scans_a_map_by_default(kitti_sample, tiny_checkpoint
     assert 0.25 * report["virtual_scan"]["of"] < report["virtual_scan"]["points"] < 0.6 * report["virtual_scan"]["of"]
     assert report["virtual_scan"]["of"] == len(np.load(tmp_path / "map.npy")) - 5000
     # --virtual_scan false: the map's points as they are; no --near (the car's own scan): none either
-    assert main(register_args(kitti_sample, tiny_checkpoint, tmp_path / "b", **{"--points": tmp_path / "map.npy"}) + near
-                + ["--virtual_scan", "false"]) == 0  # fmt: skip
+    assert (
+        main(
+            register_args(kitti_sample, tiny_checkpoint, tmp_path / "b", **{"--points": tmp_path / "map.npy"})
+            + near
+            + ["--virtual_scan", "false"]
+        )
+        == 0
+    )
     assert json.loads((tmp_path / "b" / "reg" / "registration.json").read_text())["virtual_scan"] is None
     assert main(register_args(kitti_sample, tiny_checkpoint, tmp_path / "c")) == 0
     assert "virtual scan" not in capsys.readouterr().out
     assert json.loads((tmp_path / "c" / "reg" / "registration.json").read_text())["virtual_scan"] is None
     # a pattern that cannot be is named before the model runs
-    assert main(args + near + ["--scan_elevation", "2", "-24.8", "--scan_beams", "1", "--output", str(tmp_path / "d")]) == 2
-    assert "--scan_elevation / --scan_beams / --scan_columns: a virtual scan needs beams >= 2" in capsys.readouterr().err
+    assert (
+        main(args + near + ["--scan_elevation", "2", "-24.8", "--scan_beams", "1", "--output", str(tmp_path / "d")])
+        == 2
+    )
+    assert (
+        "--scan_elevation / --scan_beams / --scan_columns: a virtual scan needs beams >= 2" in capsys.readouterr().err
+    )
     # a model trained on Oxford's accumulated (map-like) clouds gets no virtual scan unless asked
     oxford = {"datamodule_hyper_parameters": {"_class_path": "deepi2p.datasets.OxfordDataModule"}}
     kitti = {"datamodule_hyper_parameters": {"_class_path": "deepi2p.datasets.KittiDataModule"}}
@@ -576,7 +672,11 @@ def test_a_map_sample_is_the_scan_sample_and_poses_map_back(kitti_sample, tmp_pa
     sequence = kitti_sample / "sequences" / "00"
     K = read_calib(sequence / "calib.txt")["P2"][:, :3]
     M = write_map(kitti_sample, tmp_path / "map.npy", -75.0)
-    settings = dict(preprocessing=Preprocessing(num_points=2048, image_size=(64, 256), image_scale=0.25, num_nodes1=16, num_nodes2=8))
+    settings = dict(
+        preprocessing=Preprocessing(
+            num_points=2048, image_size=(64, 256), image_scale=0.25, num_nodes1=16, num_nodes2=8
+        )
+    )
     image = sequence / "image_2" / "000000.png"
     from_scan = SinglePair(image, sequence / "velodyne" / "000000.bin", K, **settings)
     from_map = SinglePair(image, tmp_path / "map.npy", K, near=M[:3, 3], heading=-75.0, **settings)
@@ -612,9 +712,16 @@ def test_register_preprocesses_as_in_training(kitti_sample, tiny_checkpoint, tmp
     checkpoint = torch.load(tiny_checkpoint, map_location="cpu", weights_only=False)
     checkpoint["datamodule_hyper_parameters"] = {
         "_class_path": "deepi2p.datasets.SyntheticDataModule",
-        "preprocessing": {"num_points": 1536, "image_size": [64, 256], "crop_top": 40, "image_scale": 0.25, "max_range": 60.0,
-                          "num_nodes1": 32, "num_nodes2": 16},
-    }  # fmt: skip
+        "preprocessing": {
+            "num_points": 1536,
+            "image_size": [64, 256],
+            "crop_top": 40,
+            "image_scale": 0.25,
+            "max_range": 60.0,
+            "num_nodes1": 32,
+            "num_nodes2": 16,
+        },
+    }
     ckpt = tmp_path / "trained.ckpt"
     torch.save(checkpoint, ckpt)
     args = register_args(kitti_sample, ckpt, tmp_path)
@@ -624,8 +731,16 @@ def test_register_preprocesses_as_in_training(kitti_sample, tiny_checkpoint, tmp
     out = capsys.readouterr().out
     assert "the checkpoint's SyntheticDataModule settings; given: max_range" in out
     used = json.loads((tmp_path / "reg" / "registration.json").read_text())["preprocessing"]
-    assert used == {"crop_top": 40, "crop_bottom": 0, "image_scale": 0.25, "num_points": 1536, "max_range": 70.0,
-                    "num_nodes1": 32, "num_nodes2": 16, "voxel_size": 0.0}  # fmt: skip
+    assert used == {
+        "crop_top": 40,
+        "crop_bottom": 0,
+        "image_scale": 0.25,
+        "num_points": 1536,
+        "max_range": 70.0,
+        "num_nodes1": 32,
+        "num_nodes2": 16,
+        "voxel_size": 0.0,
+    }
 
 
 def test_training_preprocessing_falls_back_to_the_datasets_defaults():
@@ -633,20 +748,39 @@ def test_training_preprocessing_falls_back_to_the_datasets_defaults():
 
     kitti, source = training_preprocessing({"state_dict": {}})
     assert "KITTI's defaults" in source
-    assert (kitti.crop_top, kitti.crop_bottom, kitti.image_scale, kitti.num_points, kitti.max_range, kitti.num_nodes1,
-            kitti.num_nodes2, kitti.voxel_size) == (50, 0, 0.5, 20480, 80.0, 128, 64, 0.0)  # fmt: skip
+    assert (
+        kitti.crop_top,
+        kitti.crop_bottom,
+        kitti.image_scale,
+        kitti.num_points,
+        kitti.max_range,
+        kitti.num_nodes1,
+        kitti.num_nodes2,
+        kitti.voxel_size,
+    ) == (50, 0, 0.5, 20480, 80.0, 128, 64, 0.0)
     # settings an Oxford checkpoint does not name are Oxford's (no top crop, 160 rows of ego car)
     saved = {"_class_path": "deepi2p.datasets.OxfordDataModule", "preprocessing": {"num_points": 4096}}
     oxford, _ = training_preprocessing({"datamodule_hyper_parameters": saved})
-    assert (oxford.crop_top, oxford.crop_bottom, oxford.image_scale, oxford.num_points, oxford.max_range) == (0, 160, 0.5, 4096, 50.0)
+    assert (oxford.crop_top, oxford.crop_bottom, oxford.image_scale, oxford.num_points, oxford.max_range) == (
+        0,
+        160,
+        0.5,
+        4096,
+        50.0,
+    )
     # Oxford's clouds are voxel-gridded in training: register must do the same
     assert oxford.voxel_size == 0.2
     # a checkpoint whose DataModule took each setting as its own argument
-    flat, _ = training_preprocessing({"datamodule_hyper_parameters": {"_class_path": "deepi2p.datasets.KittiDataModule", "num_points": 1536}})
+    flat, _ = training_preprocessing(
+        {"datamodule_hyper_parameters": {"_class_path": "deepi2p.datasets.KittiDataModule", "num_points": 1536}}
+    )
     assert flat.num_points == 1536 and flat.crop_top == 50
 
 
-@pytest.mark.parametrize("case", ["missing image", "corrupt image", "calib without P2", "bad points", "missing ckpt", "corrupt ckpt", "other ckpt"])
+@pytest.mark.parametrize(
+    "case",
+    ["missing image", "corrupt image", "calib without P2", "bad points", "missing ckpt", "corrupt ckpt", "other ckpt"],
+)
 def test_register_bad_input(kitti_sample, tiny_checkpoint, tmp_path, capsys, case):
     bad = tmp_path / "bad"
     bad.mkdir()
@@ -691,14 +825,21 @@ def test_synth_and_prepare_oxford_usage_errors(tmp_path, capsys):
 
 # --- fuzzing -------------------------------------------------------------------
 
+
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(data=st.binary(max_size=400), kind=st.sampled_from(["velodyne", "calib", "poses", "image", "ply", "npy"]))
 def test_parsers_raise_only_dataset_errors_on_random_bytes(tmp_path, data, kind):
     suffix = {"velodyne": ".bin", "calib": ".txt", "poses": ".txt", "image": ".png", "ply": ".ply", "npy": ".npy"}[kind]
     path = tmp_path / f"fuzz{suffix}"
     path.write_bytes((b"ply\n" + data) if kind == "ply" else data)
-    reader = {"velodyne": read_velodyne, "calib": read_calib, "poses": read_poses,
-              "image": lambda p: read_image(Path(p)), "ply": read_points, "npy": read_points}[kind]
+    reader = {
+        "velodyne": read_velodyne,
+        "calib": read_calib,
+        "poses": read_poses,
+        "image": lambda p: read_image(Path(p)),
+        "ply": read_points,
+        "npy": read_points,
+    }[kind]
     try:
         reader(path)
     except DatasetError as error:
@@ -722,7 +863,10 @@ def test_solvers_never_crash_or_return_nan(seed, n, inside_rate, nan, dof):
     K = torch.tensor([[100.0, 0, 128], [0, 100, 32], [0, 0, 1]]).expand(2, 3, 3)
     grid = torch.where(labels, torch.randint(0, 16, (2, n), generator=g), torch.full((2, n), -1))
     for solver, given_labels in (
-        (InverseProjectionSolver(dof=dof, num_inits=4, schedule=SolverSchedule(coarse_iterations=3, iterations=3)), labels),
+        (
+            InverseProjectionSolver(dof=dof, num_inits=4, schedule=SolverSchedule(coarse_iterations=3, iterations=3)),
+            labels,
+        ),
         (GridPnPSolver(iterations=20), grid),
     ):
         result = solver(points, given_labels, K, (64, 256))
@@ -735,15 +879,30 @@ def test_solvers_never_crash_or_return_nan(seed, n, inside_rate, nan, dof):
 
 # --- interrupted runs, processes, reproducibility -------------------------------
 
+
 def fit_config(tmp_path: Path, world: Path, every_n_steps: int, max_steps: int, batch_size: int = 2) -> Path:
     config = yaml.safe_load(yaml.safe_dump(SYNTHETIC))
-    config["trainer"].update(max_steps=max_steps, max_epochs=-1, limit_val_batches=1, val_check_interval=1000,
-                             check_val_every_n_epoch=None, enable_progress_bar=False, log_every_n_steps=1)
-    config["trainer"]["logger"] = [{"class_path": "lightning.pytorch.loggers.CSVLogger",
-                                    "init_args": {"save_dir": str(tmp_path / "runs"), "name": "csv"}}]
-    config["trainer"]["callbacks"] = [{"class_path": "deepi2p.callbacks.ModelCheckpoint",
-                                       "init_args": {"every_n_train_steps": every_n_steps, "save_last": True,
-                                                     "filename": "step-{step}"}}]
+    config["trainer"].update(
+        max_steps=max_steps,
+        max_epochs=-1,
+        limit_val_batches=1,
+        val_check_interval=1000,
+        check_val_every_n_epoch=None,
+        enable_progress_bar=False,
+        log_every_n_steps=1,
+    )
+    config["trainer"]["logger"] = [
+        {
+            "class_path": "lightning.pytorch.loggers.CSVLogger",
+            "init_args": {"save_dir": str(tmp_path / "runs"), "name": "csv"},
+        }
+    ]
+    config["trainer"]["callbacks"] = [
+        {
+            "class_path": "deepi2p.callbacks.ModelCheckpoint",
+            "init_args": {"every_n_train_steps": every_n_steps, "save_last": True, "filename": "step-{step}"},
+        }
+    ]
     config["data"]["init_args"].update(root=str(world), num_sequences=3, batch_size=batch_size, num_workers=0)
     config["data"]["init_args"]["preprocessing"]["num_points"] = 1024
     path = tmp_path / "fit.yaml"
@@ -753,8 +912,15 @@ def fit_config(tmp_path: Path, world: Path, every_n_steps: int, max_steps: int, 
 
 def run_cli(args: list[str], cwd: Path, **kwargs) -> subprocess.Popen:
     env = {**os.environ, "WANDB_MODE": "disabled", "PYTHONUNBUFFERED": "1"}
-    return subprocess.Popen([sys.executable, "-m", "deepi2p.cli", *args], cwd=cwd, env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, **kwargs)
+    return subprocess.Popen(
+        [sys.executable, "-m", "deepi2p.cli", *args],
+        cwd=cwd,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        **kwargs,
+    )
 
 
 @pytest.mark.slow
@@ -773,11 +939,15 @@ def test_killed_run_resumes_from_last_losing_at_most_one_interval(tiny_world, tm
     process.wait(timeout=60)
     saved = torch.load(checkpoints / "last.ckpt", map_location="cpu", weights_only=False)["global_step"]
     assert saved >= 4
-    resumed = run_cli(["fit", "--config", str(config), "--ckpt_path", "last", "--trainer.max_steps", str(saved + 2)], tmp_path)
+    resumed = run_cli(
+        ["fit", "--config", str(config), "--ckpt_path", "last", "--trainer.max_steps", str(saved + 2)], tmp_path
+    )
     output, _ = resumed.communicate(timeout=240)
     assert resumed.returncode == 0, output
     assert "resuming from" in output
-    final = torch.load(tmp_path / "runs" / "csv" / "version_1" / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=False)
+    final = torch.load(
+        tmp_path / "runs" / "csv" / "version_1" / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=False
+    )
     assert final["global_step"] == saved + 2
     log = (tmp_path / "runs" / "csv" / "version_1" / "metrics.csv").read_text().splitlines()
     first_step = int(log[1].split(",")[1])
@@ -807,8 +977,14 @@ def test_fast_dev_run_leaves_an_earlier_last_checkpoint_alone(tmp_path):
 
     def fit(**trainer_args):
         callback = ModelCheckpoint(dirpath=tmp_path, every_n_train_steps=2, save_last=True, filename="step-{step}")
-        trainer = lightning.Trainer(callbacks=[callback], logger=False, enable_progress_bar=False,
-                                    enable_model_summary=False, accelerator="cpu", **trainer_args)
+        trainer = lightning.Trainer(
+            callbacks=[callback],
+            logger=False,
+            enable_progress_bar=False,
+            enable_model_summary=False,
+            accelerator="cpu",
+            **trainer_args,
+        )
         trainer.fit(BoringModel())
 
     fit(max_steps=3)
@@ -836,7 +1012,9 @@ def test_killed_and_resumed_run_ends_with_the_weights_of_an_uninterrupted_run(ti
     whole, killed = tmp_path / "whole", tmp_path / "killed"
     for folder in (whole, killed):
         folder.mkdir()
-    process = run_cli(["fit", "--config", str(fit_config(whole, tiny_world, every_n_steps=epoch, max_steps=steps))], whole)
+    process = run_cli(
+        ["fit", "--config", str(fit_config(whole, tiny_world, every_n_steps=epoch, max_steps=steps))], whole
+    )
     output, _ = process.communicate(timeout=300)
     assert process.returncode == 0, output
     config = fit_config(killed, tiny_world, every_n_steps=epoch, max_steps=1000)
@@ -844,7 +1022,9 @@ def test_killed_and_resumed_run_ends_with_the_weights_of_an_uninterrupted_run(ti
     checkpoints = killed / "runs" / "csv" / "version_0" / "checkpoints"
     deadline = time.time() + 240
     # last.ckpt follows the step file: once both exist, last holds step 3 or 6
-    while time.time() < deadline and not (list(checkpoints.glob(f"step-step={epoch}*.ckpt")) and (checkpoints / "last.ckpt").exists()):
+    while time.time() < deadline and not (
+        list(checkpoints.glob(f"step-step={epoch}*.ckpt")) and (checkpoints / "last.ckpt").exists()
+    ):
         assert process.poll() is None, process.stdout.read()
         time.sleep(0.05)
     time.sleep(0.2)
@@ -852,20 +1032,29 @@ def test_killed_and_resumed_run_ends_with_the_weights_of_an_uninterrupted_run(ti
     process.wait(timeout=60)
     saved = torch.load(checkpoints / "last.ckpt", map_location="cpu", weights_only=False)["global_step"]
     assert saved in (epoch, 2 * epoch)
-    resumed = run_cli(["fit", "--config", str(config), "--ckpt_path", "last", "--trainer.max_steps", str(steps)], killed)
+    resumed = run_cli(
+        ["fit", "--config", str(config), "--ckpt_path", "last", "--trainer.max_steps", str(steps)], killed
+    )
     output, _ = resumed.communicate(timeout=300)
     assert resumed.returncode == 0, output
 
     def final(folder: Path) -> dict:
         # the newest last.ckpt: the resumed run writes its own version folder
-        return torch.load(max((folder / "runs").rglob("last.ckpt"), key=lambda p: p.stat().st_mtime), map_location="cpu", weights_only=False)
+        return torch.load(
+            max((folder / "runs").rglob("last.ckpt"), key=lambda p: p.stat().st_mtime),
+            map_location="cpu",
+            weights_only=False,
+        )
 
     a, b = final(whole), final(killed)
     assert a["global_step"] == b["global_step"] == steps
     assert a["state_dict"].keys() == b["state_dict"].keys()
     differ = [k for k in a["state_dict"] if not torch.equal(a["state_dict"][k], b["state_dict"][k])]
     assert not differ, differ
-    moments = [(s["exp_avg"], t["exp_avg"]) for s, t in zip(a["optimizer_states"][0]["state"].values(), b["optimizer_states"][0]["state"].values())]
+    moments = [
+        (s["exp_avg"], t["exp_avg"])
+        for s, t in zip(a["optimizer_states"][0]["state"].values(), b["optimizer_states"][0]["state"].values())
+    ]
     assert all(torch.equal(s, t) for s, t in moments)
 
 
@@ -887,9 +1076,22 @@ def test_two_process_ddp_validation_equals_one_process(tmp_path):
     # re-classification pass carries such a difference into the pose.
     # validate --ckpt_path takes the model's arguments from the checkpoint over
     # the command line (LightningCLI): solving every batch is set at training
-    process = run_cli(["fit", "--config", str(fit_config(train, world, every_n_steps=1000, max_steps=80)),
-                       "--trainer.limit_val_batches", "0", "--model.init_args.max_solve_batches", "null",
-                       "--model.init_args.schedule.lr", "0.005", "--trainer.precision", "32-true"], train)  # fmt: skip
+    process = run_cli(
+        [
+            "fit",
+            "--config",
+            str(fit_config(train, world, every_n_steps=1000, max_steps=80)),
+            "--trainer.limit_val_batches",
+            "0",
+            "--model.init_args.max_solve_batches",
+            "null",
+            "--model.init_args.schedule.lr",
+            "0.005",
+            "--trainer.precision",
+            "32-true",
+        ],
+        train,
+    )
     output, _ = process.communicate(timeout=300)
     assert process.returncode == 0, output
     (checkpoint,) = (train / "runs").rglob("last.ckpt")
@@ -898,9 +1100,23 @@ def test_two_process_ddp_validation_equals_one_process(tmp_path):
         folder = tmp_path / f"devices{devices}"
         folder.mkdir()
         config = fit_config(folder, world, every_n_steps=1000, max_steps=0, batch_size=1)
-        args = ["validate", "--config", str(config), "--ckpt_path", str(checkpoint), "--trainer.accelerator", "cpu",
-                "--trainer.devices", str(devices), "--trainer.strategy", "ddp" if devices > 1 else "auto",
-                "--trainer.limit_val_batches", "1.0", "--trainer.precision", "32-true"]  # fmt: skip
+        args = [
+            "validate",
+            "--config",
+            str(config),
+            "--ckpt_path",
+            str(checkpoint),
+            "--trainer.accelerator",
+            "cpu",
+            "--trainer.devices",
+            str(devices),
+            "--trainer.strategy",
+            "ddp" if devices > 1 else "auto",
+            "--trainer.limit_val_batches",
+            "1.0",
+            "--trainer.precision",
+            "32-true",
+        ]
         process = run_cli(args, folder)
         output, _ = process.communicate(timeout=300)
         assert process.returncode == 0, output
@@ -911,8 +1127,11 @@ def test_two_process_ddp_validation_equals_one_process(tmp_path):
     assert keys == set(results[2])
     # the labels are the model's: some points inside, not all
     assert 0 < results[1]["val/frustum_iou"] < 1
-    differ = {key: (results[1][key], results[2][key]) for key in sorted(keys)
-              if results[2][key] != pytest.approx(results[1][key], rel=1e-5, abs=1e-6)}
+    differ = {
+        key: (results[1][key], results[2][key])
+        for key in sorted(keys)
+        if results[2][key] != pytest.approx(results[1][key], rel=1e-5, abs=1e-6)
+    }
     assert not differ, differ
 
 
@@ -931,10 +1150,30 @@ def test_same_seed_same_metrics_and_evaluate_is_deterministic(tiny_world, tmp_pa
     outputs = []
     for name in ("e1", "e2"):
         out = tmp_path / name
-        assert main(["evaluate", "--config", str(REPO / "configs" / "synthetic.yaml"), "--oracle", "true",
-                     "--label_noise", "0.05", "--data.init_args.root", str(tiny_world), "--data.init_args.num_sequences", "3",
-                     "--data.init_args.num_workers", "0",
-                     "--data.init_args.preprocessing.num_points", "2048", "--output", str(out)]) == 0
+        assert (
+            main(
+                [
+                    "evaluate",
+                    "--config",
+                    str(REPO / "configs" / "synthetic.yaml"),
+                    "--oracle",
+                    "true",
+                    "--label_noise",
+                    "0.05",
+                    "--data.init_args.root",
+                    str(tiny_world),
+                    "--data.init_args.num_sequences",
+                    "3",
+                    "--data.init_args.num_workers",
+                    "0",
+                    "--data.init_args.preprocessing.num_points",
+                    "2048",
+                    "--output",
+                    str(out),
+                ]
+            )
+            == 0
+        )
         metrics = json.loads((out / "metrics.json").read_text())
         outputs.append({k: v for k, v in metrics["solvers"].items()})
         for entry in outputs[-1].values():
@@ -952,7 +1191,14 @@ def test_prediction_writer_ranks_write_beside_each_other_but_not_over_an_earlier
     for trainer in ranks:
         # rank 1 starts after rank 0 has written: its own files only are checked
         writer.on_predict_start(trainer, None)
-        writer.write_on_batch_end(trainer, None, {"frustum_prob": torch.rand(1, 4)}, None, {"points": torch.rand(1, 4, 3), "sequence": ["00"]}, 0)
+        writer.write_on_batch_end(
+            trainer,
+            None,
+            {"frustum_prob": torch.rand(1, 4)},
+            None,
+            {"points": torch.rand(1, 4, 3), "sequence": ["00"]},
+            0,
+        )
     assert sorted(p.name for p in tmp_path.iterdir()) == ["batch_00000_rank_0.pt", "batch_00000_rank_1.pt"]
     saved = torch.load(tmp_path / "batch_00000_rank_1.pt", weights_only=False)
     assert saved["points"].shape == (1, 4, 3) and saved["sequence"] == ["00"]

@@ -25,7 +25,9 @@ def test_report_renders_two_runs(tmp_path):
     _write_run(tmp_path / "attention", [0.1, 0.4, 0.7])
     _write_run(tmp_path / "no_attention", [0.1, 0.2, 0.3])
     (tmp_path / "no_attention" / "metrics.json").write_text(
-        json.dumps({"solvers": {"InverseProjectionSolver": {"success_rate": 0.25, "rte_mean": 3.5}}, "frustum_accuracy": 0.9})
+        json.dumps(
+            {"solvers": {"InverseProjectionSolver": {"success_rate": 0.25, "rte_mean": 3.5}}, "frustum_accuracy": 0.9}
+        )
     )
     out = tmp_path / "report"
     assert report.main([str(tmp_path / "attention"), str(tmp_path / "no_attention"), "--output", str(out)]) == 0
@@ -69,7 +71,9 @@ def test_figures_are_written(tmp_path):
     for path in (
         classification_figure(image, points, G, K, label, pred, tmp_path / "cls.png"),
         projection_figure(image, points, G, K, tmp_path / "proj.png"),
-        error_histograms({"a": {"rte": np.array([0.1, 1.0, math.inf]), "rre": np.array([1.0, 2.0, 90.0])}}, tmp_path / "hist.png"),
+        error_histograms(
+            {"a": {"rte": np.array([0.1, 1.0, math.inf]), "rre": np.array([1.0, 2.0, 90.0])}}, tmp_path / "hist.png"
+        ),
     ):
         assert path.stat().st_size > 1000
     assert not list(tmp_path.glob(".*tmp*"))
@@ -81,13 +85,20 @@ def test_iterations_figure_is_written(tmp_path):
     K = torch.tensor([[200.0, 0.0, 128.0], [0.0, 200.0, 32.0], [0.0, 0.0, 1.0]])
     G = yaw_translation_pose(torch.tensor(0.3), torch.tensor([1.0, 0.0, -2.0]))
     label = frustum_labels(points, G, K, (64, 256))
-    paper = InverseProjectionSolver(num_inits=8, schedule=SolverSchedule(coarse_iterations=5, iterations=5), **PAPER_COST)
+    paper = InverseProjectionSolver(
+        num_inits=8, schedule=SolverSchedule(coarse_iterations=5, iterations=5), **PAPER_COST
+    )
     trace = paper.trace(points, label, K, (64, 256))
     with_truth = iterations_figure(trace, points, label, G, tmp_path / "it.png")
     without = iterations_figure(trace, points, label, None, tmp_path / "it_nogt.png")
     assert with_truth.stat().st_size > 1000 and without.stat().st_size > 1000
     # a dead-zone stage off the chosen path (clean labels: the exact pose wins)
-    robust = InverseProjectionSolver(num_inits=8, schedule=SolverSchedule(coarse_iterations=5, iterations=5), selection="consensus", boundary_margin=2.0)
+    robust = InverseProjectionSolver(
+        num_inits=8,
+        schedule=SolverSchedule(coarse_iterations=5, iterations=5),
+        selection="consensus",
+        boundary_margin=2.0,
+    )
     trace = robust.trace(points, label, K, (64, 256))
     assert trace.stages[-1].chosen is None
     assert iterations_figure(trace, points, label, G, tmp_path / "it_robust.png").stat().st_size > 1000

@@ -112,8 +112,9 @@ def test_metric_residuals_are_distances_to_the_side_planes():
     right = torch.tensor([512.0 - 256.0, 360.0]) / math.hypot(256.0, 360.0)  # unit normal (x, z) of u = W
     x_on_plane = 10 * 256.0 / 360.0
     top = torch.tensor([360.0, 80.0]) / math.hypot(360.0, 80.0)  # unit normal (y, z) of v = 0, pointing inside
-    X = torch.tensor([[x_on_plane + right[1].item(), 0.0, 10.0 - right[0].item()],
-                      [0.0, -10 * 80 / 360 + 0.5 / top[0].item(), 10.0]])  # fmt: skip
+    X = torch.tensor(
+        [[x_on_plane + right[1].item(), 0.0, 10.0 - right[0].item()], [0.0, -10 * 80 / 360 + 0.5 / top[0].item(), 10.0]]
+    )
     (r1, _), (r0, _) = frustum_residuals(X, K, SIZE, 1.0, 0.1, "min", metres=True)
     assert r1[0].item() == pytest.approx(1.0, rel=1e-4)
     assert r0[1].item() == pytest.approx(0.5, rel=1e-3)
@@ -122,12 +123,16 @@ def test_metric_residuals_are_distances_to_the_side_planes():
     assert p1[0].item() > 20 and p0[1].item() > 10
 
 
-@pytest.mark.parametrize("metres, outside, margin", [(False, "sum", 0.0), (False, "min", 0.0), (True, "sum", 0.0),
-                                                    (True, "min", 0.0), (True, "min", 0.5)])  # fmt: skip
+@pytest.mark.parametrize(
+    "metres, outside, margin",
+    [(False, "sum", 0.0), (False, "min", 0.0), (True, "sum", 0.0), (True, "min", 0.0), (True, "min", 0.5)],
+)
 def test_residual_gradients_match_finite_differences(metres, outside, margin):
     K = torch.tensor([[360.0, 0.0, 256.0], [0.0, 360.0, 80.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
     g = torch.Generator().manual_seed(0)
-    X = (torch.rand(300, 3, generator=g, dtype=torch.float64) - 0.5) * 20 + torch.tensor([0.0, 0.0, 8.0], dtype=torch.float64)
+    X = (torch.rand(300, 3, generator=g, dtype=torch.float64) - 0.5) * 20 + torch.tensor(
+        [0.0, 0.0, 8.0], dtype=torch.float64
+    )
 
     def residuals(X, grad=False):
         alpha = 1.0 if metres else 10.0
@@ -188,7 +193,9 @@ def test_boundary_margin_trace_has_the_dead_zone_stage():
     # clean labels: the exact pose wins and the dead-zone stage is off the path
     clean = solver.trace(points[0], labels[0], K[0], SIZE)
     assert clean.stages[-1].chosen is None
-    assert torch.allclose(clean.stages[-2].poses[-1, clean.stages[-2].chosen].to(clean.result.pose.dtype), clean.result.pose)
+    assert torch.allclose(
+        clean.stages[-2].poses[-1, clean.stages[-2].chosen].to(clean.result.pose.dtype), clean.result.pose
+    )
 
 
 def test_coarse_outside_residual_is_the_subsample_problems():
@@ -197,7 +204,12 @@ def test_coarse_outside_residual_is_the_subsample_problems():
     sub, _ = solver.starts(points, labels, K, SIZE, torch.Generator().manual_seed(0))
     full = solver._problem(points, labels, K, SIZE)
     assert sub.outside == "sum" and full.outside == "min"
-    assert InverseProjectionSolver(outside_residual="min", coarse_outside_residual=None).starts(points, labels, K, SIZE, torch.Generator())[0].outside == "min"
+    assert (
+        InverseProjectionSolver(outside_residual="min", coarse_outside_residual=None)
+        .starts(points, labels, K, SIZE, torch.Generator())[0]
+        .outside
+        == "min"
+    )
     with pytest.raises(ValueError, match="coarse_outside_residual"):
         InverseProjectionSolver(coarse_outside_residual="max")
 
@@ -207,14 +219,30 @@ def test_the_solvers_defaults_are_the_robust_options_and_paper_cost_the_papers()
     # PAPER_COST is the paper's (Eq. 13-14, lowest cost, no dead zone)
     robust, paper = InverseProjectionSolver(), InverseProjectionSolver(**PAPER_COST)
     assert {name: getattr(robust, name) for name in ROBUST_OPTIONS} == ROBUST_OPTIONS
-    assert ROBUST_OPTIONS == {"outside_residual": "min", "coarse_outside_residual": "sum", "selection": "consensus", "boundary_margin": 2.0}
-    assert (paper.outside_residual, paper.coarse_outside_residual, paper.selection, paper.boundary_margin) == ("sum", None, "cost", 0.0)
+    assert ROBUST_OPTIONS == {
+        "outside_residual": "min",
+        "coarse_outside_residual": "sum",
+        "selection": "consensus",
+        "boundary_margin": 2.0,
+    }
+    assert (paper.outside_residual, paper.coarse_outside_residual, paper.selection, paper.boundary_margin) == (
+        "sum",
+        None,
+        "cost",
+        0.0,
+    )
     assert robust.name == paper.name == "InverseProjection2D"
     # the defaults add the dead-zone stage; the paper's solve has none
     points, _, K, labels = synthetic_scene(1, n=1024, seed=9)
     quick = SolverSchedule(coarse_iterations=2, iterations=2, boundary_iterations=2)
-    stages = [len(InverseProjectionSolver(num_inits=4, schedule=quick, **options).trace(points[0], labels[0], K[0], SIZE).stages)
-              for options in ({}, PAPER_COST)]
+    stages = [
+        len(
+            InverseProjectionSolver(num_inits=4, schedule=quick, **options)
+            .trace(points[0], labels[0], K[0], SIZE)
+            .stages
+        )
+        for options in ({}, PAPER_COST)
+    ]
     assert stages[0] == stages[1] + 1
 
 
@@ -257,7 +285,9 @@ def test_grid_cells_recover_the_pose_under_noisy_cells():
     g = torch.Generator().manual_seed(0)
     # a classifier that gets the frustum right but a third of the cells wrong (a neighbour)
     wrong = (torch.rand(cells.shape, generator=g) < 0.33) & (cells >= 0)
-    noisy = torch.where(wrong, (cells + torch.where(torch.rand(cells.shape, generator=g) < 0.5, 1, -1)).clamp(0, 79), cells)
+    noisy = torch.where(
+        wrong, (cells + torch.where(torch.rand(cells.shape, generator=g) < 0.5, 1, -1)).clamp(0, 79), cells
+    )
     result = paper_solver(grid_cells=True, outside_residual="min", selection="consensus")(points, noisy, K, SIZE)
     assert success(result, G_gt).all()
 
@@ -298,7 +328,9 @@ def test_grid_cells_recover_the_pose_under_flips_and_shifted_cells():
     points, G_gt, K, labels = synthetic_scene(2, seed=14)
     g = torch.Generator().manual_seed(3)
     noisy = flip_random(labels, 0.05, g)
-    cells = shift_cells(grid_from_frustum(noisy, grid_labels(points, G_gt, K, SIZE), points, G_gt, K, SIZE), SIZE, 0.4, generator=g)
+    cells = shift_cells(
+        grid_from_frustum(noisy, grid_labels(points, G_gt, K, SIZE), points, G_gt, K, SIZE), SIZE, 0.4, generator=g
+    )
     result = paper_solver(grid_cells=True, outside_residual="min", selection="consensus")(points, cells, K, SIZE)
     assert success(result, G_gt).all()
 
@@ -314,7 +346,11 @@ def test_coherent_shift_moves_every_cell_of_an_item_the_same_way():
     assert len(set(directions)) > 1  # drawn per item
 
 
-@pytest.mark.parametrize("options", [PAPER_COST, {**PAPER_COST, "outside_residual": "min", "selection": "consensus"}], ids=["paper", "min-consensus"])
+@pytest.mark.parametrize(
+    "options",
+    [PAPER_COST, {**PAPER_COST, "outside_residual": "min", "selection": "consensus"}],
+    ids=["paper", "min-consensus"],
+)
 def test_grid_cells_in_3d_recover_a_tilted_camera_under_flips_and_shifted_cells(options):
     # the camera pitched 3 deg and rolled 2 deg: outside the 2D family, which
     # the 3D stage's six degrees of freedom must leave; "paper": the paper's cost on
@@ -325,7 +361,9 @@ def test_grid_cells_in_3d_recover_a_tilted_camera_under_flips_and_shifted_cells(
     labels = frustum_labels(points, G_gt, K, SIZE)
     g = torch.Generator().manual_seed(4)
     noisy = flip_random(labels, 0.05, g)
-    cells = shift_cells(grid_from_frustum(noisy, grid_labels(points, G_gt, K, SIZE), points, G_gt, K, SIZE), SIZE, 0.4, generator=g)
+    cells = shift_cells(
+        grid_from_frustum(noisy, grid_labels(points, G_gt, K, SIZE), points, G_gt, K, SIZE), SIZE, 0.4, generator=g
+    )
     options = {"grid_cells": True, **options}
     tilted = registration_errors(InverseProjectionSolver(dof="3d", **options)(points, cells, K, SIZE).pose, G_gt)
     level = registration_errors(InverseProjectionSolver(dof="2d", **options)(points, cells, K, SIZE).pose, G_gt)
@@ -346,11 +384,17 @@ def test_the_robust_default_keeps_its_published_real_kitti_numbers(kitti_sample)
     batches = [kitti_batch(kitti_sample, 8, seed=seed) for seed in range(4)]
     solver = InverseProjectionSolver()  # its defaults
     rates = {}
-    for name, noise in {"clean": {}, "random 5%": {"flip_rate": 0.05}, "boundary 2 m": {"boundary_distance": 2.0}}.items():
+    for name, noise in {
+        "clean": {},
+        "random 5%": {"flip_rate": 0.05},
+        "boundary 2 m": {"boundary_distance": 2.0},
+    }.items():
         generator = torch.Generator().manual_seed(0)
         ok = []
         for b in batches:
-            labels = corrupt_labels(b["frustum_label"], b["points"], b["G_gt"], b["K"], SIZE, generator=generator, **noise)
+            labels = corrupt_labels(
+                b["frustum_label"], b["points"], b["G_gt"], b["K"], SIZE, generator=generator, **noise
+            )
             ok.append(success(solver(b["points"], labels, b["K"], SIZE), b["G_gt"]))
         rates[name] = torch.cat(ok).float().mean().item()
     assert rates["clean"] == 1.0 and rates["random 5%"] >= 0.9 and rates["boundary 2 m"] >= 0.9, rates
@@ -383,11 +427,17 @@ def test_metric_residuals_are_the_distances_to_the_frustum_side_planes_with_skew
     assert r0.tolist() == [0.0, 0.0, 0.0, 0.0]
     # labelled outside but seen: the distance to the nearer plane of each axis, summed;
     # u = 200 and 300 lie either side of the middle (W / 2 = 256), u = 256 on it
-    seen = {(200.0, 30.0): ("left", "top"), (300.0, 130.0): ("right", "bottom"), (W / 2, H / 2): ("right", "bottom"),
-            (150.0, 65.0): ("left", "top")}
+    seen = {
+        (200.0, 30.0): ("left", "top"),
+        (300.0, 130.0): ("right", "bottom"),
+        (W / 2, H / 2): ("right", "bottom"),
+        (150.0, 65.0): ("left", "top"),
+    }
     X = torch.stack([_camera_point(u, v, 5.0) for u, v in seen])
     (_, _), (r0, _) = frustum_residuals(X, SKEW_K, SIZE, alpha=10.0, z_min=0.1, outside="sum", metres=True)
-    expected = torch.stack([_plane_distance(x, planes[a]) + _plane_distance(x, planes[b]) for x, (a, b) in zip(X, seen.values())])
+    expected = torch.stack(
+        [_plane_distance(x, planes[a]) + _plane_distance(x, planes[b]) for x, (a, b) in zip(X, seen.values())]
+    )
     assert torch.allclose(r0, expected, rtol=1e-6), (r0, expected)
 
 
@@ -452,9 +502,19 @@ def test_frustum_problem_defaults_to_the_papers_sum_and_reports_in_float64():
 def test_residual_gradients_match_finite_differences_with_skew():
     H, W = SIZE
     # inside-labelled points outside each border, outside-labelled points seen in the image
-    X = torch.stack([_camera_point(u, v, z) for u, v, z in (
-        (-30.0, 80.0, 7.0), (W + 40.0, 60.0, 4.0), (250.0, -20.0, 6.0), (220.0, H + 25.0, 5.0),
-        (200.0, 30.0, 5.0), (330.0, 120.0, 3.0))])  # fmt: skip
+    X = torch.stack(
+        [
+            _camera_point(u, v, z)
+            for u, v, z in (
+                (-30.0, 80.0, 7.0),
+                (W + 40.0, 60.0, 4.0),
+                (250.0, -20.0, 6.0),
+                (220.0, H + 25.0, 5.0),
+                (200.0, 30.0, 5.0),
+                (330.0, 120.0, 3.0),
+            )
+        ]
+    )
     for outside in ("sum", "min"):
         for metres in (False, True):
             (r1, c1), (r0, c0) = frustum_residuals(X, SKEW_K, SIZE, 10.0, 0.1, outside, metres=metres, grad=True)

@@ -63,7 +63,12 @@ def synthetic_scene(batch: int, n: int = 4096, seed: int = 0):
 def kitti_batch(root, count: int, seed: int = 0) -> dict:
     """``count`` test-split ``same_frame`` samples of the shared real sample, stacked."""
     dataset = KittiOdometry(
-        root, ["00"], split="test", pairing="same_frame", cameras=[2], preprocessing=Preprocessing(num_nodes1=0, num_nodes2=0),
+        root,
+        ["00"],
+        split="test",
+        pairing="same_frame",
+        cameras=[2],
+        preprocessing=Preprocessing(num_nodes1=0, num_nodes2=0),
         seed=seed,
     )
     samples = [dataset[i] for i in range(count)]
@@ -204,7 +209,9 @@ def test_an_items_pose_does_not_depend_on_its_batch(options):
 
 
 def test_the_settings_are_recorded_as_mappings_and_rebuilt():
-    solver = paper_solver(grid_cells=True, schedule=SolverSchedule(iterations=7), frustum_cost=FrustumCost(loss_scale=2.0))
+    solver = paper_solver(
+        grid_cells=True, schedule=SolverSchedule(iterations=7), frustum_cost=FrustumCost(loss_scale=2.0)
+    )
     init_args = solver.config["init_args"]
     # plain values, as a checkpoint keeps them and `deepi2p register` parses them
     assert init_args["schedule"] == asdict(SolverSchedule(iterations=7))
@@ -275,7 +282,12 @@ def test_grid_pnp_flags_a_camera_outside_the_cloud():
 def test_grid_pnp_keeps_the_reference_settings_and_fails_on_non_finite_points():
     # the reference code's RANSAC: 0.6 cells, 500 iterations, 0.99 confidence, at least 6 points, seed 0
     assert GridPnPSolver().config["init_args"] == {
-        "reprojection_threshold": 0.6, "iterations": 500, "confidence": 0.99, "min_points": 6, "seed": 0}
+        "reprojection_threshold": 0.6,
+        "iterations": 500,
+        "confidence": 0.99,
+        "min_points": 6,
+        "seed": 0,
+    }
     points, G_gt, K, _ = synthetic_scene(1, n=2048, seed=23)
     cells = grid_labels(points, G_gt, K, SIZE)
     inside = (cells[0] >= 0).nonzero()[:, 0]
@@ -311,7 +323,9 @@ def test_a_reclassification_pass_composes_where_it_succeeds_and_keeps_the_pose_w
     assert (solver.passes, solver.radius) == (1, 2.0)  # one pass within 2 m: register's and the configs' default
     points = torch.randn(2, 16, 3)
     relabelled = []
-    result = solver.solve({"points": points, "K": K_SYNTH.expand(2, 3, 3)}, {}, lambda moved: relabelled.append(moved) or {})
+    result = solver.solve(
+        {"points": points, "K": K_SYNTH.expand(2, 3, 3)}, {}, lambda moved: relabelled.append(moved) or {}
+    )
     assert inner.radii == [2.0]  # the pass searches near the first pose, not the whole range
     # the pass saw the cloud moved by the first pose (upright already: a yaw and a ground shift)
     assert torch.allclose(relabelled[0]["points"], transform_points(first_pose, points), atol=1e-5)
@@ -320,12 +334,17 @@ def test_a_reclassification_pass_composes_where_it_succeeds_and_keeps_the_pose_w
     assert torch.allclose(result.pose[1], second_pose[1] @ first_pose[1], atol=1e-5)
     assert result.cost.tolist() == [1.0, 6.0] and result.success.tolist() == [True, True]
     # a failed first solve and a failed pass: still failed
-    inner = ScriptedSolver(SolverResult(first_pose, torch.tensor([1.0, 2.0]), torch.tensor([False, False])),
-                           SolverResult(second_pose, torch.tensor([5.0, 6.0]), torch.tensor([False, False])))
+    inner = ScriptedSolver(
+        SolverResult(first_pose, torch.tensor([1.0, 2.0]), torch.tensor([False, False])),
+        SolverResult(second_pose, torch.tensor([5.0, 6.0]), torch.tensor([False, False])),
+    )
     assert not Reclassified(inner, 1, None).solve({"points": points}, {}, lambda moved: {}).success.any()
     assert inner.radii == []  # radius None: the full search
-    for bad, message in (({"passes": 0}, "passes must be >= 1"), ({"radius": 0.0}, "radius must be > 0"),
-                         ({"radius": 0.5}, None)):
+    for bad, message in (
+        ({"passes": 0}, "passes must be >= 1"),
+        ({"radius": 0.0}, "radius must be > 0"),
+        ({"radius": 0.5}, None),
+    ):
         if message is None:
             assert Reclassified(ScriptedSolver(), **bad).radius == 0.5
             continue

@@ -120,15 +120,24 @@ def test_sequences_of_one_seed_differ():
     assert not np.array_equal(a.image, b.image)
 
 
-@pytest.mark.parametrize(("kwargs", "option"), [
-    ({"frames": 0}, "--frames"), ({"frames": -3}, "--frames"), ({"sequences": 0}, "--sequences"),
-    ({"seed": -1}, "--seed"), ({"frames": 2.5}, "--frames"), ({"preview": 9}, "--preview"),
-    ({"config": SynthConfig(width=0)}, "--width"), ({"config": SynthConfig(height=0)}, "--height"),
-    ({"config": SynthConfig(beams=0)}, "--beams"), ({"config": SynthConfig(columns=-1)}, "--columns"),
-    ({"config": SynthConfig(max_range=0.0)}, "--max-range"),
-    ({"config": SynthConfig(density=Density(cars=1.5))}, "--car-density"),
-    ({"config": SynthConfig(layout="spiral")}, "--layout"),
-])
+@pytest.mark.parametrize(
+    ("kwargs", "option"),
+    [
+        ({"frames": 0}, "--frames"),
+        ({"frames": -3}, "--frames"),
+        ({"sequences": 0}, "--sequences"),
+        ({"seed": -1}, "--seed"),
+        ({"frames": 2.5}, "--frames"),
+        ({"preview": 9}, "--preview"),
+        ({"config": SynthConfig(width=0)}, "--width"),
+        ({"config": SynthConfig(height=0)}, "--height"),
+        ({"config": SynthConfig(beams=0)}, "--beams"),
+        ({"config": SynthConfig(columns=-1)}, "--columns"),
+        ({"config": SynthConfig(max_range=0.0)}, "--max-range"),
+        ({"config": SynthConfig(density=Density(cars=1.5))}, "--car-density"),
+        ({"config": SynthConfig(layout="spiral")}, "--layout"),
+    ],
+)
 def test_bad_arguments_name_the_option_and_write_nothing(tmp_path, kwargs, option):
     arguments = {"sequences": 1, "frames": 2, "seed": 0, **kwargs}
     with pytest.raises(ValueError, match=option):
@@ -136,11 +145,18 @@ def test_bad_arguments_name_the_option_and_write_nothing(tmp_path, kwargs, optio
     assert list(tmp_path.iterdir()) == []
 
 
-@pytest.mark.parametrize(("argv", "option"), [
-    (["--frames", "0"], "--frames"), (["--frames", "-1"], "--frames"), (["--width", "0"], "--width"),
-    (["--sequences", "0"], "--sequences"), (["--frames", "two"], "--frames"), (["--tree-density", "-0.1"], "--tree-density"),
-    (["--layout", "spiral"], "--layout"),
-])
+@pytest.mark.parametrize(
+    ("argv", "option"),
+    [
+        (["--frames", "0"], "--frames"),
+        (["--frames", "-1"], "--frames"),
+        (["--width", "0"], "--width"),
+        (["--sequences", "0"], "--sequences"),
+        (["--frames", "two"], "--frames"),
+        (["--tree-density", "-0.1"], "--tree-density"),
+        (["--layout", "spiral"], "--layout"),
+    ],
+)
 def test_cli_usage_errors_exit_2_with_a_message(tmp_path, capsys, argv, option):
     with pytest.raises(SystemExit) as exit_info:
         main(["--out", str(tmp_path / "out"), "--no-progress", *argv])
@@ -157,8 +173,32 @@ def test_cli_help_and_preview(tmp_path, capsys):
     help_text = capsys.readouterr().out
     assert "--columns" in help_text and "--layout {grid,winding}" in help_text
     out = tmp_path / "out"
-    assert main(["--out", str(out), "--sequences", "1", "--frames", "2", "--width", "160", "--height", "48",
-                 "--beams", "16", "--columns", "128", "--preview", "2", "--workers", "1", "--no-progress"]) == 0
+    assert (
+        main(
+            [
+                "--out",
+                str(out),
+                "--sequences",
+                "1",
+                "--frames",
+                "2",
+                "--width",
+                "160",
+                "--height",
+                "48",
+                "--beams",
+                "16",
+                "--columns",
+                "128",
+                "--preview",
+                "2",
+                "--workers",
+                "1",
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     previews = sorted(p.name for p in (out / "preview").iterdir())
     assert previews == ["00_000000.png", "00_000001.png"]
     overlay = cv2.imread(str(out / "preview" / previews[0]))
@@ -240,8 +280,12 @@ def test_ray_windows_lose_no_hit(monkeypatch, layout):
         rows, columns = rows_and_columns
         return np.tile([0, rows, 0, columns], (len(lo), 1)), np.arange(len(lo))
 
-    monkeypatch.setattr(render, "lidar_windows", lambda lo, *a: everywhere(lo, rows_and_columns=(config.beams, config.columns)))
-    monkeypatch.setattr(render, "camera_windows", lambda lo, *a: everywhere(lo, rows_and_columns=(config.height, config.width)))
+    monkeypatch.setattr(
+        render, "lidar_windows", lambda lo, *a: everywhere(lo, rows_and_columns=(config.beams, config.columns))
+    )
+    monkeypatch.setattr(
+        render, "camera_windows", lambda lo, *a: everywhere(lo, rows_and_columns=(config.height, config.width))
+    )
     for frame, index in zip(windowed, (0, 39)):
         brute = render_frame(world, index)
         assert np.array_equal(frame.pixel_ids, brute.pixel_ids) and np.array_equal(frame.point_ids, brute.point_ids)
@@ -301,19 +345,22 @@ def test_the_right_camera_sees_the_scene_from_kittis_baseline(kitti_world):
 def test_rendering_the_right_camera_leaves_the_scans_and_camera_2_the_same_bytes(tmp_path, realism):
     config = SynthConfig(width=160, height=48, beams=16, columns=128, realism=realism)
     left = generate(tmp_path / "left", sequences=1, frames=2, seed=3, config=config, progress=False, depth=True)
-    both = generate(tmp_path / "both", sequences=1, frames=2, seed=3, config=config, progress=False, depth=True,
-                    cameras=(2, 3))
+    both = generate(
+        tmp_path / "both", sequences=1, frames=2, seed=3, config=config, progress=False, depth=True, cameras=(2, 3)
+    )
     left_files, both_files = _files(left), _files(both)
-    assert {k: v for k, v in both_files.items() if k != "synth.json"}.items() >= \
-        {k: v for k, v in left_files.items() if k != "synth.json"}.items()
+    assert {k: v for k, v in both_files.items() if k != "synth.json"}.items() >= {
+        k: v for k, v in left_files.items() if k != "synth.json"
+    }.items()
     right = sorted(k for k in both_files if k not in left_files)
     assert right == [f"sequences/00/{kind}_3/00000{i}.png" for kind in ("depth", "image") for i in (0, 1)]
     assert writer.rendered_cameras(both) == [2, 3] and writer.rendered_cameras(left) == [2]
     assert "cameras" not in writer.read_manifest(left)  # a camera-2 world keeps the manifest it always had
     # An interrupted two-camera run resumes the frame whose right image is missing.
     (both / "sequences/00/image_3/000001.png").unlink()
-    generate(both, sequences=1, frames=2, seed=3, config=config, progress=False, depth=True, cameras=(2, 3),
-             resume=True)
+    generate(
+        both, sequences=1, frames=2, seed=3, config=config, progress=False, depth=True, cameras=(2, 3), resume=True
+    )
     assert _files(both) == both_files
     with pytest.raises(ValueError, match="--cameras"):
         generate(tmp_path / "bad", sequences=1, frames=2, config=TINY, progress=False, cameras=(3,))
@@ -336,14 +383,29 @@ _GRID_DIGESTS = {
 }
 
 
-@pytest.mark.skipif((np.__version__, cv2.__version__) != ("2.4.6", "5.1.0"),
-                    reason="the digests hold for the numpy and OpenCV they were recorded with")
-@pytest.mark.parametrize(("case", "kwargs"), [
-    ("tiny", {"sequences": 2, "frames": 3, "seed": 3, "config": TINY}),
-    ("clutter, realism, depth, cameras 2 3",
-     {"sequences": 1, "frames": 4, "seed": 5, "depth": True, "cameras": (2, 3),
-      "config": SynthConfig(width=200, height=64, beams=24, columns=256, realism=True, density=Density(clutter=0.6))}),
-])
+@pytest.mark.skipif(
+    (np.__version__, cv2.__version__) != ("2.4.6", "5.1.0"),
+    reason="the digests hold for the numpy and OpenCV they were recorded with",
+)
+@pytest.mark.parametrize(
+    ("case", "kwargs"),
+    [
+        ("tiny", {"sequences": 2, "frames": 3, "seed": 3, "config": TINY}),
+        (
+            "clutter, realism, depth, cameras 2 3",
+            {
+                "sequences": 1,
+                "frames": 4,
+                "seed": 5,
+                "depth": True,
+                "cameras": (2, 3),
+                "config": SynthConfig(
+                    width=200, height=64, beams=24, columns=256, realism=True, density=Density(clutter=0.6)
+                ),
+            },
+        ),
+    ],
+)
 def test_the_default_layout_writes_the_bytes_it_always_wrote(tmp_path, case, kwargs):
     root = generate(tmp_path / "world", progress=False, **kwargs)
     assert "layout" not in writer.read_manifest(root)["config"]
@@ -368,8 +430,12 @@ def _left_offsets(world) -> np.ndarray:
     cos, sin = np.cos(heading), np.sin(heading)
     across_y, across_x = np.abs(cos) > np.cos(np.radians(5)), np.abs(sin) > np.cos(np.radians(5))
     streets_x, streets_y = world.scene.streets
-    return np.concatenate([streets_y.nearest(xy[across_y, 1])[0] * np.sign(cos[across_y]),
-                           -streets_x.nearest(xy[across_x, 0])[0] * np.sign(sin[across_x])])
+    return np.concatenate(
+        [
+            streets_y.nearest(xy[across_y, 1])[0] * np.sign(cos[across_y]),
+            -streets_x.nearest(xy[across_x, 0])[0] * np.sign(sin[across_x]),
+        ]
+    )
 
 
 def test_the_winding_layout_turns_to_any_heading_in_either_lane_with_both_sides_alike():
@@ -391,7 +457,7 @@ def test_the_winding_layout_turns_to_any_heading_in_either_lane_with_both_sides_
     sides = []
     for seed in range(6):
         scene = build_world(seed, seed, 300, dataclasses.replace(TINY, layout="winding")).scene
-        building = np.flatnonzero(scene.material[2:2 + len(scene.box_lo)] == Material.BUILDING)
+        building = np.flatnonzero(scene.material[2 : 2 + len(scene.box_lo)] == Material.BUILDING)
         centre = (scene.box_lo[building, :2] + scene.box_hi[building, :2]) / 2
         offset = scene.streets.nearest(centre.astype(np.float64))[0]
         frontage = scene.box_hi[building, 0] - scene.box_lo[building, 0]
@@ -443,8 +509,14 @@ def test_a_turned_box_is_hit_on_its_faces():
     turn_back = np.array([[np.cos(yaw), np.sin(yaw), 0.0], [-np.sin(yaw), np.cos(yaw), 0.0], [0.0, 0.0, 1.0]])
 
     t = np.arange(0.0, 20.0, 1e-3)
-    inside = np.all(np.abs(np.einsum("ij,jn,t->tin", turn_back, direction.reshape(3, -1), t)
-                           + (turn_back @ (rays.origin - centre))[None, :, None]) <= half[None, :, None], axis=1)
+    inside = np.all(
+        np.abs(
+            np.einsum("ij,jn,t->tin", turn_back, direction.reshape(3, -1), t)
+            + (turn_back @ (rays.origin - centre))[None, :, None]
+        )
+        <= half[None, :, None],
+        axis=1,
+    )
     box = hit.ravel() == 2
     assert box.any() and (~box).any()
     assert np.array_equal(box, inside.any(0))

@@ -48,7 +48,10 @@ def test_kitti_sensors_blow_out_the_sky_and_quantise_reflectance(frames):
     np.testing.assert_allclose(r * 100, np.round(r * 100), atol=1e-3)
     assert (ideal.scan[:, 3] == 0).mean() < 0.05
     # The solids keep their geometry: same ranges up to the new objects.
-    assert abs(np.median(np.linalg.norm(real.scan[:, :3], axis=1)) - np.median(np.linalg.norm(ideal.scan[:, :3], axis=1))) < 3.0
+    assert (
+        abs(np.median(np.linalg.norm(real.scan[:, :3], axis=1)) - np.median(np.linalg.norm(ideal.scan[:, :3], axis=1)))
+        < 3.0
+    )
 
 
 def test_lidar_reflectance_is_monotone_with_a_floor():
@@ -68,7 +71,9 @@ def test_clutter_stands_beside_the_drive_never_on_it(frames):
     path = world.T_world_velo[:, :3, 3]
     lo, hi = scene.box_lo, scene.box_hi
     for x, y, _ in path:
-        inside = (lo[:, 0] < x + 1.0) & (hi[:, 0] > x - 1.0) & (lo[:, 1] < y + 1.0) & (hi[:, 1] > y - 1.0) & (hi[:, 2] > 0.2)
+        inside = (
+            (lo[:, 0] < x + 1.0) & (hi[:, 0] > x - 1.0) & (lo[:, 1] < y + 1.0) & (hi[:, 1] > y - 1.0) & (hi[:, 2] > 0.2)
+        )
         assert not inside.any()
     # The lidar sees the clutter: some of the scan's points lie on pedestrians.
     assert (materials[real.point_ids] == Material.PERSON).any()
@@ -85,10 +90,12 @@ def test_photometric_augmentation_changes_training_images_only(tiny_world):
     none = PhotometricAugmentation(exposure=1.0, white_balance=0, vignetting=0, blur=0, noise=0, jpeg=0, cutout=0)
     torch.testing.assert_close(none(image), image)
     # The data module applies it in training, nowhere else, and keeps it as plain settings.
-    dm = SyntheticDataModule(root=str(tiny_world), num_sequences=3, frames=6, num_workers=0,
-                             photometric=PhotometricAugmentation(noise=0.1))
+    dm = SyntheticDataModule(
+        root=str(tiny_world), num_sequences=3, frames=6, num_workers=0, photometric=PhotometricAugmentation(noise=0.1)
+    )
     assert dm.hparams["photometric"] == augment.config() | {"init_args": augment.settings | {"noise": 0.1}}
     assert as_instance(dm.hparams["photometric"], PhotometricAugmentation).settings == dm.photometric.settings
+
     # Lightning calls the hook with the trainer attached: training batches come
     # out changed, validation batches as they were.
     def first_images(photometric):
@@ -110,10 +117,19 @@ def test_photometric_augmentation_changes_training_images_only(tiny_world):
                 return torch.optim.SGD(self.parameters(), lr=0.1)
 
         seed_everything(0)
-        data = SyntheticDataModule(root=str(tiny_world), num_sequences=3, frames=6, num_workers=0, batch_size=2,
-                                   photometric=photometric)
-        trainer = Trainer(max_steps=1, limit_val_batches=1, num_sanity_val_steps=0, logger=False, enable_checkpointing=False,
-                          enable_progress_bar=False, enable_model_summary=False, accelerator="cpu")
+        data = SyntheticDataModule(
+            root=str(tiny_world), num_sequences=3, frames=6, num_workers=0, batch_size=2, photometric=photometric
+        )
+        trainer = Trainer(
+            max_steps=1,
+            limit_val_batches=1,
+            num_sanity_val_steps=0,
+            logger=False,
+            enable_checkpointing=False,
+            enable_progress_bar=False,
+            enable_model_summary=False,
+            accelerator="cpu",
+        )
         probe = Probe()
         trainer.fit(probe, datamodule=data)
         trainer.validate(probe, datamodule=data, verbose=False)
@@ -134,8 +150,14 @@ def test_a_sequence_name_selects_a_frame_range(tiny_world):
     for bad in ("00:4-2", "00:x-3", ":1-2", "00:3"):
         with pytest.raises(ValueError, match="NAME:FIRST-LAST"):
             split_sequence(bad)
-    settings = dict(pairing="same_frame", cameras=[2], preprocessing=Preprocessing(num_points=256, image_size=(32, 64), image_scale=0.25, crop_top=0, num_nodes1=16, num_nodes2=8),
-                    augmentation=Augmentation(translation_range=(1.0, 0.0, 1.0)))
+    settings = dict(
+        pairing="same_frame",
+        cameras=[2],
+        preprocessing=Preprocessing(
+            num_points=256, image_size=(32, 64), image_scale=0.25, crop_top=0, num_nodes1=16, num_nodes2=8
+        ),
+        augmentation=Augmentation(translation_range=(1.0, 0.0, 1.0)),
+    )
     part = KittiOdometry(tiny_world, ["00:1-3"], split="test", **settings)
     assert len(part) == 3 and [int(f) for f in part.sequences[0].frames] == [1, 2, 3]
     assert len(KittiOdometry(tiny_world, ["00"], split="test", **settings)) == 6
@@ -185,7 +207,9 @@ def test_init_weights_shipped_names_the_installed_weights_from_any_directory(tmp
 
 
 def test_domain_statistics_find_the_rings_of_a_scan(kitti_sample, tiny_world, tmp_path):
-    spec = importlib.util.spec_from_file_location("domain_stats", Path(__file__).parents[1] / "benchmarks" / "domain_stats.py")
+    spec = importlib.util.spec_from_file_location(
+        "domain_stats", Path(__file__).parents[1] / "benchmarks" / "domain_stats.py"
+    )
     stats = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(stats)
     from deepi2p.datasets.kitti_io import read_velodyne
@@ -207,13 +231,17 @@ def test_the_data_module_generates_the_world_it_is_configured_for(tmp_path, tiny
     from deepi2p.synth.writer import sensor_settings
 
     root = tmp_path / "kitti_like"
-    data = SyntheticDataModule(root=str(root), num_sequences=1, frames=2, realism=True, clutter_density=0.5, num_workers=0)
+    data = SyntheticDataModule(
+        root=str(root), num_sequences=1, frames=2, realism=True, clutter_density=0.5, num_workers=0
+    )
     data.prepare_data()
     assert sensor_settings(root) == (True, 0.5, "grid")
     # A world made with other settings is refused rather than read as this one.
     copy = tmp_path / "ideal"
     shutil.copytree(tiny_world, copy)
-    with pytest.raises(DatasetError, match="realism=False, clutter_density=0.0, layout=grid, not the configured realism=True"):
+    with pytest.raises(
+        DatasetError, match="realism=False, clutter_density=0.0, layout=grid, not the configured realism=True"
+    ):
         SyntheticDataModule(root=str(copy), num_sequences=3, frames=6, realism=True, clutter_density=0.5).prepare_data()
     with pytest.raises(DatasetError, match="layout=grid, not the configured .* layout=winding"):
         SyntheticDataModule(root=str(copy), num_sequences=3, frames=6, layout="winding").prepare_data()

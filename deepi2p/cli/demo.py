@@ -24,7 +24,9 @@ DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / "configs" / "synthetic.ya
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="deepi2p demo", description=__doc__.splitlines()[0])
-    parser.add_argument("--config", type=Path, default=DEFAULT_CONFIG, help="training config (default: configs/synthetic.yaml)")
+    parser.add_argument(
+        "--config", type=Path, default=DEFAULT_CONFIG, help="training config (default: configs/synthetic.yaml)"
+    )
     parser.epilog = "Any other argument goes to `deepi2p fit`, e.g. --trainer.max_epochs 2."
     args, overrides = parser.parse_known_args(argv)
     if not args.config.is_file():
@@ -52,12 +54,16 @@ def main(argv: list[str] | None = None) -> int:
     print()
     print(format_table(summary))
     base = summary["baselines"]
-    print(f"trivial answers: all-outside accuracy {base['all_outside_accuracy']:.2%} "
-          f"(inside fraction {base['inside_fraction']:.2%}); success of the unperturbed pose "
-          f"{base['identity_success_rate']:.1%}, of a random yaw in +-{base['random_yaw_range']:.2f} rad "
-          f"{base['random_yaw_success_rate']:.1%}")
+    print(
+        f"trivial answers: all-outside accuracy {base['all_outside_accuracy']:.2%} "
+        f"(inside fraction {base['inside_fraction']:.2%}); success of the unperturbed pose "
+        f"{base['identity_success_rate']:.1%}, of a random yaw in +-{base['random_yaw_range']:.2f} rad "
+        f"{base['random_yaw_success_rate']:.1%}"
+    )
     print(f"trained in {trained / 60:.1f} min, whole demo {(time.time() - start) / 60:.1f} min")
-    print(f"run folder: {run_dir}  (metrics.json, per_sample.csv, histograms.png, classification.png, iterations.png, yaw_errors.png, accuracy_by_yaw.png, figures/, checkpoints/)")
+    print(
+        f"run folder: {run_dir}  (metrics.json, per_sample.csv, histograms.png, classification.png, iterations.png, yaw_errors.png, accuracy_by_yaw.png, figures/, checkpoints/)"
+    )
     return 0
 
 

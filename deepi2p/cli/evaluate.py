@@ -33,12 +33,25 @@ from ..solvers import OracleLabels
 
 
 def build_parser() -> ArgumentParser:
-    parser = model_data_parser(Parser, prog="deepi2p evaluate", exit_on_error=True,
-                               description="Run the pose solvers on a split and write metrics.json, per_sample.csv and figures.")
-    parser.add_argument("--ckpt_path", type=str | None, default=None, help="checkpoint of `deepi2p fit` (default: the shipped weights)")
+    parser = model_data_parser(
+        Parser,
+        prog="deepi2p evaluate",
+        exit_on_error=True,
+        description="Run the pose solvers on a split and write metrics.json, per_sample.csv and figures.",
+    )
+    parser.add_argument(
+        "--ckpt_path", type=str | None, default=None, help="checkpoint of `deepi2p fit` (default: the shipped weights)"
+    )
     parser.add_argument("--oracle", type=bool, default=False, help="give the solvers the ground-truth labels")
-    parser.add_argument("--label_noise", type=float, default=0.0, help="with --oracle: flip each label with this probability")
-    parser.add_argument("--boundary_noise", type=float, default=0.0, help="with --oracle: flip (p=0.5) labels within this many m of the frustum boundary")
+    parser.add_argument(
+        "--label_noise", type=float, default=0.0, help="with --oracle: flip each label with this probability"
+    )
+    parser.add_argument(
+        "--boundary_noise",
+        type=float,
+        default=0.0,
+        help="with --oracle: flip (p=0.5) labels within this many m of the frustum boundary",
+    )
     parser.add_argument("--split", type=str, default="test", help="val or test")
     parser.add_argument("--max_batches", type=int | None, default=None, help="evaluate only this many batches")
     parser.add_argument("--device", type=str, default="cpu", help="cpu, cuda, cuda:1, ...")
@@ -75,13 +88,19 @@ def main(argv: list[str] | None = None) -> int:
             raise UserError(f"{output / 'metrics.json'} exists: choose another --output or pass --overwrite true")
         check_device(cfg.device)
         if cfg.ckpt_path is None and not cfg.oracle:
-            raise UserError("give --ckpt_path CHECKPOINT, or --oracle true to evaluate the solvers on ground-truth labels")
+            raise UserError(
+                "give --ckpt_path CHECKPOINT, or --oracle true to evaluate the solvers on ground-truth labels"
+            )
         # oracle labels need no network weights, ImageNet's included
         model, datamodule = instantiate(parser, cfg, cfg.ckpt_path, pretrained=False if cfg.oracle else None)
         labels = OracleLabels(cfg.label_noise, cfg.boundary_noise) if cfg.oracle else None
         summary, rows, first = evaluate(model, datamodule, cfg.split, cfg.max_batches, cfg.device, labels)
-        summary.update(checkpoint=cfg.ckpt_path, oracle=cfg.oracle, label_noise=cfg.label_noise, boundary_noise=cfg.boundary_noise)
-        summary["places"] = place_record(datamodule, cfg.split, read_checkpoint(cfg.ckpt_path) if cfg.ckpt_path else None)
+        summary.update(
+            checkpoint=cfg.ckpt_path, oracle=cfg.oracle, label_noise=cfg.label_noise, boundary_noise=cfg.boundary_noise
+        )
+        summary["places"] = place_record(
+            datamodule, cfg.split, read_checkpoint(cfg.ckpt_path) if cfg.ckpt_path else None
+        )
         warning = trained_places_warning(summary["places"], cfg.ckpt_path, cfg.split)
         if warning:
             print(f"deepi2p evaluate: warning: {warning}", file=sys.stderr)
@@ -93,7 +112,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"deepi2p evaluate: error: {line}", file=sys.stderr)
         return 2
     print(format_table(summary))
-    print(f"wrote {output / 'metrics.json'}, per_sample.csv, histograms.png, classification.png, iterations.png, yaw_errors.png, accuracy_by_yaw.png")
+    print(
+        f"wrote {output / 'metrics.json'}, per_sample.csv, histograms.png, classification.png, iterations.png, yaw_errors.png, accuracy_by_yaw.png"
+    )
     return 0
 
 

@@ -56,7 +56,9 @@ class DeepI2PCLI(LightningCLI):
             roots |= {Path(logger.save_dir) for logger in self.trainer.loggers if getattr(logger, "save_dir", None)}
             last = find_last_checkpoint(sorted(roots))
             if last is None:
-                log.warning("--ckpt_path last: no last.ckpt below %s; starting from scratch", ", ".join(map(str, sorted(roots))))
+                log.warning(
+                    "--ckpt_path last: no last.ckpt below %s; starting from scratch", ", ".join(map(str, sorted(roots)))
+                )
                 kwargs["ckpt_path"] = None
             else:
                 log.warning("resuming from %s", last)
@@ -69,7 +71,9 @@ class DeepI2PCLI(LightningCLI):
             checkpoint = read_checkpoint(str(ckpt_path))
             check_checkpoint_fits(self.model, checkpoint, str(ckpt_path))
             if subcommand in ("validate", "test"):
-                _warn_on_trained_places(self.datamodule, "val" if subcommand == "validate" else "test", checkpoint, ckpt_path)
+                _warn_on_trained_places(
+                    self.datamodule, "val" if subcommand == "validate" else "test", checkpoint, ckpt_path
+                )
         return kwargs
 
 

@@ -21,17 +21,23 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, required=True, help="output folder (the Oxford dataset root)")
     p.add_argument("--extrinsics", type=Path, help="robotcar-dataset-sdk extrinsics folder (default: RAW/extrinsics)")
     p.add_argument("--traversals", nargs="+", help="traversal names (default: every RAW subfolder with lms_front/)")
-    p.add_argument("--val", nargs="+", help="validation traversals (default: the one before the last, given three or more)")
+    p.add_argument(
+        "--val", nargs="+", help="validation traversals (default: the one before the last, given three or more)"
+    )
     p.add_argument("--test", nargs="+", help="test traversals (default: the last one, given two or more)")
     p.add_argument("--poses", choices=("auto", "vo", "ins"), default="auto", help="pose source (auto: VO, else INS)")
     p.add_argument("--cloud-interval", type=float, default=2.0, help="metres between clouds (2)")
     p.add_argument("--accumulation", type=float, default=100.0, help="metres of scans per cloud (100)")
     p.add_argument("--voxel", type=float, default=0.1, help="voxel grid in metres, 0 disables (0.1)")
-    p.add_argument("--skip-seconds", type=float, default=20.0, help="seconds left out at the start while VO settles (20)")
     p.add_argument(
-        "--night-brightness", type=float, default=0.15,
+        "--skip-seconds", type=float, default=20.0, help="seconds left out at the start while VO settles (20)"
+    )
+    p.add_argument(
+        "--night-brightness",
+        type=float,
+        default=0.15,
         help="skip traversals whose mean image brightness (0-1) is below this, 0 disables (0.15)",
-    )  # fmt: skip
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     return p
 
@@ -47,7 +53,6 @@ def main(argv: list[str] | None = None) -> int:
     except DatasetError as error:
         print(f"{PROG}: error: {error}", file=sys.stderr)
         return 2
-
 
 
 if __name__ == "__main__":

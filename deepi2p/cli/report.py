@@ -15,7 +15,9 @@ def main(argv: list[str] | None = None) -> int:
         description="Compare runs: a Markdown and HTML table of final metrics and a PNG of their validation curves.",
     )
     parser.add_argument("runs", nargs="+", type=Path, help="run folders (each holding a CSV log and/or metrics.json)")
-    parser.add_argument("--output", type=Path, default=Path("report"), help="folder for report.md, report.html, curves.png")
+    parser.add_argument(
+        "--output", type=Path, default=Path("report"), help="folder for report.md, report.html, curves.png"
+    )
     parser.add_argument("--overwrite", action="store_true", help="replace an earlier report in --output")
     args = parser.parse_args(argv)
     written = [args.output / name for name in ("report.md", "report.html", "curves.png")]
@@ -37,7 +39,6 @@ def main(argv: list[str] | None = None) -> int:
     print(table)
     print(f"wrote {', '.join(str(path) for path in written)}")
     return 0
-
 
 
 if __name__ == "__main__":

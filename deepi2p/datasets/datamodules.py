@@ -49,8 +49,11 @@ SPLITS = ("train", "val", "test")
 
 # what KittiDataModule gives its datasets itself (the split, its sequences, its draws)
 _SET_BY_THE_MODULE = ("root", "sequences", "split", "draws")
-_DATASET_DEFAULTS = {name: parameter.default for name, parameter in inspect.signature(KittiOdometry).parameters.items()
-                     if name not in _SET_BY_THE_MODULE}
+_DATASET_DEFAULTS = {
+    name: parameter.default
+    for name, parameter in inspect.signature(KittiOdometry).parameters.items()
+    if name not in _SET_BY_THE_MODULE
+}
 
 
 class _PairDataModule(LightningDataModule):
@@ -128,8 +131,10 @@ class _PairDataModule(LightningDataModule):
         shared = self.split_overlaps()
         if not shared:
             return
-        message = (f"{self.root}: the {'; the '.join(shared)}; keep training, validation and test on "
-                   "places of their own (a data module's `places` declares sequences that show one place)")
+        message = (
+            f"{self.root}: the {'; the '.join(shared)}; keep training, validation and test on "
+            "places of their own (a data module's `places` declares sequences that show one place)"
+        )
         if stage == "fit":
             raise DatasetError(message)
         warnings.warn(message, stacklevel=2)
@@ -154,7 +159,9 @@ class _PairDataModule(LightningDataModule):
         if not shuffle and trainer is not None and trainer.world_size > 1:
             # Every pair once over the processes: Lightning's DistributedSampler
             # would repeat pairs to even out the shards and count them twice.
-            sampler = UnrepeatedDistributedSampler(dataset, num_replicas=trainer.world_size, rank=trainer.global_rank, shuffle=False)
+            sampler = UnrepeatedDistributedSampler(
+                dataset, num_replicas=trainer.world_size, rank=trainer.global_rank, shuffle=False
+            )
         return DataLoader(
             dataset,
             batch_size=self.batch_size,
@@ -230,14 +237,20 @@ class KittiDataModule(_PairDataModule):
         self._save_settings()
         self.root = root
         self.eval_draws = eval_draws
-        self.place_map = dict(zip(sequence_names(list(places)), sequence_names(list(places.values())))) if places else {}
+        self.place_map = (
+            dict(zip(sequence_names(list(places)), sequence_names(list(places.values())))) if places else {}
+        )
         self.sequences = {
-            "train": sequence_names(train_sequences), "val": sequence_names(val_sequences), "test": sequence_names(test_sequences),
-        }  # fmt: skip
+            "train": sequence_names(train_sequences),
+            "val": sequence_names(val_sequences),
+            "test": sequence_names(test_sequences),
+        }
         for name in dataset:
             if name in _SET_BY_THE_MODULE or name not in _DATASET_DEFAULTS:
-                raise TypeError(f"{type(self).__name__}: unknown setting {name!r} (KittiOdometry's settings: "
-                                f"{', '.join(_DATASET_DEFAULTS)})")
+                raise TypeError(
+                    f"{type(self).__name__}: unknown setting {name!r} (KittiOdometry's settings: "
+                    f"{', '.join(_DATASET_DEFAULTS)})"
+                )
         self.dataset = dataset
 
     @property
@@ -269,7 +282,9 @@ class KittiRawDataModule(KittiDataModule):
             ``cameras``, ``preprocessing``, ...), by name.
     """
 
-    def __init__(self, root: str, train_sequences: list[str], val_sequences: list[str], test_sequences: list[str], **kwargs) -> None:
+    def __init__(
+        self, root: str, train_sequences: list[str], val_sequences: list[str], test_sequences: list[str], **kwargs
+    ) -> None:
         super().__init__(root, train_sequences, val_sequences, test_sequences, **kwargs)
         self._save_settings()
 
@@ -365,9 +380,11 @@ class SyntheticDataModule(KittiDataModule):
 
         root = Path(self.root)
         depth, cameras = self.options["depth"], tuple(sorted(set(self.options["cameras"]) | {2}))
-        regenerate = (f"`deepi2p synth --out {root} --overwrite{' --depth' if depth else ''} --cameras "
-                      f"{' '.join(map(str, cameras))} --sequences {self.num_sequences} --frames {self.frames} "
-                      f"--seed {self.world_seed} --layout {self.layout}` (the scans and camera 2's images come out the same)")
+        regenerate = (
+            f"`deepi2p synth --out {root} --overwrite{' --depth' if depth else ''} --cameras "
+            f"{' '.join(map(str, cameras))} --sequences {self.num_sequences} --frames {self.frames} "
+            f"--seed {self.world_seed} --layout {self.layout}` (the scans and camera 2's images come out the same)"
+        )
         if (root / "sequences").is_dir():
             found = sensor_settings(root)
             wanted = (self.realism, self.clutter_density, self.layout)
@@ -378,23 +395,35 @@ class SyntheticDataModule(KittiDataModule):
                     f"layout={wanted[2]}; point root at another folder (it is generated there), or delete this one"
                 )
             if depth and not has_depth(root):
-                raise DatasetError(f"{root}: this synthetic world has no depth maps, which depth=true needs; "
-                                   f"regenerate it with {regenerate}, or delete it")
+                raise DatasetError(
+                    f"{root}: this synthetic world has no depth maps, which depth=true needs; "
+                    f"regenerate it with {regenerate}, or delete it"
+                )
             missing = sorted(set(cameras) - set(rendered_cameras(root)))
             if missing:
-                raise DatasetError(f"{root}: this synthetic world has no images of camera {missing[0]}, which cameras "
-                                   f"{list(self.options['cameras'])} needs; regenerate it with {regenerate}, or delete it")
+                raise DatasetError(
+                    f"{root}: this synthetic world has no images of camera {missing[0]}, which cameras "
+                    f"{list(self.options['cameras'])} needs; regenerate it with {regenerate}, or delete it"
+                )
             return
 
-        log.info("generating the synthetic world (%d sequences of %d frames) in %s", self.num_sequences, self.frames, root)
+        log.info(
+            "generating the synthetic world (%d sequences of %d frames) in %s", self.num_sequences, self.frames, root
+        )
         # Generate beside the target and rename, so no reader sees half a world;
         # an interrupted generation resumes from its complete frames.
         partial = root.with_name(f".{root.name}.partial")
         generate(
-            partial, sequences=self.num_sequences, frames=self.frames, seed=self.world_seed,
-            resume=partial.exists(), workers=min(4, os.cpu_count() or 1), depth=depth, cameras=cameras,
+            partial,
+            sequences=self.num_sequences,
+            frames=self.frames,
+            seed=self.world_seed,
+            resume=partial.exists(),
+            workers=min(4, os.cpu_count() or 1),
+            depth=depth,
+            cameras=cameras,
             config=SynthConfig(realism=self.realism, density=Density(clutter=self.clutter_density), layout=self.layout),
-        )  # fmt: skip
+        )
         root.parent.mkdir(parents=True, exist_ok=True)
         os.replace(partial, root)
 

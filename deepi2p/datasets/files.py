@@ -26,12 +26,16 @@ def read_depth(path: Path, scale: float = 256.0) -> np.ndarray:
     """A depth PNG as KITTI stores depth (uint16, metres x ``scale``, 0 where
     unknown) as ``(H, W)`` float32 metres, 0 where unknown."""
     if not path.is_file():
-        raise DatasetError(f"{path}: depth map not found (a synthetic world writes depth_2/ with `deepi2p synth --depth`)")
+        raise DatasetError(
+            f"{path}: depth map not found (a synthetic world writes depth_2/ with `deepi2p synth --depth`)"
+        )
     depth = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if depth is None:
         raise DatasetError(f"{path}: unreadable depth map (truncated or not an image)")
     if depth.dtype != np.uint16 or depth.ndim != 2:
-        raise DatasetError(f"{path}: a depth map is a one-channel uint16 PNG (metres x {scale:g}), not {depth.dtype} {depth.shape}")
+        raise DatasetError(
+            f"{path}: a depth map is a one-channel uint16 PNG (metres x {scale:g}), not {depth.dtype} {depth.shape}"
+        )
     return depth.astype(np.float32) / np.float32(scale)
 
 

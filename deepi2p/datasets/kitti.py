@@ -50,7 +50,9 @@ def split_sequence(name: str) -> tuple[str, tuple[int, int] | None]:
         return name, None
     first, dash, last = span.partition("-")
     if not (folder and dash and first.isdigit() and last.isdigit() and int(first) <= int(last)):
-        raise ValueError(f"sequence {name!r}: expected a folder name, or NAME:FIRST-LAST for frames FIRST..LAST, e.g. '00:0-3'")
+        raise ValueError(
+            f"sequence {name!r}: expected a folder name, or NAME:FIRST-LAST for frames FIRST..LAST, e.g. '00:0-3'"
+        )
     return folder, (int(first), int(last))
 
 
@@ -63,6 +65,7 @@ def overlapping_sequences(a: list[str | int], b: list[str | int]) -> list[str]:
     >>> overlapping_sequences(["00:0-5"], ["00:4-7"])
     ['00:0-5']
     """
+
     def spans(names: list[str | int]) -> list[tuple[str, str, tuple[int, int] | None]]:
         return [(name, *split_sequence(name)) for name in sequence_names(names)]
 
@@ -295,7 +298,9 @@ class KittiOdometry(PairDataset):
             image=lambda: self._cached(sequence, f"image_{camera}", image_frame, lambda: read_image(image_path)),
             image_path=image_path,
             K=cam.K,
-            cloud=self._cached(sequence, f"cloud_{self._cloud_key()}", cloud_frame, lambda: self._cloud(sequence, position)),
+            cloud=self._cached(
+                sequence, f"cloud_{self._cloud_key()}", cloud_frame, lambda: self._cloud(sequence, position)
+            ),
             cloud_to_camera=cam.velo_to_cam,
             cloud_path=cloud_path,
             G_pc_cam=G_pc_cam,

@@ -70,7 +70,9 @@ def read_velodyne(path: str | Path) -> np.ndarray:
     # noise; real float32 lidar values are 0 or far above 1e-20
     tiny = np.count_nonzero((np.abs(scan) < 1e-20) & (scan != 0))
     if tiny > 0.01 * scan.size:
-        raise DatasetError(f"{path}: {tiny} values below 1e-20: looks like float64 data, not float32 x, y, z, reflectance")
+        raise DatasetError(
+            f"{path}: {tiny} values below 1e-20: looks like float64 data, not float32 x, y, z, reflectance"
+        )
     # One float64 sum is finite exactly when every value is (the values are far
     # below float64's range): the cheap test, the count only on failure.
     with np.errstate(invalid="ignore", over="ignore"):
@@ -95,7 +97,9 @@ def read_calib(path: str | Path) -> dict[str, np.ndarray]:
     try:
         text = path.read_text()
     except UnicodeDecodeError:
-        raise DatasetError(f"{path}: not a text file (expected lines 'P0: 12 numbers', ..., 'Tr: 12 numbers')") from None
+        raise DatasetError(
+            f"{path}: not a text file (expected lines 'P0: 12 numbers', ..., 'Tr: 12 numbers')"
+        ) from None
     for number, line in enumerate(text.splitlines(), 1):
         if not line.strip():
             continue
@@ -110,7 +114,9 @@ def read_calib(path: str | Path) -> dict[str, np.ndarray]:
     return calib
 
 
-def camera_from_calib(calib: dict[str, np.ndarray], camera: int = 2, path: str | Path = "calib.txt") -> tuple[np.ndarray, np.ndarray]:
+def camera_from_calib(
+    calib: dict[str, np.ndarray], camera: int = 2, path: str | Path = "calib.txt"
+) -> tuple[np.ndarray, np.ndarray]:
     """Intrinsics ``K (3, 3)`` of ``image_<camera>`` and the pose ``(4, 4)`` from the
     velodyne frame to that camera's frame: ``T = [I | inv(K) P[:, 3]] @ Tr``."""
     key = f"P{camera}"

@@ -38,7 +38,9 @@ def read_raw_calib(path: str | Path) -> dict[str, np.ndarray]:
     vectors by key (``calib_time``, a date, is left out)."""
     path = Path(path)
     if not path.is_file():
-        raise DatasetError(f"{path}: calibration file not found (a raw drive's date folder holds {', '.join(CALIB_FILES)})")
+        raise DatasetError(
+            f"{path}: calibration file not found (a raw drive's date folder holds {', '.join(CALIB_FILES)})"
+        )
     calib = {}
     try:
         lines = path.read_text().splitlines()
@@ -79,7 +81,9 @@ def raw_projection(calib: dict[str, np.ndarray], camera: int, path: Path) -> np.
     return _entry(calib, f"P_rect_0{camera}", 12, path).reshape(3, 4)
 
 
-def raw_calibration(date_folder: str | Path, cameras: list[int]) -> tuple[dict[int, np.ndarray], np.ndarray, np.ndarray]:
+def raw_calibration(
+    date_folder: str | Path, cameras: list[int]
+) -> tuple[dict[int, np.ndarray], np.ndarray, np.ndarray]:
     """A day's calibration: ``P_rect_0c (3, 4)`` per camera, the velodyne ->
     rectified camera 0 transform ``R_rect_00 @ [R|T]_velo_to_cam (4, 4)``
     and the IMU -> velodyne transform ``(4, 4)``."""
@@ -104,7 +108,9 @@ def read_oxts(path: Path) -> np.ndarray:
     except (ValueError, UnicodeDecodeError):
         raise DatasetError(f"{path}: not 30 numbers (an oxts record, oxts/dataformat.txt)") from None
     if values.size != 30 or not np.isfinite(values[:6]).all():
-        raise DatasetError(f"{path}: {values.size} numbers{'' if values.size != 30 else ' (not finite)'}, expected 30 (oxts/dataformat.txt)")
+        raise DatasetError(
+            f"{path}: {values.size} numbers{'' if values.size != 30 else ' (not finite)'}, expected 30 (oxts/dataformat.txt)"
+        )
     return values
 
 
@@ -115,11 +121,14 @@ def oxts_poses(records: np.ndarray) -> np.ndarray:
     ``Rz(yaw) @ Ry(pitch) @ Rx(roll)``."""
     lat, lon, alt = records[:, 0], records[:, 1], records[:, 2]
     scale = np.cos(np.radians(lat[0]))
-    t = np.stack([
-        scale * EARTH_RADIUS * np.radians(lon),
-        scale * EARTH_RADIUS * np.log(np.tan(np.radians(90.0 + lat) / 2.0)),
-        alt,
-    ], axis=1)  # fmt: skip
+    t = np.stack(
+        [
+            scale * EARTH_RADIUS * np.radians(lon),
+            scale * EARTH_RADIUS * np.log(np.tan(np.radians(90.0 + lat) / 2.0)),
+            alt,
+        ],
+        axis=1,
+    )
     poses = np.tile(np.eye(4), (len(records), 1, 1))
     poses[:, :3, :3] = Rotation.from_euler("xyz", records[:, 3:6]).as_matrix()
     poses[:, :3, 3] = t - t[0]
@@ -166,15 +175,26 @@ class KittiRaw(KittiOdometry):
             raise DatasetError(f"{scans_folder}: no NNNNNNNNNN.bin scans")
         cameras = [c for c in self.cameras if (folder / f"image_0{c}" / "data").is_dir()]
         if len(cameras) < len(self.cameras):
-            log.info("%s: no images of camera %s; pairing camera %s", folder, sorted(set(self.cameras) - set(cameras)), cameras)
+            log.info(
+                "%s: no images of camera %s; pairing camera %s",
+                folder,
+                sorted(set(self.cameras) - set(cameras)),
+                cameras,
+            )
         if not cameras:
             raise DatasetError(f"{folder / f'image_0{self.cameras[0]}' / 'data'}: image folder not found")
-        images = set.intersection(*({int(p.stem) for p in (folder / f"image_0{c}" / "data").glob("*.png") if p.stem.isdigit()}
-                                    for c in cameras))  # fmt: skip
+        images = set.intersection(
+            *(
+                {int(p.stem) for p in (folder / f"image_0{c}" / "data").glob("*.png") if p.stem.isdigit()}
+                for c in cameras
+            )
+        )
         frames = sorted(scans & images)
         unpaired = len(images - scans), len(scans - images)
         if any(unpaired):
-            log.warning("%s: skipping %d frames with an image but no scan and %d with a scan but no image", folder, *unpaired)
+            log.warning(
+                "%s: skipping %d frames with an image but no scan and %d with a scan but no image", folder, *unpaired
+            )
         if not frames:
             raise DatasetError(f"{folder}: no frame has both an image and a scan")
         # the devkit's Mercator scale and origin: the drive's first frame, whatever the span
@@ -194,5 +214,7 @@ class KittiRaw(KittiOdometry):
             K, velo_to_cam = camera_from_projection(P[c], sequence.velo_to_cam0)
             cam0_to_cam = velo_to_cam @ np.linalg.inv(sequence.velo_to_cam0)
             poses = sequence.cam0_poses @ np.linalg.inv(cam0_to_cam)
-            sequence.cameras[c] = _Camera(K, velo_to_cam, cam0_to_cam, poses, self._nearby_candidates(poses[:, :3, 3], sequence.frames))
+            sequence.cameras[c] = _Camera(
+                K, velo_to_cam, cam0_to_cam, poses, self._nearby_candidates(poses[:, :3, 3], sequence.frames)
+            )
         return sequence

@@ -90,7 +90,9 @@ class Oxford(PairDataset):
         if not traversals:
             raise DatasetError(f"{self.root}: no traversals for split {split!r}")
         self.traversals = [_Traversal(self.root / name) for name in traversals]
-        self.items = [(t, p) for t, traversal in enumerate(self.traversals) for p in range(len(traversal.pc_timestamps))]
+        self.items = [
+            (t, p) for t, traversal in enumerate(self.traversals) for p in range(len(traversal.pc_timestamps))
+        ]
 
     def __len__(self) -> int:
         return len(self.items)
@@ -163,8 +165,10 @@ class _Traversal:
 def read_traversal_list(path: Path) -> list[str]:
     """Traversal names of ``train.txt`` / ``val.txt`` / ``test.txt``, one a line."""
     if not path.is_file():
-        raise DatasetError(f"{path}: traversal list not found (deepi2p prepare-oxford writes one per split; "
-                           "or write the split's traversal names into it, one a line)")
+        raise DatasetError(
+            f"{path}: traversal list not found (deepi2p prepare-oxford writes one per split; "
+            "or write the split's traversal names into it, one a line)"
+        )
     return [line.strip() for line in path.read_text().splitlines() if line.strip()]
 
 

@@ -109,7 +109,9 @@ def read_vo(path: Path) -> tuple[np.ndarray, np.ndarray]:
     destination frame, the previous row's source."""
     _, table = _read_csv(path)
     if table.shape[1] < 8:
-        raise DatasetError(f"{path}: {table.shape[1]} columns, expected 8 (source, destination, x, y, z, roll, pitch, yaw)")
+        raise DatasetError(
+            f"{path}: {table.shape[1]} columns, expected 8 (source, destination, x, y, z, roll, pitch, yaw)"
+        )
     stamps = np.concatenate([table[:1, 1], table[:, 0]]).astype(np.int64)
     poses = [np.eye(4)]
     for row in table:
@@ -242,7 +244,9 @@ def prepare_traversal(raw: Path, out: Path, extrinsics: Path, args: argparse.Nam
         last = np.searchsorted(lidar_stamps, camera_stamps[picks[k + 2 * margin]], side="right")
         for old in [s for s in scans if s < first]:
             del scans[old]
-        cloud = accumulate(raw / "lms_front", lidar_stamps, lidar_poses, range(first, last), camera_poses[centre], scans, args.voxel)
+        cloud = accumulate(
+            raw / "lms_front", lidar_stamps, lidar_poses, range(first, last), camera_poses[centre], scans, args.voxel
+        )
         save_atomic(target, cloud)
 
     # The pose files last: their presence marks the traversal done.
@@ -283,7 +287,9 @@ def accumulate(
         parts.append(np.column_stack([xyz, scan[:, 2]]))
         previous = i
     if not parts:
-        raise DatasetError(f"{folder}: no scans between timestamps {stamps[window.start]} and {stamps[window.stop - 1]}")
+        raise DatasetError(
+            f"{folder}: no scans between timestamps {stamps[window.start]} and {stamps[window.stop - 1]}"
+        )
     cloud = voxel_downsample(np.concatenate(parts).astype(np.float32), voxel) if voxel > 0 else np.concatenate(parts)
     return np.ascontiguousarray(cloud.T, dtype=np.float32)
 
@@ -324,11 +330,18 @@ def run(args: argparse.Namespace) -> int:
             raise DatasetError(f"{option} names traversals that were not prepared: {', '.join(unknown)}")
     shared = sorted(set(val) & set(test))
     if shared:
-        raise DatasetError(f"--val and --test share {', '.join(shared)}: validation chooses checkpoints, so keep it apart from test")
-    for name, names in (("train", [n for n in prepared if n not in val and n not in test]), ("val", val), ("test", test)):
+        raise DatasetError(
+            f"--val and --test share {', '.join(shared)}: validation chooses checkpoints, so keep it apart from test"
+        )
+    for name, names in (
+        ("train", [n for n in prepared if n not in val and n not in test]),
+        ("val", val),
+        ("test", test),
+    ):
         write_atomic(args.out / f"{name}.txt", "".join(f"{n}\n" for n in names).encode())
     if not val:
         log.warning("no validation traversal (fewer than three prepared): val.txt is empty")
-    log.info("%d traversals prepared in %s (%d for validation, %d for test)", len(prepared), args.out, len(val), len(test))
+    log.info(
+        "%d traversals prepared in %s (%d for validation, %d for test)", len(prepared), args.out, len(val), len(test)
+    )
     return 0
-

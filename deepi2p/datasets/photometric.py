@@ -32,18 +32,38 @@ class PhotometricAugmentation:
         cutout: probability of erasing one rectangle (2-15% of the image).
     """
 
-    def __init__(self, exposure: float = 2.0, white_balance: float = 0.5, vignetting: float = 0.3,
-                 blur: float = 0.5, noise: float = 0.03, jpeg: float = 0.3, cutout: float = 0.5) -> None:
+    def __init__(
+        self,
+        exposure: float = 2.0,
+        white_balance: float = 0.5,
+        vignetting: float = 0.3,
+        blur: float = 0.5,
+        noise: float = 0.03,
+        jpeg: float = 0.3,
+        cutout: float = 0.5,
+    ) -> None:
         if exposure < 1.0:
             raise ValueError(f"exposure must be >= 1 (1 disables it), not {exposure}")
-        for name, p in (("white_balance", white_balance), ("vignetting", vignetting), ("blur", blur),
-                        ("jpeg", jpeg), ("cutout", cutout)):
+        for name, p in (
+            ("white_balance", white_balance),
+            ("vignetting", vignetting),
+            ("blur", blur),
+            ("jpeg", jpeg),
+            ("cutout", cutout),
+        ):
             if not 0.0 <= p <= 1.0:
                 raise ValueError(f"{name} is a probability in [0, 1], not {p}")
         if noise < 0:
             raise ValueError(f"noise must be >= 0, not {noise}")
-        self.settings = dict(exposure=exposure, white_balance=white_balance, vignetting=vignetting, blur=blur,
-                             noise=noise, jpeg=jpeg, cutout=cutout)
+        self.settings = dict(
+            exposure=exposure,
+            white_balance=white_balance,
+            vignetting=vignetting,
+            blur=blur,
+            noise=noise,
+            jpeg=jpeg,
+            cutout=cutout,
+        )
         g = exposure - 1.0
         steps = []
         if exposure > 1.0:
@@ -51,8 +71,11 @@ class PhotometricAugmentation:
         if white_balance:
             steps.append(K.RandomPlanckianJitter(mode="blackbody", p=white_balance))
         if vignetting:
-            steps.append(K.RandomGaussianIllumination(gain=(0.05, 0.3), center=(0.3, 0.7), sigma=(0.3, 1.0),
-                                                      sign=(-1.0, -1.0), p=vignetting))
+            steps.append(
+                K.RandomGaussianIllumination(
+                    gain=(0.05, 0.3), center=(0.3, 0.7), sigma=(0.3, 1.0), sign=(-1.0, -1.0), p=vignetting
+                )
+            )
         if blur:
             steps.append(K.RandomGaussianBlur(5, (0.1, 1.2), p=0.75 * blur))
             steps.append(K.RandomMotionBlur(5, (-90.0, 90.0), (-1.0, 1.0), p=0.25 * blur))

@@ -146,13 +146,17 @@ class PairDataset(Dataset):
             (logged) and return the next readable sample.
     """
 
-    def __init__(self, split: Split, preprocessing: Preprocessing, augmentation: Augmentation, seed: int, on_error: OnError) -> None:
+    def __init__(
+        self, split: Split, preprocessing: Preprocessing, augmentation: Augmentation, seed: int, on_error: OnError
+    ) -> None:
         if split not in ("train", "val", "test"):
             raise ValueError(f"split must be 'train', 'val' or 'test', not {split!r}")
         if on_error not in ("raise", "skip"):
             raise ValueError(f"on_error must be 'raise' or 'skip', not {on_error!r}")
         if augmentation.translation_range is None:
-            raise ValueError("augmentation.translation_range is None: the dataset sets it by pairing (Augmentation.for_pairing)")
+            raise ValueError(
+                "augmentation.translation_range is None: the dataset sets it by pairing (Augmentation.for_pairing)"
+            )
         self.split = split
         self.train = split == "train"
         self.preprocessing = preprocessing
@@ -190,8 +194,9 @@ class PairDataset(Dataset):
         mirror = self.train and self.augmentation.mirror > 0 and rng.random() < self.augmentation.mirror
         # the neighbouring views get the image's crop and colour jitter (one seed, drawn only then)
         jitter_seed = int(rng.integers(2**63)) if raw.context else None
-        image, K, window = self._prepare_image(raw.image, torch.as_tensor(raw.K, dtype=torch.float64), raw.image_path, rng,
-                                               jitter_seed)  # fmt: skip
+        image, K, window = self._prepare_image(
+            raw.image, torch.as_tensor(raw.K, dtype=torch.float64), raw.image_path, rng, jitter_seed
+        )
         cloud = self._prepare_cloud(raw.cloud, raw.cloud_to_camera, raw.cloud_path, rng)
         features = torch.from_numpy(np.ascontiguousarray(cloud[:, 3:4]))
 
@@ -208,7 +213,9 @@ class PairDataset(Dataset):
         to_camera = torch.as_tensor(raw.cloud_to_camera, dtype=torch.float64)
         extra = {} if raw.depth is None else {"depth": self._prepare_depth(raw.depth, raw.depth_path, window)}
         if raw.context:
-            extra["context_images"] = torch.stack([self._context_image(read, path, window, jitter_seed) for read, path in raw.context])
+            extra["context_images"] = torch.stack(
+                [self._context_image(read, path, window, jitter_seed) for read, path in raw.context]
+            )
             extra["context_poses"] = torch.as_tensor(raw.context_poses, dtype=torch.float32)
         if mirror:
             # The world mirrored about the image camera's y-z plane, the cloud's
@@ -245,7 +252,11 @@ class PairDataset(Dataset):
         }
 
     def _prepare_image(
-        self, image: np.ndarray | Callable[[], np.ndarray], K: torch.Tensor, path: Path, rng: np.random.Generator,
+        self,
+        image: np.ndarray | Callable[[], np.ndarray],
+        K: torch.Tensor,
+        path: Path,
+        rng: np.random.Generator,
         jitter_seed: int | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor, tuple[int, ...]]:
         """Row crop, scale, crop to ``image_size`` (random in train, centred
@@ -279,13 +290,17 @@ class PairDataset(Dataset):
             image = color_jitter(image, self.augmentation.color_jitter, jitter)
         return torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).float().div_(255.0)
 
-    def _context_image(self, read: Callable[[], np.ndarray], path: Path, window: tuple[int, ...], jitter_seed: int) -> torch.Tensor:
+    def _context_image(
+        self, read: Callable[[], np.ndarray], path: Path, window: tuple[int, ...], jitter_seed: int
+    ) -> torch.Tensor:
         """A neighbouring frame's image through the image's window and colour
         jitter: ``(3, H, W)`` in [0, 1]."""
         stored_rows, stored_columns, _, _, top, left = window
         image, stored = self._scaled_image(read, path)
         if stored != (stored_rows, stored_columns):
-            raise DatasetError(f"{path}: {stored[0]}x{stored[1]} image beside its neighbour's {stored_rows}x{stored_columns}")
+            raise DatasetError(
+                f"{path}: {stored[0]}x{stored[1]} image beside its neighbour's {stored_rows}x{stored_columns}"
+            )
         return self._crop(image, top, left, np.random.default_rng(jitter_seed))
 
     def _prepare_depth(self, read: Callable[[], np.ndarray], path: Path, window: tuple[int, ...]) -> torch.Tensor:
@@ -297,14 +312,18 @@ class PairDataset(Dataset):
         stored_rows, stored_columns, scaled_h, scaled_w, top, left = window
         depth = read()
         if depth.shape != (stored_rows, stored_columns):
-            raise DatasetError(f"{path}: depth map of {depth.shape[0]}x{depth.shape[1]} for an image of "
-                               f"{stored_rows}x{stored_columns} (rows x columns)")
+            raise DatasetError(
+                f"{path}: depth map of {depth.shape[0]}x{depth.shape[1]} for an image of "
+                f"{stored_rows}x{stored_columns} (rows x columns)"
+            )
         depth = depth[p.crop_top : depth.shape[0] - p.crop_bottom]
         if depth.shape != (scaled_h, scaled_w):
             depth = cv2.resize(depth, (scaled_w, scaled_h), interpolation=cv2.INTER_NEAREST)
         return torch.from_numpy(np.ascontiguousarray(depth[top : top + H, left : left + W]))[None]
 
-    def _scaled_image(self, image: np.ndarray | Callable[[], np.ndarray], path: Path) -> tuple[np.ndarray, tuple[int, int]]:
+    def _scaled_image(
+        self, image: np.ndarray | Callable[[], np.ndarray], path: Path
+    ) -> tuple[np.ndarray, tuple[int, int]]:
         """The stored ``image`` (or the function that reads it) without the
         cropped rows, scaled, and the stored ``(rows, columns)``: from the
         image cache when ``path`` is in it, otherwise computed (and kept while

@@ -57,10 +57,14 @@ class Preprocessing:
         if self.num_points < 1:
             raise ValueError(f"num_points must be positive, not {self.num_points}")
         if min(self.num_nodes1, self.num_nodes2) < 0 or max(self.num_nodes1, self.num_nodes2) > self.num_points:
-            raise ValueError(f"num_points {self.num_points} / num_nodes1 {self.num_nodes1} / num_nodes2 {self.num_nodes2}: "
-                             f"{max(self.num_nodes1, self.num_nodes2)} nodes requested from {self.num_points} points")
+            raise ValueError(
+                f"num_points {self.num_points} / num_nodes1 {self.num_nodes1} / num_nodes2 {self.num_nodes2}: "
+                f"{max(self.num_nodes1, self.num_nodes2)} nodes requested from {self.num_points} points"
+            )
         if min(self.crop_top, self.crop_bottom) < 0 or not self.image_scale > 0:
-            raise ValueError(f"crops must be >= 0 rows and image_scale > 0, not {self.crop_top} / {self.crop_bottom} / {self.image_scale}")
+            raise ValueError(
+                f"crops must be >= 0 rows and image_scale > 0, not {self.crop_top} / {self.crop_bottom} / {self.image_scale}"
+            )
         if not self.image_cache_mb >= 0:
             raise ValueError(f"image_cache_mb must be >= 0, not {self.image_cache_mb}")
         if not self.max_range > 0 or self.voxel_size < 0:

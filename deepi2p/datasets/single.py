@@ -54,16 +54,26 @@ class VirtualScan:
 
     def __post_init__(self) -> None:
         beams = np.asarray(self.elevations, dtype=np.float64)
-        if beams.ndim != 1 or len(np.unique(beams)) != len(beams) or len(beams) < 2 or not np.isfinite(beams).all() or self.columns < 1:
-            raise ValueError(f"a virtual scan needs two or more distinct finite beam elevations and columns >= 1, "
-                             f"not {len(beams)} beams ({beams.min(initial=np.inf):g}..{beams.max(initial=-np.inf):g} deg) "
-                             f"and {self.columns} columns")  # fmt: skip
+        if (
+            beams.ndim != 1
+            or len(np.unique(beams)) != len(beams)
+            or len(beams) < 2
+            or not np.isfinite(beams).all()
+            or self.columns < 1
+        ):
+            raise ValueError(
+                f"a virtual scan needs two or more distinct finite beam elevations and columns >= 1, "
+                f"not {len(beams)} beams ({beams.min(initial=np.inf):g}..{beams.max(initial=-np.inf):g} deg) "
+                f"and {self.columns} columns"
+            )
 
     @classmethod
     def uniform(cls, beams: int, top: float, bottom: float, columns: int = 1024) -> "VirtualScan":
         """``beams`` evenly from ``top`` to ``bottom`` degrees."""
         if beams < 2 or not top > bottom:
-            raise ValueError(f"a virtual scan needs beams >= 2 and top > bottom, not {beams} beams from {top:g} to {bottom:g} deg")
+            raise ValueError(
+                f"a virtual scan needs beams >= 2 and top > bottom, not {beams} beams from {top:g} to {bottom:g} deg"
+            )
         return cls(tuple(float(e) for e in np.linspace(top, bottom, beams)), columns)
 
     def __str__(self) -> str:
@@ -78,7 +88,9 @@ class VirtualScan:
         x, y, z = (np.asarray(points[:, i], dtype=np.float64) for i in range(3))
         horizontal = np.hypot(x, z)
         beams = np.sort(np.asarray(self.elevations, dtype=np.float64))  # ascending
-        edges = np.concatenate([[1.5 * beams[0] - 0.5 * beams[1]], (beams[:-1] + beams[1:]) / 2, [1.5 * beams[-1] - 0.5 * beams[-2]]])
+        edges = np.concatenate(
+            [[1.5 * beams[0] - 0.5 * beams[1]], (beams[:-1] + beams[1:]) / 2, [1.5 * beams[-1] - 0.5 * beams[-2]]]
+        )
         # the elevation's tangent against the edges' (tan is monotonic within +-90 deg): no arctan per point
         with np.errstate(divide="ignore", invalid="ignore"):
             row = np.searchsorted(np.tan(np.radians(edges)), -y / horizontal, side="right") - 1
@@ -132,9 +144,24 @@ def read_points(path: str | Path) -> np.ndarray:
     return cloud
 
 
-_PLY_TYPES = {"float": "f4", "float32": "f4", "double": "f8", "float64": "f8", "uchar": "u1", "uint8": "u1",
-              "char": "i1", "int8": "i1", "short": "i2", "int16": "i2", "ushort": "u2", "uint16": "u2",
-              "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4"}
+_PLY_TYPES = {
+    "float": "f4",
+    "float32": "f4",
+    "double": "f8",
+    "float64": "f8",
+    "uchar": "u1",
+    "uint8": "u1",
+    "char": "i1",
+    "int8": "i1",
+    "short": "i2",
+    "int16": "i2",
+    "ushort": "u2",
+    "uint16": "u2",
+    "int": "i4",
+    "int32": "i4",
+    "uint": "u4",
+    "uint32": "u4",
+}
 
 
 def _read_ply(path: Path) -> np.ndarray:
@@ -166,7 +193,9 @@ def _read_ply(path: Path) -> np.ndarray:
     elif fmt == "binary_little_endian":
         dtype = np.dtype([(name, "<" + t) for name, t in zip(names, types)])
         if len(body) < dtype.itemsize * count:
-            raise DatasetError(f"{path}: truncated ({len(body)} bytes of vertex data, expected {dtype.itemsize * count})")
+            raise DatasetError(
+                f"{path}: truncated ({len(body)} bytes of vertex data, expected {dtype.itemsize * count})"
+            )
         table = np.frombuffer(body, dtype=dtype, count=count)
     else:
         raise DatasetError(f"{path}: PLY format {fmt!r} not supported (ascii or binary_little_endian)")
@@ -215,7 +244,9 @@ class SinglePair(PairDataset):
             raise ValueError(f"cloud_axes must be 'lidar' or 'camera', not {cloud_axes!r}")
         near = np.zeros(3) if near is None else np.asarray(near, dtype=np.float64)
         if near.shape != (3,) or not np.isfinite(near).all() or not np.isfinite(heading):
-            raise ValueError(f"near must be 3 finite numbers (x y z, metres) and heading a finite angle, not {near} / {heading}")
+            raise ValueError(
+                f"near must be 3 finite numbers (x y z, metres) and heading a finite angle, not {near} / {heading}"
+            )
         self.image_path = Path(image_path)
         self.points_path = Path(points_path)
         self.K = np.asarray(K, dtype=np.float64)
@@ -248,7 +279,9 @@ class SinglePair(PairDataset):
         into the sample's frame), only those of the virtual scan when one is
         given. Computed once: the sample and the figure share it."""
         if self._local is None:
-            keep = (np.abs(self.cloud[:, self._horizontal] - self.near[self._horizontal]) <= self.preprocessing.max_range).all(1)
+            keep = (
+                np.abs(self.cloud[:, self._horizontal] - self.near[self._horizontal]) <= self.preprocessing.max_range
+            ).all(1)
             local = self.cloud[keep]
             local[:, :3] -= self.near
             self.cropped_points = len(local)
@@ -260,6 +293,14 @@ class SinglePair(PairDataset):
 
     def _read(self, index: int, rng: np.random.Generator) -> RawPair:
         return RawPair(
-            image=self.image, image_path=self.image_path, K=self.K, cloud=self.local_cloud(), cloud_path=self.points_path,
-            G_pc_cam=np.eye(4), sequence=self.image_path.stem, image_frame=0, cloud_frame=0, cloud_to_camera=self.rotation,
+            image=self.image,
+            image_path=self.image_path,
+            K=self.K,
+            cloud=self.local_cloud(),
+            cloud_path=self.points_path,
+            G_pc_cam=np.eye(4),
+            sequence=self.image_path.stem,
+            image_frame=0,
+            cloud_frame=0,
+            cloud_to_camera=self.rotation,
         )

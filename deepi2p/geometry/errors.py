@@ -59,7 +59,10 @@ def _nearest_rotation(R: np.ndarray) -> np.ndarray:
 
 
 def registration_success(
-    rte: torch.Tensor, rre: torch.Tensor, max_rte: float = SUCCESS_RTE, max_rre: float = SUCCESS_RRE,
+    rte: torch.Tensor,
+    rre: torch.Tensor,
+    max_rte: float = SUCCESS_RTE,
+    max_rre: float = SUCCESS_RRE,
     solved: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Success mask: RTE < 2 m and RRE < 5 deg (DeepI2P / CorrI2P protocol),

@@ -23,7 +23,16 @@ from .image_encoders import (
 )
 from .layers import shared_mlp
 from .losses import ClassifierLoss, frustum_loss, grid_loss
-from .matchnet import Descriptors, ImagePatchNet, Keypoints, MatchNet2D3D, PointPatchNet, Triplets, mutual_matches, triplet_loss
+from .matchnet import (
+    Descriptors,
+    ImagePatchNet,
+    Keypoints,
+    MatchNet2D3D,
+    PointPatchNet,
+    Triplets,
+    mutual_matches,
+    triplet_loss,
+)
 from .point_encoders import PointEncoder, PointFeatures, SONetEncoder
 from .point_ops import farthest_point_sampling, gather_features, gather_points, interpolate, knn
 from .registration_module import RegistrationModule, Schedule

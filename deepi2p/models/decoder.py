@@ -58,7 +58,9 @@ class Decoder(nn.Module):
     ) -> torch.Tensor:
         fused1, fused2 = fused
         M2 = point.P2.shape[2]
-        x = torch.cat([image.I3.unsqueeze(2).expand(-1, -1, M2), fused2, point.P3.unsqueeze(2).expand(-1, -1, M2), point.P2], 1)
+        x = torch.cat(
+            [image.I3.unsqueeze(2).expand(-1, -1, M2), fused2, point.P3.unsqueeze(2).expand(-1, -1, M2), point.P2], 1
+        )
         x = self.node2_net(x)
         x = interpolate(x, point.nodes2, point.nodes1, self.k_interp)
         x = self.node1_net(torch.cat([x, fused1, point.P1], 1))

@@ -173,7 +173,10 @@ class DeepI2P(RegistrationModule):
 
     @torch.no_grad()
     def solve(
-        self, batch: dict[str, torch.Tensor], out: dict[str, torch.Tensor], batch_idx: int,
+        self,
+        batch: dict[str, torch.Tensor],
+        out: dict[str, torch.Tensor],
+        batch_idx: int,
         labels: OracleLabels | None = None,
     ) -> tuple[Labels, dict[str, SolverResult], dict[str, float]]:
         """Run every solver on this batch: ``(labels, results, seconds)``, keyed by
@@ -202,7 +205,9 @@ class DeepI2P(RegistrationModule):
             value = metrics.get(f"val/{name}/success")
             return None if value is None else float(value)
 
-        checkpoint[SOLVERS_KEY] = [{"name": s.name, "config": s.config, "val_success": success(s.name)} for s in self.solvers]
+        checkpoint[SOLVERS_KEY] = [
+            {"name": s.name, "config": s.config, "val_success": success(s.name)} for s in self.solvers
+        ]
 
 
 def _predictions(out: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:

@@ -59,7 +59,9 @@ class DepthNet(nn.Module):
             raise ValueError(f"need 0 < min_depth < max_depth, got {min_depth} and {max_depth}")
         resnet = build_resnet(arch, pretrained, weights_path)
         self.stem = nn.Sequential(resnet.conv1, resnet.bn1, resnet.relu)
-        self.stages = nn.ModuleList([nn.Sequential(resnet.maxpool, resnet.layer1), resnet.layer2, resnet.layer3, resnet.layer4])
+        self.stages = nn.ModuleList(
+            [nn.Sequential(resnet.maxpool, resnet.layer1), resnet.layer2, resnet.layer3, resnet.layer4]
+        )
         skips = [64, 64, 128, 256, 512]  # the basic-block ResNets' widths at strides 2 .. 32
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
@@ -75,7 +77,9 @@ class DepthNet(nn.Module):
         self.min_disparity, self.max_disparity = 1.0 / max_depth, 1.0 / min_depth
         # start at the range's geometric middle (10 m for 0.5-120 m), not at 1 m: the log loss
         # then spends its first steps on the scene, not on an offset
-        middle = (1.0 / math.sqrt(min_depth * max_depth) - self.min_disparity) / (self.max_disparity - self.min_disparity)
+        middle = (1.0 / math.sqrt(min_depth * max_depth) - self.min_disparity) / (
+            self.max_disparity - self.min_disparity
+        )
         nn.init.constant_(self.head.bias, math.log(middle / (1.0 - middle)))
         self.min_depth, self.max_depth = min_depth, max_depth
 
@@ -137,8 +141,9 @@ def photometric_error(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return 0.85 * structure + 0.15 * (a - b).abs().mean(1, keepdim=True)
 
 
-def photometric_loss(depth: torch.Tensor, image: torch.Tensor, context_images: torch.Tensor,
-                     context_poses: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
+def photometric_loss(
+    depth: torch.Tensor, image: torch.Tensor, context_images: torch.Tensor, context_poses: torch.Tensor, K: torch.Tensor
+) -> torch.Tensor:
     """The self-supervised loss of MonoDepth2 with known poses: each context
     image ``(B, C, 3, H, W)`` warped into the image's view through ``depth
     (B, 1, H, W)`` and ``context_poses (B, C, 4, 4)`` (image camera -> context
@@ -211,8 +216,10 @@ class MonoDepthRegistration(RegistrationModule):
         smoothness_weight: float = 1e-3,
         schedule: Schedule = Schedule(step_epochs=4),
     ) -> None:
-        registrations = [as_instance(r, CloudRegistration) for r in
-                         (registrations if registrations is not None else [GroundTruthICP(), FeatureRANSAC()])]
+        registrations = [
+            as_instance(r, CloudRegistration)
+            for r in (registrations if registrations is not None else [GroundTruthICP(), FeatureRANSAC()])
+        ]
         super().__init__([r.name for r in registrations], schedule)
         self._save_hyperparameters(("depth_net", "registrations"))
         self.depth_net = as_instance(depth_net if depth_net is not None else DepthNet(), DepthNet)
@@ -222,7 +229,9 @@ class MonoDepthRegistration(RegistrationModule):
         self.eval_max_depth = eval_max_depth
         self.max_solve_batches = max_solve_batches
         if supervised_weight <= 0 and photometric_weight <= 0:
-            raise ValueError("supervised_weight or photometric_weight must be positive: nothing would train the network")
+            raise ValueError(
+                "supervised_weight or photometric_weight must be positive: nothing would train the network"
+            )
         self.supervised_weight = supervised_weight
         self.photometric_weight = photometric_weight
         self.smoothness_weight = smoothness_weight
@@ -246,15 +255,23 @@ class MonoDepthRegistration(RegistrationModule):
         terms, total = {}, depth.sum() * 0.0
         if self.supervised_weight > 0:
             if "depth" not in batch:
-                raise KeyError("MonoDepthRegistration with supervised_weight > 0 trains on depth maps: set the data module's depth: true")
+                raise KeyError(
+                    "MonoDepthRegistration with supervised_weight > 0 trains on depth maps: set the data module's depth: true"
+                )
             terms["depth_loss"] = self.depth_loss(depth, batch["depth"])
             total = total + self.supervised_weight * terms["depth_loss"]
         if self.photometric_weight > 0:
             if "context_images" not in batch:
-                raise KeyError("MonoDepthRegistration with photometric_weight > 0 needs neighbouring frames: "
-                               "set the data module's context_offsets, e.g. [-1, 1]")
-            terms["photometric_loss"] = photometric_loss(depth, batch["image"], batch["context_images"], batch["context_poses"], batch["K"])
-            smooth = inverse_depth_smoothness_loss(1.0 / depth.float() / (1.0 / depth.float()).mean((2, 3), keepdim=True), batch["image"])
+                raise KeyError(
+                    "MonoDepthRegistration with photometric_weight > 0 needs neighbouring frames: "
+                    "set the data module's context_offsets, e.g. [-1, 1]"
+                )
+            terms["photometric_loss"] = photometric_loss(
+                depth, batch["image"], batch["context_images"], batch["context_poses"], batch["K"]
+            )
+            smooth = inverse_depth_smoothness_loss(
+                1.0 / depth.float() / (1.0 / depth.float()).mean((2, 3), keepdim=True), batch["image"]
+            )
             total = total + self.photometric_weight * terms["photometric_loss"] + self.smoothness_weight * smooth
         return {"loss": total, **terms}
 
@@ -262,7 +279,9 @@ class MonoDepthRegistration(RegistrationModule):
         depth = self(batch)
         # validation and test score the depth (when the data has it) and the poses; their
         # losses only where the batch has what the training objective needs
-        trainable = (self.supervised_weight == 0 or "depth" in batch) and (self.photometric_weight == 0 or "context_images" in batch)
+        trainable = (self.supervised_weight == 0 or "depth" in batch) and (
+            self.photometric_weight == 0 or "context_images" in batch
+        )
         if stage != "train" and not trainable:
             return depth, None
         losses = self.training_losses(depth, batch)
@@ -311,7 +330,9 @@ class MonoDepthRegistration(RegistrationModule):
         results, seconds = {}, {}
         for registration in self.registrations:
             start = time.perf_counter()
-            poses, fitness = zip(*(registration(points[b], targets[b], G_gt[b], K[b], image_size) for b in range(len(points))))
+            poses, fitness = zip(
+                *(registration(points[b], targets[b], G_gt[b], K[b], image_size) for b in range(len(points)))
+            )
             seconds[registration.name] = time.perf_counter() - start
             pose = torch.from_numpy(np.stack(poses)).float().to(out.device)
             fitness = torch.tensor(fitness, dtype=torch.float32, device=out.device)

@@ -17,7 +17,9 @@ class Fusion(nn.Module):
     I2~ (B, C_I2, M2))``: one image feature per node at each level.
     """
 
-    def check(self, point_channels: tuple[int, ...], image_channels: tuple[int, ...], image_size: tuple[int, int]) -> None:
+    def check(
+        self, point_channels: tuple[int, ...], image_channels: tuple[int, ...], image_size: tuple[int, int]
+    ) -> None:
         """Raise ``ValueError`` unless this fusion fits encoders of these output
         widths and images of ``image_size``; a fusion without weights fits any."""
 
@@ -58,7 +60,9 @@ class AttentionFusion(Fusion):
         self.score1 = shared_mlp([node_channels[0] + global_channels, hidden, (H // 16) * (W // 16)], False)
         self.score2 = shared_mlp([node_channels[1] + global_channels, hidden, (H // 32) * (W // 32)], False)
 
-    def check(self, point_channels: tuple[int, ...], image_channels: tuple[int, ...], image_size: tuple[int, int]) -> None:
+    def check(
+        self, point_channels: tuple[int, ...], image_channels: tuple[int, ...], image_size: tuple[int, int]
+    ) -> None:
         expected = (self.node_channels, self.global_channels, self.image_size)
         actual = (tuple(point_channels[:2]), image_channels[2], tuple(image_size))
         if expected != actual:

@@ -22,6 +22,7 @@ from torch import nn
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 
+
 def _resnet10(weights=None) -> torchvision.models.ResNet:
     """torchvision's ResNet with one basic block per stage (no ImageNet weights):
     the layout of ResNet-18 at ~55% of its cost, for CPU-sized models."""
@@ -99,8 +100,9 @@ def imagenet_state_dict(arch: str, timeout: float = 10.0) -> dict[str, torch.Ten
         socket.setdefaulttimeout(previous)
 
 
-def build_resnet(arch: str, pretrained: bool = False, weights_path: str | None = None,
-                 download_timeout: float = 10.0) -> torchvision.models.ResNet:
+def build_resnet(
+    arch: str, pretrained: bool = False, weights_path: str | None = None, download_timeout: float = 10.0
+) -> torchvision.models.ResNet:
     """torchvision's ResNet ``arch`` (``resnet10``, ``resnet18``, ``resnet34``)
     with the weights of ``weights_path`` (a local state dict), else ImageNet's
     when ``pretrained`` (:func:`imagenet_state_dict`), else random; random
@@ -170,8 +172,15 @@ class ResNetEncoder(ImageEncoder):
 # EfficientNet-Lite0 (Tan & Le 2019, the Lite variant: ReLU6, no squeeze-and-
 # excitation, stem and head of fixed width): per stage (repeats, kernel,
 # stride, expansion, output channels).
-_LITE0_STAGES = ((1, 3, 1, 1, 16), (2, 3, 2, 6, 24), (2, 5, 2, 6, 40), (3, 3, 2, 6, 80),
-                 (3, 5, 1, 6, 112), (4, 5, 2, 6, 192), (1, 3, 1, 6, 320))
+_LITE0_STAGES = (
+    (1, 3, 1, 1, 16),
+    (2, 3, 2, 6, 24),
+    (2, 5, 2, 6, 40),
+    (3, 3, 2, 6, 80),
+    (3, 5, 1, 6, 112),
+    (4, 5, 2, 6, 192),
+    (1, 3, 1, 6, 320),
+)
 # the last block at stride 16 (stage 5's, 112 channels): I1
 _LITE0_STRIDE16_BLOCK = 10
 _LITE0_BN_EPS = 1e-3
@@ -204,8 +213,12 @@ class SameConv2d(nn.Conv2d):
         return super().forward(nn.functional.pad(x, pads))
 
 
-def _conv_bn(inputs: int, outputs: int, kernel: int = 1, stride: int = 1, groups: int = 1) -> tuple[nn.Module, nn.Module]:
-    return SameConv2d(inputs, outputs, kernel, stride, groups=groups, bias=False), nn.BatchNorm2d(outputs, eps=_LITE0_BN_EPS)
+def _conv_bn(
+    inputs: int, outputs: int, kernel: int = 1, stride: int = 1, groups: int = 1
+) -> tuple[nn.Module, nn.Module]:
+    return SameConv2d(inputs, outputs, kernel, stride, groups=groups, bias=False), nn.BatchNorm2d(
+        outputs, eps=_LITE0_BN_EPS
+    )
 
 
 class MBConvBlock(nn.Module):
@@ -281,7 +294,9 @@ class EfficientNetLiteEncoder(ImageEncoder):
             projections learn. 0: everything trains.
     """
 
-    def __init__(self, pretrained: bool = True, channels: tuple[int, int, int] = (64, 128, 128), frozen_blocks: int = 0) -> None:
+    def __init__(
+        self, pretrained: bool = True, channels: tuple[int, int, int] = (64, 128, 128), frozen_blocks: int = 0
+    ) -> None:
         super().__init__()
         self.net = EfficientNetLite0()
         if not 0 <= frozen_blocks <= len(self.net._blocks):

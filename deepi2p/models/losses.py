@@ -72,7 +72,12 @@ class ClassifierLoss:
 
     def __call__(self, out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """``loss``, ``frustum_loss`` and ``grid_loss`` of the network's ``out`` on ``batch``."""
-        frustum = frustum_loss(out["frustum_logits"], batch["frustum_label"], self.frustum, self.focal_alpha,
-                               self.focal_gamma)
+        frustum = frustum_loss(
+            out["frustum_logits"], batch["frustum_label"], self.frustum, self.focal_alpha, self.focal_gamma
+        )
         grid = grid_loss(out["grid_logits"], batch["grid_label"])
-        return {"loss": self.frustum_scale * frustum + self.grid_weight * grid, "frustum_loss": frustum, "grid_loss": grid}
+        return {
+            "loss": self.frustum_scale * frustum + self.grid_weight * grid,
+            "frustum_loss": frustum,
+            "grid_loss": grid,
+        }

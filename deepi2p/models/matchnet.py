@@ -117,14 +117,23 @@ class ImagePatchNet(nn.Module):
         descriptor_dim: descriptor width (the point branch's).
     """
 
-    def __init__(self, patch_size: int = 16, channels: tuple[int, ...] = (32, 64, 128), descriptor_dim: int = 64) -> None:
+    def __init__(
+        self, patch_size: int = 16, channels: tuple[int, ...] = (32, 64, 128), descriptor_dim: int = 64
+    ) -> None:
         super().__init__()
         side = patch_size // 2 ** len(channels)
         if side < 1 or patch_size % 2 ** len(channels):
-            raise ValueError(f"patch_size {patch_size} is not a multiple of 2 ** {len(channels)} (one halving per stage)")
+            raise ValueError(
+                f"patch_size {patch_size} is not a multiple of 2 ** {len(channels)} (one halving per stage)"
+            )
         layers: list[nn.Module] = []
         for c_in, c_out in zip((3, *channels[:-1]), channels):
-            layers += [nn.Conv2d(c_in, c_out, 3, padding=1, bias=False), nn.BatchNorm2d(c_out), nn.ReLU(inplace=True), nn.MaxPool2d(2)]
+            layers += [
+                nn.Conv2d(c_in, c_out, 3, padding=1, bias=False),
+                nn.BatchNorm2d(c_out),
+                nn.ReLU(inplace=True),
+                nn.MaxPool2d(2),
+            ]
         self.features = nn.Sequential(*layers)
         self.head = nn.Linear(channels[-1] * side * side, descriptor_dim)
         # centred per modality before the normalisation: no gap between the branches' descriptors
@@ -151,16 +160,21 @@ class PointPatchNet(nn.Module):
         descriptor_dim: descriptor width (the image branch's).
     """
 
-    def __init__(self, in_channels: int = 4, channels: tuple[int, ...] = (64, 128, 256), descriptor_dim: int = 64) -> None:
+    def __init__(
+        self, in_channels: int = 4, channels: tuple[int, ...] = (64, 128, 256), descriptor_dim: int = 64
+    ) -> None:
         super().__init__()
         layers: list[nn.Module] = []
         for c_in, c_out in zip((in_channels, *channels[:-1]), channels):
             layers += [nn.Conv1d(c_in, c_out, 1, bias=False), nn.BatchNorm1d(c_out), nn.ReLU(inplace=True)]
         self.mlp = nn.Sequential(*layers)
         self.head = nn.Sequential(
-            nn.Linear(channels[-1], channels[-1]), nn.BatchNorm1d(channels[-1]), nn.ReLU(inplace=True),
-            nn.Linear(channels[-1], descriptor_dim), nn.BatchNorm1d(descriptor_dim, affine=False),
-        )  # fmt: skip
+            nn.Linear(channels[-1], channels[-1]),
+            nn.BatchNorm1d(channels[-1]),
+            nn.ReLU(inplace=True),
+            nn.Linear(channels[-1], descriptor_dim),
+            nn.BatchNorm1d(descriptor_dim, affine=False),
+        )
         self.in_channels = in_channels
 
     def forward(self, patches: torch.Tensor) -> torch.Tensor:
@@ -185,7 +199,9 @@ def image_patches(image: torch.Tensor, pixels: torch.Tensor, size: int) -> torch
     return sampled.reshape(3, M, size, size).transpose(0, 1)
 
 
-def point_patches(points: torch.Tensor, features: torch.Tensor | None, index: torch.Tensor, k: int, radius: float) -> torch.Tensor:
+def point_patches(
+    points: torch.Tensor, features: torch.Tensor | None, index: torch.Tensor, k: int, radius: float
+) -> torch.Tensor:
     """Local patches ``(M, k, 3 + C)`` of the keypoints ``points[index]``
     (``points (N, 3)`` m, ``index (M,)``): each keypoint's ``k`` nearest points
     (itself included), minus the keypoint, divided by ``radius``, with
@@ -199,7 +215,9 @@ def point_patches(points: torch.Tensor, features: torch.Tensor | None, index: to
     return patch
 
 
-def detect_keypoints(image: torch.Tensor, detector: Detector = "gftt", max_keypoints: int = 512, border: int = 0) -> np.ndarray:
+def detect_keypoints(
+    image: torch.Tensor, detector: Detector = "gftt", max_keypoints: int = 512, border: int = 0
+) -> np.ndarray:
     """OpenCV keypoints ``(m, 2)`` float64 pixels (u, v; pixel centres at
     integers) of ``image (3, H, W)`` in [0, 1], on its grayscale, at most
     ``max_keypoints``, none within ``border`` px of the image's edge:
@@ -223,7 +241,12 @@ def detect_keypoints(image: torch.Tensor, detector: Detector = "gftt", max_keypo
         found = found[np.sort(np.unique(found.round(2), axis=0, return_index=True)[1])]
     else:
         raise ValueError(f"unknown detector {detector!r}: gftt, sift or fast")
-    keep = (found[:, 0] >= border) & (found[:, 0] <= W - 1 - border) & (found[:, 1] >= border) & (found[:, 1] <= H - 1 - border)
+    keep = (
+        (found[:, 0] >= border)
+        & (found[:, 0] <= W - 1 - border)
+        & (found[:, 1] >= border)
+        & (found[:, 1] <= H - 1 - border)
+    )
     return found[keep][:max_keypoints]
 
 
@@ -364,7 +387,9 @@ class MatchNet2D3D(RegistrationModule):
         max_solve_batches: int | None = None,
         schedule: Schedule = Schedule(step_epochs=5),
     ) -> None:
-        self.solvers = [as_instance(solver, PoseSolver) for solver in (solvers if solvers is not None else [MatchPnPSolver()])]
+        self.solvers = [
+            as_instance(solver, PoseSolver) for solver in (solvers if solvers is not None else [MatchPnPSolver()])
+        ]
         super().__init__([solver.name for solver in self.solvers], schedule)
         self._save_hyperparameters(("solvers",))
         self.descriptors = d = as_instance(descriptors, Descriptors)
@@ -382,8 +407,9 @@ class MatchNet2D3D(RegistrationModule):
     def keypoints_3d(self, points: torch.Tensor) -> torch.Tensor:
         """ISS keypoint indices ``(n,)`` long of one cloud ``points (N, 3)``."""
         k = self.keypoints
-        index = iss_keypoints(points.detach().double().cpu().numpy(), k.salient_radius, k.non_max_radius,
-                              max_keypoints=k.max_3d)  # fmt: skip
+        index = iss_keypoints(
+            points.detach().double().cpu().numpy(), k.salient_radius, k.non_max_radius, max_keypoints=k.max_3d
+        )
         return torch.from_numpy(index).to(points.device)
 
     def _point_patches(self, points: torch.Tensor, features: torch.Tensor | None, index: torch.Tensor) -> torch.Tensor:
@@ -416,7 +442,9 @@ class MatchNet2D3D(RegistrationModule):
         for b in range(len(batch["points"])):
             index = self.keypoints_3d(batch["points"][b])
             out["keypoints_3d"].append(index)
-            out["descriptors_3d"].append(self.describe_points(batch["points"][b], None if features is None else features[b], index))
+            out["descriptors_3d"].append(
+                self.describe_points(batch["points"][b], None if features is None else features[b], index)
+            )
             k = self.keypoints
             pixels = detect_keypoints(batch["image"][b], k.detector, k.max_2d, k.border)
             out["keypoints_2d"].append(pixels)
@@ -426,8 +454,11 @@ class MatchNet2D3D(RegistrationModule):
 
     # -- training
 
-    def correspondences(self, batch: dict[str, torch.Tensor], keypoints: list[torch.Tensor] | None = None,
-                        ) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    def correspondences(
+        self,
+        batch: dict[str, torch.Tensor],
+        keypoints: list[torch.Tensor] | None = None,
+    ) -> list[tuple[torch.Tensor, torch.Tensor]]:
         """Per pair, the ISS keypoints ``(n_b,)`` (``keypoints``, else found
         here) that project under the true pose into the image (depth above
         ``keypoints.min_depth``, ``keypoints.border`` px inside), and their pixels ``(n_b, 2)``."""
@@ -437,14 +468,17 @@ class MatchNet2D3D(RegistrationModule):
         for b in range(len(batch["points"])):
             index = self.keypoints_3d(batch["points"][b]) if keypoints is None else keypoints[b]
             G, K = batch["G_gt"][b].double(), batch["K"][b].double()
-            uv, front = project_points_masked(transform_points(G, batch["points"][b][index].double()), K,
-                                              self.keypoints.min_depth)
+            uv, front = project_points_masked(
+                transform_points(G, batch["points"][b][index].double()), K, self.keypoints.min_depth
+            )
             inside = front & (uv[:, 0] >= border) & (uv[:, 0] <= W - 1 - border)
             inside &= (uv[:, 1] >= border) & (uv[:, 1] <= H - 1 - border)
             pairs.append((index[inside], uv[inside].float()))
         return pairs
 
-    def loss(self, batch: dict[str, torch.Tensor], keypoints: list[torch.Tensor] | None = None) -> dict[str, torch.Tensor]:
+    def loss(
+        self, batch: dict[str, torch.Tensor], keypoints: list[torch.Tensor] | None = None
+    ) -> dict[str, torch.Tensor]:
         """``loss`` (:func:`triplet_loss` over the batch's correspondences,
         from ``keypoints`` when given), ``correspondences`` (anchors per pair)
         and ``triplet_accuracy``; each branch runs once on the whole batch's patches."""
@@ -458,7 +492,9 @@ class MatchNet2D3D(RegistrationModule):
         point_patches_, image_patches_, pixels, ids, pool_pixels, pool_ids = [], [], [], [], [], []
         for b, (index, uv) in enumerate(self.correspondences(batch, keypoints)):
             random = lo + torch.rand(t.random_negatives, 2, device=device) * span
-            point_patches_.append(self._point_patches(batch["points"][b], None if features is None else features[b], index))
+            point_patches_.append(
+                self._point_patches(batch["points"][b], None if features is None else features[b], index)
+            )
             image_patches_.append(self._image_patches(batch["image"][b], torch.cat([uv.to(device), random])))
             pixels.append(uv.to(device))
             pool_pixels.append(random)
@@ -467,18 +503,32 @@ class MatchNet2D3D(RegistrationModule):
         n = sum(len(p) for p in pixels)
         if n < 2:  # nothing to learn from (and batch norm needs two patches)
             zero = sum(p.sum() for p in self.parameters()) * 0.0
-            return {"loss": zero, "correspondences": torch.tensor(n / B, device=device),
-                    "triplet_accuracy": torch.tensor(math.nan, device=device)}  # fmt: skip
+            return {
+                "loss": zero,
+                "correspondences": torch.tensor(n / B, device=device),
+                "triplet_accuracy": torch.tensor(math.nan, device=device),
+            }
         point_descriptors = self.point_net(torch.cat(point_patches_))
         described = self.image_net(torch.cat(image_patches_))
         # each image's patches: its positives, then its random negatives
         is_positive = torch.cat([torch.arange(len(u) + t.random_negatives, device=device) < len(u) for u in pixels])
         loss, correct = triplet_loss(
-            point_descriptors, described[is_positive], torch.cat(pixels), torch.cat(ids),
-            described[~is_positive], torch.cat(pool_pixels), torch.cat(pool_ids), t.margin, t.negative_radius,
+            point_descriptors,
+            described[is_positive],
+            torch.cat(pixels),
+            torch.cat(ids),
+            described[~is_positive],
+            torch.cat(pool_pixels),
+            torch.cat(pool_ids),
+            t.margin,
+            t.negative_radius,
             t.negative_temperature,
-        )  # fmt: skip
-        return {"loss": loss, "correspondences": torch.tensor(n / B, device=device), "triplet_accuracy": correct.float().mean()}
+        )
+        return {
+            "loss": loss,
+            "correspondences": torch.tensor(n / B, device=device),
+            "triplet_accuracy": correct.float().mean(),
+        }
 
     def _log_stats(self, stage: str, stats: dict[str, torch.Tensor], weights: dict[str, int]) -> None:
         for name, value in stats.items():
@@ -495,8 +545,11 @@ class MatchNet2D3D(RegistrationModule):
         terms = self.loss(batch)
         B = len(batch["points"])
         self._log_losses("train", {"loss": terms["loss"]}, B)
-        self._log_stats("train", {k: terms[k] for k in ("correspondences", "triplet_accuracy")},
-                        {"correspondences": B, "triplet_accuracy": int(round(float(terms["correspondences"]) * B))})  # fmt: skip
+        self._log_stats(
+            "train",
+            {k: terms[k] for k in ("correspondences", "triplet_accuracy")},
+            {"correspondences": B, "triplet_accuracy": int(round(float(terms["correspondences"]) * B))},
+        )
         return terms["loss"]
 
     def _evaluate(self, stage: str, batch: dict[str, torch.Tensor], batch_idx: int) -> None:
@@ -512,8 +565,10 @@ class MatchNet2D3D(RegistrationModule):
         if solving:
             matches, true = self.match_statistics(batch, out)
             device = batch["image"].device
-            stats.update(matches=torch.tensor(matches / B, device=device),
-                         match_precision=torch.tensor(true / max(matches, 1), device=device))
+            stats.update(
+                matches=torch.tensor(matches / B, device=device),
+                match_precision=torch.tensor(true / max(matches, 1), device=device),
+            )
             weights.update(matches=B, match_precision=matches)
             self.record_solve(stage, batch, out, batch_idx)
         self._log_stats(stage, stats, weights)
@@ -562,8 +617,12 @@ class MatchNet2D3D(RegistrationModule):
         for b in range(len(out["keypoints_3d"])):
             pairs = self.match(out, b).cpu().numpy()
             cloud = batch["points"][b].detach().double().cpu().numpy()
-            matches.append((cloud[out["keypoints_3d"][b].cpu().numpy()[pairs[:, 0]]],
-                            np.ascontiguousarray(out["keypoints_2d"][b][pairs[:, 1]], dtype=np.float64)))
+            matches.append(
+                (
+                    cloud[out["keypoints_3d"][b].cpu().numpy()[pairs[:, 0]]],
+                    np.ascontiguousarray(out["keypoints_2d"][b][pairs[:, 1]], dtype=np.float64),
+                )
+            )
         given = {"matches": matches}
         results, seconds = self.run_solvers(batch, given)
         shared = time.perf_counter() - start - sum(seconds.values()) + out.get("seconds", 0.0)

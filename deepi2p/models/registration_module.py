@@ -31,6 +31,7 @@ STAGES = ("val", "test")
 # The checkpoint key of the random states (see on_save_checkpoint).
 RNG_KEY = "deepi2p_rng_states"
 
+
 def _is_config(value: Any) -> bool:
     """Plain configuration (what a checkpoint can hold without pickling)."""
     if isinstance(value, dict):
@@ -67,7 +68,12 @@ class PairRecord:
         self.first: dict = {}
 
     def update(
-        self, batch: dict, labels: Labels, results: dict[str, SolverResult], seconds: dict[str, float], solvers: list = (),
+        self,
+        batch: dict,
+        labels: Labels,
+        results: dict[str, SolverResult],
+        seconds: dict[str, float],
+        solvers: list = (),
     ) -> None:
         """Add one batch: the ``(labels, results, seconds)`` of a ``solve`` hook."""
         G_gt = batch["G_gt"].detach().cpu().double()
@@ -90,19 +96,21 @@ class PairRecord:
             # signed heading error in (-pi, pi]: inv(G_pred) @ G_gt's yaw
             yaw_error = pose_yaw(invert(G_pred) @ G_gt)
             for i in range(len(G_gt)):
-                self.pairs.setdefault(name, []).append({
-                    "solver": name,
-                    "sequence": batch["sequence"][i] if "sequence" in batch else "",
-                    "image_frame": int(batch["image_frame"][i]) if "image_frame" in batch else -1,
-                    "cloud_frame": int(batch["cloud_frame"][i]) if "cloud_frame" in batch else -1,
-                    "solver_success": bool(result.success[i]),
-                    "cost": float(result.cost[i]),
-                    "true_yaw_deg": math.degrees(float(true_yaw[i])),
-                    "yaw_error_deg": math.degrees(float(yaw_error[i])),
-                    "frustum_accuracy": float(pair_accuracy[i]),
-                    **_pose_columns("G_pred", G_pred[i]),
-                    **_pose_columns("G_gt", G_gt[i]),
-                })
+                self.pairs.setdefault(name, []).append(
+                    {
+                        "solver": name,
+                        "sequence": batch["sequence"][i] if "sequence" in batch else "",
+                        "image_frame": int(batch["image_frame"][i]) if "image_frame" in batch else -1,
+                        "cloud_frame": int(batch["cloud_frame"][i]) if "cloud_frame" in batch else -1,
+                        "solver_success": bool(result.success[i]),
+                        "cost": float(result.cost[i]),
+                        "true_yaw_deg": math.degrees(float(true_yaw[i])),
+                        "yaw_error_deg": math.degrees(float(yaw_error[i])),
+                        "frustum_accuracy": float(pair_accuracy[i]),
+                        **_pose_columns("G_pred", G_pred[i]),
+                        **_pose_columns("G_gt", G_gt[i]),
+                    }
+                )
 
     def rows(self, errors: dict[str, dict[str, torch.Tensor]]) -> list[dict]:
         """One row per pair and solver: the pair's record with its ``rte``,
@@ -114,13 +122,15 @@ class PairRecord:
             error = errors[name]
             success = registration_success(error["rte"], error["rre"], solved=error["solved"])
             for i, pair in enumerate(pairs):
-                rows.append({
-                    **pair,
-                    "rte": float(error["rte"][i]),
-                    "rre": float(error["rre"][i]),
-                    "rre_geodesic": float(error["rre_geodesic"][i]),
-                    "success": bool(success[i]),
-                })
+                rows.append(
+                    {
+                        **pair,
+                        "rte": float(error["rte"][i]),
+                        "rre": float(error["rre"][i]),
+                        "rre_geodesic": float(error["rre_geodesic"][i]),
+                        "success": bool(success[i]),
+                    }
+                )
         return rows
 
 
@@ -195,8 +205,13 @@ class RegistrationModule(LightningModule):
         self._track([solver.name for solver in solvers])
         self.solvers = list(solvers)
 
-    def solve(self, batch: dict, out: Any, batch_idx: int, labels: OracleLabels | None = None,
-              ) -> tuple[Labels, dict[str, SolverResult], dict[str, float]]:
+    def solve(
+        self,
+        batch: dict,
+        out: Any,
+        batch_idx: int,
+        labels: OracleLabels | None = None,
+    ) -> tuple[Labels, dict[str, SolverResult], dict[str, float]]:
         """The poses of one batch by every method: ``(labels, results,
         seconds)``, the labels the methods were given (``{}`` for a method
         that takes none), and per method name its
@@ -206,7 +221,9 @@ class RegistrationModule(LightningModule):
         method without labels refuses."""
         raise NotImplementedError(f"{type(self).__name__} does not solve poses")
 
-    def run_solvers(self, batch: dict, labels: Labels, relabel=None) -> tuple[dict[str, SolverResult], dict[str, float]]:
+    def run_solvers(
+        self, batch: dict, labels: Labels, relabel=None
+    ) -> tuple[dict[str, SolverResult], dict[str, float]]:
         """Every solver of :attr:`solvers` on ``batch`` with ``labels`` (and
         ``relabel``, see :meth:`~deepi2p.solvers.PoseSolver.solve`): their
         results and seconds by name, for a :meth:`solve` that gives its labels
@@ -250,7 +267,12 @@ class RegistrationModule(LightningModule):
         share unevenly gives the one-process number (a per-process mean
         averaged over processes would not)."""
         if stage == "train":
-            self.log_dict({f"train/{name}": value for name, value in losses.items()}, on_step=True, on_epoch=True, batch_size=batch_size)
+            self.log_dict(
+                {f"train/{name}": value for name, value in losses.items()},
+                on_step=True,
+                on_epoch=True,
+                batch_size=batch_size,
+            )
             return
         for name, value in losses.items():
             metric = self.losses[f"{stage}_{name}"]
@@ -279,7 +301,9 @@ class RegistrationModule(LightningModule):
                 self.hparams[name] = self._hparams_initial[name] = as_dict(value)
 
     @classmethod
-    def load_from_checkpoint(cls, checkpoint_path, map_location=None, hparams_file=None, strict=None, weights_only=None, **kwargs):
+    def load_from_checkpoint(
+        cls, checkpoint_path, map_location=None, hparams_file=None, strict=None, weights_only=None, **kwargs
+    ):
         """Lightning's, with the image encoder's ImageNet weights not fetched
         (the checkpoint's replace them; a model trained with ``pretrained:
         true`` loads offline), and the settings of a checkpoint written before
@@ -287,8 +311,14 @@ class RegistrationModule(LightningModule):
         from ..upgrade import upgraded_checkpoint
 
         with without_pretrained_weights():
-            return super().load_from_checkpoint(upgraded_checkpoint(checkpoint_path, weights_only), map_location,
-                                                hparams_file, strict, weights_only, **kwargs)
+            return super().load_from_checkpoint(
+                upgraded_checkpoint(checkpoint_path, weights_only),
+                map_location,
+                hparams_file,
+                strict,
+                weights_only,
+                **kwargs,
+            )
 
     def on_save_checkpoint(self, checkpoint: dict) -> None:
         """Store the process's random states: training draws its augmentation
@@ -296,7 +326,12 @@ class RegistrationModule(LightningModule):
         exactly as the uninterrupted run would have."""
         _, keys, pos, has_gauss, gauss = np.random.get_state()
         # tensors and plain numbers only: the CLI reads checkpoints with weights_only
-        numpy_state = {"keys": torch.from_numpy(keys.astype(np.int64)), "pos": pos, "has_gauss": has_gauss, "gauss": gauss}
+        numpy_state = {
+            "keys": torch.from_numpy(keys.astype(np.int64)),
+            "pos": pos,
+            "has_gauss": has_gauss,
+            "gauss": gauss,
+        }
         checkpoint[RNG_KEY] = {"torch": torch.get_rng_state(), "numpy": numpy_state, "python": random.getstate()}
 
     def on_load_checkpoint(self, checkpoint: dict) -> None:

@@ -71,7 +71,9 @@ class DirectRegression(RegistrationModule):
     def _step(self, batch: dict[str, torch.Tensor], stage: str) -> tuple[torch.Tensor, torch.Tensor]:
         G = self(batch)
         terms = self.loss(G, batch["G_gt"])
-        self._log_losses(stage, {f"{name}_loss" if name != "loss" else name: value for name, value in terms.items()}, G.shape[0])
+        self._log_losses(
+            stage, {f"{name}_loss" if name != "loss" else name: value for name, value in terms.items()}, G.shape[0]
+        )
         return G, terms["loss"]
 
     def training_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> torch.Tensor:
@@ -93,7 +95,9 @@ class DirectRegression(RegistrationModule):
         if labels is not None:
             raise ValueError("DirectRegression regresses the pose from features: it has no labels for --oracle")
         B = out.shape[0]
-        result = SolverResult(out, torch.zeros(B, device=out.device), torch.ones(B, dtype=torch.bool, device=out.device))
+        result = SolverResult(
+            out, torch.zeros(B, device=out.device), torch.ones(B, dtype=torch.bool, device=out.device)
+        )
         return {}, {self.method: result}, {self.method: 0.0}
 
     def predict_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> dict[str, torch.Tensor]:

@@ -65,7 +65,9 @@ class PoseSolver:
             value = getattr(self, name)
             if isinstance(value, PoseSolver):
                 value = value.config
-            init_args[name] = asdict(value) if is_dataclass(value) else list(value) if isinstance(value, tuple) else value
+            init_args[name] = (
+                asdict(value) if is_dataclass(value) else list(value) if isinstance(value, tuple) else value
+            )
         return {"class_path": f"{type(self).__module__}.{type(self).__qualname__}", "init_args": init_args}
 
     @property
@@ -82,7 +84,9 @@ class PoseSolver:
     ) -> SolverResult:
         raise NotImplementedError
 
-    def solve(self, batch: dict[str, torch.Tensor], labels: Labels, relabel: Optional[Callable[[dict], Labels]] = None) -> SolverResult:
+    def solve(
+        self, batch: dict[str, torch.Tensor], labels: Labels, relabel: Optional[Callable[[dict], Labels]] = None
+    ) -> SolverResult:
         """Solve a batch of pairs (``points``, ``K``, ``image``'s size) from the
         labels of this solver's :attr:`label_kind`. ``relabel(moved_batch)``
         classifies a moved copy of the batch again (the model's network; None

@@ -54,8 +54,13 @@ def point_cloud(points: np.ndarray):
     return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.ascontiguousarray(points, dtype=np.float64)))
 
 
-def iss_keypoints(points: np.ndarray, salient_radius: float = 1.0, non_max_radius: float = 1.0,
-                  min_neighbors: int = 5, max_keypoints: int | None = None) -> np.ndarray:
+def iss_keypoints(
+    points: np.ndarray,
+    salient_radius: float = 1.0,
+    non_max_radius: float = 1.0,
+    min_neighbors: int = 5,
+    max_keypoints: int | None = None,
+) -> np.ndarray:
     """Indices into ``points (N, 3)`` of Open3D's ISS keypoints (intrinsic
     shape signatures: points whose neighbourhood within ``salient_radius`` has
     three distinct principal axes, the most salient within
@@ -115,10 +120,10 @@ class CloudRegistration:
         """Short name used in log keys: ``test/<depth method>+<name>/rte``."""
         return type(self).__name__
 
-    def __call__(self, source: np.ndarray, target: np.ndarray, init: np.ndarray, K: np.ndarray,
-                 image_size: tuple[int, int]) -> tuple[np.ndarray, float]:
+    def __call__(
+        self, source: np.ndarray, target: np.ndarray, init: np.ndarray, K: np.ndarray, image_size: tuple[int, int]
+    ) -> tuple[np.ndarray, float]:
         raise NotImplementedError
-
 
 
 class GroundTruthICP(CloudRegistration):
@@ -145,8 +150,13 @@ class GroundTruthICP(CloudRegistration):
             solved or not (benchmarks/RESULTS.md, "GT-ICP's minimum fitness").
     """
 
-    def __init__(self, max_distances: tuple[float, ...] = (1.0, 0.5), iterations: int = 30, visible_only: bool = True,
-                 min_fitness: float = 0.45) -> None:
+    def __init__(
+        self,
+        max_distances: tuple[float, ...] = (1.0, 0.5),
+        iterations: int = 30,
+        visible_only: bool = True,
+        min_fitness: float = 0.45,
+    ) -> None:
         if not 0.0 <= min_fitness <= 1.0:
             raise ValueError(f"min_fitness is a share of points in [0, 1], got {min_fitness}")
         self.max_distances = tuple(max_distances)
@@ -158,8 +168,9 @@ class GroundTruthICP(CloudRegistration):
     def name(self) -> str:
         return "GT-ICP"
 
-    def __call__(self, source: np.ndarray, target: np.ndarray, init: np.ndarray, K: np.ndarray,
-                 image_size: tuple[int, int]) -> tuple[np.ndarray, float]:
+    def __call__(
+        self, source: np.ndarray, target: np.ndarray, init: np.ndarray, K: np.ndarray, image_size: tuple[int, int]
+    ) -> tuple[np.ndarray, float]:
         o3d = open3d()
         registration = o3d.pipelines.registration
         if self.visible_only:
@@ -172,9 +183,13 @@ class GroundTruthICP(CloudRegistration):
         pose, fitness = np.asarray(init, dtype=np.float64), 0.0
         for distance in self.max_distances:
             result = registration.registration_icp(
-                src, dst, distance, pose, registration.TransformationEstimationPointToPoint(),
+                src,
+                dst,
+                distance,
+                pose,
+                registration.TransformationEstimationPointToPoint(),
                 registration.ICPConvergenceCriteria(max_iteration=self.iterations),
-            )  # fmt: skip
+            )
             pose, fitness = np.asarray(result.transformation), float(result.fitness)
         # Open3D returns its start when nothing corresponds: here that start is the truth
         return (pose if self.accepts(fitness) else np.eye(4)), fitness
@@ -208,8 +223,15 @@ class FeatureRANSAC(CloudRegistration):
         seed: Open3D's random seed, set before each registration.
     """
 
-    def __init__(self, features: FeatureSettings = FeatureSettings(), max_distance: float = 1.0,
-                 iterations: int = 100_000, confidence: float = 0.999, mutual: bool = True, seed: int = 0) -> None:
+    def __init__(
+        self,
+        features: FeatureSettings = FeatureSettings(),
+        max_distance: float = 1.0,
+        iterations: int = 100_000,
+        confidence: float = 0.999,
+        mutual: bool = True,
+        seed: int = 0,
+    ) -> None:
         self.features = features if isinstance(features, FeatureSettings) else FeatureSettings(**features)
         self.max_distance = max_distance
         self.iterations = iterations
@@ -230,15 +252,17 @@ class FeatureRANSAC(CloudRegistration):
         cloud = point_cloud(points).voxel_down_sample(f.voxel_size)
         cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=f.normal_radius, max_nn=30))
         fpfh = o3d.pipelines.registration.compute_fpfh_feature(
-            cloud, o3d.geometry.KDTreeSearchParamHybrid(radius=f.feature_radius, max_nn=100))
+            cloud, o3d.geometry.KDTreeSearchParamHybrid(radius=f.feature_radius, max_nn=100)
+        )
         down = np.asarray(cloud.points)
         keep = iss_keypoints(down, f.salient_radius, f.salient_radius)
         descriptors = o3d.pipelines.registration.Feature()
         descriptors.data = np.ascontiguousarray(np.asarray(fpfh.data)[:, keep])
         return point_cloud(down[keep]), descriptors
 
-    def __call__(self, source: np.ndarray, target: np.ndarray, init: np.ndarray, K: np.ndarray,
-                 image_size: tuple[int, int]) -> tuple[np.ndarray, float]:
+    def __call__(
+        self, source: np.ndarray, target: np.ndarray, init: np.ndarray, K: np.ndarray, image_size: tuple[int, int]
+    ) -> tuple[np.ndarray, float]:
         o3d = open3d()
         registration = o3d.pipelines.registration
         (src, src_features), (dst, dst_features) = self.describe(source), self.describe(target)
@@ -246,11 +270,19 @@ class FeatureRANSAC(CloudRegistration):
             return np.eye(4), 0.0
         o3d.utility.random.seed(self.seed)
         result = registration.registration_ransac_based_on_feature_matching(
-            src, dst, src_features, dst_features, self.mutual, self.max_distance,
-            registration.TransformationEstimationPointToPoint(False), 3,
-            [registration.CorrespondenceCheckerBasedOnEdgeLength(0.9),
-             registration.CorrespondenceCheckerBasedOnDistance(self.max_distance)],
+            src,
+            dst,
+            src_features,
+            dst_features,
+            self.mutual,
+            self.max_distance,
+            registration.TransformationEstimationPointToPoint(False),
+            3,
+            [
+                registration.CorrespondenceCheckerBasedOnEdgeLength(0.9),
+                registration.CorrespondenceCheckerBasedOnDistance(self.max_distance),
+            ],
             registration.RANSACConvergenceCriteria(self.iterations, self.confidence),
-        )  # fmt: skip
+        )
         fitness = float(result.fitness)
         return (np.asarray(result.transformation) if self.accepts(fitness) else np.eye(4)), fitness

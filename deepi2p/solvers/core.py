@@ -224,7 +224,16 @@ class FrustumProblem:
         """Each point's residual of its own label ``(B, I, N)`` at camera-frame
         points ``X (B, I, N, 3)`` and, with ``grad``, its gradient ``(B, I, N, 3)``."""
         (r1, c1), (r0, c0) = frustum_residuals(
-            X, self.K, self.image_size, self.alpha, self.z_min, self.outside, self.bounds, self.metres, self.margin, grad
+            X,
+            self.K,
+            self.image_size,
+            self.alpha,
+            self.z_min,
+            self.outside,
+            self.bounds,
+            self.metres,
+            self.margin,
+            grad,
         )
         r = torch.where(self.inside, r1, r0)
         c = torch.where(self.inside[..., None], c1, c0) if grad else None
@@ -261,7 +270,9 @@ class FrustumProblem:
         return (0.5 * rho.sum(-1)).to(torch.float64), JtJ.to(torch.float64), JtR.to(torch.float64)
 
 
-def selection_score(problem: FrustumProblem, poses: torch.Tensor, cost: torch.Tensor, selection: Selection) -> torch.Tensor:
+def selection_score(
+    problem: FrustumProblem, poses: torch.Tensor, cost: torch.Tensor, selection: Selection
+) -> torch.Tensor:
     """Lower is better ``(B, I)`` for poses ``(B, I, 4, 4)`` of costs ``(B, I)``:
     the cost (``"cost"``, the paper), or minus the Eq. 8 count with the cost
     breaking ties (``"consensus"``)."""
@@ -384,7 +395,9 @@ def candidate_poses(
     rx, rz = translation_range[0], translation_range[2]
     # Every draw has a leading 1, shared by the batch: an item's starts do
     # not depend on which items it is solved with.
-    centres = [((torch.rand(1, num_inits, 2, generator=generator, **opts) * 2 - 1) * xz.new_tensor([rx, rz])).expand(B, -1, -1)]
+    centres = [
+        ((torch.rand(1, num_inits, 2, generator=generator, **opts) * 2 - 1) * xz.new_tensor([rx, rz])).expand(B, -1, -1)
+    ]
     if grid_size > 0:
         gx = torch.linspace(-rx, rx, grid_size, **opts)
         gz = torch.linspace(-rz, rz, grid_size, **opts)

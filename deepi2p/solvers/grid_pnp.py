@@ -80,9 +80,16 @@ class GridPnPSolver(PoseSolver):
     def _solve(self, points: np.ndarray, centres: np.ndarray, inside: np.ndarray, K: np.ndarray):
         """One item: ``(pose (4, 4), outlier fraction)``, or ``(None, None)`` if it fails."""
         pose, inlier_fraction = pnp_ransac(
-            points[inside], centres[inside], K, self.reprojection_threshold, self.iterations, self.confidence,
-            self.min_points, self.seed, cloud=points,
-        )  # fmt: skip
+            points[inside],
+            centres[inside],
+            K,
+            self.reprojection_threshold,
+            self.iterations,
+            self.confidence,
+            self.min_points,
+            self.seed,
+            cloud=points,
+        )
         return (None, None) if pose is None else (pose, 1.0 - inlier_fraction)
 
 
@@ -166,8 +173,14 @@ class MatchPnPSolver(PoseSolver):
 
     label_kind = "matches"
 
-    def __init__(self, threshold_px: float = 3.0, iterations: int = 2000, confidence: float = 0.999, min_points: int = 6,
-                 seed: int = 0) -> None:
+    def __init__(
+        self,
+        threshold_px: float = 3.0,
+        iterations: int = 2000,
+        confidence: float = 0.999,
+        min_points: int = 6,
+        seed: int = 0,
+    ) -> None:
         self.threshold_px = threshold_px
         self.iterations = iterations
         self.confidence = confidence
@@ -184,8 +197,17 @@ class MatchPnPSolver(PoseSolver):
         for b, (object_points, image_points) in enumerate(matches):
             cloud = batch["points"][b].detach().double().cpu().numpy()
             K = batch["K"][b].detach().double().cpu().numpy()
-            pose, inliers = pnp_ransac(object_points, image_points, K, self.threshold_px, self.iterations, self.confidence,
-                                       self.min_points, self.seed, cloud=cloud)  # fmt: skip
+            pose, inliers = pnp_ransac(
+                object_points,
+                image_points,
+                K,
+                self.threshold_px,
+                self.iterations,
+                self.confidence,
+                self.min_points,
+                self.seed,
+                cloud=cloud,
+            )
             if pose is not None:
                 poses[b], costs[b] = pose, 1.0 - inliers
         device = batch["points"].device

@@ -93,7 +93,9 @@ class SolverSchedule:
 
     def __post_init__(self) -> None:
         if self.boundary_iterations < 1 or self.boundary_top < 1:
-            raise ValueError(f"boundary_iterations and boundary_top must be >= 1, got {self.boundary_iterations}, {self.boundary_top}")
+            raise ValueError(
+                f"boundary_iterations and boundary_top must be >= 1, got {self.boundary_iterations}, {self.boundary_top}"
+            )
         if self.boundary_weight < 0:
             raise ValueError(f"boundary_weight must be >= 0, got {self.boundary_weight}")
 
@@ -139,7 +141,12 @@ class SolverTrace:
 
 # The solver's defaults: the cost and selection that tolerate label noise
 # (benchmarks/RESULTS.md, "The configs' default"), declared here once.
-ROBUST_OPTIONS = {"outside_residual": "min", "coarse_outside_residual": "sum", "selection": "consensus", "boundary_margin": 2.0}
+ROBUST_OPTIONS = {
+    "outside_residual": "min",
+    "coarse_outside_residual": "sum",
+    "selection": "consensus",
+    "boundary_margin": 2.0,
+}
 # The paper's cost (Eq. 13-14, the sum residual, the lowest cost wins, no dead
 # zone): ``InverseProjectionSolver(**PAPER_COST)``, the "Inv.Proj." rows of
 # Tables 1 and 2; in a config, these four init_args.
@@ -281,7 +288,17 @@ class InverseProjectionSolver(PoseSolver):
         residual (None: ``outside_residual``)."""
         cost = self.frustum_cost
         bounds = None if cells is None else cell_bounds(cells, image_size, GRID_CELL)
-        return FrustumProblem(points, inside, K, image_size, cost.alpha, cost.z_min, cost.loss_scale, outside or self.outside_residual, bounds)
+        return FrustumProblem(
+            points,
+            inside,
+            K,
+            image_size,
+            cost.alpha,
+            cost.z_min,
+            cost.loss_scale,
+            outside or self.outside_residual,
+            bounds,
+        )
 
     def _loose_problem(self, points, inside, K, image_size) -> FrustumProblem:
         """The problem of the ``boundary_margin`` hypothesis: residuals in metres
@@ -290,10 +307,21 @@ class InverseProjectionSolver(PoseSolver):
         has a cell: a cell is a few pixels, far finer than the dead zone)."""
         z_min = self.frustum_cost.z_min
         return FrustumProblem(
-            points, inside, K, image_size, 1.0, z_min, 1.0, self.outside_residual, metres=True, margin=self.boundary_margin
+            points,
+            inside,
+            K,
+            image_size,
+            1.0,
+            z_min,
+            1.0,
+            self.outside_residual,
+            metres=True,
+            margin=self.boundary_margin,
         )
 
-    def starts(self, points, inside, K, image_size, generator, init_pose=None, cells=None) -> tuple[FrustumProblem, torch.Tensor]:
+    def starts(
+        self, points, inside, K, image_size, generator, init_pose=None, cells=None
+    ) -> tuple[FrustumProblem, torch.Tensor]:
         """The global search: the subsample's problem and the ``num_inits`` best
         candidate starts ``(B, num_inits, 4, 4)`` float64 on it (``points (B, N, 3)``,
         ``inside (B, N)`` bool, ``K (B, 3, 3)``, grid ``cells (B, N)`` or None,
@@ -303,15 +331,25 @@ class InverseProjectionSolver(PoseSolver):
         # One draw for the whole batch, so each item is solved exactly as it
         # would be alone (a batch of one): results do not depend on the batch
         # size, the batch's other items or how a DDP sampler splits the data.
-        index = torch.rand(1, N, generator=generator, dtype=points.dtype, device=points.device).argsort(1)[:, :S].expand(B, -1)
+        index = (
+            torch.rand(1, N, generator=generator, dtype=points.dtype, device=points.device)
+            .argsort(1)[:, :S]
+            .expand(B, -1)
+        )
         sub_points = points.gather(1, index[..., None].expand(-1, -1, 3))
         sub_inside = inside.gather(1, index)
         sub_cells = None if cells is None else cells.gather(1, index)
         sub = self._problem(sub_points, sub_inside, K, image_size, sub_cells, self.coarse_outside_residual)
         poses = candidate_poses(
-            sub_points[..., [0, 2]], sub_inside, generator, self.translation_range, self.num_inits,
-            self.schedule.grid_size, self.schedule.yaw_noise, init_pose,
-        )  # fmt: skip
+            sub_points[..., [0, 2]],
+            sub_inside,
+            generator,
+            self.translation_range,
+            self.num_inits,
+            self.schedule.grid_size,
+            self.schedule.yaw_noise,
+            init_pose,
+        )
         if poses.shape[1] > self.num_inits:
             poses = gather_inits(poses, sub.cost(poses).topk(self.num_inits, dim=1, largest=False).indices)
         return sub, poses
@@ -369,7 +407,9 @@ class InverseProjectionSolver(PoseSolver):
             history = [] if stages is not None else None
             poses, cost = levenberg_marquardt(problem, poses, dof, iterations, bound, schedule.cost_tolerance, history)
             if stages is not None:
-                stages.append(TraceStage(name, torch.stack([c[0] for c, _ in history]), torch.stack([g[0] for _, g in history])))
+                stages.append(
+                    TraceStage(name, torch.stack([c[0] for c, _ in history]), torch.stack([g[0] for _, g in history]))
+                )
             return poses, cost
 
         # Stages 1-2: global search and 2D LM on a subsample.

@@ -42,8 +42,14 @@ class OracleLabels:
         if self.flip_rate > 0 or self.boundary_distance > 0:
             generator = torch.Generator(frustum.device).manual_seed(batch_idx)
             frustum = corrupt_labels(
-                frustum, batch["points"], batch["G_gt"], batch["K"], image_size,
-                flip_rate=self.flip_rate, boundary_distance=self.boundary_distance, generator=generator,
+                frustum,
+                batch["points"],
+                batch["G_gt"],
+                batch["K"],
+                image_size,
+                flip_rate=self.flip_rate,
+                boundary_distance=self.boundary_distance,
+                generator=generator,
             )
         grid = grid_from_frustum(frustum, batch["grid_label"], batch["points"], batch["G_gt"], batch["K"], image_size)
         return {"frustum": frustum, "grid": grid}

@@ -61,13 +61,17 @@ class Reclassified(PoseSolver):
         None where it has none."""
         return getattr(self.solver, "trace", None)
 
-    def __call__(self, points: torch.Tensor, labels: torch.Tensor, K: torch.Tensor, image_size: tuple[int, int]) -> SolverResult:
+    def __call__(
+        self, points: torch.Tensor, labels: torch.Tensor, K: torch.Tensor, image_size: tuple[int, int]
+    ) -> SolverResult:
         return self.solver(points, labels, K, image_size)
 
     def local(self, radius: float) -> PoseSolver:
         return self.solver.local(radius)
 
-    def solve(self, batch: dict[str, torch.Tensor], labels: Labels, relabel: Optional[Callable[[dict], Labels]] = None) -> SolverResult:
+    def solve(
+        self, batch: dict[str, torch.Tensor], labels: Labels, relabel: Optional[Callable[[dict], Labels]] = None
+    ) -> SolverResult:
         result = self.solver.solve(batch, labels)
         if relabel is None:
             return result
@@ -86,5 +90,7 @@ class Reclassified(PoseSolver):
             moved["G_gt"] = batch["G_gt"] @ invert(G)
         second = solver.solve(moved, relabel(moved))
         ok = second.success
-        pose = torch.where(ok[:, None, None], second.pose.to(G.dtype) @ G, result.pose.to(G.dtype)).to(result.pose.dtype)
+        pose = torch.where(ok[:, None, None], second.pose.to(G.dtype) @ G, result.pose.to(G.dtype)).to(
+            result.pose.dtype
+        )
         return SolverResult(pose=pose, cost=torch.where(ok, second.cost, result.cost), success=ok | result.success)

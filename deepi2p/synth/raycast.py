@@ -52,8 +52,9 @@ def nearest_distance(origin: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.n
 # own axes (and +z for the road and cylinder caps); CURVED: the normal is radial.
 CURVED = 6
 # (3, 7): the normal of each face code, one column per code (CURVED's is a placeholder).
-_FACE_NORMALS = np.ascontiguousarray(np.array(
-    [[-1, 0, 0], [1, 0, 0], [0, -1, 0], [0, 1, 0], [0, 0, -1], [0, 0, 1], [0, 0, 1]], np.float32).T)
+_FACE_NORMALS = np.ascontiguousarray(
+    np.array([[-1, 0, 0], [1, 0, 0], [0, -1, 0], [0, 1, 0], [0, 0, -1], [0, 0, 1], [0, 0, 1]], np.float32).T
+)
 
 
 def _box(inverses, lo, hi):
@@ -129,8 +130,9 @@ def _sphere(rays: Rays, window, cx, cy, cz, radius):
     return -half_b - np.sqrt(np.maximum(disc, 0.0)), (disc >= 0.0) & (half_b < 0.0), CURVED
 
 
-def cast(rays: Rays, scene: Scene, object_ids: np.ndarray, rects: np.ndarray, nearest: np.ndarray
-         ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def cast(
+    rays: Rays, scene: Scene, object_ids: np.ndarray, rects: np.ndarray, nearest: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Nearest hit of every ray.
 
     ``object_ids (E,)`` are primitives (ids >= 2) to test, ``rects (E, 4)`` int
@@ -154,8 +156,15 @@ def cast(rays: Rays, scene: Scene, object_ids: np.ndarray, rects: np.ndarray, ne
     if scene.box_yaw.any():
         box = ids < first_cylinder
         yaw[box] = scene.box_yaw[ids[box] - 2]
-    entries = zip(ids.tolist(), rects[order].tolist(), nearest[order].tolist(), lo.tolist(), hi.tolist(),
-                  ((lo + hi) / 2).tolist(), yaw.tolist())
+    entries = zip(
+        ids.tolist(),
+        rects[order].tolist(),
+        nearest[order].tolist(),
+        lo.tolist(),
+        hi.tolist(),
+        ((lo + hi) / 2).tolist(),
+        yaw.tolist(),
+    )
     for oid, (r0, r1, c0, c1), distance, low, high, centre, turn in entries:
         window = (slice(r0, r1), slice(c0, c1))
         depth_window = depth[window]
@@ -181,8 +190,9 @@ def cast(rays: Rays, scene: Scene, object_ids: np.ndarray, rects: np.ndarray, ne
     return depth, hit_id, hit_face
 
 
-def surface(rays: Rays, scene: Scene, depth: np.ndarray, object_id: np.ndarray, face: np.ndarray
-            ) -> tuple[np.ndarray, np.ndarray]:
+def surface(
+    rays: Rays, scene: Scene, depth: np.ndarray, object_id: np.ndarray, face: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """World points and unit outward normals ``(3, n)`` float32 of the hits of
     all ``n = H * W`` rays, from :func:`cast`'s outputs; rays that hit nothing
     get the origin and an up normal."""

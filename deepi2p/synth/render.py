@@ -13,8 +13,16 @@ from . import camera, shading
 from .raycast import Rays, cast, nearest_distance, surface
 from .route import drive, route_length
 from .scene import Density, Scene, build_scene, street_grid, winding_road
-from .sensors import (Calibration, beam_elevations, camera_directions, camera_windows, column_azimuths,
-                      kitti_calibration, lidar_directions, lidar_windows)
+from .sensors import (
+    Calibration,
+    beam_elevations,
+    camera_directions,
+    camera_windows,
+    column_azimuths,
+    kitti_calibration,
+    lidar_directions,
+    lidar_windows,
+)
 
 # The camera sees solids up to this far (fog hides the cut); the scene holds
 # the blocks within it of any point of the drive.
@@ -68,8 +76,11 @@ class SynthConfig:
 def check_number(option: str, value, low, high, kind: type) -> None:
     """Raise ``ValueError`` unless ``value`` is a ``kind`` (int, or int/float for float) in ``[low, high]``."""
     allowed = (int,) if kind is int else (int, float)
-    if isinstance(value, bool) or not isinstance(value, allowed + (np.integer, np.floating)) or \
-            (kind is int and not float(value).is_integer()):
+    if (
+        isinstance(value, bool)
+        or not isinstance(value, allowed + (np.integer, np.floating))
+        or (kind is int and not float(value).is_integer())
+    ):
         raise ValueError(f"{option} must be {'an integer' if kind is int else 'a number'}, got {value!r}")
     if not low <= value <= high:
         raise ValueError(f"{option} must be between {low} and {high}, got {value!r}")
@@ -107,11 +118,14 @@ def build_world(seed: int, sequence: int, frames: int, config: SynthConfig = Syn
     scene = build_scene(seed, sequence, streets, T_world_velo[:, :2, 3], CAMERA_RANGE, config.density)
     rng = np.random.default_rng([seed, sequence, 41])
     elevation, azimuth = np.radians(rng.uniform(25, 60)), rng.uniform(0, 2 * np.pi)
-    sun = np.array([np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth), np.sin(elevation)], np.float32)
+    sun = np.array(
+        [np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth), np.sin(elevation)], np.float32
+    )
     calibration = kitti_calibration(config.width, config.height)
     rays = camera_directions(calibration.K, config.width, config.height)
-    return SequenceWorld(seed, sequence, config, scene, T_world_velo, calibration, sun, rays, scene.bounds(),
-                         shading.palette(scene))
+    return SequenceWorld(
+        seed, sequence, config, scene, T_world_velo, calibration, sun, rays, scene.bounds(), shading.palette(scene)
+    )
 
 
 @dataclass(frozen=True)
@@ -168,13 +182,14 @@ def _scan(world: SequenceWorld, T_world_velo: np.ndarray, rng: np.random.Generat
     keep = (ids > 0) & (t >= MIN_RANGE) & (t <= config.max_range) & (rng.random(len(t)) >= drop)
     t = t[keep] + rng.normal(0.0, RANGE_NOISE, int(keep.sum())).astype(np.float32)
     xyz = velo_rays.reshape(3, -1)[:, keep] * t
-    reflectance = camera.lidar_reflectance(reflectance[keep]) if config.realism else np.clip(reflectance[keep], 0.0, 1.0)
+    reflectance = (
+        camera.lidar_reflectance(reflectance[keep]) if config.realism else np.clip(reflectance[keep], 0.0, 1.0)
+    )
     scan = np.ascontiguousarray(np.vstack([xyz, reflectance]).T, dtype=np.float32)
     return scan, ids[keep]
 
 
-def _image(world: SequenceWorld, T_world_velo: np.ndarray, rng: np.random.Generator, near: np.ndarray,
-           which: int = 2):
+def _image(world: SequenceWorld, T_world_velo: np.ndarray, rng: np.random.Generator, near: np.ndarray, which: int = 2):
     """Image ``(H, W, 3)`` uint8 RGB of camera ``which`` (2 or 3), and the object id and depth ``(H, W)`` of each pixel."""
     config, scene = world.config, world.scene
     T_world_cam = T_world_velo @ np.linalg.inv(world.calibration.cam_from_velo(which))
@@ -184,8 +199,9 @@ def _image(world: SequenceWorld, T_world_velo: np.ndarray, rng: np.random.Genera
     candidates = np.flatnonzero(near <= CAMERA_RANGE)
     # Occlusion culling compares with depths from the camera, so distances must be from it too.
     near = nearest_distance(T_world_cam[:3, 3], lo, hi)
-    rects, which = camera_windows(lo[candidates], hi[candidates], np.linalg.inv(T_world_cam), world.calibration.K,
-                                  config.width, config.height)
+    rects, which = camera_windows(
+        lo[candidates], hi[candidates], np.linalg.inv(T_world_cam), world.calibration.K, config.width, config.height
+    )
     chosen = candidates[which]
     depth, hit, face = cast(rays, scene, chosen + 2, rects, near[chosen])
     points, normals = surface(rays, scene, depth, hit, face)
@@ -201,7 +217,11 @@ def _image(world: SequenceWorld, T_world_velo: np.ndarray, rng: np.random.Genera
     image[sky] = shading.sky(rays.direction[2].ravel()[sky]) * (camera.sky_gain(rng) if config.realism else 1.0)
     image = image.reshape(config.height, config.width, 3)
     if config.realism:
-        return camera.expose(image, (hit != 0).reshape(config.height, config.width), world.calibration.K, rng), hit, depth
+        return (
+            camera.expose(image, (hit != 0).reshape(config.height, config.width), world.calibration.K, rng),
+            hit,
+            depth,
+        )
     # A lens does not resolve single-pixel aliasing; sensor noise keeps flat areas from being exactly flat.
     image = cv2.GaussianBlur(image, (3, 3), 0.6)
     image += (rng.random((config.height, config.width, 1), dtype=np.float32) - np.float32(0.5)) * np.float32(0.04)
@@ -219,5 +239,7 @@ def render_frame(world: SequenceWorld, index: int, right: bool = False) -> Frame
     image, pixel_ids, pixel_depth = _image(world, T_world_velo, rng, near)
     view = None
     if right:
-        view = View(*_image(world, T_world_velo, np.random.default_rng([world.seed, world.sequence, 37, index]), near, 3))
+        view = View(
+            *_image(world, T_world_velo, np.random.default_rng([world.seed, world.sequence, 37, index]), near, 3)
+        )
     return Frame(image, scan, point_ids, pixel_ids, pixel_depth, view)

@@ -55,7 +55,9 @@ def _lane_path(streets: tuple[Streets, Streets], nodes: list[tuple[int, int]], r
         # +1: a left (counter-clockwise) turn, on a wider arc as it crosses the oncoming lane.
         (ax, ay), (bx, by) = directions[k - 1], directions[k]
         sweep = float(ax * by - ay * bx)
-        turns.append((directions[k - 1], directions[k], rng.uniform(9, 13) if sweep > 0 else rng.uniform(5.5, 8), sweep))
+        turns.append(
+            (directions[k - 1], directions[k], rng.uniform(9, 13) if sweep > 0 else rng.uniform(5.5, 8), sweep)
+        )
     corners.append(points[-1] + offset[-1] * right[-1])
     pieces, start = [], corners[0]
     for corner, (d_in, d_out, radius, sweep) in zip(corners[1:-1], turns):
@@ -96,11 +98,14 @@ def _lanes(road: Road, s: np.ndarray, rng: np.random.Generator) -> tuple[np.ndar
 def _rotation(roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray) -> np.ndarray:
     """``Rz(yaw) @ Ry(pitch) @ Rx(roll)``, ``(n, 3, 3)`` from angles ``(n,)``."""
     cr, sr, cp, sp, cy, sy = np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch), np.cos(yaw), np.sin(yaw)
-    return np.stack([
-        np.stack([cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr], -1),
-        np.stack([sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr], -1),
-        np.stack([-sp, cp * sr, cp * cr], -1),
-    ], -2)
+    return np.stack(
+        [
+            np.stack([cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr], -1),
+            np.stack([sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr], -1),
+            np.stack([-sp, cp * sr, cp * cr], -1),
+        ],
+        -2,
+    )
 
 
 def route_length(frames: int, spacing: float) -> float:

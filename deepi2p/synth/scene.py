@@ -199,8 +199,9 @@ def street_grid(seed: int, sequence: int, extent: float) -> tuple[Streets, Stree
     families = []
     count = int(np.ceil(extent / 55.0)) + 1
     for axis in range(2):
-        gap = np.array([55.0 + 55.0 * np.random.default_rng([seed, sequence, 11, axis, m]).random()
-                        for m in range(2 * count)])
+        gap = np.array(
+            [55.0 + 55.0 * np.random.default_rng([seed, sequence, 11, axis, m]).random() for m in range(2 * count)]
+        )
         # Street `count` (the middle one) passes through the origin.
         position = np.concatenate([[0.0], np.cumsum(gap)]) - gap[:count].sum()
         draws = np.array([np.random.default_rng([seed, sequence, 12, axis, k]).random(2) for k in range(2 * count + 1)])
@@ -361,8 +362,16 @@ def _facade_colour(rng: np.random.Generator) -> tuple[float, float, float]:
     return _hsv(rng.uniform(0.05, 0.15), rng.uniform(0.0, 0.15), rng.uniform(0.45, 0.9))  # concrete, stone
 
 
-_CAR_COLOURS = [(0.92, 0.92, 0.9), (0.08, 0.08, 0.09), (0.6, 0.62, 0.65), (0.35, 0.36, 0.38),
-                (0.65, 0.08, 0.07), (0.1, 0.2, 0.5), (0.12, 0.3, 0.18), (0.8, 0.65, 0.2)]
+_CAR_COLOURS = [
+    (0.92, 0.92, 0.9),
+    (0.08, 0.08, 0.09),
+    (0.6, 0.62, 0.65),
+    (0.35, 0.36, 0.38),
+    (0.65, 0.08, 0.07),
+    (0.1, 0.2, 0.5),
+    (0.12, 0.3, 0.18),
+    (0.8, 0.65, 0.2),
+]
 
 
 def _building(b: _Builder, rng: np.random.Generator, frame, lo, hi, density: Density) -> None:
@@ -372,9 +381,23 @@ def _building(b: _Builder, rng: np.random.Generator, frame, lo, hi, density: Den
     kind = rng.random()
     height = rng.uniform(5, 15) if kind < 0.6 else rng.uniform(15, 35) if kind < 0.9 else rng.uniform(35, 60)
     style = rng.choice(3, p=[0.55, 0.25, 0.2])
-    params = (rng.uniform(2.8, 3.8), rng.uniform(1.8, 4.0), rng.uniform(0.35, 0.75), rng.uniform(0.4, 0.65), style, rng.random())
-    frame.box(b, (lo[0], lo[1], 0.0), (hi[0], hi[1], height), Material.BUILDING, _facade_colour(rng),
-              rng.uniform(0.7, 1.3), params)
+    params = (
+        rng.uniform(2.8, 3.8),
+        rng.uniform(1.8, 4.0),
+        rng.uniform(0.35, 0.75),
+        rng.uniform(0.4, 0.65),
+        style,
+        rng.random(),
+    )
+    frame.box(
+        b,
+        (lo[0], lo[1], 0.0),
+        (hi[0], hi[1], height),
+        Material.BUILDING,
+        _facade_colour(rng),
+        rng.uniform(0.7, 1.3),
+        params,
+    )
 
 
 def _frontage(b: _Builder, rng: np.random.Generator, frame, front, first, last, inward, deep, density: Density) -> None:
@@ -423,8 +446,10 @@ def _kerbside(b: _Builder, rng: np.random.Generator, frame, kerb, a, c, outward,
         shine = rng.uniform(0.6, 1.6)
         # (across lo, along lo, z lo), (across hi, along hi, z hi) of body, cabin and the two axles;
         # an axle is one box whose ends stick out of the body's sides as its wheels.
-        parts = [((lat[0], start, 0.3), (lat[1], start + length, body_top), Material.CAR_BODY),
-                 ((lat[0] + 0.08, cab[0], body_top), (lat[1] - 0.08, cab[1], roof), Material.CAR_CABIN)]
+        parts = [
+            ((lat[0], start, 0.3), (lat[1], start + length, body_top), Material.CAR_BODY),
+            ((lat[0] + 0.08, cab[0], body_top), (lat[1] - 0.08, cab[1], roof), Material.CAR_CABIN),
+        ]
         for centre in (start + 0.75, start + length - 0.8):
             parts.append(((lat[0] - 0.02, centre - 0.32, 0.0), (lat[1] + 0.02, centre + 0.32, 0.64), Material.WHEELS))
         for lo, hi, material in parts:
@@ -455,8 +480,12 @@ def _block(b: _Builder, rng: np.random.Generator, x0, x1, y0, y1, parking, densi
     for (front, start, end), normal_axis, inward in sides:
         _frontage(b, rng, _AXES[normal_axis], front, start + deep, end - deep, inward, deep, density)
     # (kerb coordinate, span, axis of the kerb's normal, outward sign, parking) of each kerb.
-    kerb_lines = [(x0, (y0, y1), 0, -1, parking[0]), (x1, (y0, y1), 0, 1, parking[1]),
-                  (y0, (x0, x1), 1, -1, parking[2]), (y1, (x0, x1), 1, 1, parking[3])]
+    kerb_lines = [
+        (x0, (y0, y1), 0, -1, parking[0]),
+        (x1, (y0, y1), 0, 1, parking[1]),
+        (y0, (x0, x1), 1, -1, parking[2]),
+        (y1, (x0, x1), 1, 1, parking[3]),
+    ]
     for kerb, (a, c), axis, outward, cars in kerb_lines:
         _kerbside(b, rng, _AXES[axis], kerb, a, c, outward, cars, walk, density)
 
@@ -477,16 +506,28 @@ def _kerb_clutter(b: _Builder, rng: np.random.Generator, frame, kerb, a, c, outw
             length, across = rng.uniform(2.0, 6.0), -rng.uniform(2.4, 3.0)
             ends = kerb + outward * (across - 0.4), kerb + outward * (across + 0.4)
             green = _hsv(rng.uniform(0.22, 0.33), rng.uniform(0.5, 0.8), rng.uniform(0.2, 0.4))
-            frame.box(b, (min(ends), along, 0.15), (max(ends), along + length, rng.uniform(0.8, 1.8)),
-                      Material.CROWN, green, rng.uniform(0.8, 1.2))
+            frame.box(
+                b,
+                (min(ends), along, 0.15),
+                (max(ends), along + length, rng.uniform(0.8, 1.8)),
+                Material.CROWN,
+                green,
+                rng.uniform(0.8, 1.2),
+            )
         elif kind == 1:  # a sign: a post and a plate facing the street
             across = kerb + outward * -0.35
             px, py = frame.point(across, along)
             top = rng.uniform(2.0, 2.8)
             b.cylinder(px, py, 0.04, 0.0, top, Material.POLE, (0.5, 0.5, 0.52))
             half = rng.uniform(0.25, 0.45)
-            frame.box(b, (across - 0.03, along - half, top), (across + 0.03, along + half, top + 2 * half),
-                      Material.POLE, _SIGN_COLOURS[rng.integers(len(_SIGN_COLOURS))], 1.6)
+            frame.box(
+                b,
+                (across - 0.03, along - half, top),
+                (across + 0.03, along + half, top + 2 * half),
+                Material.POLE,
+                _SIGN_COLOURS[rng.integers(len(_SIGN_COLOURS))],
+                1.6,
+            )
         elif kind == 2:  # a pedestrian: a body and a head
             px, py = frame.point(kerb + outward * -rng.uniform(0.8, 2.2), along)
             height = rng.uniform(1.5, 1.9)
@@ -495,14 +536,25 @@ def _kerb_clutter(b: _Builder, rng: np.random.Generator, frame, kerb, a, c, outw
             b.sphere((px, py, 0.15 + 0.93 * height), 0.11, Material.PERSON, (0.6, 0.45, 0.35))
         else:  # a bin
             px, py = frame.point(kerb + outward * -0.6, along)
-            b.cylinder(px, py, rng.uniform(0.25, 0.35), 0.15, rng.uniform(0.9, 1.2), Material.POLE,
-                       _hsv(rng.uniform(0.0, 1.0), 0.5, 0.35))
+            b.cylinder(
+                px,
+                py,
+                rng.uniform(0.25, 0.35),
+                0.15,
+                rng.uniform(0.9, 1.2),
+                Material.POLE,
+                _hsv(rng.uniform(0.0, 1.0), 0.5, 0.35),
+            )
 
 
 def _clutter(b: _Builder, rng: np.random.Generator, x0, x1, y0, y1, density: float) -> None:
     """:func:`_kerb_clutter` along the four kerbs of the block between kerbs ``[x0, x1] x [y0, y1]``."""
-    for kerb, (a, c), axis, outward in ((x0, (y0, y1), 0, -1), (x1, (y0, y1), 0, 1),
-                                        (y0, (x0, x1), 1, -1), (y1, (x0, x1), 1, 1)):
+    for kerb, (a, c), axis, outward in (
+        (x0, (y0, y1), 0, -1),
+        (x1, (y0, y1), 0, 1),
+        (y0, (x0, x1), 1, -1),
+        (y1, (x0, x1), 1, 1),
+    ):
         _kerb_clutter(b, rng, _AXES[axis], kerb, a, c, outward, density)
 
 
@@ -515,33 +567,61 @@ def _vehicle_size(rng: np.random.Generator) -> tuple[bool, float, float, float]:
     return truck, length, width, height
 
 
-def _vehicle(b: _Builder, rng: np.random.Generator, frame, across, along, truck, length, width, height,
-             flip: bool = False) -> None:
+def _vehicle(
+    b: _Builder, rng: np.random.Generator, frame, across, along, truck, length, width, height, flip: bool = False
+) -> None:
     """A vehicle standing in a lane of ``frame``, its middle at ``across`` and
     its rear at ``along`` (its front when ``flip``): a car, or a lorry with a
     cab and a box body (:func:`_vehicle_size`)."""
     colour = _CAR_COLOURS[rng.integers(len(_CAR_COLOURS))]
-    parts = [((across - width / 2, along, 0.3), (across + width / 2, along + length, 0.5 * height + 0.3),
-              Material.CAR_BODY)]
+    parts = [
+        ((across - width / 2, along, 0.3), (across + width / 2, along + length, 0.5 * height + 0.3), Material.CAR_BODY)
+    ]
     if truck:  # a cab and a box body
-        parts += [((across - width / 2, along, 0.5 * height + 0.3), (across + width / 2, along + 2.0, 0.8 * height),
-                   Material.CAR_CABIN),
-                  ((across - width / 2, along + 2.2, 0.5 * height + 0.3), (across + width / 2, along + length, height),
-                   Material.CAR_BODY)]
+        parts += [
+            (
+                (across - width / 2, along, 0.5 * height + 0.3),
+                (across + width / 2, along + 2.0, 0.8 * height),
+                Material.CAR_CABIN,
+            ),
+            (
+                (across - width / 2, along + 2.2, 0.5 * height + 0.3),
+                (across + width / 2, along + length, height),
+                Material.CAR_BODY,
+            ),
+        ]
     else:
-        parts.append(((across - width / 2 + 0.08, along + 0.25 * length, 0.5 * height + 0.3),
-                      (across + width / 2 - 0.08, along + 0.75 * length, height), Material.CAR_CABIN))
+        parts.append(
+            (
+                (across - width / 2 + 0.08, along + 0.25 * length, 0.5 * height + 0.3),
+                (across + width / 2 - 0.08, along + 0.75 * length, height),
+                Material.CAR_CABIN,
+            )
+        )
     for wheel in (along + 0.8, along + length - 0.9):
-        parts.append(((across - width / 2 - 0.02, wheel - 0.35, 0.0), (across + width / 2 + 0.02, wheel + 0.35, 0.7),
-                      Material.WHEELS))
+        parts.append(
+            (
+                (across - width / 2 - 0.02, wheel - 0.35, 0.0),
+                (across + width / 2 + 0.02, wheel + 0.35, 0.7),
+                Material.WHEELS,
+            )
+        )
     for lo, hi, material in parts:
         if flip:  # mirrored about the vehicle's middle
             lo, hi = (lo[0], 2 * along + length - hi[1], lo[2]), (hi[0], 2 * along + length - lo[1], hi[2])
         frame.box(b, lo, hi, material, colour, rng.uniform(0.6, 1.6))
 
 
-def _traffic(b: _Builder, rng: np.random.Generator, streets: Streets, cross: Streets, axis: int, near: np.ndarray,
-             radius: float, density: float) -> None:
+def _traffic(
+    b: _Builder,
+    rng: np.random.Generator,
+    streets: Streets,
+    cross: Streets,
+    axis: int,
+    near: np.ndarray,
+    radius: float,
+    density: float,
+) -> None:
     """Vehicles standing in the driving lanes of ``streets`` (centre lines at
     ``position`` on ``axis``, running along the other axis), one chance in
     ``density`` every ~12 m of each lane, none at the ``cross`` streets'
@@ -613,15 +693,24 @@ def _road_scene(seed: int, sequence: int, road: Road, near: np.ndarray, density:
         _frontage(b, rng, frame, kerb + side * walk, road.begin, road.end, side, 20.0, density)
         _kerbside(b, rng, frame, kerb, road.begin, road.end, -side, road.street.parking[0], walk, density)
         if density.clutter:
-            _kerb_clutter(b, np.random.default_rng([seed, sequence, 17, k]), frame, kerb, road.begin, road.end, -side,
-                          density.clutter)
+            _kerb_clutter(
+                b,
+                np.random.default_rng([seed, sequence, 17, k]),
+                frame,
+                kerb,
+                road.begin,
+                road.end,
+                -side,
+                density.clutter,
+            )
     if density.clutter:
         _road_traffic(b, np.random.default_rng([seed, sequence, 19]), road, near, density.clutter)
     return b.freeze(road)
 
 
-def build_scene(seed: int, sequence: int, streets: tuple[Streets, Streets] | Road, near: np.ndarray, radius: float,
-                density: Density) -> Scene:
+def build_scene(
+    seed: int, sequence: int, streets: tuple[Streets, Streets] | Road, near: np.ndarray, radius: float, density: Density
+) -> Scene:
     """The scene around the points ``near (n, 2)`` (the vehicle's path). In
     the grid, the blocks that come within ``radius`` of any of them, each block
     drawn from its own seed so a block looks the same whenever the path passes

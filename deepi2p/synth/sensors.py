@@ -13,13 +13,16 @@ import numpy as np
 # baselines of cameras 1..3 to camera 0, times K) and Tr (velodyne -> cam 0).
 KITTI_SIZE = (1241, 376)
 KITTI_K = np.array([[721.5377, 0.0, 609.5593], [0.0, 721.5377, 172.854], [0.0, 0.0, 1.0]])
-KITTI_P_OFFSETS = np.array([[0.0, 0.0, 0.0], [-387.5744, 0.0, 0.0],
-                            [44.85728, 0.2163791, 0.002745884], [-339.5242, 2.199936, 0.002729905]])
-KITTI_TR = np.array([
-    [2.347736981471e-04, -9.999441545438e-01, -1.056347781105e-02, -2.796816941295e-03],
-    [1.044940741659e-02, 1.056535364138e-02, -9.998895741176e-01, -7.510879138296e-02],
-    [9.999453885620e-01, 1.243653783865e-04, 1.045130299567e-02, -2.721327964059e-01],
-])
+KITTI_P_OFFSETS = np.array(
+    [[0.0, 0.0, 0.0], [-387.5744, 0.0, 0.0], [44.85728, 0.2163791, 0.002745884], [-339.5242, 2.199936, 0.002729905]]
+)
+KITTI_TR = np.array(
+    [
+        [2.347736981471e-04, -9.999441545438e-01, -1.056347781105e-02, -2.796816941295e-03],
+        [1.044940741659e-02, 1.056535364138e-02, -9.998895741176e-01, -7.510879138296e-02],
+        [9.999453885620e-01, 1.243653783865e-04, 1.045130299567e-02, -2.721327964059e-01],
+    ]
+)
 # HDL-64E: an upper block of lasers from +2 to -8.33 deg and a lower, sparser one down to -24.8 deg.
 UPPER_BLOCK, LOWER_BLOCK = (2.0, -8.33), (-8.83, -24.8)
 # Near plane (metres) that boxes are clipped to before their pixel window is computed.
@@ -92,8 +95,9 @@ def _corners(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     return np.where(bits[None].astype(bool), hi[:, None], lo[:, None])
 
 
-def lidar_windows(lo: np.ndarray, hi: np.ndarray, T_world_velo: np.ndarray, elevation: np.ndarray,
-                  phase: float, columns: int) -> tuple[np.ndarray, np.ndarray]:
+def lidar_windows(
+    lo: np.ndarray, hi: np.ndarray, T_world_velo: np.ndarray, elevation: np.ndarray, phase: float, columns: int
+) -> tuple[np.ndarray, np.ndarray]:
     """Beam x column windows of the boxes ``lo, hi (n, 3)`` (world).
 
     Returns ``rects (m, 4)`` int (row0, row1, col0, col1, half-open) and
@@ -125,8 +129,12 @@ def lidar_windows(lo: np.ndarray, hi: np.ndarray, T_world_velo: np.ndarray, elev
     first, last = np.where(around, 0, first), np.where(around, columns, last)
     shift = np.floor_divide(first, columns) * columns
     first, last = first - shift, last - shift
-    rects = np.concatenate([np.stack([row0, row1, first, np.minimum(last, columns)], 1),
-                            np.stack([row0, row1, np.zeros_like(first), last - columns], 1)])
+    rects = np.concatenate(
+        [
+            np.stack([row0, row1, first, np.minimum(last, columns)], 1),
+            np.stack([row0, row1, np.zeros_like(first), last - columns], 1),
+        ]
+    )
     which = np.concatenate([np.arange(len(lo)), np.arange(len(lo))])
     keep = (rects[:, 0] < rects[:, 1]) & (rects[:, 2] < rects[:, 3])
     return rects[keep], which[keep]
@@ -135,8 +143,9 @@ def lidar_windows(lo: np.ndarray, hi: np.ndarray, T_world_velo: np.ndarray, elev
 _EDGES = np.array([(a, a | 1 << axis) for a in range(8) for axis in range(3) if not a >> axis & 1])
 
 
-def camera_windows(lo: np.ndarray, hi: np.ndarray, T_cam_world: np.ndarray, K: np.ndarray,
-                   width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
+def camera_windows(
+    lo: np.ndarray, hi: np.ndarray, T_cam_world: np.ndarray, K: np.ndarray, width: int, height: int
+) -> tuple[np.ndarray, np.ndarray]:
     """Pixel windows of the boxes ``lo, hi (n, 3)`` (world) for a camera at
     ``T_cam_world (4, 4)``; same outputs as :func:`lidar_windows`.
 
@@ -159,8 +168,15 @@ def camera_windows(lo: np.ndarray, hi: np.ndarray, T_cam_world: np.ndarray, K: n
     which = np.flatnonzero(seen)
     u, v = u[seen], v[seen]
     # One pixel of margin against rounding; pixel j's ray passes through u = j.
-    rects = np.stack([np.ceil(np.nanmin(v, 1)) - 1, np.floor(np.nanmax(v, 1)) + 2,
-                      np.ceil(np.nanmin(u, 1)) - 1, np.floor(np.nanmax(u, 1)) + 2], 1)
+    rects = np.stack(
+        [
+            np.ceil(np.nanmin(v, 1)) - 1,
+            np.floor(np.nanmax(v, 1)) + 2,
+            np.ceil(np.nanmin(u, 1)) - 1,
+            np.floor(np.nanmax(u, 1)) + 2,
+        ],
+        1,
+    )
     rects = np.clip(rects, 0, [height, height, width, width]).astype(np.int64)
     keep = (rects[:, 0] < rects[:, 1]) & (rects[:, 2] < rects[:, 3])
     return rects[keep], which[keep]

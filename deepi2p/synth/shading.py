@@ -96,8 +96,9 @@ def _markings(offset: np.ndarray, index: np.ndarray, along: np.ndarray, streets:
     return inside & (centre | parking | zebra)
 
 
-def _box_axes(scene: Scene, k: np.ndarray, x: np.ndarray, y: np.ndarray, points: bool = True
-              ) -> tuple[np.ndarray, np.ndarray]:
+def _box_axes(
+    scene: Scene, k: np.ndarray, x: np.ndarray, y: np.ndarray, points: bool = True
+) -> tuple[np.ndarray, np.ndarray]:
     """``x, y (n,)`` of points on the boxes ``k (n,)`` (rows of the box tables)
     in each box's own axes: turned back about its centre, which leaves an
     axis-aligned box's points as they are. With ``points`` false, ``x, y`` are
@@ -117,7 +118,9 @@ def _box_axes(scene: Scene, k: np.ndarray, x: np.ndarray, y: np.ndarray, points:
     return x, y
 
 
-def finish(scene: Scene, points: np.ndarray, normals: np.ndarray, object_id: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def finish(
+    scene: Scene, points: np.ndarray, normals: np.ndarray, object_id: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """The finish ``(n,)`` int8 and a grain value ``(n,)`` float32 in [0, 1] of
     hits at world ``points (3, n)`` with ``normals (3, n)`` on ``object_id (n,)``."""
     material = scene.material[object_id]
@@ -166,12 +169,20 @@ def finish(scene: Scene, points: np.ndarray, normals: np.ndarray, object_id: np.
     upper = floor_index >= 1
     sill = np.abs(fv - 0.55) < window_h / 2
     # Facade styles: 0 punched windows, 1 ribbon windows, 2 curtain wall; shop fronts on the ground floor.
-    window = np.where(style == 2, (fc > 0.06) & (fv > 0.08),
-                      np.where(upper, sill & ((style == 1) | (np.abs(fc - 0.5) < window_w / 2)),
-                               (np.abs(fc - 0.5) < 0.42) & (fv > 0.1) & (fv < 0.85)))
+    window = np.where(
+        style == 2,
+        (fc > 0.06) & (fv > 0.08),
+        np.where(
+            upper,
+            sill & ((style == 1) | (np.abs(fc - 0.5) < window_w / 2)),
+            (np.abs(fc - 0.5) < 0.42) & (fv > 0.1) & (fv < 0.85),
+        ),
+    )
     band = upper & (fv < 0.07) & ~window
     btop = top[building]
-    out[building] = np.where(btop, Finish.ROOF, np.where(window, Finish.GLASS, np.where(band, Finish.BAND, Finish.WALL)))
+    out[building] = np.where(
+        btop, Finish.ROOF, np.where(window, Finish.GLASS, np.where(band, Finish.BAND, Finish.WALL))
+    )
     # Each pane its own brightness: some reflect the sky, some show a lit room.
     grain[building] = np.where(window & ~btop, hash01(column_index, floor_index, bid), grain[building])
 

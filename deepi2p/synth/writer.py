@@ -79,8 +79,9 @@ def _world(seed: int, sequence: int, frames: int, config: SynthConfig) -> Sequen
     return build_world(seed, sequence, frames, config)
 
 
-def _frame_paths(out: Path, sequence: int, index: int, cameras: tuple[int, ...], depth: bool,
-                 preview: bool) -> dict[str, Path]:
+def _frame_paths(
+    out: Path, sequence: int, index: int, cameras: tuple[int, ...], depth: bool, preview: bool
+) -> dict[str, Path]:
     """The files frame ``index`` is written to, by name (``velodyne``, ``image_2``, ``depth_3``, ``preview``...)."""
     folder = out / "sequences" / f"{sequence:02d}"
     paths = {"velodyne": folder / "velodyne" / f"{index:06d}.bin"}
@@ -112,9 +113,17 @@ def _png(image_rgb: np.ndarray) -> bytes:
     return data.tobytes()
 
 
-def _write_frames(out: Path, seed: int, sequence: int, frames: int, config: SynthConfig,
-                  indices: list[int], previews: frozenset[int], depth: bool = False,
-                  cameras: tuple[int, ...] = (2,)) -> int:
+def _write_frames(
+    out: Path,
+    seed: int,
+    sequence: int,
+    frames: int,
+    config: SynthConfig,
+    indices: list[int],
+    previews: frozenset[int],
+    depth: bool = False,
+    cameras: tuple[int, ...] = (2,),
+) -> int:
     """Render and write frames ``indices`` of one sequence; returns how many (a worker's task)."""
     world = _world(seed, sequence, frames, config)
     for index in indices:
@@ -132,10 +141,17 @@ def _write_frames(out: Path, seed: int, sequence: int, frames: int, config: Synt
     return len(indices)
 
 
-def _manifest(seed: int, sequences: int, frames: int, config: SynthConfig, depth: bool = False,
-              cameras: tuple[int, ...] = (2,)) -> dict:
-    manifest = {"generator": "deepi2p.synth", "format": 1, "seed": seed, "sequences": sequences, "frames": frames,
-                "config": dataclasses.asdict(config)}
+def _manifest(
+    seed: int, sequences: int, frames: int, config: SynthConfig, depth: bool = False, cameras: tuple[int, ...] = (2,)
+) -> dict:
+    manifest = {
+        "generator": "deepi2p.synth",
+        "format": 1,
+        "seed": seed,
+        "sequences": sequences,
+        "frames": frames,
+        "config": dataclasses.asdict(config),
+    }
     # Only when not the default: a grid world of camera 2 without depth maps keeps the manifest it always had.
     if config.layout == "grid":
         del manifest["config"]["layout"]
@@ -172,8 +188,11 @@ def sensor_settings(root: str | Path) -> tuple[bool, float, str] | None:
     config = (read_manifest(root) or {}).get("config")
     if not isinstance(config, dict):
         return None
-    return (bool(config.get("realism", False)), float(config.get("density", {}).get("clutter", 0.0)),
-            str(config.get("layout", "grid")))
+    return (
+        bool(config.get("realism", False)),
+        float(config.get("density", {}).get("clutter", 0.0)),
+        str(config.get("layout", "grid")),
+    )
 
 
 def _prepare(out: Path, manifest: dict, overwrite: bool, resume: bool) -> None:
@@ -190,19 +209,33 @@ def _prepare(out: Path, manifest: dict, overwrite: bool, resume: bool) -> None:
             raise FileExistsError(f"--resume: {out} has no readable {MANIFEST}, so it is not a run of deepi2p synth")
         changed = sorted(k for k in manifest.keys() | previous.keys() if previous.get(k) != manifest.get(k))
         if changed:
-            raise ValueError(f"--resume: {out} was generated with different settings ({', '.join(changed)}); "
-                             "rerun with the same options, or pass --overwrite instead")
+            raise ValueError(
+                f"--resume: {out} was generated with different settings ({', '.join(changed)}); "
+                "rerun with the same options, or pass --overwrite instead"
+            )
         # Leftovers of interrupted writes, only in the folders this module writes to.
-        folders = [out, out / "poses", out / "preview", *out.glob("sequences/*/"), *out.glob("sequences/*/velodyne"),
-                   *(path for camera in CAMERAS for kind in ("image", "depth")
-                     for path in out.glob(f"sequences/*/{kind}_{camera}"))]
+        folders = [
+            out,
+            out / "poses",
+            out / "preview",
+            *out.glob("sequences/*/"),
+            *out.glob("sequences/*/velodyne"),
+            *(
+                path
+                for camera in CAMERAS
+                for kind in ("image", "depth")
+                for path in out.glob(f"sequences/*/{kind}_{camera}")
+            ),
+        ]
         for stale in (path for folder in folders for path in folder.glob(".*.tmp")):
             if stale.is_file() and not stale.is_symlink():
                 stale.unlink()
         return
     if not overwrite:
-        raise FileExistsError(f"--out {out} is not empty: pass --overwrite to replace a previous world "
-                              "or --resume to continue an interrupted run")
+        raise FileExistsError(
+            f"--out {out} is not empty: pass --overwrite to replace a previous world "
+            "or --resume to continue an interrupted run"
+        )
     for name in OWN_ENTRIES:
         entry = out / name
         if entry.is_symlink() or entry.is_file():
@@ -212,9 +245,21 @@ def _prepare(out: Path, manifest: dict, overwrite: bool, resume: bool) -> None:
     write_atomic(out / MANIFEST, json.dumps(manifest, indent=2).encode())
 
 
-def generate(out: str | Path, sequences: int = 2, frames: int = 200, seed: int = 0, config: SynthConfig = SynthConfig(),
-             *, overwrite: bool = False, resume: bool = False, preview: int = 0, workers: int = 1,
-             progress: bool = True, depth: bool = False, cameras: tuple[int, ...] = (2,)) -> Path:
+def generate(
+    out: str | Path,
+    sequences: int = 2,
+    frames: int = 200,
+    seed: int = 0,
+    config: SynthConfig = SynthConfig(),
+    *,
+    overwrite: bool = False,
+    resume: bool = False,
+    preview: int = 0,
+    workers: int = 1,
+    progress: bool = True,
+    depth: bool = False,
+    cameras: tuple[int, ...] = (2,),
+) -> Path:
     """Write ``sequences`` sequences of ``frames`` frames of the world of ``seed``
     to ``out`` in the KITTI Odometry layout; returns ``out``.
 
@@ -262,10 +307,12 @@ def generate(out: str | Path, sequences: int = 2, frames: int = 200, seed: int =
         write_atomic(out / "poses" / f"{sequence:02d}.txt", poses_text(world).encode())
         todo = []
         for i in range(frames):
-            if not all(path.is_file() for path in _frame_paths(out, sequence, i, cameras, depth, i in previews).values()):
+            if not all(
+                path.is_file() for path in _frame_paths(out, sequence, i, cameras, depth, i in previews).values()
+            ):
                 todo.append(i)
         done += frames - len(todo)
-        tasks += [(sequence, todo[k:k + _CHUNK]) for k in range(0, len(todo), _CHUNK)]
+        tasks += [(sequence, todo[k : k + _CHUNK]) for k in range(0, len(todo), _CHUNK)]
 
     with tqdm(total=sequences * frames, initial=done, desc="deepi2p synth", unit="frame", disable=not progress) as bar:
         if workers == 1 or len(tasks) <= 1:
@@ -274,8 +321,10 @@ def generate(out: str | Path, sequences: int = 2, frames: int = 200, seed: int =
         else:
             # spawn, not fork: the parent may hold threads (torch, tqdm) that a fork would copy mid-lock.
             with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:
-                jobs = [pool.submit(_write_frames, out, seed, sequence, frames, config, indices, previews, depth, cameras)
-                        for sequence, indices in tasks]
+                jobs = [
+                    pool.submit(_write_frames, out, seed, sequence, frames, config, indices, previews, depth, cameras)
+                    for sequence, indices in tasks
+                ]
                 try:
                     for job in as_completed(jobs):
                         bar.update(job.result())
