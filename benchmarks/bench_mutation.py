@@ -19,7 +19,8 @@ sample's, with its 95% (Wilson) interval. Prints the counts per file and
 the score and writes the surviving mutants' diffs to
 ``<workdir>/survivors.txt``.
 
-    .venv/bin/python benchmarks/bench_mutation.py [--workdir /tmp/deepi2p-mutation] [--max_children 2] [--sample 120] [--resume]
+    .venv/bin/python benchmarks/bench_mutation.py [--workdir /tmp/deepi2p-mutation] [--max_children 2]
+        [--sample 120] [--resume]
 """
 
 from __future__ import annotations
@@ -183,7 +184,8 @@ def main() -> int:
     status = {n: every[n] for n in (sample(list(every), args.sample) if args.sample is not None else every)}
     print(f"mutated: {', '.join(MUTATED)}; tests: {' '.join(args.tests)} (not slow)")
     print(
-        "| file | mutants | checked | killed | timed out | not killed | score (95% interval) |\n|---|---|---|---|---|---|---|"
+        "| file | mutants | checked | killed | timed out | not killed | score (95% interval) |\n"
+        "|---|---|---|---|---|---|---|"
     )
     modules = sorted({module(name) for name in status})
     weighted = 0.0

@@ -12,7 +12,8 @@ pixel: a point more than 0.5 m + 5% behind the surface the camera sees there
 the 64 x 256 image (32 px of KITTI's full-size image) that shows a surface
 (not only sky) and holds no point of the frustum on that surface is image
 the scan does not see. Prints both shares per pairing
-(mean, median, 90th percentile over pairs) and the camera offset of the pairs; with ``--per_sample`` (a ``deepi2p evaluate`` /
+(mean, median, 90th percentile over pairs) and the camera offset of the pairs;
+with ``--per_sample`` (a ``deepi2p evaluate`` /
 ``bench_paper_protocol`` CSV of the nearby pairs) the success of each solver
 on the pairs with less and more occlusion than the median. Chooses nothing.
 """
@@ -98,7 +99,8 @@ def main() -> None:
             f"{np.nanmean(s):.1%} / {np.nanmedian(s):.1%} / {np.nanpercentile(s, 90):.1%}" for s in measured[:, :2].T
         ]
         print(
-            f"| {pairing} | {count} | {spread[0]} | {spread[1]} | {measured[:, 2].mean():.2f} / {measured[:, 2].max():.2f} |"
+            f"| {pairing} | {count} | {spread[0]} | {spread[1]} | "
+            f"{measured[:, 2].mean():.2f} / {measured[:, 2].max():.2f} |"
         )
     if args.per_sample is None:
         return

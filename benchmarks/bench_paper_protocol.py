@@ -106,7 +106,8 @@ def row(name: str, m: dict, paper: tuple[str, str] = ("", "")) -> str:
 
 
 HEADER = (
-    "| method | RTE (m) mean +- std | RRE (deg, Euler sum) mean +- std | RRE geodesic mean | median RTE / RRE | success | s / frame | paper Oxford | paper KITTI |\n"
+    "| method | RTE (m) mean +- std | RRE (deg, Euler sum) mean +- std | RRE geodesic mean | median RTE / RRE "
+    "| success | s / frame | paper Oxford | paper KITTI |\n"
     "|---|---|---|---|---|---|---|---|---|"
 )
 
@@ -125,7 +126,8 @@ def table1(args, out: Path) -> tuple[list[str], dict]:
         n = next(iter(summary["solvers"].values()))["n"]
         lines += [
             f"\n**Table 1, {pairing} pairing** ({n} test pairs of sequence {data.sequences['test'][0]}; "
-            f"labels of `{args.ckpt}`: frustum accuracy {summary['frustum_accuracy']:.2%}, inside IoU {summary['frustum_iou']:.2%}; "
+            f"labels of `{args.ckpt}`: frustum accuracy {summary['frustum_accuracy']:.2%}, "
+            f"inside IoU {summary['frustum_iou']:.2%}; "
             f"{(time.time() - start) / 60:.1f} min)\n",
             HEADER,
         ]
@@ -133,7 +135,8 @@ def table1(args, out: Path) -> tuple[list[str], dict]:
             lines.append(row(names[solver_name], m, PAPER.get(names[solver_name], ("", ""))))
         lines.append(
             f"\nTrivial answers: all-outside frustum accuracy {base['all_outside_accuracy']:.2%}; success of the "
-            f"unperturbed pose {base['identity_success_rate']:.1%}, of a random yaw in +-{base['random_yaw_range']:.2f} rad "
+            f"unperturbed pose {base['identity_success_rate']:.1%}, "
+            f"of a random yaw in +-{base['random_yaw_range']:.2f} rad "
             f"{base['random_yaw_success_rate']:.1%}."
         )
     return lines, results
@@ -201,7 +204,8 @@ def table2(args) -> tuple[list[str], dict]:
         results[name] = {"summary": summary, "grid_accuracy": grid, "step": step}
         m = summary["solvers"]["InverseProjection2D"]
         lines.append(
-            f"| {name} (`{Path(ckpt).name}`, step {step}) | {summary['frustum_accuracy']:.2%} | {summary['frustum_iou']:.2%} | {grid:.2%} | {m['success_rate']:.1%} |"
+            f"| {name} (`{Path(ckpt).name}`, step {step}) | {summary['frustum_accuracy']:.2%} "
+            f"| {summary['frustum_iou']:.2%} | {grid:.2%} | {m['success_rate']:.1%} |"
         )
     lines += [
         "\n| random inits (Inv.Proj. 2D, paper cost) | success | median RTE / RRE | s / frame |",
@@ -214,7 +218,8 @@ def table2(args) -> tuple[list[str], dict]:
         m = summary["solvers"]["InverseProjection2D"]
         results[f"inits_{inits}"] = m
         lines.append(
-            f"| {inits} | {m['success_rate']:.1%} | {m['rte_median']:.2f} m / {m['rre_median']:.2f} deg | {m['time_per_frame']:.2f} |"
+            f"| {inits} | {m['success_rate']:.1%} | {m['rte_median']:.2f} m / {m['rre_median']:.2f} deg "
+            f"| {m['time_per_frame']:.2f} |"
         )
     return lines, results
 
@@ -269,7 +274,8 @@ def main() -> None:
         raise SystemExit(f"{args.output} is not empty: choose another --output")
     torch.manual_seed(0)
     lines = [
-        f"Machine: {platform.processor() or platform.machine()}, {torch.get_num_threads()} threads, torch {torch.__version__}"
+        f"Machine: {platform.processor() or platform.machine()}, {torch.get_num_threads()} threads, "
+        f"torch {torch.__version__}"
     ]
     results: dict = {}
     if ("1" in args.tables or "2" in args.tables) and not args.ckpt:

@@ -30,8 +30,8 @@ import time
 from pathlib import Path
 
 import numpy as np
-
 from bench_register_map import score
+
 from deepi2p.build import SHIPPED_WEIGHTS
 from deepi2p.datasets import KittiRaw
 from deepi2p.datasets.kitti_io import read_velodyne
@@ -75,11 +75,12 @@ def main() -> None:
     camera = sequence.cameras[2]
     scans = world_scans(dataset, args.voxel)
     calib = args.root / args.drive[:10] / "calib_cam_to_cam.txt"
+    excluded = [sum(len(s) for s in scans[max(0, i - args.exclude) : i + args.exclude + 1]) for i in range(len(scans))]
+    map_points = np.mean([sum(map(len, scans)) - n for n in excluded])
+    print(f"{args.drive}: {len(scans)} frames, maps of {map_points:,.0f} points on average ({args.voxel} m voxels)")
     print(
-        f"{args.drive}: {len(scans)} frames, maps of {np.mean([sum(map(len, scans)) - sum(len(s) for s in scans[max(0, i - args.exclude) : i + args.exclude + 1]) for i in range(len(scans))]):,.0f} points on average ({args.voxel} m voxels)"
-    )
-    print(
-        "| prior radius (m) | images | success | RTE mean / median (m) | RRE mean / median (deg) | solve s / image | wall s / image |"
+        "| prior radius (m) | images | success | RTE mean / median (m) | RRE mean / median (deg) "
+        "| solve s / image | wall s / image |"
     )
     print("|---|---|---|---|---|---|---|")
     with tempfile.TemporaryDirectory() as tmp:

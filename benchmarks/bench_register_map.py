@@ -128,7 +128,8 @@ def main() -> None:
     if args.reclassify is not None:
         args.solver = [*args.solver, "--reclassify", str(args.reclassify)]
     print(
-        "| cloud | pairs | success | RTE mean / median (m) | RRE mean / median (deg) | solve s / image | wall s / image |"
+        "| cloud | pairs | success | RTE mean / median (m) | RRE mean / median (deg) "
+        "| solve s / image | wall s / image |"
     )
     print("|---|---|---|---|---|---|---|")
     with tempfile.TemporaryDirectory() as tmp:

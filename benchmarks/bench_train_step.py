@@ -121,7 +121,8 @@ def main() -> None:
         dataset[i]
     rate = count / (time.perf_counter() - start)
     print(
-        f"data: {rate:.1f} samples/s in one process ({rate / B:.2f} batches/s per worker; the step needs {1 / median:.2f})"
+        f"data: {rate:.1f} samples/s in one process "
+        f"({rate / B:.2f} batches/s per worker; the step needs {1 / median:.2f})"
     )
 
     if not args.profile:
@@ -178,7 +179,8 @@ def main() -> None:
 def compare(args, timed, autocast) -> None:
     """Each of ``args.variants`` on a fresh model of the same seed, the same batches."""
     print(
-        f"\n| variant | step s (median of {args.steps}) | steps/s | vs eager | first {args.warmup} steps s |\n|---|---|---|---|---|"
+        f"\n| variant | step s (median of {args.steps}) | steps/s | vs eager | first {args.warmup} steps s |\n"
+        "|---|---|---|---|---|"
     )
     eager = None
     for variant in args.variants:

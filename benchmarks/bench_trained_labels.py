@@ -63,7 +63,7 @@ def model_labels(
     inputs = [key for key in MODEL_INPUTS if key not in keep] if keep_inputs else []  # kept as the batch has them
     keep.update({key: [] for key in inputs})
     with torch.no_grad():
-        for batch_idx, batch in enumerate(loader):
+        for batch in loader:
             labels = predicted_labels(model(batch))
             for key, value in (
                 ("points", batch["points"]),
@@ -132,7 +132,8 @@ def main() -> None:
         type=int,
         default=0,
         metavar="PASSES",
-        help="re-classification passes after each solve, as Reclassified(solver, PASSES) (default 0: labels of one pass)",
+        help="re-classification passes after each solve, as Reclassified(solver, PASSES) "
+        "(default 0: labels of one pass)",
     )
     parser.add_argument(
         "--reclassify_radius",
@@ -165,20 +166,27 @@ def main() -> None:
     predicted, truth = data["prob"] > 0.5, data["truth"]
     n = len(truth)
     both = predicted & truth  # the points whose cell the grid variants use and the truth defines
-    cells = f"cells right for {cells_right(data['grid'], data['true_grid'], both):.2%} of the points correctly labelled inside"
+    cells = (
+        f"cells right for {cells_right(data['grid'], data['true_grid'], both):.2%} "
+        "of the points correctly labelled inside"
+    )
     if args.true_cells > 0:
         draw = torch.rand(data["grid"].shape, generator=torch.Generator().manual_seed(0)) < args.true_cells
         data["grid"] = torch.where(both & draw, data["true_grid"], data["grid"])
         cells += f" ({cells_right(data['grid'], data['true_grid'], both):.2%} with --true_cells {args.true_cells:g})"
     print(
-        f"machine: {platform.processor() or platform.machine()}, {torch.get_num_threads()} threads, torch {torch.__version__}"
+        f"machine: {platform.processor() or platform.machine()}, {torch.get_num_threads()} threads, "
+        f"torch {torch.__version__}"
     )
     print(
-        f"{n} test pairs (test-draw seeds: {args.seeds or 'the config'}), {args.reclassify} re-classification passes{f' (radius {args.reclassify_radius} m)' if args.reclassify else ''}; model labels: frustum accuracy {(predicted == truth).float().mean():.2%}, "
+        f"{n} test pairs (test-draw seeds: {args.seeds or 'the config'}), {args.reclassify} re-classification passes"
+        f"{f' (radius {args.reclassify_radius} m)' if args.reclassify else ''}; "
+        f"model labels: frustum accuracy {(predicted == truth).float().mean():.2%}, "
         f"inside IoU {both.sum() / (predicted | truth).sum():.2%}, {cells}\n"
     )
     print(
-        f"| InverseProjectionSolver (dof {args.dof}) | success | RTE mean / median (m) | RRE mean / median (deg) | s / frame |"
+        f"| InverseProjectionSolver (dof {args.dof}) | success | RTE mean / median (m) | RRE mean / median (deg) "
+        "| s / frame |"
     )
     print("|---|---|---|---|---|")
     for name in args.variants:
@@ -204,7 +212,8 @@ def main() -> None:
         rte, rre = errors["rte"].numpy(), errors["rre"].numpy()
         success = registration_success(errors["rte"], errors["rre"], solved=torch.cat(solved)).float().mean().item()
         print(
-            f"| {name} | {success:.1%} | {rte.mean():.2f} / {np.median(rte):.2f} | {rre.mean():.2f} / {np.median(rre):.2f} | {seconds:.2f} |",
+            f"| {name} | {success:.1%} | {rte.mean():.2f} / {np.median(rte):.2f} "
+            f"| {rre.mean():.2f} / {np.median(rre):.2f} | {seconds:.2f} |",
             flush=True,
         )
 

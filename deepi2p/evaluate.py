@@ -37,9 +37,9 @@ from pathlib import Path
 import torch
 from lightning.pytorch import LightningDataModule, LightningModule, Trainer
 
+from .atomic import write_atomic
 from .build import UserError, check_device
 from .datasets.datamodules import training_places
-from .atomic import write_atomic
 from .geometry import random_yaw_pose, registration_errors, registration_success
 from .solvers import OracleLabels
 
@@ -141,7 +141,10 @@ def trained_places_warning(record: dict, ckpt_path: str, split: str) -> str | No
     shared = record["shared_with_training"]
     if not shared:
         return None
-    return f"{ckpt_path} was trained on {', '.join(shared)}, which the {split} split scores: its numbers are not for unseen places"
+    return (
+        f"{ckpt_path} was trained on {', '.join(shared)}, which the {split} split scores: "
+        "its numbers are not for unseen places"
+    )
 
 
 def trivial_baselines(datamodule, split: str = "test", seed: int = 0) -> dict:

@@ -15,8 +15,9 @@ import importlib
 import re
 import sys
 import typing
+from collections.abc import Sequence
 from pathlib import Path
-from typing import NoReturn, Sequence
+from typing import NoReturn
 
 from jsonargparse import ArgumentParser
 from lightning.pytorch import LightningDataModule, LightningModule
@@ -99,7 +100,8 @@ def unknown_class(message: str) -> str | None:
 
 
 _OPTION = re.compile(
-    r"Problem with given class_path '([^']+)':\s+(?:Option '([^']+)' is not accepted|unrecognized arguments: --([^=\s]+))"
+    r"Problem with given class_path '([^']+)':\s+"
+    r"(?:Option '([^']+)' is not accepted|unrecognized arguments: --([^=\s]+))"
 )
 
 

@@ -14,14 +14,15 @@ from __future__ import annotations
 import csv
 import io
 import json
+from collections.abc import Callable
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
-from typing import Callable, Optional
 
 import numpy as np
 import torch
 
 from .atomic import write_atomic
+from .build import UserError
 from .datasets.kitti_io import DatasetError, read_calib
 from .datasets.kitti_raw import raw_projection, read_raw_calib
 from .datasets.settings import (
@@ -30,7 +31,6 @@ from .datasets.settings import (
     Preprocessing,
     as_dict,
 )
-from .build import UserError
 from .solvers import PoseSolver, Reclassified
 
 
@@ -86,7 +86,8 @@ def checkpoint_solver(checkpoint: dict) -> tuple[dict, str]:
     except Exception as error:  # a solver of another version or of the user's own module
         return (
             DEFAULT_SOLVER,
-            f"the configs' robust solver: the checkpoint's {chosen.get('name')} cannot be built here ({type(error).__name__}: {error})",
+            f"the configs' robust solver: the checkpoint's {chosen.get('name')} cannot be built here "
+            f"({type(error).__name__}: {error})",
         )
     config = chosen["config"]
     if not scored:
@@ -140,11 +141,11 @@ class Job:
 
     image: str
     points: str
-    near: Optional[list[float]]
+    near: list[float] | None
     heading: float
 
 
-def read_pairs(path: str | Path, points: Optional[str], near: Optional[list[float]], heading: float) -> list[Job]:
+def read_pairs(path: str | Path, points: str | None, near: list[float] | None, heading: float) -> list[Job]:
     """The rows of a ``--pairs`` CSV as jobs (see ``build_parser``), or a :class:`UserError`
     naming the file and row."""
     path = Path(path)
@@ -154,7 +155,8 @@ def read_pairs(path: str | Path, points: Optional[str], near: Optional[list[floa
         rows = list(csv.DictReader(file))
     if not rows or "image" not in rows[0]:
         raise UserError(
-            f"{path}: expected a CSV with a header naming an 'image' column (and optionally points, near_x, near_y, near_z, heading)"
+            f"{path}: expected a CSV with a header naming an 'image' column "
+            "(and optionally points, near_x, near_y, near_z, heading)"
         )
 
     def resolve(name: str) -> str:
@@ -185,8 +187,8 @@ def read_pairs(path: str | Path, points: Optional[str], near: Optional[list[floa
 
 def scan_pattern(
     checkpoint: dict,
-    virtual_scan: Optional[bool] = None,
-    elevation: Optional[tuple[float, float]] = None,
+    virtual_scan: bool | None = None,
+    elevation: tuple[float, float] | None = None,
     beams: int = 64,
     columns: int = 1024,
 ):
@@ -224,7 +226,7 @@ def load_model(ckpt_path: str, device="cpu"):
     return model.to(device).eval()
 
 
-def registration_solver(solver: PoseSolver, reclassify: int = 0, radius: Optional[float] = 2.0) -> PoseSolver:
+def registration_solver(solver: PoseSolver, reclassify: int = 0, radius: float | None = 2.0) -> PoseSolver:
     """``solver`` (a validated one's re-classification passes dropped) with
     ``reclassify`` passes searching ``radius`` m around each pose (None: the
     solver's full search)."""
@@ -250,7 +252,7 @@ def register_one(
     virtual_scan=None,
     cloud=None,
     device="cpu",
-    sources: Optional[dict] = None,
+    sources: dict | None = None,
 ) -> dict:
     """Register one job with ``model`` (its solvers replaced by ``solver``);
     write ``stem``.json / .png and return the report (what the JSON holds).
@@ -352,8 +354,8 @@ def register_many(
     pattern=None,
     scan_always: bool = False,
     device="cpu",
-    sources: Optional[dict] = None,
-    on_row: Optional[Callable[[int, Job, Optional[dict], Optional[Exception]], None]] = None,
+    sources: dict | None = None,
+    on_row: Callable[[int, Job, dict | None, Exception | None], None] | None = None,
 ) -> list[dict]:
     """Every job (``--pairs`` rows) as :func:`register_one`, each cloud read
     once (rows sharing a file in a run), virtually scanned with ``pattern`` as

@@ -70,8 +70,8 @@ class DeepI2PTrainer(Trainer):
         on_cpu = accelerator == "cpu" or (accelerator == "auto" and not torch.cuda.is_available())
         if bf16_fallback and str(kwargs.get("precision")) in BF16 and on_cpu and not cpu_has_bf16():
             log.warning(
-                "trainer.precision %s: this CPU has no native bf16 (AVX512-BF16 / AMX), where bf16 is emulated at about "
-                "a tenth of float32's speed; training in 32-true (--trainer.bf16_fallback false keeps bf16)",
+                "trainer.precision %s: this CPU has no native bf16 (AVX512-BF16 / AMX), where bf16 is emulated at "
+                "about a tenth of float32's speed; training in 32-true (--trainer.bf16_fallback false keeps bf16)",
                 kwargs["precision"],
             )
             kwargs["precision"] = "32-true"

@@ -31,8 +31,8 @@ from deepi2p.models import (
     NoFusion,
     PairContext,
     ResNetEncoder,
-    SONetEncoder,
     Schedule,
+    SONetEncoder,
     farthest_point_sampling,
     frustum_loss,
     gather_points,
@@ -476,8 +476,8 @@ def test_a_cli_built_model_is_rebuilt_from_its_checkpoint_alone(tmp_path):
     # LightningCLI (`deepi2p fit`) saves its config as the hyperparameters: the
     # checkpoint alone rebuilds parts, solvers and options, and an image
     # encoder that started from pretrained weights does not read them again
-    from lightning.pytorch.cli import LightningCLI
     import torchvision
+    from lightning.pytorch.cli import LightningCLI
 
     weights = tmp_path / "resnet18.pth"
     torch.save(torchvision.models.resnet18().state_dict(), weights)
@@ -777,6 +777,7 @@ def test_evaluate_runs_the_modules_own_test_loop(tiny_world):
             assert entry[f"{key}_median"] == pytest.approx(np.sort(own[:, column])[(pairs - 1) // 2], rel=1e-6)
         assert entry["rte_std"] == pytest.approx(own[:, 0].std(), rel=1e-6)
     assert 0.9 < summary["frustum_accuracy"] < 1.0  # the oracle's labels after 5% flips
+    assert first["frustum"].shape == first["batch"]["frustum_label"].shape
 
 
 def test_the_per_pair_rows_and_the_summary_recompute_from_the_pairs_poses():
@@ -838,7 +839,6 @@ def _errors_from_poses(row: dict) -> tuple[float, float, float]:
     euler = Rotation.from_matrix(rotation).as_euler("xzy", degrees=True)
     geodesic = math.degrees(math.acos(np.clip((np.trace(rotation) - 1) / 2, -1, 1)))
     return float(np.linalg.norm(translation)), float(np.abs(euler).sum()), geodesic
-    assert first["frustum"].shape == first["batch"]["frustum_label"].shape
 
 
 def test_settings_written_before_the_groups_are_read_into_them():

@@ -179,8 +179,8 @@ def test_the_finetuning_overlay_builds_the_network_the_shipped_weights_fit(capsy
     from lightning.pytorch.cli import instantiate_class
 
     from deepi2p import upgrade
-    from deepi2p.cli import main
     from deepi2p.build import check_checkpoint_fits
+    from deepi2p.cli import main
 
     configs = Path(__file__).resolve().parents[1] / "configs"
     with pytest.raises(SystemExit):

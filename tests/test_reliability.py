@@ -270,8 +270,9 @@ def save_tiny_checkpoint(path: Path, solvers: tuple = (), metrics: dict | None =
     """An untrained tiny DeepI2P saved as `deepi2p fit` saves it (its parts as
     LightningCLI gives them: configs, which the checkpoint keeps), with
     ``solvers`` and, as if a validation had logged them, ``metrics``."""
-    from deepi2p.models import DeepI2P
     from lightning.pytorch import Trainer
+
+    from deepi2p.models import DeepI2P
 
     def part(name: str, **init_args) -> dict:
         return {"class_path": f"deepi2p.models.{name}", "init_args": init_args}
@@ -1175,7 +1176,7 @@ def test_same_seed_same_metrics_and_evaluate_is_deterministic(tiny_world, tmp_pa
             == 0
         )
         metrics = json.loads((out / "metrics.json").read_text())
-        outputs.append({k: v for k, v in metrics["solvers"].items()})
+        outputs.append(dict(metrics["solvers"]))
         for entry in outputs[-1].values():
             entry.pop("time_per_frame")
     assert outputs[0] == outputs[1]

@@ -4,6 +4,7 @@ from dataclasses import asdict
 import pytest
 import torch
 
+from deepi2p.components import as_instance
 from deepi2p.datasets import KittiOdometry, Preprocessing
 from deepi2p.geometry import (
     frustum_labels,
@@ -17,7 +18,6 @@ from deepi2p.geometry import (
     transform_points,
     yaw_translation_pose,
 )
-from deepi2p.components import as_instance
 from deepi2p.solvers import (
     PAPER_COST,
     ROBUST_OPTIONS,

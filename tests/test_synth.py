@@ -12,9 +12,9 @@ import cv2
 import numpy as np
 import pytest
 
+from deepi2p.cli.synth import main
 from deepi2p.datasets.kitti_io import camera_from_calib, read_calib, read_poses, read_velodyne
 from deepi2p.synth import Density, SynthConfig, build_world, generate, render_frame, writer
-from deepi2p.cli.synth import main
 from deepi2p.synth.raycast import Rays, cast, surface
 from deepi2p.synth.route import drive
 from deepi2p.synth.scene import Material, Road, _Builder, street_grid

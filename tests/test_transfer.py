@@ -15,10 +15,10 @@ from lightning.pytorch import LightningModule, Trainer, seed_everything
 from torch import nn
 
 from deepi2p.callbacks import InitWeights
+from deepi2p.components import as_instance
 from deepi2p.datasets import KittiOdometry, PhotometricAugmentation, SyntheticDataModule
 from deepi2p.datasets.kitti import split_sequence
 from deepi2p.datasets.kitti_io import DatasetError
-from deepi2p.components import as_instance
 from deepi2p.datasets.settings import Augmentation, Preprocessing
 from deepi2p.synth import Density, SynthConfig, build_world, render_frame
 from deepi2p.synth.camera import lidar_reflectance

@@ -62,7 +62,8 @@ def main(argv: list[str] | None = None) -> int:
     )
     print(f"trained in {trained / 60:.1f} min, whole demo {(time.time() - start) / 60:.1f} min")
     print(
-        f"run folder: {run_dir}  (metrics.json, per_sample.csv, histograms.png, classification.png, iterations.png, yaw_errors.png, accuracy_by_yaw.png, figures/, checkpoints/)"
+        f"run folder: {run_dir}  (metrics.json, per_sample.csv, histograms.png, classification.png, iterations.png, "
+        "yaw_errors.png, accuracy_by_yaw.png, figures/, checkpoints/)"
     )
     return 0
 

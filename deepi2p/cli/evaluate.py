@@ -113,7 +113,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     print(format_table(summary))
     print(
-        f"wrote {output / 'metrics.json'}, per_sample.csv, histograms.png, classification.png, iterations.png, yaw_errors.png, accuracy_by_yaw.png"
+        f"wrote {output / 'metrics.json'}, per_sample.csv, histograms.png, classification.png, iterations.png, "
+        "yaw_errors.png, accuracy_by_yaw.png"
     )
     return 0
 

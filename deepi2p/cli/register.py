@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import sys
 from dataclasses import replace
 from pathlib import Path
@@ -12,8 +13,9 @@ import yaml
 from jsonargparse import ArgumentParser
 from jsonargparse.typing import NonNegativeInt, PositiveFloat
 
-from ..datasets.kitti_io import DatasetError
 from ..build import SHIPPED_WEIGHTS, UserError, check_device, read_checkpoint
+from ..datasets.kitti_io import DatasetError
+from ..parsing import Parser, flag_value
 from ..register import (
     DEFAULT_SOLVER,
     PREPROCESSING,
@@ -30,7 +32,6 @@ from ..register import (
     training_preprocessing,
 )
 from ..solvers import PoseSolver
-from ..parsing import Parser, flag_value
 
 DESCRIPTION = (
     "The pose of one camera image in one point cloud (or of each row of a CSV) with a trained DeepI2P checkpoint."
@@ -47,8 +48,9 @@ def build_parser() -> ArgumentParser:
         type=Optional[str],
         default=None,
         help="CSV of many registrations, one per row (the model and each cloud are read once): a header with "
-        "'image' and optionally 'points', 'near_x', 'near_y', 'near_z', 'heading' (empty or absent: the flags' values); "
-        "relative paths are relative to the CSV. Writes NNNNN_<image>.json / .png per row and registrations.csv",
+        "'image' and optionally 'points', 'near_x', 'near_y', 'near_z', 'heading' (empty or absent: the flags' "
+        "values); relative paths are relative to the CSV. Writes NNNNN_<image>.json / .png per row and "
+        "registrations.csv",
     )
     parser.add_argument(
         "--points",
@@ -108,14 +110,16 @@ def build_parser() -> ArgumentParser:
         default=None,
         metavar=("X", "Y", "Z"),
         help="the camera's approximate position in the cloud's frame, m (a lidar map: e.g. from GPS; "
-        "the solver searches around it, within its translation_range); default: the cloud's origin (a scan of the car's lidar)",
+        "the solver searches around it, within its translation_range); default: the cloud's origin "
+        "(a scan of the car's lidar)",
     )
     parser.add_argument(
         "--heading",
         type=float,
         default=0.0,
         help="the camera's approximate viewing direction, degrees counter-clockwise seen from above from the "
-        "cloud's forward axis (x for lidar axes, z for camera axes); matters for a model trained with a small yaw range",
+        "cloud's forward axis (x for lidar axes, z for camera axes); matters for a model trained with a small "
+        "yaw range",
     )
     # None: the checkpoint's training data settings (what `deepi2p fit` saved)
     parser.add_argument(
@@ -149,9 +153,9 @@ def build_parser() -> ArgumentParser:
         "--virtual_scan",
         type=Optional[bool],
         default=None,
-        help="re-sample the cloud as a lidar at --near would scan it (each beam-and-azimuth bin keeps the nearest point), "
-        "so that a lidar map reaches the model spread like the single scans it was trained on; default: on with --near "
-        "(or near_x/y/z in --pairs) unless the model was trained on Oxford's accumulated clouds",
+        help="re-sample the cloud as a lidar at --near would scan it (each beam-and-azimuth bin keeps the nearest "
+        "point), so that a lidar map reaches the model spread like the single scans it was trained on; default: on "
+        "with --near (or near_x/y/z in --pairs) unless the model was trained on Oxford's accumulated clouds",
     )
     parser.add_argument(
         "--scan_elevation",
@@ -159,8 +163,9 @@ def build_parser() -> ArgumentParser:
         nargs=2,
         default=None,
         metavar=("TOP", "BOTTOM"),
-        help="the virtual lidar's highest and lowest beam, degrees above the horizon at --near, with --scan_beams evenly "
-        "between (default: a Velodyne HDL-64E's 64 beams, KITTI's lidar: 32 from +2 to -8.33, 32 from -8.83 to -24.8)",
+        help="the virtual lidar's highest and lowest beam, degrees above the horizon at --near, with --scan_beams "
+        "evenly between (default: a Velodyne HDL-64E's 64 beams, KITTI's lidar: 32 from +2 to -8.33, 32 from -8.83 "
+        "to -24.8)",
     )
     parser.add_argument("--scan_beams", type=int, default=64, help="the virtual lidar's beams, with --scan_elevation")
     parser.add_argument(
@@ -199,10 +204,8 @@ def parse_arguments(argv: list[str]):
             except (yaml.YAMLError, AttributeError):
                 given_class = None  # jsonargparse reports it
         if isinstance(given_class, str) and given_class:
-            try:
+            with contextlib.suppress(Exception):  # not a solver: parse_args names the choices
                 parser.set_defaults(solver={"class_path": given_class})
-            except Exception:  # not a solver: parse_args names the choices
-                pass
     elif ckpt_path is not None and not {"-h", "--help"} & set(argv):
         # the checkpoint decides the default solver (what its training validated)
         try:
@@ -219,8 +222,8 @@ def print_report(report: dict, near_given: bool) -> None:
     scan = report["virtual_scan"]
     if scan is not None:
         print(
-            f"virtual scan at {'--near' if near_given else 'the cloud origin'} ({scan['pattern']}): {scan['points']:,} of "
-            f"{scan['of']:,} points within max_range; --virtual_scan false uses them all"
+            f"virtual scan at {'--near' if near_given else 'the cloud origin'} ({scan['pattern']}): "
+            f"{scan['points']:,} of {scan['of']:,} points within max_range; --virtual_scan false uses them all"
         )
     print(
         f"{report['image']}: pose (point-cloud frame -> camera frame), {report['solver']}, cost {report['cost']:.4g}, "
@@ -275,7 +278,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"solver: {solver.name} ({solver_source}{'; given: ' + ', '.join(options) if options else ''})")
         if pattern is None and cfg.virtual_scan is None and any(job.near is not None for job in jobs):
             print(
-                "virtual scan: off (the model was trained on Oxford's accumulated clouds; --virtual_scan true turns it on)"
+                "virtual scan: off (the model was trained on Oxford's accumulated clouds; "
+                "--virtual_scan true turns it on)"
             )
         sources = {"calib": str(cfg.calib), "checkpoint": str(cfg.ckpt)}
         if not batch:

@@ -8,7 +8,6 @@ to these.
 
 from .datamodules import KittiDataModule, KittiRawDataModule, OxfordDataModule, SyntheticDataModule
 from .kitti import KittiOdometry
-from .kitti_raw import KittiRaw
 from .kitti_io import (
     DatasetError,
     camera_from_calib,
@@ -16,6 +15,7 @@ from .kitti_io import (
     read_poses,
     read_velodyne,
 )
+from .kitti_raw import KittiRaw
 from .oxford import Oxford
 from .photometric import PhotometricAugmentation
 from .sample import SAMPLE_KEYS

@@ -21,11 +21,11 @@ from lightning.pytorch import LightningDataModule
 from lightning.pytorch.overrides.distributed import UnrepeatedDistributedSampler
 from torch.utils.data import DataLoader, Dataset
 
+from ..components import as_instance
 from .kitti import KittiOdometry, overlapping_sequences, sequence_names, split_sequence
 from .kitti_io import DatasetError
 from .kitti_raw import KittiRaw
 from .oxford import Oxford, read_traversal_list
-from ..components import as_instance
 from .photometric import PhotometricAugmentation
 from .sample import OnError
 from .settings import (
@@ -189,7 +189,8 @@ class _PairDataModule(LightningDataModule):
 class KittiDataModule(_PairDataModule):
     """KITTI Odometry for training and evaluation (paper, Sec. 6: sequences 00-08
     train, 09-10 test; here 00-07 train and 08 validates, see ``KITTI_VAL``).
-    Samples are :class:`~deepi2p.datasets.kitti.KittiOdometry`'s (``image (B, 3, 160, 512)``, ``points (B, 20480, 3)``, ...).
+    Samples are :class:`~deepi2p.datasets.kitti.KittiOdometry`'s (``image (B, 3, 160, 512)``,
+    ``points (B, 20480, 3)``, ...).
 
     Args:
         root: folder holding ``sequences/`` and ``poses/`` (the KITTI layout).

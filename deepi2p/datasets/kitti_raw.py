@@ -109,7 +109,8 @@ def read_oxts(path: Path) -> np.ndarray:
         raise DatasetError(f"{path}: not 30 numbers (an oxts record, oxts/dataformat.txt)") from None
     if values.size != 30 or not np.isfinite(values[:6]).all():
         raise DatasetError(
-            f"{path}: {values.size} numbers{'' if values.size != 30 else ' (not finite)'}, expected 30 (oxts/dataformat.txt)"
+            f"{path}: {values.size} numbers{'' if values.size != 30 else ' (not finite)'}, "
+            "expected 30 (oxts/dataformat.txt)"
         )
     return values
 

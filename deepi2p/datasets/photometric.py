@@ -9,7 +9,6 @@ change, since nothing moves a pixel.
 
 from __future__ import annotations
 
-
 import kornia.augmentation as K
 import torch
 from torch import nn

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, fields, replace
-from typing import Optional
 
 
 @dataclass(frozen=True)
@@ -63,7 +62,8 @@ class Preprocessing:
             )
         if min(self.crop_top, self.crop_bottom) < 0 or not self.image_scale > 0:
             raise ValueError(
-                f"crops must be >= 0 rows and image_scale > 0, not {self.crop_top} / {self.crop_bottom} / {self.image_scale}"
+                "crops must be >= 0 rows and image_scale > 0, "
+                f"not {self.crop_top} / {self.crop_bottom} / {self.image_scale}"
             )
         if not self.image_cache_mb >= 0:
             raise ValueError(f"image_cache_mb must be >= 0, not {self.image_cache_mb}")
@@ -94,7 +94,7 @@ class Augmentation:
     """
 
     rotation_range: tuple[float, float, float] = (0.0, math.pi, 0.0)
-    translation_range: Optional[tuple[float, float, float]] = None
+    translation_range: tuple[float, float, float] | None = None
     point_jitter: float = 0.01
     color_jitter: tuple[float, float, float, float] = (0.2, 0.2, 0.2, 0.1)
     mirror: float = 0.0
@@ -109,7 +109,7 @@ class Augmentation:
         if not 0 <= self.mirror <= 1:
             raise ValueError(f"mirror is a probability in [0, 1], not {self.mirror}")
 
-    def for_pairing(self, pairing: str) -> "Augmentation":
+    def for_pairing(self, pairing: str) -> Augmentation:
         """This augmentation with ``translation_range`` set for ``pairing``
         where it is ``None``."""
         if self.translation_range is not None:

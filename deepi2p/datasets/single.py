@@ -68,7 +68,7 @@ class VirtualScan:
             )
 
     @classmethod
-    def uniform(cls, beams: int, top: float, bottom: float, columns: int = 1024) -> "VirtualScan":
+    def uniform(cls, beams: int, top: float, bottom: float, columns: int = 1024) -> VirtualScan:
         """``beams`` evenly from ``top`` to ``bottom`` degrees."""
         if beams < 2 or not top > bottom:
             raise ValueError(
@@ -77,7 +77,10 @@ class VirtualScan:
         return cls(tuple(float(e) for e in np.linspace(top, bottom, beams)), columns)
 
     def __str__(self) -> str:
-        return f"{len(self.elevations)} beams {max(self.elevations):+g}..{min(self.elevations):+g} deg, {self.columns} columns"
+        return (
+            f"{len(self.elevations)} beams {max(self.elevations):+g}..{min(self.elevations):+g} deg, "
+            f"{self.columns} columns"
+        )
 
     def select(self, points: np.ndarray) -> np.ndarray:
         """Indices of the rows of ``points (P, 3+)`` (camera axes: x right,

@@ -11,9 +11,9 @@ from .camera import (
     flip_intrinsics,
     frustum_labels,
     grid_cell_centres,
-    nearest_grid_cells,
     grid_labels,
     inside_image,
+    nearest_grid_cells,
     project_points_masked,
     scale_intrinsics,
 )

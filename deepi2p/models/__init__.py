@@ -9,7 +9,6 @@ implementation visible.
 from .decoder import Decoder
 from .deepi2p_module import DeepI2P
 from .depth import DepthNet, MonoDepthRegistration
-from .regression import DirectRegression
 from .fusion import AttentionFusion, Fusion, NoFusion
 from .heads import FrustumHead, GridHead, PairContext
 from .image_encoders import (
@@ -36,6 +35,7 @@ from .matchnet import (
 from .point_encoders import PointEncoder, PointFeatures, SONetEncoder
 from .point_ops import farthest_point_sampling, gather_features, gather_points, interpolate, knn
 from .registration_module import RegistrationModule, Schedule
+from .regression import DirectRegression
 
 __all__ = [
     "AttentionFusion",

@@ -12,6 +12,7 @@ from torchmetrics.classification import (
     MulticlassAccuracy,
 )
 
+from ..components import as_instance
 from ..solvers import Labels, OracleLabels, PoseSolver, SolverResult
 from .decoder import Decoder
 from .fusion import Fusion
@@ -19,7 +20,6 @@ from .heads import FrustumHead, GridHead
 from .image_encoders import ImageEncoder
 from .losses import ClassifierLoss
 from .point_encoders import PointEncoder
-from ..components import as_instance
 from .registration_module import RegistrationModule, Schedule
 
 COMPONENTS = ("point_encoder", "image_encoder", "fusion", "decoder")

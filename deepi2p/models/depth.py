@@ -17,10 +17,10 @@ from kornia.metrics import ssim
 from torch import nn
 from torchmetrics import MeanMetric
 
+from ..components import as_instance
 from ..solvers.base import SolverResult
 from ..solvers.clouds import CloudRegistration, FeatureRANSAC, GroundTruthICP
 from .image_encoders import IMAGENET_MEAN, IMAGENET_STD, build_resnet
-from ..components import as_instance
 from .registration_module import STAGES, RegistrationModule, Schedule
 
 
@@ -256,7 +256,8 @@ class MonoDepthRegistration(RegistrationModule):
         if self.supervised_weight > 0:
             if "depth" not in batch:
                 raise KeyError(
-                    "MonoDepthRegistration with supervised_weight > 0 trains on depth maps: set the data module's depth: true"
+                    "MonoDepthRegistration with supervised_weight > 0 trains on depth maps: "
+                    "set the data module's depth: true"
                 )
             terms["depth_loss"] = self.depth_loss(depth, batch["depth"])
             total = total + self.supervised_weight * terms["depth_loss"]

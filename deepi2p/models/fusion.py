@@ -5,8 +5,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from .layers import shared_mlp
 from .image_encoders import ImageFeatures
+from .layers import shared_mlp
 from .point_encoders import PointFeatures
 
 

@@ -4,18 +4,18 @@ from __future__ import annotations
 
 import math
 import socket
-from dataclasses import dataclass
-from pathlib import Path
+from collections.abc import Iterator
 from contextlib import contextmanager
 from contextvars import ContextVar
-from typing import Iterator, Literal
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
 from urllib.error import URLError
 from urllib.parse import urlparse
 
 import torch
 import torchvision
 from torch import nn
-
 
 # torchvision's ImageNet statistics: the normalisation belongs to the encoder
 # (docs/conventions.md), since the loader hands over images in [0, 1].
@@ -94,7 +94,8 @@ def imagenet_state_dict(arch: str, timeout: float = 10.0) -> dict[str, torch.Ten
     except (URLError, OSError) as error:
         raise WeightsUnavailableError(
             f"could not download the ImageNet weights of {arch} from {weights.url} ({error}). "
-            f"Offline: copy that file to {cached}, or set the image encoder's weights_path (a local copy) or pretrained: false."
+            f"Offline: copy that file to {cached}, or set the image encoder's weights_path (a local copy) "
+            "or pretrained: false."
         ) from error
     finally:
         socket.setdefaulttimeout(previous)
@@ -316,7 +317,7 @@ class EfficientNetLiteEncoder(ImageEncoder):
         self.project3 = nn.Linear(1280, c3)
         self.out_channels = (c1, c2, c3)
 
-    def train(self, mode: bool = True) -> "EfficientNetLiteEncoder":
+    def train(self, mode: bool = True) -> EfficientNetLiteEncoder:
         super().train(mode)
         for module in self.frozen:
             module.eval()

@@ -29,8 +29,8 @@ import torch.nn.functional as F
 from torch import nn
 from torchmetrics import MeanMetric
 
-from ..geometry import project_points_masked, transform_points
 from ..components import as_instance
+from ..geometry import project_points_masked, transform_points
 from ..solvers.base import PoseSolver
 from ..solvers.clouds import iss_keypoints
 from ..solvers.grid_pnp import MatchPnPSolver
@@ -350,7 +350,8 @@ class MatchNet2D3D(RegistrationModule):
     into the image at depth above ``keypoints.min_depth`` and
     ``keypoints.border`` px inside its edges are anchors, the image patch at
     their projection the positive, :func:`triplet_loss` with
-    ``triplets.random_negatives`` extra random patches per image. Logged: ``train/loss``, ``<stage>/loss`` (the same loss on the
+    ``triplets.random_negatives`` extra random patches per image. Logged:
+    ``train/loss``, ``<stage>/loss`` (the same loss on the
     validation / test pairs), ``<stage>/correspondences`` (anchors per pair)
     and ``<stage>/triplet_accuracy`` (share of anchors nearer their positive
     than every negative); validation and test also log

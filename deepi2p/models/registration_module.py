@@ -21,10 +21,10 @@ from lightning.pytorch import LightningModule
 from torch import nn
 from torchmetrics import MeanMetric
 
-from ..geometry import RegistrationMetrics, invert, pose_yaw, registration_success
-from ..solvers import Labels, OracleLabels, SolverResult
 from ..components import as_instance
 from ..datasets.settings import as_dict
+from ..geometry import RegistrationMetrics, invert, pose_yaw, registration_success
+from ..solvers import Labels, OracleLabels, SolverResult
 from .image_encoders import without_pretrained_weights
 
 STAGES = ("val", "test")

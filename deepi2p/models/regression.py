@@ -6,11 +6,11 @@ import torch
 from kornia.geometry.conversions import axis_angle_to_rotation_matrix
 from torch import nn
 
+from ..components import as_instance
 from ..geometry import make_pose
 from ..solvers.base import SolverResult
 from .image_encoders import ImageEncoder
 from .point_encoders import PointEncoder
-from ..components import as_instance
 from .registration_module import RegistrationModule, Schedule
 
 COMPONENTS = ("point_encoder", "image_encoder")

@@ -8,8 +8,9 @@ pose. Validation/test hooks run every configured solver
 from __future__ import annotations
 
 import inspect
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, is_dataclass
-from typing import Any, Callable, Optional
+from typing import Any
 
 import torch
 
@@ -32,7 +33,7 @@ class SolverResult:
     cost: torch.Tensor
     success: torch.Tensor
 
-    def scored(self) -> "SolverResult":
+    def scored(self) -> SolverResult:
         """The result as the metrics score it: every failed pair at the
         identity, whatever pose the solver returned (a solver started at the
         truth, such as GT-ICP, would otherwise score a failure at 0 m / 0 deg)."""
@@ -85,7 +86,7 @@ class PoseSolver:
         raise NotImplementedError
 
     def solve(
-        self, batch: dict[str, torch.Tensor], labels: Labels, relabel: Optional[Callable[[dict], Labels]] = None
+        self, batch: dict[str, torch.Tensor], labels: Labels, relabel: Callable[[dict], Labels] | None = None
     ) -> SolverResult:
         """Solve a batch of pairs (``points``, ``K``, ``image``'s size) from the
         labels of this solver's :attr:`label_kind`. ``relabel(moved_batch)``
@@ -94,7 +95,7 @@ class PoseSolver:
         :class:`~deepi2p.solvers.Reclassified` does."""
         return self(batch["points"], labels[self.label_kind], batch["K"], tuple(batch["image"].shape[-2:]))
 
-    def local(self, radius: float) -> "PoseSolver":
+    def local(self, radius: float) -> PoseSolver:
         """A solver for a cloud already moved near its camera (into the frame of
         an earlier estimate, as :class:`~deepi2p.solvers.Reclassified` does): one whose
         search stays within ``radius`` m of the identity. This base class has no

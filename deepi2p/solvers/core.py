@@ -80,7 +80,8 @@ def frustum_residuals(
     from every residual (clamped at 0).
 
     >>> K = torch.tensor([[100.0, 0.0, 50.0], [0.0, 100.0, 25.0], [0.0, 0.0, 1.0]])
-    >>> X = torch.tensor([[0.0, 0.0, 2.0], [1.5, 0.0, 1.0]])  # image centre; u = 200, 100 px right of a 100 px wide image
+    >>> # the image centre; u = 200, 100 px right of a 100 px wide image
+    >>> X = torch.tensor([[0.0, 0.0, 2.0], [1.5, 0.0, 1.0]])
     >>> (r1, _), (r0, _) = frustum_residuals(X, K, (50, 100), alpha=10.0, z_min=0.1)
     >>> r1.tolist(), r0.tolist()
     ([0.0, 100.0], [75.0, 0.0])
@@ -212,7 +213,7 @@ class FrustumProblem:
         self.alpha, self.z_min, self.loss_scale = alpha, z_min, loss_scale
         self.outside, self.metres, self.margin = outside, metres, margin
 
-    def select(self, rows: torch.Tensor) -> "FrustumProblem":
+    def select(self, rows: torch.Tensor) -> FrustumProblem:
         """The problem of batch items ``rows (A,)`` (repeats allowed): one per active init."""
         view = copy.copy(self)
         view.points, view.inside, view.K = self.points[rows], self.inside[rows], self.K[rows]

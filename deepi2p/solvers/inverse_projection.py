@@ -94,7 +94,8 @@ class SolverSchedule:
     def __post_init__(self) -> None:
         if self.boundary_iterations < 1 or self.boundary_top < 1:
             raise ValueError(
-                f"boundary_iterations and boundary_top must be >= 1, got {self.boundary_iterations}, {self.boundary_top}"
+                "boundary_iterations and boundary_top must be >= 1, "
+                f"got {self.boundary_iterations}, {self.boundary_top}"
             )
         if self.boundary_weight < 0:
             raise ValueError(f"boundary_weight must be >= 0, got {self.boundary_weight}")
@@ -259,7 +260,7 @@ class InverseProjectionSolver(PoseSolver):
     def name(self) -> str:
         return f"InverseProjection{'Cells' if self.grid_cells else ''}{self.dof.upper()}"
 
-    def local(self, radius: float) -> "InverseProjectionSolver":
+    def local(self, radius: float) -> InverseProjectionSolver:
         """A copy whose global search covers only ``radius`` m around the
         identity on each axis (``translation_range`` capped at it), with the
         coarse grid's spacing and the random starts' density along an axis kept

@@ -8,9 +8,11 @@ it again and solves again, nearer each pass.
 
 from __future__ import annotations
 
-from typing import Any, Callable, Optional
+from collections.abc import Callable
+from typing import Any
 
 import torch
+
 from ..components import as_instance
 from ..geometry import invert, transform_points, upright_pose
 from .base import Labels, PoseSolver, SolverResult
@@ -38,7 +40,7 @@ class Reclassified(PoseSolver):
             before it.
     """
 
-    def __init__(self, solver: PoseSolver | dict[str, Any], passes: int = 1, radius: Optional[float] = 2.0) -> None:
+    def __init__(self, solver: PoseSolver | dict[str, Any], passes: int = 1, radius: float | None = 2.0) -> None:
         solver = as_instance(solver, PoseSolver)
         if isinstance(solver, Reclassified):
             raise ValueError("Reclassified wraps a solver, not another Reclassified: add passes instead")
@@ -70,7 +72,7 @@ class Reclassified(PoseSolver):
         return self.solver.local(radius)
 
     def solve(
-        self, batch: dict[str, torch.Tensor], labels: Labels, relabel: Optional[Callable[[dict], Labels]] = None
+        self, batch: dict[str, torch.Tensor], labels: Labels, relabel: Callable[[dict], Labels] | None = None
     ) -> SolverResult:
         result = self.solver.solve(batch, labels)
         if relabel is None:

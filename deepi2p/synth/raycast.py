@@ -37,7 +37,7 @@ class Rays:
     xy_inverse: np.ndarray
 
     @classmethod
-    def from_directions(cls, origin: np.ndarray, direction: np.ndarray) -> "Rays":
+    def from_directions(cls, origin: np.ndarray, direction: np.ndarray) -> Rays:
         d = np.where(np.abs(direction) < _TINY, _TINY, direction).astype(np.float32)
         return cls(np.asarray(origin, np.float64), d, 1.0 / d, 1.0 / np.maximum(d[0] ** 2 + d[1] ** 2, _TINY))
 

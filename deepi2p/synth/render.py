@@ -190,7 +190,8 @@ def _scan(world: SequenceWorld, T_world_velo: np.ndarray, rng: np.random.Generat
 
 
 def _image(world: SequenceWorld, T_world_velo: np.ndarray, rng: np.random.Generator, near: np.ndarray, which: int = 2):
-    """Image ``(H, W, 3)`` uint8 RGB of camera ``which`` (2 or 3), and the object id and depth ``(H, W)`` of each pixel."""
+    """Image ``(H, W, 3)`` uint8 RGB of camera ``which`` (2 or 3), and the object
+    id and depth ``(H, W)`` of each pixel."""
     config, scene = world.config, world.scene
     T_world_cam = T_world_velo @ np.linalg.inv(world.calibration.cam_from_velo(which))
     R = T_world_cam[:3, :3].astype(np.float32)

@@ -90,7 +90,8 @@ def camera_directions(K: np.ndarray, width: int, height: int) -> np.ndarray:
 
 
 def _corners(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-    """The 8 corners ``(n, 8, 3)`` of boxes ``lo, hi (n, 3)``; corner ``k`` takes hi on axis ``a`` when bit ``a`` of k is set."""
+    """The 8 corners ``(n, 8, 3)`` of boxes ``lo, hi (n, 3)``; corner ``k`` takes
+    hi on axis ``a`` when bit ``a`` of k is set."""
     bits = (np.arange(8)[:, None] >> np.arange(3)) & 1
     return np.where(bits[None].astype(bool), hi[:, None], lo[:, None])
 
