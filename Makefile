@@ -6,7 +6,7 @@ STAMP := $(VENV)/.deepi2p-installed
 
 export WANDB_MODE ?= offline
 
-.PHONY: install demo test test-fast clean-venv
+.PHONY: install demo test test-fast lint clean-venv
 
 install: $(STAMP)
 
@@ -27,6 +27,13 @@ test: $(STAMP)
 
 test-fast: $(STAMP)
 	WANDB_MODE=disabled $(PY) -m pytest -q -m "not slow"
+
+# ruff's settings: pyproject.toml's [tool.ruff]
+LINTED := deepi2p tests benchmarks
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check $(LINTED)
+	$(VENV)/bin/ruff format --check $(LINTED)
 
 clean-venv:
 	rm -rf $(VENV)
