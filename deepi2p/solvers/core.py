@@ -75,7 +75,7 @@ def frustum_residuals(
 
     ``bounds``: per-point image boxes ``(u0, u1, v0, v1)``, each ``(*, N)``, a
     point labelled inside must project into (its grid cell; None: the image).
-    ``metres``: each pixel distance times depth / |K row|, the distance (m) to
+    ``metres``: each pixel distance times ``depth / |K row|``, the distance (m) to
     that border's side plane of the frustum. ``margin``: a dead zone, subtracted
     from every residual (clamped at 0).
 
