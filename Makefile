@@ -6,7 +6,7 @@ STAMP := $(VENV)/.deepi2p-installed
 
 export WANDB_MODE ?= offline
 
-.PHONY: install demo test test-fast lint clean-venv
+.PHONY: install demo test test-fast lint docs clean-venv
 
 install: $(STAMP)
 
@@ -34,6 +34,10 @@ LINTED := deepi2p tests benchmarks
 lint: $(STAMP)
 	$(VENV)/bin/ruff check $(LINTED)
 	$(VENV)/bin/ruff format --check $(LINTED)
+
+# the API reference from the docstrings (Sphinx's settings: docs/api/conf.py); -W: a warning fails
+docs: $(STAMP)
+	$(PY) -m sphinx -W --keep-going -q -b html docs/api docs/api/_build/html
 
 clean-venv:
 	rm -rf $(VENV)
