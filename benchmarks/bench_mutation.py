@@ -45,25 +45,23 @@ MUTANTS = ["deepi2p.geometry.*", *(f"deepi2p.solvers.{name}.*" for name in SOLVE
 KILLED = ("killed", "segfault", "caught by type check")
 TIMED_OUT = ("timeout",)
 NOT_KILLED = ("survived", "no tests", "suspicious")
-# the fast tests of the geometry and the solvers, the model tests of the re-classification passes, of RANSAC
-# EPnP on matches and of the per-pair errors recomputed from the poses, and the cloud registrations' tests
-DEPTH_TESTS = (
-    "test_icp_started_at_the_true_pose_stays_there",
-    "test_gt_icp_registers_only_what_the_true_pose_puts_in_view",
-    "test_gt_icp_that_finds_nothing_fails_at_the_identity_not_at_its_true_start",
-    "test_an_unsolved_gt_icp_pair_enters_the_row_and_the_summary_at_the_identity",
-    "test_feature_ransac_finds_the_pose_through_outliers_from_any_start",
-    "test_iss_keypoints_are_open3ds_by_index_and_the_most_salient_first",
-    "test_cloud_registrations_fail_at_the_identity_on_clouds_too_small_to_register",
+# the fast tests of the geometry and the solvers (the cloud registrations' included), the model test of the
+# re-classification passes (in tests/solvers/test_reclassify.py), of RANSAC EPnP on matches and of the per-pair
+# errors recomputed from the poses
+SOLVER_TESTS = (
+    "test_core",
+    "test_inverse_projection",
+    "test_inverse_projection_robust",
+    "test_grid_pnp",
+    "test_reclassify",
+    "test_noise",
+    "test_clouds",
 )
 TESTS = [
-    "tests/test_geometry.py",
-    "tests/test_solvers.py",
-    "tests/test_robust_solvers.py",
-    "tests/test_models.py::test_reclassify_passes_undo_a_classifier_pulled_towards_the_identity",
-    "tests/test_models.py::test_the_per_pair_rows_and_the_summary_recompute_from_the_pairs_poses",
-    "tests/test_matchnet.py::test_pnp_ransac_recovers_the_pose_through_40_percent_wrong_matches",
-    *(f"tests/test_depth_baselines.py::{name}" for name in DEPTH_TESTS),
+    "tests/geometry",
+    *(f"tests/solvers/{name}.py" for name in SOLVER_TESTS),
+    "tests/test_evaluate.py::test_the_per_pair_rows_and_the_summary_recompute_from_the_pairs_poses",
+    "tests/models/test_matchnet.py::test_pnp_ransac_recovers_the_pose_through_40_percent_wrong_matches",
 ]
 # a mutant whose tests take 5 times their unmutated time (plus 1 s) is a timeout (mutmut's default: 15)
 TIMEOUT_MULTIPLIER = 5.0

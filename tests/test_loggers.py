@@ -1,3 +1,5 @@
+"""deepi2p.loggers: the W&B API key from the environment or ~/.netrc; an offline run written locally."""
+
 from pathlib import Path
 
 import pytest

@@ -1,5 +1,4 @@
-"""The package as pip builds it from this checkout: a wheel holds what an
-install runs on (the shipped weights as package data)."""
+"""The package as pip builds it from this checkout: the wheel holds the shipped weights as package data."""
 
 import shutil
 import subprocess

@@ -1,0 +1,52 @@
+"""The package's structure: the CLI sits on top of the library; no model or data module takes over 12 settings."""
+
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def test_no_library_module_imports_the_cli():
+    # the CLI is the roof: deepi2p/cli/ imports the library, never the reverse
+    import ast
+
+    package = REPO / "deepi2p"
+    offenders = []
+    for path in package.rglob("*.py"):
+        if (package / "cli") in path.parents:
+            continue
+        # the package a relative import starts from: deepi2p.models for deepi2p/models/x.py
+        parts = list(path.relative_to(REPO).with_suffix("").parts[:-1])
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom):
+                base = parts[: len(parts) - node.level + 1] if node.level else []
+                modules = [".".join([*base, *([node.module] if node.module else [])])]
+                modules += [f"{modules[0]}.{alias.name}" for alias in node.names]
+            elif isinstance(node, ast.Import):
+                modules = [alias.name for alias in node.names]
+            else:
+                continue
+            if any(m == "deepi2p.cli" or m.startswith("deepi2p.cli.") for m in modules):
+                offenders.append(f"{path.relative_to(REPO)}:{node.lineno}")
+    assert not offenders, offenders
+
+
+def test_every_model_and_data_module_takes_at_most_12_settings():
+    # groups (schedule, loss, preprocessing, ...) count as one; a data module's **dataset goes to its dataset
+    import inspect
+
+    from deepi2p.datasets import KittiDataModule, OxfordDataModule, SyntheticDataModule
+    from deepi2p.models import DeepI2P, DirectRegression, MatchNet2D3D, MonoDepthRegistration
+
+    counts = {}
+    for cls in (
+        DeepI2P,
+        MatchNet2D3D,
+        DirectRegression,
+        MonoDepthRegistration,
+        KittiDataModule,
+        SyntheticDataModule,
+        OxfordDataModule,
+    ):
+        parameters = inspect.signature(cls).parameters.values()
+        counts[cls.__name__] = sum(p.kind is not inspect.Parameter.VAR_KEYWORD for p in parameters)
+    assert max(counts.values()) <= 12, counts
