@@ -19,4 +19,6 @@ trainer:
         save_dir: runs/cloud_only
 model:
   init_args:
-    blank_images: true
+    image_encoder:
+      init_args:
+        blank_input: true

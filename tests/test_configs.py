@@ -48,6 +48,8 @@ def test_every_config_file_is_covered():
             "synthetic_paper_nearby.yaml",
             "kitti_real_dev.yaml",
             "kitti_raw.yaml",
+            "synthetic_winding.yaml",
+            "cloud_only.yaml",
         ]
     )
 
@@ -101,6 +103,7 @@ SPLIT_CONFIGS = {
     ("kitti_sample_finetune.yaml",): "sample",
     ("synthetic_paper.yaml", "shipped_finetune.yaml"): "sample",
     ("synthetic_paper.yaml", "synthetic_paper_nearby.yaml"): "world",
+    ("synthetic_paper.yaml", "synthetic_winding.yaml"): "world",
 }
 
 

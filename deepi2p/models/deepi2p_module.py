@@ -61,10 +61,6 @@ class DeepI2P(RegistrationModule):
         solve_every_n_epochs: run the solvers in validation every n-th epoch.
         max_solve_batches: solve at most this many validation batches per
             epoch (``None``: all). Test always solves every batch.
-        blank_images: the cloud-only baseline (``configs/cloud_only.yaml``): the
-            image branch is given black images in training and inference alike,
-            so the labels come from the cloud alone (benchmarks/RESULTS.md,
-            "What the network reads").
     """
 
     loss_names = ("loss", "frustum_loss", "grid_loss")
@@ -83,7 +79,6 @@ class DeepI2P(RegistrationModule):
         schedule: Schedule = Schedule(),
         solve_every_n_epochs: int = 1,
         max_solve_batches: int | None = None,
-        blank_images: bool = False,
     ) -> None:
         solvers = [as_instance(solver, PoseSolver) for solver in solvers or []]
         super().__init__([solver.name for solver in solvers], schedule)
@@ -103,7 +98,6 @@ class DeepI2P(RegistrationModule):
         self.loss = as_instance(loss, ClassifierLoss)
         self.solve_every_n_epochs = solve_every_n_epochs
         self.max_solve_batches = max_solve_batches
-        self.blank_images = blank_images
 
         def classification_metrics(stage: str) -> MetricCollection:
             # Precision / recall / IoU of the inside class: about 80 % of a
@@ -127,7 +121,7 @@ class DeepI2P(RegistrationModule):
     def forward(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         points = batch["points"]
         point = self.point_encoder(points, batch["features"], batch.get("nodes1"), batch.get("nodes2"))
-        image = self.image_encoder(torch.zeros_like(batch["image"]) if self.blank_images else batch["image"])
+        image = self.image_encoder(batch["image"])
         fused = self.fusion(image, point)
         features = self.decoder(points, point, image, fused)
         return {"frustum_logits": self.frustum_head(features), "grid_logits": self.grid_head(features)}

@@ -136,6 +136,10 @@ class ResNetEncoder(ImageEncoder):
             layer for ``I3``) project the ResNet features to these widths, for
             small models. ``None`` keeps (256, 512, 512).
         download_timeout: seconds per socket operation of the download.
+        blank_input: the cloud-only baseline (``configs/cloud_only.yaml``): the
+            encoder sees black images in training and inference alike, whatever
+            the batch holds, so the labels come from the cloud alone
+            (benchmarks/RESULTS.md, "A world where the cloud cannot answer alone").
     """
 
     def __init__(
@@ -145,8 +149,10 @@ class ResNetEncoder(ImageEncoder):
         weights_path: str | None = None,
         channels: tuple[int, int, int] | None = None,
         download_timeout: float = 10.0,
+        blank_input: bool = False,
     ) -> None:
         super().__init__()
+        self.blank_input = blank_input
         resnet = build_resnet(arch, pretrained, weights_path, download_timeout)
         self.stem = nn.Sequential(resnet.conv1, resnet.bn1, resnet.relu, resnet.maxpool, resnet.layer1, resnet.layer2)
         self.layer3 = resnet.layer3
@@ -164,6 +170,8 @@ class ResNetEncoder(ImageEncoder):
             self.out_channels = (c1, c2, c3)
 
     def forward(self, image: torch.Tensor) -> ImageFeatures:
+        if self.blank_input:
+            image = torch.zeros_like(image)
         x = self.stem((image - self.mean) / self.std)
         s16 = self.layer3(x)
         s32 = self.layer4(s16)

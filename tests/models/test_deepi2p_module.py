@@ -38,11 +38,12 @@ def test_model_outputs_and_width_checks():
         DeepI2P(**tiny_parts(), image_size=(64, 64))
 
 
-def test_a_cloud_only_model_gives_the_same_labels_whatever_the_image():
+def test_a_cloud_only_model_gives_the_same_labels_whatever_the_image(capsys):
     torch.manual_seed(0)
     batch, other = make_batch(), make_batch(seed=1)
     moved = batch | {"image": other["image"]}
-    blind = tiny_model(blank_images=True).eval()
+    blind = tiny_model().eval()
+    blind.image_encoder.blank_input = True
     with torch.no_grad():
         torch.testing.assert_close(blind(moved)["frustum_logits"], blind(batch)["frustum_logits"])
         torch.testing.assert_close(blind(moved)["grid_logits"], blind(batch)["grid_logits"])
@@ -52,6 +53,13 @@ def test_a_cloud_only_model_gives_the_same_labels_whatever_the_image():
         assert not torch.allclose(seeing(moved)["frustum_logits"], seeing(batch)["frustum_logits"])
         blank = batch | {"image": torch.zeros_like(batch["image"])}
         torch.testing.assert_close(seeing(blank)["frustum_logits"], blind(batch)["frustum_logits"])
+    # configs/cloud_only.yaml sets it on the recipe's own encoder
+    from tests.test_configs import print_config
+
+    config = print_config(capsys, "synthetic_paper.yaml", "synthetic_winding.yaml", "cloud_only.yaml")
+    encoder = config["model"]["init_args"]["image_encoder"]
+    assert encoder["class_path"] == "deepi2p.models.ResNetEncoder"
+    assert encoder["init_args"]["blank_input"] is True and encoder["init_args"]["arch"] == "resnet10"
 
 
 def test_swapping_components_from_yaml():
