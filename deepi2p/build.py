@@ -33,14 +33,11 @@ from lightning.pytorch import LightningDataModule, LightningModule
 
 from . import upgrade
 from .atomic import write_atomic
+from .errors import UserError
 from .parsing import flag_value, one_line, rejected_value
 
 # the parts of a `deepi2p fit` config that build a model and its data
 BUILT_KEYS = ("model", "data")
-
-
-class UserError(Exception):
-    """Bad input from the user: printed as one line, exit status 2."""
 
 
 # The weights installed with the package (trained on the synthetic world alone):
@@ -260,8 +257,7 @@ def user_error(error: BaseException) -> str | None:
     problem named with its file (also when jsonargparse or a DataLoader worker
     wrapped it), or a value a component rejected (:func:`rejected_value`);
     None for anything else (a bug, whose traceback is shown)."""
-    from .datasets.kitti_io import DatasetError, error_message, find_cause
-    from .models import WeightsUnavailableError
+    from .errors import DatasetError, WeightsUnavailableError, error_message, find_cause
 
     cause = find_cause(error, (DatasetError, FileNotFoundError, FileExistsError, WeightsUnavailableError, UserError))
     return error_message(cause) if cause is not None else rejected_value(error)

@@ -38,8 +38,9 @@ import torch
 from lightning.pytorch import LightningDataModule, LightningModule, Trainer
 
 from .atomic import write_atomic
-from .build import UserError, check_device
+from .build import check_device
 from .datasets.datamodules import training_places
+from .errors import UserError
 from .geometry import random_yaw_pose, registration_errors, registration_success
 from .solvers import OracleLabels
 

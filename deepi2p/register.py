@@ -22,8 +22,7 @@ import numpy as np
 import torch
 
 from .atomic import write_atomic
-from .build import UserError
-from .datasets.kitti_io import DatasetError, read_calib
+from .datasets.kitti_io import read_calib
 from .datasets.kitti_raw import raw_projection, read_raw_calib
 from .datasets.settings import (
     KITTI_PREPROCESSING,
@@ -31,6 +30,7 @@ from .datasets.settings import (
     Preprocessing,
     as_dict,
 )
+from .errors import DatasetError, UserError
 from .solvers import PoseSolver, Reclassified
 
 

@@ -50,3 +50,25 @@ def test_every_model_and_data_module_takes_at_most_12_settings():
         parameters = inspect.signature(cls).parameters.values()
         counts[cls.__name__] = sum(p.kind is not inspect.Parameter.VAR_KEYWORD for p in parameters)
     assert max(counts.values()) <= 12, counts
+
+
+def test_the_error_types_live_in_deepi2p_errors_alone():
+    # one module holds the project's exceptions, and it imports nothing of the project (every floor may use it)
+    import ast
+    import builtins
+
+    exceptions = {
+        name for name, value in vars(builtins).items() if isinstance(value, type) and issubclass(value, BaseException)
+    }
+    elsewhere, own = [], []
+    for path in (REPO / "deepi2p").rglob("*.py"):
+        tree = ast.parse(path.read_text())
+        for node in tree.body:
+            bases = {getattr(base, "id", getattr(base, "attr", "")) for base in getattr(node, "bases", [])}
+            if isinstance(node, ast.ClassDef) and (bases & exceptions or any(b.endswith("Error") for b in bases)):
+                (own if path.name == "errors.py" else elsewhere).append(f"{path.relative_to(REPO)}:{node.name}")
+    assert not elsewhere and len(own) >= 3, (elsewhere, own)
+    imports = [
+        n for n in ast.walk(ast.parse((REPO / "deepi2p" / "errors.py").read_text())) if isinstance(n, ast.ImportFrom)
+    ]
+    assert all(n.level == 0 and n.module == "__future__" for n in imports), [n.module for n in imports]

@@ -57,7 +57,7 @@ def test_every_config_file_is_covered():
 def test_the_dev_set_overlay_declares_its_one_intersection_a_place(capsys, kitti_dev):
     from lightning.pytorch.cli import instantiate_class
 
-    from deepi2p.datasets import DatasetError
+    from deepi2p.errors import DatasetError
 
     data = print_config(capsys, "synthetic_paper.yaml", "shipped_finetune.yaml", "kitti_real_dev.yaml")["data"]
     assert data["init_args"]["root"] == "../shared/data/kitti_real_dev"
@@ -172,7 +172,8 @@ def test_the_nearby_overlay_changes_the_pairing_and_keeps_the_same_frame_models_
 
 
 def test_a_two_camera_config_on_a_world_of_camera_2_says_how_to_render_camera_3(wide_world):
-    from deepi2p.datasets import DatasetError, SyntheticDataModule
+    from deepi2p.datasets import SyntheticDataModule
+    from deepi2p.errors import DatasetError
 
     module = SyntheticDataModule(
         str(wide_world), num_sequences=14, frames=2, world_seed=5, cameras=[2, 3], num_workers=0

@@ -7,8 +7,8 @@ import logging
 import sys
 from pathlib import Path
 
-from ..datasets.kitti_io import DatasetError
 from ..datasets.oxford_prepare import PROG, run
+from ..errors import DatasetError
 
 
 def parser() -> argparse.ArgumentParser:

@@ -13,8 +13,8 @@ import yaml
 from jsonargparse import ArgumentParser
 from jsonargparse.typing import NonNegativeInt, PositiveFloat
 
-from ..build import SHIPPED_WEIGHTS, UserError, check_device, read_checkpoint
-from ..datasets.kitti_io import DatasetError
+from ..build import SHIPPED_WEIGHTS, check_device, read_checkpoint
+from ..errors import DatasetError, UserError
 from ..parsing import Parser, flag_value
 from ..register import (
     DEFAULT_SOLVER,

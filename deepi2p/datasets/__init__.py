@@ -6,10 +6,10 @@ the data settings (:class:`Preprocessing`, :class:`Augmentation`) once, in
 to these.
 """
 
+from ..errors import DatasetError
 from .datamodules import KittiDataModule, KittiRawDataModule, OxfordDataModule, SyntheticDataModule
 from .kitti import KittiOdometry
 from .kitti_io import (
-    DatasetError,
     camera_from_calib,
     read_calib,
     read_poses,

@@ -22,8 +22,8 @@ from lightning.pytorch.overrides.distributed import UnrepeatedDistributedSampler
 from torch.utils.data import DataLoader, Dataset
 
 from ..components import as_instance
+from ..errors import DatasetError
 from .kitti import KittiOdometry, overlapping_sequences, sequence_names, split_sequence
-from .kitti_io import DatasetError
 from .kitti_raw import KittiRaw
 from .oxford import Oxford, read_traversal_list
 from .photometric import PhotometricAugmentation

@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 
 from ..atomic import write_atomic
-from .kitti_io import DatasetError
+from ..errors import DatasetError
 
 
 def read_image(path: Path) -> np.ndarray:

@@ -15,9 +15,9 @@ from typing import Literal
 import numpy as np
 
 from ..components import as_instance
+from ..errors import DatasetError
 from .files import read_depth, read_image, save_atomic
 from .kitti_io import (
-    DatasetError,
     camera_from_calib,
     read_calib,
     read_poses,

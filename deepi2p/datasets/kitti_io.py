@@ -10,40 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-
-class DatasetError(ValueError):
-    """A dataset file is missing, truncated or malformed; the message names the file."""
-
-
-def error_message(error: BaseException) -> str:
-    """``error``'s own message. An error raised in a DataLoader worker reaches the
-    main process with torch's "Caught ... in DataLoader worker process N" and the
-    worker's traceback in its text; this keeps only the original message (the
-    line that names the file)."""
-    text = str(error)
-    if "Original Traceback" not in text:
-        return text
-    name = type(error).__name__
-    for marker in (f"{type(error).__module__}.{name}: ", f"{name}: "):
-        at = text.rfind(marker)
-        if at >= 0:
-            return text[at + len(marker) :].strip()
-    return text.strip().splitlines()[-1]
-
-
-def find_cause(error: BaseException, kinds: tuple[type[BaseException], ...]) -> BaseException | None:
-    """The first exception of ``kinds`` in ``error``'s chain (itself, then its
-    ``__cause__`` / ``__context__``), or None. jsonargparse reports a component
-    whose constructor raised as "Does not validate against any of the Union
-    subtypes" with the whole config namespace; the constructor's own error is
-    in the chain."""
-    seen = set()
-    while error is not None and id(error) not in seen:
-        if isinstance(error, kinds):
-            return error
-        seen.add(id(error))
-        error = error.__cause__ or error.__context__
-    return None
+from ..errors import DatasetError
 
 
 def check_scan_size(path: Path) -> None:

@@ -22,8 +22,9 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from ..errors import DatasetError
 from .kitti import KittiOdometry, _Camera, _Sequence, split_sequence
-from .kitti_io import DatasetError, camera_from_projection, check_scan_size
+from .kitti_io import camera_from_projection, check_scan_size
 
 log = logging.getLogger(__name__)
 

@@ -21,8 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..errors import DatasetError
 from .files import read_image
-from .kitti_io import DatasetError
 from .sample import OnError, PairDataset, RawPair, Split
 from .settings import (
     OXFORD_AUGMENTATION,

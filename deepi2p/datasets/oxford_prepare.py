@@ -32,8 +32,8 @@ from scipy.spatial.transform import Rotation, Slerp
 from tqdm import tqdm
 
 from ..atomic import write_atomic
+from ..errors import DatasetError
 from .files import save_atomic
-from .kitti_io import DatasetError
 from .oxford import LAYOUT_FILES, ROBOTCAR_TO_CV
 from .sample import voxel_downsample
 

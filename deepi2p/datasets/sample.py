@@ -48,6 +48,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from ..errors import DatasetError
 from ..geometry import (
     crop_intrinsics,
     flip_intrinsics,
@@ -58,7 +59,6 @@ from ..geometry import (
     scale_intrinsics,
     transform_points,
 )
-from .kitti_io import DatasetError
 from .settings import Augmentation, Preprocessing
 
 SAMPLE_KEYS = (

@@ -24,9 +24,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ..errors import DatasetError
 from ..geometry import rotation_about_y
 from .files import read_image
-from .kitti_io import DatasetError, read_velodyne
+from .kitti_io import read_velodyne
 from .sample import PairDataset, RawPair
 from .settings import KITTI_PREPROCESSING, NO_AUGMENTATION, Preprocessing
 

@@ -17,6 +17,8 @@ import torch
 import torchvision
 from torch import nn
 
+from ..errors import WeightsUnavailableError
+
 # torchvision's ImageNet statistics: the normalisation belongs to the encoder
 # (docs/conventions.md), since the loader hands over images in [0, 1].
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -54,11 +56,6 @@ class ImageEncoder(nn.Module):
     """
 
     out_channels: tuple[int, int, int]
-
-
-class WeightsUnavailableError(RuntimeError):
-    """ImageNet weights that are neither in the torch hub cache nor downloadable
-    (an offline machine); the message says where to put the file."""
 
 
 # Set while a checkpoint rebuilds its model: its weights replace ImageNet's.

@@ -11,7 +11,8 @@ import pytest
 import yaml
 
 from deepi2p.cli import main
-from deepi2p.datasets import DatasetError, KittiOdometry, Preprocessing, read_velodyne
+from deepi2p.datasets import KittiOdometry, Preprocessing, read_velodyne
+from deepi2p.errors import DatasetError
 from tests.cli.helpers import SYNTHETIC
 
 

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from deepi2p.datasets import DatasetError, KittiDataModule, SyntheticDataModule
+from deepi2p.datasets import KittiDataModule, SyntheticDataModule
+from deepi2p.errors import DatasetError
 from tests.datasets.helpers import make_world
 
 
@@ -27,7 +28,8 @@ def test_a_checkpoints_training_places_come_from_its_recorded_data_module():
 
 
 def test_fit_refuses_a_validation_split_that_shares_frames_with_test(tiny_world):
-    from deepi2p.datasets import DatasetError, KittiDataModule
+    from deepi2p.datasets import KittiDataModule
+    from deepi2p.errors import DatasetError
 
     module = KittiDataModule(
         str(tiny_world),
@@ -54,7 +56,8 @@ def test_fit_refuses_a_validation_split_that_shares_frames_with_test(tiny_world)
     ],
 )
 def test_fit_refuses_any_two_splits_that_share_a_frame_or_a_declared_place(tiny_world, splits, shared):
-    from deepi2p.datasets import DatasetError, KittiDataModule
+    from deepi2p.datasets import KittiDataModule
+    from deepi2p.errors import DatasetError
 
     train, val, test = splits
     module = KittiDataModule(

@@ -8,7 +8,8 @@ import cv2
 import numpy as np
 import pytest
 
-from deepi2p.datasets import DatasetError, KittiOdometry
+from deepi2p.datasets import KittiOdometry
+from deepi2p.errors import DatasetError
 from tests.datasets.helpers import SMALL, small, write_calib
 
 

@@ -10,7 +10,8 @@ from scipy.spatial.transform import Rotation
 from torch.utils.data import DataLoader, Subset
 
 from deepi2p.datasets import KittiRaw, KittiRawDataModule, Preprocessing
-from deepi2p.datasets.kitti_io import DatasetError, read_velodyne
+from deepi2p.datasets.kitti_io import read_velodyne
+from deepi2p.errors import DatasetError
 from deepi2p.geometry import registration_errors, registration_success
 from deepi2p.solvers import InverseProjectionSolver
 

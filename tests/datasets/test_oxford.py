@@ -11,9 +11,10 @@ import pytest
 import torch
 
 from deepi2p.cli.prepare_oxford import main
-from deepi2p.datasets import DatasetError, Oxford, OxfordDataModule
+from deepi2p.datasets import Oxford, OxfordDataModule
 from deepi2p.datasets.oxford import OXFORD_K, ROBOTCAR_TO_CV
 from deepi2p.datasets.settings import OXFORD_PREPROCESSING
+from deepi2p.errors import DatasetError
 
 T0 = 1_400_000_000_000_000  # us
 SPEED = 5.0  # m/s along the vehicle's x (forward)

@@ -7,13 +7,14 @@ from pathlib import Path
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from deepi2p.datasets import DatasetError, read_calib, read_poses, read_velodyne
+from deepi2p.datasets import read_calib, read_poses, read_velodyne
 from deepi2p.datasets.files import read_image
 from deepi2p.datasets.single import read_points
+from deepi2p.errors import DatasetError
 
 
 def test_error_message_unwraps_a_loader_workers_error():
-    from deepi2p.datasets.kitti_io import error_message
+    from deepi2p.errors import error_message
 
     wrapped = DatasetError(
         "Caught DatasetError in DataLoader worker process 0.\nOriginal Traceback (most recent call last):\n"
