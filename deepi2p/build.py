@@ -33,7 +33,7 @@ from lightning.pytorch import LightningDataModule, LightningModule
 
 from . import upgrade
 from .atomic import write_atomic
-from .errors import UserError
+from .errors import DatasetError, UserError, WeightsUnavailableError, error_message, find_cause
 from .parsing import flag_value, one_line, rejected_value
 
 # the parts of a `deepi2p fit` config that build a model and its data
@@ -257,8 +257,6 @@ def user_error(error: BaseException) -> str | None:
     problem named with its file (also when jsonargparse or a DataLoader worker
     wrapped it), or a value a component rejected (:func:`rejected_value`);
     None for anything else (a bug, whose traceback is shown)."""
-    from .errors import DatasetError, WeightsUnavailableError, error_message, find_cause
-
     cause = find_cause(error, (DatasetError, FileNotFoundError, FileExistsError, WeightsUnavailableError, UserError))
     return error_message(cause) if cause is not None else rejected_value(error)
 
