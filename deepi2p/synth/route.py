@@ -7,10 +7,17 @@ from __future__ import annotations
 import numpy as np
 
 from .scene import Road, Streets, sample_path
+from .sensors import KITTI_TR
 
 # Mounting height of the HDL-64E on the KITTI car (the camera sits ~8 cm lower).
 LIDAR_HEIGHT = 1.73
 LANE_CHANGE = 30.0  # metres over which the vehicle moves to the other lane of the winding street
+# The cameras look up by this much from the velodyne's horizon (KITTI's Tr: the optical axis' z component).
+MOUNT_PITCH = float(np.arcsin(KITTI_TR[2, 2]))
+# On the winding street the camera's optical axis rises and falls about level by up to this much, as the road's
+# grade would: the ground's tilt in the camera frame (real KITTI frames: -1.3 to +0.8 deg, sd 0.55) then says
+# nothing of which way along the street it looks. Over the grid's level streets the constant MOUNT_PITCH does.
+GRADE_PITCH = np.radians(0.8)
 
 _DIRECTIONS = np.array([[1, 0], [0, 1], [-1, 0], [0, -1]])  # E, N, W, S; +1 = a left turn
 
@@ -122,7 +129,9 @@ def drive(streets: tuple[Streets, Streets] | Road, seed: int, sequence: int, fra
 
     Frames are ``spacing`` metres apart (+-10%); the vehicle weaves gently in
     its lane (+-0.2 m) and rolls and pitches by a fraction of a degree, so
-    poses are full 6-DoF like a real drive.
+    poses are full 6-DoF like a real drive. On the winding street the pitch
+    holds the cameras' optical axis within :data:`GRADE_PITCH` of level,
+    looking up as often as down.
     """
     rng = np.random.default_rng([seed, sequence, 21])
     start = rng.uniform(10.0, 30.0)
@@ -140,7 +149,11 @@ def drive(streets: tuple[Streets, Streets] | Road, seed: int, sequence: int, fra
     left = np.stack([-np.sin(heading), np.cos(heading)], 1)
     xy = xy + weave[:, None] * left
     roll = np.radians(0.4) * np.sin(2 * np.pi * s / wave[1] + phase[1])
-    pitch = np.radians(0.4) * np.sin(2 * np.pi * s / wave[2] + phase[2])
+    if isinstance(streets, Road):
+        # Positive pitch lowers the nose: MOUNT_PITCH of it levels the cameras.
+        pitch = MOUNT_PITCH + GRADE_PITCH * np.sin(2 * np.pi * s / wave[2] + phase[2])
+    else:
+        pitch = np.radians(0.4) * np.sin(2 * np.pi * s / wave[2] + phase[2])
     z = LIDAR_HEIGHT + 0.02 * np.sin(2 * np.pi * s / wave[3] + phase[3])
     poses = np.tile(np.eye(4), (frames, 1, 1))
     poses[:, :3, :3] = _rotation(roll, pitch, heading)

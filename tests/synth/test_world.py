@@ -235,6 +235,22 @@ def test_the_winding_layout_turns_to_any_heading_in_either_lane_with_both_sides_
     assert 0.85 < count[0] / count[1] < 1.18 and 0.85 < frontage[0] / frontage[1] < 1.18, (count, frontage)
 
 
+def test_the_winding_drives_cameras_look_up_as_often_as_down():
+    """Over the grid's level streets camera 2 always looks up (KITTI's mount,
+    +0.6 deg), so the ground's tilt in its frame shows which way it faces; on
+    the winding street it looks within ~1 deg of level, up about as often as
+    down, as real frames do (RESULTS, "What the network reads")."""
+    elevation = {}
+    for layout in ("grid", "winding"):
+        worlds = [build_world(seed, seed, 300, dataclasses.replace(TINY, layout=layout)) for seed in range(6)]
+        axes = np.concatenate([w.T_world_velo @ np.linalg.inv(w.calibration.cam_from_velo(2)) for w in worlds])
+        elevation[layout] = np.degrees(np.arcsin(axes[:, 2, 2]))
+    grid, winding = elevation["grid"], elevation["winding"]
+    assert grid.min() > 0.1 and abs(grid.mean() - 0.6) < 0.15, (grid.min(), grid.mean())
+    assert np.abs(winding).max() < 0.85 and abs(winding.mean()) < 0.15, (np.abs(winding).max(), winding.mean())
+    assert 0.35 < (winding > 0).mean() < 0.65 and winding.std() > 0.4, ((winding > 0).mean(), winding.std())
+
+
 def test_a_winding_worlds_scan_projects_onto_the_objects_it_hit():
     config = SynthConfig(width=620, height=188, beams=32, columns=512, layout="winding", density=Density(clutter=0.5))
     world = build_world(2, 0, 2, config)
