@@ -1,12 +1,15 @@
 """How much a trained DeepI2P classifier relies on the image and on the
 lidar intensity: its frustum labels on a KITTI-layout root as they are, with
 every image blanked, with the images of a batch rolled by one (each cloud
-meets another frame's image) and with the intensities shuffled.
+meets another frame's image), with the intensities shuffled, and with each
+cloud turned by +-1.2 deg about the camera's x axis (the ground's tilt in the
+camera frame changed, the labels recomputed for the turned points).
 
 If rolling the images costs nothing, the network reads the perturbation from
 the cloud alone; if blanking them costs nothing, the image it is given tells
-it nothing. Not a test: run it by hand and copy the table into
-benchmarks/RESULTS.md.
+it nothing; if turning the cloud by a degree costs most of the IoU, the
+network reads which way the camera looks from the ground's tilt. Not a test:
+run it by hand and copy the table into benchmarks/RESULTS.md.
 
     .venv/bin/python benchmarks/bench_image_reliance.py --ckpt runs/synthetic/csv/version_0/checkpoints/final.ckpt \\
         --root ../shared/data/kitti_real_sample --sequences 0 --draws 4
@@ -18,15 +21,35 @@ ranges, same-frame pairing, validation-style fixed draws of seed 0).
 from __future__ import annotations
 
 import argparse
+import math
 
 import torch
 
 from deepi2p.datasets import KittiDataModule
 from deepi2p.datasets.settings import Augmentation, Preprocessing
+from deepi2p.geometry import grid_labels, invert, transform_points
 from deepi2p.models import DeepI2P
 
+TILT = 1.2  # degrees
 
-def variants(shift: int) -> dict:
+
+def tilted(batch: dict, degrees: float, image_size: tuple[int, int]) -> dict:
+    """``batch`` with each cloud turned by ``degrees`` about its camera's x
+    axis (positive: the points ahead of the camera rise, ``y`` pointing
+    down), its nodes with it, and its frustum and grid labels those of the
+    turned points."""
+    angle = torch.tensor(math.radians(degrees), dtype=torch.float64)
+    turn = torch.eye(4, dtype=torch.float64)
+    turn[1, 1], turn[1, 2], turn[2, 1], turn[2, 2] = angle.cos(), -angle.sin(), angle.sin(), angle.cos()
+    G_gt = batch["G_gt"].double()
+    # points are in the cloud's frame, P_camera = G_gt P: turn them in the camera's frame
+    change = (invert(G_gt) @ turn @ G_gt).float()
+    moved = {key: transform_points(change, batch[key]) for key in ("points", "nodes1", "nodes2") if key in batch}
+    grid = grid_labels(moved["points"], batch["G_gt"], batch["K"], image_size)
+    return batch | moved | {"grid_label": grid, "frustum_label": grid >= 0}
+
+
+def variants(shift: int, image_size: tuple[int, int]) -> dict:
     """Name -> a change of the whole split's stacked batch."""
     return {
         "as given": lambda b: b,
@@ -35,6 +58,8 @@ def variants(shift: int) -> dict:
         "intensities shuffled": lambda b: (
             b | {"features": b["features"].flatten()[torch.randperm(b["features"].numel())].view_as(b["features"])}
         ),
+        f"cloud turned +{TILT} deg about the camera's x axis": lambda b: tilted(b, TILT, image_size),
+        f"cloud turned -{TILT} deg about the camera's x axis": lambda b: tilted(b, -TILT, image_size),
     }
 
 
@@ -68,7 +93,8 @@ def main() -> None:
     pairs = len(split["points"])
     print(f"{pairs} pairs of {args.root} {args.sequences}, weights {args.ckpt}")
     print("| input | frustum accuracy | inside-class IoU |\n|---|---|---|")
-    for name, change in variants(max(1, pairs // args.draws // 2)).items():
+    image_size = tuple(settings["preprocessing"]["image_size"])
+    for name, change in variants(max(1, pairs // args.draws // 2), image_size).items():
         tp = fp = fn = correct = total = 0
         changed = change(dict(split))
         with torch.no_grad():
