@@ -50,6 +50,7 @@ def test_every_config_file_is_covered():
             "kitti_raw.yaml",
             "synthetic_winding.yaml",
             "cloud_only.yaml",
+            "mixed_real.yaml",
         ]
     )
 
@@ -72,6 +73,28 @@ def test_the_dev_set_overlay_declares_its_one_intersection_a_place(capsys, kitti
     with pytest.raises(DatasetError, match="train and val share the place of 01"):
         module.check_splits("fit")
     assert module.places("val") == module.places("train")[1:] == ["kitti_real_dev/01"]
+
+
+def test_the_mixed_recipe_trains_on_the_winding_world_and_every_shared_real_frame(capsys):
+    resolved = print_config(capsys, "synthetic_paper.yaml", "mixed_real.yaml")
+    model, data = resolved["model"]["init_args"], resolved["data"]
+    assert data["class_path"] == "deepi2p.datasets.MixedDataModule"
+    parts = {Path(part["init_args"]["root"]).name: part["init_args"] for part in data["init_args"]["parts"]}
+    assert list(parts) == ["synthetic_winding", "kitti_real_dev", "kitti_real_sample", "kitti_raw_drive"]
+    assert parts["synthetic_winding"]["layout"] == "winding" and parts["kitti_real_dev"]["places"] == {"06": "01"}
+    assert len(parts["kitti_real_dev"]["train_sequences"]) == 21
+    for name, part in parts.items():
+        assert part["preprocessing"]["image_size"] == model["image_size"], name
+        assert [part["preprocessing"]["num_nodes1"], part["preprocessing"]["num_nodes2"]] == model["point_encoder"][
+            "init_args"
+        ]["num_nodes"]
+        assert part["augmentation"]["mirror"] == 0.5 and part["pairing"] == "same_frame"
+        # the real frames all train: nothing is chosen or scored on them
+        assert name == "synthetic_winding" or part["val_sequences"] == part["test_sequences"] == []
+    shares = data["init_args"]["shares"]
+    # half the world's, the rest by the real parts' places (20, 1, 1)
+    assert abs(sum(shares) - 1) < 1e-3 and shares[0] == 0.5 and abs(shares[1] / shares[2] - 20) < 0.05
+    assert resolved["trainer"]["callbacks"][-1]["init_args"]["checkpoint"].startswith("runs/synthetic_winding/")
 
 
 def test_the_shipped_recipe_changes_the_world_and_schedule_and_pretrained_the_encoder_only(capsys):

@@ -7,7 +7,13 @@ to these.
 """
 
 from ..errors import DatasetError
-from .datamodules import KittiDataModule, KittiRawDataModule, OxfordDataModule, SyntheticDataModule
+from .datamodules import (
+    KittiDataModule,
+    KittiRawDataModule,
+    MixedDataModule,
+    OxfordDataModule,
+    SyntheticDataModule,
+)
 from .kitti import KittiOdometry
 from .kitti_io import (
     camera_from_calib,
@@ -30,6 +36,7 @@ __all__ = [
     "KittiOdometry",
     "KittiRaw",
     "KittiRawDataModule",
+    "MixedDataModule",
     "Oxford",
     "OxfordDataModule",
     "Preprocessing",

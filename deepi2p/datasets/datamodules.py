@@ -17,9 +17,10 @@ import os
 import warnings
 from pathlib import Path
 
+import torch
 from lightning.pytorch import LightningDataModule
 from lightning.pytorch.overrides.distributed import UnrepeatedDistributedSampler
-from torch.utils.data import DataLoader, Dataset
+from torch.utils.data import ConcatDataset, DataLoader, Dataset, WeightedRandomSampler
 
 from ..components import as_instance
 from ..errors import DatasetError
@@ -146,14 +147,18 @@ class _PairDataModule(LightningDataModule):
             if split not in self.datasets and self.split_names(split):
                 self.datasets[split] = self._make(split)
 
+    def split_dataset(self, split: str) -> Dataset:
+        """The dataset of ``split``, made on first use."""
+        if split not in self.datasets:
+            self.datasets[split] = self._make(split)
+        return self.datasets[split]
+
     def _loader(self, split: str, shuffle: bool) -> DataLoader | list:
         if not self.split_names(split):
             if split == "train":
                 raise DatasetError(f"{self.root}: no training sequences given")
             return []  # a split of none: Lightning runs no loop over it
-        if split not in self.datasets:
-            self.datasets[split] = self._make(split)
-        dataset = self.datasets[split]
+        dataset = self.split_dataset(split)
         sampler = None
         trainer = getattr(self, "trainer", None)
         if not shuffle and trainer is not None and trainer.world_size > 1:
@@ -490,6 +495,127 @@ class OxfordDataModule(_PairDataModule):
 
     def _make(self, split: str) -> Oxford:
         return Oxford(self.root, split=split, traversals=self.traversals[split], **self.options)
+
+
+class MixedDataModule(_PairDataModule):
+    """Training batches drawn from several data modules at once: the
+    synthetic world and real frames in one training (``configs/mixed_real.yaml``).
+    Each part keeps its own root, splits, preprocessing and perturbation
+    (their sizes must agree: one batch holds them all); the training draws
+    go to the parts by ``shares`` and, within a part, to every training frame
+    alike (``weigh: frame``) or to every place alike (``weigh: place``: a
+    place of 51 frames is drawn as often as a place of one), with
+    replacement: a frame drawn twice gets two perturbations. Validation and
+    test are every part's validation / test split, one part after another.
+
+    Args:
+        parts: the data modules (:class:`KittiDataModule`, :class:`KittiRawDataModule`,
+            :class:`SyntheticDataModule`, ...), or their ``{"class_path", "init_args"}``
+            mappings. Their own ``batch_size``, ``num_workers`` and ``photometric`` are not used.
+        shares: the share of the training draws of each part (normalised);
+            ``None``: in proportion to their training frames.
+        weigh: ``frame`` or ``place``, how a part's draws spread over its training frames.
+        epoch_size: training samples drawn per epoch; ``None``: as many as the
+            parts have training frames.
+        batch_size: samples per batch.
+        num_workers: loader processes.
+        photometric: the photometric augmentation of every training image.
+    """
+
+    def __init__(
+        self,
+        parts: list[LightningDataModule],
+        shares: list[float] | None = None,
+        weigh: str = "frame",
+        epoch_size: int | None = None,
+        batch_size: int = 8,
+        num_workers: int = 1,
+        photometric: PhotometricAugmentation | None = None,
+    ) -> None:
+        super().__init__(batch_size, num_workers, photometric)
+        self.parts = [as_instance(part, _PairDataModule) for part in parts]
+        if not self.parts:
+            raise ValueError("parts: give at least one data module")
+        if shares is not None and (len(shares) != len(self.parts) or min(shares) < 0 or sum(shares) <= 0):
+            raise ValueError(f"shares: one non-negative share per part ({len(self.parts)}), not all 0; got {shares}")
+        if weigh not in ("frame", "place"):
+            raise ValueError(f"weigh must be 'frame' or 'place', not {weigh!r}")
+        if epoch_size is not None and epoch_size < 1:
+            raise ValueError(f"epoch_size must be at least 1, not {epoch_size}")
+        self.save_hyperparameters()
+        # plain mappings: a checkpoint keeps them without pickling a data module
+        self.hparams["parts"] = self._hparams_initial["parts"] = [_settings(part) for part in self.parts]
+        if self.photometric is not None:
+            self.hparams["photometric"] = self._hparams_initial["photometric"] = self.photometric.config()
+        self.shares, self.weigh, self.epoch_size = shares, weigh, epoch_size
+        self.root = ", ".join(str(getattr(part, "root", "")) for part in self.parts)
+
+    @property
+    def options(self) -> dict:
+        """The first part's dataset settings (what its pairs' perturbation is)."""
+        return getattr(self.parts[0], "options", {})
+
+    def prepare_data(self) -> None:
+        for part in self.parts:
+            part.prepare_data()
+
+    def setup(self, stage: str | None = None) -> None:
+        self.check_splits(stage)
+        for part in self.parts:
+            part.setup(stage)
+
+    def split_names(self, split: str) -> list[str]:
+        return [name for part in self.parts for name in part.split_names(split)]
+
+    def places(self, split: str) -> list[str]:
+        return sorted({place for part in self.parts for place in part.places(split)})
+
+    def split_overlaps(self) -> list[str]:
+        found = []
+        for a, b in itertools.combinations(SPLITS, 2):
+            shared = sorted(set(self.places(a)) & set(self.places(b)))
+            if shared:
+                found.append(f"{a} and {b} share the place of {', '.join(shared)}")
+        return found
+
+    def _weights(self, parts: list[tuple[int, Dataset]]) -> torch.Tensor:
+        """One draw weight per training sample of the parts ``(index, dataset)``, concatenated."""
+        shares = [len(dataset) if self.shares is None else self.shares[i] for i, dataset in parts]
+        weights = []
+        for (i, dataset), share in zip(parts, shares):
+            if self.weigh == "place":
+                places = [self.parts[i].place(dataset.sequences[item[0]].name) for item in dataset.items]
+                counts = {place: places.count(place) for place in places}
+                frame = torch.tensor([1.0 / (counts[place] * len(counts)) for place in places])
+            else:
+                frame = torch.full((len(dataset),), 1.0 / len(dataset))
+            weights.append(share / sum(shares) * frame)
+        return torch.cat(weights)
+
+    def _loader(self, split: str, shuffle: bool) -> DataLoader | list:
+        parts = [(i, part.split_dataset(split)) for i, part in enumerate(self.parts) if part.split_names(split)]
+        if not parts:
+            if split == "train":
+                raise DatasetError(f"{self.root}: no part has training sequences")
+            return []
+        dataset = ConcatDataset([dataset for _, dataset in parts])
+        sampler = None
+        if shuffle:
+            sampler = WeightedRandomSampler(self._weights(parts), self.epoch_size or len(dataset), replacement=True)
+        return DataLoader(
+            dataset,
+            batch_size=self.batch_size,
+            sampler=sampler,
+            num_workers=self.num_workers,
+            drop_last=shuffle and len(dataset) > self.batch_size,
+            persistent_workers=self.num_workers > 0,
+        )
+
+
+def _settings(module: LightningDataModule) -> dict:
+    """A data module as the ``{"class_path", "init_args"}`` mapping that rebuilds it (its saved settings)."""
+    init_args = {key: value for key, value in module.hparams.items() if not key.startswith("_")}
+    return {"class_path": f"{type(module).__module__}.{type(module).__qualname__}", "init_args": init_args}
 
 
 def training_places(checkpoint: dict) -> list[str] | None:

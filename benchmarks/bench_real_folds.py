@@ -1,0 +1,240 @@
+"""Recipes compared on real places they did not train on: two folds over the
+shared real frames, each recipe trained per fold without the fold's places
+and scored on them under the paper's protocol (same-frame pairs, yaw +-pi,
++-10 m, the configured solver), 16 draws a frame, with 95% intervals by a
+bootstrap over places (the draws of one frame, and the frames of one place,
+are not independent) and each recipe's difference from the first as a paired
+difference on the same pairs. Not a test: run it by hand and copy the table
+into benchmarks/RESULTS.md.
+
+The places: the 20 of ``kitti_real_dev`` (01 and 06 one intersection), the
+sample's street and the raw drive's street. Fold A holds out dev 00-09 and
+the sample and trains on dev 10-20 and the drive; fold B the other way round
+(of the drive, frames 0, 5, ..., 50 are scored: one place).
+
+Recipes (``--recipes``; each trained per fold, or a checkpoint given):
+
+- ``incumbent``: the shipped weights fine-tuned by ``configs/shipped_finetune.yaml``
+  on the fold's real frames (the frames of every training root in one epoch, as one folder);
+- ``mixed``: ``configs/mixed_real.yaml`` on the fold's real frames, from ``--winding`` weights;
+- ``NAME=CKPT``: a checkpoint scored as it is (e.g. the plain
+  ``configs/synthetic_paper.yaml`` recipe, which trains on no real frame).
+
+    .venv/bin/python benchmarks/bench_real_folds.py --out ~/deepi2p-runs/folds \\
+        --winding runs/synthetic_winding/csv/version_0/checkpoints/last.ckpt --folds A --recipes incumbent mixed
+    .venv/bin/python benchmarks/bench_real_folds.py --out ~/deepi2p-runs/folds --report --recipes incumbent mixed
+
+Each fold's training and scores land in ``OUT/<fold>/<recipe>/`` (kept: a
+second run scores or reports what is there); ``--report`` prints the table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+import yaml
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED = REPO.parent / "shared" / "data"
+DRIVE = "2011_09_26_drive_0009_sync"
+ROOTS = {
+    "dev": ("deepi2p.datasets.KittiDataModule", SHARED / "kitti_real_dev", {"places": {"06": "01"}}),
+    "sample": ("deepi2p.datasets.KittiDataModule", SHARED / "kitti_real_sample", {}),
+    "drive": ("deepi2p.datasets.KittiRawDataModule", SHARED / "kitti_raw_drive", {}),
+}
+DEV_A, DEV_B = [f"{i:02d}" for i in range(10)], [f"{i:02d}" for i in range(10, 21)]
+FOLDS = {
+    "A": {"train": {"dev": DEV_B, "drive": [DRIVE]}, "held_out": {"dev": DEV_A, "sample": ["00"]}},
+    "B": {
+        "train": {"dev": DEV_A, "sample": ["00"]},
+        "held_out": {"dev": DEV_B, "drive": [f"{DRIVE}:{k}-{k}" for k in range(0, 51, 5)]},
+    },
+}
+DRAWS = 16
+SOLVER = "InverseProjectionCells2D"
+
+
+def places_of(root: str, sequences: list[str]) -> list[str]:
+    """The places of ``root``'s ``sequences`` (dev 06 is 01's; a drive or the sample is one place)."""
+    if root != "dev":
+        return [root]
+    return sorted({{"06": "01"}.get(s, s) for s in sequences})
+
+
+def real_part(root: str, train: list[str], test: list[str], protocol: dict) -> dict:
+    class_path, folder, extra = ROOTS[root]
+    init = {"root": str(folder), "train_sequences": train, "val_sequences": [], "test_sequences": test}
+    init |= {"pairing": "same_frame", "cameras": [2], **extra, **protocol}
+    return {"class_path": class_path, "init_args": init}
+
+
+def mixed_config() -> dict:
+    return yaml.safe_load((REPO / "configs" / "mixed_real.yaml").read_text())
+
+
+def overlay(recipe: str, fold: str, run: Path, winding: str | None) -> list[str]:
+    """The config files of ``recipe`` trained on ``fold``'s real frames into ``run``."""
+    mixed = mixed_config()["data"]["init_args"]
+    synthetic = mixed["parts"][0]
+    protocol = {key: synthetic["init_args"][key] for key in ("preprocessing", "augmentation")}
+    train = FOLDS[fold]["train"]
+    if recipe == "incumbent":
+        # shipped_finetune's own perturbation (no mirroring): the frames of every root, one epoch each
+        protocol["augmentation"] = {k: v for k, v in protocol["augmentation"].items() if k != "mirror"}
+        parts = [real_part(root, names, [], protocol) for root, names in train.items()]
+        data = {"class_path": "deepi2p.datasets.MixedDataModule", "init_args": {"parts": parts, "weigh": "frame"}}
+        data["init_args"] |= {"photometric": {"class_path": "deepi2p.datasets.PhotometricAugmentation"}}
+        configs = ["synthetic_paper.yaml", "shipped_finetune.yaml"]
+        callbacks = None
+    else:
+        places = {root: len(places_of(root, names)) for root, names in train.items()}
+        total = sum(places.values())
+        parts = [synthetic] + [real_part(root, names, [], protocol) for root, names in train.items()]
+        shares = [0.5] + [0.5 * places[root] / total for root in train]
+        data = {"class_path": "deepi2p.datasets.MixedDataModule", "init_args": {**mixed, "parts": parts}}
+        data["init_args"]["shares"] = shares
+        configs = ["synthetic_paper.yaml", "mixed_real.yaml"]
+        callbacks = mixed_config()["trainer"]["callbacks"]
+        callbacks[-1]["init_args"]["checkpoint"] = winding
+    trainer = {
+        "default_root_dir": str(run),
+        "logger": [{"class_path": "lightning.pytorch.loggers.CSVLogger", "init_args": {"save_dir": str(run)}}],
+        "limit_val_batches": 0,
+        "enable_progress_bar": False,
+    }
+    if callbacks is not None:
+        trainer["callbacks"] = callbacks
+    path = run / "fold.yaml"
+    path.write_text(yaml.safe_dump({"trainer": trainer, "data": data}))
+    return [str(REPO / "configs" / c) for c in configs] + [str(path)]
+
+
+def train(recipe: str, fold: str, out: Path, winding: str | None) -> Path:
+    run = out / fold / recipe
+    last = run / "lightning_logs" / "version_0" / "checkpoints" / "last.ckpt"
+    if last.is_file():
+        return last
+    run.mkdir(parents=True, exist_ok=True)
+    configs = overlay(recipe, fold, run, winding)
+    command = [sys.executable, "-m", "deepi2p.cli", "fit", *(a for c in configs for a in ("--config", c))]
+    with open(run / "fit.log", "w") as log:
+        subprocess.run(command, check=True, stdout=log, stderr=subprocess.STDOUT, cwd=REPO, env=os.environ)
+    found = sorted(run.rglob("last.ckpt"))
+    if not found:
+        raise SystemExit(f"{run}: no last.ckpt after training (see fit.log)")
+    return found[-1]
+
+
+def score(ckpt: Path | str, fold: str, where: Path) -> None:
+    """Per-pair rows of ``ckpt`` on ``fold``'s held-out frames, one CSV per root, in ``where``."""
+    from lightning.pytorch.cli import instantiate_class
+
+    from deepi2p.evaluate import evaluate
+    from deepi2p.models import DeepI2P
+
+    synthetic = mixed_config()["data"]["init_args"]["parts"][0]["init_args"]
+    protocol = {"preprocessing": synthetic["preprocessing"], "augmentation": synthetic["augmentation"]}
+    where.mkdir(parents=True, exist_ok=True)
+    for root, names in FOLDS[fold]["held_out"].items():
+        target = where / f"{root}.csv"
+        if target.is_file():
+            continue
+        model = DeepI2P.load_from_checkpoint(str(ckpt), map_location="cpu").eval()
+        part = real_part(root, [], names, protocol)
+        part["init_args"] |= {"eval_draws": DRAWS, "num_workers": 0}
+        data = instantiate_class((), part)
+        summary, rows, _ = evaluate(model, data, "test")
+        rows = [row for row in rows if row["solver"] == SOLVER]
+        with open(target, "w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=list(rows[0]) + ["place", "frustum_iou_of_root"])
+            writer.writeheader()
+            for row in rows:
+                place = places_of(root, [row["sequence"]])[0]
+                writer.writerow(row | {"place": f"{root}/{place}", "frustum_iou_of_root": summary["frustum_iou"]})
+        print(f"scored {ckpt} on {root} {names}: {summary['solvers'][SOLVER]['success_rate']:.3f}", flush=True)
+
+
+def read_rows(where: Path) -> list[dict]:
+    rows = []
+    for path in sorted(where.glob("*.csv")):
+        with open(path) as f:
+            rows += list(csv.DictReader(f))
+    return rows
+
+
+def bootstrap(values: dict[str, np.ndarray], resamples: int = 10000, seed: int = 0) -> tuple[float, float, float]:
+    """Pooled mean of ``values`` (place -> per-pair values) and its 95% interval by resampling places."""
+    places = sorted(values)
+    sums = np.array([values[p].sum() for p in places])
+    counts = np.array([len(values[p]) for p in places])
+    rng = np.random.default_rng(seed)
+    pick = rng.integers(0, len(places), (resamples, len(places)))
+    means = sums[pick].sum(1) / counts[pick].sum(1)
+    low, high = np.percentile(means, [2.5, 97.5])
+    return float(sums.sum() / counts.sum()), float(low), float(high)
+
+
+def report(out: Path, recipes: list[str]) -> None:
+    names = [r.split("=")[0] for r in recipes]
+    print(f"| fold (held-out places) | recipe | pairs | success [95% CI] | median RTE / RRE | minus {names[0]} |")
+    print("|---|---|---|---|---|---|")
+    for fold in FOLDS:
+        rows = {name: read_rows(out / fold / name / "scores") for name in names}
+        if not all(rows.values()):
+            continue
+        base = rows[names[0]]
+        for name in names:
+            own = rows[name]
+            assert [(r["place"], r["image_frame"]) for r in own] == [(r["place"], r["image_frame"]) for r in base]
+            success = {}
+            difference = {}
+            for r, b in zip(own, base):
+                success.setdefault(r["place"], []).append(float(r["success"] == "True"))
+                difference.setdefault(r["place"], []).append(
+                    float(r["success"] == "True") - float(b["success"] == "True")
+                )
+            rate, low, high = bootstrap({p: np.array(v) for p, v in success.items()})
+            d, dl, dh = bootstrap({p: np.array(v) for p, v in difference.items()})
+            rte = np.median([float(r["rte"]) for r in own])
+            rre = np.median([float(r["rre"]) for r in own])
+            places = len(success)
+            diff = "" if name == names[0] else f"{100 * d:+.1f} [{100 * dl:+.1f}, {100 * dh:+.1f}]"
+            print(
+                f"| {fold} ({places} places) | {name} | {len(own)} | {100 * rate:.1f}% [{100 * low:.1f}, "
+                f"{100 * high:.1f}] | {rte:.2f} m / {rre:.2f} deg | {diff} |"
+            )
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--out", type=Path, required=True, help="folder of the folds' runs and scores")
+    parser.add_argument("--recipes", nargs="+", default=["incumbent", "mixed"], help="incumbent, mixed, NAME=CKPT")
+    parser.add_argument("--folds", nargs="+", default=list(FOLDS), choices=list(FOLDS))
+    parser.add_argument("--winding", help="the winding world's weights, where the mixed recipe starts")
+    parser.add_argument("--report", action="store_true", help="only print the table of what is scored")
+    args = parser.parse_args()
+    if args.report:
+        report(args.out, args.recipes)
+        return
+    torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "2")))
+    for fold in args.folds:
+        for recipe in args.recipes:
+            name, _, given = recipe.partition("=")
+            if given:
+                ckpt = Path(given)
+            else:
+                if name == "mixed" and not args.winding:
+                    raise SystemExit("the mixed recipe needs --winding CKPT (the weights it starts from)")
+                ckpt = train(name, fold, args.out, args.winding)
+            score(ckpt, fold, args.out / fold / name / "scores")
+
+
+if __name__ == "__main__":
+    main()
