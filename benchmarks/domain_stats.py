@@ -4,7 +4,10 @@ Reads the frames of one or more KITTI-layout roots (``sequences/NN/image_2``
 and ``velodyne``; a synthetic world of ``deepi2p synth`` or the shared real
 sample) and compares what the network sees: the image's luma and colour, its
 local contrast (gradient magnitude: blur and noise), the lidar's reflectance,
-points per laser ring, ranges and heights. Prints a table and writes a figure.
+points per laser ring, ranges and heights, and how far camera 2 looks above
+or below the ground (a plane fitted to the scan's ground points in its frame:
+when it always looks up, the ground's tilt tells a network which way the
+camera faces). Prints a table and writes a figure.
 Not a test: run it by hand and copy the table into benchmarks/RESULTS.md.
 
     .venv/bin/python benchmarks/domain_stats.py --root real=../shared/data/kitti_real_sample \\
@@ -23,7 +26,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from deepi2p.datasets.kitti_io import read_velodyne
+from deepi2p.datasets.kitti_io import camera_from_calib, read_calib, read_velodyne
 
 
 def frames(root: Path, limit: int) -> list[tuple[Path, Path]]:
@@ -46,6 +49,25 @@ def rings(scan: np.ndarray) -> np.ndarray:
     return np.concatenate([[0], np.cumsum(np.abs(np.diff(azimuth)) > np.pi)])
 
 
+def camera_pitch(scan: np.ndarray, velo_to_cam: np.ndarray, seed: int = 0) -> float:
+    """Degrees camera 2's optical axis points above the ground: the plane of
+    the scan's points 1-2.5 m below the camera and 4-25 m from it (RANSAC,
+    8 cm, then least squares ``y = a x + b z + c`` on its inliers, y down)."""
+    camera = scan[:, :3] @ velo_to_cam[:3, :3].T + velo_to_cam[:3, 3]
+    distance = np.hypot(camera[:, 0], camera[:, 2])
+    ground = camera[(distance > 4) & (distance < 25) & (camera[:, 1] > 1.0) & (camera[:, 1] < 2.5)]
+    rng, best = np.random.default_rng(seed), None
+    for _ in range(200):
+        a, b, c = ground[rng.choice(len(ground), 3, replace=False)]
+        normal = np.cross(b - a, c - a)
+        inliers = np.abs((ground - a) @ normal) < 0.08 * (np.linalg.norm(normal) + 1e-12)
+        best = inliers if best is None or inliers.sum() > best.sum() else best
+    g = ground[best]
+    slope = np.linalg.lstsq(np.column_stack([g[:, 0], g[:, 2], np.ones(len(g))]), g[:, 1], rcond=None)[0][1]
+    # the ground ahead further below the camera (y grows with z): the camera looks up
+    return float(np.degrees(np.arctan(slope)))
+
+
 def statistics(pairs: list[tuple[Path, Path]]) -> dict[str, np.ndarray]:
     """Pooled samples of each statistic over ``pairs``."""
     out: dict[str, list] = {
@@ -62,6 +84,7 @@ def statistics(pairs: list[tuple[Path, Path]]) -> dict[str, np.ndarray]:
             "points",
             "zero_reflectance",
             "saturated",
+            "pitch",
         )
     }
     for image_path, scan_path in pairs:
@@ -84,6 +107,8 @@ def statistics(pairs: list[tuple[Path, Path]]) -> dict[str, np.ndarray]:
         out["range"].append(np.linalg.norm(scan[:, :3], axis=1))
         out["height"].append(scan[:, 2])
         out["points"].append(len(scan))
+        calib = scan_path.parents[1] / "calib.txt"
+        out["pitch"].append(camera_pitch(scan, camera_from_calib(read_calib(calib), 2, calib)[1]))
     stacked = {
         k: np.concatenate(v) if k in ("luma", "gradient", "reflectance", "range", "height") else v
         for k, v in out.items()
@@ -104,7 +129,8 @@ def summary(name: str, s: dict[str, np.ndarray]) -> str:
         f"{q(s['reflectance'], 90):.2f} | {100 * np.mean(s['zero_reflectance']):.1f}% | "
         f"{q(s['luma'], 50):.0f} / {q(s['luma'], 10):.0f}-{q(s['luma'], 90):.0f} | "
         f"{rgb[0]:.0f} {rgb[1]:.0f} {rgb[2]:.0f} | {100 * np.mean(s['saturated']):.1f}% | "
-        f"{q(s['gradient'], 50):.1f} / {q(s['gradient'], 90):.1f} |"
+        f"{q(s['gradient'], 50):.1f} / {q(s['gradient'], 90):.1f} | {np.median(s['pitch']):+.2f} / "
+        f"{np.std(s['pitch']):.2f} / {100 * np.mean(np.array(s['pitch']) > 0):.0f}% |"
     )
 
 
@@ -163,9 +189,10 @@ def main() -> None:
         stats[name] = statistics(frames(Path(path), args.frames))
     print(
         "| data | points / scan | rings | range median / p90 (m) | height median (m) | reflectance median / p90 | "
-        "reflectance 0 | luma median / p10-p90 | mean RGB | luma >= 250 | gradient median / p90 |"
+        "reflectance 0 | luma median / p10-p90 | mean RGB | luma >= 250 | gradient median / p90 | "
+        "camera over the ground median / sd (deg) / looking up |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for name, s in stats.items():
         print(summary(name, s))
     if args.out is not None:
