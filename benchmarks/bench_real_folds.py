@@ -118,9 +118,9 @@ def overlay(recipe: str, fold: str, run: Path, winding: str | None) -> list[str]
 
 def train(recipe: str, fold: str, out: Path, winding: str | None) -> Path:
     run = out / fold / recipe
-    last = run / "lightning_logs" / "version_0" / "checkpoints" / "last.ckpt"
-    if last.is_file():
-        return last
+    done = sorted(run.rglob("last.ckpt"))
+    if done:
+        return done[-1]
     run.mkdir(parents=True, exist_ok=True)
     configs = overlay(recipe, fold, run, winding)
     command = [sys.executable, "-m", "deepi2p.cli", "fit", *(a for c in configs for a in ("--config", c))]
