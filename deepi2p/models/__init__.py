@@ -34,8 +34,9 @@ from .matchnet import (
 )
 from .point_encoders import PointEncoder, PointFeatures, SONetEncoder
 from .point_ops import farthest_point_sampling, gather_features, gather_points, interpolate, knn
-from .registration_module import RegistrationModule, Schedule
+from .registration_module import RegistrationModule
 from .regression import DirectRegression
+from .schedule import Schedule
 
 __all__ = [
     "AttentionFusion",

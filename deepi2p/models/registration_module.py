@@ -1,44 +1,27 @@
 """What DeepI2P and DirectRegression share: the optimiser and its schedule,
-hyperparameters that rebuild the model from a ``deepi2p fit`` checkpoint,
 the evaluation of the poses (registration metrics per method and the per-pair
 record, the one loop of the validation / test hooks and of ``deepi2p
-evaluate``), and the random state in the checkpoint (a resumed run continues
-the draws of an uninterrupted one)."""
+evaluate``), and, from :class:`~deepi2p.models.checkpoints.CheckpointHooks`,
+what their checkpoints hold."""
 
 from __future__ import annotations
 
-import inspect
 import math
-import random
 import time
-import warnings
-from dataclasses import dataclass, is_dataclass
 from typing import Any
 
-import numpy as np
 import torch
 from lightning.pytorch import LightningModule
 from torch import nn
 from torchmetrics import MeanMetric
 
 from ..components import as_instance
-from ..datasets.settings import as_dict
 from ..geometry import RegistrationMetrics, invert, pose_yaw, registration_success
 from ..solvers import Labels, OracleLabels, SolverResult
-from .image_encoders import without_pretrained_weights
+from .checkpoints import CheckpointHooks
+from .schedule import Schedule
 
 STAGES = ("val", "test")
-# The checkpoint key of the random states (see on_save_checkpoint).
-RNG_KEY = "deepi2p_rng_states"
-
-
-def _is_config(value: Any) -> bool:
-    """Plain configuration (what a checkpoint can hold without pickling)."""
-    if isinstance(value, dict):
-        return all(_is_config(v) for v in value.values())
-    if isinstance(value, (list, tuple)):
-        return all(_is_config(v) for v in value)
-    return value is None or isinstance(value, (str, int, float, bool))
 
 
 def _pose_columns(prefix: str, pose: torch.Tensor) -> dict[str, float]:
@@ -134,27 +117,7 @@ class PairRecord:
         return rows
 
 
-@dataclass(frozen=True)
-class Schedule:
-    """Adam at ``lr``, the rate multiplied by ``decay`` every ``step_epochs``
-    epochs and floored at ``min_lr`` (paper: x0.5 every 20 epochs on KITTI, 10
-    on Oxford, floored at 1e-5): every registration model's ``schedule``."""
-
-    lr: float = 1e-3
-    step_epochs: int = 20
-    decay: float = 0.5
-    min_lr: float = 1e-5
-
-    def __post_init__(self) -> None:
-        if not (self.lr > 0 and self.step_epochs >= 1 and 0 < self.decay <= 1 and 0 <= self.min_lr):
-            raise ValueError(f"schedule: lr > 0, step_epochs >= 1, 0 < decay <= 1 and min_lr >= 0, got {self}")
-
-    def factor(self, epoch: int) -> float:
-        """The rate of ``epoch`` (0-based) as a multiple of ``lr``."""
-        return max(self.decay ** (epoch // self.step_epochs), self.min_lr / self.lr)
-
-
-class RegistrationModule(LightningModule):
+class RegistrationModule(CheckpointHooks, LightningModule):
     """Base of the LightningModules that output poses.
 
     Adam with a step decay (:class:`Schedule`). One :class:`~deepi2p.geometry.RegistrationMetrics` per
@@ -278,70 +241,6 @@ class RegistrationModule(LightningModule):
             metric = self.losses[f"{stage}_{name}"]
             metric.update(value.detach(), weight=batch_size)
             self.log(f"{stage}/{name}", metric, on_step=False, on_epoch=True, batch_size=batch_size)
-
-    def _save_hyperparameters(self, components: tuple[str, ...]) -> None:
-        """``save_hyperparameters()`` of the subclass's ``__init__``, keeping the
-        ``components`` arguments only as configuration. Built by LightningCLI
-        (``deepi2p fit``), the hyperparameters are its config, components and
-        solvers as ``{"class_path", "init_args"}``, and
-        :meth:`load_from_checkpoint` rebuilds the model from them alone. Built
-        in Python, the components are modules: they are left out (pass them to
-        :meth:`load_from_checkpoint`), never pickled."""
-        with warnings.catch_warnings():
-            # a module component is dropped below, or kept as LightningCLI's config: no checkpoint holds it twice
-            warnings.filterwarnings("ignore", message=r"Attribute '\w+' is an instance of `nn.Module`")
-            self.save_hyperparameters(frame=inspect.currentframe().f_back)
-        for name in components:
-            if not _is_config(self.hparams.get(name)):
-                self.hparams.pop(name, None)
-                self._hparams_initial.pop(name, None)
-        # settings groups as plain mappings: a checkpoint keeps them without pickling a class
-        for name, value in list(self.hparams.items()):
-            if is_dataclass(value):
-                self.hparams[name] = self._hparams_initial[name] = as_dict(value)
-
-    @classmethod
-    def load_from_checkpoint(
-        cls, checkpoint_path, map_location=None, hparams_file=None, strict=None, weights_only=None, **kwargs
-    ):
-        """Lightning's, with the image encoder's ImageNet weights not fetched
-        (the checkpoint's replace them; a model trained with ``pretrained:
-        true`` loads offline), and the settings of a checkpoint written before
-        the settings groups read into them (:func:`deepi2p.upgrade.model_settings`)."""
-        from ..upgrade import upgraded_checkpoint
-
-        with without_pretrained_weights():
-            return super().load_from_checkpoint(
-                upgraded_checkpoint(checkpoint_path, weights_only),
-                map_location,
-                hparams_file,
-                strict,
-                weights_only,
-                **kwargs,
-            )
-
-    def on_save_checkpoint(self, checkpoint: dict) -> None:
-        """Store the process's random states: training draws its augmentation
-        and shuffling from them, so a run resumed from an epoch's end goes on
-        exactly as the uninterrupted run would have."""
-        _, keys, pos, has_gauss, gauss = np.random.get_state()
-        # tensors and plain numbers only: the CLI reads checkpoints with weights_only
-        numpy_state = {
-            "keys": torch.from_numpy(keys.astype(np.int64)),
-            "pos": pos,
-            "has_gauss": has_gauss,
-            "gauss": gauss,
-        }
-        checkpoint[RNG_KEY] = {"torch": torch.get_rng_state(), "numpy": numpy_state, "python": random.getstate()}
-
-    def on_load_checkpoint(self, checkpoint: dict) -> None:
-        states = checkpoint.get(RNG_KEY)
-        if states is None:
-            return
-        torch.set_rng_state(states["torch"])
-        n = states["numpy"]
-        np.random.set_state(("MT19937", n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"], n["gauss"]))
-        random.setstate(states["python"])
 
     def configure_optimizers(self):
         optimizer = torch.optim.Adam(self.parameters(), lr=self.schedule.lr)
