@@ -1,10 +1,12 @@
-"""Lightning callbacks: the paper's figures and the predicted labels into the run folder, a
+"""Lightning callbacks: the per-pair record of the solved validation / test pairs (what ``deepi2p
+evaluate`` writes), the paper's figures and the predicted labels into the run folder, a
 checkpoint callback whose ``last.ckpt`` ends at the final step, and a progress bar with the
 whole run's ETA."""
 
 from __future__ import annotations
 
 import io
+import math
 import time
 from pathlib import Path
 from typing import Any
@@ -17,6 +19,8 @@ from lightning.pytorch.loggers import WandbLogger
 from .atomic import write_atomic
 from .build import SHIPPED_WEIGHTS
 from .figures import classification_figure, error_histograms, solver_iterations_figure
+from .geometry import RegistrationMetrics, invert, pose_yaw, registration_success
+from .models.registration_module import STAGES, Solved
 
 
 class ModelCheckpoint(callbacks.ModelCheckpoint):
@@ -81,19 +85,176 @@ def _clock(seconds: float) -> str:
     return f"{hours}:{minutes:02d}:{secs:02d}"
 
 
-class FigureCallback(Callback):
+def _pose_columns(prefix: str, pose: torch.Tensor) -> dict[str, float]:
+    """A ``(4, 4)`` pose as 16 row-major columns ``<prefix>_<row><col>``."""
+    return {f"{prefix}_{r}{c}": float(pose[r, c]) for r in range(4) for c in range(4)}
+
+
+class PairRecord:
+    """One stage's solves over a split, pair by pair: each pair's identifiers,
+    true heading, signed heading error and the accuracy of the frustum labels
+    the solvers were given; each solver's total time; those labels' accuracy
+    and inside-class IoU over the split; the first batch for the figures; each
+    pair's predicted and true pose, ``G_pred_<row><col>`` and
+    ``G_gt_<row><col>`` (16 values each, the pose a failed solve is scored
+    at), from which its errors can be recomputed apart from the metrics; and,
+    once :meth:`compute` has run, each solver's summary (:attr:`results`, the
+    :class:`~deepi2p.geometry.RegistrationMetrics` the module logs) and
+    per-pair errors (:attr:`errors`). What ``deepi2p evaluate`` writes. Per
+    process: under DDP each rank holds its own pairs and per-pair errors (the
+    summaries are over every rank's pairs, as the logged metrics are)."""
+
+    def __init__(self) -> None:
+        self.reset()
+
+    def reset(self) -> None:
+        self.pairs: dict[str, list[dict]] = {}
+        self.seconds: dict[str, float] = {}
+        self.correct = self.total = self.intersection = self.union = 0
+        self.first: dict = {}
+        self.metrics: dict[str, RegistrationMetrics] = {}
+        self.results: dict[str, dict[str, float]] = {}
+        self.errors: dict[str, dict[str, torch.Tensor]] = {}
+
+    def update(self, solved: Solved, solvers: list = ()) -> None:
+        """Add one solved batch (what a validation / test step returns); ``solvers``: the model's, for the figures."""
+        batch, labels, results, seconds = solved
+        for name, result in results.items():
+            if name not in self.metrics:
+                self.metrics[name] = RegistrationMetrics().to(batch["G_gt"].device)
+            self.metrics[name].update(result.pose, batch["G_gt"], result.success)
+        G_gt = batch["G_gt"].detach().cpu().double()
+        pair_accuracy = torch.full((len(G_gt),), math.nan)
+        if "frustum" in labels:
+            frustum = labels["frustum"]
+            given = frustum > 0.5 if frustum.is_floating_point() else frustum.bool()
+            truth = batch["frustum_label"].bool()
+            pair_accuracy = (given == truth).float().mean(1).cpu()
+            self.correct += int((given == truth).sum())
+            self.total += given.numel()
+            self.intersection += int((given & truth).sum())
+            self.union += int((given | truth).sum())
+            if not self.first:
+                self.first = {"batch": batch, "frustum": given, "labels": labels, "solvers": list(solvers)}
+        true_yaw = pose_yaw(G_gt)
+        for name, result in results.items():
+            self.seconds[name] = self.seconds.get(name, 0.0) + seconds[name]
+            G_pred = result.pose.detach().cpu().double()
+            # signed heading error in (-pi, pi]: inv(G_pred) @ G_gt's yaw
+            yaw_error = pose_yaw(invert(G_pred) @ G_gt)
+            for i in range(len(G_gt)):
+                self.pairs.setdefault(name, []).append(
+                    {
+                        "solver": name,
+                        "sequence": batch["sequence"][i] if "sequence" in batch else "",
+                        "image_frame": int(batch["image_frame"][i]) if "image_frame" in batch else -1,
+                        "cloud_frame": int(batch["cloud_frame"][i]) if "cloud_frame" in batch else -1,
+                        "solver_success": bool(result.success[i]),
+                        "cost": float(result.cost[i]),
+                        "true_yaw_deg": math.degrees(float(true_yaw[i])),
+                        "yaw_error_deg": math.degrees(float(yaw_error[i])),
+                        "frustum_accuracy": float(pair_accuracy[i]),
+                        **_pose_columns("G_pred", G_pred[i]),
+                        **_pose_columns("G_gt", G_gt[i]),
+                    }
+                )
+
+    def compute(self) -> None:
+        """Each solver's summary into :attr:`results` (floats: ``n``,
+        ``rte_mean``, ..., ``success_rate``, ``failure_rate``, see
+        :class:`~deepi2p.geometry.RegistrationMetrics`) and its per-pair
+        ``rte``, ``rre``, ``rre_geodesic`` and ``solved`` ``(n,)`` tensors into
+        :attr:`errors`, in the order of the pairs. Under DDP every rank calls it
+        (the summaries gather the ranks' pairs)."""
+        for name, metric in self.metrics.items():
+            self.results[name] = {key: float(value) for key, value in metric.compute().items()}
+            self.errors[name] = metric.per_sample()
+
+    def rows(self) -> list[dict]:
+        """One row per pair and solver, after :meth:`compute`: the pair's
+        record with its ``rte``, ``rre``, ``rre_geodesic`` and ``success``
+        (a pair whose solve failed is no success)."""
+        rows = []
+        for name, pairs in self.pairs.items():
+            error = self.errors[name]
+            success = registration_success(error["rte"], error["rre"], solved=error["solved"])
+            for i, pair in enumerate(pairs):
+                rows.append(
+                    {
+                        **pair,
+                        "rte": float(error["rte"][i]),
+                        "rre": float(error["rre"][i]),
+                        "rre_geodesic": float(error["rre_geodesic"][i]),
+                        "success": bool(success[i]),
+                    }
+                )
+        return rows
+
+
+class RegistrationRecorder(Callback):
+    """Keeps the pairs a registration model solves in validation and test: the
+    :class:`~deepi2p.models.registration_module.Solved` batches its steps
+    return, per stage in a :class:`PairRecord` of :attr:`records`, begun
+    afresh each epoch and computed at its end (the rows, summaries and
+    per-pair errors of the last epoch stay until the next one starts).
+    :func:`deepi2p.evaluate.evaluate` attaches one to its ``Trainer.test``;
+    other outputs of the steps (none, a loss) are passed over.
+
+    Args:
+        stages: the stages recorded, of ``val`` and ``test``.
+    """
+
+    def __init__(self, stages: tuple[str, ...] = STAGES) -> None:
+        if not set(stages) <= set(STAGES):
+            raise ValueError(f"RegistrationRecorder: stages are of {STAGES}, got {stages}")
+        self.records = {stage: PairRecord() for stage in stages}
+
+    def _start(self, stage: str) -> None:
+        if stage in self.records:
+            self.records[stage].reset()
+
+    def _add(self, stage: str, pl_module: LightningModule, outputs: Any) -> None:
+        if stage in self.records and isinstance(outputs, Solved):
+            self.records[stage].update(outputs, getattr(pl_module, "solvers", []))
+
+    def _end(self, stage: str) -> None:
+        if stage in self.records:
+            self.records[stage].compute()
+
+    def on_validation_epoch_start(self, trainer: Trainer, pl_module: LightningModule) -> None:
+        self._start("val")
+
+    def on_test_epoch_start(self, trainer: Trainer, pl_module: LightningModule) -> None:
+        self._start("test")
+
+    def on_validation_batch_end(self, trainer, pl_module, outputs, batch, batch_idx, dataloader_idx=0) -> None:
+        self._add("val", pl_module, outputs)
+
+    def on_test_batch_end(self, trainer, pl_module, outputs, batch, batch_idx, dataloader_idx=0) -> None:
+        self._add("test", pl_module, outputs)
+
+    def on_validation_epoch_end(self, trainer: Trainer, pl_module: LightningModule) -> None:
+        self._end("val")
+
+    def on_test_epoch_end(self, trainer: Trainer, pl_module: LightningModule) -> None:
+        self._end("test")
+
+
+class FigureCallback(RegistrationRecorder):
     """After each validation epoch, writes into the run folder's ``figures/``
     ``epoch_XXX_classification.png`` (Fig. 5, first validation pair),
     ``epoch_XXX_iterations.png`` (Fig. 3: the inverse-projection solver's LM
     iterations on that pair with the model's labels) and, when solvers ran,
-    ``epoch_XXX_histograms.png`` (Fig. 4), and logs them to wandb when a
-    WandbLogger is attached.
+    ``epoch_XXX_histograms.png`` (Fig. 4, the errors of the validation pairs
+    it records as a :class:`RegistrationRecorder`), and logs them to wandb
+    when a WandbLogger is attached.
 
     Args:
         every_n_epochs: write figures every n-th validation epoch.
     """
 
     def __init__(self, every_n_epochs: int = 1) -> None:
+        super().__init__(stages=("val",))
         self.every_n_epochs = every_n_epochs
         self._first_batch: dict | None = None
 
@@ -105,11 +266,11 @@ class FigureCallback(Callback):
         )
 
     def on_validation_batch_end(self, trainer, pl_module, outputs, batch, batch_idx, dataloader_idx=0) -> None:
+        super().on_validation_batch_end(trainer, pl_module, outputs, batch, batch_idx, dataloader_idx)
         if batch_idx == 0 and self._due(trainer):
             self._first_batch = batch
 
-    # on_validation_end, not _epoch_end: the module's epoch-end hook (which
-    # computes the per-pair errors) runs after the callbacks' one.
+    # on_validation_end, after the epoch-end hooks: the record's per-pair errors are computed
     def on_validation_end(self, trainer: Trainer, pl_module: LightningModule) -> None:
         if not self._due(trainer):
             return
@@ -140,7 +301,7 @@ class FigureCallback(Callback):
                     path = solver_iterations_figure(solvers, batch, labels, folder / f"{epoch}_iterations.png")
                     if path is not None:
                         written["iterations"] = path
-        errors = getattr(pl_module, "registration_errors", {}).get("val", {})
+        errors = self.records["val"].errors
         if errors:
             per_solver = {name: {k: v.cpu().numpy() for k, v in e.items()} for name, e in errors.items()}
             written["histograms"] = error_histograms(per_solver, folder / f"{epoch}_histograms.png")

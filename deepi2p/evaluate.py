@@ -1,6 +1,7 @@
 """``deepi2p evaluate``: run a split through a model and its pose solvers, in
-the model's own test loop (``Trainer.test``; the per-pair record is the
-module's :class:`~deepi2p.models.registration_module.PairRecord`).
+the model's own test loop (``Trainer.test``; the per-pair record is that of a
+:class:`~deepi2p.callbacks.RegistrationRecorder` attached to it, a
+:class:`~deepi2p.callbacks.PairRecord`).
 
 The model and data come from :func:`deepi2p.build.build` (a ``deepi2p fit``
 config and a checkpoint, or a checkpoint alone); ``labels``
@@ -39,6 +40,7 @@ from lightning.pytorch import LightningDataModule, LightningModule, Trainer
 
 from .atomic import write_atomic
 from .build import check_device
+from .callbacks import RegistrationRecorder
 from .datasets.datamodules import training_places
 from .errors import UserError
 from .geometry import random_yaw_pose, registration_errors, registration_success
@@ -80,6 +82,7 @@ def evaluate(
     datamodule.setup("validate" if split == "val" else "test")
     loader = datamodule.val_dataloader() if split == "val" else datamodule.test_dataloader()
     accelerator = {"cuda": "gpu"}.get(target.type, target.type)
+    recorder = RegistrationRecorder(stages=("test",))
     model.label_source = labels
     try:
         with _quiet_lightning():
@@ -90,11 +93,12 @@ def evaluate(
                 enable_checkpointing=False,
                 enable_model_summary=False,
                 limit_test_batches=1.0 if max_batches is None else max_batches,
+                callbacks=[recorder],
             )
             trainer.test(model, dataloaders=loader, verbose=False)
     finally:
         model.label_source = None
-    record = model.records["test"]
+    record = recorder.records["test"]
     summary = {
         "split": split,
         "frustum_accuracy": record.correct / record.total if record.total else None,
@@ -103,12 +107,12 @@ def evaluate(
         # everything the test loop logged (losses, a depth network's errors, ...)
         "logged": {name: float(value) for name, value in trainer.callback_metrics.items() if value.numel() == 1},
     }
-    for name, computed in model.registration_results["test"].items():
+    for name, computed in record.results.items():
         entry = {key: computed[key] for key in SUMMARY_KEYS}
         entry["n"] = int(entry["n"])
         entry["time_per_frame"] = record.seconds[name] / max(entry["n"], 1)
         summary["solvers"][name] = entry
-    return summary, record.rows(model.registration_errors["test"]), record.first
+    return summary, record.rows(), record.first
 
 
 @contextlib.contextmanager

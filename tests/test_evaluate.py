@@ -2,14 +2,11 @@
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import pytest
-import torch
 from lightning.pytorch import Trainer
 
-from deepi2p.solvers import SolverResult
+from tests.helpers import errors_from_poses
 from tests.models.helpers import tiny_model
 
 
@@ -58,7 +55,7 @@ def test_evaluate_runs_the_modules_own_test_loop(tiny_world):
     # the rows and the summary agree with them (a wrong error formula fails here)
     for name, entry in summary["solvers"].items():
         mine = [row for row in rows if row["solver"] == name]
-        own = np.array([_errors_from_poses(row) for row in mine])  # rte, rre, rre_geodesic
+        own = np.array([errors_from_poses(row) for row in mine])  # rte, rre, rre_geodesic
         assert own[:, 0].max() > 0.01 and own[:, 1].max() > 0.1, "nothing to tell a formula by"
         assert np.allclose([[row["rte"], row["rre"], row["rre_geodesic"]] for row in mine], own, rtol=1e-6, atol=1e-6)
         success = (own[:, 0] < 2.0) & (own[:, 1] < 5.0) & np.array([row["solver_success"] for row in mine])
@@ -71,64 +68,3 @@ def test_evaluate_runs_the_modules_own_test_loop(tiny_world):
         assert entry["rte_std"] == pytest.approx(own[:, 0].std(), rel=1e-6)
     assert 0.9 < summary["frustum_accuracy"] < 1.0  # the oracle's labels after 5% flips
     assert first["frustum"].shape == first["batch"]["frustum_label"].shape
-
-
-def test_the_per_pair_rows_and_the_summary_recompute_from_the_pairs_poses():
-    # poses drawn here (scipy), solved by a stand-in model: the rows and the
-    # summary must be what the published definitions give for them
-    from scipy.spatial.transform import Rotation
-
-    from deepi2p.models import Schedule
-    from deepi2p.models.registration_module import RegistrationModule
-
-    rng = np.random.default_rng(0)
-
-    def poses(n: int, degrees: float, metres: float) -> torch.Tensor:
-        G = np.tile(np.eye(4), (n, 1, 1))
-        G[:, :3, :3] = Rotation.from_rotvec(rng.normal(0, np.radians(degrees), (n, 3))).as_matrix()
-        G[:, :3, 3] = rng.normal(0, metres, (n, 3))
-        return torch.from_numpy(G)
-
-    truth = poses(12, 60.0, 5.0)
-    truth[11] = poses(1, 0.5, 0.3)[0]  # a failure whose identity lies within 2 m / 5 deg is still no success
-    predicted = truth @ poses(12, 1.5, 0.8)  # some within 2 m / 5 deg, some not
-    solved = torch.tensor([True] * 10 + [False] * 2)
-
-    class Solved(RegistrationModule):
-        def solve(self, batch, out, batch_idx, labels=None):
-            return {}, {"s": SolverResult(predicted.float(), torch.zeros(12), solved)}, {"s": 0.0}
-
-    model = Solved(["s"], Schedule())
-    model.record_solve("test", {"G_gt": truth.float()}, None, 0)
-    model._log_registration("test")
-    rows = model.records["test"].rows(model.registration_errors["test"])
-    own = np.array([_errors_from_poses(row) for row in rows])
-    assert [row[f"G_gt_{i}{j}"] for row in rows for i in range(4) for j in range(4)] == pytest.approx(
-        truth.float().flatten().tolist()
-    )
-    # a failed solve is scored at the identity: the truth's own offset
-    assert own[10:, 0] == pytest.approx(truth[10:, :3, 3].norm(dim=-1).numpy(), rel=1e-6)
-    assert np.allclose([[row["rte"], row["rre"], row["rre_geodesic"]] for row in rows], own, rtol=1e-5, atol=1e-4)
-    success = (own[:, 0] < 2.0) & (own[:, 1] < 5.0) & solved.numpy()
-    assert 0 < success.sum() < 10 and own[11, 0] < 2.0 and own[11, 1] < 5.0
-    assert [row["success"] for row in rows] == success.tolist()
-    summary = model.registration_results["test"]["s"]
-    assert summary["success_rate"] == pytest.approx(success.mean()) and summary["failure_rate"] == pytest.approx(2 / 12)
-    for column, key in enumerate(("rte", "rre", "rre_geodesic")):
-        assert summary[f"{key}_mean"] == pytest.approx(own[:, column].mean(), rel=1e-5)
-        assert summary[f"{key}_std"] == pytest.approx(own[:, column].std(), rel=1e-4)
-        assert summary[f"{key}_median"] == pytest.approx(np.sort(own[:, column])[5], rel=1e-5)
-
-
-def _errors_from_poses(row: dict) -> tuple[float, float, float]:
-    """RTE, RRE (Euler-sum 'xzy') and the geodesic RRE of a per-pair row's
-    ``G_pred_ij`` / ``G_gt_ij``, by the published definitions, in numpy."""
-    from scipy.spatial.transform import Rotation
-
-    pred, truth = (np.array([[row[f"{p}_{i}{j}"] for j in range(4)] for i in range(4)]) for p in ("G_pred", "G_gt"))
-    # inv(G_pred) @ G_gt, with the rigid inverse written out
-    rotation = pred[:3, :3].T @ truth[:3, :3]
-    translation = pred[:3, :3].T @ (truth[:3, 3] - pred[:3, 3])
-    euler = Rotation.from_matrix(rotation).as_euler("xzy", degrees=True)
-    geodesic = math.degrees(math.acos(np.clip((np.trace(rotation) - 1) / 2, -1, 1)))
-    return float(np.linalg.norm(translation)), float(np.abs(euler).sum()), geodesic

@@ -20,7 +20,7 @@ from .heads import FrustumHead, GridHead
 from .image_encoders import ImageEncoder
 from .losses import ClassifierLoss
 from .point_encoders import PointEncoder
-from .registration_module import RegistrationModule, Schedule
+from .registration_module import RegistrationModule, Schedule, Solved
 
 COMPONENTS = ("point_encoder", "image_encoder", "fusion", "decoder")
 # The checkpoint key of the solvers a model was validated with (see on_save_checkpoint).
@@ -148,15 +148,13 @@ class DeepI2P(RegistrationModule):
     def training_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> torch.Tensor:
         return self._step(batch, "train")[1]
 
-    def validation_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> None:
+    def validation_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> Solved | None:
         out, _ = self._step(batch, "val")
-        if self.should_solve("val", batch_idx):
-            self.record_solve("val", batch, out, batch_idx)
+        return self.record_solve("val", batch, out, batch_idx) if self.should_solve("val", batch_idx) else None
 
-    def test_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> None:
+    def test_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> Solved | None:
         out, _ = self._step(batch, "test")
-        if self.should_solve("test", batch_idx):
-            self.record_solve("test", batch, out, batch_idx)
+        return self.record_solve("test", batch, out, batch_idx) if self.should_solve("test", batch_idx) else None
 
     def predict_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> dict[str, torch.Tensor]:
         """``frustum_prob (B, N)`` of 'inside', ``grid_prob (B, N)`` of the best

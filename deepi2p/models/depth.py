@@ -21,7 +21,7 @@ from ..components import as_instance
 from ..solvers.base import SolverResult
 from ..solvers.clouds import CloudRegistration, FeatureRANSAC, GroundTruthICP
 from .image_encoders import IMAGENET_MEAN, IMAGENET_STD, build_resnet
-from .registration_module import STAGES, RegistrationModule, Schedule
+from .registration_module import STAGES, RegistrationModule, Schedule, Solved
 
 
 def _block(c_in: int, c_out: int) -> nn.Sequential:
@@ -292,7 +292,7 @@ class MonoDepthRegistration(RegistrationModule):
     def training_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> torch.Tensor:
         return self._step(batch, "train")[1]
 
-    def _evaluate(self, stage: str, batch: dict[str, torch.Tensor], batch_idx: int) -> None:
+    def _evaluate(self, stage: str, batch: dict[str, torch.Tensor], batch_idx: int) -> Solved | None:
         depth, _ = self._step(batch, stage)
         errors = depth_errors(depth.detach(), batch["depth"], self.eval_max_depth) if "depth" in batch else {}
         for name, values in errors.items():
@@ -301,14 +301,15 @@ class MonoDepthRegistration(RegistrationModule):
                 metric = self.depth_metrics[f"{stage}_{name}"]
                 metric.update(values)
                 self.log(f"{stage}/depth_{name}", metric, on_step=False, on_epoch=True, batch_size=len(values))
-        if self.should_solve(stage, batch_idx):
-            self.record_solve(stage, batch, depth.detach(), batch_idx)
+        if not self.should_solve(stage, batch_idx):
+            return None
+        return self.record_solve(stage, batch, depth.detach(), batch_idx)
 
-    def validation_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> None:
-        self._evaluate("val", batch, batch_idx)
+    def validation_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> Solved | None:
+        return self._evaluate("val", batch, batch_idx)
 
-    def test_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> None:
-        self._evaluate("test", batch, batch_idx)
+    def test_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> Solved | None:
+        return self._evaluate("test", batch, batch_idx)
 
     @torch.no_grad()
     def solve(self, batch: dict[str, torch.Tensor], out: torch.Tensor, batch_idx: int, labels=None):

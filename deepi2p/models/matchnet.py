@@ -34,7 +34,7 @@ from ..geometry import project_points_masked, transform_points
 from ..solvers.base import PoseSolver
 from ..solvers.clouds import iss_keypoints
 from ..solvers.grid_pnp import MatchPnPSolver
-from .registration_module import STAGES, RegistrationModule, Schedule
+from .registration_module import STAGES, RegistrationModule, Schedule, Solved
 
 Detector = Literal["gftt", "sift", "fast"]
 
@@ -553,7 +553,7 @@ class MatchNet2D3D(RegistrationModule):
         )
         return terms["loss"]
 
-    def _evaluate(self, stage: str, batch: dict[str, torch.Tensor], batch_idx: int) -> None:
+    def _evaluate(self, stage: str, batch: dict[str, torch.Tensor], batch_idx: int) -> Solved | None:
         solving = self.should_solve(stage, batch_idx)
         # a solved batch's ISS keypoints (the test pipeline's, timed there) serve the loss too
         out = self(batch) if solving else None
@@ -563,6 +563,7 @@ class MatchNet2D3D(RegistrationModule):
         anchors = int(round(float(terms["correspondences"]) * B))
         stats = {k: terms[k] for k in ("correspondences", "triplet_accuracy")}
         weights = {"correspondences": B, "triplet_accuracy": anchors}
+        solved = None
         if solving:
             matches, true = self.match_statistics(batch, out)
             device = batch["image"].device
@@ -571,14 +572,15 @@ class MatchNet2D3D(RegistrationModule):
                 match_precision=torch.tensor(true / max(matches, 1), device=device),
             )
             weights.update(matches=B, match_precision=matches)
-            self.record_solve(stage, batch, out, batch_idx)
+            solved = self.record_solve(stage, batch, out, batch_idx)
         self._log_stats(stage, stats, weights)
+        return solved
 
-    def validation_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> None:
-        self._evaluate("val", batch, batch_idx)
+    def validation_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> Solved | None:
+        return self._evaluate("val", batch, batch_idx)
 
-    def test_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> None:
-        self._evaluate("test", batch, batch_idx)
+    def test_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> Solved | None:
+        return self._evaluate("test", batch, batch_idx)
 
     # -- matching and pose
 

@@ -1,14 +1,15 @@
 """What DeepI2P and DirectRegression share: the optimiser and its schedule,
-the evaluation of the poses (registration metrics per method and the per-pair
-record, the one loop of the validation / test hooks and of ``deepi2p
-evaluate``), and, from :class:`~deepi2p.models.checkpoints.CheckpointHooks`,
-what their checkpoints hold."""
+the solver seat (every method's poses of a batch, :meth:`RegistrationModule.record_solve`,
+the one loop of the validation / test hooks and of ``deepi2p evaluate``), the
+registration metrics they log per method, and, from
+:class:`~deepi2p.models.checkpoints.CheckpointHooks`, what their checkpoints
+hold. The per-pair records are the callbacks'
+(:class:`~deepi2p.callbacks.RegistrationRecorder`)."""
 
 from __future__ import annotations
 
-import math
 import time
-from typing import Any
+from typing import Any, NamedTuple
 
 import torch
 from lightning.pytorch import LightningModule
@@ -16,7 +17,7 @@ from torch import nn
 from torchmetrics import MeanMetric
 
 from ..components import as_instance
-from ..geometry import RegistrationMetrics, invert, pose_yaw, registration_success
+from ..geometry import RegistrationMetrics
 from ..solvers import Labels, OracleLabels, SolverResult
 from .checkpoints import CheckpointHooks
 from .schedule import Schedule
@@ -24,97 +25,18 @@ from .schedule import Schedule
 STAGES = ("val", "test")
 
 
-def _pose_columns(prefix: str, pose: torch.Tensor) -> dict[str, float]:
-    """A ``(4, 4)`` pose as 16 row-major columns ``<prefix>_<row><col>``."""
-    return {f"{prefix}_{r}{c}": float(pose[r, c]) for r in range(4) for c in range(4)}
+class Solved(NamedTuple):
+    """One solved batch, what :meth:`RegistrationModule.record_solve` and the
+    validation / test steps that solve return (Lightning hands it to the
+    callbacks' ``on_{validation,test}_batch_end``): the ``batch``, the
+    ``labels`` the methods were given, and per method name its scored
+    :class:`~deepi2p.solvers.SolverResult` (a failed solve at the pose it is
+    scored at) and its ``seconds``."""
 
-
-class PairRecord:
-    """One stage's solves over a split, pair by pair, beside the metrics that
-    :class:`RegistrationModule` logs: each pair's identifiers, true heading,
-    signed heading error and the accuracy of the frustum labels the solvers
-    were given; each solver's total time; those labels' accuracy and
-    inside-class IoU over the split; the first batch for the figures; each
-    pair's predicted and true pose, ``G_pred_<row><col>`` and
-    ``G_gt_<row><col>`` (16 values each, the pose a failed solve is scored at),
-    from which its errors can be recomputed apart from the metrics. What
-    ``deepi2p evaluate`` writes. Per process: under DDP each rank holds its
-    own pairs (the logged metrics are synchronised)."""
-
-    def __init__(self) -> None:
-        self.reset()
-
-    def reset(self) -> None:
-        self.pairs: dict[str, list[dict]] = {}
-        self.seconds: dict[str, float] = {}
-        self.correct = self.total = self.intersection = self.union = 0
-        self.first: dict = {}
-
-    def update(
-        self,
-        batch: dict,
-        labels: Labels,
-        results: dict[str, SolverResult],
-        seconds: dict[str, float],
-        solvers: list = (),
-    ) -> None:
-        """Add one batch: the ``(labels, results, seconds)`` of a ``solve`` hook."""
-        G_gt = batch["G_gt"].detach().cpu().double()
-        pair_accuracy = torch.full((len(G_gt),), math.nan)
-        if "frustum" in labels:
-            frustum = labels["frustum"]
-            given = frustum > 0.5 if frustum.is_floating_point() else frustum.bool()
-            truth = batch["frustum_label"].bool()
-            pair_accuracy = (given == truth).float().mean(1).cpu()
-            self.correct += int((given == truth).sum())
-            self.total += given.numel()
-            self.intersection += int((given & truth).sum())
-            self.union += int((given | truth).sum())
-            if not self.first:
-                self.first = {"batch": batch, "frustum": given, "labels": labels, "solvers": list(solvers)}
-        true_yaw = pose_yaw(G_gt)
-        for name, result in results.items():
-            self.seconds[name] = self.seconds.get(name, 0.0) + seconds[name]
-            G_pred = result.pose.detach().cpu().double()
-            # signed heading error in (-pi, pi]: inv(G_pred) @ G_gt's yaw
-            yaw_error = pose_yaw(invert(G_pred) @ G_gt)
-            for i in range(len(G_gt)):
-                self.pairs.setdefault(name, []).append(
-                    {
-                        "solver": name,
-                        "sequence": batch["sequence"][i] if "sequence" in batch else "",
-                        "image_frame": int(batch["image_frame"][i]) if "image_frame" in batch else -1,
-                        "cloud_frame": int(batch["cloud_frame"][i]) if "cloud_frame" in batch else -1,
-                        "solver_success": bool(result.success[i]),
-                        "cost": float(result.cost[i]),
-                        "true_yaw_deg": math.degrees(float(true_yaw[i])),
-                        "yaw_error_deg": math.degrees(float(yaw_error[i])),
-                        "frustum_accuracy": float(pair_accuracy[i]),
-                        **_pose_columns("G_pred", G_pred[i]),
-                        **_pose_columns("G_gt", G_gt[i]),
-                    }
-                )
-
-    def rows(self, errors: dict[str, dict[str, torch.Tensor]]) -> list[dict]:
-        """One row per pair and solver: the pair's record with its ``rte``,
-        ``rre``, ``rre_geodesic`` and ``success`` from ``errors`` (the metrics'
-        per-pair errors, :attr:`RegistrationModule.registration_errors`, in the
-        order of the pairs); a pair whose solve failed is no success."""
-        rows = []
-        for name, pairs in self.pairs.items():
-            error = errors[name]
-            success = registration_success(error["rte"], error["rre"], solved=error["solved"])
-            for i, pair in enumerate(pairs):
-                rows.append(
-                    {
-                        **pair,
-                        "rte": float(error["rte"][i]),
-                        "rre": float(error["rre"][i]),
-                        "rre_geodesic": float(error["rre_geodesic"][i]),
-                        "success": bool(success[i]),
-                    }
-                )
-        return rows
+    batch: dict
+    labels: Labels
+    results: dict[str, SolverResult]
+    seconds: dict[str, float]
 
 
 class RegistrationModule(CheckpointHooks, LightningModule):
@@ -123,15 +45,13 @@ class RegistrationModule(CheckpointHooks, LightningModule):
     Adam with a step decay (:class:`Schedule`). One :class:`~deepi2p.geometry.RegistrationMetrics` per
     method (solver) per stage, logged at epoch end as ``<stage>/<method>/rte``,
     ``rre``, ``rre_geodesic`` and ``success``, and ``<stage>/success``, the best
-    method's success rate (what checkpoints monitor); the summaries and the
-    per-pair errors of the last epoch stay in :attr:`registration_results` and
-    :attr:`registration_errors` ``[stage][method]`` (dicts of floats and of
-    ``(n,)`` tensors), and its pairs in :attr:`records` ``[stage]``
-    (:class:`PairRecord`). Every solve goes through :meth:`record_solve`, with
-    the network's labels or, while :attr:`label_source` is set (``deepi2p
-    evaluate --oracle``), with that source's. Validation and test losses
-    are pair-weighted means over the whole split (:meth:`_log_losses`), the
-    same in one process as in many.
+    method's success rate (what checkpoints monitor). Every solve goes through
+    :meth:`record_solve`, with the network's labels or, while
+    :attr:`label_source` is set (``deepi2p evaluate --oracle``), with that
+    source's; the steps return its :class:`Solved`, from which callbacks
+    (:class:`~deepi2p.callbacks.RegistrationRecorder`) keep the pairs.
+    Validation and test losses are pair-weighted means over the whole split
+    (:meth:`_log_losses`), the same in one process as in many.
     """
 
     loss_names: tuple[str, ...] = ("loss",)
@@ -144,9 +64,6 @@ class RegistrationModule(CheckpointHooks, LightningModule):
         self.losses = nn.ModuleDict({f"{stage}_{name}": MeanMetric() for stage in STAGES for name in self.loss_names})
         self.schedule = as_instance(schedule, Schedule)
         self._track(methods)
-        self.registration_errors: dict[str, dict[str, dict[str, torch.Tensor]]] = {stage: {} for stage in STAGES}
-        self.registration_results: dict[str, dict[str, dict[str, float]]] = {stage: {} for stage in STAGES}
-        self.records = {stage: PairRecord() for stage in STAGES}
         # the labels the hooks give the solvers; None: the network's own
         self.label_source: OracleLabels | None = None
 
@@ -213,15 +130,15 @@ class RegistrationModule(CheckpointHooks, LightningModule):
             return False
         return (self.current_epoch + 1) % self.solve_every_n_epochs == 0
 
-    def record_solve(self, stage: str, batch: dict, out: Any, batch_idx: int) -> None:
+    def record_solve(self, stage: str, batch: dict, out: Any, batch_idx: int) -> Solved:
         """Solve one batch with :meth:`solve` (the subclass's; the network's
-        output ``out``, the labels of :attr:`label_source` if set) and add it
-        to the stage's metrics and :attr:`records`."""
+        output ``out``, the labels of :attr:`label_source` if set), add it to
+        the stage's metrics and return it (what the step returns)."""
         labels, results, seconds = self.solve(batch, out, batch_idx, labels=self.label_source)
         results = {name: result.scored() for name, result in results.items()}
         for name, result in results.items():
             self.registration[stage][name].update(result.pose, batch["G_gt"], result.success)
-        self.records[stage].update(batch, labels, results, seconds, getattr(self, "solvers", []))
+        return Solved(batch, labels, results, seconds)
 
     def _log_losses(self, stage: str, losses: dict[str, torch.Tensor], batch_size: int) -> None:
         """Log ``losses`` (keyed by :attr:`loss_names`) as ``<stage>/<name>``:
@@ -253,8 +170,6 @@ class RegistrationModule(CheckpointHooks, LightningModule):
             if metric.update_count == 0:
                 continue
             result = metric.compute()
-            self.registration_errors[stage][name] = metric.per_sample()
-            self.registration_results[stage][name] = {key: float(value) for key, value in result.items()}
             self.log_dict(
                 {
                     f"{stage}/{name}/rte": result["rte_mean"].float(),
@@ -269,17 +184,6 @@ class RegistrationModule(CheckpointHooks, LightningModule):
         if best is not None:
             # one key whatever the solvers are called: checkpoints monitor it
             self.log(f"{stage}/success", best.float())
-
-    def _start_epoch(self, stage: str) -> None:
-        self.records[stage].reset()
-        self.registration_results[stage] = {}
-        self.registration_errors[stage] = {}
-
-    def on_validation_epoch_start(self) -> None:
-        self._start_epoch("val")
-
-    def on_test_epoch_start(self) -> None:
-        self._start_epoch("test")
 
     def on_validation_epoch_end(self) -> None:
         self._log_registration("val")

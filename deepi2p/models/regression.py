@@ -11,7 +11,7 @@ from ..geometry import make_pose
 from ..solvers.base import SolverResult
 from .image_encoders import ImageEncoder
 from .point_encoders import PointEncoder
-from .registration_module import RegistrationModule, Schedule
+from .registration_module import RegistrationModule, Schedule, Solved
 
 COMPONENTS = ("point_encoder", "image_encoder")
 
@@ -79,14 +79,13 @@ class DirectRegression(RegistrationModule):
     def training_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> torch.Tensor:
         return self._step(batch, "train")[1]
 
-    def validation_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> None:
+    def validation_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> Solved | None:
         G, _ = self._step(batch, "val")
-        if self.should_solve("val", batch_idx):
-            self.record_solve("val", batch, G.detach(), batch_idx)
+        return self.record_solve("val", batch, G.detach(), batch_idx) if self.should_solve("val", batch_idx) else None
 
-    def test_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> None:
+    def test_step(self, batch: dict[str, torch.Tensor], batch_idx: int) -> Solved:
         G, _ = self._step(batch, "test")
-        self.record_solve("test", batch, G.detach(), batch_idx)
+        return self.record_solve("test", batch, G.detach(), batch_idx)
 
     @torch.no_grad()
     def solve(self, batch: dict[str, torch.Tensor], out: torch.Tensor, batch_idx: int, labels=None):

@@ -7,6 +7,7 @@ import torch
 from jsonargparse import ArgumentParser
 from lightning.pytorch import Trainer, seed_everything
 
+from deepi2p.callbacks import RegistrationRecorder
 from deepi2p.models import (
     AttentionFusion,
     Decoder,
@@ -137,6 +138,7 @@ def test_validation_logs_classification_and_solver_metrics():
     solver = OracleSolver(batch)
     model = tiny_model(solvers=[solver])
     model.forward = ground_truth_forward
+    recorder = RegistrationRecorder()
     trainer = Trainer(
         max_epochs=1,
         logger=False,
@@ -145,6 +147,7 @@ def test_validation_logs_classification_and_solver_metrics():
         enable_model_summary=False,
         num_sanity_val_steps=0,
         accelerator="cpu",
+        callbacks=[recorder],
     )
     metrics = trainer.validate(model, _loader(batch, 2), verbose=False)[0]
     for key in (
@@ -158,11 +161,13 @@ def test_validation_logs_classification_and_solver_metrics():
         assert key in metrics
     assert metrics["val/OracleSolver/rte"] == pytest.approx(0.0, abs=1e-4)
     assert metrics["val/OracleSolver/success"] == 1.0
-    assert model.registration_errors["val"]["OracleSolver"]["rte"].shape == (4,)
+    # the pairs of the solved batches reach a recorder, anew each validation
+    assert recorder.records["val"].errors["OracleSolver"]["rte"].shape == (4,)
     model = tiny_model(solvers=[solver], max_solve_batches=1)
     model.forward = ground_truth_forward
     trainer.validate(model, _loader(batch, 2), verbose=False)
-    assert model.registration_errors["val"]["OracleSolver"]["rte"].shape == (2,)
+    assert recorder.records["val"].errors["OracleSolver"]["rte"].shape == (2,)
+    assert len(recorder.records["val"].rows()) == 2
 
 
 def test_oracle_label_sources_reach_the_solvers():

@@ -7,6 +7,7 @@ import pytest
 import torch
 from lightning.pytorch import Trainer, seed_everything
 
+from deepi2p.callbacks import RegistrationRecorder
 from deepi2p.geometry import make_pose, registration_errors
 from deepi2p.models import Descriptors, Keypoints, MatchNet2D3D, Triplets, mutual_matches
 from deepi2p.solvers import pnp_ransac
@@ -174,11 +175,14 @@ def test_solve_gives_finite_poses_and_a_checkpoint_gives_the_same_descriptors(ti
         descriptors=Descriptors(dim=32, image_channels=(16, 32), point_channels=(32, 64)),
         keypoints=Keypoints(max_2d=128),
     )
-    trainer = Trainer(max_epochs=1, limit_train_batches=2, limit_val_batches=1, **QUIET)
+    recorder = RegistrationRecorder()
+    trainer = Trainer(max_epochs=1, limit_train_batches=2, limit_val_batches=1, callbacks=[recorder], **QUIET)
     trainer.fit(model, datamodule=data)
     logged = trainer.callback_metrics
     for key in ("val/loss", "val/2D3D-MatchNet/rte", "val/match_precision", "val/matches"):
         assert key in logged and torch.isfinite(logged[key]), key
+    # the validation step returns its solve: the recorder holds the batch's pairs
+    assert [row["solver"] for row in recorder.records["val"].rows()] == ["2D3D-MatchNet"] * 2
 
     batch = first_batch(data, "val")
     model.eval()

@@ -5,6 +5,7 @@ from __future__ import annotations
 import torch
 from lightning.pytorch import Trainer, seed_everything
 
+from deepi2p.callbacks import RegistrationRecorder
 from deepi2p.models import DirectRegression, ResNetEncoder, SONetEncoder
 from tests.models.helpers import _loader, make_batch
 
@@ -35,9 +36,10 @@ def test_direct_regression_learns_a_fixed_batch(tmp_path):
         enable_progress_bar=False,
         enable_model_summary=False,
         accelerator="cpu",
+        callbacks=[recorder := RegistrationRecorder()],
     )
     metrics = trainer.validate(model, _loader(batch), verbose=False)[0]
     assert {"val/regression/rte", "val/regression/rre", "val/regression/rre_geodesic", "val/regression/success"} <= set(
         metrics
     )
-    assert model.registration_errors["val"]["regression"]["rte"].shape == (4,)
+    assert recorder.records["val"].errors["regression"]["rte"].shape == (4,)

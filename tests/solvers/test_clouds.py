@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 
+from deepi2p.callbacks import PairRecord
 from deepi2p.datasets import KittiOdometry, Preprocessing
 from deepi2p.geometry import frustum_labels
 from deepi2p.models import DepthNet, MonoDepthRegistration
@@ -104,15 +105,16 @@ def test_an_unsolved_gt_icp_pair_enters_the_row_and_the_summary_at_the_identity(
     depth = torch.full((2, 1, *SMALL.image_size), 60.0)
     depth[1] = 0.0  # nothing back-projected: a failure before ICP runs
     far = batch | {"points": batch["points"] * 0.1}  # the lidar cloud within 8 m, its view 50 m from the depth
-    model.record_solve("test", far, depth, 0)
-    model._log_registration("test")
-    rows = model.records["test"].rows(model.registration_errors["test"])
+    record = PairRecord()
+    record.update(model.record_solve("test", far, depth, 0))
+    record.compute()
+    rows = record.rows()
     truth_offset = [float(np.linalg.norm(G[:3, 3])) for G in batch["G_gt"].double().numpy()]
     assert [r["solver_success"] for r in rows] == [False, False] and not any(r["success"] for r in rows)
     # scored at the identity: the true pose's own offset, never 0 m
     assert [r["rte"] for r in rows] == pytest.approx(truth_offset) and min(truth_offset) > 0.5
     assert all(r[f"G_pred_{i}{j}"] == float(i == j) for r in rows for i in range(4) for j in range(4))
-    summary = model.registration_results["test"]["GT-ICP"]
+    summary = record.results["GT-ICP"]
     assert summary["rte_mean"] == pytest.approx(sum(truth_offset) / 2) and summary["success_rate"] == 0.0
     assert summary["failure_rate"] == 1.0
 
