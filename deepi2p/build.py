@@ -33,8 +33,8 @@ from lightning.pytorch import LightningDataModule, LightningModule
 
 from . import upgrade
 from .atomic import write_atomic
-from .errors import DatasetError, UserError, WeightsUnavailableError, error_message, find_cause
-from .parsing import flag_value, one_line, rejected_value
+from .errors import UserError, user_error
+from .parsing import flag_value, one_line
 
 # the parts of a `deepi2p fit` config that build a model and its data
 BUILT_KEYS = ("model", "data")
@@ -250,15 +250,6 @@ def config_source(ckpt_path: str | None, root: str | None = None) -> tuple[str, 
     if saved is not None:
         return str(saved), f"the run's config {saved}"
     return yaml.safe_dump(checkpoint_config(read_checkpoint(ckpt_path), root)), f"the settings of {ckpt_path}"
-
-
-def user_error(error: BaseException) -> str | None:
-    """One line for an error the user's input caused: a data or set-up
-    problem named with its file (also when jsonargparse or a DataLoader worker
-    wrapped it), or a value a component rejected (:func:`rejected_value`);
-    None for anything else (a bug, whose traceback is shown)."""
-    cause = find_cause(error, (DatasetError, FileNotFoundError, FileExistsError, WeightsUnavailableError, UserError))
-    return error_message(cause) if cause is not None else rejected_value(error)
 
 
 def instantiate(parser: ArgumentParser, cfg, ckpt_path: str | None = None, pretrained: bool | None = None):

@@ -11,6 +11,15 @@ class UserError(Exception):
     """Bad input from the user: printed as one line, exit status 2."""
 
 
+class SettingError(UserError, ValueError):
+    """A value a component's constructor rejects, named in ``message``; with
+    the component ``owner``'s class before it (``Preprocessing: num_points
+    must be positive, not 0``)."""
+
+    def __init__(self, message: str, owner: object = None) -> None:
+        super().__init__(message if owner is None else f"{type(owner).__name__}: {message}")
+
+
 class WeightsUnavailableError(RuntimeError):
     """ImageNet weights that are neither in the torch hub cache nor downloadable
     (an offline machine); the message says where to put the file."""
@@ -49,3 +58,12 @@ def find_cause(error: BaseException, kinds: tuple[type[BaseException], ...]) -> 
         seen.add(id(error))
         error = error.__cause__ or error.__context__
     return None
+
+
+def user_error(error: BaseException) -> str | None:
+    """One line for an error the user's input caused: a data or set-up
+    problem named with its file, or a value a component rejected (a
+    :class:`SettingError`), also when jsonargparse or a DataLoader worker
+    wrapped it; None for anything else (a bug, whose traceback is shown)."""
+    cause = find_cause(error, (DatasetError, FileNotFoundError, FileExistsError, WeightsUnavailableError, UserError))
+    return error_message(cause) if cause is not None else None

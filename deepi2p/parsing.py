@@ -3,7 +3,7 @@
 jsonargparse answers ``--model.init_args.fusion NoFusoin`` (or ``class_path:
 NoFusoin`` in YAML) with every type it tried; :func:`unknown_class` turns that
 report into ``model.init_args.fusion: no component 'NoFusoin'; choose one of
-AttentionFusion, NoFusion``; :func:`rejected_value` finds the one line of a
+AttentionFusion, NoFusion``; :class:`~deepi2p.errors.SettingError` names a
 value a component's constructor rejected. The parsers of every subcommand use
 :class:`OneLineErrors`, :func:`deepi2p.build.build` the same messages.
 """
@@ -16,7 +16,6 @@ import re
 import sys
 import typing
 from collections.abc import Sequence
-from pathlib import Path
 from typing import NoReturn
 
 from jsonargparse import ArgumentParser
@@ -141,30 +140,6 @@ def flag_value(argv: Sequence[str], name: str) -> str | None:
         elif arg.startswith(name + "="):
             value = arg.split("=", 1)[1]
     return value
-
-
-def rejected_value(error: BaseException) -> str | None:
-    """The one line of a value a component's constructor rejected (a
-    ValueError or TypeError raised in this package, named with the class that
-    raised it), found in the chain of the error jsonargparse raised while
-    building it ("Does not validate against any of the Union subtypes" and the
-    whole config namespace); None for any other error, an error raised
-    outside jsonargparse's building included (training's own errors keep
-    their traceback)."""
-    package = str(Path(__file__).resolve().parent)
-    seen, found, built = set(), None, False
-    while error is not None and id(error) not in seen:
-        seen.add(id(error))
-        tb = error.__traceback__
-        while tb is not None and tb.tb_next is not None:
-            tb = tb.tb_next
-        where = tb.tb_frame.f_code.co_filename if tb is not None else ""
-        built |= "jsonargparse" in Path(where).parts
-        if isinstance(error, (ValueError, TypeError)) and where.startswith(package):
-            owner = tb.tb_frame.f_locals.get("self")
-            found = f"{type(owner).__name__}: {error}" if owner is not None else str(error)
-        error = error.__cause__ or error.__context__
-    return found if built else None
 
 
 def bad_value(message: str) -> str | None:

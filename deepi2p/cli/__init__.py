@@ -61,7 +61,7 @@ def main(argv: list[str] | None = None) -> int:
         module = importlib.import_module(SUBCOMMANDS[name][0])
         return int(module.main(rest) or 0)
     if name in LIGHTNING_SUBCOMMANDS:
-        from ..build import user_error
+        from ..errors import user_error
         from .lightning_cli import run_lightning_cli
 
         try:

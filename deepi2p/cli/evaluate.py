@@ -24,9 +24,9 @@ from ..build import (
     model_data_parser,
     read_checkpoint,
     shipped_weights,
-    user_error,
     with_model_and_data_configs,
 )
+from ..errors import user_error
 from ..evaluate import evaluate, format_table, place_record, trained_places_warning, write_outputs
 from ..parsing import Parser, flag_value
 from ..solvers import OracleLabels

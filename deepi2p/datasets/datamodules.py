@@ -22,7 +22,7 @@ from lightning.pytorch.overrides.distributed import UnrepeatedDistributedSampler
 from torch.utils.data import DataLoader, Dataset
 
 from ..components import as_instance
-from ..errors import DatasetError
+from ..errors import DatasetError, SettingError
 from .kitti import KittiOdometry, overlapping_sequences, sequence_names, split_sequence
 from .kitti_raw import KittiRaw
 from .oxford import Oxford, read_traversal_list
@@ -248,7 +248,7 @@ class KittiDataModule(_PairDataModule):
         }
         for name in dataset:
             if name in _SET_BY_THE_MODULE or name not in _DATASET_DEFAULTS:
-                raise TypeError(
+                raise SettingError(
                     f"{type(self).__name__}: unknown setting {name!r} (KittiOdometry's settings: "
                     f"{', '.join(_DATASET_DEFAULTS)})"
                 )
@@ -348,9 +348,9 @@ class SyntheticDataModule(KittiDataModule):
         from ..synth.render import LAYOUTS
 
         if layout not in LAYOUTS:
-            raise ValueError(f"layout must be one of {', '.join(LAYOUTS)}, not {layout!r}")
+            raise SettingError(f"layout must be one of {', '.join(LAYOUTS)}, not {layout!r}", self)
         if num_sequences < 1:
-            raise ValueError(f"num_sequences must be at least 1, not {num_sequences}")
+            raise SettingError(f"num_sequences must be at least 1, not {num_sequences}", self)
         names = [f"{i:02d}" for i in range(num_sequences)]
         if num_sequences >= 3:
             train, val, test = names[:-2], names[-2:-1], names[-1:]

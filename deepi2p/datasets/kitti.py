@@ -15,7 +15,7 @@ from typing import Literal
 import numpy as np
 
 from ..components import as_instance
-from ..errors import DatasetError
+from ..errors import DatasetError, SettingError
 from .files import read_depth, read_image, save_atomic
 from .kitti_io import (
     camera_from_calib,
@@ -37,7 +37,7 @@ def sequence_names(sequences: list[str | int]) -> list[str]:
     names = []
     for s in sequences:
         if isinstance(s, bool) or not isinstance(s, (str, int)):
-            raise ValueError(f"a sequence is a folder name such as '00', not {s!r}")
+            raise SettingError(f"a sequence is a folder name such as '00', not {s!r}")
         names.append(f"{s:02d}" if isinstance(s, int) else s)
     return names
 
@@ -50,7 +50,7 @@ def split_sequence(name: str) -> tuple[str, tuple[int, int] | None]:
         return name, None
     first, dash, last = span.partition("-")
     if not (folder and dash and first.isdigit() and last.isdigit() and int(first) <= int(last)):
-        raise ValueError(
+        raise SettingError(
             f"sequence {name!r}: expected a folder name, or NAME:FIRST-LAST for frames FIRST..LAST, e.g. '00:0-3'"
         )
     return folder, (int(first), int(last))
@@ -176,9 +176,9 @@ class KittiOdometry(PairDataset):
         context_offsets: list[int] = [],
     ) -> None:
         if draws < 1:
-            raise ValueError(f"draws must be >= 1, not {draws}")
+            raise SettingError(f"draws must be >= 1, not {draws}", self)
         if pairing not in ("nearby", "same_frame"):
-            raise ValueError(f"pairing must be 'nearby' or 'same_frame', not {pairing!r}")
+            raise SettingError(f"pairing must be 'nearby' or 'same_frame', not {pairing!r}", self)
         augmentation = as_instance(augmentation, Augmentation).for_pairing(pairing)
         super().__init__(split, as_instance(preprocessing, Preprocessing), augmentation, seed, on_error)
         self.root = Path(root)
@@ -191,17 +191,17 @@ class KittiOdometry(PairDataset):
         self.depth = depth
         self.context_offsets = [int(o) for o in context_offsets]
         if 0 in self.context_offsets:
-            raise ValueError("context_offsets name other frames: 0 is the image itself")
+            raise SettingError("context_offsets name other frames: 0 is the image itself", self)
         if not self.root.is_dir():
             raise DatasetError(
                 f"{self.root}: KITTI root folder not found (the folder holding sequences/XX/; "
                 "set data.init_args.root, or generate a world in this layout with `deepi2p synth`)"
             )
         if not sequences:
-            raise ValueError("no sequences given")
+            raise SettingError("no sequences given", self)
         for camera in self.cameras:
             if camera not in (2, 3):
-                raise ValueError(f"cameras must be 2 and / or 3 (the colour cameras), not {camera}")
+                raise SettingError(f"cameras must be 2 and / or 3 (the colour cameras), not {camera}", self)
         self.sequences = [self._open_sequence(name) for name in sequence_names(sequences)]
         self.items = [
             (s, camera, position)

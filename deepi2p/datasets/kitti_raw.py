@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from ..errors import DatasetError
+from ..errors import DatasetError, SettingError
 from .kitti import KittiOdometry, _Camera, _Sequence, split_sequence
 from .kitti_io import camera_from_projection, check_scan_size
 
@@ -160,7 +160,7 @@ class KittiRaw(KittiOdometry):
 
     def _open_sequence(self, spec: str) -> _Sequence:
         if self.depth:
-            raise ValueError("depth: KITTI raw drives have no depth maps in their layout")
+            raise SettingError("depth: KITTI raw drives have no depth maps in their layout", self)
         name, frame_range = split_sequence(spec)
         match = DRIVE_NAME.fullmatch(name)
         if match is None:

@@ -13,6 +13,8 @@ import kornia.augmentation as K
 import torch
 from torch import nn
 
+from ..errors import SettingError
+
 
 class PhotometricAugmentation:
     """Exposure, white balance, vignetting, blur, sensor noise, JPEG and cut-out.
@@ -42,7 +44,7 @@ class PhotometricAugmentation:
         cutout: float = 0.5,
     ) -> None:
         if exposure < 1.0:
-            raise ValueError(f"exposure must be >= 1 (1 disables it), not {exposure}")
+            raise SettingError(f"exposure must be >= 1 (1 disables it), not {exposure}", self)
         for name, p in (
             ("white_balance", white_balance),
             ("vignetting", vignetting),
@@ -51,9 +53,9 @@ class PhotometricAugmentation:
             ("cutout", cutout),
         ):
             if not 0.0 <= p <= 1.0:
-                raise ValueError(f"{name} is a probability in [0, 1], not {p}")
+                raise SettingError(f"{name} is a probability in [0, 1], not {p}", self)
         if noise < 0:
-            raise ValueError(f"noise must be >= 0, not {noise}")
+            raise SettingError(f"noise must be >= 0, not {noise}", self)
         self.settings = dict(
             exposure=exposure,
             white_balance=white_balance,

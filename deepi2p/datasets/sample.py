@@ -48,7 +48,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from ..errors import DatasetError
+from ..errors import DatasetError, SettingError
 from ..geometry import (
     crop_intrinsics,
     flip_intrinsics,
@@ -151,12 +151,13 @@ class PairDataset(Dataset):
         self, split: Split, preprocessing: Preprocessing, augmentation: Augmentation, seed: int, on_error: OnError
     ) -> None:
         if split not in ("train", "val", "test"):
-            raise ValueError(f"split must be 'train', 'val' or 'test', not {split!r}")
+            raise SettingError(f"split must be 'train', 'val' or 'test', not {split!r}", self)
         if on_error not in ("raise", "skip"):
-            raise ValueError(f"on_error must be 'raise' or 'skip', not {on_error!r}")
+            raise SettingError(f"on_error must be 'raise' or 'skip', not {on_error!r}", self)
         if augmentation.translation_range is None:
-            raise ValueError(
-                "augmentation.translation_range is None: the dataset sets it by pairing (Augmentation.for_pairing)"
+            raise SettingError(
+                "augmentation.translation_range is None: the dataset sets it by pairing (Augmentation.for_pairing)",
+                self,
             )
         self.split = split
         self.train = split == "train"

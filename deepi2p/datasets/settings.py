@@ -12,6 +12,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, fields, replace
 
+from ..errors import SettingError
+
 
 @dataclass(frozen=True)
 class Preprocessing:
@@ -52,23 +54,27 @@ class Preprocessing:
     def __post_init__(self) -> None:
         object.__setattr__(self, "image_size", tuple(int(v) for v in self.image_size))
         if len(self.image_size) != 2 or self.image_size[0] % 32 or self.image_size[1] % 32 or min(self.image_size) < 32:
-            raise ValueError(f"image_size {self.image_size} must be two multiples of 32 (the grid cell)")
+            raise SettingError(f"image_size {self.image_size} must be two multiples of 32 (the grid cell)", self)
         if self.num_points < 1:
-            raise ValueError(f"num_points must be positive, not {self.num_points}")
+            raise SettingError(f"num_points must be positive, not {self.num_points}", self)
         if min(self.num_nodes1, self.num_nodes2) < 0 or max(self.num_nodes1, self.num_nodes2) > self.num_points:
-            raise ValueError(
+            raise SettingError(
                 f"num_points {self.num_points} / num_nodes1 {self.num_nodes1} / num_nodes2 {self.num_nodes2}: "
-                f"{max(self.num_nodes1, self.num_nodes2)} nodes requested from {self.num_points} points"
+                f"{max(self.num_nodes1, self.num_nodes2)} nodes requested from {self.num_points} points",
+                self,
             )
         if min(self.crop_top, self.crop_bottom) < 0 or not self.image_scale > 0:
-            raise ValueError(
+            raise SettingError(
                 "crops must be >= 0 rows and image_scale > 0, "
-                f"not {self.crop_top} / {self.crop_bottom} / {self.image_scale}"
+                f"not {self.crop_top} / {self.crop_bottom} / {self.image_scale}",
+                self,
             )
         if not self.image_cache_mb >= 0:
-            raise ValueError(f"image_cache_mb must be >= 0, not {self.image_cache_mb}")
+            raise SettingError(f"image_cache_mb must be >= 0, not {self.image_cache_mb}", self)
         if not self.max_range > 0 or self.voxel_size < 0:
-            raise ValueError(f"max_range must be > 0 m and voxel_size >= 0 m, not {self.max_range} / {self.voxel_size}")
+            raise SettingError(
+                f"max_range must be > 0 m and voxel_size >= 0 m, not {self.max_range} / {self.voxel_size}", self
+            )
 
 
 @dataclass(frozen=True)
@@ -105,9 +111,9 @@ class Augmentation:
             object.__setattr__(self, "translation_range", _floats("translation_range", self.translation_range, 3))
         object.__setattr__(self, "color_jitter", _floats("color_jitter", self.color_jitter, 4))
         if self.point_jitter < 0:
-            raise ValueError(f"point_jitter must be >= 0 m, not {self.point_jitter}")
+            raise SettingError(f"point_jitter must be >= 0 m, not {self.point_jitter}", self)
         if not 0 <= self.mirror <= 1:
-            raise ValueError(f"mirror is a probability in [0, 1], not {self.mirror}")
+            raise SettingError(f"mirror is a probability in [0, 1], not {self.mirror}", self)
 
     def for_pairing(self, pairing: str) -> Augmentation:
         """This augmentation with ``translation_range`` set for ``pairing``
@@ -120,7 +126,7 @@ class Augmentation:
 def _floats(name: str, values, length: int) -> tuple[float, ...]:
     values = tuple(float(v) for v in values)
     if len(values) != length or any(v < 0 or not math.isfinite(v) for v in values):
-        raise ValueError(f"{name} must be {length} half-ranges >= 0, not {values}")
+        raise SettingError(f"{name} must be {length} half-ranges >= 0, not {values}")
     return values
 
 

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..errors import DatasetError
+from ..errors import DatasetError, SettingError
 from ..geometry import rotation_about_y
 from .files import read_image
 from .kitti_io import read_velodyne
@@ -62,17 +62,18 @@ class VirtualScan:
             or not np.isfinite(beams).all()
             or self.columns < 1
         ):
-            raise ValueError(
+            raise SettingError(
                 f"a virtual scan needs two or more distinct finite beam elevations and columns >= 1, "
                 f"not {len(beams)} beams ({beams.min(initial=np.inf):g}..{beams.max(initial=-np.inf):g} deg) "
-                f"and {self.columns} columns"
+                f"and {self.columns} columns",
+                self,
             )
 
     @classmethod
     def uniform(cls, beams: int, top: float, bottom: float, columns: int = 1024) -> VirtualScan:
         """``beams`` evenly from ``top`` to ``bottom`` degrees."""
         if beams < 2 or not top > bottom:
-            raise ValueError(
+            raise SettingError(
                 f"a virtual scan needs beams >= 2 and top > bottom, not {beams} beams from {top:g} to {bottom:g} deg"
             )
         return cls(tuple(float(e) for e in np.linspace(top, bottom, beams)), columns)
@@ -245,11 +246,12 @@ class SinglePair(PairDataset):
     ) -> None:
         super().__init__("test", preprocessing, NO_AUGMENTATION, 0, "raise")
         if cloud_axes not in ("lidar", "camera"):
-            raise ValueError(f"cloud_axes must be 'lidar' or 'camera', not {cloud_axes!r}")
+            raise SettingError(f"cloud_axes must be 'lidar' or 'camera', not {cloud_axes!r}", self)
         near = np.zeros(3) if near is None else np.asarray(near, dtype=np.float64)
         if near.shape != (3,) or not np.isfinite(near).all() or not np.isfinite(heading):
-            raise ValueError(
-                f"near must be 3 finite numbers (x y z, metres) and heading a finite angle, not {near} / {heading}"
+            raise SettingError(
+                f"near must be 3 finite numbers (x y z, metres) and heading a finite angle, not {near} / {heading}",
+                self,
             )
         self.image_path = Path(image_path)
         self.points_path = Path(points_path)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from ..errors import SettingError
 from .image_encoders import ImageFeatures
 from .layers import shared_mlp
 from .point_encoders import PointFeatures
@@ -52,7 +53,7 @@ class AttentionFusion(Fusion):
         super().__init__()
         H, W = image_size
         if H % 32 or W % 32:
-            raise ValueError(f"image size {H}x{W} is not a multiple of 32")
+            raise SettingError(f"image size {H}x{W} is not a multiple of 32", self)
         self.image_size = (H, W)
         self.node_channels = tuple(node_channels)
         self.global_channels = global_channels
@@ -66,7 +67,7 @@ class AttentionFusion(Fusion):
         expected = (self.node_channels, self.global_channels, self.image_size)
         actual = (tuple(point_channels[:2]), image_channels[2], tuple(image_size))
         if expected != actual:
-            raise ValueError(
+            raise SettingError(
                 f"AttentionFusion has (node_channels, global_channels, image_size) = {expected}, "
                 f"the encoders and the model give {actual}: set them to agree"
             )

@@ -5,6 +5,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from ..errors import SettingError
 from ..geometry import GRID_CELL
 from .layers import shared_mlp
 
@@ -24,7 +25,7 @@ class PairContext(nn.Module):
     def __init__(self, in_channels: int, width: int) -> None:
         super().__init__()
         if width < 1:
-            raise ValueError(f"the pair context's width must be positive, got {width}")
+            raise SettingError(f"the pair context's width must be positive, got {width}", self)
         self.out_channels = width
         self.embed = shared_mlp([in_channels, width])
         self.mix = shared_mlp([3 * width, width, width])
@@ -85,7 +86,7 @@ class GridHead(nn.Module):
         super().__init__()
         H, W = image_size
         if H % GRID_CELL or W % GRID_CELL:
-            raise ValueError(f"image size {H}x{W} is not a multiple of the grid cell {GRID_CELL}")
+            raise SettingError(f"image size {H}x{W} is not a multiple of the grid cell {GRID_CELL}", self)
         self.num_cells = (H // GRID_CELL) * (W // GRID_CELL)
         self.context, channels = _context(in_channels, context)
         self.classify = nn.Conv1d(channels, self.num_cells, 1)

@@ -17,7 +17,7 @@ import torch
 import torchvision
 from torch import nn
 
-from ..errors import WeightsUnavailableError
+from ..errors import SettingError, WeightsUnavailableError
 
 # torchvision's ImageNet statistics: the normalisation belongs to the encoder
 # (docs/conventions.md), since the loader hands over images in [0, 1].
@@ -80,7 +80,7 @@ def imagenet_state_dict(arch: str, timeout: float = 10.0) -> dict[str, torch.Ten
     machine fails at once with a message instead of hanging."""
     weights = _ARCHS[arch][1]
     if weights is None:
-        raise ValueError(f"torchvision has no ImageNet weights for {arch}: use pretrained=False")
+        raise SettingError(f"torchvision has no ImageNet weights for {arch}: use pretrained=False")
     cached = Path(torch.hub.get_dir()) / "checkpoints" / Path(urlparse(weights.url).path).name
     if cached.is_file():
         return torch.load(cached, map_location="cpu", weights_only=True)
@@ -106,7 +106,7 @@ def build_resnet(
     when ``pretrained`` (:func:`imagenet_state_dict`), else random; random
     too while a checkpoint rebuilds its model (:func:`without_pretrained_weights`)."""
     if arch not in _ARCHS:
-        raise ValueError(f"arch must be one of {sorted(_ARCHS)}, got {arch!r}")
+        raise SettingError(f"arch must be one of {sorted(_ARCHS)}, got {arch!r}")
     resnet = _ARCHS[arch][0](weights=None)
     rebuilding = _REBUILDING.get()
     if weights_path is not None and not rebuilding:
@@ -306,7 +306,7 @@ class EfficientNetLiteEncoder(ImageEncoder):
         super().__init__()
         self.net = EfficientNetLite0()
         if not 0 <= frozen_blocks <= len(self.net._blocks):
-            raise ValueError(f"frozen_blocks must be in [0, {len(self.net._blocks)}], got {frozen_blocks}")
+            raise SettingError(f"frozen_blocks must be in [0, {len(self.net._blocks)}], got {frozen_blocks}", self)
         if pretrained and not _REBUILDING.get():
             state = torch.load(efficientnet_lite0_weights_path(), map_location="cpu", weights_only=True)
             self.net.load_state_dict(state)

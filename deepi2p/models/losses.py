@@ -9,6 +9,8 @@ import torch
 import torch.nn.functional as F
 from kornia.losses import focal_loss
 
+from ..errors import SettingError
+
 # The reference code multiplies its focal loss by 50 ("coarse_loss_alpha"): with
 # alpha = 0.5 and gamma = 2 a point at p = 0.5 costs 0.5 * 0.25 * log 2 = 0.087,
 # so x50 matches the grid cross-entropy at the start (log 80 = 4.4 for 160 x 512)
@@ -61,7 +63,7 @@ class ClassifierLoss:
 
     def __post_init__(self) -> None:
         if self.frustum not in ("focal", "ce"):
-            raise ValueError(f"loss.frustum must be 'focal' or 'ce', got {self.frustum!r}")
+            raise SettingError(f"loss.frustum must be 'focal' or 'ce', got {self.frustum!r}", self)
 
     @property
     def frustum_scale(self) -> float:

@@ -7,6 +7,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+from ..errors import SettingError
 from .layers import shared_mlp
 from .point_ops import farthest_point_sampling, gather_features, gather_points, knn
 
@@ -76,7 +77,9 @@ class SONetEncoder(PointEncoder):
         super().__init__()
         c1, c2, c3 = channels
         if num_nodes[1] > num_nodes[0]:
-            raise ValueError(f"M2 ({num_nodes[1]}) must not exceed M1 ({num_nodes[0]}): nodes2 are sampled from nodes1")
+            raise SettingError(
+                f"M2 ({num_nodes[1]}) must not exceed M1 ({num_nodes[0]}): nodes2 are sampled from nodes1", self
+            )
         self.num_nodes = tuple(num_nodes)
         self.k = k
         self.out_channels = (c1, c2, c3)

@@ -20,6 +20,7 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
+from ..errors import SettingError
 from ..geometry import frustum_labels
 
 
@@ -158,7 +159,7 @@ class GroundTruthICP(CloudRegistration):
         min_fitness: float = 0.45,
     ) -> None:
         if not 0.0 <= min_fitness <= 1.0:
-            raise ValueError(f"min_fitness is a share of points in [0, 1], got {min_fitness}")
+            raise SettingError(f"min_fitness is a share of points in [0, 1], got {min_fitness}", self)
         self.max_distances = tuple(max_distances)
         self.iterations = iterations
         self.visible_only = visible_only

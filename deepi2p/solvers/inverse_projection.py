@@ -34,6 +34,7 @@ from dataclasses import dataclass, replace
 import torch
 
 from ..components import as_instance
+from ..errors import SettingError
 from ..geometry import GRID_CELL, Z_MIN
 from .base import PoseSolver, SolverResult
 from .core import (
@@ -93,12 +94,13 @@ class SolverSchedule:
 
     def __post_init__(self) -> None:
         if self.boundary_iterations < 1 or self.boundary_top < 1:
-            raise ValueError(
+            raise SettingError(
                 "boundary_iterations and boundary_top must be >= 1, "
-                f"got {self.boundary_iterations}, {self.boundary_top}"
+                f"got {self.boundary_iterations}, {self.boundary_top}",
+                self,
             )
         if self.boundary_weight < 0:
-            raise ValueError(f"boundary_weight must be >= 0, got {self.boundary_weight}")
+            raise SettingError(f"boundary_weight must be >= 0, got {self.boundary_weight}", self)
 
 
 @dataclass(frozen=True)
@@ -230,19 +232,21 @@ class InverseProjectionSolver(PoseSolver):
         frustum_cost: FrustumCost = FrustumCost(),
     ) -> None:
         if dof not in FREE:
-            raise ValueError(f"dof must be one of {sorted(FREE)}, got {dof!r}")
+            raise SettingError(f"dof must be one of {sorted(FREE)}, got {dof!r}", self)
         if num_inits < 1:
-            raise ValueError(f"num_inits must be >= 1, got {num_inits}")
+            raise SettingError(f"num_inits must be >= 1, got {num_inits}", self)
         if outside_residual not in ("sum", "min"):
-            raise ValueError(f"outside_residual must be 'sum' or 'min', got {outside_residual!r}")
+            raise SettingError(f"outside_residual must be 'sum' or 'min', got {outside_residual!r}", self)
         if coarse_outside_residual not in (None, "sum", "min"):
-            raise ValueError(f"coarse_outside_residual must be None, 'sum' or 'min', got {coarse_outside_residual!r}")
+            raise SettingError(
+                f"coarse_outside_residual must be None, 'sum' or 'min', got {coarse_outside_residual!r}", self
+            )
         if boundary_margin < 0:
-            raise ValueError(f"boundary_margin must be >= 0, got {boundary_margin}")
+            raise SettingError(f"boundary_margin must be >= 0, got {boundary_margin}", self)
         if selection not in ("cost", "consensus"):
-            raise ValueError(f"selection must be 'cost' or 'consensus', got {selection!r}")
+            raise SettingError(f"selection must be 'cost' or 'consensus', got {selection!r}", self)
         if boundary_margin > 0 and selection != "consensus":
-            raise ValueError("boundary_margin picks its pose by consensus: set selection='consensus'")
+            raise SettingError("boundary_margin picks its pose by consensus: set selection='consensus'", self)
         self.dof = dof
         self.num_inits = num_inits
         self.translation_range = tuple(float(r) for r in translation_range)

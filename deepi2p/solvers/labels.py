@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import torch
 
+from ..errors import SettingError
 from .noise import corrupt_labels, grid_from_frustum
 
 
@@ -30,9 +31,9 @@ class OracleLabels:
 
     def __init__(self, flip_rate: float = 0.0, boundary_distance: float = 0.0) -> None:
         if not 0.0 <= flip_rate <= 1.0:
-            raise ValueError(f"flip_rate must be in [0, 1], got {flip_rate}")
+            raise SettingError(f"flip_rate must be in [0, 1], got {flip_rate}", self)
         if boundary_distance < 0:
-            raise ValueError(f"boundary_distance must be >= 0 m, got {boundary_distance}")
+            raise SettingError(f"boundary_distance must be >= 0 m, got {boundary_distance}", self)
         self.flip_rate = flip_rate
         self.boundary_distance = boundary_distance
 

@@ -14,6 +14,7 @@ from typing import Any
 import torch
 
 from ..components import as_instance
+from ..errors import SettingError
 from ..geometry import invert, transform_points, upright_pose
 from .base import Labels, PoseSolver, SolverResult
 
@@ -43,11 +44,11 @@ class Reclassified(PoseSolver):
     def __init__(self, solver: PoseSolver | dict[str, Any], passes: int = 1, radius: float | None = 2.0) -> None:
         solver = as_instance(solver, PoseSolver)
         if isinstance(solver, Reclassified):
-            raise ValueError("Reclassified wraps a solver, not another Reclassified: add passes instead")
+            raise SettingError("Reclassified wraps a solver, not another Reclassified: add passes instead", self)
         if passes < 1:
-            raise ValueError(f"passes must be >= 1, got {passes}")
+            raise SettingError(f"passes must be >= 1, got {passes}", self)
         if radius is not None and not radius > 0:
-            raise ValueError(f"radius must be > 0 m or None (the full search), got {radius}")
+            raise SettingError(f"radius must be > 0 m or None (the full search), got {radius}", self)
         self.solver = solver
         self.passes = passes
         self.radius = radius
