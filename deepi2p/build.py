@@ -301,10 +301,10 @@ def build(
     else:
         text, source = config_source(ckpt_path, flag_value(overrides, "--data.init_args.root"))
         texts = [model_and_data_part(text)]
-    parser = model_data_parser(exit_on_error=False)
+    parser, args = model_data_parser(exit_on_error=False), [a for text in texts for a in ("--config", text)]
     try:
-        cfg = parser.parse_args([arg for text in texts for arg in ("--config", text)] + list(overrides))
+        cfg = parser.parse_args([*args, *overrides])
     except Exception as error:  # jsonargparse's ArgumentError: an unknown key or a value of the wrong type
-        raise UserError(one_line(str(error))) from None
+        raise UserError(one_line([*args, *overrides], error) or str(error).strip()) from None
     model, data = instantiate(parser, cfg, ckpt_path, pretrained)
     return Built(model, data, source)

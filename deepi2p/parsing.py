@@ -1,134 +1,36 @@
-"""One line for a config mistake, instead of jsonargparse's report.
+"""One line for a config mistake, found by reading the config itself.
 
-jsonargparse answers ``--model.init_args.fusion NoFusoin`` (or ``class_path:
-NoFusoin`` in YAML) with every type it tried; :func:`unknown_class` turns that
-report into ``model.init_args.fusion: no component 'NoFusoin'; choose one of
-AttentionFusion, NoFusion``; :class:`~deepi2p.errors.SettingError` names a
-value a component's constructor rejected. The parsers of every subcommand use
-:class:`OneLineErrors`, :func:`deepi2p.build.build` the same messages.
+When jsonargparse rejects a command line, :func:`one_line` reads the same
+command line (:func:`given_config`) against the classes a setting can name
+(its annotation's subclasses) and their constructors' signatures, and names
+the first mistake: ``model.init_args.fusion: no Fusion 'NoFusoin'; choose one
+of AttentionFusion, NoFusion``. The parsers of every subcommand use
+:class:`OneLineErrors`, :func:`deepi2p.build.build` :func:`one_line`.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import importlib
-import re
+import inspect
 import sys
+import types
 import typing
 from collections.abc import Sequence
+from pathlib import Path
 from typing import NoReturn
 
+import yaml
 from jsonargparse import ArgumentParser
 from lightning.pytorch import LightningDataModule, LightningModule
 
-_KEY = re.compile(r'Parser key "([^"]+)"')
-_OWNER = re.compile(r"Problem with given class_path '([^']+)'")
-_NAME = re.compile(r"Expected a dot import path string: (\S+)")
-# what a top-level key holds, for a typo in the class itself (--model DeepI2Q)
-TOP_LEVEL = {"model": LightningModule, "data": LightningDataModule}
+from .errors import user_error
 
-
-def _init_hints(owner: str) -> dict | None:
-    """The annotations of the constructor arguments of class ``owner`` (a
-    class path), its parents' included (a subclass's ``**kwargs`` go to
-    them) and those of the class its ``**kwargs`` are passed on to (its
-    ``settings_of``), or None for an owner that cannot be inspected."""
-    module, _, name = owner.rpartition(".")
-    try:
-        cls = getattr(importlib.import_module(module), name)
-        hints = {}
-        for base in (*reversed(cls.__mro__), getattr(cls, "settings_of", None)):
-            if base is not None and "__init__" in vars(base):
-                hints.update(typing.get_type_hints(base.__init__))
-    except Exception:
-        return None
-    return hints
-
-
-def _base(owner: str | None, key: str) -> type | None:
-    """The class that argument ``key`` of ``owner`` (a class path; None: the
-    top level) is annotated with, through Optional / list / Union."""
-    if owner is None:
-        if key in TOP_LEVEL:
-            return TOP_LEVEL[key]
-        from .solvers import PoseSolver
-
-        return PoseSolver if key == "solver" else None
-    hints = _init_hints(owner)
-    if hints is None:  # an owner we cannot inspect: jsonargparse's own report
-        return None
-    pending = [hints.get(key)]
-    while pending:
-        hint = pending.pop(0)
-        if isinstance(hint, type):
-            return hint
-        pending += [arg for arg in typing.get_args(hint) if arg is not type(None)]
-    return None
-
-
-def _subclasses(base: type) -> list[str]:
-    found, pending = set(), [base]
-    while pending:
-        cls = pending.pop()
-        for sub in cls.__subclasses__():
-            pending.append(sub)
-            if sub.__module__.startswith("deepi2p") or not sub.__module__.startswith(("lightning", "torch")):
-                found.add(sub.__name__)
-    return sorted(found)
-
-
-def unknown_class(message: str) -> str | None:
-    """The one-line form of a jsonargparse error ``message`` about a class name
-    that resolves to nothing, or None for any other error."""
-    name = _NAME.search(message)
-    if name is None:
-        return None
-    keys = _KEY.findall(message[: name.start()])
-    owners = _OWNER.findall(message[: name.start()])
-    if not keys:
-        return None
-    # the innermost key holds the name; it is an argument of the innermost owner
-    key = keys[-1]
-    owner = owners[-1] if len(keys) > 1 and owners else None
-    where = ".init_args.".join(keys)
-    base = _base(owner, key)
-    choices = _subclasses(base) if base is not None else []
-    if not choices:
-        return f"{where}: no class {name.group(1)!r}"
-    return f"{where}: no {base.__name__} {name.group(1)!r}; choose one of {', '.join(choices)}"
-
-
-_OPTION = re.compile(
-    r"Problem with given class_path '([^']+)':\s+"
-    r"(?:Option '([^']+)' is not accepted|unrecognized arguments: --([^=\s]+))"
-)
-
-
-def unknown_option(message: str) -> str | None:
-    """The one-line form of a jsonargparse error ``message`` about an argument
-    a class does not take, naming the settings group that holds it where one
-    does (``num_points`` is ``preprocessing.num_points``); None for any other
-    error."""
-    found = _OPTION.search(message)
-    if found is None:
-        return None
-    owner, option = found.group(1), found.group(2) or found.group(3)
-    keys = _KEY.findall(message[: found.start()])
-    where = ".init_args.".join(keys) + ".init_args" if keys else "init_args"
-    name = owner.rpartition(".")[2]
-    hints = _init_hints(owner)
-    if hints is None:  # an owner we cannot inspect: jsonargparse's own report
-        return None
-    group, _, field = option.rpartition(".")
-    if dataclasses.is_dataclass(hints.get(group)):
-        names = [f.name for f in dataclasses.fields(hints[group])]
-        return f"{where}.{group}: {hints[group].__name__} has no {field!r}; choose from {', '.join(names)}"
-    homes = [
-        key
-        for key, hint in hints.items()
-        if dataclasses.is_dataclass(hint) and option in {f.name for f in dataclasses.fields(hint)}
-    ]
-    return f"{where}: {name} takes no {option!r}" + (f"; it is {where}.{homes[0]}.{option}" if homes else "")
+# the values each scalar annotation takes; the classes of these packages a config names by class_path
+_KINDS = {int: (int,), float: (int, float), bool: (bool,)}
+_COMPONENTS = ("deepi2p", "lightning", "torch")
+_LIBRARIES = ("lightning", "torch")  # their classes are no choices
 
 
 def flag_value(argv: Sequence[str], name: str) -> str | None:
@@ -142,36 +44,165 @@ def flag_value(argv: Sequence[str], name: str) -> str | None:
     return value
 
 
-def bad_value(message: str) -> str | None:
-    """The one-line form of a jsonargparse error ``message`` about a value of
-    the wrong type (``data.init_args.batch_size: Expected a <class 'int'>.
-    Got value: x``): the innermost key and its complaint; None without a key."""
-    keys = _KEY.findall(message)
-    if not keys:
+def _merge(into: dict, new: dict) -> dict:
+    """``new`` over ``into``, as a later config over an earlier one: mappings
+    merged, anything else replaced, and a component of another class replaced whole."""
+    for key, value in new.items():
+        old = {"class_path": into[key]} if isinstance(into.get(key), str) else into.get(key)
+        if type(old) is type(value) is dict and value.get("class_path") in (None, old.get("class_path")):
+            value = _merge(dict(old), value)
+        into[key] = value
+    return into
+
+
+def given_config(argv: Sequence[str]) -> dict:
+    """The settings ``argv`` gives: its ``--config`` files (or YAML text)
+    merged in order, then its ``--key value`` options over them (values read as YAML)."""
+    config: dict = {}
+    for i, arg in enumerate(argv):
+        key, given, text = ("--config" if arg == "-c" else arg).partition("=")
+        if not key.startswith("--") or not given and (i + 1 == len(argv) or argv[i + 1].startswith("--")):
+            continue  # a subcommand, a value or a flag with no value
+        text = text if given else argv[i + 1]
+        with contextlib.suppress(OSError, ValueError):
+            text = Path(text).read_text() if key == "--config" else text
+        try:
+            value = yaml.safe_load(text)
+        except yaml.YAMLError:
+            continue  # jsonargparse's to report
+        for name in reversed(key[2:].split(".") if key != "--config" else []):
+            value = {name: value}
+        if isinstance(value, dict):
+            _merge(config, value)
+    return config
+
+
+def _subclasses(base: type) -> list[type]:
+    return [base, *(sub for cls in base.__subclasses__() for sub in _subclasses(cls))]
+
+
+def _resolve(name: str, base: type) -> type | None:
+    """The subclass of ``base`` that ``name`` (a short class name or an import path) names, or None."""
+    module, _, short = name.rpartition(".")
+    try:
+        cls = getattr(importlib.import_module(module), short, None) if module else None
+    except ImportError:
         return None
-    lines = message[message.rindex(f'Parser key "{keys[-1]}"') :].splitlines()[1:]
-    detail = next((line.strip(" -") for line in lines if line.strip() and "NoneType" not in line), None)
-    return f"{'.init_args.'.join(keys)}: {detail}" if detail else None
+    cls = cls if module else next((c for c in _subclasses(base) if c.__name__ == short), None)
+    return cls if isinstance(cls, type) and issubclass(cls, base) else None
 
 
-def one_line(message: str) -> str:
-    """jsonargparse's error ``message`` in one line where it is about a class
-    name, an argument or a value (:func:`unknown_class`, :func:`unknown_option`,
-    :func:`bad_value`), else as it is."""
-    return unknown_class(message) or unknown_option(message) or bad_value(message) or message.strip()
+def _init_hints(cls: type) -> dict | None:
+    """The annotations of ``cls``'s constructor arguments by name (``Any``: none),
+    its parents' included (a subclass's ``**kwargs`` go to them) and those of
+    the class its ``**kwargs`` are passed on to (its ``settings_of``); None
+    where they cannot be read."""
+    hints = {}
+    with contextlib.suppress(Exception):  # an annotation its module cannot resolve
+        for owner in (*reversed(cls.__mro__), getattr(cls, "settings_of", None)):
+            if owner is not None and "__init__" in vars(owner):
+                annotations = typing.get_type_hints(owner.__init__)
+                for name, parameter in list(inspect.signature(owner.__init__).parameters.items())[1:]:
+                    if parameter.kind not in (parameter.VAR_POSITIONAL, parameter.VAR_KEYWORD):
+                        hints[name] = annotations.get(name, typing.Any)
+        return hints
+    return None
+
+
+def _members(hint) -> list:
+    """The types of a Union (``X | None``: ``[X]``), or ``[hint]``."""
+    if typing.get_origin(hint) in (typing.Union, types.UnionType):
+        return [member for arg in typing.get_args(hint) for member in _members(arg)]
+    return [] if hint is type(None) else [hint]
+
+
+def _fields(hint) -> list[str]:
+    return [f.name for f in dataclasses.fields(hint)] if dataclasses.is_dataclass(hint) else []
+
+
+def _first(found) -> str | None:
+    return next(filter(None, found), None)
+
+
+def _component(key: str, value, base: type) -> str | None:
+    """What is wrong with component ``value`` (a class name, or a mapping with
+    ``class_path`` and ``init_args``) given at ``key`` for a ``base``, or None."""
+    name = value.get("class_path") if isinstance(value, dict) else value
+    if not isinstance(name, str):
+        return None  # init_args alone: of the class the default has
+    cls = _resolve(name, base)
+    if cls is None:
+        choices = sorted({c.__name__ for c in _subclasses(base)[1:] if not c.__module__.startswith(_LIBRARIES)})
+        return f"{key}: no {base.__name__} {name!r}" + (f"; choose one of {', '.join(choices)}" if choices else "")
+    init, hints = value.get("init_args") if isinstance(value, dict) else None, _init_hints(cls)
+    if not isinstance(init, dict) or hints is None:
+        return None
+    for arg in init:
+        if arg not in hints:
+            home = _first(
+                f"; it is {key}.init_args.{k}.{arg}" for k, h in hints.items() for m in _members(h) if arg in _fields(m)
+            )
+            return f"{key}.init_args: {cls.__name__} takes no {arg!r}{home or ''}"
+    return _first(_value(f"{key}.init_args.{arg}", given, hints[arg]) for arg, given in init.items())
+
+
+def _value(key: str, value, hint) -> str | None:
+    """What is wrong with ``value`` given at ``key`` for an argument annotated
+    ``hint``, as far as this module reads types (components, dataclass groups,
+    lists of them, ``int`` / ``float`` / ``bool``), or None."""
+    members = [] if value is None else _members(hint)
+    for member in members:
+        if _fields(member) and isinstance(value, dict):  # a settings group: {num_points: 4096}
+            if unknown := [name for name in value if name not in _fields(member)]:
+                return f"{key}: {member.__name__} has no {unknown[0]!r}; choose from {', '.join(_fields(member))}"
+            hints = _init_hints(member) or {}
+            return _first(_value(f"{key}.{name}", given, hints.get(name)) for name, given in value.items())
+        named = isinstance(value, dict) or isinstance(value, str) and str not in members
+        if named and isinstance(member, type) and member.__module__.startswith(_COMPONENTS) and not _fields(member):
+            return _component(key, value, member)
+        if typing.get_origin(member) in (list, Sequence) and isinstance(value, list):
+            return _first(_value(key, item, (*typing.get_args(member), typing.Any)[0]) for item in value)
+    if len(members) == 1 and members[0] in _KINDS and not _fits(value, members[0]):
+        return f"{key}: Expected a {members[0]}. Got value: {value}"
+    return None
+
+
+def _fits(value, kind: type) -> bool:
+    if isinstance(value, str) and kind is not bool:
+        with contextlib.suppress(ValueError):
+            return kind(value) is not None  # YAML reads 1e-3 as text; jsonargparse as a number
+        return False
+    return type(value) in _KINDS[kind]
+
+
+def one_line(argv: Sequence[str], error: BaseException | None) -> str | None:
+    """One line for a command line ``argv`` that jsonargparse rejected with
+    ``error``: the first class name that resolves to nothing (with the
+    choices), argument a class does not take (with the settings group that
+    holds it: ``preprocessing.num_points``) or value of the wrong type in its
+    ``model``, ``data`` or ``solver``, else :func:`~deepi2p.errors.user_error`."""
+    from .solvers import PoseSolver
+
+    config = given_config(argv)
+    bases = {"model": LightningModule, "data": LightningDataModule, "solver": PoseSolver}
+    found = _first(_component(key, config[key], base) for key, base in bases.items() if key in config)
+    return found or user_error(error)
 
 
 class OneLineErrors:
     """Mixin for a jsonargparse parser: a mistyped class name, an argument a
     class does not take or a value of the wrong type exits 2 with one line
-    (:func:`unknown_class`, :func:`unknown_option`, :func:`bad_value`); every
-    other error as jsonargparse reports it."""
+    (:func:`one_line`); every other error as jsonargparse reports it."""
+
+    def parse_args(self, args: Sequence[str] | None = None, *more, **kwargs):
+        self._deepi2p_argv = list(sys.argv[1:] if args is None else args)
+        return super().parse_args(args, *more, **kwargs)
 
     def error(self, message: str, ex: Exception | None = None) -> NoReturn:
-        short = unknown_class(message) or unknown_option(message) or bad_value(message)
-        if short is None or not self.exit_on_error:
+        line = one_line(getattr(self, "_deepi2p_argv", ()), ex) if self.exit_on_error else None
+        if line is None:
             super().error(message, ex)
-        sys.stderr.write(f"deepi2p: error: {short}\n")
+        sys.stderr.write(f"deepi2p: error: {line}\n")
         sys.exit(2)
 
 

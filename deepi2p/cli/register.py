@@ -9,13 +9,12 @@ from pathlib import Path
 from typing import Literal, Optional, Union
 
 import numpy as np
-import yaml
 from jsonargparse import ArgumentParser
 from jsonargparse.typing import NonNegativeInt, PositiveFloat
 
 from ..build import SHIPPED_WEIGHTS, check_device, read_checkpoint
 from ..errors import DatasetError, UserError
-from ..parsing import Parser, flag_value
+from ..parsing import Parser, flag_value, given_config
 from ..register import (
     DEFAULT_SOLVER,
     PREPROCESSING,
@@ -193,19 +192,14 @@ def parse_arguments(argv: list[str]):
     if ckpt_path is None and SHIPPED_WEIGHTS.is_file():
         ckpt_path = str(SHIPPED_WEIGHTS)
         argv = [*argv, "--ckpt", ckpt_path]
-    given_class = flag_value(argv, "--solver")
-    if given_class is not None:
+    given = given_config(argv).get("solver")
+    given_class = given.get("class_path") if isinstance(given, dict) else given
+    if isinstance(given_class, str) and given_class:
         # a class named on the command line starts from its own defaults
         # (jsonargparse would carry the default solver's shared options over:
         # GridPnPSolver got the inverse projection's 20 iterations)
-        if given_class.lstrip().startswith("{"):
-            try:
-                given_class = (yaml.safe_load(given_class) or {}).get("class_path")
-            except (yaml.YAMLError, AttributeError):
-                given_class = None  # jsonargparse reports it
-        if isinstance(given_class, str) and given_class:
-            with contextlib.suppress(Exception):  # not a solver: parse_args names the choices
-                parser.set_defaults(solver={"class_path": given_class})
+        with contextlib.suppress(Exception):  # not a solver: parse_args names the choices
+            parser.set_defaults(solver={"class_path": given_class})
     elif ckpt_path is not None and not {"-h", "--help"} & set(argv):
         # the checkpoint decides the default solver (what its training validated)
         try:
