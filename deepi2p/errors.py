@@ -1,7 +1,8 @@
 """The project's error types, and reading an error's own message.
 
 Each is raised with one line that names the setting or the file; the command
-line prints it and exits 2 (:mod:`deepi2p.cli`).
+line finds it by its type in the chain of the error that reached it
+(:func:`user_error`), prints it and exits 2 (:mod:`deepi2p.cli`).
 """
 
 from __future__ import annotations

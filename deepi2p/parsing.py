@@ -5,7 +5,7 @@ command line (:func:`given_config`) against the classes a setting can name
 (its annotation's subclasses) and their constructors' signatures, and names
 the first mistake: ``model.init_args.fusion: no Fusion 'NoFusoin'; choose one
 of AttentionFusion, NoFusion``. The parsers of every subcommand use
-:class:`OneLineErrors`, :func:`deepi2p.build.build` :func:`one_line`.
+:class:`OneLineErrors`; :func:`deepi2p.build.build` calls :func:`one_line`.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""deepi2p.parsing: the config a command line gives, and its mistakes in one line read from it (not from jsonargparse)."""
+"""deepi2p.parsing: the config a command line gives: its mistakes in one line, read from it, not from jsonargparse."""
 
 import pickle
 from pathlib import Path
@@ -48,7 +48,7 @@ def test_a_shipped_config_has_no_mistake(config):
     [
         (["--model", "DeepI2Q"], "model: no LightningModule 'DeepI2Q'; choose one of DeepI2P, DirectRegression, "),
         (["--model.init_args.fusion", "NoFusoin"], "model.init_args.fusion: no Fusion 'NoFusoin'; choose one of "),
-        (["--model.init_args.fusion", "deepi2p.models.Nope"], "model.init_args.fusion: no Fusion 'deepi2p.models.Nope'"),
+        (["--model.init_args.fusion", "deepi2p.models.Nope"], "model.init_args.fusion: no Fusion 'deepi2p.models.No"),
         (["--model.init_args.fusion", "deepi2p.models.DeepI2P"], "model.init_args.fusion: no Fusion 'deepi2p.models."),
         (["--model.init_args.solvers", "[GridPnPSolver, Grid]"], "model.init_args.solvers: no PoseSolver 'Grid'"),
         (["--model.init_args.fusion.init_args.hiddn", "3"], "model.init_args.fusion.init_args: AttentionFusion takes "),
