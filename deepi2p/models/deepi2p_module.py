@@ -13,6 +13,7 @@ from torchmetrics.classification import (
 )
 
 from ..components import as_instance
+from ..errors import SettingError
 from ..solvers import Labels, OracleLabels, PoseSolver, SolverResult
 from .decoder import Decoder
 from .fusion import Fusion
@@ -221,4 +222,4 @@ def predicted_labels(out: dict[str, torch.Tensor]) -> Labels:
 
 def _check_widths(name: str, expected: tuple[int, ...], actual: tuple[int, ...]) -> None:
     if tuple(expected) != tuple(actual):
-        raise ValueError(f"{name} is {tuple(expected)} but the encoder gives {tuple(actual)}: set them to agree")
+        raise SettingError(f"{name} is {tuple(expected)} but the encoder gives {tuple(actual)}: set them to agree")

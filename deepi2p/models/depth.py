@@ -18,6 +18,7 @@ from torch import nn
 from torchmetrics import MeanMetric
 
 from ..components import as_instance
+from ..errors import SettingError
 from ..solvers.base import SolverResult
 from ..solvers.clouds import CloudRegistration, FeatureRANSAC, GroundTruthICP
 from .image_encoders import IMAGENET_MEAN, IMAGENET_STD, build_resnet
@@ -56,7 +57,7 @@ class DepthNet(nn.Module):
     ) -> None:
         super().__init__()
         if not 0 < min_depth < max_depth:
-            raise ValueError(f"need 0 < min_depth < max_depth, got {min_depth} and {max_depth}")
+            raise SettingError(f"need 0 < min_depth < max_depth, got {min_depth} and {max_depth}", self)
         resnet = build_resnet(arch, pretrained, weights_path)
         self.stem = nn.Sequential(resnet.conv1, resnet.bn1, resnet.relu)
         self.stages = nn.ModuleList(

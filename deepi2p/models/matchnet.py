@@ -30,6 +30,7 @@ from torch import nn
 from torchmetrics import MeanMetric
 
 from ..components import as_instance
+from ..errors import SettingError
 from ..geometry import project_points_masked, transform_points
 from ..solvers.base import PoseSolver
 from ..solvers.clouds import iss_keypoints
@@ -123,7 +124,7 @@ class ImagePatchNet(nn.Module):
         super().__init__()
         side = patch_size // 2 ** len(channels)
         if side < 1 or patch_size % 2 ** len(channels):
-            raise ValueError(
+            raise SettingError(
                 f"patch_size {patch_size} is not a multiple of 2 ** {len(channels)} (one halving per stage)"
             )
         layers: list[nn.Module] = []

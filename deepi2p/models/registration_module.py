@@ -23,6 +23,7 @@ from torchmetrics import MeanMetric
 
 from ..components import as_instance
 from ..datasets.settings import as_dict
+from ..errors import SettingError
 from ..geometry import RegistrationMetrics, invert, pose_yaw, registration_success
 from ..solvers import Labels, OracleLabels, SolverResult
 from .image_encoders import without_pretrained_weights
@@ -147,7 +148,7 @@ class Schedule:
 
     def __post_init__(self) -> None:
         if not (self.lr > 0 and self.step_epochs >= 1 and 0 < self.decay <= 1 and 0 <= self.min_lr):
-            raise ValueError(f"schedule: lr > 0, step_epochs >= 1, 0 < decay <= 1 and min_lr >= 0, got {self}")
+            raise SettingError(f"schedule: lr > 0, step_epochs >= 1, 0 < decay <= 1 and min_lr >= 0, got {self}")
 
     def factor(self, epoch: int) -> float:
         """The rate of ``epoch`` (0-based) as a multiple of ``lr``."""
@@ -190,7 +191,7 @@ class RegistrationModule(LightningModule):
     def _track(self, methods: list[str]) -> None:
         """One :class:`RegistrationMetrics` per method per stage (the methods' names are log keys)."""
         if len(set(methods)) != len(methods):
-            raise ValueError(f"solver names must be unique (they name the log keys), got {methods}")
+            raise SettingError(f"solver names must be unique (they name the log keys), got {methods}")
         self.registration = nn.ModuleDict(
             {stage: nn.ModuleDict({name: RegistrationMetrics() for name in methods}) for stage in STAGES}
         )
