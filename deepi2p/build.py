@@ -33,8 +33,8 @@ from lightning.pytorch import LightningDataModule, LightningModule
 
 from . import upgrade
 from .atomic import write_atomic
-from .errors import DatasetError, UserError, WeightsUnavailableError, error_message, find_cause
-from .parsing import flag_value, one_line, rejected_value
+from .errors import UserError, user_error
+from .parsing import flag_value, one_line
 
 # the parts of a `deepi2p fit` config that build a model and its data
 BUILT_KEYS = ("model", "data")
@@ -252,15 +252,6 @@ def config_source(ckpt_path: str | None, root: str | None = None) -> tuple[str, 
     return yaml.safe_dump(checkpoint_config(read_checkpoint(ckpt_path), root)), f"the settings of {ckpt_path}"
 
 
-def user_error(error: BaseException) -> str | None:
-    """One line for an error the user's input caused: a data or set-up
-    problem named with its file (also when jsonargparse or a DataLoader worker
-    wrapped it), or a value a component rejected (:func:`rejected_value`);
-    None for anything else (a bug, whose traceback is shown)."""
-    cause = find_cause(error, (DatasetError, FileNotFoundError, FileExistsError, WeightsUnavailableError, UserError))
-    return error_message(cause) if cause is not None else rejected_value(error)
-
-
 def instantiate(parser: ArgumentParser, cfg, ckpt_path: str | None = None, pretrained: bool | None = None):
     """The model and data of a parsed ``cfg`` (``parser.instantiate``), the
     checkpoint's weights loaded when given. ``pretrained`` (None: not when a
@@ -310,10 +301,10 @@ def build(
     else:
         text, source = config_source(ckpt_path, flag_value(overrides, "--data.init_args.root"))
         texts = [model_and_data_part(text)]
-    parser = model_data_parser(exit_on_error=False)
+    parser, args = model_data_parser(exit_on_error=False), [a for text in texts for a in ("--config", text)]
     try:
-        cfg = parser.parse_args([arg for text in texts for arg in ("--config", text)] + list(overrides))
+        cfg = parser.parse_args([*args, *overrides])
     except Exception as error:  # jsonargparse's ArgumentError: an unknown key or a value of the wrong type
-        raise UserError(one_line(str(error))) from None
+        raise UserError(one_line([*args, *overrides], error) or str(error).strip()) from None
     model, data = instantiate(parser, cfg, ckpt_path, pretrained)
     return Built(model, data, source)

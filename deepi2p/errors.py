@@ -1,7 +1,8 @@
 """The project's error types, and reading an error's own message.
 
 Each is raised with one line that names the setting or the file; the command
-line prints it and exits 2 (:mod:`deepi2p.cli`).
+line finds it by its type in the chain of the error that reached it
+(:func:`user_error`), prints it and exits 2 (:mod:`deepi2p.cli`).
 """
 
 from __future__ import annotations
@@ -9,6 +10,15 @@ from __future__ import annotations
 
 class UserError(Exception):
     """Bad input from the user: printed as one line, exit status 2."""
+
+
+class SettingError(UserError, ValueError):
+    """A value a component's constructor rejects, named in ``message``; with
+    the component ``owner``'s class before it (``Preprocessing: num_points
+    must be positive, not 0``)."""
+
+    def __init__(self, message: str, owner: object = None) -> None:
+        super().__init__(message if owner is None else f"{type(owner).__name__}: {message}")
 
 
 class WeightsUnavailableError(RuntimeError):
@@ -49,3 +59,12 @@ def find_cause(error: BaseException, kinds: tuple[type[BaseException], ...]) -> 
         seen.add(id(error))
         error = error.__cause__ or error.__context__
     return None
+
+
+def user_error(error: BaseException) -> str | None:
+    """One line for an error the user's input caused: a data or set-up
+    problem named with its file, or a value a component rejected (a
+    :class:`SettingError`), also when jsonargparse or a DataLoader worker
+    wrapped it; None for anything else (a bug, whose traceback is shown)."""
+    cause = find_cause(error, (DatasetError, FileNotFoundError, FileExistsError, WeightsUnavailableError, UserError))
+    return error_message(cause) if cause is not None else None

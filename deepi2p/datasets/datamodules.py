@@ -23,7 +23,7 @@ from lightning.pytorch.overrides.distributed import UnrepeatedDistributedSampler
 from torch.utils.data import ConcatDataset, DataLoader, Dataset, WeightedRandomSampler
 
 from ..components import as_instance
-from ..errors import DatasetError
+from ..errors import DatasetError, SettingError
 from .kitti import KittiOdometry, overlapping_sequences, sequence_names, split_sequence
 from .kitti_raw import KittiRaw
 from .oxford import Oxford, read_traversal_list
@@ -253,7 +253,7 @@ class KittiDataModule(_PairDataModule):
         }
         for name in dataset:
             if name in _SET_BY_THE_MODULE or name not in _DATASET_DEFAULTS:
-                raise TypeError(
+                raise SettingError(
                     f"{type(self).__name__}: unknown setting {name!r} (KittiOdometry's settings: "
                     f"{', '.join(_DATASET_DEFAULTS)})"
                 )
@@ -353,9 +353,9 @@ class SyntheticDataModule(KittiDataModule):
         from ..synth.render import LAYOUTS
 
         if layout not in LAYOUTS:
-            raise ValueError(f"layout must be one of {', '.join(LAYOUTS)}, not {layout!r}")
+            raise SettingError(f"layout must be one of {', '.join(LAYOUTS)}, not {layout!r}", self)
         if num_sequences < 1:
-            raise ValueError(f"num_sequences must be at least 1, not {num_sequences}")
+            raise SettingError(f"num_sequences must be at least 1, not {num_sequences}", self)
         names = [f"{i:02d}" for i in range(num_sequences)]
         if num_sequences >= 3:
             train, val, test = names[:-2], names[-2:-1], names[-1:]
@@ -535,13 +535,15 @@ class MixedDataModule(_PairDataModule):
         super().__init__(batch_size, num_workers, photometric)
         self.parts = [as_instance(part, _PairDataModule) for part in parts]
         if not self.parts:
-            raise ValueError("parts: give at least one data module")
+            raise SettingError("parts: give at least one data module", self)
         if shares is not None and (len(shares) != len(self.parts) or min(shares) < 0 or sum(shares) <= 0):
-            raise ValueError(f"shares: one non-negative share per part ({len(self.parts)}), not all 0; got {shares}")
+            raise SettingError(
+                f"shares: one non-negative share per part ({len(self.parts)}), not all 0; got {shares}", self
+            )
         if weigh not in ("frame", "place"):
-            raise ValueError(f"weigh must be 'frame' or 'place', not {weigh!r}")
+            raise SettingError(f"weigh must be 'frame' or 'place', not {weigh!r}", self)
         if epoch_size is not None and epoch_size < 1:
-            raise ValueError(f"epoch_size must be at least 1, not {epoch_size}")
+            raise SettingError(f"epoch_size must be at least 1, not {epoch_size}", self)
         self.save_hyperparameters()
         # plain mappings: a checkpoint keeps them without pickling a data module
         self.hparams["parts"] = self._hparams_initial["parts"] = [_settings(part) for part in self.parts]

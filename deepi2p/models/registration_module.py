@@ -17,6 +17,7 @@ from torch import nn
 from torchmetrics import MeanMetric
 
 from ..components import as_instance
+from ..errors import SettingError
 from ..geometry import RegistrationMetrics
 from ..solvers import Labels, OracleLabels, SolverResult
 from .checkpoints import CheckpointHooks
@@ -70,7 +71,7 @@ class RegistrationModule(CheckpointHooks, LightningModule):
     def _track(self, methods: list[str]) -> None:
         """One :class:`RegistrationMetrics` per method per stage (the methods' names are log keys)."""
         if len(set(methods)) != len(methods):
-            raise ValueError(f"solver names must be unique (they name the log keys), got {methods}")
+            raise SettingError(f"solver names must be unique (they name the log keys), got {methods}")
         self.registration = nn.ModuleDict(
             {stage: nn.ModuleDict({name: RegistrationMetrics() for name in methods}) for stage in STAGES}
         )
