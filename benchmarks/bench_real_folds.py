@@ -1,7 +1,8 @@
 """Recipes compared on real places they did not train on: two folds over the
 shared real frames, each recipe trained per fold without the fold's places
 and scored on them under the paper's protocol (same-frame pairs, yaw +-pi,
-+-10 m, the configured solver), 16 draws a frame, with 95% intervals by a
++-10 m, the configured solver), 16 draws a frame: the success rate of each
+place, their mean over places (every place alike), with 95% intervals by a
 bootstrap over places (the draws of one frame, and the frames of one place,
 are not independent) and each recipe's difference from the first as a paired
 difference on the same pairs. Not a test: run it by hand and copy the table
@@ -170,20 +171,21 @@ def read_rows(where: Path) -> list[dict]:
 
 
 def bootstrap(values: dict[str, np.ndarray], resamples: int = 10000, seed: int = 0) -> tuple[float, float, float]:
-    """Pooled mean of ``values`` (place -> per-pair values) and its 95% interval by resampling places."""
-    places = sorted(values)
-    sums = np.array([values[p].sum() for p in places])
-    counts = np.array([len(values[p]) for p in places])
+    """The mean over places of each place's mean of ``values`` (place -> per-pair
+    values: a place of 11 frames counts as much as a place of one) and its 95%
+    interval by resampling places."""
+    means = np.array([values[p].mean() for p in sorted(values)])
     rng = np.random.default_rng(seed)
-    pick = rng.integers(0, len(places), (resamples, len(places)))
-    means = sums[pick].sum(1) / counts[pick].sum(1)
-    low, high = np.percentile(means, [2.5, 97.5])
-    return float(sums.sum() / counts.sum()), float(low), float(high)
+    resampled = means[rng.integers(0, len(means), (resamples, len(means)))].mean(1)
+    low, high = np.percentile(resampled, [2.5, 97.5])
+    return float(means.mean()), float(low), float(high)
 
 
 def report(out: Path, recipes: list[str]) -> None:
     names = [r.split("=")[0] for r in recipes]
-    print(f"| fold (held-out places) | recipe | pairs | success [95% CI] | median RTE / RRE | minus {names[0]} |")
+    print(
+        f"| fold (held-out places) | recipe | pairs | success, mean of places [95% CI] | median RTE / RRE | minus {names[0]} |"
+    )
     print("|---|---|---|---|---|---|")
     for fold in FOLDS:
         rows = {name: read_rows(out / fold / name / "scores") for name in names}
