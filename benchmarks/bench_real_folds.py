@@ -183,9 +183,8 @@ def bootstrap(values: dict[str, np.ndarray], resamples: int = 10000, seed: int =
 
 def report(out: Path, recipes: list[str]) -> None:
     names = [r.split("=")[0] for r in recipes]
-    print(
-        f"| fold (held-out places) | recipe | pairs | success, mean of places [95% CI] | median RTE / RRE | minus {names[0]} |"
-    )
+    header = "| fold (held-out places) | recipe | pairs | success, mean of places [95% CI] | median RTE / RRE |"
+    print(f"{header} minus {names[0]} |")
     print("|---|---|---|---|---|---|")
     for fold in FOLDS:
         rows = {name: read_rows(out / fold / name / "scores") for name in names}
