@@ -211,6 +211,9 @@ class PairDataset(Dataset):
         else:
             # detach: random_se3 goes through kornia's Se3, whose result requires grad.
             G_r = random_se3(1, rotation, translation, generator, torch.float64)[0].detach()
+        if self.train and self.augmentation.tilt > 0:
+            # drawn after G_r, so the yaw and translation are those of an untilted draw
+            G_r = G_r @ tilt_pose(self.augmentation.tilt, generator)
         G_pc_cam = torch.as_tensor(raw.G_pc_cam, dtype=torch.float64)
         to_camera = torch.as_tensor(raw.cloud_to_camera, dtype=torch.float64)
         extra = {} if raw.depth is None else {"depth": self._prepare_depth(raw.depth, raw.depth_path, window)}
@@ -396,6 +399,18 @@ class PairDataset(Dataset):
         index = fpsample.bucket_fps_kdline_sampling(points, count, h=height, start_idx=int(rng.integers(len(points))))
         nodes = torch.from_numpy(points[np.asarray(index, dtype=np.int64)])
         return nodes[:m1].clone(), nodes[:m2].clone()
+
+
+def tilt_pose(degrees: float, generator: torch.Generator) -> torch.Tensor:
+    """``(4, 4)`` float64: a turn about the camera's x axis, then its z axis,
+    each by an angle uniform in +-``degrees``."""
+    angles = (torch.rand(2, generator=generator, dtype=torch.float64) * 2 - 1) * math.radians(degrees)
+    (cx, cz), (sx, sz) = angles.cos(), angles.sin()
+    about_x = torch.tensor([[1, 0, 0], [0, cx, -sx], [0, sx, cx]], dtype=torch.float64)
+    about_z = torch.tensor([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]], dtype=torch.float64)
+    pose = torch.eye(4, dtype=torch.float64)
+    pose[:3, :3] = about_z @ about_x
+    return pose
 
 
 def sample_indices(available: int, count: int, rng: np.random.Generator) -> np.ndarray:

@@ -97,6 +97,11 @@ class Augmentation:
             vertical (y-z) plane: the image flipped left-right, its principal point
             with it, and the cloud's camera-frame x negated, labels and pose to match
             (0 draws no coin: every sample as without the option).
+        tilt: in training, ``G_r`` also turns the cloud by up to this many
+            degrees about the camera's x and z axes (uniform; labels and pose
+            follow), so that the lidar's axis in the cloud's frame, which
+            KITTI's mount holds 0.6 deg from the camera's, does not say which
+            way the camera faces (0 draws nothing).
     """
 
     rotation_range: tuple[float, float, float] = (0.0, math.pi, 0.0)
@@ -104,6 +109,7 @@ class Augmentation:
     point_jitter: float = 0.01
     color_jitter: tuple[float, float, float, float] = (0.2, 0.2, 0.2, 0.1)
     mirror: float = 0.0
+    tilt: float = 0.0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "rotation_range", _floats("rotation_range", self.rotation_range, 3))
@@ -114,6 +120,8 @@ class Augmentation:
             raise SettingError(f"point_jitter must be >= 0 m, not {self.point_jitter}", self)
         if not 0 <= self.mirror <= 1:
             raise SettingError(f"mirror is a probability in [0, 1], not {self.mirror}", self)
+        if not 0 <= self.tilt <= 30:
+            raise SettingError(f"tilt must be in [0, 30] degrees, not {self.tilt}", self)
 
     def for_pairing(self, pairing: str) -> Augmentation:
         """This augmentation with ``translation_range`` set for ``pairing``
