@@ -36,7 +36,7 @@ from pathlib import Path
 import torch
 
 from deepi2p.build import build, run_config
-from deepi2p.evaluate import evaluate, trivial_baselines, write_outputs
+from deepi2p.scoring import evaluate, trivial_baselines, write_outputs
 from deepi2p.solvers import PAPER_COST, GridPnPSolver, InverseProjectionSolver
 
 # (row name, solver): the paper's rows first, then this project's solvers

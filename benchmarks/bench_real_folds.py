@@ -136,8 +136,8 @@ def score(ckpt: Path | str, fold: str, where: Path) -> None:
     """Per-pair rows of ``ckpt`` on ``fold``'s held-out frames, one CSV per root, in ``where``."""
     from lightning.pytorch.cli import instantiate_class
 
-    from deepi2p.evaluate import evaluate
     from deepi2p.models import DeepI2P
+    from deepi2p.scoring import evaluate
 
     synthetic = mixed_config()["data"]["init_args"]["parts"][0]["init_args"]
     protocol = {"preprocessing": synthetic["preprocessing"], "augmentation": synthetic["augmentation"]}

@@ -197,7 +197,7 @@ class RegistrationRecorder(Callback):
     return, per stage in a :class:`PairRecord` of :attr:`records`, begun
     afresh each epoch and computed at its end (the rows, summaries and
     per-pair errors of the last epoch stay until the next one starts).
-    :func:`deepi2p.evaluate.evaluate` attaches one to its ``Trainer.test``;
+    :func:`deepi2p.scoring.evaluate` attaches one to its ``Trainer.test``;
     other outputs of the steps (none, a loss) are passed over.
 
     Args:

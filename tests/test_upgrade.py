@@ -41,7 +41,7 @@ def test_settings_written_before_the_groups_are_read_into_them():
     assert shipped.schedule == Schedule(lr=0.002, step_epochs=4) and shipped.loss == ClassifierLoss()
     # the solvers it records had a grid cell option, now the one GRID_CELL: register still builds its best one
     from deepi2p.build import read_checkpoint
-    from deepi2p.register import checkpoint_solver
+    from deepi2p.registration import checkpoint_solver
 
     config, why = checkpoint_solver(read_checkpoint(str(SHIPPED_WEIGHTS)))
     assert (

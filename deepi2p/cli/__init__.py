@@ -4,7 +4,7 @@
 :mod:`deepi2p.cli.lightning_cli`); the other subcommands are small programs of
 their own in this package, imported only when asked for so ``--help`` stays
 fast. Every subcommand's parsing, printing and exit codes live here; the
-library below (``deepi2p.evaluate``, ``deepi2p.register``, ...) never imports
+library below (``deepi2p.scoring``, ``deepi2p.registration``, ...) never imports
 this package.
 """
 

@@ -17,7 +17,7 @@ import sys
 import time
 from pathlib import Path
 
-from ..evaluate import evaluate, format_table, trivial_baselines, write_outputs
+from ..scoring import evaluate, format_table, trivial_baselines, write_outputs
 
 DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / "configs" / "synthetic.yaml"
 

@@ -1,11 +1,11 @@
-"""``deepi2p evaluate``: the command line of :func:`deepi2p.evaluate.evaluate`.
+"""``deepi2p evaluate``: the command line of :func:`deepi2p.scoring.evaluate`.
 
 Takes the config files of ``deepi2p fit`` (their model, data and solvers) and
 a checkpoint, a checkpoint alone (its run's config, else the settings it
 carries), nothing (the shipped weights), or ``--oracle true`` to give the
 solvers the ground-truth labels (optionally corrupted: ``--label_noise
 0.05``); writes ``metrics.json``, ``per_sample.csv`` and the figures into
-``--output`` (see :mod:`deepi2p.evaluate`).
+``--output`` (see :mod:`deepi2p.scoring`).
 """
 
 from __future__ import annotations
@@ -27,8 +27,8 @@ from ..build import (
     with_model_and_data_configs,
 )
 from ..errors import user_error
-from ..evaluate import evaluate, format_table, place_record, trained_places_warning, write_outputs
 from ..parsing import Parser, flag_value
+from ..scoring import evaluate, format_table, place_record, trained_places_warning, write_outputs
 from ..solvers import OracleLabels
 
 

@@ -79,7 +79,7 @@ class DeepI2PCLI(LightningCLI):
 
 def _warn_on_trained_places(datamodule, split: str, checkpoint: dict, ckpt_path: str) -> None:
     """A warning when the scored ``split`` holds places the checkpoint's model trained on."""
-    from ..evaluate import place_record, trained_places_warning
+    from ..scoring import place_record, trained_places_warning
 
     warning = trained_places_warning(place_record(datamodule, split, checkpoint), ckpt_path, split)
     if warning:

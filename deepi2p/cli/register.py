@@ -1,4 +1,4 @@
-"""``deepi2p register``: the command line of :mod:`deepi2p.register`."""
+"""``deepi2p register``: the command line of :mod:`deepi2p.registration`."""
 
 from __future__ import annotations
 
@@ -15,7 +15,7 @@ from jsonargparse.typing import NonNegativeInt, PositiveFloat
 from ..build import SHIPPED_WEIGHTS, check_device, read_checkpoint
 from ..errors import DatasetError, UserError
 from ..parsing import Parser, flag_value, given_config
-from ..register import (
+from ..registration import (
     DEFAULT_SOLVER,
     PREPROCESSING,
     Job,

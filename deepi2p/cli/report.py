@@ -1,4 +1,4 @@
-"""``deepi2p report RUN_DIR ...``: the command line of :mod:`deepi2p.report`."""
+"""``deepi2p report RUN_DIR ...``: the command line of :mod:`deepi2p.comparison`."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from ..report import html_table, markdown_table, plot_curves, summarise_run
+from ..comparison import html_table, markdown_table, plot_curves, summarise_run
 
 
 def main(argv: list[str] | None = None) -> int:

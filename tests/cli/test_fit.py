@@ -137,7 +137,7 @@ def test_fit_writes_logs_config_checkpoints_figures_then_evaluate(tiny_world, tm
     assert sum(float(r["frustum_accuracy"]) for r in pairs) / len(pairs) == pytest.approx(metrics["frustum_accuracy"])
     for r in rows:
         assert -180 <= float(r["yaw_error_deg"]) <= 180 and abs(float(r["true_yaw_deg"])) <= math.degrees(0.5) + 1e-6
-        # each row's two poses give its RTE (tests/test_evaluate.py recomputes every error from them)
+        # each row's two poses give its RTE (tests/test_scoring.py recomputes every error from them)
         pred, truth = (
             torch.tensor([[float(r[f"{p}_{i}{j}"]) for j in range(4)] for i in range(4)], dtype=torch.float64)
             for p in ("G_pred", "G_gt")

@@ -89,7 +89,7 @@ def test_register_pairs_reads_the_map_once_and_keeps_going(
 
 
 def test_register_virtually_scans_a_map_by_default(kitti_sample, tiny_checkpoint, tmp_path, capsys):
-    from deepi2p.register import scan_pattern
+    from deepi2p.registration import scan_pattern
 
     M = write_map(kitti_sample, tmp_path / "map.npy", 30.0)
     near = ["--near", *map(str, M[:3, 3]), "--heading", "30"]

@@ -315,7 +315,7 @@ def test_a_frame_span_keeps_the_drives_origin_and_a_drive_name_is_checked(kitti_
 
 
 def test_register_reads_the_intrinsics_of_a_raw_calibration_file(kitti_raw_drive, drive, tmp_path):
-    from deepi2p.register import read_intrinsics
+    from deepi2p.registration import read_intrinsics
 
     calib = kitti_raw_drive / DATE / "calib_cam_to_cam.txt"
     np.testing.assert_array_equal(read_intrinsics(calib, 2), drive.sequences[0].cameras[2].K)

@@ -1,10 +1,10 @@
-"""deepi2p.register's choices from a checkpoint: its solver and its preprocessing."""
+"""deepi2p.registration's choices from a checkpoint: its solver and its preprocessing."""
 
 from __future__ import annotations
 
 
 def test_checkpoint_solver_choice():
-    from deepi2p.register import DEFAULT_SOLVER, checkpoint_solver
+    from deepi2p.registration import DEFAULT_SOLVER, checkpoint_solver
 
     def entry(name, success, **init_args):
         config = {"class_path": "deepi2p.solvers.InverseProjectionSolver", "init_args": {"num_inits": 4, **init_args}}
@@ -23,7 +23,7 @@ def test_checkpoint_solver_choice():
 
 
 def test_training_preprocessing_falls_back_to_the_datasets_defaults():
-    from deepi2p.register import training_preprocessing
+    from deepi2p.registration import training_preprocessing
 
     kitti, source = training_preprocessing({"state_dict": {}})
     assert "KITTI's defaults" in source

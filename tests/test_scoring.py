@@ -15,7 +15,7 @@ def test_evaluate_runs_the_modules_own_test_loop(tiny_world):
     # what Trainer.test logs for the same model and labels, and its rows hold
     # every pair of every solver once.
     from deepi2p.datasets import Augmentation, Preprocessing, SyntheticDataModule
-    from deepi2p.evaluate import evaluate
+    from deepi2p.scoring import evaluate
     from deepi2p.solvers import GridPnPSolver, InverseProjectionSolver, OracleLabels, SolverSchedule
 
     data = SyntheticDataModule(
