@@ -28,8 +28,8 @@ from lightning.pytorch import Callback, Trainer
 
 from deepi2p.build import build
 from deepi2p.datasets import Augmentation, Preprocessing, SyntheticDataModule
-from deepi2p.models.deepi2p_module import predicted_labels
 from deepi2p.scoring import evaluate
+from deepi2p.tasks.deepi2p_module import predicted_labels
 
 CONFIG = Path(__file__).resolve().parents[1] / "configs" / "kitti.yaml"
 

@@ -28,7 +28,7 @@ import torch
 from deepi2p.datasets import KittiDataModule
 from deepi2p.datasets.settings import Augmentation, Preprocessing
 from deepi2p.geometry import grid_labels, invert, transform_points
-from deepi2p.models import DeepI2P
+from deepi2p.tasks import DeepI2P
 
 TILT = 1.2  # degrees
 

@@ -24,7 +24,8 @@ import time
 import torch
 
 from deepi2p.geometry import frustum_labels, grid_labels, invert, random_yaw_pose, transform_points
-from deepi2p.models import AttentionFusion, Decoder, DeepI2P, ResNetEncoder, SONetEncoder
+from deepi2p.models import AttentionFusion, Decoder, ResNetEncoder, SONetEncoder
+from deepi2p.tasks import DeepI2P
 
 CONFIGS = {
     "demo": dict(points=4096, image_size=(64, 256), batch=8),

@@ -61,7 +61,7 @@ TESTS = [
     "tests/geometry",
     *(f"tests/solvers/{name}.py" for name in SOLVER_TESTS),
     "tests/test_scoring.py::test_the_per_pair_rows_and_the_summary_recompute_from_the_pairs_poses",
-    "tests/models/test_matchnet.py::test_pnp_ransac_recovers_the_pose_through_40_percent_wrong_matches",
+    "tests/tasks/test_matchnet.py::test_pnp_ransac_recovers_the_pose_through_40_percent_wrong_matches",
 ]
 # a mutant whose tests take 5 times their unmutated time (plus 1 s) is a timeout (mutmut's default: 15)
 TIMEOUT_MULTIPLIER = 5.0

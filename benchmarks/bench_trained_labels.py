@@ -35,9 +35,9 @@ from bench_label_noise import GRID_VARIANTS, VARIANTS
 
 from deepi2p.build import build
 from deepi2p.geometry import registration_errors, registration_success
-from deepi2p.models.deepi2p_module import predicted_labels
 from deepi2p.solvers import PAPER_COST, InverseProjectionSolver, Reclassified
 from deepi2p.solvers.core import Dof
+from deepi2p.tasks.deepi2p_module import predicted_labels
 
 # what a re-classification pass needs of each pair besides the labels
 MODEL_INPUTS = ("image", "points", "features", "nodes1", "nodes2", "K", "G_gt")

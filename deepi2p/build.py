@@ -229,7 +229,7 @@ def model_data_parser(parser_class: type[ArgumentParser] = ArgumentParser, **kwa
     """A parser of a config's ``model`` and ``data`` (any registered
     LightningModule and LightningDataModule, by short class name) with
     ``--config``; a command adds its own options to it."""
-    from . import datasets, models, solvers  # noqa: F401  (short class names in configs)
+    from . import datasets, models, solvers, tasks  # noqa: F401  (short class names in configs)
 
     parser = parser_class(**kwargs)
     parser.add_argument(

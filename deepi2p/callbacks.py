@@ -20,7 +20,7 @@ from .atomic import write_atomic
 from .build import SHIPPED_WEIGHTS
 from .figures import classification_figure, error_histograms, solver_iterations_figure
 from .geometry import RegistrationMetrics, invert, pose_yaw, registration_success
-from .models.registration_module import STAGES, Solved
+from .tasks.base import STAGES, Solved
 
 
 class ModelCheckpoint(callbacks.ModelCheckpoint):
@@ -193,7 +193,7 @@ class PairRecord:
 
 class RegistrationRecorder(Callback):
     """Keeps the pairs a registration model solves in validation and test: the
-    :class:`~deepi2p.models.registration_module.Solved` batches its steps
+    :class:`~deepi2p.tasks.base.Solved` batches its steps
     return, per stage in a :class:`PairRecord` of :attr:`records`, begun
     afresh each epoch and computed at its end (the rows, summaries and
     per-pair errors of the last epoch stay until the next one starts).
@@ -295,7 +295,7 @@ class FigureCallback(RegistrationRecorder):
                 )
                 solvers = getattr(pl_module, "solvers", [])
                 if solvers:
-                    from .models.deepi2p_module import predicted_labels
+                    from .tasks.deepi2p_module import predicted_labels
 
                     labels = predicted_labels(out)
                     path = solver_iterations_figure(solvers, batch, labels, folder / f"{epoch}_iterations.png")

@@ -70,7 +70,7 @@ def checkpoint_solver(checkpoint: dict) -> tuple[dict, str]:
     none was recorded); :data:`DEFAULT_SOLVER` for a checkpoint without
     solvers, or whose solver this installation cannot build."""
     from .components import as_instance
-    from .models.deepi2p_module import SOLVERS_KEY
+    from .tasks.deepi2p_module import SOLVERS_KEY
 
     entries = [e for e in checkpoint.get(SOLVERS_KEY) or [] if isinstance(e, dict) and "config" in e]
     if not entries:
@@ -217,7 +217,7 @@ def scan_pattern(
 
 def load_model(ckpt_path: str, device="cpu"):
     """The DeepI2P of a ``deepi2p fit`` checkpoint, on ``device``, in eval mode."""
-    from .models import DeepI2P
+    from .tasks import DeepI2P
 
     try:
         model = DeepI2P.load_from_checkpoint(ckpt_path, map_location="cpu", weights_only=True)

@@ -4,7 +4,7 @@ read into the groups of today's constructors, so that every checkpoint a
 ``config.yaml`` of its run still build their model.
 
 A model's ``lr``, ``lr_step_epochs``, ``lr_decay`` and ``lr_min`` became its
-``schedule`` (:class:`~deepi2p.models.Schedule`); DeepI2P's ``frustum_loss``,
+``schedule`` (:class:`~deepi2p.tasks.Schedule`); DeepI2P's ``frustum_loss``,
 ``focal_alpha``, ``focal_gamma``, ``frustum_weight`` and ``grid_weight`` its
 ``loss`` (:class:`~deepi2p.models.ClassifierLoss`); MatchNet2D3D's branch,
 keypoint and loss settings its ``descriptors``, ``keypoints`` and ``triplets``.

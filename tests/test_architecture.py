@@ -72,3 +72,39 @@ def test_the_error_types_live_in_deepi2p_errors_alone():
         n for n in ast.walk(ast.parse((REPO / "deepi2p" / "errors.py").read_text())) if isinstance(n, ast.ImportFrom)
     ]
     assert all(n.level == 0 and n.module == "__future__" for n in imports), [n.module for n in imports]
+
+
+def test_the_network_parts_import_no_lightning_module_up_front():
+    # deepi2p/tasks/ (the LightningModules) builds on deepi2p/models/ (the nets), never the reverse at import time
+    import ast
+
+    offenders = []
+    for path in (REPO / "deepi2p" / "models").rglob("*.py"):
+        for node in ast.parse(path.read_text()).body:
+            # module-level imports only: deepi2p.models hands the LightningModules on lazily, from a function
+            if isinstance(node, ast.ImportFrom):
+                # the absolute module named: deepi2p.models.x for `from .x import`, deepi2p for `from .. import`
+                base = ["deepi2p", "models"][: 3 - node.level] if node.level else []
+                module = ".".join([*base, *([node.module] if node.module else [])])
+                modules = [module, *(f"{module}.{alias.name}" for alias in node.names)]
+            elif isinstance(node, ast.Import):
+                modules = [alias.name for alias in node.names]
+            else:
+                continue
+            if any(m == "deepi2p.tasks" or m.startswith("deepi2p.tasks.") for m in modules):
+                offenders.append(f"{path.relative_to(REPO)}:{node.lineno}")
+    assert not offenders, offenders
+
+
+def test_the_class_paths_configs_and_checkpoints_record_still_import():
+    # the LightningModules moved to deepi2p.tasks; deepi2p.models.X, as configs and checkpoints name them, still works
+    import importlib
+
+    import deepi2p.models
+    import deepi2p.tasks
+
+    for name in ("DeepI2P", "DirectRegression", "MatchNet2D3D", "MonoDepthRegistration", "RegistrationModule"):
+        assert getattr(deepi2p.models, name) is getattr(deepi2p.tasks, name), name
+    assert deepi2p.models.Schedule is deepi2p.tasks.Schedule and "DeepI2P" in dir(deepi2p.models)
+    module, _, name = "deepi2p.models.DeepI2P".rpartition(".")
+    assert getattr(importlib.import_module(module), name) is deepi2p.tasks.DeepI2P

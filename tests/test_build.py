@@ -12,7 +12,7 @@ def test_build_makes_a_configs_model_and_data_and_raises_one_line(tmp_path):
     from deepi2p.build import build
     from deepi2p.datasets import SyntheticDataModule
     from deepi2p.errors import UserError
-    from deepi2p.models import DeepI2P
+    from deepi2p.tasks import DeepI2P
 
     # a fit config's trainer, optimiser and seed are not the model's: read and left
     built = build(CONFIGS / "synthetic.yaml", overrides=["--data.init_args.batch_size", "3"], pretrained=False)

@@ -13,8 +13,8 @@ from torch import nn
 from torch.utils.data import DataLoader
 
 from deepi2p.callbacks import InitWeights, PairRecord, RegistrationRecorder
-from deepi2p.models import RegistrationModule, Schedule
 from deepi2p.solvers import SolverResult
+from deepi2p.tasks import RegistrationModule, Schedule
 from tests.helpers import errors_from_poses
 
 QUIET = dict(

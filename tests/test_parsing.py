@@ -102,7 +102,7 @@ def test_a_setting_error_is_a_value_error_and_a_user_error_that_pickles():
     assert str(error.value) == "Preprocessing: num_points must be positive, not 0"
     # (a DataLoader worker's error reaches the main process pickled)
     assert str(pickle.loads(pickle.dumps(error.value))) == str(error.value)
-    from deepi2p.models.registration_module import Schedule
+    from deepi2p.tasks import Schedule
 
     with pytest.raises(SettingError, match="schedule: lr > 0"):
         Schedule(lr=0)

@@ -5,8 +5,9 @@ from __future__ import annotations
 import pytest
 import torch
 
-from deepi2p.models import ClassifierLoss, DeepI2P, Schedule
+from deepi2p.models import ClassifierLoss
 from deepi2p.solvers import PoseSolver
+from deepi2p.tasks import DeepI2P, Schedule
 
 
 def test_settings_written_before_the_groups_are_read_into_them():
@@ -14,7 +15,8 @@ def test_settings_written_before_the_groups_are_read_into_them():
     from deepi2p import upgrade
     from deepi2p.build import SHIPPED_WEIGHTS
     from deepi2p.components import as_instance
-    from deepi2p.models import Descriptors, Keypoints, MatchNet2D3D, Triplets
+    from deepi2p.models import Descriptors, Keypoints, Triplets
+    from deepi2p.tasks import MatchNet2D3D
 
     old = {"image_size": [32, 64], "lr": 5e-4, "lr_step_epochs": 3, "frustum_loss": "ce", "grid_weight": 2.0}
     new = upgrade.model_settings(old)

@@ -1,7 +1,7 @@
 """LightningCLI for ``deepi2p fit | validate | test | predict``.
 
 Model and datamodule are in subclass mode: any LightningModule or
-LightningDataModule imported here (``deepi2p.models``, ``deepi2p.datasets``)
+LightningDataModule imported here (``deepi2p.tasks``, ``deepi2p.datasets``)
 is chosen by its short class name, and every component argument
 (``fusion: NoFusion``, ``solvers: [...]``) resolves the same way. A typo is
 rejected by the parser with the valid choices.
@@ -18,7 +18,7 @@ from lightning.pytorch import LightningDataModule, LightningModule
 from lightning.pytorch.cli import LightningArgumentParser, LightningCLI
 
 # imported so their classes resolve by short name from YAML
-from .. import datasets, loggers, models, solvers  # noqa: F401
+from .. import datasets, loggers, models, solvers, tasks  # noqa: F401
 from ..parsing import OneLineErrors
 from ..trainer import DeepI2PTrainer, find_last_checkpoint
 

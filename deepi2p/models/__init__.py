@@ -1,14 +1,21 @@
-"""LightningModules and their swappable components.
+"""The network parts of the registration models: encoders, fusion, decoder,
+heads, losses and the baselines' nets (their LightningModules are
+:mod:`deepi2p.tasks`').
 
 The base classes (:class:`PointEncoder`, :class:`ImageEncoder`, :class:`Fusion`,
 :class:`Decoder`) are the registry LightningCLI resolves short class names
 against (``fusion: NoFusion``); importing this package makes every
 implementation visible.
+
+``deepi2p.models.DeepI2P``, ``.DirectRegression``, ``.MatchNet2D3D``,
+``.MonoDepthRegistration``, ``.RegistrationModule`` and ``.Schedule``, the
+paths configs and checkpoints record, still import: this package hands them
+on from :mod:`deepi2p.tasks` when asked (:mod:`deepi2p.tasks` imports this
+package's parts, so it is not imported here up front).
 """
 
 from .decoder import Decoder
-from .deepi2p_module import DeepI2P
-from .depth import DepthNet, MonoDepthRegistration
+from .depth import DepthNet
 from .fusion import AttentionFusion, Fusion, NoFusion
 from .heads import FrustumHead, GridHead, PairContext
 from .image_encoders import (
@@ -26,7 +33,6 @@ from .matchnet import (
     Descriptors,
     ImagePatchNet,
     Keypoints,
-    MatchNet2D3D,
     PointPatchNet,
     Triplets,
     mutual_matches,
@@ -34,19 +40,13 @@ from .matchnet import (
 )
 from .point_encoders import PointEncoder, PointFeatures, SONetEncoder
 from .point_ops import farthest_point_sampling, gather_features, gather_points, interpolate, knn
-from .registration_module import RegistrationModule
-from .regression import DirectRegression
-from .schedule import Schedule
 
 __all__ = [
     "AttentionFusion",
     "ClassifierLoss",
     "Decoder",
-    "DeepI2P",
     "Descriptors",
     "DepthNet",
-    "MonoDepthRegistration",
-    "DirectRegression",
     "EfficientNetLiteEncoder",
     "FrustumHead",
     "Fusion",
@@ -55,16 +55,13 @@ __all__ = [
     "ImageFeatures",
     "ImagePatchNet",
     "Keypoints",
-    "MatchNet2D3D",
     "NoFusion",
     "PairContext",
     "PointEncoder",
     "PointFeatures",
     "PointPatchNet",
-    "RegistrationModule",
     "ResNetEncoder",
     "SONetEncoder",
-    "Schedule",
     "Triplets",
     "farthest_point_sampling",
     "frustum_loss",
@@ -80,3 +77,18 @@ __all__ = [
     "triplet_loss",
     "without_pretrained_weights",
 ]
+
+# the LightningModules' paths of before deepi2p.tasks, as configs and checkpoints record them
+_TASKS = ("DeepI2P", "DirectRegression", "MatchNet2D3D", "MonoDepthRegistration", "RegistrationModule", "Schedule")
+
+
+def __getattr__(name: str):
+    if name in _TASKS:
+        from .. import tasks
+
+        return getattr(tasks, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted([*globals(), *_TASKS])

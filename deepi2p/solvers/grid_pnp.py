@@ -159,7 +159,7 @@ def pnp_ransac(
 
 class MatchPnPSolver(PoseSolver):
     """RANSAC EPnP (:func:`pnp_ransac`) on 2D-3D matches: the pose of
-    2D3D-MatchNet (:class:`~deepi2p.models.MatchNet2D3D`). Its labels
+    2D3D-MatchNet (:class:`~deepi2p.tasks.MatchNet2D3D`). Its labels
     (``"matches"``) are, per pair, the matched cloud points ``(n, 3)`` and
     their pixels ``(n, 2)`` (float64 arrays). Logged as ``2D3D-MatchNet``.
 

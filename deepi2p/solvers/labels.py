@@ -2,7 +2,7 @@
 bound, paper Table 1), optionally corrupted.
 
 The classifier's own predictions are the default label source
-(:meth:`deepi2p.models.DeepI2P.solve`); ``deepi2p evaluate --oracle true``
+(:meth:`deepi2p.tasks.DeepI2P.solve`); ``deepi2p evaluate --oracle true``
 passes an :class:`OracleLabels` instead, so the model itself has no oracle
 option.
 """

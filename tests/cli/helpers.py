@@ -20,7 +20,7 @@ def save_tiny_checkpoint(path: Path, solvers: tuple = (), metrics: dict | None =
     ``solvers`` and, as if a validation had logged them, ``metrics``."""
     from lightning.pytorch import Trainer
 
-    from deepi2p.models import DeepI2P
+    from deepi2p.tasks import DeepI2P
 
     def part(name: str, **init_args) -> dict:
         return {"class_path": f"deepi2p.models.{name}", "init_args": init_args}

@@ -119,7 +119,8 @@ def test_evaluate_names_a_device_it_cannot_use(tmp_path, capsys):
 
 
 def test_evaluate_rejects_a_checkpoint_of_another_model(tmp_path, tiny_world, capsys):
-    from deepi2p.models import DirectRegression, ResNetEncoder, SONetEncoder
+    from deepi2p.models import ResNetEncoder, SONetEncoder
+    from deepi2p.tasks import DirectRegression
 
     other = DirectRegression(
         SONetEncoder(num_nodes=(16, 8), channels=(8, 16, 32)), ResNetEncoder("resnet18", channels=(8, 16, 32))

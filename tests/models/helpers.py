@@ -6,7 +6,8 @@ import torch
 from torch.utils.data import DataLoader
 
 from deepi2p.geometry import frustum_labels, grid_labels, invert, random_yaw_pose, transform_points
-from deepi2p.models import AttentionFusion, Decoder, DeepI2P, NoFusion, ResNetEncoder, SONetEncoder
+from deepi2p.models import AttentionFusion, Decoder, NoFusion, ResNetEncoder, SONetEncoder
+from deepi2p.tasks import DeepI2P
 
 IMAGE_SIZE = (32, 64)
 

@@ -11,8 +11,9 @@ import torch
 from deepi2p.callbacks import PairRecord
 from deepi2p.datasets import KittiOdometry, Preprocessing
 from deepi2p.geometry import frustum_labels
-from deepi2p.models import DepthNet, MonoDepthRegistration
+from deepi2p.models import DepthNet
 from deepi2p.solvers import FeatureRANSAC, FeatureSettings, GroundTruthICP, iss_keypoints
+from deepi2p.tasks import MonoDepthRegistration
 
 SMALL = Preprocessing(num_points=2048, image_size=(64, 256), crop_top=50, image_scale=0.25, num_nodes1=16, num_nodes2=8)
 

@@ -6,8 +6,8 @@ import pytest
 import torch
 
 from deepi2p.geometry import frustum_labels, grid_labels, pose_from_centre, transform_points, yaw_translation_pose
-from deepi2p.models.deepi2p_module import predicted_labels
 from deepi2p.solvers import GridPnPSolver, PoseSolver, Reclassified, SolverResult
+from deepi2p.tasks.deepi2p_module import predicted_labels
 from tests.models.helpers import make_batch, tiny_model
 from tests.solvers.helpers import K_SYNTH, SIZE, synthetic_scene
 

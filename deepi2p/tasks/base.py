@@ -2,7 +2,7 @@
 the solver seat (every method's poses of a batch, :meth:`RegistrationModule.record_solve`,
 the one loop of the validation / test hooks and of ``deepi2p evaluate``), the
 registration metrics they log per method, and, from
-:class:`~deepi2p.models.checkpoints.CheckpointHooks`, what their checkpoints
+:class:`~deepi2p.tasks.checkpoints.CheckpointHooks`, what their checkpoints
 hold. The per-pair records are the callbacks'
 (:class:`~deepi2p.callbacks.RegistrationRecorder`)."""
 

@@ -8,10 +8,11 @@ from torch import nn
 
 from ..components import as_instance
 from ..geometry import make_pose
+from ..models.image_encoders import ImageEncoder
+from ..models.point_encoders import PointEncoder
 from ..solvers.base import SolverResult
-from .image_encoders import ImageEncoder
-from .point_encoders import PointEncoder
-from .registration_module import RegistrationModule, Schedule, Solved
+from .base import RegistrationModule, Solved
+from .schedule import Schedule
 
 COMPONENTS = ("point_encoder", "image_encoder")
 
@@ -29,7 +30,7 @@ class DirectRegression(RegistrationModule):
         point_encoder, image_encoder: as in :class:`DeepI2P`.
         hidden: widths of the MLP's hidden layers.
         rotation_weight: weight of the rotation term.
-        schedule: Adam's rate and its step decay (:class:`~deepi2p.models.Schedule`).
+        schedule: Adam's rate and its step decay (:class:`~deepi2p.tasks.Schedule`).
     """
 
     method = "regression"

@@ -8,19 +8,9 @@ from jsonargparse import ArgumentParser
 from lightning.pytorch import Trainer, seed_everything
 
 from deepi2p.callbacks import RegistrationRecorder
-from deepi2p.models import (
-    AttentionFusion,
-    Decoder,
-    DeepI2P,
-    DirectRegression,
-    NoFusion,
-    ResNetEncoder,
-    Schedule,
-    SONetEncoder,
-    frustum_loss,
-    grid_loss,
-)
+from deepi2p.models import AttentionFusion, Decoder, NoFusion, ResNetEncoder, SONetEncoder, frustum_loss, grid_loss
 from deepi2p.solvers import PoseSolver, SolverResult
+from deepi2p.tasks import DeepI2P, DirectRegression, Schedule
 from tests.models.helpers import IMAGE_SIZE, _loader, make_batch, tiny_model, tiny_parts
 
 torch.set_num_threads(2)
@@ -206,8 +196,8 @@ def test_learning_rate_schedule():
 
 
 def test_every_registration_model_solves_the_batches_the_base_rule_names():
-    from deepi2p.models import DirectRegression, MatchNet2D3D
     from deepi2p.solvers import GridPnPSolver, InverseProjectionSolver
+    from deepi2p.tasks import DirectRegression, MatchNet2D3D
 
     model = tiny_model(
         solvers=[InverseProjectionSolver(), GridPnPSolver()], solve_every_n_epochs=2, max_solve_batches=1

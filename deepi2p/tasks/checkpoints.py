@@ -2,7 +2,7 @@
 hyperparameters that rebuild the model from a ``deepi2p fit`` checkpoint
 alone, and the process's random states (a resumed run continues the draws of
 an uninterrupted one). :class:`CheckpointHooks` is the part of
-:class:`~deepi2p.models.RegistrationModule` that writes and reads them."""
+:class:`~deepi2p.tasks.RegistrationModule` that writes and reads them."""
 
 from __future__ import annotations
 
@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from ..datasets.settings import as_dict
-from .image_encoders import without_pretrained_weights
+from ..models.image_encoders import without_pretrained_weights
 
 # The checkpoint key of the random states (see on_save_checkpoint).
 RNG_KEY = "deepi2p_rng_states"

@@ -1,5 +1,5 @@
 """The optimiser's schedule of every registration model (its ``schedule``
-settings group, :meth:`~deepi2p.models.RegistrationModule.configure_optimizers`)."""
+settings group, :meth:`~deepi2p.tasks.RegistrationModule.configure_optimizers`)."""
 
 from __future__ import annotations
 

@@ -5,7 +5,8 @@ from __future__ import annotations
 import torch
 from lightning.pytorch import Trainer
 
-from deepi2p.models import ClassifierLoss, DeepI2P, NoFusion, PairContext, Schedule
+from deepi2p.models import ClassifierLoss, NoFusion, PairContext
+from deepi2p.tasks import DeepI2P, Schedule
 from tests.models.helpers import IMAGE_SIZE, _loader, make_batch, tiny_model, tiny_parts
 
 torch.set_num_threads(2)

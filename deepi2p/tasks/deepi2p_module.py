@@ -14,14 +14,15 @@ from torchmetrics.classification import (
 
 from ..components import as_instance
 from ..errors import SettingError
+from ..models.decoder import Decoder
+from ..models.fusion import Fusion
+from ..models.heads import FrustumHead, GridHead
+from ..models.image_encoders import ImageEncoder
+from ..models.losses import ClassifierLoss
+from ..models.point_encoders import PointEncoder
 from ..solvers import Labels, OracleLabels, PoseSolver, SolverResult
-from .decoder import Decoder
-from .fusion import Fusion
-from .heads import FrustumHead, GridHead
-from .image_encoders import ImageEncoder
-from .losses import ClassifierLoss
-from .point_encoders import PointEncoder
-from .registration_module import RegistrationModule, Schedule, Solved
+from .base import RegistrationModule, Solved
+from .schedule import Schedule
 
 COMPONENTS = ("point_encoder", "image_encoder", "fusion", "decoder")
 # The checkpoint key of the solvers a model was validated with (see on_save_checkpoint).
@@ -57,7 +58,7 @@ class DeepI2P(RegistrationModule):
             features joined with their max and mean over the pair's cloud
             before the logits); 0, the paper: each point classified from its
             own features alone.
-        schedule: Adam's rate and its step decay (:class:`~deepi2p.models.Schedule`;
+        schedule: Adam's rate and its step decay (:class:`~deepi2p.tasks.Schedule`;
             the paper's: x0.5 every 20 epochs on KITTI, 10 on Oxford).
         solve_every_n_epochs: run the solvers in validation every n-th epoch.
         max_solve_batches: solve at most this many validation batches per

@@ -6,7 +6,8 @@ import torch
 from lightning.pytorch import Trainer, seed_everything
 
 from deepi2p.callbacks import RegistrationRecorder
-from deepi2p.models import DirectRegression, ResNetEncoder, SONetEncoder
+from deepi2p.models import ResNetEncoder, SONetEncoder
+from deepi2p.tasks import DirectRegression
 from tests.models.helpers import _loader, make_batch
 
 torch.set_num_threads(2)
