@@ -32,8 +32,8 @@ from jsonargparse import ActionConfigFile, ArgumentParser
 from lightning.pytorch import LightningDataModule, LightningModule
 
 from . import upgrade
-from .atomic import write_atomic
 from .errors import UserError, user_error
+from .files import write_atomic
 from .parsing import flag_value, one_line
 
 # the parts of a `deepi2p fit` config that build a model and its data

@@ -16,9 +16,9 @@ from lightning.pytorch import Callback, LightningModule, Trainer, callbacks
 from lightning.pytorch.callbacks import BasePredictionWriter, TQDMProgressBar
 from lightning.pytorch.loggers import WandbLogger
 
-from .atomic import write_atomic
 from .build import SHIPPED_WEIGHTS
 from .figures import classification_figure, error_histograms, solver_iterations_figure
+from .files import write_atomic
 from .geometry import RegistrationMetrics, invert, pose_yaw, registration_success
 from .tasks.base import STAGES, Solved
 

@@ -21,7 +21,6 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .atomic import write_atomic
 from .datasets.kitti_io import read_calib
 from .datasets.kitti_raw import raw_projection, read_raw_calib
 from .datasets.settings import (
@@ -31,6 +30,7 @@ from .datasets.settings import (
     as_dict,
 )
 from .errors import DatasetError, UserError
+from .files import write_atomic
 from .solvers import PoseSolver, Reclassified
 
 
@@ -69,8 +69,8 @@ def checkpoint_solver(checkpoint: dict) -> tuple[dict, str]:
     recorded ``val/<name>/success`` (the first configured on a tie, or when
     none was recorded); :data:`DEFAULT_SOLVER` for a checkpoint without
     solvers, or whose solver this installation cannot build."""
-    from .components import as_instance
     from .tasks.deepi2p_module import SOLVERS_KEY
+    from .upgrade import as_instance
 
     entries = [e for e in checkpoint.get(SOLVERS_KEY) or [] if isinstance(e, dict) and "config" in e]
     if not entries:

@@ -38,11 +38,11 @@ from pathlib import Path
 import torch
 from lightning.pytorch import LightningDataModule, LightningModule, Trainer
 
-from .atomic import write_atomic
 from .build import check_device
 from .callbacks import RegistrationRecorder
 from .datasets.datamodules import training_places
 from .errors import UserError
+from .files import write_atomic
 from .geometry import random_yaw_pose, registration_errors, registration_success
 from .solvers import OracleLabels
 

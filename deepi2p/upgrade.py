@@ -1,4 +1,11 @@
-"""Settings of configs and checkpoints written before the settings groups:
+"""Settings as configs and checkpoints record them, read as today's
+constructors take them.
+
+:func:`as_instance` is the one rule for a component (a solver, a fusion, a
+settings group) given as an instance or as the mapping a config or a
+checkpoint records it as.
+
+Settings of configs and checkpoints written before the settings groups are
 read into the groups of today's constructors, so that every checkpoint a
 ``deepi2p fit`` ever wrote (the shipped weights among them) and the
 ``config.yaml`` of its run still build their model.
@@ -15,11 +22,33 @@ became the one :data:`~deepi2p.geometry.GRID_CELL` of the labels.
 from __future__ import annotations
 
 import io
-from typing import Any
+from collections.abc import Mapping
+from typing import Any, TypeVar
 
 import torch
 
 from .geometry import GRID_CELL
+
+T = TypeVar("T")
+
+
+def as_instance(value: T | Mapping[str, Any], kind: type[T]) -> T:
+    """``value`` as a ``kind``: an instance as it is; a ``{"class_path",
+    "init_args"}`` mapping (how LightningCLI writes a component and a
+    checkpoint records it) built with Lightning's ``instantiate_class``; any
+    other mapping (settings read from YAML in Python) unpacked into
+    ``kind``. A TypeError for anything else, or a class that is not a ``kind``."""
+    if isinstance(value, Mapping):
+        if "class_path" in value:
+            from lightning.pytorch.cli import instantiate_class
+
+            value = instantiate_class((), {"init_args": {}, **value})
+        else:
+            value = kind(**value)
+    if not isinstance(value, kind):
+        raise TypeError(f"expected a {kind.__name__} or its mapping, got {type(value).__name__}")
+    return value
+
 
 # former setting -> its name in the group; no model has another setting of these names
 SCHEDULE = {"lr": "lr", "lr_step_epochs": "step_epochs", "lr_decay": "decay", "lr_min": "min_lr"}

@@ -14,9 +14,9 @@ def test_settings_written_before_the_groups_are_read_into_them():
     # a model's lr / loss / MatchNet branch settings became groups; old checkpoints and run configs read into them
     from deepi2p import upgrade
     from deepi2p.build import SHIPPED_WEIGHTS
-    from deepi2p.components import as_instance
     from deepi2p.models import Descriptors, Keypoints, Triplets
     from deepi2p.tasks import MatchNet2D3D
+    from deepi2p.upgrade import as_instance
 
     old = {"image_size": [32, 64], "lr": 5e-4, "lr_step_epochs": 3, "frustum_loss": "ce", "grid_weight": 2.0}
     new = upgrade.model_settings(old)

@@ -22,8 +22,8 @@ from lightning.pytorch import LightningDataModule
 from lightning.pytorch.overrides.distributed import UnrepeatedDistributedSampler
 from torch.utils.data import ConcatDataset, DataLoader, Dataset, WeightedRandomSampler
 
-from ..components import as_instance
 from ..errors import DatasetError, SettingError
+from ..upgrade import as_instance
 from .kitti import KittiOdometry, overlapping_sequences, sequence_names, split_sequence
 from .kitti_raw import KittiRaw
 from .oxford import Oxford, read_traversal_list

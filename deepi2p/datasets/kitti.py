@@ -14,9 +14,9 @@ from typing import Literal
 
 import numpy as np
 
-from ..components import as_instance
 from ..errors import DatasetError, SettingError
-from .files import read_depth, read_image, save_atomic
+from ..files import read_depth, read_image, save_atomic
+from ..upgrade import as_instance
 from .kitti_io import (
     camera_from_calib,
     read_calib,

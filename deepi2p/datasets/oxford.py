@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import DatasetError
-from .files import read_image
+from ..files import read_image
 from .sample import OnError, PairDataset, RawPair, Split
 from .settings import (
     OXFORD_AUGMENTATION,

@@ -31,9 +31,8 @@ import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 from tqdm import tqdm
 
-from ..atomic import write_atomic
 from ..errors import DatasetError
-from .files import save_atomic
+from ..files import save_atomic, write_atomic
 from .oxford import LAYOUT_FILES, ROBOTCAR_TO_CV
 from .sample import voxel_downsample
 

@@ -25,8 +25,8 @@ import numpy as np
 import torch
 
 from ..errors import DatasetError, SettingError
+from ..files import read_image
 from ..geometry import rotation_about_y
-from .files import read_image
 from .kitti_io import read_velodyne
 from .sample import PairDataset, RawPair
 from .settings import KITTI_PREPROCESSING, NO_AUGMENTATION, Preprocessing

@@ -33,9 +33,9 @@ from dataclasses import dataclass, replace
 
 import torch
 
-from ..components import as_instance
 from ..errors import SettingError
 from ..geometry import GRID_CELL, Z_MIN
+from ..upgrade import as_instance
 from .base import PoseSolver, SolverResult
 from .core import (
     FREE,

@@ -13,9 +13,9 @@ from typing import Any
 
 import torch
 
-from ..components import as_instance
 from ..errors import SettingError
 from ..geometry import invert, transform_points, upright_pose
+from ..upgrade import as_instance
 from .base import Labels, PoseSolver, SolverResult
 
 # the keys of a batch that live in the point cloud's frame

@@ -21,7 +21,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from ..atomic import write_atomic
+from ..files import write_atomic
 from .render import Frame, SequenceWorld, SynthConfig, build_world, check_number, render_frame
 from .scene import Density
 

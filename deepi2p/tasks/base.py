@@ -16,10 +16,10 @@ from lightning.pytorch import LightningModule
 from torch import nn
 from torchmetrics import MeanMetric
 
-from ..components import as_instance
 from ..errors import SettingError
 from ..geometry import RegistrationMetrics
 from ..solvers import Labels, OracleLabels, SolverResult
+from ..upgrade import as_instance
 from .checkpoints import CheckpointHooks
 from .schedule import Schedule
 

@@ -12,7 +12,6 @@ from torchmetrics.classification import (
     MulticlassAccuracy,
 )
 
-from ..components import as_instance
 from ..errors import SettingError
 from ..models.decoder import Decoder
 from ..models.fusion import Fusion
@@ -21,6 +20,7 @@ from ..models.image_encoders import ImageEncoder
 from ..models.losses import ClassifierLoss
 from ..models.point_encoders import PointEncoder
 from ..solvers import Labels, OracleLabels, PoseSolver, SolverResult
+from ..upgrade import as_instance
 from .base import RegistrationModule, Solved
 from .schedule import Schedule
 

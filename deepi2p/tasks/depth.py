@@ -14,10 +14,10 @@ from kornia.losses import inverse_depth_smoothness_loss
 from torch import nn
 from torchmetrics import MeanMetric
 
-from ..components import as_instance
 from ..models.depth import DepthNet, back_project, depth_errors, photometric_loss
 from ..solvers.base import SolverResult
 from ..solvers.clouds import CloudRegistration, FeatureRANSAC, GroundTruthICP
+from ..upgrade import as_instance
 from .base import STAGES, RegistrationModule, Solved
 from .schedule import Schedule
 

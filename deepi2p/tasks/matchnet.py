@@ -12,7 +12,6 @@ import torch
 from torch import nn
 from torchmetrics import MeanMetric
 
-from ..components import as_instance
 from ..geometry import project_points_masked, transform_points
 from ..models.matchnet import (
     Descriptors,
@@ -29,6 +28,7 @@ from ..models.matchnet import (
 from ..solvers.base import PoseSolver
 from ..solvers.clouds import iss_keypoints
 from ..solvers.grid_pnp import MatchPnPSolver
+from ..upgrade import as_instance
 from .base import STAGES, RegistrationModule, Solved
 from .schedule import Schedule
 

@@ -6,11 +6,11 @@ import torch
 from kornia.geometry.conversions import axis_angle_to_rotation_matrix
 from torch import nn
 
-from ..components import as_instance
 from ..geometry import make_pose
 from ..models.image_encoders import ImageEncoder
 from ..models.point_encoders import PointEncoder
 from ..solvers.base import SolverResult
+from ..upgrade import as_instance
 from .base import RegistrationModule, Solved
 from .schedule import Schedule
 

@@ -7,8 +7,8 @@ import torch
 from lightning.pytorch import LightningModule, Trainer, seed_everything
 from torch import nn
 
-from deepi2p.components import as_instance
 from deepi2p.datasets import PhotometricAugmentation, SyntheticDataModule
+from deepi2p.upgrade import as_instance
 
 
 def test_photometric_augmentation_changes_training_images_only(tiny_world):

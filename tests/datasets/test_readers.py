@@ -8,9 +8,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from deepi2p.datasets import read_calib, read_poses, read_velodyne
-from deepi2p.datasets.files import read_image
 from deepi2p.datasets.single import read_points
 from deepi2p.errors import DatasetError
+from deepi2p.files import read_image
 
 
 def test_error_message_unwraps_a_loader_workers_error():

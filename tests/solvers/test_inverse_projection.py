@@ -6,7 +6,6 @@ from dataclasses import asdict
 import pytest
 import torch
 
-from deepi2p.components import as_instance
 from deepi2p.geometry import frustum_labels, pose_from_centre, registration_errors, yaw_translation_pose
 from deepi2p.solvers import (
     PAPER_COST,
@@ -18,6 +17,7 @@ from deepi2p.solvers import (
     SolverSchedule,
     flip_random,
 )
+from deepi2p.upgrade import as_instance
 from tests.solvers.helpers import SIZE, kitti_batch, paper_solver, success, synthetic_scene
 
 # The 2 cores are shared: one thread avoids OpenMP spin-waits under load.

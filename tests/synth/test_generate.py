@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from deepi2p.cli.synth import main
-from deepi2p.datasets.files import read_depth
+from deepi2p.files import read_depth
 from deepi2p.synth import Density, SynthConfig, generate, render_frame, writer
 
 TINY = SynthConfig(width=160, height=48, beams=16, columns=128)

@@ -1,15 +1,31 @@
-"""File helpers shared by the dataset readers and the Oxford preparation."""
+"""Files read and written whole: the images and depth maps the dataset
+readers read, and the one atomic writer every floor writes its files with (a
+reader, or a run resumed after a crash, never sees half of one)."""
 
 from __future__ import annotations
 
 import io
+import os
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from ..atomic import write_atomic
-from ..errors import DatasetError
+from .errors import DatasetError
+
+
+def write_atomic(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` (its folder made if needed) through a
+    temporary file in the same folder, flushed to disk, and ``os.replace``:
+    ``path`` is either absent, its old content, or all of ``data``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with open(temporary, "wb") as file:
+        file.write(data)
+        file.flush()
+        os.fsync(file.fileno())
+    os.replace(temporary, path)
 
 
 def read_image(path: Path) -> np.ndarray:
