@@ -29,7 +29,7 @@ class MonoDepthRegistration(RegistrationModule):
     batch's ``depth (B, 1, H, W)`` (the data module's ``depth: true``; on the
     synthetic world the ray-cast depth) on the pixels with ``0 < d* <=
     max_depth``, plus, as MonoDepth2 trains without depth, ``photometric_weight``
-    times :func:`photometric_loss` from the neighbouring frames and their
+    times :func:`~deepi2p.models.depth.photometric_loss` from the neighbouring frames and their
     poses (the data module's ``context_offsets``, e.g. ``[-1, 1]``) and
     ``smoothness_weight`` times kornia's edge-aware smoothness of the mean-
     normalised disparity. Validation and test log
@@ -42,7 +42,7 @@ class MonoDepthRegistration(RegistrationModule):
     :class:`GroundTruthICP`, which also keeps only the points it puts in view).
 
     Args:
-        depth_net: the depth network (:class:`DepthNet`).
+        depth_net: the depth network (:class:`~deepi2p.models.DepthNet`).
         registrations: cloud registrations scored on the predicted cloud.
         cloud_points: pixels of the predicted depth kept as the target cloud.
         cloud_max_depth: farthest predicted depth kept (m); the lidar points

@@ -50,7 +50,7 @@ class MatchNet2D3D(RegistrationModule):
     Training: the ISS keypoints of each cloud that project (true pose, ``K``)
     into the image at depth above ``keypoints.min_depth`` and
     ``keypoints.border`` px inside its edges are anchors, the image patch at
-    their projection the positive, :func:`triplet_loss` with
+    their projection the positive, :func:`~deepi2p.models.triplet_loss` with
     ``triplets.random_negatives`` extra random patches per image. Logged:
     ``train/loss``, ``<stage>/loss`` (the same loss on the
     validation / test pairs), ``<stage>/correspondences`` (anchors per pair)
@@ -61,9 +61,9 @@ class MatchNet2D3D(RegistrationModule):
     within ``match_radius`` px of its 2D keypoint under the true pose).
 
     Args:
-        descriptors: the branches and their patches (:class:`Descriptors`).
-        keypoints: the 3D and 2D keypoints (:class:`Keypoints`).
-        triplets: the training loss (:class:`Triplets`).
+        descriptors: the branches and their patches (:class:`~deepi2p.models.Descriptors`).
+        keypoints: the 3D and 2D keypoints (:class:`~deepi2p.models.Keypoints`).
+        triplets: the training loss (:class:`~deepi2p.models.Triplets`).
         ratio: Lowe's ratio test on the matches (3D to 2D), ``None``: off.
         match_radius: a match is true within this many px of the truth (the
             logged ``match_precision``).
@@ -181,7 +181,7 @@ class MatchNet2D3D(RegistrationModule):
     def loss(
         self, batch: dict[str, torch.Tensor], keypoints: list[torch.Tensor] | None = None
     ) -> dict[str, torch.Tensor]:
-        """``loss`` (:func:`triplet_loss` over the batch's correspondences,
+        """``loss`` (:func:`~deepi2p.models.triplet_loss` over the batch's correspondences,
         from ``keypoints`` when given), ``correspondences`` (anchors per pair)
         and ``triplet_accuracy``; each branch runs once on the whole batch's patches."""
         H, W = batch["image"].shape[-2:]
@@ -287,7 +287,7 @@ class MatchNet2D3D(RegistrationModule):
 
     def match(self, out: dict[str, list], b: int) -> torch.Tensor:
         """Pair ``b``'s matches ``(n, 2)`` long ``[3D keypoint, 2D keypoint]``
-        (positions in ``out``'s lists): :func:`mutual_matches` from 3D to 2D."""
+        (positions in ``out``'s lists): :func:`~deepi2p.models.mutual_matches` from 3D to 2D."""
         return mutual_matches(out["descriptors_3d"][b], out["descriptors_2d"][b], self.ratio)
 
     @torch.no_grad()
