@@ -5,16 +5,18 @@ from __future__ import annotations
 import pytest
 import torch
 
-from deepi2p.models import ClassifierLoss, DeepI2P, Schedule
+from deepi2p.models import ClassifierLoss
 from deepi2p.solvers import PoseSolver
+from deepi2p.tasks import DeepI2P, Schedule
 
 
 def test_settings_written_before_the_groups_are_read_into_them():
     # a model's lr / loss / MatchNet branch settings became groups; old checkpoints and run configs read into them
     from deepi2p import upgrade
     from deepi2p.build import SHIPPED_WEIGHTS
-    from deepi2p.components import as_instance
-    from deepi2p.models import Descriptors, Keypoints, MatchNet2D3D, Triplets
+    from deepi2p.models import Descriptors, Keypoints, Triplets
+    from deepi2p.tasks import MatchNet2D3D
+    from deepi2p.upgrade import as_instance
 
     old = {"image_size": [32, 64], "lr": 5e-4, "lr_step_epochs": 3, "frustum_loss": "ce", "grid_weight": 2.0}
     new = upgrade.model_settings(old)
@@ -41,7 +43,7 @@ def test_settings_written_before_the_groups_are_read_into_them():
     assert shipped.schedule == Schedule(lr=0.002, step_epochs=4) and shipped.loss == ClassifierLoss()
     # the solvers it records had a grid cell option, now the one GRID_CELL: register still builds its best one
     from deepi2p.build import read_checkpoint
-    from deepi2p.register import checkpoint_solver
+    from deepi2p.registration import checkpoint_solver
 
     config, why = checkpoint_solver(read_checkpoint(str(SHIPPED_WEIGHTS)))
     assert (

@@ -2,7 +2,7 @@
 the solver seat (every method's poses of a batch, :meth:`RegistrationModule.record_solve`,
 the one loop of the validation / test hooks and of ``deepi2p evaluate``), the
 registration metrics they log per method, and, from
-:class:`~deepi2p.models.checkpoints.CheckpointHooks`, what their checkpoints
+:class:`~deepi2p.tasks.checkpoints.CheckpointHooks`, what their checkpoints
 hold. The per-pair records are the callbacks'
 (:class:`~deepi2p.callbacks.RegistrationRecorder`)."""
 
@@ -16,10 +16,10 @@ from lightning.pytorch import LightningModule
 from torch import nn
 from torchmetrics import MeanMetric
 
-from ..components import as_instance
 from ..errors import SettingError
 from ..geometry import RegistrationMetrics
 from ..solvers import Labels, OracleLabels, SolverResult
+from ..upgrade import as_instance
 from .checkpoints import CheckpointHooks
 from .schedule import Schedule
 
