@@ -1,31 +1,35 @@
 """The package's structure: the CLI sits on top of the library; no model or data module takes over 12 settings."""
 
+import ast
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 
 
+def imported_modules(path: Path, node: ast.AST) -> list[str]:
+    """The absolute modules an import ``node`` of the file ``path`` names
+    (``deepi2p.models.x`` for ``from .x import`` in deepi2p/models/), its
+    imported names' too; none for any other node."""
+    if isinstance(node, ast.ImportFrom):
+        # the package a relative import starts from: deepi2p.models for deepi2p/models/x.py
+        parts = list(path.relative_to(REPO).with_suffix("").parts[:-1])
+        base = parts[: len(parts) - node.level + 1] if node.level else []
+        module = ".".join([*base, *([node.module] if node.module else [])])
+        return [module, *(f"{module}.{alias.name}" for alias in node.names)]
+    if isinstance(node, ast.Import):
+        return [alias.name for alias in node.names]
+    return []
+
+
 def test_no_library_module_imports_the_cli():
     # the CLI is the roof: deepi2p/cli/ imports the library, never the reverse
-    import ast
-
     package = REPO / "deepi2p"
     offenders = []
     for path in package.rglob("*.py"):
         if (package / "cli") in path.parents:
             continue
-        # the package a relative import starts from: deepi2p.models for deepi2p/models/x.py
-        parts = list(path.relative_to(REPO).with_suffix("").parts[:-1])
         for node in ast.walk(ast.parse(path.read_text())):
-            if isinstance(node, ast.ImportFrom):
-                base = parts[: len(parts) - node.level + 1] if node.level else []
-                modules = [".".join([*base, *([node.module] if node.module else [])])]
-                modules += [f"{modules[0]}.{alias.name}" for alias in node.names]
-            elif isinstance(node, ast.Import):
-                modules = [alias.name for alias in node.names]
-            else:
-                continue
-            if any(m == "deepi2p.cli" or m.startswith("deepi2p.cli.") for m in modules):
+            if any(m == "deepi2p.cli" or m.startswith("deepi2p.cli.") for m in imported_modules(path, node)):
                 offenders.append(f"{path.relative_to(REPO)}:{node.lineno}")
     assert not offenders, offenders
 
@@ -54,7 +58,6 @@ def test_every_model_and_data_module_takes_at_most_12_settings():
 
 def test_the_error_types_live_in_deepi2p_errors_alone():
     # one module holds the project's exceptions, and it imports nothing of the project (every floor may use it)
-    import ast
     import builtins
 
     exceptions = {
@@ -76,22 +79,11 @@ def test_the_error_types_live_in_deepi2p_errors_alone():
 
 def test_the_network_parts_import_no_lightning_module_up_front():
     # deepi2p/tasks/ (the LightningModules) builds on deepi2p/models/ (the nets), never the reverse at import time
-    import ast
-
     offenders = []
     for path in (REPO / "deepi2p" / "models").rglob("*.py"):
+        # module-level imports only: deepi2p.models hands the LightningModules on lazily, from a function
         for node in ast.parse(path.read_text()).body:
-            # module-level imports only: deepi2p.models hands the LightningModules on lazily, from a function
-            if isinstance(node, ast.ImportFrom):
-                # the absolute module named: deepi2p.models.x for `from .x import`, deepi2p for `from .. import`
-                base = ["deepi2p", "models"][: 3 - node.level] if node.level else []
-                module = ".".join([*base, *([node.module] if node.module else [])])
-                modules = [module, *(f"{module}.{alias.name}" for alias in node.names)]
-            elif isinstance(node, ast.Import):
-                modules = [alias.name for alias in node.names]
-            else:
-                continue
-            if any(m == "deepi2p.tasks" or m.startswith("deepi2p.tasks.") for m in modules):
+            if any(m == "deepi2p.tasks" or m.startswith("deepi2p.tasks.") for m in imported_modules(path, node)):
                 offenders.append(f"{path.relative_to(REPO)}:{node.lineno}")
     assert not offenders, offenders
 
