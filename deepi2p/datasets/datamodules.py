@@ -15,6 +15,7 @@ import itertools
 import logging
 import os
 import warnings
+from collections import Counter
 from pathlib import Path
 
 import torch
@@ -587,7 +588,7 @@ class MixedDataModule(_PairDataModule):
         for (i, dataset), share in zip(parts, shares):
             if self.weigh == "place":
                 places = [self.parts[i].place(dataset.sequences[item[0]].name) for item in dataset.items]
-                counts = {place: places.count(place) for place in places}
+                counts = Counter(places)
                 frame = torch.tensor([1.0 / (counts[place] * len(counts)) for place in places])
             else:
                 frame = torch.full((len(dataset),), 1.0 / len(dataset))
