@@ -27,7 +27,7 @@ import torch
 
 from deepi2p.datasets import KittiDataModule
 from deepi2p.datasets.settings import Augmentation, Preprocessing
-from deepi2p.geometry import grid_labels, invert, transform_points
+from deepi2p.geometry import grid_labels, invert, make_pose, rotation_about_axis, transform_points
 from deepi2p.tasks import DeepI2P
 
 TILT = 1.2  # degrees
@@ -39,8 +39,7 @@ def tilted(batch: dict, degrees: float, image_size: tuple[int, int]) -> dict:
     down), its nodes with it, and its frustum and grid labels those of the
     turned points."""
     angle = torch.tensor(math.radians(degrees), dtype=torch.float64)
-    turn = torch.eye(4, dtype=torch.float64)
-    turn[1, 1], turn[1, 2], turn[2, 1], turn[2, 2] = angle.cos(), -angle.sin(), angle.sin(), angle.cos()
+    turn = make_pose(rotation_about_axis(angle, 0), torch.zeros(3, dtype=torch.float64))
     G_gt = batch["G_gt"].double()
     # points are in the cloud's frame, P_camera = G_gt P: turn them in the camera's frame
     change = (invert(G_gt) @ turn @ G_gt).float()

@@ -54,8 +54,10 @@ from ..geometry import (
     flip_intrinsics,
     grid_labels,
     invert,
+    make_pose,
     random_se3,
     random_yaw_pose,
+    rotation_about_axis,
     scale_intrinsics,
     transform_points,
 )
@@ -404,13 +406,9 @@ class PairDataset(Dataset):
 def tilt_pose(degrees: float, generator: torch.Generator) -> torch.Tensor:
     """``(4, 4)`` float64: a turn about the camera's x axis, then its z axis,
     each by an angle uniform in +-``degrees``."""
-    angles = (torch.rand(2, generator=generator, dtype=torch.float64) * 2 - 1) * math.radians(degrees)
-    (cx, cz), (sx, sz) = angles.cos(), angles.sin()
-    about_x = torch.tensor([[1, 0, 0], [0, cx, -sx], [0, sx, cx]], dtype=torch.float64)
-    about_z = torch.tensor([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]], dtype=torch.float64)
-    pose = torch.eye(4, dtype=torch.float64)
-    pose[:3, :3] = about_z @ about_x
-    return pose
+    x, z = (torch.rand(2, generator=generator, dtype=torch.float64) * 2 - 1) * math.radians(degrees)
+    R = rotation_about_axis(z, 2) @ rotation_about_axis(x, 0)
+    return make_pose(R, torch.zeros(3, dtype=torch.float64))
 
 
 def sample_indices(available: int, count: int, rng: np.random.Generator) -> np.ndarray:

@@ -78,8 +78,10 @@ def rotation_about_y(angle: torch.Tensor) -> torch.Tensor:
     return torch.stack(rows, dim=-1).reshape(*angle.shape, 3, 3)
 
 
-def _rotation_about_axis(angle: torch.Tensor, axis: int) -> torch.Tensor:
-    # Closed form, so random sampling carries no autograd graph (kornia's Se3 does).
+def rotation_about_axis(angle: torch.Tensor, axis: int) -> torch.Tensor:
+    """Rotation matrices ``(*, 3, 3)`` by ``angle`` about camera axis ``axis``
+    (0: x, 1: y, 2: z), right-handed. Closed form, so random sampling carries
+    no autograd graph (kornia's Se3 does)."""
     if axis == 1:
         return rotation_about_y(angle)
     c, s = torch.cos(angle), torch.sin(angle)
@@ -165,7 +167,7 @@ def random_se3(
     """
     a = _uniform((batch, 3), -1.0, 1.0, generator, dtype, device)
     a = a * torch.tensor(rotation_range, dtype=dtype, device=device)
-    R = _rotation_about_axis(a[:, 1], 1) @ _rotation_about_axis(a[:, 0], 0) @ _rotation_about_axis(a[:, 2], 2)
+    R = rotation_about_axis(a[:, 1], 1) @ rotation_about_axis(a[:, 0], 0) @ rotation_about_axis(a[:, 2], 2)
     r = torch.tensor(translation_range, dtype=dtype, device=device)
     t = _uniform((batch, 3), -1.0, 1.0, generator, dtype, device) * r
     return make_pose(R, t)
