@@ -82,7 +82,8 @@ def mixed_config() -> dict:
 
 def overlay(recipe: str, fold: str, run: Path, winding: str | None) -> list[str]:
     """The config files of ``recipe`` trained on ``fold``'s real frames into ``run``."""
-    mixed = mixed_config()["data"]["init_args"]
+    recipe_config = mixed_config()
+    mixed = recipe_config["data"]["init_args"]
     synthetic = mixed["parts"][0]
     protocol = {key: synthetic["init_args"][key] for key in ("preprocessing", "augmentation")}
     train = FOLDS[fold]["train"]
@@ -102,7 +103,7 @@ def overlay(recipe: str, fold: str, run: Path, winding: str | None) -> list[str]
         data = {"class_path": "deepi2p.datasets.MixedDataModule", "init_args": {**mixed, "parts": parts}}
         data["init_args"]["shares"] = shares
         configs = ["synthetic_paper.yaml", "mixed_real.yaml"]
-        callbacks = mixed_config()["trainer"]["callbacks"]
+        callbacks = recipe_config["trainer"]["callbacks"]
         callbacks[-1]["init_args"]["checkpoint"] = winding
     trainer = {
         "default_root_dir": str(run),
@@ -143,11 +144,11 @@ def score(ckpt: Path | str, fold: str, where: Path) -> None:
     synthetic = mixed_config()["data"]["init_args"]["parts"][0]["init_args"]
     protocol = {"preprocessing": synthetic["preprocessing"], "augmentation": synthetic["augmentation"]}
     where.mkdir(parents=True, exist_ok=True)
+    model = DeepI2P.load_from_checkpoint(str(ckpt), map_location="cpu").eval()
     for root, names in FOLDS[fold]["held_out"].items():
         target = where / f"{root}.csv"
         if target.is_file():
             continue
-        model = DeepI2P.load_from_checkpoint(str(ckpt), map_location="cpu").eval()
         part = real_part(root, [], names, protocol)
         part["init_args"] |= {"eval_draws": DRAWS, "num_workers": 0}
         data = instantiate_class((), part)
