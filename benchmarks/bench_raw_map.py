@@ -32,9 +32,9 @@ from pathlib import Path
 import numpy as np
 from bench_register_map import score
 
-from deepi2p.build import SHIPPED_WEIGHTS
 from deepi2p.datasets import KittiRaw
 from deepi2p.datasets.kitti_io import read_velodyne
+from deepi2p.files import SHIPPED_WEIGHTS
 from deepi2p.solvers.clouds import point_cloud
 
 

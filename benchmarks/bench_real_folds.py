@@ -11,7 +11,9 @@ into benchmarks/RESULTS.md.
 The places: the 20 of ``kitti_real_dev`` (01 and 06 one intersection), the
 sample's street and the raw drive's street. Fold A holds out dev 00-09 and
 the sample and trains on dev 10-20 and the drive; fold B the other way round
-(of the drive, frames 0, 5, ..., 50 are scored: one place).
+(of the drive, frames 0, 5, ..., 50 are scored: one place). ``--folds all``
+trains a recipe on every shared real frame and scores nothing: the shipped
+file's training.
 
 Recipes (``--recipes``; each trained per fold, or a checkpoint given):
 
@@ -58,6 +60,8 @@ FOLDS = {
         "held_out": {"dev": DEV_B, "drive": [f"{DRIVE}:{k}-{k}" for k in range(0, 51, 5)]},
     },
 }
+# the shipped file's training: every shared real frame, none held out (`--folds all`, nothing scored)
+FOLDS["all"] = {"train": {"dev": DEV_A + DEV_B, "sample": ["00"], "drive": [DRIVE]}, "held_out": {}}
 DRAWS = 16
 SOLVER = "InverseProjectionCells2D"
 
@@ -218,7 +222,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", type=Path, required=True, help="folder of the folds' runs and scores")
     parser.add_argument("--recipes", nargs="+", default=["incumbent", "mixed"], help="incumbent, mixed, NAME=CKPT")
-    parser.add_argument("--folds", nargs="+", default=list(FOLDS), choices=list(FOLDS))
+    parser.add_argument("--folds", nargs="+", default=["A", "B"], choices=list(FOLDS))
     parser.add_argument("--winding", help="the winding world's weights, where the mixed recipe starts")
     parser.add_argument("--report", action="store_true", help="only print the table of what is scored")
     args = parser.parse_args()

@@ -28,7 +28,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from deepi2p.build import SHIPPED_WEIGHTS
+from deepi2p.files import SHIPPED_WEIGHTS
 
 REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "benchmarks" / "RESULTS.md"

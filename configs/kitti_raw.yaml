@@ -44,11 +44,9 @@ trainer:
 model:
   class_path: deepi2p.models.DeepI2P
   init_args:
-    image_size: &image_size [64, 256]
     point_encoder:
       class_path: deepi2p.models.SONetEncoder
       init_args:
-        num_nodes: [&nodes1 64, &nodes2 32]
         channels: [32, 64, 128]
     image_encoder:
       class_path: deepi2p.models.ResNetEncoder
@@ -59,15 +57,10 @@ model:
     fusion:
       class_path: deepi2p.models.AttentionFusion
       init_args:
-        image_size: *image_size
-        node_channels: [32, 64]
-        global_channels: 128
         hidden: 64
     decoder:
       class_path: deepi2p.models.Decoder
       init_args:
-        point_channels: [32, 64, 128]
-        image_channels: [64, 128, 128]
         channels: [128, 64, 64]
     frustum_context: 64
     grid_context: 64
@@ -84,8 +77,9 @@ model:
     schedule:
       lr: 0.002
       step_epochs: 8
-    solve_every_n_epochs: 1
-    max_solve_batches: 4
+    solving:
+      every_n_epochs: 1
+      max_batches: 4
 data:
   class_path: deepi2p.datasets.KittiRawDataModule
   init_args:
@@ -107,11 +101,11 @@ data:
     cameras: [2, 3]
     preprocessing:
       num_points: 4096
-      image_size: *image_size
+      image_size: [64, 256]
       crop_top: 50
       image_scale: 0.25
-      num_nodes1: *nodes1
-      num_nodes2: *nodes2
+      num_nodes1: 64
+      num_nodes2: 32
     augmentation:
       # yaw uniform in [-pi, pi]; the translation by pairing (nearby: the
       # frames' own offset, same_frame: +-10 m along camera x and z)

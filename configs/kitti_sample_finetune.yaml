@@ -39,12 +39,9 @@ trainer:
 model:
   class_path: deepi2p.models.DeepI2P
   init_args:
-    # stated once: the fusion and the data reuse the image size and node counts (YAML anchors)
-    image_size: &image_size [64, 256]
     point_encoder:
       class_path: deepi2p.models.SONetEncoder
       init_args:
-        num_nodes: [&nodes1 64, &nodes2 32]
         channels: [32, 64, 128]
     image_encoder:
       class_path: deepi2p.models.ResNetEncoder
@@ -55,15 +52,10 @@ model:
     fusion:
       class_path: deepi2p.models.AttentionFusion
       init_args:
-        image_size: *image_size
-        node_channels: [32, 64]
-        global_channels: 128
         hidden: 64
     decoder:
       class_path: deepi2p.models.Decoder
       init_args:
-        point_channels: [32, 64, 128]
-        image_channels: [64, 128, 128]
         channels: [128, 64, 64]
     frustum_context: 64
     grid_context: 64
@@ -92,8 +84,9 @@ model:
     schedule:
       lr: 0.0002
       step_epochs: 50
-    solve_every_n_epochs: 50
-    max_solve_batches: 1
+    solving:
+      every_n_epochs: 50
+      max_batches: 1
 data:
   class_path: deepi2p.datasets.KittiDataModule
   init_args:
@@ -107,11 +100,11 @@ data:
     eval_draws: 8
     preprocessing:
       num_points: 4096
-      image_size: *image_size
+      image_size: [64, 256]
       crop_top: 50
       image_scale: 0.25
-      num_nodes1: *nodes1
-      num_nodes2: *nodes2
+      num_nodes1: 64
+      num_nodes2: 32
     augmentation:
       rotation_range: [0.0, 0.5, 0.0]
       translation_range: [3.0, 0.0, 3.0]

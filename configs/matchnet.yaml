@@ -65,7 +65,8 @@ model:
           threshold_px: 3.0
           iterations: 2000
     # every validation pair solved (a pair's keypoints, descriptors and RANSAC are cheap)
-    max_solve_batches: null
+    solving:
+      max_batches: null
     schedule:
       lr: 0.001
       step_epochs: 4

@@ -39,8 +39,9 @@ model:
     schedule:
       lr: 0.0005
       step_epochs: 4
-    solve_every_n_epochs: 8
-    max_solve_batches: 1
+    solving:
+      every_n_epochs: 8
+      max_batches: 1
 data:
   class_path: deepi2p.datasets.MixedDataModule
   init_args:

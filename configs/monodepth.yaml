@@ -32,7 +32,8 @@ model:
       - class_path: deepi2p.solvers.GroundTruthICP
       - class_path: deepi2p.solvers.FeatureRANSAC
     # the validation solves of 16 pairs every second epoch (FPFH RANSAC is slow)
-    max_solve_batches: 2
+    solving:
+      max_batches: 2
     schedule:
       lr: 0.001
       step_epochs: 6

@@ -24,7 +24,7 @@ trainer:
         name: csv
   callbacks:
     # best by the best solver's validation success rate; every_n_epochs
-    # matches model.solve_every_n_epochs (the epochs that log val/success)
+    # matches model.solving.every_n_epochs (the epochs that log val/success)
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
       init_args:
         monitor: val/success
@@ -44,13 +44,10 @@ trainer:
 model:
   class_path: deepi2p.models.DeepI2P
   init_args:
-    # stated once: the fusion and the data reuse the image size and node counts (YAML anchors)
-    image_size: &image_size [384, 640]
     point_encoder:
       class_path: deepi2p.models.SONetEncoder
       init_args:
         in_features: 1
-        num_nodes: [&nodes1 128, &nodes2 64]
         k: 16
     image_encoder:
       class_path: deepi2p.models.ResNetEncoder
@@ -59,8 +56,6 @@ model:
         pretrained: true
     fusion:
       class_path: deepi2p.models.AttentionFusion
-      init_args:
-        image_size: *image_size
     decoder:
       class_path: deepi2p.models.Decoder
       init_args:
@@ -96,8 +91,9 @@ model:
       step_epochs: 10
       decay: 0.5
       min_lr: 1.0e-05
-    solve_every_n_epochs: 1
-    max_solve_batches: 20
+    solving:
+      every_n_epochs: 1
+      max_batches: 20
 data:
   class_path: deepi2p.datasets.OxfordDataModule
   init_args:
@@ -105,13 +101,13 @@ data:
     max_translation: 10.0
     preprocessing:
       num_points: 20480
-      image_size: *image_size
+      image_size: [384, 640]
       crop_bottom: 160
       image_scale: 0.5
       max_range: 50.0
       voxel_size: 0.2
-      num_nodes1: *nodes1
-      num_nodes2: *nodes2
+      num_nodes1: 128
+      num_nodes2: 64
     augmentation:
       # the paper's: yaw uniform in [-pi, pi], +-10 m along camera x and z
       rotation_range: [0.0, 3.141592653589793, 0.0]

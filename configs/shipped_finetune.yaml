@@ -36,8 +36,9 @@ model:
     schedule:
       lr: 0.0002
       step_epochs: 30
-    solve_every_n_epochs: 30
-    max_solve_batches: 1
+    solving:
+      every_n_epochs: 30
+      max_batches: 1
 data:
   class_path: deepi2p.datasets.KittiDataModule
   # the synthetic config's preprocessing, augmentation and loading: the weights' own

@@ -35,7 +35,7 @@ trainer:
         save_dir: runs/synthetic
   callbacks:
     # best by the best solver's validation success rate; every_n_epochs
-    # matches model.solve_every_n_epochs (the epochs that log val/success)
+    # matches model.solving.every_n_epochs (the epochs that log val/success)
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
       init_args:
         monitor: val/success
@@ -56,12 +56,9 @@ trainer:
 model:
   class_path: deepi2p.models.DeepI2P
   init_args:
-    # stated once: the fusion and the data reuse the image size and node counts (YAML anchors)
-    image_size: &image_size [64, 256]
     point_encoder:
       class_path: deepi2p.models.SONetEncoder
       init_args:
-        num_nodes: [&nodes1 64, &nodes2 32]
         channels: [32, 64, 128]
     image_encoder:
       class_path: deepi2p.models.ResNetEncoder
@@ -74,15 +71,10 @@ model:
     fusion:
       class_path: deepi2p.models.AttentionFusion
       init_args:
-        image_size: *image_size
-        node_channels: [32, 64]
-        global_channels: 128
         hidden: 64
     decoder:
       class_path: deepi2p.models.Decoder
       init_args:
-        point_channels: [32, 64, 128]
-        image_channels: [64, 128, 128]
         channels: [128, 64, 64]
     # a pair context in both heads (each point's decoder features joined with
     # their max and mean over its cloud before the logits; the paper's heads
@@ -128,8 +120,9 @@ model:
     schedule:
       lr: 0.002
       step_epochs: 13
-    solve_every_n_epochs: 1
-    max_solve_batches: 2
+    solving:
+      every_n_epochs: 1
+      max_batches: 2
 data:
   class_path: deepi2p.datasets.SyntheticDataModule
   init_args:
@@ -140,11 +133,11 @@ data:
     pairing: same_frame
     preprocessing:
       num_points: 4096
-      image_size: *image_size
+      image_size: [64, 256]
       crop_top: 50
       image_scale: 0.25
-      num_nodes1: *nodes1
-      num_nodes2: *nodes2
+      num_nodes1: 64
+      num_nodes2: 32
       # each image decoded once per loader worker (the 300 training images fit in the cache; the PNG
       # decode is a large part of a sample's time: benchmarks/RESULTS.md, "Datasets and loading")
       image_cache_mb: 64

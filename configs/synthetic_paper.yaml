@@ -50,12 +50,9 @@ trainer:
 model:
   class_path: deepi2p.models.DeepI2P
   init_args:
-    # stated once: the fusion and the data reuse the image size and node counts (YAML anchors)
-    image_size: &image_size [64, 256]
     point_encoder:
       class_path: deepi2p.models.SONetEncoder
       init_args:
-        num_nodes: [&nodes1 64, &nodes2 32]
         channels: [32, 64, 128]
     image_encoder:
       class_path: deepi2p.models.ResNetEncoder
@@ -66,15 +63,10 @@ model:
     fusion:
       class_path: deepi2p.models.AttentionFusion
       init_args:
-        image_size: *image_size
-        node_channels: [32, 64]
-        global_channels: 128
         hidden: 64
     decoder:
       class_path: deepi2p.models.Decoder
       init_args:
-        point_channels: [32, 64, 128]
-        image_channels: [64, 128, 128]
         channels: [128, 64, 64]
     frustum_context: 64
     grid_context: 64
@@ -92,8 +84,9 @@ model:
     schedule:
       lr: 0.002
       step_epochs: 8
-    solve_every_n_epochs: 1
-    max_solve_batches: 4
+    solving:
+      every_n_epochs: 1
+      max_batches: 4
 data:
   class_path: deepi2p.datasets.SyntheticDataModule
   init_args:
@@ -104,11 +97,11 @@ data:
     pairing: same_frame
     preprocessing:
       num_points: 4096
-      image_size: *image_size
+      image_size: [64, 256]
       crop_top: 50
       image_scale: 0.25
-      num_nodes1: *nodes1
-      num_nodes2: *nodes2
+      num_nodes1: 64
+      num_nodes2: 32
       # each image decoded once per loader worker (the 1800 training images fit in the cache; the PNG
       # decode is a large part of a sample's time: benchmarks/RESULTS.md, "Datasets and loading")
       image_cache_mb: 256

@@ -1,6 +1,8 @@
-"""Build a config's model and data, optionally with a checkpoint's weights:
-the library's door for everything that runs a model outside ``deepi2p fit``
-(``deepi2p evaluate`` and ``register``, the benchmarks, the tests).
+"""Build a config's model and data, optionally with a checkpoint's weights,
+through LightningCLI's parser (:class:`DeepI2PCLI`, the one path from a
+config to objects that ``deepi2p fit``, ``evaluate``, the benchmarks and the
+tests share): the library's door for everything that runs a model outside
+``deepi2p fit``.
 
     from deepi2p.build import build
 
@@ -20,39 +22,34 @@ file, also for a value a component's constructor rejects.
 from __future__ import annotations
 
 import io
-from collections.abc import Sequence
+import logging
+import warnings
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from importlib import resources
 from pathlib import Path
 from typing import Any
 
 import torch
 import yaml
-from jsonargparse import ActionConfigFile, ArgumentParser
+from jsonargparse import ArgumentError
 from lightning.pytorch import LightningDataModule, LightningModule
+from lightning.pytorch.cli import LightningArgumentParser, LightningCLI
 
 from . import upgrade
 from .errors import UserError, user_error
 from .files import write_atomic
-from .parsing import flag_value, one_line
+from .parsing import OneLineErrors, flag_value, one_line
+from .scoring import place_record, quiet_lightning, trained_places_warning
+from .trainer import DeepI2PTrainer, find_last_checkpoint
+
+log = logging.getLogger(__name__)
 
 # the parts of a `deepi2p fit` config that build a model and its data
 BUILT_KEYS = ("model", "data")
 
 
-# The weights installed with the package (trained on the synthetic world alone):
-# what `deepi2p evaluate` and `deepi2p register` use when given no checkpoint,
-# and InitWeights' checkpoint "shipped". Package data, so a wheel has them too.
-SHIPPED_WEIGHTS = Path(resources.files(__package__) / "weights" / "deepi2p_synthetic.ckpt")
 # SyntheticDataModule's settings of the world it generates, which KittiDataModule has not
 _WORLD_SETTINGS = ("num_sequences", "frames", "world_seed", "realism", "clutter_density")
-
-
-def shipped_weights() -> str:
-    """The path of the shipped weights, or a :class:`UserError` when this install has none."""
-    if not SHIPPED_WEIGHTS.is_file():
-        raise UserError(f"{SHIPPED_WEIGHTS}: the shipped weights are not in this install; give a checkpoint")
-    return str(SHIPPED_WEIGHTS)
 
 
 def checkpoint_config(checkpoint: dict, root: str | None = None) -> dict:
@@ -110,25 +107,6 @@ def export_weights(ckpt_path: str, out: str, overwrite: bool = False) -> Path:
     torch.save(kept, buffer)
     write_atomic(target, buffer.getvalue())
     return target
-
-
-def check_device(name: str) -> torch.device:
-    """``name`` as a torch device this machine has, or a UserError saying why not."""
-    try:
-        device = torch.device(name)
-    except (RuntimeError, ValueError):
-        raise UserError(f"--device {name}: not a torch device (cpu, cuda, cuda:1, mps)") from None
-    if device.type == "cuda":
-        count = torch.cuda.device_count() if torch.cuda.is_available() else 0
-        if count == 0:
-            raise UserError(f"--device {name}: this machine has no usable CUDA GPU; use --device cpu")
-        if device.index is not None and device.index >= count:
-            raise UserError(f"--device {name}: this machine has {count} CUDA GPU(s) (cuda:0 to cuda:{count - 1})")
-    elif device.type == "mps" and not torch.backends.mps.is_available():
-        raise UserError(f"--device {name}: MPS is not available here; use --device cpu")
-    elif device.type not in ("cpu", "cuda", "mps"):
-        raise UserError(f"--device {name}: use cpu, cuda or mps")
-    return device
 
 
 def read_checkpoint(path: str) -> dict:
@@ -225,21 +203,6 @@ def with_model_and_data_configs(argv: Sequence[str]) -> list[str]:
     return out
 
 
-def model_data_parser(parser_class: type[ArgumentParser] = ArgumentParser, **kwargs: Any) -> ArgumentParser:
-    """A parser of a config's ``model`` and ``data`` (any registered
-    LightningModule and LightningDataModule, by short class name) with
-    ``--config``; a command adds its own options to it."""
-    from . import datasets, models, solvers, tasks  # noqa: F401  (short class names in configs)
-
-    parser = parser_class(**kwargs)
-    parser.add_argument(
-        "--config", action=ActionConfigFile, help="config file(s) of `deepi2p fit` (their model and data)"
-    )
-    parser.add_subclass_arguments(LightningModule, "model", required=True, help="the model (and its solvers)")
-    parser.add_subclass_arguments(LightningDataModule, "data", required=True, help="the data module")
-    return parser
-
-
 def config_source(ckpt_path: str | None, root: str | None = None) -> tuple[str, str]:
     """The config (YAML text or a file) of a checkpoint given without one,
     and where it came from: the ``config.yaml`` its run saved, else the
@@ -252,26 +215,149 @@ def config_source(ckpt_path: str | None, root: str | None = None) -> tuple[str, 
     return yaml.safe_dump(checkpoint_config(read_checkpoint(ckpt_path), root)), f"the settings of {ckpt_path}"
 
 
-def instantiate(parser: ArgumentParser, cfg, ckpt_path: str | None = None, pretrained: bool | None = None):
-    """The model and data of a parsed ``cfg`` (``parser.instantiate``), the
-    checkpoint's weights loaded when given. ``pretrained`` (None: not when a
-    checkpoint is given): let the image encoder read its ImageNet weights; a
-    checkpoint's weights replace them, so an offline machine need not have
-    them. A value a component rejects is a :class:`UserError` of one line."""
-    if not (ckpt_path is None if pretrained is None else pretrained):
-        for key, value in (("pretrained", False), ("weights_path", None)):
-            if f"model.init_args.image_encoder.init_args.{key}" in cfg:
-                cfg[f"model.init_args.image_encoder.init_args.{key}"] = value
+class DeepI2PArgumentParser(OneLineErrors, LightningArgumentParser):
+    """LightningCLI's parser; a mistyped component name is one line with the choices."""
+
+
+class DeepI2PCLI(LightningCLI):
+    """LightningCLI with model and data in subclass mode (any LightningModule
+    or LightningDataModule of ``deepi2p.tasks`` / ``deepi2p.datasets``, and
+    every component, chosen by its short class name) that saves the resolved
+    config with each run, links the model's image size and node counts to the
+    data's (stated once, by the data's ``preprocessing``), resolves ``--ckpt_path last`` to the newest
+    ``last.ckpt`` of any earlier version of the run (Lightning alone looks only
+    in the new version's folder, which is empty), refuses a checkpoint whose
+    weights are not the configured model's in one line
+    (:func:`check_checkpoint_fits`) and gives ``predict`` a
+    :class:`~deepi2p.callbacks.PredictionWriter`.
+
+    Args:
+        options: adds a command's own flags to the parser (``deepi2p evaluate``'s).
+        adjust: turns the parsed config's flags into settings, or refuses
+            them, before anything is built (called with the config).
+    """
+
+    def __init__(self, *args: Any, options: Callable | None = None, adjust: Callable | None = None, **kwargs: Any):
+        self._options, self._adjust = options, adjust
+        super().__init__(*args, **kwargs)
+
+    def add_arguments_to_parser(self, parser: LightningArgumentParser) -> None:
+        # stated once, by the data: the model's image size and its point encoder's node counts
+        link = parser.link_arguments
+        link("data", "model.init_args.image_size", compute_fn=lambda data: tuple(preprocessing_of(data).image_size))
+        nodes = lambda data: (preprocessing_of(data).num_nodes1, preprocessing_of(data).num_nodes2)  # noqa: E731
+        link("data", "model.init_args.point_encoder.init_args.num_nodes", compute_fn=nodes)
+        if self._options is not None:
+            self._options(parser)
+
+    def before_instantiate_classes(self) -> None:
+        if self._adjust is not None:
+            self._adjust(self.config)
+
+    def before_predict(self) -> None:
+        # `deepi2p predict` keeps what it predicts: a writer unless the config has one
+        from lightning.pytorch.callbacks import BasePredictionWriter
+
+        from .callbacks import PredictionWriter
+
+        if not any(isinstance(c, BasePredictionWriter) for c in self.trainer.callbacks):
+            self.trainer.callbacks.append(PredictionWriter())
+
+    def _prepare_subcommand_kwargs(self, subcommand: str) -> dict[str, Any]:
+        kwargs = super()._prepare_subcommand_kwargs(subcommand)
+        if subcommand == "predict":
+            # written by the PredictionWriter, so not also held in memory
+            kwargs["return_predictions"] = False
+        if kwargs.get("ckpt_path") == "last":
+            roots = {Path(self.trainer.default_root_dir)}
+            roots |= {Path(logger.save_dir) for logger in self.trainer.loggers if getattr(logger, "save_dir", None)}
+            last = find_last_checkpoint(sorted(roots))
+            where = ", ".join(map(str, sorted(roots)))
+            log.warning("resuming from %s", last) if last else log.warning("--ckpt_path last: none below %s", where)
+            kwargs["ckpt_path"] = None if last is None else str(last)
+        ckpt_path = kwargs.get("ckpt_path")
+        # "best" / "hpc" and a missing file are Lightning's to resolve or report
+        if ckpt_path not in (None, "best", "hpc") and Path(ckpt_path).is_file():
+            checkpoint = read_checkpoint(str(ckpt_path))
+            check_checkpoint_fits(self.model, checkpoint, str(ckpt_path))
+            if subcommand in ("validate", "test"):
+                split = "val" if subcommand == "validate" else "test"
+                warning = trained_places_warning(place_record(self.datamodule, split, checkpoint), ckpt_path, split)
+                if warning:
+                    warnings.warn(warning, stacklevel=2)
+        return kwargs
+
+
+def preprocessing_of(data) -> Any:
+    """The preprocessing settings of a parsed data config: its own, or its
+    first part's (a :class:`~deepi2p.datasets.MixedDataModule`, whose parts
+    share one network input)."""
+    init = data.init_args
+    return init.preprocessing if "preprocessing" in init else init.parts[0].init_args.preprocessing
+
+
+def run_lightning_cli(argv: Sequence[str], run: bool = True, **kwargs: Any) -> DeepI2PCLI:
+    """:class:`DeepI2PCLI` on ``argv`` (``["fit", "--config", ...]``; with
+    ``run=False`` no subcommand: the model, data and trainer of ``["--config",
+    ...]`` built, nothing run); ``kwargs`` go to it."""
+    from . import datasets, loggers, models, solvers, tasks  # noqa: F401  (short class names in configs)
+
+    # The console script hands its own argv over explicitly; that is intended.
+    warnings.filterwarnings("ignore", message="LightningCLI's args parameter is intended")
+    kwargs.setdefault("save_config_kwargs", {"overwrite": True})
+    return DeepI2PCLI(
+        model_class=LightningModule,
+        datamodule_class=LightningDataModule,
+        subclass_mode_model=True,
+        subclass_mode_data=True,
+        trainer_class=DeepI2PTrainer,
+        parser_class=DeepI2PArgumentParser,
+        args=list(argv),
+        run=run,
+        **kwargs,
+    )
+
+
+# a built model's trainer: nothing logged, checkpointed or summarised unless asked
+QUIET_TRAINER = ("--trainer.logger", "false", "--trainer.enable_checkpointing", "false")
+QUIET_TRAINER += ("--trainer.enable_model_summary", "false")
+
+
+def built_cli(argv: Sequence[str], pretrained: bool = True, adjust: Callable | None = None, **kwargs) -> DeepI2PCLI:
+    """The model, data and trainer of ``argv`` (configs' model and data parts,
+    then overrides) through :func:`run_lightning_cli` without running it:
+    no seed set, no config saved, and a mistake a :class:`UserError` of one
+    line (:func:`~deepi2p.parsing.one_line`). ``pretrained=False``: the image
+    encoder reads no ImageNet weights (a checkpoint's replace them, so an
+    offline machine need not have them). ``adjust``: see :class:`DeepI2PCLI`."""
+
+    def settings(config) -> None:
+        if not pretrained:
+            for key, value in (("pretrained", False), ("weights_path", None)):
+                if f"model.init_args.image_encoder.init_args.{key}" in config:
+                    config[f"model.init_args.image_encoder.init_args.{key}"] = value
+        if adjust is not None:
+            adjust(config)
+
+    argv = [*QUIET_TRAINER, *argv]
     try:
-        objects = parser.instantiate(cfg)
+        with quiet_lightning():
+            return run_lightning_cli(
+                argv,
+                run=False,
+                adjust=settings,
+                save_config_callback=None,
+                seed_everything_default=False,
+                parser_kwargs={"exit_on_error": False},
+                **kwargs,
+            )
+    except ArgumentError as error:  # an unknown key or a value of the wrong type
+        raise UserError(one_line(argv, error) or str(error).strip()) from None
     except Exception as error:
         line = user_error(error)
         if line is None:
             raise
         raise UserError(line) from None
-    if ckpt_path is not None:
-        load_checkpoint(objects.model, ckpt_path)
-    return objects.model, objects.data
 
 
 @dataclass
@@ -293,7 +379,8 @@ def build(
     """The model and data of ``configs`` (``deepi2p fit``'s files, YAML text
     or dicts, later ones over earlier ones) and ``overrides`` (command-line
     style), with ``ckpt_path``'s weights; with no config, the checkpoint's own
-    (:func:`config_source`). ``pretrained``: see :func:`instantiate`."""
+    (:func:`config_source`). ``pretrained`` (None: not when a checkpoint is
+    given): let the image encoder read its ImageNet weights."""
     if configs:
         texts = [model_and_data_part(c) for c in configs]
         files = all(isinstance(c, (str, Path)) and "\n" not in str(c) for c in configs)
@@ -301,10 +388,8 @@ def build(
     else:
         text, source = config_source(ckpt_path, flag_value(overrides, "--data.init_args.root"))
         texts = [model_and_data_part(text)]
-    parser, args = model_data_parser(exit_on_error=False), [a for text in texts for a in ("--config", text)]
-    try:
-        cfg = parser.parse_args([*args, *overrides])
-    except Exception as error:  # jsonargparse's ArgumentError: an unknown key or a value of the wrong type
-        raise UserError(one_line([*args, *overrides], error) or str(error).strip()) from None
-    model, data = instantiate(parser, cfg, ckpt_path, pretrained)
-    return Built(model, data, source)
+    args = [a for text in texts for a in ("--config", text)]
+    cli = built_cli([*args, *overrides], pretrained=ckpt_path is None if pretrained is None else pretrained)
+    if ckpt_path is not None:
+        load_checkpoint(cli.model, ckpt_path)
+    return Built(cli.model, cli.datamodule, source)

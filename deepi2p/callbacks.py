@@ -16,9 +16,8 @@ from lightning.pytorch import Callback, LightningModule, Trainer, callbacks
 from lightning.pytorch.callbacks import BasePredictionWriter, TQDMProgressBar
 from lightning.pytorch.loggers import WandbLogger
 
-from .build import SHIPPED_WEIGHTS
 from .figures import classification_figure, error_histograms, solver_iterations_figure
-from .files import write_atomic
+from .files import SHIPPED_WEIGHTS, write_atomic
 from .geometry import RegistrationMetrics, invert, pose_yaw, registration_success
 from .tasks.base import STAGES, Solved
 
@@ -386,7 +385,7 @@ class InitWeights(Callback):
     Args:
         checkpoint: a ``.ckpt`` of the same model class and configuration, or
             ``shipped``: the weights installed with the package
-            (:data:`deepi2p.build.SHIPPED_WEIGHTS`), found from any directory.
+            (:data:`deepi2p.files.SHIPPED_WEIGHTS`), found from any directory.
     """
 
     def __init__(self, checkpoint: str) -> None:

@@ -1,17 +1,31 @@
 """Files read and written whole: the images and depth maps the dataset
-readers read, and the one atomic writer every floor writes its files with (a
-reader, or a run resumed after a crash, never sees half of one)."""
+readers read, the one atomic writer every floor writes its files with (a
+reader, or a run resumed after a crash, never sees half of one), and where
+the shipped weights are installed."""
 
 from __future__ import annotations
 
 import io
 import os
+from importlib import resources
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from .errors import DatasetError
+from .errors import DatasetError, UserError
+
+# The weights installed with the package (trained on the synthetic world alone):
+# what `deepi2p evaluate` and `deepi2p register` use when given no checkpoint,
+# and InitWeights' checkpoint "shipped". Package data, so a wheel has them too.
+SHIPPED_WEIGHTS = Path(resources.files(__package__) / "weights" / "deepi2p_synthetic.ckpt")
+
+
+def shipped_weights() -> str:
+    """The path of the shipped weights, or a :class:`UserError` when this install has none."""
+    if not SHIPPED_WEIGHTS.is_file():
+        raise UserError(f"{SHIPPED_WEIGHTS}: the shipped weights are not in this install; give a checkpoint")
+    return str(SHIPPED_WEIGHTS)
 
 
 def write_atomic(path: Path, data: bytes) -> None:

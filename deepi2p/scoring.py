@@ -4,9 +4,10 @@ the model's own test loop (``Trainer.test``; the per-pair record is that of a
 :class:`~deepi2p.callbacks.PairRecord`).
 
 The model and data come from :func:`deepi2p.build.build` (a ``deepi2p fit``
-config and a checkpoint, or a checkpoint alone); ``labels``
-(:class:`~deepi2p.solvers.OracleLabels`) give the solvers the ground-truth
-labels instead of the network's, optionally corrupted. :func:`write_outputs` writes:
+config and a checkpoint, or a checkpoint alone); a model's ``solving.oracle``
+(:class:`~deepi2p.solvers.OracleLabels`) gives its solvers the ground-truth
+labels instead of the network's, optionally corrupted. An
+:class:`EvaluationWriter` gathers the test run's pairs and writes:
 
 - ``metrics.json``: per solver ``n``, ``rte_mean``, ``rte_std``, ``rte_median``,
   ``rre_mean``, ``rre_std``, ``rre_median``, ``rre_geodesic_mean``,
@@ -38,13 +39,12 @@ from pathlib import Path
 import torch
 from lightning.pytorch import LightningDataModule, LightningModule, Trainer
 
-from .build import check_device
 from .callbacks import RegistrationRecorder
 from .datasets.datamodules import training_places
 from .errors import UserError
 from .files import write_atomic
 from .geometry import random_yaw_pose, registration_errors, registration_success
-from .solvers import OracleLabels
+from .trainer import check_device
 
 SUMMARY_KEYS = (
     "n",
@@ -61,62 +61,92 @@ SUMMARY_KEYS = (
 )
 
 
+class EvaluationWriter(RegistrationRecorder):
+    """Gathers the pairs a test run solves (the rows its test step returns)
+    and at its end writes ``metrics.json``, ``per_sample.csv`` and the figures
+    into ``output`` (:func:`write_outputs`; None: writes nothing); the summary,
+    rows and first batch stay in :attr:`summary`, :attr:`rows`, :attr:`first`.
+
+    Args:
+        output: the folder written; refused at the run's start when it holds
+            a ``metrics.json`` and ``overwrite`` is false.
+        split: the split scored, as metrics.json records it.
+        extra: more of metrics.json (the checkpoint, the oracle, the places).
+    """
+
+    def __init__(self, output: str | None = None, overwrite: bool = False, split: str = "test", extra=None) -> None:
+        super().__init__(stages=("test",))
+        self.output, self.split, self.extra = None if output is None else Path(output), split, dict(extra or {})
+        if self.output is not None and (self.output / "metrics.json").exists() and not overwrite:
+            raise UserError(f"{self.output / 'metrics.json'} exists: choose another --output or pass --overwrite true")
+        self.summary: dict = {}
+        self.rows: list[dict] = []
+        self.first: dict = {}
+
+    def on_test_end(self, trainer: Trainer, pl_module: LightningModule) -> None:
+        record = self.records["test"]
+        summary = {
+            "split": self.split,
+            "frustum_accuracy": record.correct / record.total if record.total else None,
+            "frustum_iou": record.intersection / record.union if record.union else None,
+            "solvers": {},
+            # everything the test loop logged (losses, a depth network's errors, ...)
+            "logged": {name: float(value) for name, value in trainer.callback_metrics.items() if value.numel() == 1},
+        }
+        for name, computed in record.results.items():
+            entry = {key: computed[key] for key in SUMMARY_KEYS}
+            entry["n"] = int(entry["n"])
+            entry["time_per_frame"] = record.seconds[name] / max(entry["n"], 1)
+            summary["solvers"][name] = entry
+        self.summary, self.rows, self.first = summary | self.extra, record.rows(), record.first
+        if self.output is not None:
+            write_outputs(self.output, self.summary, self.rows, self.first)
+
+
 def evaluate(
     model: LightningModule,
     datamodule: LightningDataModule,
     split: str = "test",
     max_batches: int | None = None,
     device: str = "cpu",
-    labels: OracleLabels | None = None,
+    trainer: Trainer | None = None,
+    writer: EvaluationWriter | None = None,
 ) -> tuple[dict, list[dict], dict]:
     """Evaluate ``model`` on a split of ``datamodule`` through its own test
     loop (Lightning's ``Trainer.test``: the ``test_step`` that ``deepi2p fit``
-    runs, its solvers given the network's labels or those of ``labels``,
-    ground truth, optionally corrupted).
+    runs, its solvers given the network's labels or, with the model's
+    ``solving.oracle``, ground truth's), gathered by ``writer`` (default: one
+    that writes nothing) in ``trainer`` (default: a quiet one on ``device``,
+    ``max_batches`` batches).
 
     Returns ``(summary, rows, first)``: the metrics.json content, per-pair rows and
     the first batch with its labels (for the classification figure)."""
     if split not in ("val", "test"):
         raise UserError(f"--split must be val or test, got {split!r}")
-    target = check_device(device)
+    writer = writer or EvaluationWriter(split=split)
+    if trainer is None:
+        target = check_device(device)
+        trainer = Trainer(
+            accelerator={"cuda": "gpu"}.get(target.type, target.type),
+            devices=[target.index] if target.index is not None else 1,
+            logger=False,
+            enable_checkpointing=False,
+            enable_model_summary=False,
+            limit_test_batches=1.0 if max_batches is None else max_batches,
+        )
     datamodule.setup("validate" if split == "val" else "test")
     loader = datamodule.val_dataloader() if split == "val" else datamodule.test_dataloader()
-    accelerator = {"cuda": "gpu"}.get(target.type, target.type)
-    recorder = RegistrationRecorder(stages=("test",))
-    model.label_source = labels
+    trainer.callbacks.append(writer)
     try:
-        with _quiet_lightning():
-            trainer = Trainer(
-                accelerator=accelerator,
-                devices=[target.index] if target.index is not None else 1,
-                logger=False,
-                enable_checkpointing=False,
-                enable_model_summary=False,
-                limit_test_batches=1.0 if max_batches is None else max_batches,
-                callbacks=[recorder],
-            )
+        with quiet_lightning():
             trainer.test(model, dataloaders=loader, verbose=False)
     finally:
-        model.label_source = None
-    record = recorder.records["test"]
-    summary = {
-        "split": split,
-        "frustum_accuracy": record.correct / record.total if record.total else None,
-        "frustum_iou": record.intersection / record.union if record.union else None,
-        "solvers": {},
-        # everything the test loop logged (losses, a depth network's errors, ...)
-        "logged": {name: float(value) for name, value in trainer.callback_metrics.items() if value.numel() == 1},
-    }
-    for name, computed in record.results.items():
-        entry = {key: computed[key] for key in SUMMARY_KEYS}
-        entry["n"] = int(entry["n"])
-        entry["time_per_frame"] = record.seconds[name] / max(entry["n"], 1)
-        summary["solvers"][name] = entry
-    return summary, record.rows(), record.first
+        trainer.callbacks.remove(writer)
+    return writer.summary, writer.rows, writer.first
 
 
 @contextlib.contextmanager
-def _quiet_lightning():
+def quiet_lightning():
     """Lightning's start-up lines (accelerators, tips, batch limits) and its
     pytree deprecation warning left out of an evaluation's output."""
     logger = logging.getLogger("lightning.pytorch")

@@ -1,6 +1,7 @@
 """The Trainer of ``deepi2p fit`` (and of any script that trains a config's
 model): Lightning's ``Trainer``, counted batch limits typed as counts, bf16
-only where the CPU computes it natively, and where a run's ``last.ckpt`` is."""
+only where the CPU computes it natively; where a run's ``last.ckpt`` is, and
+which torch devices this machine has."""
 
 from __future__ import annotations
 
@@ -12,6 +13,8 @@ import torch
 from lightning.pytorch import Trainer
 from lightning.pytorch.callbacks import ProgressBar
 
+from .errors import UserError
+
 log = logging.getLogger(__name__)
 
 
@@ -19,6 +22,24 @@ def find_last_checkpoint(roots: list[Path]) -> Path | None:
     """The newest ``last*.ckpt`` below any of ``roots`` (each run version keeps its own)."""
     found = [p for root in roots if root.is_dir() for p in root.rglob("last*.ckpt")]
     return max(found, key=lambda p: p.stat().st_mtime) if found else None
+
+
+def check_device(name: str) -> torch.device:
+    """``name`` as a torch device this machine has, or a UserError saying why not."""
+    try:
+        device = torch.device(name)
+    except (RuntimeError, ValueError):
+        raise UserError(f"--device {name}: not a torch device (cpu, cuda, cuda:1, mps)") from None
+    count = torch.cuda.device_count() if torch.cuda.is_available() else 0
+    if device.type == "cuda" and count == 0:
+        raise UserError(f"--device {name}: this machine has no usable CUDA GPU; use --device cpu")
+    if device.type == "cuda" and device.index is not None and device.index >= count:
+        raise UserError(f"--device {name}: this machine has {count} CUDA GPU(s) (cuda:0 to cuda:{count - 1})")
+    if device.type == "mps" and not torch.backends.mps.is_available():
+        raise UserError(f"--device {name}: MPS is not available here; use --device cpu")
+    if device.type not in ("cpu", "cuda", "mps"):
+        raise UserError(f"--device {name}: use cpu, cuda or mps")
+    return device
 
 
 def cpu_has_bf16() -> bool:

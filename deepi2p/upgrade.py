@@ -11,7 +11,8 @@ read into the groups of today's constructors, so that every checkpoint a
 ``config.yaml`` of its run still build their model.
 
 A model's ``lr``, ``lr_step_epochs``, ``lr_decay`` and ``lr_min`` became its
-``schedule`` (:class:`~deepi2p.tasks.Schedule`); DeepI2P's ``frustum_loss``,
+``schedule`` (:class:`~deepi2p.tasks.Schedule`), its ``solve_every_n_epochs``
+and ``max_solve_batches`` its ``solving`` (:class:`~deepi2p.tasks.Solving`); DeepI2P's ``frustum_loss``,
 ``focal_alpha``, ``focal_gamma``, ``frustum_weight`` and ``grid_weight`` its
 ``loss`` (:class:`~deepi2p.models.ClassifierLoss`); MatchNet2D3D's branch,
 keypoint and loss settings its ``descriptors``, ``keypoints`` and ``triplets``.
@@ -83,8 +84,10 @@ MATCHNET_TRIPLETS = {
     "negative_temperature": "negative_temperature",
     "random_negatives": "random_negatives",
 }
+SOLVING = {"solve_every_n_epochs": "every_n_epochs", "max_solve_batches": "max_batches"}
 GROUPS = {
     "schedule": SCHEDULE,
+    "solving": SOLVING,
     "loss": CLASSIFIER_LOSS,
     "descriptors": MATCHNET_DESCRIPTORS,
     "keypoints": MATCHNET_KEYPOINTS,

@@ -182,6 +182,6 @@ def tiny_fit_args(world: Path, run_dir: Path) -> list[str]:
         "false",
         "--trainer.default_root_dir",
         str(run_dir),
-        "--model.init_args.solve_every_n_epochs",
+        "--model.init_args.solving.every_n_epochs",
         "1",
     ]

@@ -27,3 +27,19 @@ def test_build_makes_a_configs_model_and_data_and_raises_one_line(tmp_path):
         assert str(error.value).startswith(line) and "\n" not in str(error.value)
     with pytest.raises(UserError, match="config file not found"):
         build(tmp_path / "missing.yaml")
+
+
+def test_the_data_states_the_image_size_and_node_counts_and_the_encoders_the_widths():
+    # the model's image size and node counts are the data's (linked), for one
+    # data module and for a mix (its first part's); the fusion and decoder widths the encoders'
+    from deepi2p.build import build
+
+    size = ["--data.init_args.preprocessing.image_size", "[96, 320]", "--data.init_args.preprocessing.num_nodes1", "48"]
+    model = build(CONFIGS / "synthetic.yaml", overrides=size, pretrained=False).model
+    assert model.image_size == model.fusion.image_size == (96, 320) and model.grid_head.num_cells == 3 * 10
+    assert model.point_encoder.num_nodes == (48, 32)
+    assert model.fusion.node_channels == model.point_encoder.out_channels[:2]
+    assert model.decoder.point_channels == model.point_encoder.out_channels
+    assert model.decoder.image_channels == model.image_encoder.out_channels
+    mixed = build(CONFIGS / "synthetic_paper.yaml", CONFIGS / "mixed_real.yaml", pretrained=False)
+    assert mixed.model.image_size == tuple(mixed.data.parts[0].options["preprocessing"].image_size) == (64, 256)

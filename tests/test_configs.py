@@ -272,7 +272,7 @@ def test_base_configs_parse(capsys, config):
 
 def test_the_fine_tuning_config_takes_the_demos_network_and_scores_nothing_of_its_street(capsys):
     demo, tune = print_config(capsys, "synthetic.yaml"), print_config(capsys, "kitti_sample_finetune.yaml")
-    schedule = ("schedule", "solve_every_n_epochs", "max_solve_batches")
+    schedule = ("schedule", "solving")
     drop = lambda model: {k: v for k, v in model["init_args"].items() if k not in schedule}  # noqa: E731
     assert drop(tune["model"]) == drop(demo["model"])  # the demo's weights fit it
     data = tune["data"]["init_args"]

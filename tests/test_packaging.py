@@ -7,7 +7,7 @@ import zipfile
 from pathlib import Path
 
 import deepi2p
-from deepi2p.build import SHIPPED_WEIGHTS
+from deepi2p.files import SHIPPED_WEIGHTS
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -17,6 +17,7 @@ def test_evaluate_runs_the_modules_own_test_loop(tiny_world):
     from deepi2p.datasets import Augmentation, Preprocessing, SyntheticDataModule
     from deepi2p.scoring import evaluate
     from deepi2p.solvers import GridPnPSolver, InverseProjectionSolver, OracleLabels, SolverSchedule
+    from deepi2p.tasks import Solving
 
     data = SyntheticDataModule(
         str(tiny_world),
@@ -32,10 +33,9 @@ def test_evaluate_runs_the_modules_own_test_loop(tiny_world):
         num_workers=0,
     )
     schedule = SolverSchedule(grid_size=5, subsample=512, coarse_iterations=5, refine_top=2, iterations=5)
-    model = tiny_model(solvers=[InverseProjectionSolver(num_inits=4, schedule=schedule), GridPnPSolver()])
-    labels = OracleLabels(flip_rate=0.05)
-    summary, rows, first = evaluate(model, data, "test", labels=labels)
-    model.label_source = labels
+    solvers = [InverseProjectionSolver(num_inits=4, schedule=schedule), GridPnPSolver()]
+    model = tiny_model(solvers=solvers, solving=Solving(oracle=OracleLabels(flip_rate=0.05)))
+    summary, rows, first = evaluate(model, data, "test")
     quiet = dict(
         accelerator="cpu",
         logger=False,

@@ -13,7 +13,7 @@ from deepi2p.tasks import DeepI2P, Schedule
 def test_settings_written_before_the_groups_are_read_into_them():
     # a model's lr / loss / MatchNet branch settings became groups; old checkpoints and run configs read into them
     from deepi2p import upgrade
-    from deepi2p.build import SHIPPED_WEIGHTS
+    from deepi2p.files import SHIPPED_WEIGHTS
     from deepi2p.models import Descriptors, Keypoints, Triplets
     from deepi2p.tasks import MatchNet2D3D
     from deepi2p.upgrade import as_instance

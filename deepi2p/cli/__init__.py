@@ -1,7 +1,7 @@
 """The ``deepi2p`` console script.
 
 ``fit``, ``validate``, ``test`` and ``predict`` go to LightningCLI (see
-:mod:`deepi2p.cli.lightning_cli`); the other subcommands are small programs of
+:class:`deepi2p.build.DeepI2PCLI`); the other subcommands are small programs of
 their own in this package, imported only when asked for so ``--help`` stays
 fast. Every subcommand's parsing, printing and exit codes live here; the
 library below (``deepi2p.scoring``, ``deepi2p.registration``, ...) never imports
@@ -61,8 +61,8 @@ def main(argv: list[str] | None = None) -> int:
         module = importlib.import_module(SUBCOMMANDS[name][0])
         return int(module.main(rest) or 0)
     if name in LIGHTNING_SUBCOMMANDS:
+        from ..build import run_lightning_cli
         from ..errors import user_error
-        from .lightning_cli import run_lightning_cli
 
         try:
             run_lightning_cli(argv)

@@ -32,7 +32,7 @@ def main(argv: list[str] | None = None) -> int:
     if not args.config.is_file():
         parser.error(f"{args.config}: config file not found")
 
-    from .lightning_cli import run_lightning_cli
+    from ..build import run_lightning_cli
 
     # (the config's bf16-mixed falls back to 32-true on a CPU without native bf16: DeepI2PTrainer)
     start = time.time()

@@ -1,69 +1,81 @@
-"""``deepi2p evaluate``: the command line of :func:`deepi2p.scoring.evaluate`.
+"""``deepi2p evaluate``: a test run of a model through its own test loop
+with an :class:`~deepi2p.scoring.EvaluationWriter`, which writes
+``metrics.json``, ``per_sample.csv`` and the figures into ``--output``.
 
-Takes the config files of ``deepi2p fit`` (their model, data and solvers) and
-a checkpoint, a checkpoint alone (its run's config, else the settings it
-carries), nothing (the shipped weights), or ``--oracle true`` to give the
-solvers the ground-truth labels (optionally corrupted: ``--label_noise
-0.05``); writes ``metrics.json``, ``per_sample.csv`` and the figures into
-``--output`` (see :mod:`deepi2p.scoring`).
+The model and data are those of the config files of ``deepi2p fit`` (their
+``model`` and ``data``), else of the checkpoint (its run's config, else the
+settings it carries), else of the shipped weights; the flags are parsed with
+them by LightningCLI's parser (:func:`deepi2p.build.built_cli`): ``--oracle
+true`` (``--label_noise``, ``--boundary_noise``) is the model's
+``solving.oracle`` setting, ``--device`` and ``--max_batches`` the trainer's.
 """
 
 from __future__ import annotations
 
 import sys
 from pathlib import Path
-
-from jsonargparse import ArgumentParser
+from typing import Literal
 
 from ..build import (
     UserError,
-    check_device,
+    built_cli,
+    check_checkpoint_fits,
     config_source,
-    instantiate,
     model_and_data_part,
-    model_data_parser,
     read_checkpoint,
-    shipped_weights,
     with_model_and_data_configs,
 )
 from ..errors import user_error
-from ..parsing import Parser, flag_value
-from ..scoring import evaluate, format_table, place_record, trained_places_warning, write_outputs
-from ..solvers import OracleLabels
+from ..files import shipped_weights
+from ..parsing import flag_value
+from ..scoring import EvaluationWriter, evaluate, format_table, place_record, trained_places_warning
+from ..trainer import check_device
 
 
-def build_parser() -> ArgumentParser:
-    parser = model_data_parser(
-        Parser,
-        prog="deepi2p evaluate",
-        exit_on_error=True,
-        description="Run the pose solvers on a split and write metrics.json, per_sample.csv and figures.",
-    )
-    parser.add_argument(
-        "--ckpt_path", type=str | None, default=None, help="checkpoint of `deepi2p fit` (default: the shipped weights)"
-    )
-    parser.add_argument("--oracle", type=bool, default=False, help="give the solvers the ground-truth labels")
-    parser.add_argument(
-        "--label_noise", type=float, default=0.0, help="with --oracle: flip each label with this probability"
-    )
-    parser.add_argument(
+def options(parser) -> None:
+    """evaluate's own flags, beside the model, data and trainer of LightningCLI's parser."""
+    parser.description = "Run the pose solvers on a split and write metrics.json, per_sample.csv and figures."
+    add = parser.add_argument
+    add("--ckpt_path", type=str | None, default=None, help="checkpoint of `deepi2p fit` (default: the shipped weights)")
+    add("--oracle", type=bool, default=False, help="give the solvers the ground-truth labels")
+    add("--label_noise", type=float, default=0.0, help="with --oracle: flip each label with this probability")
+    add(
         "--boundary_noise",
         type=float,
         default=0.0,
-        help="with --oracle: flip (p=0.5) labels within this many m of the frustum boundary",
+        help="with --oracle: flip (p=0.5) labels this near the boundary (m)",
     )
-    parser.add_argument("--split", type=str, default="test", help="val or test")
-    parser.add_argument("--max_batches", type=int | None, default=None, help="evaluate only this many batches")
-    parser.add_argument("--device", type=str, default="cpu", help="cpu, cuda, cuda:1, ...")
-    parser.add_argument("--output", type=str, default="runs/evaluate", help="folder for metrics.json, CSV and figures")
-    parser.add_argument("--overwrite", type=bool, default=False, help="replace an earlier evaluation in --output")
-    return parser
+    add("--split", type=Literal["val", "test"], default="test", help="the split scored")
+    add("--max_batches", type=int | None, default=None, help="evaluate only this many batches")
+    add("--device", type=str, default="cpu", help="cpu, cuda, cuda:1, ...")
+    add("--output", type=str, default="runs/evaluate", help="folder for metrics.json, CSV and figures")
+    add("--overwrite", type=bool, default=False, help="replace an earlier evaluation in --output")
+
+
+def settings(config) -> None:
+    """The flags as the settings they are, checked before anything is built."""
+    if (Path(config.output) / "metrics.json").exists() and not config.overwrite:
+        raise UserError(
+            f"{Path(config.output) / 'metrics.json'} exists: choose another --output or pass --overwrite true"
+        )
+    device = check_device(config.device)
+    if config.ckpt_path is None and not config.oracle:
+        raise UserError("give --ckpt_path CHECKPOINT, or --oracle true to evaluate the solvers on ground-truth labels")
+    if config.oracle:
+        if "model.init_args.solving" not in config:
+            raise UserError(f"--oracle: {config.model.class_path} takes no labels (it has no solving.oracle)")
+        oracle = {"flip_rate": config.label_noise, "boundary_distance": config.boundary_noise}
+        config["model.init_args.solving.oracle"] = oracle
+    config["trainer.accelerator"] = {"cuda": "gpu"}.get(device.type, device.type)
+    config["trainer.devices"] = [device.index] if device.index is not None else 1
+    if config.max_batches is not None:
+        config["trainer.limit_test_batches"] = config.max_batches
 
 
 def with_config(argv: list[str]) -> list[str]:
-    """``argv`` with a config: its own (each file's model and data), else the
-    checkpoint's (the shipped weights' when neither a checkpoint nor
-    ``--oracle`` is given), first, so the command line still overrides it."""
+    """``argv`` with its config files' model and data parts, or, given none,
+    the checkpoint's (the shipped weights' when neither a checkpoint nor
+    ``--oracle`` is given) first, so the command line still overrides it."""
     if any(a.split("=")[0] in ("--config", "--model", "--data", "-h", "--help", "--print_config") for a in argv):
         return with_model_and_data_configs(argv)
     ckpt_path = flag_value(argv, "--ckpt_path")
@@ -80,31 +92,24 @@ def with_config(argv: list[str]) -> list[str]:
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    parser = build_parser()
     try:
-        cfg = parser.parse_args(with_config(argv))
-        output = Path(cfg.output)
-        if (output / "metrics.json").exists() and not cfg.overwrite:
-            raise UserError(f"{output / 'metrics.json'} exists: choose another --output or pass --overwrite true")
-        check_device(cfg.device)
-        if cfg.ckpt_path is None and not cfg.oracle:
-            raise UserError(
-                "give --ckpt_path CHECKPOINT, or --oracle true to evaluate the solvers on ground-truth labels"
-            )
-        # oracle labels need no network weights, ImageNet's included
-        model, datamodule = instantiate(parser, cfg, cfg.ckpt_path, pretrained=False if cfg.oracle else None)
-        labels = OracleLabels(cfg.label_noise, cfg.boundary_noise) if cfg.oracle else None
-        summary, rows, first = evaluate(model, datamodule, cfg.split, cfg.max_batches, cfg.device, labels)
-        summary.update(
-            checkpoint=cfg.ckpt_path, oracle=cfg.oracle, label_noise=cfg.label_noise, boundary_noise=cfg.boundary_noise
-        )
-        summary["places"] = place_record(
-            datamodule, cfg.split, read_checkpoint(cfg.ckpt_path) if cfg.ckpt_path else None
-        )
-        warning = trained_places_warning(summary["places"], cfg.ckpt_path, cfg.split)
+        given = with_config(argv)
+        # oracle labels and a checkpoint's weights need no ImageNet weights
+        no_imagenet = flag_value(given, "--ckpt_path") is not None or flag_value(given, "--oracle") in ("true", "True")
+        cli = built_cli(given, pretrained=not no_imagenet, adjust=settings, options=options)
+        cfg, checkpoint = cli.config, None
+        if cfg.ckpt_path is not None:
+            checkpoint = read_checkpoint(cfg.ckpt_path)
+            check_checkpoint_fits(cli.model, checkpoint, cfg.ckpt_path)
+            cli.model.load_state_dict(checkpoint["state_dict"], strict=True)
+        places = place_record(cli.datamodule, cfg.split, checkpoint)
+        warning = trained_places_warning(places, cfg.ckpt_path, cfg.split)
         if warning:
             print(f"deepi2p evaluate: warning: {warning}", file=sys.stderr)
-        write_outputs(output, summary, rows, first)
+        extra = {"checkpoint": cfg.ckpt_path, "oracle": cfg.oracle, "label_noise": cfg.label_noise}
+        extra |= {"boundary_noise": cfg.boundary_noise, "places": places}
+        writer = EvaluationWriter(cfg.output, cfg.overwrite, cfg.split, extra)
+        summary, _, _ = evaluate(cli.model, cli.datamodule, cfg.split, trainer=cli.trainer, writer=writer)
     except Exception as error:
         line = user_error(error)
         if line is None:
@@ -113,8 +118,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     print(format_table(summary))
     print(
-        f"wrote {output / 'metrics.json'}, per_sample.csv, histograms.png, classification.png, iterations.png, "
-        "yaw_errors.png, accuracy_by_yaw.png"
+        f"wrote {Path(cfg.output) / 'metrics.json'}, per_sample.csv, histograms.png, classification.png, "
+        "iterations.png, yaw_errors.png, accuracy_by_yaw.png"
     )
     return 0
 

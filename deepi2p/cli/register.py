@@ -12,8 +12,9 @@ import numpy as np
 from jsonargparse import ArgumentParser
 from jsonargparse.typing import NonNegativeInt, PositiveFloat
 
-from ..build import SHIPPED_WEIGHTS, check_device, read_checkpoint
+from ..build import read_checkpoint
 from ..errors import DatasetError, UserError
+from ..files import SHIPPED_WEIGHTS
 from ..parsing import Parser, flag_value, given_config
 from ..registration import (
     DEFAULT_SOLVER,
@@ -31,6 +32,7 @@ from ..registration import (
     training_preprocessing,
 )
 from ..solvers import PoseSolver
+from ..trainer import check_device
 
 DESCRIPTION = (
     "The pose of one camera image in one point cloud (or of each row of a CSV) with a trained DeepI2P checkpoint."

@@ -5,6 +5,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from ..errors import SettingError
 from .image_encoders import ImageFeatures
 from .layers import shared_mlp
 from .point_encoders import PointFeatures
@@ -23,6 +24,9 @@ class Decoder(nn.Module):
     ``forward(points (B, N, 3), point: PointFeatures, image: ImageFeatures,
     fused: (I1~ (B, C_I1, M1), I2~ (B, C_I2, M2))) -> (B, C_out, N)``.
 
+    The encoders' widths are the model's (:meth:`bind`: their
+    ``out_channels``); given here, they must agree with them.
+
     Args:
         point_channels: ``(C_P1, C_P2, C_P3)`` of the point encoder.
         image_channels: ``(C_I1, C_I2, C_I3)`` of the image encoder.
@@ -32,19 +36,33 @@ class Decoder(nn.Module):
 
     def __init__(
         self,
-        point_channels: tuple[int, int, int] = (64, 256, 512),
-        image_channels: tuple[int, int, int] = (256, 512, 512),
+        point_channels: tuple[int, int, int] | None = None,
+        image_channels: tuple[int, int, int] | None = None,
         channels: tuple[int, int, int] = (512, 128, 256),
         k_interp: int = 16,
     ) -> None:
         super().__init__()
-        p1, p2, p3 = point_channels
-        i1, i2, i3 = image_channels
-        d2, d1, d0 = channels
-        self.point_channels = tuple(point_channels)
-        self.image_channels = tuple(image_channels)
+        self.given = (point_channels, image_channels)
+        self.channels = tuple(channels)
         self.k_interp = k_interp
-        self.out_channels = d0
+        self.out_channels = channels[2]
+        if None not in self.given:
+            self.bind(point_channels, image_channels)
+
+    def bind(self, point_channels: tuple[int, ...], image_channels: tuple[int, ...]) -> None:
+        """Fit the decoder to encoders of these output widths (the model's),
+        or raise a :class:`~deepi2p.errors.SettingError` where a width it was given disagrees."""
+        derived = (tuple(point_channels), tuple(image_channels))
+        if any(given is not None and tuple(given) != value for given, value in zip(self.given, derived)):
+            raise SettingError(
+                f"(point_channels, image_channels) are {self.given}, the encoders give {derived}: "
+                "leave them out (the model sets them)",
+                self,
+            )
+        if hasattr(self, "node2_net"):
+            return
+        (p1, p2, p3), (i1, i2, i3), (d2, d1, d0) = *derived, self.channels
+        self.point_channels, self.image_channels = derived
         self.node2_net = shared_mlp([i3 + i2 + p3 + p2, d2, d2])
         self.node1_net = shared_mlp([d2 + i1 + p1, d1, d1])
         self.point_net = shared_mlp([d1 + p1, d0, d0])

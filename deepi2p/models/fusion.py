@@ -18,11 +18,13 @@ class Fusion(nn.Module):
     I2~ (B, C_I2, M2))``: one image feature per node at each level.
     """
 
-    def check(
+    def bind(
         self, point_channels: tuple[int, ...], image_channels: tuple[int, ...], image_size: tuple[int, int]
     ) -> None:
-        """Raise ``ValueError`` unless this fusion fits encoders of these output
-        widths and images of ``image_size``; a fusion without weights fits any."""
+        """Fit this fusion to encoders of these output widths and images of
+        ``image_size`` (what the model it joins derives them from), or raise a
+        :class:`~deepi2p.errors.SettingError` where a width or size it was
+        given disagrees; a fusion without weights fits any."""
 
 
 class AttentionFusion(Fusion):
@@ -35,6 +37,10 @@ class AttentionFusion(Fusion):
     The scores are a softmax over image positions (a weighted average); the
     reference code averages unnormalised scores instead, which only rescales.
 
+    The image size and the encoders' widths are the model's
+    (:meth:`~Fusion.bind`: the data's image size, the encoders'
+    ``out_channels``); given here, they must agree with it.
+
     Args:
         image_size: ``(H, W)`` of the input image, which fixes the number of
             scored positions ``(H/16)(W/16)`` and ``(H/32)(W/32)``.
@@ -45,32 +51,40 @@ class AttentionFusion(Fusion):
 
     def __init__(
         self,
-        image_size: tuple[int, int] = (160, 512),
-        node_channels: tuple[int, int] = (64, 256),
-        global_channels: int = 512,
+        image_size: tuple[int, int] | None = None,
+        node_channels: tuple[int, int] | None = None,
+        global_channels: int | None = None,
         hidden: int = 256,
     ) -> None:
         super().__init__()
+        self.given = (image_size, node_channels, global_channels)
+        self.hidden = hidden
+        if None not in self.given:
+            self._build(tuple(image_size), tuple(node_channels), global_channels)
+
+    def _build(self, image_size: tuple[int, int], node_channels: tuple[int, int], global_channels: int) -> None:
         H, W = image_size
         if H % 32 or W % 32:
             raise SettingError(f"image size {H}x{W} is not a multiple of 32", self)
-        self.image_size = (H, W)
-        self.node_channels = tuple(node_channels)
-        self.global_channels = global_channels
+        self.image_size, self.node_channels, self.global_channels = (H, W), node_channels, global_channels
         self.feature_sizes = ((H // 16, W // 16), (H // 32, W // 32))
-        self.score1 = shared_mlp([node_channels[0] + global_channels, hidden, (H // 16) * (W // 16)], False)
-        self.score2 = shared_mlp([node_channels[1] + global_channels, hidden, (H // 32) * (W // 32)], False)
+        self.score1 = shared_mlp([node_channels[0] + global_channels, self.hidden, (H // 16) * (W // 16)], False)
+        self.score2 = shared_mlp([node_channels[1] + global_channels, self.hidden, (H // 32) * (W // 32)], False)
 
-    def check(
+    def bind(
         self, point_channels: tuple[int, ...], image_channels: tuple[int, ...], image_size: tuple[int, int]
     ) -> None:
-        expected = (self.node_channels, self.global_channels, self.image_size)
-        actual = (tuple(point_channels[:2]), image_channels[2], tuple(image_size))
-        if expected != actual:
+        derived = (tuple(image_size), tuple(point_channels[:2]), image_channels[2])
+        if any(given is not None and tuple(given) != value for given, value in zip(self.given[:2], derived[:2])) or (
+            self.given[2] not in (None, derived[2])
+        ):
             raise SettingError(
-                f"AttentionFusion has (node_channels, global_channels, image_size) = {expected}, "
-                f"the encoders and the model give {actual}: set them to agree"
+                f"(image_size, node_channels, global_channels) are {self.given}, the data and the encoders give "
+                f"{derived}: leave them out (the model sets them)",
+                self,
             )
+        if not hasattr(self, "score1"):
+            self._build(*derived)
 
     def forward(self, image: ImageFeatures, points: PointFeatures) -> tuple[torch.Tensor, torch.Tensor]:
         for level, (feature_map, size) in enumerate(zip((image.I1, image.I2), self.feature_sizes), 1):

@@ -2,12 +2,14 @@
 bound, paper Table 1), optionally corrupted.
 
 The classifier's own predictions are the default label source
-(:meth:`deepi2p.tasks.DeepI2P.solve`); ``deepi2p evaluate --oracle true``
-passes an :class:`OracleLabels` instead, so the model itself has no oracle
-option.
+(:meth:`deepi2p.tasks.DeepI2P.solve`); a model's ``solving.oracle`` setting
+(:class:`~deepi2p.tasks.Solving`; ``deepi2p evaluate --oracle true``) gives
+its solvers an :class:`OracleLabels` instead.
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import torch
 
@@ -15,6 +17,7 @@ from ..errors import SettingError
 from .noise import corrupt_labels, grid_from_frustum
 
 
+@dataclass(frozen=True)
 class OracleLabels:
     """The batch's ground-truth labels, by kind: ``frustum`` (B, N) bool and
     ``grid`` (B, N) long (-1 outside).
@@ -29,13 +32,14 @@ class OracleLabels:
     projection (:func:`~deepi2p.solvers.noise.grid_from_frustum`).
     """
 
-    def __init__(self, flip_rate: float = 0.0, boundary_distance: float = 0.0) -> None:
-        if not 0.0 <= flip_rate <= 1.0:
-            raise SettingError(f"flip_rate must be in [0, 1], got {flip_rate}", self)
-        if boundary_distance < 0:
-            raise SettingError(f"boundary_distance must be >= 0 m, got {boundary_distance}", self)
-        self.flip_rate = flip_rate
-        self.boundary_distance = boundary_distance
+    flip_rate: float = 0.0
+    boundary_distance: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.flip_rate <= 1.0:
+            raise SettingError(f"flip_rate must be in [0, 1], got {self.flip_rate}", self)
+        if self.boundary_distance < 0:
+            raise SettingError(f"boundary_distance must be >= 0 m, got {self.boundary_distance}", self)
 
     def __call__(self, batch: dict[str, torch.Tensor], batch_idx: int) -> dict[str, torch.Tensor]:
         frustum = batch["frustum_label"].bool()

@@ -15,7 +15,7 @@ from .deepi2p_module import DeepI2P, predicted_labels
 from .depth import MonoDepthRegistration
 from .matchnet import MatchNet2D3D
 from .regression import DirectRegression
-from .schedule import Schedule
+from .schedule import Schedule, Solving
 
 __all__ = [
     "CheckpointHooks",
@@ -26,5 +26,6 @@ __all__ = [
     "RegistrationModule",
     "Schedule",
     "Solved",
+    "Solving",
     "predicted_labels",
 ]

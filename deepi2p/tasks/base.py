@@ -21,7 +21,7 @@ from ..geometry import RegistrationMetrics
 from ..solvers import Labels, OracleLabels, SolverResult
 from ..upgrade import as_instance
 from .checkpoints import CheckpointHooks
-from .schedule import Schedule
+from .schedule import Schedule, Solving
 
 STAGES = ("val", "test")
 
@@ -47,26 +47,22 @@ class RegistrationModule(CheckpointHooks, LightningModule):
     method (solver) per stage, logged at epoch end as ``<stage>/<method>/rte``,
     ``rre``, ``rre_geodesic`` and ``success``, and ``<stage>/success``, the best
     method's success rate (what checkpoints monitor). Every solve goes through
-    :meth:`record_solve`, with the network's labels or, while
-    :attr:`label_source` is set (``deepi2p evaluate --oracle``), with that
-    source's; the steps return its :class:`Solved`, from which callbacks
+    :meth:`record_solve`, with the network's labels or, given
+    ``solving.oracle`` (:class:`~deepi2p.tasks.Solving`), the ground truth's;
+    the steps return its :class:`Solved`, from which callbacks
     (:class:`~deepi2p.callbacks.RegistrationRecorder`) keep the pairs.
     Validation and test losses are pair-weighted means over the whole split
     (:meth:`_log_losses`), the same in one process as in many.
     """
 
     loss_names: tuple[str, ...] = ("loss",)
-    # which validation batches are solved (:meth:`should_solve`); a subclass's constructor may set them
-    solve_every_n_epochs: int = 1
-    max_solve_batches: int | None = None
 
-    def __init__(self, methods: list[str], schedule: Schedule) -> None:
+    def __init__(self, methods: list[str], schedule: Schedule, solving: Solving = Solving()) -> None:
         super().__init__()
         self.losses = nn.ModuleDict({f"{stage}_{name}": MeanMetric() for stage in STAGES for name in self.loss_names})
         self.schedule = as_instance(schedule, Schedule)
+        self.solving = as_instance(solving, Solving)
         self._track(methods)
-        # the labels the hooks give the solvers; None: the network's own
-        self.label_source: OracleLabels | None = None
 
     def _track(self, methods: list[str]) -> None:
         """One :class:`RegistrationMetrics` per method per stage (the methods' names are log keys)."""
@@ -119,23 +115,23 @@ class RegistrationModule(CheckpointHooks, LightningModule):
     def should_solve(self, stage: str, batch_idx: int) -> bool:
         """Whether the ``stage``'s batch ``batch_idx`` is solved: every test
         batch; in validation (never its sanity check) the first
-        :attr:`max_solve_batches` (None: all) of every
-        :attr:`solve_every_n_epochs`-th epoch. Never without a method."""
+        ``solving.max_batches`` (None: all) of every
+        ``solving.every_n_epochs``-th epoch. Never without a method."""
         if not self.registration[stage]:
             return False
         if stage == "test":
             return True
         if self._trainer is not None and self.trainer.sanity_checking:
             return False
-        if self.max_solve_batches is not None and batch_idx >= self.max_solve_batches:
+        if self.solving.max_batches is not None and batch_idx >= self.solving.max_batches:
             return False
-        return (self.current_epoch + 1) % self.solve_every_n_epochs == 0
+        return (self.current_epoch + 1) % self.solving.every_n_epochs == 0
 
     def record_solve(self, stage: str, batch: dict, out: Any, batch_idx: int) -> Solved:
         """Solve one batch with :meth:`solve` (the subclass's; the network's
-        output ``out``, the labels of :attr:`label_source` if set), add it to
+        output ``out``, the labels of ``solving.oracle`` if set), add it to
         the stage's metrics and return it (what the step returns)."""
-        labels, results, seconds = self.solve(batch, out, batch_idx, labels=self.label_source)
+        labels, results, seconds = self.solve(batch, out, batch_idx, labels=self.solving.oracle)
         results = {name: result.scored() for name, result in results.items()}
         for name, result in results.items():
             self.registration[stage][name].update(result.pose, batch["G_gt"], result.success)

@@ -12,7 +12,6 @@ from torchmetrics.classification import (
     MulticlassAccuracy,
 )
 
-from ..errors import SettingError
 from ..models.decoder import Decoder
 from ..models.fusion import Fusion
 from ..models.heads import FrustumHead, GridHead
@@ -22,7 +21,7 @@ from ..models.point_encoders import PointEncoder
 from ..solvers import Labels, OracleLabels, PoseSolver, SolverResult
 from ..upgrade import as_instance
 from .base import RegistrationModule, Solved
-from .schedule import Schedule
+from .schedule import Schedule, Solving
 
 COMPONENTS = ("point_encoder", "image_encoder", "fusion", "decoder")
 # The checkpoint key of the solvers a model was validated with (see on_save_checkpoint).
@@ -45,7 +44,8 @@ class DeepI2P(RegistrationModule):
     Args:
         point_encoder, image_encoder, fusion, decoder: the swappable parts; their
             channel widths must agree (checked here).
-        image_size: ``(H, W)`` of the input images (multiples of 32).
+        image_size: ``(H, W)`` of the input images (multiples of 32; from the
+            command line the data's ``preprocessing.image_size``, linked).
         solvers: pose solvers run in validation and test. A ``deepi2p fit``
             checkpoint rebuilds them with the model, and records their configs
             and latest validation success under ``SOLVERS_KEY`` (``deepi2p
@@ -60,9 +60,9 @@ class DeepI2P(RegistrationModule):
             own features alone.
         schedule: Adam's rate and its step decay (:class:`~deepi2p.tasks.Schedule`;
             the paper's: x0.5 every 20 epochs on KITTI, 10 on Oxford).
-        solve_every_n_epochs: run the solvers in validation every n-th epoch.
-        max_solve_batches: solve at most this many validation batches per
-            epoch (``None``: all). Test always solves every batch.
+        solving: when validation solves (every n-th epoch, at most so many
+            batches; test solves every batch) and with which labels (the
+            network's, or ground truth's: :class:`~deepi2p.tasks.Solving`).
     """
 
     loss_names = ("loss", "frustum_loss", "grid_loss")
@@ -79,27 +79,24 @@ class DeepI2P(RegistrationModule):
         frustum_context: int = 0,
         grid_context: int = 0,
         schedule: Schedule = Schedule(),
-        solve_every_n_epochs: int = 1,
-        max_solve_batches: int | None = None,
+        solving: Solving = Solving(),
     ) -> None:
         solvers = [as_instance(solver, PoseSolver) for solver in solvers or []]
-        super().__init__([solver.name for solver in solvers], schedule)
+        super().__init__([solver.name for solver in solvers], schedule, solving)
         self.solvers = solvers
         self._save_hyperparameters((*COMPONENTS, "solvers"))
         self.point_encoder = as_instance(point_encoder, PointEncoder)
         self.image_encoder = as_instance(image_encoder, ImageEncoder)
         self.fusion = as_instance(fusion, Fusion)
         self.decoder = as_instance(decoder, Decoder)
-        _check_widths("decoder.point_channels", self.decoder.point_channels, self.point_encoder.out_channels)
-        _check_widths("decoder.image_channels", self.decoder.image_channels, self.image_encoder.out_channels)
-        self.fusion.check(self.point_encoder.out_channels, self.image_encoder.out_channels, tuple(image_size))
+        # the fusion's and decoder's widths and image size are the encoders' and the data's
+        self.fusion.bind(self.point_encoder.out_channels, self.image_encoder.out_channels, tuple(image_size))
+        self.decoder.bind(self.point_encoder.out_channels, self.image_encoder.out_channels)
 
         self.image_size = tuple(image_size)
         self.frustum_head = FrustumHead(self.decoder.out_channels, frustum_context)
         self.grid_head = GridHead(self.decoder.out_channels, self.image_size, context=grid_context)
         self.loss = as_instance(loss, ClassifierLoss)
-        self.solve_every_n_epochs = solve_every_n_epochs
-        self.max_solve_batches = max_solve_batches
 
         def classification_metrics(stage: str) -> MetricCollection:
             # Precision / recall / IoU of the inside class: about 80 % of a
@@ -217,8 +214,3 @@ def predicted_labels(out: dict[str, torch.Tensor]) -> Labels:
     the point is more likely outside)."""
     predicted = _predictions(out)
     return {"frustum": predicted["frustum_prob"], "grid": predicted["grid_pred"]}
-
-
-def _check_widths(name: str, expected: tuple[int, ...], actual: tuple[int, ...]) -> None:
-    if tuple(expected) != tuple(actual):
-        raise SettingError(f"{name} is {tuple(expected)} but the encoder gives {tuple(actual)}: set them to agree")

@@ -19,7 +19,7 @@ from ..solvers.base import SolverResult
 from ..solvers.clouds import CloudRegistration, FeatureRANSAC, GroundTruthICP
 from ..upgrade import as_instance
 from .base import STAGES, RegistrationModule, Solved
-from .schedule import Schedule
+from .schedule import Schedule, Solving
 
 
 class MonoDepthRegistration(RegistrationModule):
@@ -48,8 +48,8 @@ class MonoDepthRegistration(RegistrationModule):
         cloud_max_depth: farthest predicted depth kept (m); the lidar points
             are within the preprocessing's ``max_range``.
         eval_max_depth: the depth metrics' cap (m).
-        max_solve_batches: register at most this many validation batches per
-            epoch (all test batches are registered).
+        solving: how many validation batches are registered, every how many
+            epochs (all test batches are: :class:`~deepi2p.tasks.Solving`).
         supervised_weight: weight of the depth-supervised loss (0: none, no
             depth needed in training).
         photometric_weight: weight of the self-supervised photometric loss
@@ -67,7 +67,7 @@ class MonoDepthRegistration(RegistrationModule):
         cloud_points: int = 8192,
         cloud_max_depth: float = 80.0,
         eval_max_depth: float = 80.0,
-        max_solve_batches: int | None = None,
+        solving: Solving = Solving(),
         supervised_weight: float = 1.0,
         photometric_weight: float = 0.0,
         smoothness_weight: float = 1e-3,
@@ -77,14 +77,13 @@ class MonoDepthRegistration(RegistrationModule):
             as_instance(r, CloudRegistration)
             for r in (registrations if registrations is not None else [GroundTruthICP(), FeatureRANSAC()])
         ]
-        super().__init__([r.name for r in registrations], schedule)
+        super().__init__([r.name for r in registrations], schedule, solving)
         self._save_hyperparameters(("depth_net", "registrations"))
         self.depth_net = as_instance(depth_net if depth_net is not None else DepthNet(), DepthNet)
         self.registrations = registrations
         self.cloud_points = cloud_points
         self.cloud_max_depth = cloud_max_depth
         self.eval_max_depth = eval_max_depth
-        self.max_solve_batches = max_solve_batches
         if supervised_weight <= 0 and photometric_weight <= 0:
             raise ValueError(
                 "supervised_weight or photometric_weight must be positive: nothing would train the network"

@@ -30,7 +30,7 @@ from ..solvers.clouds import iss_keypoints
 from ..solvers.grid_pnp import MatchPnPSolver
 from ..upgrade import as_instance
 from .base import STAGES, RegistrationModule, Solved
-from .schedule import Schedule
+from .schedule import Schedule, Solving
 
 
 class MatchNet2D3D(RegistrationModule):
@@ -70,8 +70,8 @@ class MatchNet2D3D(RegistrationModule):
         solvers: the poses from the matches (default: one
             :class:`~deepi2p.solvers.MatchPnPSolver`, RANSAC EPnP, logged as
             ``2D3D-MatchNet``).
-        max_solve_batches: solve at most this many validation batches per
-            epoch (all test batches are solved).
+        solving: how many validation batches are solved, every how many
+            epochs (all test batches are: :class:`~deepi2p.tasks.Solving`).
         schedule: Adam's rate and its step decay (:class:`~deepi2p.tasks.Schedule`).
     """
 
@@ -86,13 +86,13 @@ class MatchNet2D3D(RegistrationModule):
         ratio: float | None = None,
         match_radius: float = 4.0,
         solvers: list[PoseSolver] | None = None,
-        max_solve_batches: int | None = None,
+        solving: Solving = Solving(),
         schedule: Schedule = Schedule(step_epochs=5),
     ) -> None:
         self.solvers = [
             as_instance(solver, PoseSolver) for solver in (solvers if solvers is not None else [MatchPnPSolver()])
         ]
-        super().__init__([solver.name for solver in self.solvers], schedule)
+        super().__init__([solver.name for solver in self.solvers], schedule, solving)
         self._save_hyperparameters(("solvers",))
         self.descriptors = d = as_instance(descriptors, Descriptors)
         self.keypoints = as_instance(keypoints, Keypoints)
@@ -101,7 +101,6 @@ class MatchNet2D3D(RegistrationModule):
         self.point_net = PointPatchNet(4 if d.use_intensity else 3, tuple(d.point_channels), d.dim)
         self.ratio = ratio
         self.match_radius = match_radius
-        self.max_solve_batches = max_solve_batches
         self.stats = nn.ModuleDict({f"{stage}_{name}": MeanMetric() for stage in STAGES for name in self.stat_names})
 
     # -- keypoints and descriptors

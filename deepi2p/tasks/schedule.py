@@ -1,11 +1,13 @@
-"""The optimiser's schedule of every registration model (its ``schedule``
-settings group, :meth:`~deepi2p.tasks.RegistrationModule.configure_optimizers`)."""
+"""The settings groups of every registration model: the optimiser's
+``schedule`` (:meth:`~deepi2p.tasks.RegistrationModule.configure_optimizers`)
+and the solvers' ``solving`` (:meth:`~deepi2p.tasks.RegistrationModule.should_solve`)."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 from ..errors import SettingError
+from ..solvers import OracleLabels
 
 
 @dataclass(frozen=True)
@@ -26,3 +28,21 @@ class Schedule:
     def factor(self, epoch: int) -> float:
         """The rate of ``epoch`` (0-based) as a multiple of ``lr``."""
         return max(self.decay ** (epoch // self.step_epochs), self.min_lr / self.lr)
+
+
+@dataclass(frozen=True)
+class Solving:
+    """When the solvers run and with which labels: every registration model's
+    ``solving``. Validation solves the first ``max_batches`` batches (None:
+    all) of every ``every_n_epochs``-th epoch; test solves every batch. The
+    solvers get the network's labels, or with ``oracle`` the ground truth's,
+    optionally corrupted (:class:`~deepi2p.solvers.OracleLabels`; ``deepi2p
+    evaluate --oracle true``: the solvers' upper bound, Table 1)."""
+
+    every_n_epochs: int = 1
+    max_batches: int | None = None
+    oracle: OracleLabels | None = None
+
+    def __post_init__(self) -> None:
+        if self.every_n_epochs < 1 or (self.max_batches is not None and self.max_batches < 0):
+            raise SettingError(f"solving: every_n_epochs >= 1 and max_batches >= 0 (or null), got {self}")

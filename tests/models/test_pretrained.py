@@ -12,7 +12,8 @@ import pytest
 import torch
 import torchvision
 
-from deepi2p.build import SHIPPED_WEIGHTS, checkpoint_config, load_checkpoint, read_checkpoint
+from deepi2p.build import checkpoint_config, load_checkpoint, read_checkpoint
+from deepi2p.files import SHIPPED_WEIGHTS
 from deepi2p.models import EfficientNetLiteEncoder
 from deepi2p.models.image_encoders import EfficientNetLite0, efficientnet_lite0_weights_path, without_pretrained_weights
 
@@ -176,10 +177,9 @@ def test_the_finetuning_overlay_builds_the_network_the_shipped_weights_fit(capsy
     # configs/shipped_finetune.yaml starts from the shipped file (InitWeights):
     # its model must be the one the file holds, key for key and shape for shape
     import yaml
-    from lightning.pytorch.cli import instantiate_class
 
     from deepi2p import upgrade
-    from deepi2p.build import check_checkpoint_fits
+    from deepi2p.build import build, check_checkpoint_fits
     from deepi2p.cli import main
 
     configs = Path(__file__).resolve().parents[2] / "configs"
@@ -199,8 +199,8 @@ def test_the_finetuning_overlay_builds_the_network_the_shipped_weights_fit(capsy
         c["init_args"]["checkpoint"] for c in config["trainer"]["callbacks"] if c["class_path"].endswith("InitWeights")
     ]
     assert init == ["shipped"] and config["data"]["class_path"].endswith("KittiDataModule")
-    with without_pretrained_weights():
-        model = instantiate_class((), config["model"])
+    # built as `fit` builds it (the image size and node counts linked from the data)
+    model = build(configs / "synthetic_paper.yaml", configs / "shipped_finetune.yaml", pretrained=False).model
     check_checkpoint_fits(model, read_checkpoint(str(SHIPPED_WEIGHTS)), str(SHIPPED_WEIGHTS))
     shipped = upgrade.checkpoint(read_checkpoint(str(SHIPPED_WEIGHTS)))["hyper_parameters"]
     assert config["model"]["init_args"]["schedule"]["lr"] == pytest.approx(shipped["schedule"]["lr"] / 10)

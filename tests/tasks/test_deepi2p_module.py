@@ -10,7 +10,7 @@ from lightning.pytorch import Trainer, seed_everything
 from deepi2p.callbacks import RegistrationRecorder
 from deepi2p.models import AttentionFusion, Decoder, NoFusion, ResNetEncoder, SONetEncoder, frustum_loss, grid_loss
 from deepi2p.solvers import PoseSolver, SolverResult
-from deepi2p.tasks import DeepI2P, DirectRegression, Schedule
+from deepi2p.tasks import DeepI2P, DirectRegression, Schedule, Solving
 from tests.models.helpers import IMAGE_SIZE, _loader, make_batch, tiny_model, tiny_parts
 
 torch.set_num_threads(2)
@@ -23,10 +23,16 @@ def test_model_outputs_and_width_checks():
     assert out["grid_logits"].shape == (2, (32 // 32) * (64 // 32), 300)
     parts = tiny_parts()
     parts["decoder"] = Decoder((16, 32, 128), (32, 64, 64))
-    with pytest.raises(ValueError, match="decoder.point_channels"):
+    with pytest.raises(ValueError, match="Decoder: .point_channels, image_channels. are"):
         DeepI2P(**parts, image_size=IMAGE_SIZE)
-    with pytest.raises(ValueError, match="AttentionFusion"):
+    with pytest.raises(ValueError, match="AttentionFusion: .image_size, node_channels, global_channels. are"):
         DeepI2P(**tiny_parts(), image_size=(64, 64))
+    # left out, the widths and the image size are the encoders' and the model's
+    parts = tiny_parts() | {"fusion": AttentionFusion(hidden=8), "decoder": Decoder(channels=(64, 32, 32))}
+    model = DeepI2P(**parts, image_size=IMAGE_SIZE)
+    assert model.fusion.node_channels == model.point_encoder.out_channels[:2] and model.fusion.image_size == IMAGE_SIZE
+    assert model.decoder.image_channels == model.image_encoder.out_channels
+    assert model(make_batch(N=300))["frustum_logits"].shape == (2, 2, 300)
 
 
 def test_a_cloud_only_model_gives_the_same_labels_whatever_the_image(capsys):
@@ -153,7 +159,7 @@ def test_validation_logs_classification_and_solver_metrics():
     assert metrics["val/OracleSolver/success"] == 1.0
     # the pairs of the solved batches reach a recorder, anew each validation
     assert recorder.records["val"].errors["OracleSolver"]["rte"].shape == (4,)
-    model = tiny_model(solvers=[solver], max_solve_batches=1)
+    model = tiny_model(solvers=[solver], solving=Solving(max_batches=1))
     model.forward = ground_truth_forward
     trainer.validate(model, _loader(batch, 2), verbose=False)
     assert recorder.records["val"].errors["OracleSolver"]["rte"].shape == (2,)
@@ -199,17 +205,14 @@ def test_every_registration_model_solves_the_batches_the_base_rule_names():
     from deepi2p.solvers import GridPnPSolver, InverseProjectionSolver
     from deepi2p.tasks import DirectRegression, MatchNet2D3D
 
-    model = tiny_model(
-        solvers=[InverseProjectionSolver(), GridPnPSolver()], solve_every_n_epochs=2, max_solve_batches=1
-    )
+    model = tiny_model(solvers=[InverseProjectionSolver(), GridPnPSolver()], solving=Solving(2, 1))
     # epoch 0 of every 2nd: no validation solve; every test batch is solved
     assert not model.should_solve("val", 0) and model.should_solve("test", 5)
-    model.solve_every_n_epochs = 1
+    model.solving = Solving(1, 1)
     assert model.should_solve("val", 0) and not model.should_solve("val", 1)
     assert not tiny_model(solvers=[]).should_solve("test", 0)  # nothing to solve with
-    assert MatchNet2D3D(max_solve_batches=2).should_solve("val", 1) and not MatchNet2D3D(
-        max_solve_batches=2
-    ).should_solve("val", 2)
+    matchnet = MatchNet2D3D(solving={"max_batches": 2})  # as a config gives it
+    assert matchnet.should_solve("val", 1) and not matchnet.should_solve("val", 2)
     parts = tiny_parts()
     assert DirectRegression(parts["point_encoder"], parts["image_encoder"]).should_solve("val", 100)
     with pytest.raises(ValueError, match="unique"):
