@@ -77,17 +77,16 @@ def test_the_dev_set_overlay_declares_its_one_intersection_a_place(capsys, kitti
 
 def test_the_mixed_recipe_trains_on_the_winding_world_and_every_shared_real_frame(capsys):
     resolved = print_config(capsys, "synthetic_paper.yaml", "mixed_real.yaml")
-    model, data = resolved["model"]["init_args"], resolved["data"]
+    data = resolved["data"]
     assert data["class_path"] == "deepi2p.datasets.MixedDataModule"
     parts = {Path(part["init_args"]["root"]).name: part["init_args"] for part in data["init_args"]["parts"]}
     assert list(parts) == ["synthetic_winding", "kitti_real_dev", "kitti_real_sample", "kitti_raw_drive"]
     assert parts["synthetic_winding"]["layout"] == "winding" and parts["kitti_real_dev"]["places"] == {"06": "01"}
     assert len(parts["kitti_real_dev"]["train_sequences"]) == 21
+    first = parts["synthetic_winding"]["preprocessing"]
     for name, part in parts.items():
-        assert part["preprocessing"]["image_size"] == model["image_size"], name
-        assert [part["preprocessing"]["num_nodes1"], part["preprocessing"]["num_nodes2"]] == model["point_encoder"][
-            "init_args"
-        ]["num_nodes"]
+        # one network input for every part (the model's is the first part's, linked)
+        assert part["preprocessing"] == first, name
         assert part["augmentation"]["mirror"] == 0.5 and part["pairing"] == "same_frame"
         # the real frames all train: nothing is chosen or scored on them
         assert name == "synthetic_winding" or part["val_sequences"] == part["test_sequences"] == []
@@ -326,14 +325,19 @@ def test_component_swapped_from_the_command_line_by_short_name(capsys):
 @pytest.mark.parametrize(
     "config", ["kitti.yaml", "oxford.yaml", "synthetic.yaml", "synthetic_paper.yaml", "kitti_sample_finetune.yaml"]
 )
-def test_a_config_states_its_image_size_and_node_counts_once(capsys, config):
+def test_a_config_states_its_image_size_and_node_counts_once_in_its_data(config):
+    # the data's preprocessing states them; the model, its point encoder and
+    # fusion take them from it, the fusion and decoder their widths from the encoders
+    from deepi2p.build import build
+
     text = (CONFIGS / config).read_text()
-    assert len(re.findall(r"image_size: &image_size \[", text)) == 1 and "image_size: [" not in text
-    assert "num_nodes: [&nodes1" in text and not re.search(r"num_nodes[12]: \d", text)
-    resolved = print_config(capsys, config)
-    model, data = resolved["model"]["init_args"], resolved["data"]["init_args"]["preprocessing"]
-    assert model["image_size"] == model["fusion"]["init_args"]["image_size"] == data["image_size"]
-    assert model["point_encoder"]["init_args"]["num_nodes"] == [data["num_nodes1"], data["num_nodes2"]]
+    assert text.count("image_size:") == text.count("num_nodes1:") == 1 and "num_nodes:" not in text
+    assert not re.search(r"(node_channels|global_channels|point_channels|image_channels):|&|\*\w", text)
+    built = build(CONFIGS / config, pretrained=False)
+    model, data = built.model, built.data.options["preprocessing"]
+    assert model.image_size == model.fusion.image_size == tuple(data.image_size)
+    assert model.point_encoder.num_nodes == (data.num_nodes1, data.num_nodes2)
+    assert model.decoder.point_channels == model.point_encoder.out_channels
 
 
 @pytest.mark.parametrize("config", ["synthetic.yaml", "synthetic_paper.yaml"])
