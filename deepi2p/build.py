@@ -254,6 +254,19 @@ class DeepI2PCLI(LightningCLI):
         if self._adjust is not None:
             self._adjust(self.config)
 
+    def _parse_ckpt_path(self) -> None:
+        # Lightning's (the checkpoint's model settings over the config's), its
+        # settings read as today's constructors take them (read_checkpoint)
+        subcommand = self.config.get("subcommand")
+        path = self.config[subcommand].get("ckpt_path") if subcommand else None
+        if not path or not Path(path).is_file():
+            return
+        hparams = dict(read_checkpoint(path).get("hyper_parameters") or {})
+        if "_class_path" in hparams:
+            init = {key: value for key, value in hparams.items() if not key.startswith("_")}
+            model = {"class_path": hparams["_class_path"], "init_args": init}
+            self.config = self.parser.parse_object({subcommand: {"model": model}}, self.config)
+
     def before_predict(self) -> None:
         # `deepi2p predict` keeps what it predicts: a writer unless the config has one
         from lightning.pytorch.callbacks import BasePredictionWriter

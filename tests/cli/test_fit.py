@@ -256,6 +256,15 @@ def test_fit_writes_logs_config_checkpoints_figures_then_evaluate(tiny_world, tm
             == 0
         )
     capsys.readouterr()
+    # a checkpoint written before the solving group (its settings' old names) is read as today's
+    old = torch.load(run / "checkpoints" / "last.ckpt", weights_only=False)
+    solving = old["hyper_parameters"].pop("solving")
+    old["hyper_parameters"] |= {"solve_every_n_epochs": solving["every_n_epochs"], "max_solve_batches": 1}
+    torch.save(old, tmp_path / "old.ckpt")
+    test_old = ["test", "--config", str(run / "config.yaml"), "--ckpt_path", str(tmp_path / "old.ckpt")]
+    test_old += ["--trainer.limit_test_batches", "1", "--trainer.logger", "false"]
+    assert main([*test_old, "--trainer.default_root_dir", str(tmp_path / "test_old")]) == 0
+    capsys.readouterr()
 
     # predict keeps its labels: one file per batch, with the points they label
     predicted = tmp_path / "predicted"
