@@ -224,9 +224,10 @@ class DeepI2PCLI(LightningCLI):
     or LightningDataModule of ``deepi2p.tasks`` / ``deepi2p.datasets``, and
     every component, chosen by its short class name) that saves the resolved
     config with each run, links the model's image size and node counts to the
-    data's (stated once, by the data's ``preprocessing``), resolves ``--ckpt_path last`` to the newest
-    ``last.ckpt`` of any earlier version of the run (Lightning alone looks only
-    in the new version's folder, which is empty), refuses a checkpoint whose
+    data's (stated once, by the data's ``preprocessing``), reads a
+    checkpoint's settings as today's, resolves ``--ckpt_path last`` to the
+    newest ``last.ckpt`` of any earlier version of the run (Lightning alone
+    looks only in the new version's folder, which is empty), refuses a checkpoint whose
     weights are not the configured model's in one line
     (:func:`check_checkpoint_fits`) and gives ``predict`` a
     :class:`~deepi2p.callbacks.PredictionWriter`.
@@ -285,8 +286,11 @@ class DeepI2PCLI(LightningCLI):
             roots = {Path(self.trainer.default_root_dir)}
             roots |= {Path(logger.save_dir) for logger in self.trainer.loggers if getattr(logger, "save_dir", None)}
             last = find_last_checkpoint(sorted(roots))
-            where = ", ".join(map(str, sorted(roots)))
-            log.warning("resuming from %s", last) if last else log.warning("--ckpt_path last: none below %s", where)
+            if last is None:
+                where = ", ".join(map(str, sorted(roots)))
+                log.warning("--ckpt_path last: no last.ckpt below %s; starting from scratch", where)
+            else:
+                log.warning("resuming from %s", last)
             kwargs["ckpt_path"] = None if last is None else str(last)
         ckpt_path = kwargs.get("ckpt_path")
         # "best" / "hpc" and a missing file are Lightning's to resolve or report

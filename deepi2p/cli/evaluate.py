@@ -34,6 +34,7 @@ from ..trainer import check_device
 
 def options(parser) -> None:
     """evaluate's own flags, beside the model, data and trainer of LightningCLI's parser."""
+    parser.prog = "deepi2p evaluate"
     parser.description = "Run the pose solvers on a split and write metrics.json, per_sample.csv and figures."
     add = parser.add_argument
     add("--ckpt_path", type=str | None, default=None, help="checkpoint of `deepi2p fit` (default: the shipped weights)")
