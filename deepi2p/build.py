@@ -340,6 +340,14 @@ QUIET_TRAINER = ("--trainer.logger", "false", "--trainer.enable_checkpointing", 
 QUIET_TRAINER += ("--trainer.enable_model_summary", "false")
 
 
+def without_imagenet_weights(config) -> None:
+    """A parsed config's image encoder set to read no ImageNet weights (where
+    it has them to read: a checkpoint's weights replace them)."""
+    for key, value in (("pretrained", False), ("weights_path", None)):
+        if f"model.init_args.image_encoder.init_args.{key}" in config:
+            config[f"model.init_args.image_encoder.init_args.{key}"] = value
+
+
 def built_cli(argv: Sequence[str], pretrained: bool = True, adjust: Callable | None = None, **kwargs) -> DeepI2PCLI:
     """The model, data and trainer of ``argv`` (configs' model and data parts,
     then overrides) through :func:`run_lightning_cli` without running it:
@@ -350,9 +358,7 @@ def built_cli(argv: Sequence[str], pretrained: bool = True, adjust: Callable | N
 
     def settings(config) -> None:
         if not pretrained:
-            for key, value in (("pretrained", False), ("weights_path", None)):
-                if f"model.init_args.image_encoder.init_args.{key}" in config:
-                    config[f"model.init_args.image_encoder.init_args.{key}"] = value
+            without_imagenet_weights(config)
         if adjust is not None:
             adjust(config)
 

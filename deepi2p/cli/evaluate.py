@@ -24,6 +24,7 @@ from ..build import (
     model_and_data_part,
     read_checkpoint,
     with_model_and_data_configs,
+    without_imagenet_weights,
 )
 from ..errors import user_error
 from ..files import shipped_weights
@@ -62,6 +63,8 @@ def settings(config) -> None:
     device = check_device(config.device)
     if config.ckpt_path is None and not config.oracle:
         raise UserError("give --ckpt_path CHECKPOINT, or --oracle true to evaluate the solvers on ground-truth labels")
+    # oracle labels and a checkpoint's weights need no ImageNet weights
+    without_imagenet_weights(config)
     if config.oracle:
         if "model.init_args.solving" not in config:
             raise UserError(f"--oracle: {config.model.class_path} takes no labels (it has no solving.oracle)")
@@ -94,10 +97,7 @@ def with_config(argv: list[str]) -> list[str]:
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     try:
-        given = with_config(argv)
-        # oracle labels and a checkpoint's weights need no ImageNet weights
-        no_imagenet = flag_value(given, "--ckpt_path") is not None or flag_value(given, "--oracle") in ("true", "True")
-        cli = built_cli(given, pretrained=not no_imagenet, adjust=settings, options=options)
+        cli = built_cli(with_config(argv), adjust=settings, options=options)
         cfg, checkpoint = cli.config, None
         if cfg.ckpt_path is not None:
             checkpoint = read_checkpoint(cfg.ckpt_path)
