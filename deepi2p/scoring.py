@@ -77,11 +77,17 @@ class EvaluationWriter(RegistrationRecorder):
     def __init__(self, output: str | None = None, overwrite: bool = False, split: str = "test", extra=None) -> None:
         super().__init__(stages=("test",))
         self.output, self.split, self.extra = None if output is None else Path(output), split, dict(extra or {})
-        if self.output is not None and (self.output / "metrics.json").exists() and not overwrite:
-            raise UserError(f"{self.output / 'metrics.json'} exists: choose another --output or pass --overwrite true")
+        if self.output is not None:
+            self.check_output(self.output, overwrite)
         self.summary: dict = {}
         self.rows: list[dict] = []
         self.first: dict = {}
+
+    @staticmethod
+    def check_output(output: str | Path, overwrite: bool) -> None:
+        """A :class:`UserError` when ``output`` holds an evaluation and ``overwrite`` is false."""
+        if (Path(output) / "metrics.json").exists() and not overwrite:
+            raise UserError(f"{Path(output) / 'metrics.json'} exists: choose another --output or pass --overwrite true")
 
     def on_test_end(self, trainer: Trainer, pl_module: LightningModule) -> None:
         record = self.records["test"]

@@ -56,10 +56,7 @@ def options(parser) -> None:
 
 def settings(config) -> None:
     """The flags as the settings they are, checked before anything is built."""
-    if (Path(config.output) / "metrics.json").exists() and not config.overwrite:
-        raise UserError(
-            f"{Path(config.output) / 'metrics.json'} exists: choose another --output or pass --overwrite true"
-        )
+    EvaluationWriter.check_output(config.output, config.overwrite)
     device = check_device(config.device)
     if config.ckpt_path is None and not config.oracle:
         raise UserError("give --ckpt_path CHECKPOINT, or --oracle true to evaluate the solvers on ground-truth labels")

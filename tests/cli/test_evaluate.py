@@ -145,3 +145,20 @@ def test_evaluate_rejects_a_checkpoint_of_another_model(tmp_path, tiny_world, ca
     args[4] = str(tmp_path / "corrupt.ckpt")
     assert main(args) == 2
     assert "not a readable checkpoint" in capsys.readouterr().err
+
+
+def test_evaluate_keeps_an_earlier_evaluation_unless_told(tmp_path, capsys):
+    # refused before any data or model is built, by the command and by the writer alike
+    import pytest
+
+    from deepi2p.errors import UserError
+    from deepi2p.scoring import EvaluationWriter
+
+    (tmp_path / "metrics.json").write_text("{}")
+    args = ["evaluate", "--config", str(CONFIGS / "synthetic.yaml"), "--oracle", "true", "--output", str(tmp_path)]
+    assert main(args) == 2
+    assert "metrics.json exists: choose another --output or pass --overwrite true" in capsys.readouterr().err
+    assert (tmp_path / "metrics.json").read_text() == "{}"
+    with pytest.raises(UserError, match="metrics.json exists"):
+        EvaluationWriter(str(tmp_path))
+    assert EvaluationWriter(str(tmp_path), overwrite=True).output == tmp_path
