@@ -150,11 +150,13 @@ def check_checkpoint_fits(model: LightningModule, checkpoint: dict, path: str) -
         )
 
 
-def load_checkpoint(model: LightningModule, path: str) -> None:
-    """Load the weights of a ``deepi2p fit`` checkpoint into ``model`` (built from the config)."""
+def load_checkpoint(model: LightningModule, path: str) -> dict:
+    """Load the weights of a ``deepi2p fit`` checkpoint into ``model`` (built
+    from the config); the checkpoint's contents (:func:`read_checkpoint`)."""
     checkpoint = read_checkpoint(path)
     check_checkpoint_fits(model, checkpoint, path)
     model.load_state_dict(checkpoint["state_dict"], strict=True)
+    return checkpoint
 
 
 def run_config(ckpt_path: str) -> Path | None:
@@ -240,7 +242,14 @@ class DeepI2PCLI(LightningCLI):
 
     def __init__(self, *args: Any, options: Callable | None = None, adjust: Callable | None = None, **kwargs: Any):
         self._options, self._adjust = options, adjust
+        self._read: tuple[str, dict] | None = None  # the checkpoint last read, by path
         super().__init__(*args, **kwargs)
+
+    def _checkpoint(self, path: str) -> dict:
+        """:func:`read_checkpoint` of ``path``, read once however many hooks ask."""
+        if self._read is None or self._read[0] != path:
+            self._read = (path, read_checkpoint(path))
+        return self._read[1]
 
     def add_arguments_to_parser(self, parser: LightningArgumentParser) -> None:
         # stated once, by the data: the model's image size and its point encoder's node counts
@@ -262,7 +271,7 @@ class DeepI2PCLI(LightningCLI):
         path = self.config[subcommand].get("ckpt_path") if subcommand else None
         if not path or not Path(path).is_file():
             return
-        hparams = dict(read_checkpoint(path).get("hyper_parameters") or {})
+        hparams = dict(self._checkpoint(str(path)).get("hyper_parameters") or {})
         if "_class_path" in hparams:
             init = {key: value for key, value in hparams.items() if not key.startswith("_")}
             model = {"class_path": hparams["_class_path"], "init_args": init}
@@ -295,7 +304,7 @@ class DeepI2PCLI(LightningCLI):
         ckpt_path = kwargs.get("ckpt_path")
         # "best" / "hpc" and a missing file are Lightning's to resolve or report
         if ckpt_path not in (None, "best", "hpc") and Path(ckpt_path).is_file():
-            checkpoint = read_checkpoint(str(ckpt_path))
+            checkpoint = self._checkpoint(str(ckpt_path))
             check_checkpoint_fits(self.model, checkpoint, str(ckpt_path))
             if subcommand in ("validate", "test"):
                 split = "val" if subcommand == "validate" else "test"

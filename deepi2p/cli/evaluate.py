@@ -19,10 +19,9 @@ from typing import Literal
 from ..build import (
     UserError,
     built_cli,
-    check_checkpoint_fits,
     config_source,
+    load_checkpoint,
     model_and_data_part,
-    read_checkpoint,
     with_model_and_data_configs,
     without_imagenet_weights,
 )
@@ -95,11 +94,8 @@ def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     try:
         cli = built_cli(with_config(argv), adjust=settings, options=options)
-        cfg, checkpoint = cli.config, None
-        if cfg.ckpt_path is not None:
-            checkpoint = read_checkpoint(cfg.ckpt_path)
-            check_checkpoint_fits(cli.model, checkpoint, cfg.ckpt_path)
-            cli.model.load_state_dict(checkpoint["state_dict"], strict=True)
+        cfg = cli.config
+        checkpoint = None if cfg.ckpt_path is None else load_checkpoint(cli.model, cfg.ckpt_path)
         places = place_record(cli.datamodule, cfg.split, checkpoint)
         warning = trained_places_warning(places, cfg.ckpt_path, cfg.split)
         if warning:
