@@ -20,6 +20,8 @@ Recipes (``--recipes``; each trained per fold, or a checkpoint given):
 - ``incumbent``: the shipped weights fine-tuned by ``configs/shipped_finetune.yaml``
   on the fold's real frames (the frames of every training root in one epoch, as one folder);
 - ``mixed``: ``configs/mixed_real.yaml`` on the fold's real frames, from ``--winding`` weights;
+- ``NAME=finetune:CKPT``: the incumbent's fine-tuning from the weights in ``CKPT``
+  (e.g. the plain recipe's) instead of the shipped ones;
 - ``NAME=CKPT``: a checkpoint scored as it is (e.g. the plain
   ``configs/synthetic_paper.yaml`` recipe, which trains on no real frame).
 
@@ -84,14 +86,15 @@ def mixed_config() -> dict:
     return yaml.safe_load((REPO / "configs" / "mixed_real.yaml").read_text())
 
 
-def overlay(recipe: str, fold: str, run: Path, winding: str | None) -> list[str]:
-    """The config files of ``recipe`` trained on ``fold``'s real frames into ``run``."""
+def overlay(recipe: str, fold: str, run: Path, winding: str | None, start: str | None = None) -> list[str]:
+    """The config files of ``recipe`` trained on ``fold``'s real frames into ``run``
+    (the incumbent's fine-tuning from ``start`` where given)."""
     recipe_config = mixed_config()
     mixed = recipe_config["data"]["init_args"]
     synthetic = mixed["parts"][0]
     protocol = {key: synthetic["init_args"][key] for key in ("preprocessing", "augmentation")}
     train = FOLDS[fold]["train"]
-    if recipe == "incumbent":
+    if recipe == "incumbent" or start is not None:
         # shipped_finetune's own perturbation (no mirroring): the frames of every root, one epoch each
         protocol["augmentation"] = {k: v for k, v in protocol["augmentation"].items() if k != "mirror"}
         parts = [real_part(root, names, [], protocol) for root, names in train.items()]
@@ -99,6 +102,9 @@ def overlay(recipe: str, fold: str, run: Path, winding: str | None) -> list[str]
         data["init_args"] |= {"photometric": {"class_path": "deepi2p.datasets.PhotometricAugmentation"}}
         configs = ["synthetic_paper.yaml", "shipped_finetune.yaml"]
         callbacks = None
+        if start is not None:
+            callbacks = yaml.safe_load((REPO / "configs" / "shipped_finetune.yaml").read_text())["trainer"]["callbacks"]
+            callbacks[-1]["init_args"]["checkpoint"] = start
     else:
         places = {root: len(places_of(root, names)) for root, names in train.items()}
         total = sum(places.values())
@@ -122,13 +128,13 @@ def overlay(recipe: str, fold: str, run: Path, winding: str | None) -> list[str]
     return [str(REPO / "configs" / c) for c in configs] + [str(path)]
 
 
-def train(recipe: str, fold: str, out: Path, winding: str | None) -> Path:
+def train(recipe: str, fold: str, out: Path, winding: str | None, start: str | None = None) -> Path:
     run = out / fold / recipe
     done = sorted(run.rglob("last.ckpt"))
     if done:
         return done[-1]
     run.mkdir(parents=True, exist_ok=True)
-    configs = overlay(recipe, fold, run, winding)
+    configs = overlay(recipe, fold, run, winding, start)
     command = [sys.executable, "-m", "deepi2p.cli", "fit", *(a for c in configs for a in ("--config", c))]
     with open(run / "fit.log", "w") as log:
         subprocess.run(command, check=True, stdout=log, stderr=subprocess.STDOUT, cwd=REPO, env=os.environ)
@@ -221,7 +227,7 @@ def report(out: Path, recipes: list[str]) -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", type=Path, required=True, help="folder of the folds' runs and scores")
-    parser.add_argument("--recipes", nargs="+", default=["incumbent", "mixed"], help="incumbent, mixed, NAME=CKPT")
+    parser.add_argument("--recipes", nargs="+", default=["incumbent", "mixed"], help="incumbent, mixed, NAME=finetune:CKPT, NAME=CKPT")
     parser.add_argument("--folds", nargs="+", default=["A", "B"], choices=list(FOLDS))
     parser.add_argument("--winding", help="the winding world's weights, where the mixed recipe starts")
     parser.add_argument("--report", action="store_true", help="only print the table of what is scored")
@@ -233,7 +239,9 @@ def main() -> None:
     for fold in args.folds:
         for recipe in args.recipes:
             name, _, given = recipe.partition("=")
-            if given:
+            if given.startswith("finetune:"):
+                ckpt = train(name, fold, args.out, None, str(Path(given.removeprefix("finetune:")).resolve()))
+            elif given:
                 ckpt = Path(given)
             else:
                 if name == "mixed" and not args.winding:
