@@ -227,7 +227,9 @@ def report(out: Path, recipes: list[str]) -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", type=Path, required=True, help="folder of the folds' runs and scores")
-    parser.add_argument("--recipes", nargs="+", default=["incumbent", "mixed"], help="incumbent, mixed, NAME=finetune:CKPT, NAME=CKPT")
+    parser.add_argument(
+        "--recipes", nargs="+", default=["incumbent", "mixed"], help="incumbent, mixed, NAME=finetune:CKPT, NAME=CKPT"
+    )
     parser.add_argument("--folds", nargs="+", default=["A", "B"], choices=list(FOLDS))
     parser.add_argument("--winding", help="the winding world's weights, where the mixed recipe starts")
     parser.add_argument("--report", action="store_true", help="only print the table of what is scored")

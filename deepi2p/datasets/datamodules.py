@@ -16,6 +16,7 @@ import logging
 import os
 import warnings
 from collections import Counter
+from collections.abc import Mapping
 from pathlib import Path
 
 import torch
@@ -546,8 +547,12 @@ class MixedDataModule(_PairDataModule):
         if epoch_size is not None and epoch_size < 1:
             raise SettingError(f"epoch_size must be at least 1, not {epoch_size}", self)
         self.save_hyperparameters()
-        # plain mappings: a checkpoint keeps them without pickling a data module
-        self.hparams["parts"] = self._hparams_initial["parts"] = [_settings(part) for part in self.parts]
+        # plain mappings: a checkpoint keeps them without pickling a data module. Parts
+        # that a config gave are kept as it gave them: LightningCLI gives every data
+        # module it builds the hyperparameters of the config's whole `data`, so a part
+        # built there holds this module's settings, not its own.
+        if not all(isinstance(part, Mapping) for part in self.hparams["parts"]):
+            self.hparams["parts"] = self._hparams_initial["parts"] = [_settings(part) for part in self.parts]
         if self.photometric is not None:
             self.hparams["photometric"] = self._hparams_initial["photometric"] = self.photometric.config()
         self.shares, self.weigh, self.epoch_size = shares, weigh, epoch_size

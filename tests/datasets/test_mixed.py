@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 from collections import Counter
+from pathlib import Path
 
 import pytest
 import torch
+import yaml
 
 from deepi2p.datasets import KittiDataModule, MixedDataModule, Preprocessing
 from deepi2p.datasets.datamodules import training_places
@@ -71,3 +73,26 @@ def test_parts_that_share_a_place_across_splits_are_refused_at_fit(tiny_world):
         data.setup("fit")
     with pytest.raises(ValueError, match="shares: one non-negative share per part"):
         MixedDataModule([part(tiny_world, ["00"])], shares=[1, 1])
+
+
+def test_a_mixture_a_config_builds_records_each_parts_own_settings(tiny_world, tmp_path):
+    from deepi2p.build import built_cli, with_model_and_data_configs
+
+    parts = [
+        {"class_path": "KittiDataModule", "init_args": {"root": str(tiny_world), "train_sequences": ["00"]}},
+        {
+            "class_path": "KittiDataModule",
+            "init_args": {"root": str(tiny_world), "train_sequences": [], "val_sequences": ["02"]},
+        },
+    ]
+    config = tmp_path / "mixed.yaml"
+    config.write_text(yaml.safe_dump({"data": {"class_path": "MixedDataModule", "init_args": {"parts": parts}}}))
+    base = Path(__file__).resolve().parents[2] / "configs" / "synthetic.yaml"
+    cli = built_cli(with_model_and_data_configs(["--config", str(base), "--config", str(config)]), pretrained=False)
+    recorded = cli.datamodule.hparams["parts"]
+    assert [part["init_args"]["train_sequences"] for part in recorded] == [["00"], []]
+    assert [part["class_path"] for part in recorded] == ["deepi2p.datasets.KittiDataModule"] * 2
+    checkpoint = {
+        "datamodule_hyper_parameters": {"_class_path": "deepi2p.datasets.MixedDataModule", **cli.datamodule.hparams}
+    }
+    assert training_places(checkpoint) == ["synthetic/00"]
