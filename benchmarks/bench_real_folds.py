@@ -13,7 +13,8 @@ sample's street and the raw drive's street. Fold A holds out dev 00-09 and
 the sample and trains on dev 10-20 and the drive; fold B the other way round
 (of the drive, frames 0, 5, ..., 50 are scored: one place). ``--folds all``
 trains a recipe on every shared real frame and scores nothing: the shipped
-file's training.
+file's training; ``--export PATH`` then writes its weights there, carrying a
+KITTI folder's protocol as its data settings (``deepi2p.build.export_weights``).
 
 Recipes (``--recipes``; each trained per fold, or a checkpoint given):
 
@@ -173,6 +174,20 @@ def score(ckpt: Path | str, fold: str, where: Path) -> None:
         print(f"scored {ckpt} on {root} {names}: {summary['solvers'][SOLVER]['success_rate']:.3f}", flush=True)
 
 
+def export(ckpt: Path, target: Path) -> None:
+    """``ckpt``'s weights to ``target``, with the data settings of one KITTI
+    folder under the recipes' protocol (no sequences: ``evaluate`` and
+    ``register`` are given them), not those of the mixture it trained on."""
+    from deepi2p.build import export_weights
+
+    synthetic = mixed_config()["data"]["init_args"]["parts"][0]["init_args"]
+    protocol = {"preprocessing": synthetic["preprocessing"], "augmentation": synthetic["augmentation"]}
+    protocol["augmentation"] = {k: v for k, v in protocol["augmentation"].items() if k != "mirror"}
+    data = real_part("dev", [], [], protocol)
+    data["init_args"].pop("places")
+    print(f"exported {ckpt} to {export_weights(str(ckpt), str(target), data=data)}", flush=True)
+
+
 def read_rows(where: Path) -> list[dict]:
     rows = []
     for path in sorted(where.glob("*.csv")):
@@ -233,7 +248,12 @@ def main() -> None:
     parser.add_argument("--folds", nargs="+", default=["A", "B"], choices=list(FOLDS))
     parser.add_argument("--winding", help="the winding world's weights, where the mixed recipe starts")
     parser.add_argument("--report", action="store_true", help="only print the table of what is scored")
+    parser.add_argument("--export", type=Path, help="with --folds all and one recipe: write its weights there")
     args = parser.parse_args()
+    if args.export is not None and (args.folds != ["all"] or len(args.recipes) != 1):
+        parser.error("--export writes one recipe trained on every real frame: give --folds all and one recipe")
+    if args.export is not None and args.export.exists():
+        parser.error(f"{args.export} exists: remove it first")
     if args.report:
         report(args.out, args.recipes)
         return
@@ -250,6 +270,8 @@ def main() -> None:
                     raise SystemExit("the mixed recipe needs --winding CKPT (the weights it starts from)")
                 ckpt = train(name, fold, args.out, args.winding)
             score(ckpt, fold, args.out / fold / name / "scores")
+            if args.export is not None:
+                export(ckpt, args.export)
 
 
 if __name__ == "__main__":

@@ -94,15 +94,20 @@ _WEIGHTS_KEYS = (
 )
 
 
-def export_weights(ckpt_path: str, out: str, overwrite: bool = False) -> Path:
+def export_weights(ckpt_path: str, out: str, overwrite: bool = False, data: dict | None = None) -> Path:
     """Write the weights and settings of a ``deepi2p fit`` checkpoint to
     ``out`` (no optimiser state, loops or callbacks: a third of the size),
-    which ``deepi2p evaluate`` and ``register`` read with no config file."""
+    which ``deepi2p evaluate`` and ``register`` read with no config file.
+    ``data`` (``{"class_path", "init_args"}``): the data settings the file
+    carries instead of its training's (e.g. one KITTI folder's protocol where
+    it trained on a mixture, so that ``--data.init_args.root`` names a folder)."""
     target = Path(out)
     if target.exists() and not overwrite:
         raise UserError(f"{target} exists: pass overwrite=True to replace it")
     checkpoint = read_checkpoint(ckpt_path)
     kept = {key: checkpoint[key] for key in _WEIGHTS_KEYS if key in checkpoint}
+    if data is not None:
+        kept["datamodule_hyper_parameters"] = {"_class_path": data["class_path"], **data["init_args"]}
     buffer = io.BytesIO()
     torch.save(kept, buffer)
     write_atomic(target, buffer.getvalue())

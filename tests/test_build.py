@@ -43,3 +43,19 @@ def test_the_data_states_the_image_size_and_node_counts_and_the_encoders_the_wid
     assert model.decoder.image_channels == model.image_encoder.out_channels
     mixed = build(CONFIGS / "synthetic_paper.yaml", CONFIGS / "mixed_real.yaml", pretrained=False)
     assert mixed.model.image_size == tuple(mixed.data.parts[0].options["preprocessing"].image_size) == (64, 256)
+
+
+def test_exported_weights_carry_the_data_settings_given_and_refuse_to_overwrite(tmp_path):
+    from deepi2p.build import checkpoint_config, export_weights, read_checkpoint
+    from deepi2p.errors import UserError
+    from deepi2p.files import SHIPPED_WEIGHTS
+
+    data = {"class_path": "deepi2p.datasets.KittiDataModule", "init_args": {"root": "trained", "cameras": [2]}}
+    target = export_weights(str(SHIPPED_WEIGHTS), str(tmp_path / "w.ckpt"), data=data)
+    exported, shipped = read_checkpoint(str(target)), read_checkpoint(str(SHIPPED_WEIGHTS))
+    assert exported["state_dict"].keys() == shipped["state_dict"].keys()
+    assert exported["hyper_parameters"] == shipped["hyper_parameters"] and "optimizer_states" not in exported
+    config = checkpoint_config(exported, "mine")
+    assert config["data"] == {"class_path": data["class_path"], "init_args": {"root": "mine", "cameras": [2]}}
+    with pytest.raises(UserError, match="exists"):
+        export_weights(str(SHIPPED_WEIGHTS), str(target))
