@@ -21,8 +21,9 @@ Recipes (``--recipes``; each trained per fold, or a checkpoint given):
 - ``incumbent``: the shipped weights fine-tuned by ``configs/shipped_finetune.yaml``
   on the fold's real frames (the frames of every training root in one epoch, as one folder);
 - ``mixed``: ``configs/mixed_real.yaml`` on the fold's real frames, from ``--winding`` weights;
-- ``NAME=finetune:CKPT``: the incumbent's fine-tuning from the weights in ``CKPT``
-  (e.g. the plain recipe's) instead of the shipped ones;
+- ``NAME=finetune:CKPT[,CONFIG...]``: the incumbent's fine-tuning from the weights in
+  ``CKPT`` (e.g. the plain recipe's) instead of the shipped ones, with the
+  config files given after it last (e.g. another length);
 - ``NAME=CKPT``: a checkpoint scored as it is (e.g. the plain
   ``configs/synthetic_paper.yaml`` recipe, which trains on no real frame).
 
@@ -87,9 +88,9 @@ def mixed_config() -> dict:
     return yaml.safe_load((REPO / "configs" / "mixed_real.yaml").read_text())
 
 
-def overlay(recipe: str, fold: str, run: Path, winding: str | None, start: str | None = None) -> list[str]:
+def overlay(recipe: str, fold: str, run: Path, winding: str | None, start: list[str] | None = None) -> list[str]:
     """The config files of ``recipe`` trained on ``fold``'s real frames into ``run``
-    (the incumbent's fine-tuning from ``start`` where given)."""
+    (the incumbent's fine-tuning from ``start``'s checkpoint, then its configs, where given)."""
     recipe_config = mixed_config()
     mixed = recipe_config["data"]["init_args"]
     synthetic = mixed["parts"][0]
@@ -105,7 +106,7 @@ def overlay(recipe: str, fold: str, run: Path, winding: str | None, start: str |
         callbacks = None
         if start is not None:
             callbacks = yaml.safe_load((REPO / "configs" / "shipped_finetune.yaml").read_text())["trainer"]["callbacks"]
-            callbacks[-1]["init_args"]["checkpoint"] = start
+            callbacks[-1]["init_args"]["checkpoint"] = start[0]
     else:
         places = {root: len(places_of(root, names)) for root, names in train.items()}
         total = sum(places.values())
@@ -126,10 +127,10 @@ def overlay(recipe: str, fold: str, run: Path, winding: str | None, start: str |
         trainer["callbacks"] = callbacks
     path = run / "fold.yaml"
     path.write_text(yaml.safe_dump({"trainer": trainer, "data": data}))
-    return [str(REPO / "configs" / c) for c in configs] + [str(path)]
+    return [str(REPO / "configs" / c) for c in configs] + [str(path)] + (start or [None])[1:]
 
 
-def train(recipe: str, fold: str, out: Path, winding: str | None, start: str | None = None) -> Path:
+def train(recipe: str, fold: str, out: Path, winding: str | None, start: list[str] | None = None) -> Path:
     run = out / fold / recipe
     done = sorted(run.rglob("last.ckpt"))
     if done:
@@ -212,10 +213,11 @@ def report(out: Path, recipes: list[str]) -> None:
     header = "| fold (held-out places) | recipe | pairs | success, mean of places [95% CI] | median RTE / RRE |"
     print(f"{header} minus {names[0]} |")
     print("|---|---|---|---|---|---|")
-    for fold in FOLDS:
-        rows = {name: read_rows(out / fold / name / "scores") for name in names}
-        if not all(rows.values()):
-            continue
+    tables = {fold: {name: read_rows(out / fold / name / "scores") for name in names} for fold in FOLDS}
+    tables = {fold: rows for fold, rows in tables.items() if all(rows.values())}
+    if {"A", "B"} <= set(tables):  # every place held out once: the folds together
+        tables["A+B"] = {name: tables["A"][name] + tables["B"][name] for name in names}
+    for fold, rows in tables.items():
         base = rows[names[0]]
         for name in names:
             own = rows[name]
@@ -243,7 +245,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", type=Path, required=True, help="folder of the folds' runs and scores")
     parser.add_argument(
-        "--recipes", nargs="+", default=["incumbent", "mixed"], help="incumbent, mixed, NAME=finetune:CKPT, NAME=CKPT"
+        "--recipes", nargs="+", default=["incumbent", "mixed"], help="incumbent, mixed, NAME=finetune:CKPT[,CONFIG...], NAME=CKPT"
     )
     parser.add_argument("--folds", nargs="+", default=["A", "B"], choices=list(FOLDS))
     parser.add_argument("--winding", help="the winding world's weights, where the mixed recipe starts")
@@ -262,7 +264,8 @@ def main() -> None:
         for recipe in args.recipes:
             name, _, given = recipe.partition("=")
             if given.startswith("finetune:"):
-                ckpt = train(name, fold, args.out, None, str(Path(given.removeprefix("finetune:")).resolve()))
+                start = [str(Path(p).resolve()) for p in given.removeprefix("finetune:").split(",")]
+                ckpt = train(name, fold, args.out, None, start)
             elif given:
                 ckpt = Path(given)
             else:
