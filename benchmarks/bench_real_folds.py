@@ -245,7 +245,10 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", type=Path, required=True, help="folder of the folds' runs and scores")
     parser.add_argument(
-        "--recipes", nargs="+", default=["incumbent", "mixed"], help="incumbent, mixed, NAME=finetune:CKPT[,CONFIG...], NAME=CKPT"
+        "--recipes",
+        nargs="+",
+        default=["incumbent", "mixed"],
+        help="incumbent, mixed, NAME=finetune:CKPT[,CONFIG...], NAME=CKPT",
     )
     parser.add_argument("--folds", nargs="+", default=["A", "B"], choices=list(FOLDS))
     parser.add_argument("--winding", help="the winding world's weights, where the mixed recipe starts")
