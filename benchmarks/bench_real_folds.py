@@ -18,18 +18,19 @@ KITTI folder's protocol as its data settings (``deepi2p.build.export_weights``).
 
 Recipes (``--recipes``; each trained per fold, or a checkpoint given):
 
-- ``incumbent``: the shipped weights fine-tuned by ``configs/shipped_finetune.yaml``
-  on the fold's real frames (the frames of every training root in one epoch, as one folder);
+- ``NAME=finetune:CKPT[,CONFIG...]``: the weights in ``CKPT`` fine-tuned by
+  ``configs/shipped_finetune.yaml`` on the fold's real frames (the frames of
+  every training root in one epoch, as one folder), the config files given
+  after it last. The shipped file's recipe starts from the plain recipe's
+  weights; the incumbent from the synthetic-only weights shipped before
+  (``git show 6ee14ca:deepi2p/weights/deepi2p_synthetic.ckpt > synthetic.ckpt``);
 - ``mixed``: ``configs/mixed_real.yaml`` on the fold's real frames, from ``--winding`` weights;
-- ``NAME=finetune:CKPT[,CONFIG...]``: the incumbent's fine-tuning from the weights in
-  ``CKPT`` (e.g. the plain recipe's) instead of the shipped ones, with the
-  config files given after it last (e.g. another length);
 - ``NAME=CKPT``: a checkpoint scored as it is (e.g. the plain
   ``configs/synthetic_paper.yaml`` recipe, which trains on no real frame).
 
-    .venv/bin/python benchmarks/bench_real_folds.py --out ~/deepi2p-runs/folds \\
-        --winding runs/synthetic_winding/csv/version_0/checkpoints/last.ckpt --folds A --recipes incumbent mixed
-    .venv/bin/python benchmarks/bench_real_folds.py --out ~/deepi2p-runs/folds --report --recipes incumbent mixed
+    .venv/bin/python benchmarks/bench_real_folds.py --out OUT --folds A B \
+        --recipes plain=PLAIN.ckpt plain-ft=finetune:PLAIN.ckpt incumbent=finetune:synthetic.ckpt
+    .venv/bin/python benchmarks/bench_real_folds.py --out OUT --report --recipes plain plain-ft incumbent
 
 Each fold's training and scores land in ``OUT/<fold>/<recipe>/`` (kept: a
 second run scores or reports what is there); ``--report`` prints the table.
@@ -88,15 +89,16 @@ def mixed_config() -> dict:
     return yaml.safe_load((REPO / "configs" / "mixed_real.yaml").read_text())
 
 
-def overlay(recipe: str, fold: str, run: Path, winding: str | None, start: list[str] | None = None) -> list[str]:
-    """The config files of ``recipe`` trained on ``fold``'s real frames into ``run``
-    (the incumbent's fine-tuning from ``start``'s checkpoint, then its configs, where given)."""
+def overlay(fold: str, run: Path, winding: str | None, start: list[str] | None = None) -> list[str]:
+    """The config files of a recipe trained on ``fold``'s real frames into ``run``:
+    the fine-tuning from ``start``'s checkpoint, then its configs, where given,
+    else the mixed recipe from ``winding``'s."""
     recipe_config = mixed_config()
     mixed = recipe_config["data"]["init_args"]
     synthetic = mixed["parts"][0]
     protocol = {key: synthetic["init_args"][key] for key in ("preprocessing", "augmentation")}
     train = FOLDS[fold]["train"]
-    if recipe == "incumbent" or start is not None:
+    if start is not None:
         # shipped_finetune's own perturbation (no mirroring): the frames of every root, one epoch each
         protocol["augmentation"] = {k: v for k, v in protocol["augmentation"].items() if k != "mirror"}
         parts = [real_part(root, names, [], protocol) for root, names in train.items()]
@@ -136,7 +138,7 @@ def train(recipe: str, fold: str, out: Path, winding: str | None, start: list[st
     if done:
         return done[-1]
     run.mkdir(parents=True, exist_ok=True)
-    configs = overlay(recipe, fold, run, winding, start)
+    configs = overlay(fold, run, winding, start)
     command = [sys.executable, "-m", "deepi2p.cli", "fit", *(a for c in configs for a in ("--config", c))]
     with open(run / "fit.log", "w") as log:
         subprocess.run(command, check=True, stdout=log, stderr=subprocess.STDOUT, cwd=REPO, env=os.environ)
@@ -247,8 +249,8 @@ def main() -> None:
     parser.add_argument(
         "--recipes",
         nargs="+",
-        default=["incumbent", "mixed"],
-        help="incumbent, mixed, NAME=finetune:CKPT[,CONFIG...], NAME=CKPT",
+        required=True,
+        help="mixed, NAME=finetune:CKPT[,CONFIG...], NAME=CKPT",
     )
     parser.add_argument("--folds", nargs="+", default=["A", "B"], choices=list(FOLDS))
     parser.add_argument("--winding", help="the winding world's weights, where the mixed recipe starts")
@@ -271,9 +273,11 @@ def main() -> None:
                 ckpt = train(name, fold, args.out, None, start)
             elif given:
                 ckpt = Path(given)
+            elif name != "mixed":
+                raise SystemExit(f"{recipe}: a recipe is mixed, NAME=finetune:CKPT[,CONFIG...] or NAME=CKPT")
+            elif not args.winding:
+                raise SystemExit("the mixed recipe needs --winding CKPT (the weights it starts from)")
             else:
-                if name == "mixed" and not args.winding:
-                    raise SystemExit("the mixed recipe needs --winding CKPT (the weights it starts from)")
                 ckpt = train(name, fold, args.out, args.winding)
             score(ckpt, fold, args.out / fold / name / "scores")
             if args.export is not None:

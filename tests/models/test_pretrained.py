@@ -178,7 +178,6 @@ def test_the_finetuning_overlay_builds_the_network_the_shipped_weights_fit(capsy
     # its model must be the one the file holds, key for key and shape for shape
     import yaml
 
-    from deepi2p import upgrade
     from deepi2p.build import build, check_checkpoint_fits
     from deepi2p.cli import main
 
@@ -202,5 +201,5 @@ def test_the_finetuning_overlay_builds_the_network_the_shipped_weights_fit(capsy
     # built as `fit` builds it (the image size and node counts linked from the data)
     model = build(configs / "synthetic_paper.yaml", configs / "shipped_finetune.yaml", pretrained=False).model
     check_checkpoint_fits(model, read_checkpoint(str(SHIPPED_WEIGHTS)), str(SHIPPED_WEIGHTS))
-    shipped = upgrade.checkpoint(read_checkpoint(str(SHIPPED_WEIGHTS)))["hyper_parameters"]
-    assert config["model"]["init_args"]["schedule"]["lr"] == pytest.approx(shipped["schedule"]["lr"] / 10)
+    recipe = yaml.safe_load((configs / "synthetic_paper.yaml").read_text())["model"]["init_args"]["schedule"]
+    assert config["model"]["init_args"]["schedule"]["lr"] == pytest.approx(recipe["lr"] / 10)
