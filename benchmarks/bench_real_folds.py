@@ -188,6 +188,7 @@ def export(ckpt: Path, target: Path) -> None:
     protocol["augmentation"] = {k: v for k, v in protocol["augmentation"].items() if k != "mirror"}
     data = real_part("dev", [], [], protocol)
     data["init_args"].pop("places")
+    data["init_args"]["root"] = os.path.relpath(data["init_args"]["root"], REPO)  # as a checkout's configs name it
     print(f"exported {ckpt} to {export_weights(str(ckpt), str(target), data=data)}", flush=True)
 
 

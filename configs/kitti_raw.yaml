@@ -5,7 +5,7 @@
 # CPU network), so they score here as they are (their file in a checkout;
 # an install's: python -c "from deepi2p.build import SHIPPED_WEIGHTS; print(SHIPPED_WEIGHTS)"):
 #   deepi2p evaluate --config configs/kitti_raw.yaml --data.init_args.root ROOT \
-#     --ckpt_path deepi2p/weights/deepi2p_synthetic.ckpt
+#     --ckpt_path deepi2p/weights/deepi2p_synthetic_kitti.ckpt
 # The splits name drives: the raw drives of odometry sequences 00-07 train,
 # 08's validates and chooses checkpoints, and the test split is
 # 2011_09_26_drive_0009_sync (a city drive in no odometry sequence, the

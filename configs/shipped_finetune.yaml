@@ -1,9 +1,10 @@
-# Fine-tuning the shipped weights (deepi2p/weights/deepi2p_synthetic.ckpt) on real
+# Fine-tuning the shipped weights (deepi2p/weights/deepi2p_synthetic_kitti.ckpt) on real
 # KITTI frames, on configs/synthetic_paper.yaml (the same network and the
 # paper's protocol: yaw +-pi, +-10 m, same-frame pairs, as KITTI-layout folders
 # without poses have). InitWeights loads the shipped weights (`shipped`: the
 # installed package's file, from any directory) before the first step; a
-# tenth of their learning rate. Name the training sequences of your folder;
+# tenth of the recipe's learning rate (the shipped file's own last training:
+# this overlay, from the plain recipe's weights, on the 80 shared real frames). Name the training sequences of your folder;
 # nothing is chosen here (the last checkpoint is kept), so nothing validates
 # by default, and a validation or test sequence must be a place of its own
 # (`places` declares sequences that show one place).

@@ -1,4 +1,4 @@
-# The shipped weights' recipe (deepi2p/weights/deepi2p_synthetic.ckpt), on
+# The recipe of the synthetic-only weights shipped before (6ee14ca), on
 # configs/synthetic_paper.yaml (the paper's protocol: yaw +-pi, +-10 m,
 # same-frame pairs, the demo's network): the KITTI-like world (KITTI's camera
 # and lidar response, sidewalk clutter, standing traffic; generated into

@@ -15,10 +15,10 @@ import numpy as np
 
 from .errors import DatasetError, UserError
 
-# The weights installed with the package (trained on the synthetic world alone):
+# The weights installed with the package (the synthetic world, then the shared real KITTI frames):
 # what `deepi2p evaluate` and `deepi2p register` use when given no checkpoint,
 # and InitWeights' checkpoint "shipped". Package data, so a wheel has them too.
-SHIPPED_WEIGHTS = Path(resources.files(__package__) / "weights" / "deepi2p_synthetic.ckpt")
+SHIPPED_WEIGHTS = Path(resources.files(__package__) / "weights" / "deepi2p_synthetic_kitti.ckpt")
 
 
 def shipped_weights() -> str:

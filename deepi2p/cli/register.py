@@ -76,7 +76,7 @@ def build_parser() -> ArgumentParser:
         type=Optional[str],
         default=None,
         help="DeepI2P checkpoint of `deepi2p fit` (default: the shipped weights, installed with the package "
-        "as deepi2p/weights/deepi2p_synthetic.ckpt, trained on the synthetic world alone)",
+        "as deepi2p/weights/deepi2p_synthetic_kitti.ckpt: the synthetic world, then 80 real KITTI frames)",
     )
     parser.add_subclass_arguments(
         PoseSolver,
