@@ -2,8 +2,7 @@
 
 The headline table's first column is each row's key. A row that the
 repository's own files reproduce (the shipped weights, the shared real KITTI
-frames, oracle labels, a fine-tuning that starts from the shipped weights) is
-re-run with today's code; its published digits are read from RESULTS.md's
+frames, oracle labels) is re-run with today's code; its published digits are read from RESULTS.md's
 table and the new numbers are rounded to the same places. A row that needs a
 training run's checkpoint (not in the repository) is listed with the commit
 that scored it and the command that trains it.
@@ -49,20 +48,17 @@ PAPER_PROTOCOL = [
     "--data.init_args.augmentation.translation_range",
     "[10,0,10]",
 ]
-PLACES_14_20 = "[14,15,16,17,18,19,20]"
-# fold A of "Fine-tuning the shipped weights on real places": the sample (as 21) and places 00-06
-FOLD_A = "[21,00,01,02,03,04,05,06]"
+DEV_ALL = "[" + ",".join(f"{i:02d}" for i in range(21)) + "]"
 
 
 @dataclass(frozen=True)
 class Rerun:
     """A row the repository reproduces: ``deepi2p evaluate`` with ``args``
-    (after ``fine_tune``: on the fine-tuned weights, else the shipped ones)."""
+    on the shipped weights."""
 
     args: tuple[str, ...]
     oracle: bool = False
     protocol: tuple[str, ...] = tuple(PAPER_PROTOCOL)  # for a row whose args name no config of their own
-    fine_tune: tuple[str, ...] | None = None  # `deepi2p fit` arguments of a fine-tuning first
 
 
 @dataclass(frozen=True)
@@ -80,19 +76,16 @@ ROWS: dict[str, Rerun | Trained] = {
     "paper-regression": Trained(
         "dfb78c4", "deepi2p fit --config configs/synthetic_paper.yaml --config configs/regression.yaml"
     ),
-    "shipped-dev-14-20": Rerun(("--data.init_args.root", DEV, "--data.init_args.test_sequences", PLACES_14_20)),
-    "shipped-dev-00-13": Rerun(
-        ("--data.init_args.root", DEV, "--data.init_args.test_sequences", "[00,01,02,03,04,05,06,07,08,09,10,11,12,13]")
+    "folds-shipped-recipe": Trained(
+        "9e87cf6", "bench_real_folds.py --folds A B --recipes plain-ft=finetune:PLAIN.ckpt (PLAIN: folds-plain's)"
     ),
+    "folds-plain": Trained("401ce54", "deepi2p fit --config configs/synthetic_paper.yaml"),
+    "shipped-dev": Rerun(("--data.init_args.root", DEV, "--data.init_args.test_sequences", DEV_ALL)),
     "shipped-sample": Rerun(("--data.init_args.root", SAMPLE, "--data.init_args.test_sequences", "[00]")),
     "oracle-sample": Rerun(("--data.init_args.root", SAMPLE, "--data.init_args.test_sequences", "[00]"), oracle=True),
     "shipped-raw-nearby": Rerun(
         ("--config", "configs/kitti_raw.yaml", "--data.init_args.root", RAW, "--data.init_args.pairing", "nearby"),
         protocol=(),
-    ),
-    "finetuned-A-14-20": Rerun(
-        ("--data.init_args.root", DEV, "--data.init_args.test_sequences", PLACES_14_20),
-        fine_tune=("--data.init_args.train_sequences", FOLD_A),
     ),
     "nearby-invproj2d": Trained(
         "705b01a", "deepi2p fit --config configs/synthetic_paper.yaml --config configs/synthetic_paper_nearby.yaml"
@@ -147,45 +140,14 @@ def run(command: list[str], log: Path) -> None:
             raise RuntimeError(f"{' '.join(command)} failed: see {log}")
 
 
-def real_places(folder: Path) -> Path:
-    """The development places 00-20 and the sample as 21 side by side (RESULTS,
-    "Fine-tuning the shipped weights on real places")."""
-    sequences = folder / "real_places" / "sequences"
-    sequences.mkdir(parents=True, exist_ok=True)
-    for i in range(21):
-        (sequences / f"{i:02d}").symlink_to((REPO / DEV / "sequences" / f"{i:02d}").resolve())
-    (sequences / "21").symlink_to((REPO / SAMPLE / "sequences" / "00").resolve())
-    return folder / "real_places"
-
-
 def rerun(key: str, row: Rerun, folder: Path) -> dict:
     """The row's ``deepi2p evaluate`` summary (metrics.json)."""
-    weights = SHIPPED_WEIGHTS
-    if row.fine_tune is not None:
-        run(
-            cli(
-                "fit",
-                "--config",
-                "configs/synthetic_paper.yaml",
-                "--config",
-                "configs/shipped_finetune.yaml",
-                "--data.init_args.root",
-                str(real_places(folder)),
-                *row.fine_tune,
-                "--trainer.callbacks.init_args.checkpoint",
-                str(weights),
-            ),
-            folder / f"{key}.fit.log",
-        )
-        weights = max(
-            REPO.glob("runs/shipped_finetune/csv/version_*/checkpoints/last.ckpt"), key=lambda p: p.stat().st_mtime
-        )
     output = folder / key
     run(
         cli(
             "evaluate",
             "--ckpt_path",
-            str(weights),
+            str(SHIPPED_WEIGHTS),
             *(["--oracle", "true"] if row.oracle else []),
             *row.protocol,
             *row.args,
@@ -248,8 +210,7 @@ def main(argv: list[str] | None = None) -> int:
             continue
         if args.list:
             print(
-                f"{label}\n    re-run: {'a fine-tuning, then ' if row.fine_tune else ''}deepi2p evaluate"
-                f"{' --oracle true' if row.oracle else ''}",
+                f"{label}\n    re-run: deepi2p evaluate{' --oracle true' if row.oracle else ''}",
                 flush=True,
             )
             continue
