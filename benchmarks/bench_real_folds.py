@@ -78,6 +78,15 @@ def places_of(root: str, sequences: list[str]) -> list[str]:
     return sorted({{"06": "01"}.get(s, s) for s in sequences})
 
 
+def recipes_protocol(mirror: bool = True) -> dict:
+    """The recipes' preprocessing and perturbation (the mixed recipe's
+    synthetic part's: the paper's protocol), without its mirroring where
+    ``mirror`` is false (the fine-tuning's, shipped_finetune's own)."""
+    synthetic = mixed_config()["data"]["init_args"]["parts"][0]["init_args"]
+    augmentation = {k: v for k, v in synthetic["augmentation"].items() if mirror or k != "mirror"}
+    return {"preprocessing": synthetic["preprocessing"], "augmentation": augmentation}
+
+
 def real_part(root: str, train: list[str], test: list[str], protocol: dict) -> dict:
     class_path, folder, extra = ROOTS[root]
     init = {"root": str(folder), "train_sequences": train, "val_sequences": [], "test_sequences": test}
@@ -96,19 +105,16 @@ def overlay(fold: str, run: Path, winding: str | None, start: list[str] | None =
     recipe_config = mixed_config()
     mixed = recipe_config["data"]["init_args"]
     synthetic = mixed["parts"][0]
-    protocol = {key: synthetic["init_args"][key] for key in ("preprocessing", "augmentation")}
+    protocol = recipes_protocol(mirror=start is None)
     train = FOLDS[fold]["train"]
     if start is not None:
-        # shipped_finetune's own perturbation (no mirroring): the frames of every root, one epoch each
-        protocol["augmentation"] = {k: v for k, v in protocol["augmentation"].items() if k != "mirror"}
+        # the frames of every root, one epoch each
         parts = [real_part(root, names, [], protocol) for root, names in train.items()]
         data = {"class_path": "deepi2p.datasets.MixedDataModule", "init_args": {"parts": parts, "weigh": "frame"}}
         data["init_args"] |= {"photometric": {"class_path": "deepi2p.datasets.PhotometricAugmentation"}}
         configs = ["synthetic_paper.yaml", "shipped_finetune.yaml"]
-        callbacks = None
-        if start is not None:
-            callbacks = yaml.safe_load((REPO / "configs" / "shipped_finetune.yaml").read_text())["trainer"]["callbacks"]
-            callbacks[-1]["init_args"]["checkpoint"] = start[0]
+        callbacks = yaml.safe_load((REPO / "configs" / "shipped_finetune.yaml").read_text())["trainer"]["callbacks"]
+        callbacks[-1]["init_args"]["checkpoint"] = start[0]
     else:
         places = {root: len(places_of(root, names)) for root, names in train.items()}
         total = sum(places.values())
@@ -124,12 +130,11 @@ def overlay(fold: str, run: Path, winding: str | None, start: list[str] | None =
         "logger": [{"class_path": "lightning.pytorch.loggers.CSVLogger", "init_args": {"save_dir": str(run)}}],
         "limit_val_batches": 0,
         "enable_progress_bar": False,
+        "callbacks": callbacks,
     }
-    if callbacks is not None:
-        trainer["callbacks"] = callbacks
     path = run / "fold.yaml"
     path.write_text(yaml.safe_dump({"trainer": trainer, "data": data}))
-    return [str(REPO / "configs" / c) for c in configs] + [str(path)] + (start or [None])[1:]
+    return [str(REPO / "configs" / c) for c in configs] + [str(path)] + (start[1:] if start else [])
 
 
 def train(recipe: str, fold: str, out: Path, winding: str | None, start: list[str] | None = None) -> Path:
@@ -155,8 +160,7 @@ def score(ckpt: Path | str, fold: str, where: Path) -> None:
     from deepi2p.models import DeepI2P
     from deepi2p.scoring import evaluate
 
-    synthetic = mixed_config()["data"]["init_args"]["parts"][0]["init_args"]
-    protocol = {"preprocessing": synthetic["preprocessing"], "augmentation": synthetic["augmentation"]}
+    protocol = recipes_protocol()
     where.mkdir(parents=True, exist_ok=True)
     model = DeepI2P.load_from_checkpoint(str(ckpt), map_location="cpu").eval()
     for root, names in FOLDS[fold]["held_out"].items():
@@ -183,10 +187,7 @@ def export(ckpt: Path, target: Path) -> None:
     ``register`` are given them), not those of the mixture it trained on."""
     from deepi2p.build import export_weights
 
-    synthetic = mixed_config()["data"]["init_args"]["parts"][0]["init_args"]
-    protocol = {"preprocessing": synthetic["preprocessing"], "augmentation": synthetic["augmentation"]}
-    protocol["augmentation"] = {k: v for k, v in protocol["augmentation"].items() if k != "mirror"}
-    data = real_part("dev", [], [], protocol)
+    data = real_part("dev", [], [], recipes_protocol(mirror=False))
     data["init_args"].pop("places")
     data["init_args"]["root"] = os.path.relpath(data["init_args"]["root"], REPO)  # as a checkout's configs name it
     print(f"exported {ckpt} to {export_weights(str(ckpt), str(target), data=data)}", flush=True)

@@ -2,8 +2,8 @@
 
 The headline table's first column is each row's key. A row that the
 repository's own files reproduce (the shipped weights, the shared real KITTI
-frames, oracle labels) is re-run with today's code; its published digits are read from RESULTS.md's
-table and the new numbers are rounded to the same places. A row that needs a
+frames, oracle labels) is re-run with today's code; its published digits are
+read from RESULTS.md's table and the new numbers are rounded to the same places. A row that needs a
 training run's checkpoint (not in the repository) is listed with the commit
 that scored it and the command that trains it.
 
