@@ -4,7 +4,8 @@
 # without poses have). InitWeights loads the shipped weights (`shipped`: the
 # installed package's file, from any directory) before the first step; a
 # tenth of the recipe's learning rate (the shipped file's own last training:
-# this overlay, from the plain recipe's weights, on the 80 shared real frames). Name the training sequences of your folder;
+# this overlay, from the plain recipe's weights, on the 80 shared real
+# frames). Name the training sequences of your folder;
 # nothing is chosen here (the last checkpoint is kept), so nothing validates
 # by default, and a validation or test sequence must be a place of its own
 # (`places` declares sequences that show one place).
